@@ -1,0 +1,42 @@
+# kecbf_ros: two commands, `make demo` and `make test`; both create or reuse .venv.
+SHELL := /bin/bash
+VENV := .venv
+BIN := $(VENV)/bin
+# DDS discovery stays on loopback unless the caller says otherwise.
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export MUJOCO_GL ?= egl
+DEMO_OUT ?= runs/demo
+
+.PHONY: setup demo test lint experiments bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml
+	@set -e; \
+	if [ ! -x $(BIN)/python ] || ! $(BIN)/python -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then \
+		PY=$$(tools/find_python312.sh); \
+		echo "make setup: creating $(VENV) with $$PY"; \
+		rm -rf $(VENV); "$$PY" -m venv $(VENV); \
+	else echo "make setup: updating $(VENV)"; fi; \
+	$(BIN)/python -m pip install --quiet --upgrade pip==26.3; \
+	$(BIN)/python -m pip install --quiet -c constraints.txt -r requirements.txt; \
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .; \
+	touch $@
+
+demo: setup
+	$(BIN)/kecbf demo --out $(DEMO_OUT)
+
+lint: setup
+	$(BIN)/ruff check kecbf_ros sim_bridge test setup.py
+
+test: setup lint
+	$(BIN)/python -m pytest test
+
+experiments: setup
+	$(BIN)/kecbf experiments --out runs/experiments
+
+bench: setup
+	$(BIN)/kecbf bench --out runs/bench
+
+clean:
+	rm -rf $(VENV) build install log runs *.egg-info

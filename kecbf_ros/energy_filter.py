@@ -1,0 +1,365 @@
+"""The kinetic-energy control barrier function (CBF) safety filter: pure math, no rclpy.
+
+Califano, Logmans, Roozing, "Limiting Kinetic Energy through Control Barrier Functions:
+Analysis and Experimental Validation". For a torque-controlled arm
+
+    D(q) ddq + C(q, dq) dq + g(q) = B u + tau_ext
+
+the barrier ``h = K_max - 1/2 dq^T D(q) dq`` with ``alpha(h) = gamma h`` gives, by the
+skew symmetry of ``dD - 2C``, the constraint on the input
+
+    Psi(u) = dq^T g - dq^T B u - dq^T tau_ext_hat + gamma h >= 0
+
+(``tau_ext_hat = 0`` interaction-agnostic, ``J^T F_ext_hat`` interaction-aware; ``g = 0``
+when the robot compensates gravity, as the FCI does). The filter solves
+
+    min ||u - u_nom||^2  s.t.  Psi(u) >= 0   [and |u_i| <= limit_i with OSQP]
+
+Here ``B = I`` (every joint actuated). Closed form: ``u = u_nom + dq Psi(u_nom) / ||dq||^2``
+when ``Psi(u_nom) < 0``, else ``u_nom``. The safety part only removes power,
+``P_safe = dq^T (u - u_nom) <= 0`` (Theorem 1), and an unmodelled power inflow ``P_ext``
+leaves a steady error ``K - K_max = P_ext / gamma`` (Theorem 2).
+"""
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .errors import InvalidInput, InvalidParameter
+
+SOLVERS = ("closed_form", "osqp")
+PANDA_TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
+PANDA_VELOCITY_RATE_LIMITS = (18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0)  # [rad/s^2]
+# Below this joint speed [rad/s] the constraint no longer depends on u (dq ~ 0), so the
+# nominal passes: at zero velocity no torque can add energy.
+ZERO_VELOCITY = 1e-9
+# Slack [W] allowed on Psi(u) >= 0 when checking a numerical solver's answer.
+CONSTRAINT_TOLERANCE = 1e-6
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """One consistent snapshot of the filter's tuning.
+
+    gamma [1/s] > 0; k_max [J] >= 0; torque_limits [Nm] > 0, shape (n,);
+    velocity_rate_limit [rad/s^2] >= 0, shape (n,), 0 = off for that joint.
+    """
+
+    gamma: float = 10.0
+    k_max: float = 1.0
+    enabled: bool = True
+    interaction_aware: bool = False
+    solver: str = "closed_form"
+    torque_limits: tuple[float, ...] = PANDA_TORQUE_LIMITS
+    velocity_rate_limit: tuple[float, ...] = PANDA_VELOCITY_RATE_LIMITS
+    gravity_compensated: bool = True
+
+    def validate(self, dof: int = 7) -> "FilterParams":
+        """Return self, or raise InvalidParameter naming the first broken rule."""
+        check_gamma(self.gamma)
+        check_k_max(self.k_max)
+        if self.solver not in SOLVERS:
+            raise InvalidParameter("solver", self.solver, f"one of {list(SOLVERS)}")
+        check_vector("torque_limits", self.torque_limits, dof, strictly_positive=True)
+        check_vector("velocity_rate_limit", self.velocity_rate_limit, dof, strictly_positive=False)
+        return self
+
+    def with_changes(self, **changes) -> "FilterParams":
+        return replace(self, **changes)
+
+
+def check_gamma(value) -> float:
+    if not _is_real(value) or not math.isfinite(value) or value <= 0.0:
+        raise InvalidParameter("gamma", value, "a finite number > 0 [1/s]")
+    return float(value)
+
+
+def check_k_max(value) -> float:
+    if not _is_real(value) or not math.isfinite(value) or value < 0.0:
+        raise InvalidParameter("k_max", value, "a finite number >= 0 [J]")
+    return float(value)
+
+
+def check_vector(name: str, values, dof: int, strictly_positive: bool) -> tuple[float, ...]:
+    rule = f"{dof} finite numbers {'> 0' if strictly_positive else '>= 0'}"
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidParameter(name, values, rule) from None
+    if arr.shape != (dof,) or not np.all(np.isfinite(arr)):
+        raise InvalidParameter(name, list(values), rule)
+    if (strictly_positive and np.any(arr <= 0)) or np.any(arr < 0):
+        raise InvalidParameter(name, list(values), rule)
+    return tuple(float(x) for x in arr)
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, int | float | np.floating | np.integer) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """What one filter step returns; energies [J], powers [W], torque [Nm] shape (n,).
+
+    status: ``inactive`` (u == u_nom), ``active`` (constraint shaped u), ``infeasible``
+    (no torque in the box satisfies it: the most braking box torque), ``zero_velocity``
+    (dq ~ 0: u_nom passes), ``disabled`` (pass-through), ``solver_failed`` (OSQP gave no
+    usable answer: the most braking box torque).
+    """
+
+    torque: np.ndarray
+    kinetic_energy: float
+    k_max: float
+    h: float
+    psi_nominal: float
+    safety_power: float
+    external_power: float
+    active: bool
+    status: str
+    solve_time_us: float
+    gamma: float
+    psi: float = 0.0
+    multipliers: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def infeasible(self) -> bool:
+        return self.status in ("infeasible", "solver_failed")
+
+
+def kinetic_energy(dq: np.ndarray, mass_matrix: np.ndarray) -> float:
+    """1/2 dq^T D dq [J]."""
+    return 0.5 * float(dq @ mass_matrix @ dq)
+
+
+def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray) -> np.ndarray:
+    """The torque of the box |u_i| <= limit_i that extracts the most power: -limit sign(dq)."""
+    return -np.asarray(torque_limits) * np.sign(dq)
+
+
+def solve_energy_cbf(
+    dq: np.ndarray,
+    mass_matrix: np.ndarray,
+    u_nom: np.ndarray,
+    params: FilterParams,
+    tau_ext_hat: np.ndarray | None = None,
+    gravity: np.ndarray | None = None,
+    qp: "OsqpEnergyQP | None" = None,
+) -> FilterResult:
+    """One step of the filter.
+
+    dq: joint velocities [rad/s], shape (n,); mass_matrix: D(q) [kg m^2], shape (n, n);
+    u_nom: nominal torque [Nm], shape (n,), gravity excluded when the robot compensates it;
+    tau_ext_hat: external joint torque estimate [Nm], shape (n,), used when
+    ``params.interaction_aware``; gravity: g(q) [Nm], used when not ``gravity_compensated``;
+    qp: the OSQP problem to reuse (built on first use otherwise).
+    """
+    start = time.perf_counter()
+    n = dq.shape[0]
+    limits = np.asarray(params.torque_limits, dtype=float)
+    energy = kinetic_energy(dq, mass_matrix)
+    h = params.k_max - energy
+    tau_ext = (
+        np.asarray(tau_ext_hat, dtype=float)
+        if params.interaction_aware and tau_ext_hat is not None
+        else np.zeros(n)
+    )
+    external_power = float(dq @ tau_ext)
+    g = np.zeros(n) if params.gravity_compensated or gravity is None else np.asarray(gravity)
+    # Psi(u) = offset - dq^T u
+    offset = float(dq @ g) - external_power + params.gamma * h
+    psi_nominal = offset - float(dq @ u_nom)
+
+    def result(u, status, multipliers=None):
+        u = np.asarray(u, dtype=float)
+        return FilterResult(
+            torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
+            psi_nominal=psi_nominal, safety_power=float(dq @ (u - u_nom)),
+            external_power=external_power, active=status not in ("inactive", "zero_velocity",
+                                                                  "disabled"),
+            status=status, solve_time_us=(time.perf_counter() - start) * 1e6,
+            gamma=params.gamma, psi=offset - float(dq @ u), multipliers=multipliers,
+        )
+
+    if not params.enabled:
+        return result(u_nom.copy(), "disabled")
+    speed_sq = float(dq @ dq)
+    if speed_sq < ZERO_VELOCITY**2:
+        return result(u_nom.copy(), "zero_velocity")
+    if psi_nominal >= 0.0:
+        return result(u_nom.copy(), "inactive")
+    # Largest Psi reachable inside the box: offset + sum(limit |dq|).
+    if offset + float(limits @ np.abs(dq)) < 0.0:
+        return result(max_braking_torque(dq, limits), "infeasible")
+    if params.solver == "closed_form":
+        return result(u_nom + dq * (psi_nominal / speed_sq), "active")
+    if qp is None:
+        qp = OsqpEnergyQP(n)
+    solution = qp.solve(dq, u_nom, offset, limits)
+    if solution is None:
+        return result(max_braking_torque(dq, limits), "solver_failed")
+    u, multipliers = solution
+    return result(u, "active", multipliers)
+
+
+class OsqpEnergyQP:
+    """The filter's QP for OSQP, built once and updated in place every step.
+
+    Variables u (n). Rows: ``dq^T u <= offset`` (Psi(u) >= 0), the box ``-limit <= u <= limit``,
+    and optional further rows ``G u <= b`` (stacked CBFs). The dq row stays structurally
+    dense so the sparsity pattern never changes between updates.
+    """
+
+    def __init__(self, dof: int, extra_rows: int = 0):
+        self.dof, self.extra_rows = dof, extra_rows
+        rows = 1 + dof + extra_rows
+        pattern = np.zeros((rows, dof))
+        pattern[0, :] = 1.0
+        pattern[1 : 1 + dof, :] = np.eye(dof)
+        pattern[1 + dof :, :] = 1.0
+        a_pattern = sp.csc_matrix(pattern)
+        self._rows_of_data = a_pattern.indices.copy()
+        self._cols_of_data = np.repeat(np.arange(dof), np.diff(a_pattern.indptr))
+        self._a_values = pattern.copy()
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            P=sp.csc_matrix(sp.eye(dof)), q=np.zeros(dof), A=a_pattern,
+            l=np.full(rows, -np.inf), u=np.full(rows, np.inf),
+            eps_abs=1e-10, eps_rel=1e-10, max_iter=20000, polishing=True,
+            warm_starting=True, verbose=False,
+        )
+        self._extra_G = np.zeros((extra_rows, dof))
+        self._extra_b = np.zeros(extra_rows)
+        self.last_status = ""
+
+    def set_extra_constraints(self, G: np.ndarray, b: np.ndarray) -> None:
+        """Further rows ``G u <= b``: G shape (extra_rows, n), b shape (extra_rows,)."""
+        G, b = np.asarray(G, dtype=float), np.asarray(b, dtype=float)
+        if G.shape != (self.extra_rows, self.dof) or b.shape != (self.extra_rows,):
+            raise InvalidInput(
+                f"extra constraints must be G ({self.extra_rows}, {self.dof}) and "
+                f"b ({self.extra_rows},); got {G.shape} and {b.shape}"
+            )
+        self._extra_G, self._extra_b = G, b
+
+    def solve(
+        self, dq: np.ndarray, u_nom: np.ndarray, offset: float, limits: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """u and the multipliers, or None when OSQP gives no answer that satisfies the rows."""
+        self._a_values[0, :] = dq
+        self._a_values[1 + self.dof :, :] = self._extra_G
+        upper = np.concatenate(([offset], limits, self._extra_b))
+        lower = np.concatenate(([-np.inf], -limits, np.full(self.extra_rows, -np.inf)))
+        self._solver.update(
+            q=-np.asarray(u_nom, dtype=float),
+            Ax=self._a_values[self._rows_of_data, self._cols_of_data],
+            l=lower, u=upper,
+        )
+        res = self._solver.solve()
+        self.last_status = str(res.info.status)
+        if res.x is None or not np.all(np.isfinite(res.x)):
+            return None
+        u = np.asarray(res.x, dtype=float)
+        # Trust x only when it satisfies the rows (status alone may say "solved inaccurate").
+        if self.last_status not in ("solved", "solved inaccurate"):
+            return None
+        if offset - float(dq @ u) < -CONSTRAINT_TOLERANCE or np.any(
+            np.abs(u) > limits + CONSTRAINT_TOLERANCE
+        ):
+            return None
+        if self.extra_rows and np.any(self._extra_G @ u > self._extra_b + CONSTRAINT_TOLERANCE):
+            return None
+        return np.clip(u, -limits, limits), np.asarray(res.y, dtype=float)
+
+
+class VelocityRateLimiter:
+    """The paper's velocity rate limiter against measurement noise:
+
+    ``dq_k = dq_{k-1} + clip(dq_k - dq_{k-1}, -dt a_max, dt a_max)``, a_max [rad/s^2] per
+    joint (0 = off), dt [s] from the measurement stamps. The first sample, a stamp that
+    does not advance, or a gap over ``reset_after`` [s] starts again from the raw value.
+    """
+
+    def __init__(self, a_max: Sequence[float], reset_after: float = 0.1):
+        self.a_max = np.asarray(a_max, dtype=float)
+        self.reset_after = reset_after
+        self._last: np.ndarray | None = None
+        self._last_stamp: float | None = None
+
+    def reset(self) -> None:
+        self._last, self._last_stamp = None, None
+
+    def __call__(self, dq: np.ndarray, stamp: float) -> np.ndarray:
+        """dq [rad/s] shape (n,), stamp [s] -> limited dq."""
+        if self._last is None or self._last_stamp is None:
+            out = dq.copy()
+        else:
+            dt = stamp - self._last_stamp
+            if dt <= 0.0 or dt > self.reset_after:
+                out = dq.copy()
+            else:
+                step = dt * self.a_max
+                delta = dq - self._last
+                limited = self._last + np.clip(delta, -step, step)
+                out = np.where(self.a_max > 0.0, limited, dq)
+        self._last, self._last_stamp = out, stamp
+        return out.copy()
+
+
+class EnergyFilter:
+    """The filter on an arm model: measurements in, FilterResult out.
+
+    Keeps the OSQP problem and the rate limiter between steps; stateless otherwise.
+    """
+
+    def __init__(self, model, params: FilterParams | None = None):
+        self.model = model
+        self.params = (params or FilterParams()).validate(model.dof)
+        self.rate_limiter = VelocityRateLimiter(self.params.velocity_rate_limit)
+        self._qp: OsqpEnergyQP | None = None
+
+    def set_params(self, params: FilterParams) -> None:
+        """Swap in a new snapshot atomically (validated first)."""
+        params.validate(self.model.dof)
+        self.params = params
+        self.rate_limiter.a_max = np.asarray(params.velocity_rate_limit, dtype=float)
+
+    def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
+        """J(q)^T F [Nm]: wrench (fx, fy, fz [N], tx, ty, tz [Nm]) in the base frame at the
+        end-effector reference point."""
+        return self.model.ee_jacobian(q).T @ wrench
+
+    def step(
+        self,
+        q: np.ndarray,
+        dq: np.ndarray,
+        u_nom: np.ndarray,
+        stamp: float,
+        tau_ext_hat: np.ndarray | None = None,
+        params: FilterParams | None = None,
+    ) -> FilterResult:
+        """Filter one command. q [rad], dq [rad/s], u_nom [Nm], stamp [s] of the state."""
+        params = params or self.params
+        for name, v in (("q", q), ("dq", dq), ("u_nom", u_nom)):
+            if v.shape != (self.model.dof,) or not np.all(np.isfinite(v)):
+                raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
+        if tau_ext_hat is not None and (
+            tau_ext_hat.shape != (self.model.dof,) or not np.all(np.isfinite(tau_ext_hat))
+        ):
+            raise InvalidInput(f"tau_ext_hat must be {self.model.dof} finite numbers")
+        dq_limited = self.rate_limiter(dq, stamp)
+        mass = self.model.mass_matrix(q)
+        gravity = None if params.gravity_compensated else self.model.gravity(q)
+        if params.solver == "osqp" and self._qp is None:
+            self._qp = OsqpEnergyQP(self.model.dof)
+        result = solve_energy_cbf(
+            dq_limited, mass, u_nom, params, tau_ext_hat=tau_ext_hat, gravity=gravity,
+            qp=self._qp,
+        )
+        if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
+            return replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
+        return result

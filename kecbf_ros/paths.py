@@ -1,0 +1,49 @@
+"""Where the package's data lives: the Panda URDF of example-robot-data and config/."""
+
+import os
+import site
+import sys
+from pathlib import Path
+
+PANDA_URDF_RELATIVE = "example-robot-data/robots/panda_description/urdf/panda.urdf"
+
+
+def cmeel_share_dir() -> Path:
+    """The `cmeel.prefix/share` folder that example-robot-data installs into."""
+    roots = [*site.getsitepackages(), site.getusersitepackages(), *sys.path]
+    for root in roots:
+        share = Path(root) / "cmeel.prefix" / "share"
+        if (share / PANDA_URDF_RELATIVE).is_file():
+            return share
+    raise FileNotFoundError(
+        "example-robot-data's Panda URDF not found under any site-packages "
+        f"(looked for cmeel.prefix/share/{PANDA_URDF_RELATIVE}); install example-robot-data"
+    )
+
+
+def panda_urdf_path() -> Path:
+    """Absolute path of the 9-DoF Panda URDF shipped by example-robot-data."""
+    return cmeel_share_dir() / PANDA_URDF_RELATIVE
+
+
+def config_dir() -> Path:
+    """The package's config/ folder: the colcon share dir when installed, else the source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory("kecbf_ros")) / "config"
+        if share.is_dir():
+            return share
+    except Exception:  # noqa: BLE001 - not installed with colcon: fall back to the source tree
+        pass
+    return Path(__file__).resolve().parents[1] / "config"
+
+
+def resolve_urdf(urdf_path: str) -> Path:
+    """`""` means the Panda of example-robot-data; otherwise the file must exist."""
+    if not urdf_path:
+        return panda_urdf_path()
+    path = Path(os.path.expanduser(urdf_path))
+    if not path.is_file():
+        raise FileNotFoundError(f"urdf_path '{urdf_path}' is not a file")
+    return path

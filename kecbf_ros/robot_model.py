@@ -1,0 +1,110 @@
+"""Rigid-body model of the arm from its URDF, via Pinocchio.
+
+Joints not listed in ``joint_names`` (the Panda's two finger joints) are locked at 0
+(closed), so the filter and the sim see the same 7-DoF arm and the same mass matrix.
+"""
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InvalidParameter
+from .paths import resolve_urdf
+
+PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+PANDA_HOME = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # [rad]
+# The wrench reference point: the origin of the Panda's tool centre point frame
+# (10.34 cm beyond the flange along its z axis), axes of the base frame panda_link0.
+PANDA_EE_FRAME = "panda_hand_tcp"
+BASE_FRAME = "panda_link0"
+
+
+class ArmModel:
+    """Mass matrix, gravity, Jacobian and forward dynamics of a serial arm.
+
+    Vectors are in the order of ``joint_names``: q [rad], dq [rad/s], tau [Nm].
+    """
+
+    def __init__(
+        self,
+        urdf_path: str | Path = "",
+        joint_names: Sequence[str] = PANDA_JOINTS,
+        ee_frame: str = PANDA_EE_FRAME,
+    ):
+        self.urdf_path = resolve_urdf(str(urdf_path))
+        full = pin.buildModelFromUrdf(str(self.urdf_path))
+        self.joint_names = tuple(joint_names)
+        unknown = [n for n in self.joint_names if not full.existJointName(n)]
+        if unknown:
+            raise InvalidParameter(
+                "joint_names", list(self.joint_names),
+                f"joints of {self.urdf_path.name} (unknown: {unknown}; "
+                f"known: {list(full.names)[1:]})",
+            )
+        locked = [
+            full.getJointId(name) for name in list(full.names)[1:] if name not in self.joint_names
+        ]
+        self.model = pin.buildReducedModel(full, locked, pin.neutral(full))
+        self.data = self.model.createData()
+        if self.model.nq != len(self.joint_names) or self.model.nv != len(self.joint_names):
+            raise InvalidParameter(
+                "joint_names", list(self.joint_names), "one-DoF joints only (revolute/prismatic)"
+            )
+        # user order -> Pinocchio order (identity for the Panda)
+        self._index = np.array(
+            [self.model.joints[self.model.getJointId(n)].idx_q for n in self.joint_names]
+        )
+        if not self.model.existFrame(ee_frame):
+            raise InvalidParameter("ee_frame", ee_frame, f"a frame of {self.urdf_path.name}")
+        self.ee_frame = ee_frame
+        self._ee_id = self.model.getFrameId(ee_frame)
+        self.dof = len(self.joint_names)
+
+    def _to_model(self, v: np.ndarray) -> np.ndarray:
+        out = np.empty(self.dof)
+        out[self._index] = v
+        return out
+
+    def _from_model(self, v: np.ndarray) -> np.ndarray:
+        return np.asarray(v)[self._index]
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """D(q), symmetric, shape (n, n) [kg m^2]."""
+        qm = self._to_model(q)
+        M = pin.crba(self.model, self.data, qm)
+        M = np.triu(M) + np.triu(M, 1).T
+        return M[np.ix_(self._index, self._index)]
+
+    def kinetic_energy(self, q: np.ndarray, dq: np.ndarray) -> float:
+        """1/2 dq^T D(q) dq [J]."""
+        return 0.5 * float(dq @ self.mass_matrix(q) @ dq)
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """g(q) [Nm], shape (n,)."""
+        return self._from_model(pin.computeGeneralizedGravity(self.model, self.data,
+                                                              self._to_model(q))).copy()
+
+    def ee_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """Jacobian of the end-effector frame, base-aligned axes: rows (v, w), shape (6, n)."""
+        qm = self._to_model(q)
+        J = pin.computeFrameJacobian(
+            self.model, self.data, qm, self._ee_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )
+        return J[:, self._index]
+
+    def ee_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """End-effector position [m], shape (3,), and rotation matrix, shape (3, 3), in base."""
+        pin.framesForwardKinematics(self.model, self.data, self._to_model(q))
+        placement = self.data.oMf[self._ee_id]
+        return placement.translation.copy(), placement.rotation.copy()
+
+    def forward_dynamics(
+        self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, gravity: bool = True
+    ) -> np.ndarray:
+        """ddq [rad/s^2] of D ddq + C dq + g = tau (g dropped when ``gravity`` is False)."""
+        qm, dqm, taum = self._to_model(q), self._to_model(dq), self._to_model(tau)
+        if not gravity:
+            taum = taum + pin.computeGeneralizedGravity(self.model, self.data, qm)
+        return self._from_model(pin.aba(self.model, self.data, qm, dqm, taum)).copy()
