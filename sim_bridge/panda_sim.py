@@ -1,0 +1,350 @@
+"""MuJoCo Panda that behaves like the Franka Control Interface (FCI): pure MuJoCo, no rclpy.
+
+The plant is built from the same example-robot-data URDF the filter's Pinocchio model
+reads, with the two finger joints fixed at 0 m, no armature and no joint damping by
+default: MuJoCo's mass matrix is then Pinocchio's, and the plant's true kinetic energy is
+the filter's K. Like the FCI, the robot compensates gravity itself (MuJoCo ``gravcomp``),
+saturates and rate-limits the commanded torque, and estimates the external wrench.
+"""
+
+import os
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from kecbf_ros.errors import InvalidInput, InvalidParameter
+from kecbf_ros.paths import cmeel_share_dir, resolve_urdf
+from kecbf_ros.robot_model import PANDA_EE_FRAME, PANDA_HOME, PANDA_JOINTS
+
+from .disturbances import Disturbance
+
+INTEGRATORS = {
+    "euler": mujoco.mjtIntegrator.mjINT_EULER,
+    "rk4": mujoco.mjtIntegrator.mjINT_RK4,
+    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+}
+
+
+@dataclass
+class SimConfig:
+    """Plant and FCI settings; units in brackets."""
+
+    timestep: float = 0.001  # [s]
+    integrator: str = "rk4"
+    home: Sequence[float] = PANDA_HOME  # [rad]
+    joint_damping: Sequence[float] | float = 0.0  # [Nm s/rad], model mismatch studies
+    joint_friction: Sequence[float] | float = 0.0  # [Nm] Coulomb (frictionloss)
+    armature: Sequence[float] | float = 0.0  # [kg m^2] reflected rotor inertia
+    gravity_compensation: bool = True  # the FCI adds g(q) to the command
+    torque_limits: Sequence[float] = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
+    torque_rate_limit: float = 1000.0  # [Nm/s], 0 = off (franka_ros2 default 1000)
+    wrench_noise_std: Sequence[float] = (0.0,) * 6  # [N, N, N, Nm, Nm, Nm]
+    wrench_bias: Sequence[float] = (0.0,) * 6  # [N, Nm]
+    wrench_cutoff_hz: float = 0.0  # first-order low-pass of the estimate, 0 = off
+    seed: int = 0
+    urdf_path: str = ""
+    joint_names: Sequence[str] = PANDA_JOINTS
+    ee_frame: str = PANDA_EE_FRAME
+
+    def validate(self) -> "SimConfig":
+        if not self.timestep > 0:
+            raise InvalidParameter("timestep", self.timestep, "> 0 [s]")
+        if self.integrator not in INTEGRATORS:
+            raise InvalidParameter("integrator", self.integrator, f"one of {list(INTEGRATORS)}")
+        if len(self.home) != len(self.joint_names):
+            raise InvalidParameter("home", list(self.home), f"{len(self.joint_names)} angles")
+        limits = np.asarray(self.torque_limits, dtype=float)
+        if limits.shape != (len(self.joint_names),) or np.any(limits <= 0):
+            raise InvalidParameter("torque_limits", list(self.torque_limits),
+                                   f"{len(self.joint_names)} numbers > 0 [Nm]")
+        if self.torque_rate_limit < 0:
+            raise InvalidParameter("torque_rate_limit", self.torque_rate_limit, ">= 0 [Nm/s]")
+        if self.wrench_cutoff_hz < 0:
+            raise InvalidParameter("wrench_cutoff_hz", self.wrench_cutoff_hz, ">= 0 [Hz]")
+        return self
+
+
+def build_mjcf_from_urdf(urdf_path: str, joint_names: Sequence[str]) -> str:
+    """URDF text MuJoCo can compile: visuals dropped (.dae meshes), ``package://`` resolved,
+    joints not in ``joint_names`` fixed at 0."""
+    share = str(cmeel_share_dir())
+    root = ET.parse(urdf_path).getroot()
+    for link in root.findall("link"):
+        for visual in link.findall("visual"):
+            link.remove(visual)
+    for joint in root.findall("joint"):
+        if joint.get("type") != "fixed" and joint.get("name") not in joint_names:
+            joint.set("type", "fixed")
+            for tag in ("limit", "mimic", "dynamics"):
+                for element in joint.findall(tag):
+                    joint.remove(element)
+    for mesh in root.iter("mesh"):
+        mesh.set("filename", mesh.get("filename").replace("package://", share + os.sep))
+    extension = ET.SubElement(root, "mujoco")
+    compiler = ET.SubElement(extension, "compiler")
+    compiler.set("discardvisual", "false")
+    compiler.set("fusestatic", "false")
+    compiler.set("strippath", "false")
+    return ET.tostring(root, encoding="unicode")
+
+
+@dataclass
+class StepInfo:
+    """What one step did: torques [Nm], powers [W]."""
+
+    applied_torque: np.ndarray
+    external_power: float
+    disturbance_power: float
+    saturated: bool
+    rate_limited: bool
+
+
+@dataclass
+class ExternalLoads:
+    """Wrenches the world applies at the end-effector point, base frame (f [N], t [Nm])."""
+
+    applied: np.ndarray = field(default_factory=lambda: np.zeros(6))  # sim/applied_wrench
+    scenario: np.ndarray = field(default_factory=lambda: np.zeros(6))  # string, push
+    unmodelled: np.ndarray = field(default_factory=lambda: np.zeros(6))  # power injection
+
+    def total(self) -> np.ndarray:
+        return self.applied + self.scenario + self.unmodelled
+
+
+class PandaSim:
+    """The MuJoCo Panda at a fixed timestep, commanded in torque without gravity."""
+
+    def __init__(self, config: SimConfig | None = None):
+        self.config = (config or SimConfig()).validate()
+        cfg = self.config
+        self.joint_names = tuple(cfg.joint_names)
+        self.dof = len(self.joint_names)
+        urdf = resolve_urdf(cfg.urdf_path)
+        spec = mujoco.MjSpec.from_string(build_mjcf_from_urdf(str(urdf), self.joint_names))
+        self._decorate(spec)
+        self.model = spec.compile()
+        self.model.opt.timestep = cfg.timestep
+        self.model.opt.integrator = INTEGRATORS[cfg.integrator]
+        self.data = mujoco.MjData(self.model)
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in self.joint_names])
+        self._vadr = np.array([self.model.joint(n).dofadr[0] for n in self.joint_names])
+        if self.model.nv != self.dof:
+            raise InvalidParameter("joint_names", list(self.joint_names),
+                                   f"all {self.model.nv} moving joints of the model")
+        for i, adr in enumerate(self._vadr):
+            self.model.dof_damping[adr] = _per_joint(cfg.joint_damping, self.dof)[i]
+            self.model.dof_frictionloss[adr] = _per_joint(cfg.joint_friction, self.dof)[i]
+            self.model.dof_armature[adr] = _per_joint(cfg.armature, self.dof)[i]
+        self._ee_body = self.model.body(cfg.ee_frame).id
+        self.torque_limits = np.asarray(cfg.torque_limits, dtype=float)
+        self.loads = ExternalLoads()
+        self.disturbances: list[Disturbance] = []
+        self._rng = np.random.default_rng(cfg.seed)
+        self._wrench_filtered = np.zeros(6)
+        self._renderer = None
+        self.reset()
+
+    def _decorate(self, spec: "mujoco.MjSpec") -> None:
+        """Actuators are not used (torque goes to qfrc_applied); gravity compensation, no
+        contacts, and a floor, light and camera for offscreen snapshots."""
+        for body in spec.bodies:
+            if body.name != "world":
+                body.gravcomp = 1.0 if self.config.gravity_compensation else 0.0
+        for geom in spec.geoms:
+            geom.contype, geom.conaffinity = 0, 0
+            geom.rgba = [0.85, 0.85, 0.9, 1.0]
+        world = spec.worldbody
+        floor = world.add_geom()
+        floor.type = mujoco.mjtGeom.mjGEOM_PLANE
+        floor.size = [2, 2, 0.01]
+        floor.rgba = [0.3, 0.35, 0.4, 1]
+        floor.contype, floor.conaffinity = 0, 0
+        light = world.add_light()
+        light.pos = [0, 0, 3]
+        light.dir = [0, 0, -1]
+        camera = world.add_camera()
+        camera.name = "side"
+        camera.pos = [1.8, 1.2, 1.0]
+        camera.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
+        camera.targetbody = "panda_link4"
+        if self.config.gravity_compensation:
+            spec.option.disableflags = 0
+        for joint in spec.joints:
+            joint.actgravcomp = False
+
+    # --- state ----------------------------------------------------------------------
+    def reset(self, q: Sequence[float] | None = None, dq: Sequence[float] | None = None) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qadr] = np.asarray(q if q is not None else self.config.home)
+        if dq is not None:
+            self.data.qvel[self._vadr] = np.asarray(dq)
+        self.applied_torque = np.zeros(self.dof)
+        self.loads = ExternalLoads()
+        self._wrench_filtered = np.zeros(6)
+        mujoco.mj_forward(self.model, self.data)
+        for disturbance in self.disturbances:
+            disturbance.reset(self)
+
+    @property
+    def time(self) -> float:
+        """Simulation time [s]."""
+        return float(self.data.time)
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self._qadr].copy()
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.data.qvel[self._vadr].copy()
+
+    def mass_matrix(self) -> np.ndarray:
+        """MuJoCo's D(q) [kg m^2], shape (n, n), joint order of ``joint_names``."""
+        full = np.zeros((self.model.nv, self.model.nv))
+        mujoco.mj_fullM(self.model, self.data, full)
+        return full[np.ix_(self._vadr, self._vadr)]
+
+    def kinetic_energy(self) -> float:
+        """True kinetic energy of the plant [J]."""
+        dq = self.data.qvel.copy()
+        out = np.zeros(self.model.nv)
+        mujoco.mj_mulM(self.model, self.data, out, dq)
+        return 0.5 * float(dq @ out)
+
+    def ee_position(self) -> np.ndarray:
+        """End-effector reference point in base [m]."""
+        return self.data.xpos[self._ee_body].copy()
+
+    def ee_jacobian(self) -> np.ndarray:
+        """(6, n) Jacobian at the end-effector point, base axes (rows v then w)."""
+        jacp = np.zeros((3, self.model.nv))
+        jacr = np.zeros((3, self.model.nv))
+        mujoco.mj_jac(self.model, self.data, jacp, jacr, self.ee_position(), self._ee_body)
+        return np.vstack((jacp, jacr))[:, self._vadr]
+
+    def ee_velocity(self) -> np.ndarray:
+        """End-effector linear velocity [m/s] in base."""
+        return self.ee_jacobian()[:3] @ self.dq
+
+    # --- loads and estimates --------------------------------------------------------
+    def set_applied_wrench(self, wrench: Sequence[float]) -> None:
+        """Hold a wrench (f [N], t [Nm]) on the end effector, base frame, until replaced."""
+        w = np.asarray(wrench, dtype=float)
+        if w.shape != (6,) or not np.all(np.isfinite(w)):
+            raise InvalidInput(f"applied wrench must be 6 finite numbers; got {wrench!r}")
+        self.loads.applied = w
+
+    def external_joint_torque(self) -> np.ndarray:
+        """True J^T F of every external load [Nm]."""
+        return self.ee_jacobian().T @ self.loads.total()
+
+    def wrench_estimate(self) -> np.ndarray:
+        """The estimate a real FCI would give: true load + bias + noise, low-passed."""
+        return self._wrench_filtered.copy()
+
+    def external_joint_torque_estimate(self) -> np.ndarray:
+        return self.ee_jacobian().T @ self._wrench_filtered
+
+    def _update_estimate(self) -> None:
+        cfg = self.config
+        raw = (self.loads.total() + np.asarray(cfg.wrench_bias)
+               + self._rng.normal(0.0, 1.0, 6) * np.asarray(cfg.wrench_noise_std))
+        if cfg.wrench_cutoff_hz > 0:
+            alpha = 1.0 - np.exp(-2 * np.pi * cfg.wrench_cutoff_hz * cfg.timestep)
+            self._wrench_filtered = self._wrench_filtered + alpha * (raw - self._wrench_filtered)
+        else:
+            self._wrench_filtered = raw
+
+    # --- stepping -------------------------------------------------------------------
+    def check_command(self, torque) -> np.ndarray:
+        """A usable command, or InvalidInput saying why (never applied then)."""
+        u = np.asarray(torque, dtype=float)
+        if u.shape != (self.dof,):
+            raise InvalidInput(f"torque command must have {self.dof} values; got {u.size}")
+        if not np.all(np.isfinite(u)):
+            raise InvalidInput(f"torque command has non-finite values: {u.tolist()}")
+        return u
+
+    def step(self, command: np.ndarray | None) -> StepInfo:
+        """Apply ``command`` [Nm] (None = zero torque) for one timestep, FCI-style:
+        saturation at torque_limits, then the torque-rate limit, plus gravity compensation."""
+        cfg = self.config
+        u = np.zeros(self.dof) if command is None else self.check_command(command)
+        saturated_u = np.clip(u, -self.torque_limits, self.torque_limits)
+        saturated = bool(np.any(saturated_u != u))
+        limited = saturated_u
+        rate_limited = False
+        if cfg.torque_rate_limit > 0:
+            max_delta = cfg.torque_rate_limit * cfg.timestep
+            limited = self.applied_torque + np.clip(
+                saturated_u - self.applied_torque, -max_delta, max_delta)
+            rate_limited = bool(np.any(np.abs(limited - saturated_u) > 1e-12))
+        self.applied_torque = limited
+
+        for disturbance in self.disturbances:
+            disturbance.apply(self)
+        jac = self.ee_jacobian()
+        dq = self.dq
+        tau_total_ext = jac.T @ self.loads.total()
+        tau_unmodelled = jac.T @ self.loads.unmodelled
+        self.data.qfrc_applied[:] = 0.0
+        self.data.qfrc_applied[self._vadr] = limited + tau_total_ext
+        info = StepInfo(
+            applied_torque=limited.copy(),
+            external_power=float(dq @ tau_total_ext),
+            disturbance_power=float(dq @ tau_unmodelled),
+            saturated=saturated, rate_limited=rate_limited,
+        )
+        mujoco.mj_step(self.model, self.data)
+        self._update_estimate()
+        return info
+
+    # --- pictures -------------------------------------------------------------------
+    def render(self, width: int = 480, height: int = 360, camera: str = "side") -> np.ndarray:
+        """An RGB snapshot (height, width, 3) uint8; needs MUJOCO_GL=egl (or osmesa) headless."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, height, width)
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _per_joint(value, dof: int) -> np.ndarray:
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (dof,))
+    return arr.copy()
+
+
+class CommandWatchdog:
+    """libfranka's communication watchdog: a command older than ``timeout`` [s] of sim
+    time is not used; zero torque is applied and the violation is flagged until valid
+    commands return."""
+
+    def __init__(self, dof: int, timeout: float = 0.02):
+        if not timeout > 0:
+            raise InvalidParameter("command_timeout", timeout, "> 0 [s]")
+        self.dof, self.timeout = dof, timeout
+        self._command: np.ndarray | None = None
+        self._stamp = -np.inf
+        self.violated = False
+        self.violations = 0
+
+    def accept(self, command: np.ndarray, now: float) -> None:
+        self._command, self._stamp = command, now
+
+    def command_for(self, now: float) -> np.ndarray | None:
+        """The command to hold at ``now`` [s], or None (zero torque) after the timeout."""
+        if self._command is None or now - self._stamp > self.timeout + 1e-12:
+            if not self.violated and self._command is not None:
+                self.violations += 1
+            self.violated = self._command is not None
+            return None
+        self.violated = False
+        return self._command
