@@ -94,11 +94,9 @@ def build_mjcf_from_urdf(urdf_path: str, joint_names: Sequence[str]) -> str:
 
 @dataclass
 class StepInfo:
-    """What one step did: torques [Nm], powers [W]."""
+    """What one step did: the torque actually applied [Nm] after the FCI's limits."""
 
     applied_torque: np.ndarray
-    external_power: float
-    disturbance_power: float
     saturated: bool
     rate_limited: bool
 
@@ -188,6 +186,7 @@ class PandaSim:
         mujoco.mj_forward(self.model, self.data)
         for disturbance in self.disturbances:
             disturbance.reset(self)
+        self.refresh_loads()
 
     @property
     def time(self) -> float:
@@ -285,23 +284,31 @@ class PandaSim:
             rate_limited = bool(np.any(np.abs(limited - saturated_u) > 1e-12))
         self.applied_torque = limited
 
+        self.data.qfrc_applied[:] = 0.0
+        self.data.qfrc_applied[self._vadr] = limited + self.ee_jacobian().T @ self.loads.total()
+        info = StepInfo(applied_torque=limited.copy(), saturated=saturated,
+                        rate_limited=rate_limited)
+        mujoco.mj_step(self.model, self.data)
+        self.refresh_loads()
+        return info
+
+    def refresh_loads(self) -> None:
+        """Evaluate the disturbance models and the estimate at the current time and state
+        (so what is published at t_k is what acts during step k)."""
         for disturbance in self.disturbances:
             disturbance.apply(self)
-        jac = self.ee_jacobian()
-        dq = self.dq
-        tau_total_ext = jac.T @ self.loads.total()
-        tau_unmodelled = jac.T @ self.loads.unmodelled
-        self.data.qfrc_applied[:] = 0.0
-        self.data.qfrc_applied[self._vadr] = limited + tau_total_ext
-        info = StepInfo(
-            applied_torque=limited.copy(),
-            external_power=float(dq @ tau_total_ext),
-            disturbance_power=float(dq @ tau_unmodelled),
-            saturated=saturated, rate_limited=rate_limited,
-        )
-        mujoco.mj_step(self.model, self.data)
         self._update_estimate()
-        return info
+
+    def add_disturbance(self, disturbance: Disturbance) -> None:
+        disturbance.reset(self)
+        self.disturbances.append(disturbance)
+        self.refresh_loads()
+
+    def powers(self) -> tuple[float, float]:
+        """(external, unmodelled) power [W] the world's loads put into the arm now."""
+        jac_t = self.ee_jacobian().T
+        dq = self.dq
+        return float(dq @ jac_t @ self.loads.total()), float(dq @ jac_t @ self.loads.unmodelled)
 
     # --- pictures -------------------------------------------------------------------
     def render(self, width: int = 480, height: int = 360, camera: str = "side") -> np.ndarray:

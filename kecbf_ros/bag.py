@@ -1,0 +1,285 @@
+"""MCAP bags in the rosbag2 ``ros2`` profile, built on the ``mcap`` library.
+
+Messages are CDR bytes from rclpy's own serialization; schemas are ``ros2msg`` texts with
+every nested dependency, built from the ``.msg`` files the message packages install;
+channels carry ``offered_qos_profiles`` (rosbag2 Jazzy YAML). Readers: ``ros2 bag``,
+Foxglove, the ``rosbags`` library, and :class:`BagReader` here.
+"""
+
+import importlib
+import json
+import os
+import re
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from .errors import BagError
+
+SEPARATOR = "=" * 80
+PRIMITIVES = {
+    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
+    "int32", "uint32", "int64", "uint64", "string", "wstring",
+}
+# rosbag2 (Jazzy) writes RMW_DURATION_INFINITE like this.
+_INFINITE = "\n    sec: 9223372036\n    nsec: 854775807"
+
+
+def offered_qos_yaml(reliable: bool = True, depth: int = 10, transient_local: bool = False) -> str:
+    return (
+        f"- history: keep_last\n  depth: {depth}\n"
+        f"  reliability: {'reliable' if reliable else 'best_effort'}\n"
+        f"  durability: {'transient_local' if transient_local else 'volatile'}\n"
+        f"  deadline:{_INFINITE}\n  lifespan:{_INFINITE}\n  liveliness: automatic\n"
+        f"  liveliness_lease_duration:{_INFINITE}\n  avoid_ros_namespace_conventions: false"
+    )
+
+
+def normalize_type(type_name: str) -> str:
+    """'sensor_msgs/JointState' or 'sensor_msgs/msg/JointState' -> 'sensor_msgs/msg/JointState'."""
+    parts = type_name.split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    if len(parts) == 3 and parts[1] == "msg":
+        return type_name
+    raise BagError(f"message type '{type_name}' is not of the form pkg/msg/Type")
+
+
+def message_class(type_name: str):
+    """The rclpy message class of 'pkg/msg/Type'."""
+    pkg, _, name = normalize_type(type_name).split("/")
+    try:
+        return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    except (ImportError, AttributeError):
+        raise BagError(f"message type '{type_name}' is not installed") from None
+
+
+def type_name_of(msg_class) -> str:
+    module = msg_class.__module__.split(".")[0]
+    return f"{module}/msg/{msg_class.__name__}"
+
+
+def _share_roots() -> list[Path]:
+    """Install prefixes that may hold share/<pkg>/msg: the sourced workspaces (colcon,
+    /opt/ros) and the venv of the PyPI wheels, which sets no AMENT_PREFIX_PATH."""
+    roots = [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    return [*roots, Path(sys.prefix)]
+
+
+def _msg_file(pkg: str, name: str) -> Path:
+    for root in _share_roots():
+        path = root / "share" / pkg / "msg" / f"{name}.msg"
+        if path.is_file():
+            return path
+    raise BagError(f"no definition of {pkg}/msg/{name} under "
+                   f"{[str(r / 'share') for r in _share_roots()]}")
+
+
+def _dependencies(pkg: str, text: str) -> list[str]:
+    deps = []
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        field_type = re.sub(r"\[.*\]$", "", line.split()[0])
+        field_type = re.sub(r"<=\d+$", "", field_type)
+        if field_type in PRIMITIVES:
+            continue
+        if field_type == "Header":
+            deps.append("std_msgs/msg/Header")
+        elif "/" in field_type:
+            deps.append(normalize_type(field_type))
+        else:
+            deps.append(f"{pkg}/msg/{field_type}")
+    return deps
+
+
+def message_definition(type_name: str) -> str:
+    """The ros2msg schema of ``type_name`` with every nested dependency appended, as rosbag2
+    writes it (``MSG: pkg/Type`` sections)."""
+    root = normalize_type(type_name)
+    pkg, _, name = root.split("/")
+    main = _msg_file(pkg, name).read_text()
+    sections, seen, queue = [], {root}, _dependencies(pkg, main)
+    while queue:
+        dep = queue.pop(0)
+        if dep in seen:
+            continue
+        seen.add(dep)
+        dpkg, _, dname = dep.split("/")
+        text = _msg_file(dpkg, dname).read_text()
+        sections.append(f"{SEPARATOR}\nMSG: {dpkg}/{dname}\n{text}")
+        queue.extend(_dependencies(dpkg, text))
+    return "\n".join([main.rstrip("\n"), *[s.rstrip("\n") for s in sections]]) + "\n"
+
+
+class BagWriter:
+    """Write CDR messages into an MCAP file; chunked and compressed.
+
+    ``flush_chunk()`` closes the current chunk so that a killed process loses at most
+    what came after it; the recorder calls it once a second.
+    """
+
+    def __init__(self, path: str | Path, compression: str = "zstd",
+                 chunk_size: int = 1 << 20):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                 "none": CompressionType.NONE}
+        if compression not in kinds:
+            raise BagError(f"compression '{compression}' unknown; use one of {list(kinds)}")
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=kinds[compression])
+        self._writer.start(profile="ros2", library="kecbf_ros")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._sequence: dict[str, int] = {}
+        self.message_count = 0
+        self.closed = False
+
+    def add_topic(self, topic: str, type_name: str, qos_yaml: str | None = None) -> None:
+        type_name = normalize_type(type_name)
+        if topic in self._channels:
+            if self._channels[topic][1] != type_name:
+                raise BagError(f"topic {topic} already recorded as {self._channels[topic][1]}")
+            return
+        if type_name not in self._schemas:
+            self._schemas[type_name] = self._writer.register_schema(
+                name=type_name, encoding="ros2msg",
+                data=message_definition(type_name).encode())
+        channel = self._writer.register_channel(
+            topic=topic, message_encoding="cdr", schema_id=self._schemas[type_name],
+            metadata={"offered_qos_profiles": qos_yaml or offered_qos_yaml()})
+        self._channels[topic] = (channel, type_name)
+        self._sequence[topic] = 0
+
+    def write(self, topic: str, data: bytes, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """Serialized CDR ``data`` on a topic added before; times in ns."""
+        if topic not in self._channels:
+            raise BagError(f"topic {topic} was not added to the bag")
+        self._sequence[topic] += 1
+        self._writer.add_message(
+            channel_id=self._channels[topic][0], log_time=int(log_time_ns), data=bytes(data),
+            publish_time=int(publish_time_ns if publish_time_ns is not None else log_time_ns),
+            sequence=self._sequence[topic])
+        self.message_count += 1
+
+    def write_message(self, topic: str, msg, log_time_ns: int) -> None:
+        from rclpy.serialization import serialize_message
+
+        self.add_topic(topic, type_name_of(type(msg)))
+        self.write(topic, serialize_message(msg), log_time_ns)
+
+    def add_metadata(self, name: str, values: dict) -> None:
+        """A metadata record (string values); dicts are stored as JSON."""
+        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v)
+                                         for k, v in values.items()})
+
+    def flush_chunk(self) -> None:
+        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
+        if finalize is not None:  # mcap 1.x keeps this private; pinned in constraints.txt
+            finalize()
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self._writer.finish()
+            self._file.close()
+            self.closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@dataclass
+class BagMessage:
+    topic: str
+    type_name: str
+    data: bytes
+    log_time_ns: int
+    publish_time_ns: int
+
+    def decode(self):
+        from rclpy.serialization import deserialize_message
+
+        return deserialize_message(self.data, message_class(self.type_name))
+
+
+class BagReader:
+    """Read a bag written by kecbf_ros or rosbag2 (MCAP storage)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if self.path.is_dir():  # a rosbag2 folder: take its mcap file
+            files = sorted(self.path.glob("*.mcap"))
+            if not files:
+                raise BagError(f"{self.path} holds no .mcap file")
+            self.path = files[0]
+        if not self.path.is_file():
+            raise BagError(f"bag {self.path} does not exist")
+
+    def topics(self) -> dict[str, str]:
+        with open(self.path, "rb") as f:
+            summary = make_reader(f).get_summary()
+            if summary is None:
+                raise BagError(f"{self.path} has no summary (unfinished?): run kecbf recover")
+            return {c.topic: summary.schemas[c.schema_id].name
+                    for c in summary.channels.values()}
+
+    def metadata(self) -> dict[str, dict]:
+        with open(self.path, "rb") as f:
+            out = {}
+            for record in make_reader(f).iter_metadata():
+                out[record.name] = dict(record.metadata)
+            return out
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
+        """Messages in log-time order."""
+        wanted = set(topics) if topics is not None else None
+        with open(self.path, "rb") as f:
+            reader = make_reader(f)
+            for schema, channel, message in reader.iter_messages(
+                    topics=list(wanted) if wanted is not None else None, log_time_order=True):
+                yield BagMessage(channel.topic, schema.name, message.data, message.log_time,
+                                 message.publish_time)
+
+    def decoded(self, topic: str) -> list:
+        return [(m.log_time_ns, m.decode()) for m in self.messages([topic])]
+
+
+def recover(path: str | Path, out: str | Path) -> int:
+    """Copy every complete message of a bag whose writer died (no summary, truncated last
+    chunk) into a new, properly closed bag. Returns the number of messages saved."""
+    from mcap.records import Channel, Message, Metadata, Schema
+
+    schemas, channels, count = {}, {}, 0
+    with open(path, "rb") as f, BagWriter(out) as writer:
+        stream = StreamReader(f, emit_chunks=False, validate_crcs=True)
+        try:
+            for record in stream.records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                    schema = schemas[record.schema_id]
+                    writer.add_topic(record.topic, schema.name,
+                                     record.metadata.get("offered_qos_profiles"))
+                elif isinstance(record, Message):
+                    channel = channels[record.channel_id]
+                    writer.write(channel.topic, record.data, record.log_time,
+                                 record.publish_time)
+                    count += 1
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, dict(record.metadata))
+        except Exception:  # noqa: BLE001 - the truncated tail ends the stream
+            pass
+    return count

@@ -1,0 +1,114 @@
+"""Node ``impedance_controller``: Cartesian impedance on the end effector, the nominal input.
+
+One nominal torque per joint state, stamped with that state's stamp. The setpoint is the
+home pose plus an optional built-in square wave, or the newest ``impedance/equilibrium_pose``
+(which stops the square wave).
+"""
+
+import sys
+
+import numpy as np
+import pinocchio as pin
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from .errors import InvalidInput, InvalidParameter
+from .impedance import AXES, CartesianImpedance, ImpedanceGains, SquareWave
+from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
+from .ros_io import CONTROL_QOS, JointOrder, joint_state, stamp_to_sec
+
+
+class ImpedanceControllerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("impedance_controller", **kwargs)
+        d = ParameterDescriptor
+        P = self.declare_parameter
+        defaults = ImpedanceGains()
+        for name, value in vars(defaults).items():
+            unit = {"translational_stiffness": "[N/m]", "translational_damping": "[N s/m]",
+                    "rotational_stiffness": "[Nm/rad]", "rotational_damping": "[Nm s/rad]",
+                    "nullspace_stiffness": "[Nm/rad]", "nullspace_damping": "[Nm s/rad]"}[name]
+            P(name, value, d(description=f"{name.replace('_', ' ')} {unit}", read_only=True))
+        P("enabled", True, d(description="false = publish zero nominal torque"))
+        P("home", list(PANDA_HOME), d(description="null-space target and setpoint pose [rad]",
+                                      read_only=True))
+        P("square_axis", "y", d(description="square wave axis x|y|z (base frame)",
+                                read_only=True))
+        P("square_step", 0.0, d(description="square wave step [m], 0 = hold the home pose",
+                                read_only=True))
+        P("square_period", 0.0, d(description="square wave period [s], 0 = one step",
+                                  read_only=True))
+        P("square_start", 0.5, d(description="time of the first step [s]", read_only=True))
+        P("urdf_path", "", d(description="'' = the Panda of example-robot-data", read_only=True))
+
+        v = lambda name: self.get_parameter(name).value  # noqa: E731
+        if v("square_axis") not in AXES:
+            raise InvalidParameter("square_axis", v("square_axis"), f"one of {list(AXES)}")
+        self.model = ArmModel(v("urdf_path"), PANDA_JOINTS)
+        gains = ImpedanceGains(**{name: float(v(name)) for name in vars(defaults)})
+        self.controller = CartesianImpedance(self.model, gains, np.array(v("home")))
+        self.wave = SquareWave(v("square_axis"), v("square_step"), v("square_period"),
+                               v("square_start"))
+        self.order = JointOrder(PANDA_JOINTS)
+        self._pose = None  # (position, rotation) from impedance/equilibrium_pose
+        self.pub = self.create_publisher(JointState, "kecbf/nominal_torque", CONTROL_QOS)
+        self.create_subscription(JointState, "franka/joint_states", self._on_state, CONTROL_QOS)
+        self.create_subscription(PoseStamped, "impedance/equilibrium_pose", self._on_pose, 10)
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        p, o = msg.pose.position, msg.pose.orientation
+        values = np.array([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
+        norm = float(np.linalg.norm(values[3:]))
+        if not np.all(np.isfinite(values)) or norm < 1e-6:
+            self.get_logger().warning(f"refused equilibrium pose {values.tolist()}: "
+                                      "needs finite values and a non-zero quaternion")
+            return
+        quat = pin.Quaternion(values[6], values[3], values[4], values[5])
+        quat.normalize()
+        self._pose = (values[:3], quat.toRotationMatrix())
+
+    def setpoint(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._pose is not None:
+            return self._pose
+        c = self.controller
+        return c.home_position + self.wave.offset(t), c.home_rotation
+
+    def _on_state(self, msg: JointState) -> None:
+        try:
+            q = self.order.field(msg, "position")
+            dq = self.order.field(msg, "velocity")
+        except InvalidInput as err:
+            self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
+            return
+        if self.get_parameter("enabled").value:
+            position, rotation = self.setpoint(stamp_to_sec(msg.header.stamp))
+            u = self.controller.torque(q, dq, position, rotation)
+        else:
+            u = np.zeros(self.model.dof)
+        self.pub.publish(joint_state(PANDA_JOINTS, msg.header.stamp, effort=u))
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ImpedanceControllerNode()
+        rclpy.spin(node)
+    except InvalidParameter as err:
+        print(f"impedance_controller: {err}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

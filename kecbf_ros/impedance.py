@@ -1,0 +1,81 @@
+"""Cartesian impedance control of the end effector: the nominal input. Pure numpy + Pinocchio.
+
+    u_nom = J^T (K e - D J dq) + (I - J^T J^T#) (k_ns (q_home - q) - d_ns dq)
+
+with e the position and orientation error in the base frame; gravity is left to the robot
+(FCI convention), as in franka_ros2's cartesian_impedance_example_controller.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InvalidParameter
+
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class ImpedanceGains:
+    """Stiffness and damping; defaults from the paper (underdamped translation)."""
+
+    translational_stiffness: float = 200.0  # [N/m]
+    translational_damping: float = 6.0  # [N s/m]
+    rotational_stiffness: float = 10.0  # [Nm/rad]
+    rotational_damping: float = 1.0  # [Nm s/rad]
+    nullspace_stiffness: float = 2.0  # [Nm/rad]
+    nullspace_damping: float = 0.5  # [Nm s/rad]
+
+    def validate(self) -> "ImpedanceGains":
+        for name, value in vars(self).items():
+            if not np.isfinite(value) or value < 0:
+                raise InvalidParameter(name, value, "a finite number >= 0")
+        return self
+
+
+@dataclass(frozen=True)
+class SquareWave:
+    """Setpoint offset: ``step`` [m] along ``axis`` from ``start`` [s], back to 0 after half a
+    ``period`` [s], and so on; ``period`` 0 = one step that stays."""
+
+    axis: str = "y"
+    step: float = 0.0
+    period: float = 0.0
+    start: float = 0.5
+
+    def offset(self, t: float) -> np.ndarray:
+        out = np.zeros(3)
+        if self.step == 0.0 or t < self.start:
+            return out
+        if self.period > 0 and ((t - self.start) % self.period) >= 0.5 * self.period:
+            return out
+        out[AXES[self.axis]] = self.step
+        return out
+
+
+class CartesianImpedance:
+    """u_nom [Nm] from q [rad], dq [rad/s] and a pose setpoint (position [m], rotation)."""
+
+    def __init__(self, model, gains: ImpedanceGains, q_home: np.ndarray):
+        self.model = model
+        self.gains = gains.validate()
+        self.q_home = np.asarray(q_home, dtype=float)
+        self.home_position, self.home_rotation = model.ee_pose(self.q_home)
+
+    def torque(self, q: np.ndarray, dq: np.ndarray, position: np.ndarray,
+               rotation: np.ndarray) -> np.ndarray:
+        g = self.gains
+        J = self.model.ee_jacobian(q)
+        p, R = self.model.ee_pose(q)
+        twist = J @ dq
+        error = np.concatenate((position - p, pin.log3(rotation @ R.T)))
+        wrench = np.concatenate((
+            g.translational_stiffness * error[:3] - g.translational_damping * twist[:3],
+            g.rotational_stiffness * error[3:] - g.rotational_damping * twist[3:],
+        ))
+        tau_task = J.T @ wrench
+        projector = np.eye(self.model.dof) - J.T @ np.linalg.pinv(J.T)
+        tau_null = projector @ (g.nullspace_stiffness * (self.q_home - q)
+                                - g.nullspace_damping * dq)
+        return tau_task + tau_null

@@ -1,0 +1,132 @@
+"""Message <-> numpy conversion shared by the nodes. Thin on purpose: no math here."""
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from .errors import InvalidInput
+
+# 1 kHz control topics: reliable (lockstep must not lose a command), shallow queue so a
+# slow reader gets the newest data rather than a backlog.
+CONTROL_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+
+STATUS_FIELDS = (
+    "stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal", "safety_power",
+    "external_power", "active", "solve_time_us", "gamma",
+)
+GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power")
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def stamp_to_sec(stamp: Time) -> float:
+    return stamp_to_ns(stamp) * 1e-9
+
+
+def ns_to_stamp(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+class JointOrder:
+    """Maps JointState messages onto a fixed joint order, by name."""
+
+    def __init__(self, joint_names: Sequence[str]):
+        self.names = tuple(joint_names)
+        self._index = {name: i for i, name in enumerate(self.names)}
+
+    def _permutation(self, names: Sequence[str]) -> np.ndarray | None:
+        """Index of each expected joint in the message; None when the order already fits."""
+        names = list(names)
+        if not names or tuple(names) == self.names:
+            return None
+        unknown = [n for n in names if n not in self._index]
+        missing = [n for n in self.names if n not in names]
+        if unknown or missing or len(names) != len(set(names)):
+            raise InvalidInput(
+                f"joint names {names} do not match {list(self.names)} "
+                f"(unknown: {unknown}, missing: {missing})"
+            )
+        return np.array([names.index(n) for n in self.names])
+
+    def field(self, msg: JointState, field_name: str) -> np.ndarray:
+        """One field of a JointState in our order, finite, or InvalidInput saying why."""
+        values = np.asarray(getattr(msg, field_name), dtype=float)
+        n = len(self.names)
+        if msg.name and len(msg.name) != values.size:
+            raise InvalidInput(
+                f"{field_name} has {values.size} values for {len(msg.name)} names"
+            )
+        if values.size != n:
+            raise InvalidInput(f"{field_name} has {values.size} values; expected {n}")
+        perm = self._permutation(msg.name)
+        if perm is not None:
+            values = values[perm]
+        if not np.all(np.isfinite(values)):
+            raise InvalidInput(f"{field_name} has non-finite values: {values.tolist()}")
+        return values
+
+    def from_array(self, msg: Float64MultiArray) -> np.ndarray:
+        values = np.asarray(msg.data, dtype=float)
+        if values.size != len(self.names):
+            raise InvalidInput(f"data has {values.size} values; expected {len(self.names)}")
+        if not np.all(np.isfinite(values)):
+            raise InvalidInput(f"data has non-finite values: {values.tolist()}")
+        return values
+
+
+def joint_state(names: Sequence[str], stamp: Time, position=None, velocity=None,
+                effort=None) -> JointState:
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(names)
+    if position is not None:
+        msg.position = [float(x) for x in position]
+    if velocity is not None:
+        msg.velocity = [float(x) for x in velocity]
+    if effort is not None:
+        msg.effort = [float(x) for x in effort]
+    return msg
+
+
+def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64MultiArray:
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=",".join(labels), size=len(labels),
+                                          stride=len(labels))]
+    msg.data = [float(v) for v in values]
+    return msg
+
+
+def float_array(values) -> Float64MultiArray:
+    msg = Float64MultiArray()
+    msg.data = [float(v) for v in values]
+    return msg
+
+
+LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN,
+          "ERROR": DiagnosticStatus.ERROR}
+
+
+def diagnostics(node_name: str, stamp: Time, level: str, message: str,
+                values: dict) -> DiagnosticArray:
+    status = DiagnosticStatus(level=LEVELS[level], name=node_name, message=message,
+                              hardware_id="kecbf_ros")
+    status.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values.items()]
+    array = DiagnosticArray()
+    array.header.stamp = stamp
+    array.status = [status]
+    return array
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}" if math.isfinite(value) else str(value)
+    return str(value)

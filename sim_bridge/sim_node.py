@@ -1,0 +1,286 @@
+"""Node ``franka_sim``: the MuJoCo Panda behind the topics of the Franka Control Interface.
+
+``mode: lockstep`` publishes the state of step k, waits for the command stamped k (at most
+``lockstep_timeout`` seconds of wall time; then the step is counted as missed and zero
+torque applied), and steps: the same scenario gives the same bag. ``mode: realtime``
+steps at 1 kHz of wall time, holding the newest command (zero-order hold) like the robot.
+The sim drives its own loop and the executor, so it also runs composed in one process.
+"""
+
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from kecbf_ros.errors import InvalidInput, InvalidParameter
+from kecbf_ros.robot_model import BASE_FRAME, PANDA_HOME, PANDA_JOINTS
+from kecbf_ros.ros_io import (
+    CONTROL_QOS,
+    GROUND_TRUTH_FIELDS,
+    JointOrder,
+    diagnostics,
+    joint_state,
+    labelled_array,
+    ns_to_stamp,
+    stamp_to_ns,
+)
+
+from .disturbances import PowerInjection, PushProfile, StringHold
+from .panda_sim import CommandWatchdog, PandaSim, SimConfig
+
+SCENARIOS = ("none", "step", "contact_loss", "push", "power_injection")
+
+
+class FrankaSimNode(Node):
+    """Publishes joint states, wrench estimates and ground truth; applies torque commands."""
+
+    def __init__(self, **kwargs):
+        super().__init__("franka_sim", **kwargs)
+        d = ParameterDescriptor
+        P = self.declare_parameter
+        P("mode", "lockstep", d(description="lockstep | realtime", read_only=True))
+        P("timestep", 0.001, d(description="[s]", read_only=True))
+        P("integrator", "rk4", d(description="rk4 | euler | implicit | implicitfast",
+                                 read_only=True))
+        P("home", list(PANDA_HOME), d(description="initial joint angles [rad]", read_only=True))
+        P("torque_limits", [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0], d(description="[Nm]"))
+        P("torque_rate_limit", 1000.0, d(description="[Nm/s], 0 = off"))
+        P("command_timeout", 0.02, d(description="watchdog: no valid command for this long "
+                                                 "(sim time) = zero torque [s]"))
+        P("lockstep_timeout", 0.5, d(description="wall time to wait for the command of a step "
+                                                 "before counting it missed [s]"))
+        P("joint_damping", [0.0] * 7, d(description="[Nm s/rad]", read_only=True))
+        P("joint_friction", [0.0] * 7, d(description="Coulomb [Nm]", read_only=True))
+        P("armature", [0.0] * 7, d(description="[kg m^2]", read_only=True))
+        P("wrench_noise_std", [0.0] * 6, d(description="estimate noise [N, Nm]", read_only=True))
+        P("wrench_bias", [0.0] * 6, d(description="estimate bias [N, Nm]", read_only=True))
+        P("wrench_cutoff_hz", 0.0, d(description="estimate low-pass, 0 = off [Hz]",
+                                     read_only=True))
+        P("seed", 0, d(description="noise seed", read_only=True))
+        P("scenario", "none", d(description=f"built-in disturbance: {list(SCENARIOS)}",
+                                read_only=True))
+        P("release_time", 2.0, d(description="contact_loss: string cut at [s]", read_only=True))
+        P("push_start", 0.5, d(description="push: start [s]", read_only=True))
+        P("push_duration", 0.6, d(description="push: half-sine length [s]", read_only=True))
+        P("push_peak", [0.0, 12.0, 0.0], d(description="push: peak force, base [N]",
+                                            read_only=True))
+        P("power", 0.5, d(description="power_injection: P_ext [W]", read_only=True))
+        P("duration", 0.0, d(description="stop after this much sim time, 0 = never [s]",
+                             read_only=True))
+        P("wait_for_subscribers", 0, d(description="lockstep: joint_states subscribers to wait "
+                                                   "for before the first step", read_only=True))
+        P("start_timeout", 30.0, d(description="wall time to wait for them [s]", read_only=True))
+
+        v = self._value
+        if v("mode") not in ("lockstep", "realtime"):
+            raise InvalidParameter("mode", v("mode"), "'lockstep' or 'realtime'")
+        if v("scenario") not in SCENARIOS:
+            raise InvalidParameter("scenario", v("scenario"), f"one of {list(SCENARIOS)}")
+        self.mode = v("mode")
+        self.sim = PandaSim(SimConfig(
+            timestep=v("timestep"), integrator=v("integrator"), home=v("home"),
+            joint_damping=v("joint_damping"), joint_friction=v("joint_friction"),
+            armature=v("armature"), torque_limits=v("torque_limits"),
+            torque_rate_limit=v("torque_rate_limit"), wrench_noise_std=v("wrench_noise_std"),
+            wrench_bias=v("wrench_bias"), wrench_cutoff_hz=v("wrench_cutoff_hz"),
+            seed=v("seed")))
+        scenario = v("scenario")
+        if scenario == "contact_loss":
+            self.sim.add_disturbance(StringHold(release_time=v("release_time")))
+        elif scenario == "push":
+            self.sim.add_disturbance(PushProfile(v("push_start"), v("push_duration"),
+                                                 v("push_peak")))
+        elif scenario == "power_injection":
+            self.sim.add_disturbance(PowerInjection(power=v("power")))
+        self.watchdog = CommandWatchdog(self.sim.dof, v("command_timeout"))
+        self.order = JointOrder(PANDA_JOINTS)
+        self.step_index = 0
+        self.stats = dict(steps=0, missed=0, refused=0, stale_commands=0, overruns=0,
+                          watchdog_violations=0, saturated=0, rate_limited=0)
+        self._pending = None  # lockstep: the command for the current step
+        self._refused_current = False
+        self._diag_due = 0.0
+
+        self.clock_pub = self.create_publisher(Clock, "/clock", 10)
+        self.state_pub = self.create_publisher(JointState, "franka/joint_states", CONTROL_QOS)
+        self.wrench_pub = self.create_publisher(WrenchStamped, "franka/external_wrench",
+                                                CONTROL_QOS)
+        self.ext_tau_pub = self.create_publisher(JointState, "franka/external_joint_torques",
+                                                 CONTROL_QOS)
+        self.truth_pub = self.create_publisher(Float64MultiArray, "sim/ground_truth",
+                                               CONTROL_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(JointState, "franka/torque_command", self._on_command,
+                                 CONTROL_QOS)
+        self.create_subscription(WrenchStamped, "sim/applied_wrench", self._on_applied_wrench,
+                                 10)
+
+    def _value(self, name):
+        return self.get_parameter(name).value
+
+    # --- inputs ---------------------------------------------------------------------
+    def _on_command(self, msg: JointState) -> None:
+        try:
+            u = self.sim.check_command(self.order.field(msg, "effort"))
+        except InvalidInput as err:
+            self.stats["refused"] += 1
+            self.get_logger().warning(f"refused torque command: {err}",
+                                      throttle_duration_sec=1.0)
+            if stamp_to_ns(msg.header.stamp) == self._now_ns():
+                self._refused_current = True
+            return
+        if self.mode == "lockstep":
+            if stamp_to_ns(msg.header.stamp) == self._now_ns():
+                self._pending = u
+            else:
+                self.stats["stale_commands"] += 1
+        else:
+            self.watchdog.accept(u, self.sim.time)
+
+    def _on_applied_wrench(self, msg: WrenchStamped) -> None:
+        f, t = msg.wrench.force, msg.wrench.torque
+        try:
+            self.sim.set_applied_wrench([f.x, f.y, f.z, t.x, t.y, t.z])
+        except InvalidInput as err:
+            self.get_logger().warning(f"refused applied wrench: {err}")
+
+    # --- outputs --------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        return int(round(self.sim.time * 1e9))
+
+    def publish_state(self) -> None:
+        stamp = ns_to_stamp(self._now_ns())
+        self.clock_pub.publish(Clock(clock=stamp))
+        sim = self.sim
+        self.state_pub.publish(joint_state(sim.joint_names, stamp, sim.q, sim.dq,
+                                           sim.applied_torque))
+        w = sim.wrench_estimate()
+        msg = WrenchStamped()
+        msg.header.stamp = stamp
+        msg.header.frame_id = BASE_FRAME
+        (msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z,
+         msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z) = (float(x) for x in w)
+        self.wrench_pub.publish(msg)
+        self.ext_tau_pub.publish(joint_state(sim.joint_names, stamp,
+                                             effort=sim.external_joint_torque_estimate()))
+        external, unmodelled = sim.powers()
+        self.truth_pub.publish(labelled_array(GROUND_TRUTH_FIELDS, (
+            sim.time, sim.kinetic_energy(), external, unmodelled)))
+
+    def publish_diagnostics(self) -> None:
+        if self.watchdog.violated:
+            level, text = "ERROR", "communication constraints violation: no valid command " \
+                                   f"for {self.watchdog.timeout * 1e3:.0f} ms, zero torque"
+        elif self.stats["missed"] or self.stats["refused"]:
+            level, text = "WARN", f"{self.stats['missed']} missed, {self.stats['refused']} " \
+                                  "refused commands"
+        else:
+            level, text = "OK", f"{self.mode} at t = {self.sim.time:.3f} s"
+        values = dict(self.stats, sim_time=self.sim.time, mode=self.mode,
+                      kinetic_energy=self.sim.kinetic_energy())
+        self.diag_pub.publish(diagnostics("franka_sim: MuJoCo Panda (FCI)",
+                                          ns_to_stamp(self._now_ns()), level, text, values))
+
+    # --- the loop -------------------------------------------------------------------
+    def _step(self, command) -> None:
+        info = self.sim.step(command)
+        self.step_index += 1
+        self.stats["steps"] = self.step_index
+        self.stats["saturated"] += int(info.saturated)
+        self.stats["rate_limited"] += int(info.rate_limited)
+        self.stats["watchdog_violations"] = self.watchdog.violations
+
+    def wait_for_peers(self, executor) -> None:
+        wanted = self._value("wait_for_subscribers")
+        deadline = time.monotonic() + self._value("start_timeout")
+        while wanted and self.count_subscribers("franka/joint_states") < wanted:
+            if time.monotonic() > deadline:
+                self.get_logger().warning(
+                    f"start: only {self.count_subscribers('franka/joint_states')} of {wanted} "
+                    "joint_states subscribers after start_timeout; starting anyway")
+                break
+            executor.spin_once(timeout_sec=0.05)
+        if wanted:  # let the other side finish matching our publishers too
+            settle = time.monotonic() + 0.5
+            while time.monotonic() < settle:
+                executor.spin_once(timeout_sec=0.05)
+
+    def run(self, executor) -> None:
+        """Step until ``duration`` (sim time) or shutdown."""
+        duration = self._value("duration")
+        dt = self.sim.config.timestep
+        lockstep_timeout = self._value("lockstep_timeout")
+        self.wait_for_peers(executor)
+        next_tick = time.perf_counter()
+        while rclpy.ok() and (duration <= 0 or self.sim.time < duration - 0.5 * dt):
+            self._pending, self._refused_current = None, False
+            self.publish_state()
+            if self.mode == "lockstep":
+                deadline = time.perf_counter() + lockstep_timeout
+                while self._pending is None and not self._refused_current:
+                    remaining = deadline - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    executor.spin_once(timeout_sec=min(remaining, 0.05))
+                command = self._pending
+                if command is None:
+                    self.stats["missed"] += 1
+                    self.watchdog.command_for(self.sim.time)  # keeps the violation count
+                else:
+                    self.watchdog.accept(command, self.sim.time)
+                    self.watchdog.command_for(self.sim.time)
+            else:
+                next_tick += dt
+                while True:
+                    remaining = next_tick - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    executor.spin_once(timeout_sec=remaining)
+                if -remaining > 0.005:  # more than 5 ms behind: count it, do not catch up
+                    self.stats["overruns"] += 1
+                    next_tick = time.perf_counter()
+                command = self.watchdog.command_for(self.sim.time)
+            self._step(command)
+            if time.monotonic() >= self._diag_due:
+                self._diag_due = time.monotonic() + 0.1
+                self.publish_diagnostics()
+        self.publish_state()  # the final state, so recorders see t = duration
+        self.publish_diagnostics()
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    executor = SingleThreadedExecutor()
+    try:
+        node = FrankaSimNode()
+        executor.add_node(node)
+        node.run(executor)
+        # give the last messages a moment to leave before the process goes
+        end = time.monotonic() + 0.2
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        print(f"franka_sim: done, {node.stats}", flush=True)
+    except InvalidParameter as err:
+        print(f"franka_sim: {err}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.sim.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
