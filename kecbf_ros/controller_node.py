@@ -12,6 +12,7 @@ import pinocchio as pin
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -20,6 +21,7 @@ from .errors import InvalidInput, InvalidParameter
 from .impedance import AXES, CartesianImpedance, ImpedanceGains, SquareWave
 from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
 from .ros_io import CONTROL_QOS, JointOrder, joint_state, stamp_to_sec
+from .spinning import spin
 
 
 class ImpedanceControllerNode(Node):
@@ -97,8 +99,9 @@ def main(args=None) -> int:
     node = None
     try:
         node = ImpedanceControllerNode()
-        rclpy.spin(node)
-    except InvalidParameter as err:
+        spin(node)
+    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
+            FileNotFoundError) as err:
         print(f"impedance_controller: {err}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -15,7 +15,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -42,6 +42,7 @@ from .ros_io import (
     ns_to_stamp,
     stamp_to_ns,
 )
+from .spinning import spin
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
 LIVE = ("gamma", "k_max", "enabled", "interaction_aware", "solver", "torque_limits",
@@ -101,6 +102,7 @@ class SafetyFilterNode(Node):
         self._state = None  # (stamp_ns, q, dq)
         self._first_state_ns = None
         self._nominal = None  # (stamp_ns, u)
+        self._pending_nominal = None  # (stamp_ns, u) newer than the newest state
         self._wrench = None  # (stamp_ns, (6,))
         self._ext_torque = None  # (stamp_ns, (n,))
         self._last_command_ns = None
@@ -164,7 +166,8 @@ DiagnosticArray, "/diagnostics", 10)
                                        "one of ['wrench', 'joint_torques']")
             self._check_extra(values)
             params = self._params_from(values)
-        except InvalidParameter as err:
+        except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
+            FileNotFoundError) as err:
             return SetParametersResult(successful=False, reason=str(err))
         # All-or-nothing: the next step sees either the old or the whole new snapshot.
         self.filter.set_params(params)
@@ -198,7 +201,12 @@ DiagnosticArray, "/diagnostics", 10)
         self._state = (stamp, q, dq)
         if self._first_state_ns is None:
             self._first_state_ns = stamp
-        if self._nominal_is_stale(stamp):
+        if self._pending_nominal is not None and self._pending_nominal[0] <= stamp:
+            # the nominal for this state came in before the state itself
+            _, u = self._pending_nominal
+            self._pending_nominal = None
+            self._compute_and_publish(u)
+        elif self._nominal_is_stale(stamp):
             self.stats["stale_nominal"] += 1
             self._compute_and_publish(None)
 
@@ -222,6 +230,10 @@ DiagnosticArray, "/diagnostics", 10)
             self._compute_and_publish(None)
             return
         self._nominal = (stamp, u)
+        if self._state is None or stamp > self._state[0]:
+            # DDS does not order topics: wait for the joint state this nominal answers
+            self._pending_nominal = (stamp, u)
+            return
         self._compute_and_publish(u)
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
@@ -326,8 +338,9 @@ def main(args=None) -> int:
     node = None
     try:
         node = SafetyFilterNode()
-        rclpy.spin(node)
-    except (InvalidParameter, InvalidParameterValueException, FileNotFoundError) as err:
+        spin(node)
+    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
+            FileNotFoundError) as err:
         print(f"safety_filter: {err}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):

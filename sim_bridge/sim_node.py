@@ -14,7 +14,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -32,6 +33,7 @@ from kecbf_ros.ros_io import (
     ns_to_stamp,
     stamp_to_ns,
 )
+from kecbf_ros.spinning import make_executor
 
 from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import CommandWatchdog, PandaSim, SimConfig
@@ -259,7 +261,7 @@ class FrankaSimNode(Node):
 def main(args=None) -> int:
     rclpy.init(args=args)
     node = None
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     try:
         node = FrankaSimNode()
         executor.add_node(node)
@@ -269,7 +271,8 @@ def main(args=None) -> int:
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         print(f"franka_sim: done, {node.stats}", flush=True)
-    except InvalidParameter as err:
+    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
+            FileNotFoundError) as err:
         print(f"franka_sim: {err}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -1,0 +1,17 @@
+# kecbf_filter: the kinetic-energy CBF safety filter (see README, "The safety filter node").
+kecbf_filter:
+  ros__parameters:
+    gamma: 10.0                # [1/s] > 0, alpha(h) = gamma h
+    k_max: 1.0                 # [J] >= 0
+    enabled: true              # false = pass-through, status still published
+    interaction_aware: false   # use the external wrench estimate
+    external_input: wrench     # aware source: wrench (J^T F) | joint_torques
+    solver: closed_form        # closed_form | osqp
+    torque_limits: [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]       # [Nm] > 0
+    # [rad/s^2] >= 0, 0 = off. The node's default is the paper's [18, 9, 12, 15, 18, 24, 24],
+    # meant for the real robot's noisy velocities; the sim's are exact, and its step responses
+    # accelerate faster than that, so the limiter would make the filter see a lagging energy.
+    velocity_rate_limit: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    state_timeout: 0.01        # [s] > 0
+    nominal_timeout: 0.01      # [s] > 0
+    gravity_compensated: true  # read-only: the robot (FCI) compensates gravity

@@ -1,0 +1,104 @@
+"""A run's data from its bag alone, and the numbers of ``summary.json``."""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .bag import BagReader
+from .ros_io import GROUND_TRUTH_FIELDS, STATUS_FIELDS, stamp_to_sec
+
+
+@dataclass
+class RunData:
+    """Time series of one run; times [s] (header stamps = sim time), torques [Nm]."""
+
+    joint_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    q: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    dq: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    nominal_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    nominal: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    command_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    command: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    status: np.ndarray = field(default_factory=lambda: np.zeros((0, len(STATUS_FIELDS))))
+    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(GROUND_TRUTH_FIELDS))))
+    wrench_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    sim_diagnostics: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+
+    def status_field(self, name: str) -> np.ndarray:
+        return self.status[:, STATUS_FIELDS.index(name)]
+
+    def truth_field(self, name: str) -> np.ndarray:
+        return self.truth[:, GROUND_TRUTH_FIELDS.index(name)]
+
+
+def _stack(rows, width) -> np.ndarray:
+    return np.array(rows, dtype=float).reshape(-1, width) if rows else np.zeros((0, width))
+
+
+def load_run(bag_path: str | Path) -> RunData:
+    reader = BagReader(bag_path)
+    topics = reader.topics()
+    run = RunData(metadata=reader.metadata())
+    joints, nominal, command, status, truth, wrench = [], [], [], [], [], []
+    wanted = [t for t in ("franka/joint_states", "kecbf/nominal_torque", "franka/torque_command",
+                          "kecbf/status", "sim/ground_truth", "franka/external_wrench",
+                          "/diagnostics") if t in topics]
+    for msg in reader.messages(wanted):
+        m = msg.decode()
+        if msg.topic == "franka/joint_states":
+            joints.append((stamp_to_sec(m.header.stamp), *m.position, *m.velocity))
+        elif msg.topic == "kecbf/nominal_torque":
+            nominal.append((stamp_to_sec(m.header.stamp), *m.effort))
+        elif msg.topic == "franka/torque_command":
+            command.append((stamp_to_sec(m.header.stamp), *m.effort))
+        elif msg.topic == "kecbf/status":
+            status.append(tuple(m.data))
+        elif msg.topic == "sim/ground_truth":
+            truth.append(tuple(m.data))
+        elif msg.topic == "franka/external_wrench":
+            f, tq = m.wrench.force, m.wrench.torque
+            wrench.append((stamp_to_sec(m.header.stamp), f.x, f.y, f.z, tq.x, tq.y, tq.z))
+        elif msg.topic == "/diagnostics":
+            for s in m.status:
+                if s.name.startswith("franka_sim"):
+                    run.sim_diagnostics = {kv.key: kv.value for kv in s.values}
+    j = _stack(joints, 15)
+    run.joint_t, run.q, run.dq = j[:, 0], j[:, 1:8], j[:, 8:15]
+    n = _stack(nominal, 8)
+    run.nominal_t, run.nominal = n[:, 0], n[:, 1:]
+    c = _stack(command, 8)
+    run.command_t, run.command = c[:, 0], c[:, 1:]
+    run.status = _stack(status, len(STATUS_FIELDS))
+    run.truth = _stack(truth, len(GROUND_TRUTH_FIELDS))
+    w = _stack(wrench, 7)
+    run.wrench_t, run.wrench = w[:, 0], w[:, 1:]
+    return run
+
+
+def summarize(run: RunData, k_max: float, dt: float = 0.001,
+              steady_window: float | None = None) -> dict:
+    """Numbers of summary.json from the bag: energies from the plant's ground truth [J],
+    powers from the filter's status [W]."""
+    energy = run.truth_field("kinetic_energy") if len(run.truth) else np.zeros(1)
+    excess = energy - k_max
+    out = {
+        "steps": int(len(run.truth)),
+        "max_kinetic_energy": float(energy.max()),
+        "max_energy_excess": float(max(excess.max(), 0.0)),
+        "time_above_limit_s": float(np.count_nonzero(excess > 1e-9) * dt),
+        "max_safety_power": float(run.status_field("safety_power").max()) if len(run.status)
+        else 0.0,
+        "fraction_active": float(run.status_field("active").mean()) if len(run.status) else 0.0,
+        "commands": int(len(run.command_t)),
+        "missed_commands": int(float(run.sim_diagnostics.get("missed", "nan")))
+        if "missed" in run.sim_diagnostics else None,
+    }
+    if steady_window:
+        t = run.truth_field("stamp_s")
+        tail = t >= t[-1] - steady_window
+        out["steady_kinetic_energy"] = float(energy[tail].mean())
+        out["steady_window_s"] = steady_window
+    return out

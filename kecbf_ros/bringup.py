@@ -1,0 +1,355 @@
+"""``kecbf run``: the whole stack for one scenario, wired by this script instead of launch.
+
+Starts the sim, the controller and the filter (each its own process, as launch would, or
+composed in this process with ``compose=True``), records the bag here, stops everything
+at the end, on Ctrl-C or when a node dies (children also get SIGTERM if this process is
+killed), and writes the bag, ``summary.json`` and plots into the output folder.
+"""
+
+import ctypes
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from .errors import KecbfError
+from .paths import config_dir
+
+FILTERS = ("none", "agnostic", "aware")
+MODES = ("lockstep", "realtime")
+RECORDED_TOPICS = {
+    "franka/joint_states": "sensor_msgs/msg/JointState",
+    "kecbf/nominal_torque": "sensor_msgs/msg/JointState",
+    "franka/torque_command": "sensor_msgs/msg/JointState",
+    "kecbf/status": "std_msgs/msg/Float64MultiArray",
+    "franka/external_wrench": "geometry_msgs/msg/WrenchStamped",
+    "franka/external_joint_torques": "sensor_msgs/msg/JointState",
+    "sim/ground_truth": "std_msgs/msg/Float64MultiArray",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+
+class RunError(KecbfError):
+    """The stack could not run the scenario to its end."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Defaults of one of the paper's experiments: K_max [J], duration [s] of sim time."""
+
+    name: str
+    k_max: float
+    duration: float
+    sim: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=dict)
+    description: str = ""
+
+
+SCENARIOS = {
+    "step": Scenario(
+        "step", 1.0, 6.5,
+        controller=dict(square_axis="y", square_step=0.4, square_period=6.0, square_start=0.5),
+        description="setpoint moved 40 cm along y at 0.5 s and back at 3.5 s"),
+    "contact_loss": Scenario(
+        "contact_loss", 1.0, 4.0,
+        sim=dict(scenario="contact_loss", release_time=1.5),
+        controller=dict(square_axis="z", square_step=0.25, square_period=0.0,
+                        square_start=0.0),
+        description="a string holds the end effector while the setpoint is 25 cm higher "
+                    "(50 N, 6.25 J in the virtual spring); cut at 1.5 s"),
+    "push": Scenario(
+        "push", 0.3, 3.0,
+        sim=dict(scenario="push", push_start=0.5, push_duration=0.6,
+                 push_peak=[0.0, 12.0, 0.0], wrench_noise_std=[0.5, 0.5, 0.5, 0.05, 0.05, 0.05],
+                 wrench_cutoff_hz=30.0),
+        controller=dict(enabled=False),
+        description="controller off; a 12 N half-sine push along y for 0.6 s at 0.5 s; "
+                    "noisy wrench estimate (0.5 N std, 30 Hz low-pass)"),
+    "power_injection": Scenario(
+        "power_injection", 0.0, 3.0,
+        sim=dict(scenario="power_injection"),
+        controller=dict(enabled=False),
+        description="controller off; an 8 N push along y for 0.15 s, then a constant "
+                    "unmodelled power P_ext along the end-effector velocity"),
+}
+
+
+@dataclass
+class RunOptions:
+    scenario: str = "step"
+    filter: str = "agnostic"
+    gamma: float = 10.0
+    k_max: float | None = None  # None: the scenario's
+    solver: str = "closed_form"
+    power: float = 0.5  # [W], power_injection only
+    duration: float | None = None  # [s] sim time; None: the scenario's
+    mode: str = "lockstep"
+    out: str = "runs/run"
+    compose: bool = False
+    progress: bool = True
+    plots: bool = True
+
+    def validate(self) -> "RunOptions":
+        if self.scenario not in SCENARIOS:
+            raise RunError(f"--scenario {self.scenario!r}: use one of {list(SCENARIOS)}")
+        if self.filter not in FILTERS:
+            raise RunError(f"--filter {self.filter!r}: use one of {list(FILTERS)}")
+        if self.mode not in MODES:
+            raise RunError(f"--mode {self.mode!r}: use one of {list(MODES)}")
+        if not self.gamma > 0:
+            raise RunError(f"--gamma {self.gamma}: must be > 0 [1/s]")
+        if self.k_max is not None and not self.k_max >= 0:
+            raise RunError(f"--k-max {self.k_max}: must be >= 0 [J]")
+        if self.duration is not None and not self.duration > 0:
+            raise RunError(f"--duration {self.duration}: must be > 0 [s]")
+        return self
+
+    @property
+    def spec(self) -> Scenario:
+        return SCENARIOS[self.scenario]
+
+    @property
+    def limit(self) -> float:
+        return self.spec.k_max if self.k_max is None else self.k_max
+
+    @property
+    def length(self) -> float:
+        return self.spec.duration if self.duration is None else self.duration
+
+
+def _ros_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_ros_value(v) for v in value) + "]"
+    if isinstance(value, str):
+        return f"'{value}'"  # -p values are YAML: a bare y would be true
+    return str(value)
+
+
+def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
+    """The ``--ros-args`` of each node of the run."""
+    cfg = config_dir()
+
+    def ros_args(params_file: str, params: dict, remaps: dict | None = None) -> list[str]:
+        args = ["--ros-args", "--params-file", str(cfg / params_file),
+                "-p", "use_sim_time:=true"]
+        for k, v in params.items():
+            args += ["-p", f"{k}:={_ros_value(v)}"]
+        for a, b in (remaps or {}).items():
+            args += ["-r", f"{a}:={b}"]
+        return args
+
+    spec = opts.spec
+    subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
+    sim_params = dict(spec.sim, mode=opts.mode, duration=opts.length,
+                      wait_for_subscribers=subscribers)
+    sim_params.setdefault("scenario", "none")
+    if opts.scenario == "power_injection":
+        sim_params["power"] = float(opts.power)
+    sim_params["use_sim_time"] = False  # the sim owns the clock
+    args = {
+        "franka_sim": ros_args("sim.yaml", sim_params),
+        "impedance_controller": ros_args(
+            "controller.yaml", spec.controller,
+            {"kecbf/nominal_torque": "franka/torque_command"} if opts.filter == "none" else None),
+    }
+    if opts.filter != "none":
+        args["safety_filter"] = ros_args("filter.yaml", dict(
+            gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
+            interaction_aware=opts.filter == "aware"))
+    return args
+
+
+MODULES = {
+    "franka_sim": "sim_bridge.sim_node",
+    "impedance_controller": "kecbf_ros.controller_node",
+    "safety_filter": "kecbf_ros.filter_node",
+}
+
+
+def _die_with_parent() -> None:
+    """Child side of Popen: get SIGTERM if the bringup dies, even by SIGKILL (Linux)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class ProcessGroup:
+    """Child processes that are always stopped: SIGINT, then SIGTERM, then SIGKILL."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs = {}
+
+    def start(self, name: str, argv: list[str]) -> None:
+        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 - closed in stop_all
+        self._logs[name] = log
+        env = dict(os.environ)
+        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        env["PYTHONUNBUFFERED"] = "1"
+        self.procs[name] = subprocess.Popen(
+            argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
+
+    def exited(self) -> dict[str, int]:
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def log_tail(self, name: str, lines: int = 15) -> str:
+        path = self.log_dir / f"{name}.log"
+        return "\n".join(path.read_text().splitlines()[-lines:]) if path.exists() else ""
+
+    def stop_all(self) -> None:
+        alive = [p for p in self.procs.values() if p.poll() is None]
+        for sig, wait in ((signal.SIGINT, 5.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            for p in alive:
+                try:
+                    p.send_signal(sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + wait
+            for p in alive:
+                try:
+                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            alive = [p for p in alive if p.poll() is None]
+            if not alive:
+                break
+        for log in self._logs.values():
+            log.close()
+
+
+def _print(opts: RunOptions, text: str) -> None:
+    if opts.progress:
+        print(text, flush=True)
+
+
+def run_scenario(opts: RunOptions) -> dict:
+    """Run one scenario of the whole stack; returns the summary (also in summary.json)."""
+    import rclpy
+
+    from .analysis import load_run, summarize
+    from .recorder import BagRecorder
+    from .spinning import make_executor
+
+    opts.validate()
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bag_path = out / f"{opts.scenario}.mcap"
+    args = node_arguments(opts)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executor = make_executor(context)
+    recorder = BagRecorder(bag_path, RECORDED_TOPICS, context=context,
+                           parameter_overrides=[rclpy.parameter.Parameter("use_sim_time",
+                                                                          value=True)])
+    executor.add_node(recorder)
+    group = ProcessGroup(out / "logs")
+    wall_start = time.monotonic()
+    _print(opts, f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}"
+                 f", gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim,"
+                 f" {opts.mode}{', composed' if opts.compose else ''}")
+    composed = []
+    try:
+        if opts.compose:
+            composed = _run_composed(args, context, executor, opts)
+        else:
+            _run_processes(args, group, executor, recorder, opts)
+        settle = time.monotonic() + 0.3
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        group.stop_all()
+        for node in composed:
+            node.destroy_node()
+        recorder.writer.add_metadata("kecbf_run", {
+            **{k: v for k, v in asdict(opts).items() if v is not None},
+            "k_max": opts.limit, "duration": opts.length,
+            "node_arguments": args})
+        recorder.close()
+        executor.shutdown()
+        recorder.destroy_node()
+        rclpy.try_shutdown(context=context)
+    wall = time.monotonic() - wall_start
+    run = load_run(bag_path)
+    summary = {
+        "scenario": opts.scenario, "filter": opts.filter, "gamma": opts.gamma,
+        "k_max": opts.limit, "solver": opts.solver, "mode": opts.mode,
+        "composed": opts.compose, "duration_s": opts.length,
+        **summarize(run, opts.limit,
+                    steady_window=1.0 if opts.scenario == "power_injection" else None),
+        "saturated_steps": _int_or_none(run.sim_diagnostics.get("saturated")),
+        "rate_limited_steps": _int_or_none(run.sim_diagnostics.get("rate_limited")),
+        "wall_time_s": round(wall, 2),
+        "bag": str(bag_path),
+    }
+    if opts.scenario == "power_injection":
+        summary["power"] = opts.power
+    if opts.plots:
+        from .plots import plot_run
+
+        title = f"{opts.scenario}, filter {opts.filter}" + (
+            f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
+        summary["plots"] = [str(p) for p in plot_run(run, opts.limit, out, title)]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _print(opts, f"kecbf run: {summary['steps']} steps in {wall:.1f} s wall; max K "
+                 f"{summary['max_kinetic_energy']:.3f} J (K_max {opts.limit:g} J), "
+                 f"{summary['missed_commands']} missed commands")
+    return summary
+
+
+def _int_or_none(value):
+    return None if value is None else int(float(value))
+
+
+def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions) -> None:
+    # Controller and filter first; the sim waits for their subscriptions before stepping.
+    for name in ("impedance_controller", "safety_filter", "franka_sim"):
+        if name in args:
+            group.start(name, [sys.executable, "-m", MODULES[name], *args[name]])
+    wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
+    next_report = time.monotonic() + 2.0
+    while True:
+        executor.spin_once(timeout_sec=0.05)
+        exited = group.exited()
+        if "franka_sim" in exited:
+            if exited["franka_sim"] != 0:
+                raise RunError(f"franka_sim exited with {exited['franka_sim']}:\n"
+                               f"{group.log_tail('franka_sim')}")
+            return
+        dead = {n: rc for n, rc in exited.items() if n != "franka_sim"}
+        if dead:
+            name, rc = next(iter(dead.items()))
+            raise RunError(f"{name} died with exit code {rc} before the end:\n"
+                           f"{group.log_tail(name)}")
+        if time.monotonic() > wall_limit:
+            raise RunError(f"the run took longer than {wall_limit:.0f} s of wall time")
+        if time.monotonic() > next_report:
+            next_report = time.monotonic() + 2.0
+            t = recorder.get_clock().now().nanoseconds * 1e-9
+            _print(opts, f"  ... t = {t:5.2f} / {opts.length:g} s sim")
+
+
+def _run_composed(args, context, executor, opts: RunOptions) -> list:
+    from sim_bridge.sim_node import FrankaSimNode
+
+    from .controller_node import ImpedanceControllerNode
+    from .filter_node import SafetyFilterNode
+
+    classes = {"impedance_controller": ImpedanceControllerNode,
+               "safety_filter": SafetyFilterNode, "franka_sim": FrankaSimNode}
+    nodes = {}
+    for name in ("impedance_controller", "safety_filter", "franka_sim"):
+        if name in args:
+            nodes[name] = classes[name](context=context, cli_args=args[name],
+                                        use_global_arguments=False)
+            executor.add_node(nodes[name])
+    nodes["franka_sim"].run(executor)
+    return list(nodes.values())

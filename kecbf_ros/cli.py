@@ -1,0 +1,242 @@
+"""``kecbf``: bringup and tools. ``kecbf SUBCOMMAND --help`` for each."""
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import KecbfError
+
+
+def _sigterm_as_interrupt(*_):
+    raise KeyboardInterrupt
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    from .bringup import FILTERS, MODES, SCENARIOS
+
+    p.add_argument("--scenario", choices=list(SCENARIOS), default="step")
+    p.add_argument("--filter", choices=list(FILTERS), default="agnostic")
+    p.add_argument("--gamma", type=float, default=10.0, help="[1/s] (default 10)")
+    p.add_argument("--k-max", type=float, default=None,
+                   help="[J] (default: the scenario's: step 1, contact_loss 1, push 0.3, "
+                        "power_injection 0)")
+    p.add_argument("--solver", choices=["closed_form", "osqp"], default="closed_form")
+    p.add_argument("--power", type=float, default=0.5, help="[W] power_injection P_ext")
+    p.add_argument("--duration", type=float, default=None, help="[s] of sim time")
+    p.add_argument("--mode", choices=list(MODES), default="lockstep")
+    p.add_argument("--compose", action="store_true",
+                   help="run the three nodes in this process instead of one process each")
+    p.add_argument("--out", default=None, help="output folder (default runs/<scenario>)")
+    p.add_argument("--no-plots", action="store_true")
+
+
+def cmd_run(a) -> int:
+    from .bringup import RunOptions, run_scenario
+
+    summary = run_scenario(RunOptions(
+        scenario=a.scenario, filter=a.filter, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
+        power=a.power, duration=a.duration, mode=a.mode, compose=a.compose,
+        out=a.out or f"runs/{a.scenario}", plots=not a.no_plots))
+    print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
+          + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
+    return 0
+
+
+def cmd_demo(a) -> int:
+    from .experiments import demo
+
+    return demo(Path(a.out))
+
+
+def cmd_experiments(a) -> int:
+    from .experiments import run_all
+
+    return run_all(Path(a.out), quick=a.quick, only=a.only)
+
+
+def cmd_record(a) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from .recorder import BagRecorder
+
+    if not a.topics and not a.all:
+        raise KecbfError("kecbf record: name topics or give --all")
+    rclpy.init()
+    recorder = BagRecorder(a.output, a.topics, all_topics=a.all, compression=a.compression,
+                           parameter_overrides=[Parameter("use_sim_time", value=a.use_sim_time)])
+    executor = SingleThreadedExecutor()
+    executor.add_node(recorder)
+    print(f"kecbf record: writing {a.output} ({'all topics' if a.all else ', '.join(a.topics)})"
+          "; Ctrl-C to stop", flush=True)
+    try:
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        recorder.close()
+        print(f"kecbf record: closed {a.output}: {recorder.writer.message_count} messages "
+              f"{json.dumps(recorder.counts)}", flush=True)
+        recorder.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def cmd_play(a) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from .recorder import BagPlayer
+
+    remaps = {}
+    for item in a.remap or []:
+        if ":=" not in item:
+            raise KecbfError(f"--remap {item!r}: use from:=to")
+        src, dst = item.split(":=", 1)
+        remaps[src] = dst
+    rclpy.init()
+    try:
+        player = BagPlayer(a.bag, rate=a.rate, topics=a.topics, remaps=remaps,
+                           start_offset=a.start_offset, publish_clock=a.clock)
+    except ValueError as err:
+        rclpy.try_shutdown()
+        raise KecbfError(str(err)) from None
+    executor = SingleThreadedExecutor()
+    executor.add_node(player)
+    try:
+        # let subscribers match before the first message
+        for _ in range(int(a.wait / 0.05)):
+            executor.spin_once(timeout_sec=0.05)
+        while True:
+            n = player.play_once(executor)
+            print(f"kecbf play: published {n} messages from {a.bag}", flush=True)
+            if not a.loop or not rclpy.ok():
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        player.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def cmd_refilter(a) -> int:
+    from .refilter import refilter
+
+    result = refilter(a.bag, a.output, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
+                      interaction_aware=True if a.interaction_aware else None)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_report(a) -> int:
+    from .report import report
+
+    paths = report(a.bag, Path(a.out) if a.out else None, csv=a.csv)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_recover(a) -> int:
+    from .bag import recover
+
+    n = recover(a.bag, a.output)
+    print(f"kecbf recover: {n} messages saved into {a.output}")
+    return 0
+
+
+def cmd_bench(a) -> int:
+    from .bench import bench
+
+    print(json.dumps(bench(Path(a.out), quick=a.quick), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="kecbf", description=__doc__)
+    parser.add_argument("--version", action="version", version=__version__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="one scenario of the whole stack")
+    _add_run_arguments(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="experiment 1 with the filter on and off (make demo)")
+    p.add_argument("--out", default="runs/demo")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("experiments", help="the paper's four experiments, figures, results.md")
+    p.add_argument("--out", default="runs/experiments")
+    p.add_argument("--quick", action="store_true", help="short runs, fewer gammas (tests)")
+    p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4],
+                   help="run only these experiments (repeatable)")
+    p.set_defaults(func=cmd_experiments)
+
+    p = sub.add_parser("record", help="record topics into an MCAP bag")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("topics", nargs="*")
+    p.add_argument("--all", action="store_true", help="every topic that appears")
+    p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
+    p.add_argument("--use-sim-time", action="store_true", help="log times from /clock")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("play", help="publish a bag with its recorded timing")
+    p.add_argument("bag")
+    p.add_argument("--rate", type=float, default=1.0)
+    p.add_argument("--loop", action="store_true")
+    p.add_argument("--topics", nargs="+")
+    p.add_argument("--remap", action="append", metavar="FROM:=TO")
+    p.add_argument("--start-offset", type=float, default=0.0, help="[s] into the bag")
+    p.add_argument("--clock", action="store_true", help="also publish /clock")
+    p.add_argument("--wait", type=float, default=1.0,
+                   help="[s] to wait for subscribers before playing")
+    p.set_defaults(func=cmd_play)
+
+    p = sub.add_parser("refilter", help="re-run the filter offline on a bag")
+    p.add_argument("bag")
+    p.add_argument("-o", "--output", required=True, help="output bag (.mcap) or .csv")
+    p.add_argument("--gamma", type=float)
+    p.add_argument("--k-max", type=float)
+    p.add_argument("--solver", choices=["closed_form", "osqp"])
+    p.add_argument("--interaction-aware", action="store_true")
+    p.set_defaults(func=cmd_refilter)
+
+    p = sub.add_parser("report", help="standard figures of a run from its bag")
+    p.add_argument("bag")
+    p.add_argument("--out", help="folder (default: beside the bag)")
+    p.add_argument("--csv", action="store_true", help="also export the topics as CSV tables")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("recover", help="save what is left of a bag whose recorder was killed")
+    p.add_argument("bag")
+    p.add_argument("-o", "--output", required=True)
+    p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("bench", help="filter latency and stack throughput")
+    p.add_argument("--out", default="runs/bench")
+    p.add_argument("--quick", action="store_true")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv=None) -> int:
+    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KecbfError as err:
+        print(f"kecbf {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"kecbf {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

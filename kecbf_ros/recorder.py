@@ -1,0 +1,134 @@
+"""Record topics into an MCAP bag (``kecbf record``) and play them back (``kecbf play``).
+
+The recorder subscribes with ``raw=True``: messages stay CDR bytes on the hot path and go
+straight into the bag. Log time is the node's clock at reception (sim time when
+``use_sim_time``), publish time the wall clock. A chunk is closed at least every
+``flush_period`` seconds, so a SIGKILL loses at most that much (``kecbf recover`` saves
+the rest).
+"""
+
+import time
+from collections.abc import Iterable
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from .bag import BagReader, BagWriter, message_class, normalize_type, offered_qos_yaml
+from .ros_io import CONTROL_QOS, ns_to_stamp
+
+# Topics whose publishers use CONTROL_QOS (reliable, depth 10); others get depth 100.
+RECORD_QOS = QoSProfile(depth=1000, reliability=CONTROL_QOS.reliability)
+
+
+GLOBAL_TOPICS = ("/clock", "/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static")
+
+
+def bag_topic_name(name: str) -> str:
+    """Names as the stack uses them: relative (``franka/joint_states``, so a namespace or
+    remap moves them on replay), except the global topics, which keep their slash."""
+    if name in GLOBAL_TOPICS:
+        return name
+    return name.lstrip("/") if name.lstrip("/") not in (g.lstrip("/") for g in GLOBAL_TOPICS) \
+        else "/" + name.lstrip("/")
+
+
+class BagRecorder(Node):
+    """Subscribes to topics (given, or all that appear with ``all_topics``) into a bag."""
+
+    def __init__(self, path, topics: dict[str, str] | Iterable[str] = (),
+                 all_topics: bool = False, compression: str = "zstd",
+                 flush_period: float = 1.0, node_name: str = "kecbf_recorder", **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.writer = BagWriter(path, compression=compression)
+        self.all_topics = all_topics
+        self._typed = dict(topics) if isinstance(topics, dict) else {}
+        self._wanted = set(self._typed) | (set() if isinstance(topics, dict) else set(topics))
+        self._recorded = {}
+        self.counts: dict[str, int] = {}
+        self._wall = Clock(clock_type=ClockType.SYSTEM_TIME)
+        for topic, type_name in self._typed.items():
+            self._subscribe(topic, type_name)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(flush_period, self.writer.flush_chunk, clock=steady)
+        if all_topics or len(self._recorded) < len(self._wanted):
+            self.create_timer(0.2, self._discover, clock=steady)
+            self._discover()
+
+    def _discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            record_name = bag_topic_name(name)
+            if record_name in self._recorded:
+                continue
+            if (self.all_topics and name not in ("/rosout", "/parameter_events")) or \
+                    record_name in self._wanted or name in self._wanted:
+                self._subscribe(record_name, types[0])
+
+    def _subscribe(self, topic: str, type_name: str) -> None:
+        type_name = normalize_type(type_name)
+        record_name = bag_topic_name(topic)
+        self.writer.add_topic(record_name, type_name, offered_qos_yaml(depth=10))
+        self.counts[record_name] = 0
+
+        def callback(data: bytes, topic=record_name) -> None:
+            self.writer.write(topic, data, self.get_clock().now().nanoseconds,
+                              self._wall.now().nanoseconds)
+            self.counts[topic] += 1
+
+        self._recorded[record_name] = self.create_subscription(
+            message_class(type_name), record_name, callback, RECORD_QOS, raw=True)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class BagPlayer(Node):
+    """Publishes a bag's messages with their recorded timing (log times)."""
+
+    def __init__(self, path, rate: float = 1.0, topics: Iterable[str] | None = None,
+                 remaps: dict[str, str] | None = None, start_offset: float = 0.0,
+                 publish_clock: bool = False, **kwargs):
+        super().__init__("kecbf_player", **kwargs)
+        if not rate > 0:
+            raise ValueError(f"--rate must be > 0; got {rate}")
+        self.reader = BagReader(path)
+        self.rate, self.start_offset = rate, start_offset
+        self.remaps = remaps or {}
+        available = self.reader.topics()
+        self.topics = list(topics) if topics else list(available)
+        unknown = [t for t in self.topics if t not in available]
+        if unknown:
+            raise ValueError(f"topics {unknown} are not in the bag (it has {sorted(available)})")
+        self._pubs = {t: self.create_publisher(message_class(available[t]),
+                                               self.remaps.get(t, t), CONTROL_QOS)
+                      for t in self.topics}
+        self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10) if publish_clock \
+            else None
+        self.published = 0
+
+    def play_once(self, executor=None) -> int:
+        """Publish the bag once; returns the number of messages published."""
+        first = None
+        start_wall = time.perf_counter()
+        count = 0
+        for msg in self.reader.messages(self.topics):
+            if first is None:
+                first = msg.log_time_ns + int(self.start_offset * 1e9)
+            if msg.log_time_ns < first:
+                continue
+            due = start_wall + (msg.log_time_ns - first) * 1e-9 / self.rate
+            while (delay := due - time.perf_counter()) > 0:
+                if executor is not None:
+                    executor.spin_once(timeout_sec=min(delay, 0.01))
+                else:
+                    time.sleep(min(delay, 0.01))
+            if not rclpy.ok():
+                break
+            if self._clock_pub is not None:
+                self._clock_pub.publish(ClockMsg(clock=ns_to_stamp(msg.log_time_ns)))
+            self._pubs[msg.topic].publish(msg.data)
+            count += 1
+        self.published += count
+        return count
