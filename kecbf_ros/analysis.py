@@ -27,6 +27,12 @@ class RunData:
     sim_diagnostics: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
 
+    def metadata_value(self, record: str, key: str, default=None):
+        import json
+
+        raw = self.metadata.get(record, {}).get(key)
+        return default if raw is None else json.loads(raw)
+
     def status_field(self, name: str) -> np.ndarray:
         return self.status[:, STATUS_FIELDS.index(name)]
 

@@ -177,9 +177,12 @@ class BagWriter:
         self.write(topic, serialize_message(msg), log_time_ns)
 
     def add_metadata(self, name: str, values: dict) -> None:
-        """A metadata record (string values); dicts are stored as JSON."""
-        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v)
-                                         for k, v in values.items()})
+        """A metadata record; every value is stored as JSON text (read back with
+        :meth:`BagReader.metadata_values`)."""
+        self._writer.add_metadata(name, {k: json.dumps(v) for k, v in values.items()})
+
+    def add_raw_metadata(self, name: str, values: dict[str, str]) -> None:
+        self._writer.add_metadata(name, dict(values))
 
     def flush_chunk(self) -> None:
         finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
@@ -242,6 +245,16 @@ class BagReader:
                 out[record.name] = dict(record.metadata)
             return out
 
+    def metadata_values(self, name: str) -> dict:
+        """A metadata record written by :meth:`BagWriter.add_metadata`, JSON-decoded."""
+        out = {}
+        for k, v in self.metadata().get(name, {}).items():
+            try:
+                out[k] = json.loads(v)
+            except json.JSONDecodeError:
+                out[k] = v
+        return out
+
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
         """Messages in log-time order."""
         wanted = set(topics) if topics is not None else None
@@ -279,7 +292,7 @@ def recover(path: str | Path, out: str | Path) -> int:
                                  record.publish_time)
                     count += 1
                 elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, dict(record.metadata))
+                    writer.add_raw_metadata(record.name, dict(record.metadata))
         except Exception:  # noqa: BLE001 - the truncated tail ends the stream
             pass
     return count

@@ -159,10 +159,20 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
             {"kecbf/nominal_torque": "franka/torque_command"} if opts.filter == "none" else None),
     }
     if opts.filter != "none":
-        args["safety_filter"] = ros_args("filter.yaml", dict(
-            gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
-            interaction_aware=opts.filter == "aware"))
+        args["safety_filter"] = ros_args("filter.yaml", filter_parameters(opts))
     return args
+
+
+def filter_parameters(opts: RunOptions) -> dict:
+    """Every parameter the filter runs with: config/filter.yaml plus the run's options
+    (also stored in the bag, so ``kecbf refilter`` can reproduce the run)."""
+    import yaml
+
+    params = yaml.safe_load((config_dir() / "filter.yaml").read_text())
+    params = dict(params["kecbf_filter"]["ros__parameters"])
+    params.update(gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
+                  interaction_aware=opts.filter == "aware")
+    return params
 
 
 MODULES = {
@@ -259,7 +269,7 @@ def run_scenario(opts: RunOptions) -> dict:
     composed = []
     try:
         if opts.compose:
-            composed = _run_composed(args, context, executor, opts)
+            composed = _run_composed(args, context, executor, recorder, opts)
         else:
             _run_processes(args, group, executor, recorder, opts)
         settle = time.monotonic() + 0.3
@@ -273,6 +283,8 @@ def run_scenario(opts: RunOptions) -> dict:
             **{k: v for k, v in asdict(opts).items() if v is not None},
             "k_max": opts.limit, "duration": opts.length,
             "node_arguments": args})
+        if opts.filter != "none":
+            recorder.writer.add_metadata("kecbf_filter", filter_parameters(opts))
         recorder.close()
         executor.shutdown()
         recorder.destroy_node()
@@ -310,10 +322,13 @@ def _int_or_none(value):
 
 
 def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions) -> None:
-    # Controller and filter first; the sim waits for their subscriptions before stepping.
-    for name in ("impedance_controller", "safety_filter", "franka_sim"):
+    # Controller and filter first, and their publishers seen by the recorder (or the bag
+    # misses the first commands); the sim waits for the subscribers of its joint states.
+    for name in ("impedance_controller", "safety_filter"):
         if name in args:
             group.start(name, [sys.executable, "-m", MODULES[name], *args[name]])
+    _wait_for_publishers(recorder, executor, opts, group)
+    group.start("franka_sim", [sys.executable, "-m", MODULES["franka_sim"], *args["franka_sim"]])
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
     next_report = time.monotonic() + 2.0
     while True:
@@ -337,7 +352,30 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
             _print(opts, f"  ... t = {t:5.2f} / {opts.length:g} s sim")
 
 
-def _run_composed(args, context, executor, opts: RunOptions) -> list:
+def _expected_publishers(opts: RunOptions) -> list[str]:
+    if opts.filter == "none":
+        return ["franka/torque_command"]
+    return ["kecbf/nominal_torque", "franka/torque_command", "kecbf/status"]
+
+
+def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
+                         timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    topics = _expected_publishers(opts)
+    while any(recorder.count_publishers(t) < 1 for t in topics):
+        if group is not None and group.exited():
+            name, rc = next(iter(group.exited().items()))
+            raise RunError(f"{name} exited with {rc} at start:\n{group.log_tail(name)}")
+        if time.monotonic() > deadline:
+            missing = [t for t in topics if recorder.count_publishers(t) < 1]
+            raise RunError(f"no publisher on {missing} after {timeout:.0f} s")
+        executor.spin_once(timeout_sec=0.05)
+    settle = time.monotonic() + 0.3  # discovery is done; let the subscriptions match
+    while time.monotonic() < settle:
+        executor.spin_once(timeout_sec=0.05)
+
+
+def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:
     from sim_bridge.sim_node import FrankaSimNode
 
     from .controller_node import ImpedanceControllerNode
@@ -351,5 +389,6 @@ def _run_composed(args, context, executor, opts: RunOptions) -> list:
             nodes[name] = classes[name](context=context, cli_args=args[name],
                                         use_global_arguments=False)
             executor.add_node(nodes[name])
+    _wait_for_publishers(recorder, executor, opts)
     nodes["franka_sim"].run(executor)
     return list(nodes.values())

@@ -33,14 +33,13 @@ from .errors import InvalidInput, InvalidParameter
 from .robot_model import PANDA_JOINTS, ArmModel
 from .ros_io import (
     CONTROL_QOS,
-    STATUS_FIELDS,
     JointOrder,
     diagnostics,
     float_array,
     joint_state,
-    labelled_array,
     ns_to_stamp,
     stamp_to_ns,
+    status_message,
 )
 from .spinning import spin
 
@@ -296,10 +295,7 @@ DiagnosticArray, "/diagnostics", 10)
             faults.append(f"{result.status}: most braking torque in the box")
         self._fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
         self._publish(state_ns, result.torque)
-        self.status_pub.publish(labelled_array(STATUS_FIELDS, (
-            state_ns * 1e-9, result.kinetic_energy, result.k_max, result.h,
-            result.psi_nominal, result.safety_power, result.external_power,
-            float(result.active), result.solve_time_us, result.gamma)))
+        self.status_pub.publish(status_message(state_ns * 1e-9, result))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
         torque = np.where(np.isfinite(torque), torque, 0.0)  # belt and braces

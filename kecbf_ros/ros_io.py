@@ -105,6 +105,14 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
     return msg
 
 
+def status_message(stamp_s: float, result) -> Float64MultiArray:
+    """kecbf/status of one FilterResult; fields STATUS_FIELDS."""
+    return labelled_array(STATUS_FIELDS, (
+        stamp_s, result.kinetic_energy, result.k_max, result.h, result.psi_nominal,
+        result.safety_power, result.external_power, float(result.active),
+        result.solve_time_us, result.gamma))
+
+
 def float_array(values) -> Float64MultiArray:
     msg = Float64MultiArray()
     msg.data = [float(v) for v in values]

@@ -1,0 +1,181 @@
+"""``kecbf refilter``: the filter core re-run offline on a recorded bag, to tune gamma and
+K_max before touching the robot.
+
+Each recorded command answered one joint state (same stamp); the re-filtered command is
+computed from that state, the nominal torque of the same stamp (zero if there was none:
+the node then brakes only) and, interaction-aware, the newest wrench estimate not newer
+than the state. With the recording's parameters it reproduces the recorded commands.
+"""
+
+import bisect
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from .bag import BagReader, BagWriter
+from .energy_filter import EnergyFilter, FilterParams
+from .errors import BagError
+from .robot_model import PANDA_JOINTS, ArmModel
+from .ros_io import STATUS_FIELDS, joint_state, ns_to_stamp, stamp_to_ns, status_message
+
+
+def recorded_parameters(reader: BagReader) -> dict:
+    """The filter parameters of the recording: the bag's kecbf_filter metadata (bags of
+    ``kecbf run``), else what the status messages tell (gamma, k_max, aware)."""
+    meta = reader.metadata_values("kecbf_filter")
+    if meta:
+        return meta
+    status = [m.decode().data for m in reader.messages(["kecbf/status"])]
+    if not status:
+        raise BagError("the bag has neither kecbf_filter metadata nor kecbf/status: give "
+                       "--gamma and --k-max")
+    first = status[0]
+    aware = any(row[STATUS_FIELDS.index("external_power")] != 0.0 for row in status)
+    return dict(gamma=first[STATUS_FIELDS.index("gamma")],
+                k_max=first[STATUS_FIELDS.index("k_max")], interaction_aware=aware)
+
+
+def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=None,
+             plot: bool = True) -> dict:
+    reader = BagReader(bag)
+    topics = reader.topics()
+    for needed in ("franka/joint_states", "franka/torque_command"):
+        if needed not in topics:
+            raise BagError(f"{bag} has no {needed} (it has {sorted(topics)})")
+    recorded = recorded_parameters(reader)
+    base = FilterParams()
+    params = FilterParams(
+        gamma=float(gamma if gamma is not None else recorded.get("gamma", base.gamma)),
+        k_max=float(k_max if k_max is not None else recorded.get("k_max", base.k_max)),
+        enabled=bool(recorded.get("enabled", True)),
+        interaction_aware=bool(interaction_aware if interaction_aware is not None
+                               else recorded.get("interaction_aware", False)),
+        solver=str(solver or recorded.get("solver", base.solver)),
+        torque_limits=tuple(recorded.get("torque_limits", base.torque_limits)),
+        velocity_rate_limit=tuple(recorded.get("velocity_rate_limit",
+                                               base.velocity_rate_limit)),
+        gravity_compensated=bool(recorded.get("gravity_compensated", True)),
+    ).validate()
+    external_input = recorded.get("external_input", "wrench")
+
+    states, nominals, commands = {}, {}, []
+    wrench_stamps, wrenches = [], []
+    for msg in reader.messages(["franka/joint_states", "kecbf/nominal_torque",
+                                "franka/torque_command", "franka/external_wrench",
+                                "franka/external_joint_torques"]):
+        m = msg.decode()
+        stamp = stamp_to_ns(m.header.stamp)
+        if msg.topic == "franka/joint_states":
+            states[stamp] = (np.array(m.position), np.array(m.velocity))
+        elif msg.topic == "kecbf/nominal_torque":
+            nominals.setdefault(stamp, np.array(m.effort))
+        elif msg.topic == "franka/torque_command":
+            commands.append((stamp, np.array(m.effort)))
+        elif msg.topic == "franka/external_wrench" and external_input == "wrench":
+            f, t = m.wrench.force, m.wrench.torque
+            wrench_stamps.append(stamp)
+            wrenches.append(("wrench", np.array([f.x, f.y, f.z, t.x, t.y, t.z])))
+        elif msg.topic == "franka/external_joint_torques" and external_input == "joint_torques":
+            wrench_stamps.append(stamp)
+            wrenches.append(("torque", np.array(m.effort)))
+    order = np.argsort(wrench_stamps, kind="stable")
+    wrench_stamps = [wrench_stamps[i] for i in order]
+    wrenches = [wrenches[i] for i in order]
+
+    model = ArmModel()
+    core = EnergyFilter(model, params)
+    out = Path(out)
+    rows, diffs = [], []
+    new_commands = []
+    for stamp, recorded_u in commands:
+        if stamp not in states:
+            continue  # zero torque for a stale state: nothing to re-filter
+        q, dq = states[stamp]
+        u_nom = nominals.get(stamp, np.zeros(model.dof))
+        tau_ext = None
+        if params.interaction_aware:
+            i = bisect.bisect_right(wrench_stamps, stamp) - 1
+            if i >= 0 and stamp - wrench_stamps[i] <= 10_000_000:
+                kind, value = wrenches[i]
+                tau_ext = core.external_torque_from_wrench(q, value) if kind == "wrench" \
+                    else value
+        step_params = params if tau_ext is not None or not params.interaction_aware \
+            else params.with_changes(interaction_aware=False)
+        result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params)
+        new_commands.append((stamp, result))
+        diffs.append(float(np.max(np.abs(result.torque - recorded_u))))
+        rows.append((stamp * 1e-9, result))
+
+    if out.suffix == ".csv":
+        with open(out, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow([*STATUS_FIELDS, *[f"u{j + 1}" for j in range(model.dof)]])
+            for t, r in rows:
+                w.writerow([t, r.kinetic_energy, r.k_max, r.h, r.psi_nominal, r.safety_power,
+                            r.external_power, int(r.active), r.solve_time_us, r.gamma,
+                            *r.torque])
+    else:
+        with BagWriter(out) as writer:
+            for stamp, result in new_commands:
+                writer.write_message("franka/torque_command", joint_state(
+                    PANDA_JOINTS, ns_to_stamp(stamp), effort=result.torque), stamp)
+                writer.write_message("kecbf/status", status_message(stamp * 1e-9, result),
+                                     stamp)
+            writer.add_metadata("kecbf_refilter", {
+                "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
+                "solver": params.solver, "interaction_aware": params.interaction_aware})
+            writer.add_metadata("kecbf_filter", {
+                "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
+                "interaction_aware": params.interaction_aware,
+                "torque_limits": list(params.torque_limits),
+                "velocity_rate_limit": list(params.velocity_rate_limit)})
+    summary = {
+        "source": str(bag), "output": str(out), "commands": len(new_commands),
+        "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
+        "interaction_aware": params.interaction_aware,
+        "max_abs_diff_to_recorded_Nm": max(diffs) if diffs else None,
+        "max_kinetic_energy_J": max((r.kinetic_energy for _, r in rows), default=None),
+        "max_safety_power_W": max((r.safety_power for _, r in rows), default=None),
+        "fraction_active": float(np.mean([r.active for _, r in rows])) if rows else None,
+    }
+    if plot and rows:
+        summary["plot"] = str(_plot(bag, rows, commands, params, out))
+    return summary
+
+
+def _plot(bag, rows, commands, params, out: Path) -> Path:
+    from .analysis import load_run
+    from .plots import plt
+
+    run = load_run(bag)
+    t_new = np.array([t for t, _ in rows])
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    if len(run.command):
+        axes[0].plot(run.command_t, np.linalg.norm(run.command, axis=1), label="recorded |u|")
+    axes[0].plot(t_new, [np.linalg.norm(r.torque) for _, r in rows], "--",
+                 label="re-filtered |u|")
+    if len(run.nominal):
+        axes[0].plot(run.nominal_t, np.linalg.norm(run.nominal, axis=1), ":", label="|u_nom|")
+    axes[0].set_ylabel("torque norm [Nm]")
+    if len(run.status):
+        axes[1].plot(run.status_field("stamp_s"), run.status_field("k_max"), "r:",
+                     label="recorded K_max")
+    axes[1].plot(t_new, [r.kinetic_energy for _, r in rows], label="K (recorded states)")
+    axes[1].axhline(params.k_max, color="m", ls="--", label=f"new K_max {params.k_max:g} J")
+    axes[1].set_ylabel("kinetic energy [J]")
+    if len(run.status):
+        axes[2].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
+                     label="recorded safety power")
+    axes[2].plot(t_new, [r.safety_power for _, r in rows], "--",
+                 label=f"re-filtered (gamma {params.gamma:g})")
+    axes[2].set(ylabel="power [W]", xlabel="time [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[0].set_title("recorded vs re-filtered (open loop: the states are the recorded ones)")
+    path = out.with_name(out.stem + "_comparison.png")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,63 @@
+"""``kecbf report``: the standard figures of a run from its bag alone, and CSV tables."""
+
+import csv
+from pathlib import Path
+
+from .analysis import load_run
+from .bag import BagReader
+from .plots import plot_run
+
+
+def _flatten(msg, prefix: str = "") -> dict:
+    """Message fields as columns: nested fields joined by '.', arrays as '.0', '.1', ..."""
+    out = {}
+    for name in msg.get_fields_and_field_types():
+        value = getattr(msg, name)
+        key = f"{prefix}{name}"
+        if hasattr(value, "get_fields_and_field_types"):
+            out.update(_flatten(value, key + "."))
+        elif isinstance(value, str | bytes | int | float | bool):
+            out[key] = value
+        else:
+            items = list(value)
+            if items and hasattr(items[0], "get_fields_and_field_types"):
+                for i, item in enumerate(items):
+                    out.update(_flatten(item, f"{key}.{i}."))
+            else:
+                for i, item in enumerate(items):
+                    out[f"{key}.{i}"] = item
+    return out
+
+
+def export_csv(bag, out_dir: Path) -> list[Path]:
+    """One CSV per topic: log_time_ns, then the flattened fields."""
+    reader = BagReader(bag)
+    paths = []
+    for topic in sorted(reader.topics()):
+        rows = [{"log_time_ns": m.log_time_ns, **_flatten(m.decode())}
+                for m in reader.messages([topic])]
+        if not rows:
+            continue
+        columns = list(dict.fromkeys(k for row in rows for k in row))
+        path = out_dir / (topic.strip("/").replace("/", "__") + ".csv")
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+        paths.append(path)
+    return paths
+
+
+def report(bag, out_dir: Path | None = None, csv: bool = False) -> list[Path]:
+    bag = Path(bag)
+    out_dir = Path(out_dir) if out_dir else bag.parent / f"{bag.stem}_report"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = load_run(bag)
+    if len(run.status):
+        k_max = float(run.status_field("k_max")[-1])
+    else:
+        k_max = float(run.metadata_value("kecbf_run", "k_max", float("nan")))
+    paths = plot_run(run, k_max, out_dir, title=bag.stem)
+    if csv:
+        paths += export_csv(bag, out_dir)
+    return paths
