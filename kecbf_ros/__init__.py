@@ -9,5 +9,7 @@ import os
 
 # DDS discovery stays on the loopback interface unless the user says otherwise.
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# MuJoCo picks its GL backend when first imported: headless EGL unless the user chose one.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"

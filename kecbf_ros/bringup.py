@@ -46,6 +46,7 @@ class Scenario:
     duration: float
     sim: dict = field(default_factory=dict)
     controller: dict = field(default_factory=dict)
+    filter: dict = field(default_factory=dict)
     description: str = ""
 
 
@@ -73,6 +74,9 @@ SCENARIOS = {
         "power_injection", 0.0, 3.0,
         sim=dict(scenario="power_injection"),
         controller=dict(enabled=False),
+        # The paper's velocity rate limiter: at K_max = 0 and high gamma the braking term
+        # -gamma K dq / |dq|^2 chatters on the light wrist joint without it (README).
+        filter=dict(velocity_rate_limit=[18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0]),
         description="controller off; an 8 N push along y for 0.15 s, then a constant "
                     "unmodelled power P_ext along the end-effector velocity"),
 }
@@ -170,6 +174,7 @@ def filter_parameters(opts: RunOptions) -> dict:
 
     params = yaml.safe_load((config_dir() / "filter.yaml").read_text())
     params = dict(params["kecbf_filter"]["ros__parameters"])
+    params.update(opts.spec.filter)
     params.update(gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
                   interaction_aware=opts.filter == "aware")
     return params
@@ -296,7 +301,8 @@ def run_scenario(opts: RunOptions) -> dict:
         "k_max": opts.limit, "solver": opts.solver, "mode": opts.mode,
         "composed": opts.compose, "duration_s": opts.length,
         **summarize(run, opts.limit,
-                    steady_window=1.0 if opts.scenario == "power_injection" else None),
+                    steady_window=min(1.0, opts.length / 3)
+                    if opts.scenario == "power_injection" else None),
         "saturated_steps": _int_or_none(run.sim_diagnostics.get("saturated")),
         "rate_limited_steps": _int_or_none(run.sim_diagnostics.get("rate_limited")),
         "wall_time_s": round(wall, 2),

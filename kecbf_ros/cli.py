@@ -54,7 +54,7 @@ def cmd_demo(a) -> int:
 def cmd_experiments(a) -> int:
     from .experiments import run_all
 
-    return run_all(Path(a.out), quick=a.quick, only=a.only)
+    return run_all(Path(a.out), quick=a.quick, only=a.only, compose=a.compose)
 
 
 def cmd_record(a) -> int:
@@ -176,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="short runs, fewer gammas (tests)")
     p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4],
                    help="run only these experiments (repeatable)")
+    p.add_argument("--compose", action="store_true",
+                   help="the nodes of each run in one process (faster; same results)")
     p.set_defaults(func=cmd_experiments)
 
     p = sub.add_parser("record", help="record topics into an MCAP bag")

@@ -222,7 +222,8 @@ class FrankaSimNode(Node):
         lockstep_timeout = self._value("lockstep_timeout")
         self.wait_for_peers(executor)
         next_tick = time.perf_counter()
-        while rclpy.ok(context=self.context) and (duration <= 0 or self.sim.time < duration - 0.5 * dt):
+        while rclpy.ok(context=self.context) and (
+                duration <= 0 or self.sim.time < duration - 0.5 * dt):
             self._pending, self._refused_current = None, False
             self.publish_state()
             if self.mode == "lockstep":

@@ -1,0 +1,284 @@
+"""The paper's four experiments on the simulated stack (``kecbf experiments``), and the demo.
+
+Every number in the figures and in ``results.md`` comes from the bags these runs record.
+"""
+
+import json
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from .analysis import load_run
+from .bringup import RunOptions, run_scenario
+from .plots import plt
+
+FULL = dict(
+    gammas=[1.0, 2.0, 10.0, 50.0],
+    exp4_gammas=[5.0, 10.0, 20.0, 30.0, 40.0, 50.0],
+    exp4_powers=[0.25, 0.5, 0.75, 1.0],
+    durations={1: None, 2: None, 3: None, 4: None},
+)
+QUICK = dict(
+    gammas=[10.0],
+    exp4_gammas=[10.0, 50.0],
+    exp4_powers=[0.25, 0.5],
+    durations={1: 1.5, 2: 2.5, 3: 1.5, 4: 1.5},
+)
+
+
+def _run(out: Path, name: str, compose: bool, **kwargs) -> dict:
+    opts = RunOptions(out=str(out / name), compose=compose, progress=False, **kwargs)
+    start = time.monotonic()
+    summary = run_scenario(opts)
+    print(f"  {name:<28} max K {summary['max_kinetic_energy']:7.3f} J  above limit "
+          f"{summary['time_above_limit_s']:6.3f} s  max P_safe "
+          f"{summary['max_safety_power']:+.2e} W  ({time.monotonic() - start:.0f} s)",
+          flush=True)
+    return summary
+
+
+def _label(summary: dict) -> str:
+    if summary["filter"] == "none":
+        return "no filter"
+    return f"{summary['filter']}, gamma {summary['gamma']:g}"
+
+
+def experiment_1(out: Path, cfg: dict, compose: bool) -> list[dict]:
+    """Step response: 40 cm setpoint step in y, K_max 1 J."""
+    runs = [_run(out, "exp1_none", compose, scenario="step", filter="none",
+                 duration=cfg["durations"][1])]
+    for g in cfg["gammas"]:
+        runs.append(_run(out, f"exp1_gamma{g:g}", compose, scenario="step", gamma=g,
+                         duration=cfg["durations"][1]))
+    from .plots import ee_positions
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    for s in runs:
+        run = load_run(s["bag"])
+        axes[0].plot(run.joint_t, ee_positions(run.q)[:, 1], label=_label(s))
+        axes[1].plot(run.truth_field("stamp_s"), run.truth_field("kinetic_energy"),
+                     label=_label(s))
+        if len(run.status):
+            axes[2].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
+                         label=_label(s))
+    axes[1].axhline(1.0, color="r", ls=":", label="K_max")
+    axes[0].set_ylabel("end-effector y [m]")
+    axes[1].set_ylabel("kinetic energy [J]")
+    axes[2].set(ylabel="safety filter power [W]", xlabel="time [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[0].set_title("Experiment 1: step response (K_max = 1 J)")
+    _save(fig, out / "exp1_step_response.png")
+    # u vs u_nom at the highest gamma
+    top = load_run(runs[-1]["bag"])
+    fig, axes = plt.subplots(7, 1, figsize=(9, 10), sharex=True)
+    for j, ax in enumerate(axes):
+        ax.plot(top.nominal_t, top.nominal[:, j], label="u_nom")
+        ax.plot(top.command_t, top.command[:, j], "--", label="u")
+        ax.set_ylabel(f"j{j + 1} [Nm]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[0].set_title(f"Experiment 1: u vs u_nom, gamma = {runs[-1]['gamma']:g}")
+    axes[-1].set_xlabel("time [s]")
+    _save(fig, out / "exp1_torques.png")
+    return runs
+
+
+def experiment_2(out: Path, cfg: dict, compose: bool) -> list[dict]:
+    """Contact loss: a string holds the end effector against a 25 cm lifted setpoint."""
+    runs = [_run(out, "exp2_none", compose, scenario="contact_loss", filter="none",
+                 duration=cfg["durations"][2])]
+    for g in cfg["gammas"]:
+        runs.append(_run(out, f"exp2_gamma{g:g}", compose, scenario="contact_loss", gamma=g,
+                         duration=cfg["durations"][2]))
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    for s in runs:
+        run = load_run(s["bag"])
+        axes[0].plot(run.truth_field("stamp_s"), run.truth_field("kinetic_energy"),
+                     label=_label(s))
+        if len(run.status):
+            axes[1].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
+                         label=_label(s))
+    axes[0].axhline(1.0, color="r", ls=":", label="K_max")
+    axes[0].set_ylabel("kinetic energy [J]")
+    axes[1].set(ylabel="safety filter power [W]", xlabel="time [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[0].set_title("Experiment 2: contact loss (string cut at 1.5 s)")
+    _save(fig, out / "exp2_contact_loss.png")
+    _snapshots(out, [runs[0], runs[-1]], release=1.5)
+    return runs
+
+
+def _snapshots(out: Path, runs: list[dict], release: float) -> None:
+    """MuJoCo offscreen renders of the arm after the release, without and with the filter."""
+    from sim_bridge.panda_sim import PandaSim
+
+    sim = PandaSim()
+    times = [release, release + 0.2, release + 0.4, release + 0.7]
+    fig, axes = plt.subplots(len(runs), len(times), figsize=(3 * len(times), 2.6 * len(runs)))
+    for r, summary in enumerate(runs):
+        run = load_run(summary["bag"])
+        for c, t in enumerate(times):
+            i = int(np.argmin(np.abs(run.joint_t - t)))
+            sim.reset(run.q[i])
+            axes[r][c].imshow(sim.render(360, 270))
+            axes[r][c].set_axis_off()
+            axes[r][c].set_title(f"{_label(summary)}, t = {run.joint_t[i]:.1f} s", fontsize=8)
+    sim.close()
+    _save(fig, out / "exp2_snapshots.png")
+
+
+def experiment_3(out: Path, cfg: dict, compose: bool) -> list[dict]:
+    """External interaction: controller off, a push; no filter, agnostic, aware."""
+    d = cfg["durations"][3]
+    runs = [_run(out, f"exp3_{f}", compose, scenario="push", filter=f, gamma=50.0, duration=d)
+            for f in ("none", "agnostic", "aware")]
+    fig, axes = plt.subplots(len(runs), 2, figsize=(12, 3 * len(runs)), sharex=True)
+    for r, s in enumerate(runs):
+        run = load_run(s["bag"])
+        t = run.truth_field("stamp_s")
+        energy = run.truth_field("kinetic_energy")
+        ax = axes[r][0]
+        ax.plot(t, energy, label="K")
+        ax.axhline(0.3, color="r", ls=":", label="K_max = 0.3 J")
+        ax.fill_between(t, 0, energy.max() * 1.05 + 1e-9, where=energy > 0.3, color="r",
+                        alpha=0.12, label="over the limit")
+        ax.set_ylabel("kinetic energy [J]")
+        ax.set_title(_label(s))
+        ax = axes[r][1]
+        operator = run.truth_field("external_power")
+        ax.plot(t, operator, label="operator (true)")
+        if len(run.status):
+            safety = run.status_field("safety_power")
+            ax.plot(run.status_field("stamp_s"), safety, label="filter")
+            ax.plot(t[: len(safety)], operator[: len(safety)] + safety, "--", label="net")
+        ax.set_ylabel("power [W]")
+        for a in axes[r]:
+            a.grid(alpha=0.3)
+            a.legend(fontsize=8, loc="upper right")
+    axes[-1][0].set_xlabel("time [s]")
+    axes[-1][1].set_xlabel("time [s]")
+    fig.suptitle("Experiment 3: a push with the controller off (K_max 0.3 J, gamma 50)")
+    _save(fig, out / "exp3_interaction.png")
+    return runs
+
+
+def experiment_4(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[dict]]:
+    """Kinetic energy error: K_max 0, constant unmodelled power; slope of K_ss vs P."""
+    runs, fits = [], []
+    for g in cfg["exp4_gammas"]:
+        per_gamma = [_run(out, f"exp4_gamma{g:g}_P{p:g}", compose, scenario="power_injection",
+                          gamma=g, power=p, duration=cfg["durations"][4])
+                     for p in cfg["exp4_powers"]]
+        runs += per_gamma
+        powers = np.array([s["power"] for s in per_gamma])
+        steady = np.array([s["steady_kinetic_energy"] for s in per_gamma])
+        slope, intercept = np.polyfit(powers, steady, 1)
+        fits.append(dict(gamma=g, slope=float(slope), intercept=float(intercept),
+                         expected=1.0 / g, ratio=float(slope * g)))
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for fit in fits:
+        sel = [s for s in runs if s["gamma"] == fit["gamma"]]
+        p = np.array([s["power"] for s in sel])
+        line = ax.plot(p, [s["steady_kinetic_energy"] for s in sel], "o")[0]
+        grid = np.linspace(0, p.max(), 20)
+        ax.plot(grid, fit["slope"] * grid + fit["intercept"], color=line.get_color(),
+                label=f"gamma {fit['gamma']:g}: slope {fit['slope']:.4f} "
+                      f"(1/gamma {fit['expected']:.4f})")
+    ax.set(xlabel="unmodelled power P_ext [W]", ylabel="steady kinetic energy [J]",
+           title="Experiment 4: K - K_max = P_ext / gamma (K_max = 0)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(fig, out / "exp4_energy_error.png")
+    return runs, fits
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _table(runs: list[dict]) -> list[str]:
+    lines = ["| run | filter | gamma [1/s] | K_max [J] | peak K [J] | time above K_max [s] | "
+             "max safety power [W] | saturated / rate-limited steps | missed |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in runs:
+        name = Path(s["bag"]).parent.name
+        lines.append(
+            f"| {name} | {s['filter']} | {s['gamma']:g} | {s['k_max']:g} | "
+            f"{s['max_kinetic_energy']:.3f} | {s['time_above_limit_s']:.3f} | "
+            f"{s['max_safety_power']:.2e} | {s['saturated_steps']} / {s['rate_limited_steps']} "
+            f"| {s['missed_commands']} |")
+    return lines
+
+
+def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
+            compose: bool = False) -> int:
+    cfg = QUICK if quick else FULL
+    out.mkdir(parents=True, exist_ok=True)
+    wanted = set(only or [1, 2, 3, 4])
+    start = time.monotonic()
+    results: dict = {}
+    lines = [f"# Experiments ({'quick' if quick else 'full'})", "",
+             f"Run on {date.today().isoformat()} on {platform.node()} "
+             f"({platform.machine()}, {platform.python_implementation()} "
+             f"{platform.python_version()}); mode lockstep, "
+             f"{'composed' if compose else 'one process per node'}.", ""]
+    for n, title, fn in ((1, "Step response", experiment_1), (2, "Contact loss", experiment_2),
+                         (3, "External interaction", experiment_3)):
+        if n in wanted:
+            print(f"experiment {n}: {title}", flush=True)
+            results[n] = fn(out, cfg, compose)
+            lines += [f"## {n}. {title}", "", *_table(results[n]), ""]
+    if 4 in wanted:
+        print("experiment 4: kinetic energy error", flush=True)
+        runs, fits = experiment_4(out, cfg, compose)
+        results[4] = runs
+        lines += ["## 4. Kinetic energy error (K_max = 0)", "",
+                  "| gamma [1/s] | fitted slope [J/W] | 1/gamma | slope x gamma | "
+                  "intercept [J] |", "|---|---|---|---|---|"]
+        lines += [f"| {f['gamma']:g} | {f['slope']:.5f} | {f['expected']:.5f} | "
+                  f"{f['ratio']:.3f} | {f['intercept']:.2e} |" for f in fits]
+        lines += ["", *_table(runs), ""]
+        (out / "exp4_fits.json").write_text(json.dumps(fits, indent=2) + "\n")
+    all_runs = [s for rs in results.values() for s in rs]
+    worst = max((s["max_safety_power"] for s in all_runs), default=0.0)
+    lines += [f"Largest safety power over all filtered runs: {worst:.3e} W (must be <= 0).",
+              f"Wall time: {time.monotonic() - start:.0f} s.", ""]
+    (out / "results.md").write_text("\n".join(lines))
+    (out / "summaries.json").write_text(json.dumps(all_runs, indent=2) + "\n")
+    print(f"kecbf experiments: wrote {out / 'results.md'} and the figures in {out}")
+    return 0
+
+
+def demo(out: Path) -> int:
+    """make demo: experiment 1 (step response) with the filter on (gamma 10) and off."""
+    out.mkdir(parents=True, exist_ok=True)
+    print("kecbf demo: experiment 1 (40 cm step in y, K_max 1 J), three processes + recorder, "
+          "lockstep", flush=True)
+    runs = [_run(out, "filter_off", False, scenario="step", filter="none"),
+            _run(out, "filter_on", False, scenario="step", filter="agnostic", gamma=10.0)]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for s in runs:
+        run = load_run(s["bag"])
+        ax.plot(run.truth_field("stamp_s"), run.truth_field("kinetic_energy"), label=_label(s))
+    ax.axhline(1.0, color="r", ls=":", label="K_max = 1 J")
+    ax.set(xlabel="time [s]", ylabel="kinetic energy [J]",
+           title="Step response: kinetic energy with and without the safety filter")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    _save(fig, out / "kinetic_energy.png")
+    print("kecbf demo: done. Outputs:")
+    for s in runs:
+        print(f"  {_label(s):<22} bag {s['bag']}  summary {Path(s['bag']).parent}/summary.json"
+              f"  peak K {s['max_kinetic_energy']:.3f} J, {s['steps']} steps, "
+              f"{s['missed_commands']} missed")
+    print(f"  comparison plot        {out / 'kinetic_energy.png'}")
+    return 0
