@@ -259,7 +259,7 @@ class OsqpEnergyQP:
             Ax=self._a_values[self._rows_of_data, self._cols_of_data],
             l=lower, u=upper,
         )
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         self.last_status = str(res.info.status)
         if res.x is None or not np.all(np.isfinite(res.x)):
             return None

@@ -211,10 +211,13 @@ def _table(runs: list[dict]) -> list[str]:
              "|---|---|---|---|---|---|---|---|---|"]
     for s in runs:
         name = Path(s["bag"]).parent.name
+        filtered = s["filter"] != "none"
+        gamma = f"{s['gamma']:g}" if filtered else "-"
+        power = f"{s['max_safety_power']:.2e}" if filtered else "-"
         lines.append(
-            f"| {name} | {s['filter']} | {s['gamma']:g} | {s['k_max']:g} | "
+            f"| {name} | {s['filter']} | {gamma} | {s['k_max']:g} | "
             f"{s['max_kinetic_energy']:.3f} | {s['time_above_limit_s']:.3f} | "
-            f"{s['max_safety_power']:.2e} | {s['saturated_steps']} / {s['rate_limited_steps']} "
+            f"{power} | {s['saturated_steps']} / {s['rate_limited_steps']} "
             f"| {s['missed_commands']} |")
     return lines
 
@@ -249,7 +252,8 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
         lines += ["", *_table(runs), ""]
         (out / "exp4_fits.json").write_text(json.dumps(fits, indent=2) + "\n")
     all_runs = [s for rs in results.values() for s in rs]
-    worst = max((s["max_safety_power"] for s in all_runs), default=0.0)
+    worst = max((s["max_safety_power"] for s in all_runs if s["filter"] != "none"),
+                default=0.0)
     lines += [f"Largest safety power over all filtered runs: {worst:.3e} W (must be <= 0).",
               f"Wall time: {time.monotonic() - start:.0f} s.", ""]
     (out / "results.md").write_text("\n".join(lines))

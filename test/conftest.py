@@ -1,0 +1,31 @@
+"""Test session setup: DDS on loopback, a ROS domain of this session's own."""
+
+import os
+import random
+
+# Before anything imports rclpy: never discover over a network interface, and never hear
+# another test session (parallel or repeated runs) on the same machine.
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ["ROS_DOMAIN_ID"] = os.environ.get("KECBF_TEST_DOMAIN_ID",
+                                             str(random.SystemRandom().randint(1, 100)))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def arm_model():
+    from kecbf_ros.robot_model import ArmModel
+
+    return ArmModel()
+
+
+@pytest.fixture
+def ros_context():
+    """A fresh rclpy context per test, shut down afterwards."""
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)

@@ -1,0 +1,167 @@
+"""The filter core: properties over random problems (no ROS)."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from kecbf_ros.energy_filter import (
+    FilterParams, OsqpEnergyQP, VelocityRateLimiter, kinetic_energy, solve_energy_cbf,
+)
+from kecbf_ros.errors import InvalidInput, InvalidParameter
+
+from .problems import exact_box_projection, random_spd
+
+SETTINGS = settings(max_examples=300, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+NO_LIMITS = (1e9,) * 7
+
+
+@st.composite
+def problems(draw, limits=NO_LIMITS):
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    speed = draw(st.sampled_from([1e-3, 0.1, 1.0, 3.0]))
+    dq = rng.normal(size=7) * speed
+    mass = random_spd(rng)
+    u_nom = rng.normal(size=7) * draw(st.sampled_from([0.1, 5.0, 50.0]))
+    tau_ext = rng.normal(size=7) * 3.0
+    params = FilterParams(
+        gamma=draw(st.floats(0.1, 100.0)), k_max=draw(st.floats(0.0, 5.0)),
+        interaction_aware=draw(st.booleans()), torque_limits=limits,
+        velocity_rate_limit=(0.0,) * 7)
+    return dq, mass, u_nom, tau_ext, params
+
+
+def psi(result_u, dq, mass, tau_ext, params):
+    """Psi(u) recomputed from scratch (g = 0: gravity compensated)."""
+    h = params.k_max - 0.5 * dq @ mass @ dq
+    ext = tau_ext if params.interaction_aware else np.zeros(7)
+    return -dq @ result_u - dq @ ext + params.gamma * h
+
+
+@SETTINGS
+@given(problems())
+def test_closed_form_properties(problem):
+    dq, mass, u_nom, tau_ext, params = problem
+    r = solve_energy_cbf(dq, mass, u_nom, params, tau_ext_hat=tau_ext)
+    assert np.all(np.isfinite(r.torque))
+    psi_nom = psi(u_nom, dq, mass, tau_ext, params)
+    if psi_nom >= 0:
+        assert np.array_equal(r.torque, u_nom)  # minimally invasive: bit-identical
+        assert not r.active
+    else:
+        assert r.active
+    assert psi(r.torque, dq, mass, tau_ext, params) >= -1e-9 * max(1.0, abs(psi_nom))
+    assert r.safety_power <= 1e-9  # damping only (Theorem 1)
+    assert r.safety_power == pytest.approx(dq @ (r.torque - u_nom), abs=1e-9)
+    assert r.kinetic_energy == pytest.approx(kinetic_energy(dq, mass))
+
+
+@SETTINGS
+@given(problems())
+def test_closed_form_equals_osqp_without_limits(problem):
+    dq, mass, u_nom, tau_ext, params = problem
+    closed = solve_energy_cbf(dq, mass, u_nom, params, tau_ext_hat=tau_ext)
+    qp = solve_energy_cbf(dq, mass, u_nom, params.with_changes(solver="osqp"),
+                          tau_ext_hat=tau_ext, qp=_QP)
+    assert qp.status == closed.status
+    np.testing.assert_allclose(qp.torque, closed.torque, atol=1e-6, rtol=1e-6)
+
+
+_QP = OsqpEnergyQP(7)  # one problem, updated in place across examples, as in the node
+
+
+@SETTINGS
+@given(problems(limits=(87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)))
+def test_osqp_with_limits_is_the_box_projection(problem):
+    dq, mass, u_nom, tau_ext, params = problem
+    limits = np.array(params.torque_limits)
+    u_nom = np.clip(u_nom, -limits, limits)
+    r = solve_energy_cbf(dq, mass, u_nom, params.with_changes(solver="osqp"),
+                         tau_ext_hat=tau_ext, qp=_QP)
+    assert np.all(np.isfinite(r.torque))
+    assert np.all(np.abs(r.torque) <= limits + 1e-9)
+    assert r.safety_power <= 1e-9
+    if r.status == "infeasible":
+        np.testing.assert_array_equal(r.torque, -limits * np.sign(dq))
+        return
+    assert psi(r.torque, dq, mass, tau_ext, params) >= -1e-6
+    if r.status == "active":
+        ext = tau_ext if params.interaction_aware else np.zeros(7)
+        offset = -dq @ ext + params.gamma * (params.k_max - 0.5 * dq @ mass @ dq)
+        reference = exact_box_projection(dq, u_nom, offset, limits)
+        np.testing.assert_allclose(r.torque, reference, atol=1e-5)
+
+
+def test_infeasible_gives_the_most_braking_box_torque():
+    dq = np.array([1.0, -2.0, 0.5, 0.0, 1.0, -1.0, 2.0])
+    mass = np.eye(7) * 10.0  # K = 55 J
+    params = FilterParams(gamma=100.0, k_max=0.0, torque_limits=(1.0,) * 7)
+    for solver in ("closed_form", "osqp"):
+        r = solve_energy_cbf(dq, mass, np.zeros(7), params.with_changes(solver=solver))
+        assert r.status == "infeasible" and r.infeasible
+        np.testing.assert_array_equal(r.torque, -np.sign(dq))
+
+
+def test_zero_velocity_passes_the_nominal_without_dividing_by_zero():
+    params = FilterParams(k_max=0.0)
+    u_nom = np.full(7, 30.0)
+    r = solve_energy_cbf(np.zeros(7), np.eye(7), u_nom, params)
+    assert r.status == "zero_velocity"
+    np.testing.assert_array_equal(r.torque, u_nom)
+
+
+def test_disabled_is_pass_through_with_status():
+    dq = np.ones(7)
+    r = solve_energy_cbf(dq, np.eye(7) * 10, np.ones(7) * 5, FilterParams(enabled=False))
+    assert r.status == "disabled"
+    np.testing.assert_array_equal(r.torque, np.ones(7) * 5)
+    assert r.psi_nominal < 0  # it would have acted
+
+
+def test_gravity_enters_when_not_compensated():
+    dq = np.array([0.5, 0, 0, 0, 0, 0, 0])
+    g = np.array([10.0, 0, 0, 0, 0, 0, 0])
+    params = FilterParams(gamma=1.0, k_max=0.0, gravity_compensated=False)
+    r = solve_energy_cbf(dq, np.eye(7), np.zeros(7), params, gravity=g)
+    # Psi(0) = dq.g + gamma h = 5 - 0.125 > 0: gravity does the braking here
+    assert r.status == "inactive"
+    assert r.psi_nominal == pytest.approx(5.0 - 0.125)
+
+
+def test_extra_constraint_rows_are_respected():
+    qp = OsqpEnergyQP(7, extra_rows=1)
+    G = np.zeros((1, 7))
+    G[0, 0] = 1.0
+    qp.set_extra_constraints(G, np.array([-2.0]))  # u_0 <= -2
+    u, _ = qp.solve(np.ones(7) * 0.1, np.zeros(7), 100.0, np.full(7, 87.0))
+    assert u[0] == pytest.approx(-2.0, abs=1e-6)
+    with pytest.raises(InvalidInput, match=r"G \(1, 7\)"):
+        qp.set_extra_constraints(np.zeros((2, 7)), np.zeros(2))
+
+
+@pytest.mark.parametrize("changes, text", [
+    (dict(gamma=0.0), "parameter 'gamma' = 0.0 rejected: must be a finite number > 0 [1/s]"),
+    (dict(gamma=float("nan")), "parameter 'gamma' = nan rejected"),
+    (dict(k_max=-1.0), "parameter 'k_max' = -1.0 rejected: must be a finite number >= 0 [J]"),
+    (dict(solver="qp"), "parameter 'solver' = 'qp' rejected: must be one of "
+                        "['closed_form', 'osqp']"),
+    (dict(torque_limits=(1.0,) * 6), "parameter 'torque_limits' = [1.0, 1.0, 1.0, 1.0, 1.0, "
+                                     "1.0] rejected: must be 7 finite numbers > 0"),
+    (dict(velocity_rate_limit=(-1.0,) * 7), "parameter 'velocity_rate_limit'"),
+])
+def test_invalid_parameters_say_what_and_why(changes, text):
+    with pytest.raises(InvalidParameter) as err:
+        FilterParams(**changes).validate()
+    assert str(err.value).startswith(text)
+
+
+def test_velocity_rate_limiter():
+    limiter = VelocityRateLimiter([10.0, 0.0])
+    np.testing.assert_array_equal(limiter(np.array([0.0, 0.0]), 0.0), [0.0, 0.0])
+    # a 1 ms step may change joint 0 by at most 10 rad/s^2 * 1 ms; joint 1 is off
+    np.testing.assert_allclose(limiter(np.array([1.0, 1.0]), 0.001), [0.01, 1.0])
+    np.testing.assert_allclose(limiter(np.array([1.0, 1.0]), 0.002), [0.02, 1.0])
+    # a stamp that does not advance restarts from the raw value
+    np.testing.assert_allclose(limiter(np.array([1.0, 1.0]), 0.002), [1.0, 1.0])

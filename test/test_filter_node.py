@@ -1,0 +1,265 @@
+"""The kecbf_filter node with real rclpy and DDS on loopback."""
+
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import WrenchStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray
+
+from kecbf_ros.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.filter_node import SafetyFilterNode
+from kecbf_ros.robot_model import PANDA_HOME, PANDA_JOINTS
+from kecbf_ros.ros_io import CONTROL_QOS, STATUS_FIELDS, joint_state
+from kecbf_ros.spinning import make_executor
+
+Q = np.array(PANDA_HOME)
+DQ = np.array([0.8, -0.5, 0.6, 0.7, -0.9, 0.5, 0.4])  # K well above 0.1 J
+U_NOM = np.array([5.0, -3.0, 4.0, 2.0, 1.0, -1.0, 0.5])
+
+
+class Harness:
+    """The filter under test plus a peer node that plays robot and controller."""
+
+    def __init__(self, context, overrides=None, array_mode=False):
+        # wall-clock stamps here, and a test spins between messages: generous timeouts
+        overrides = {"state_timeout": 0.5, "nominal_timeout": 0.5, **(overrides or {})}
+        params = [Parameter(k, value=v) for k, v in overrides.items()]
+        self.filter = SafetyFilterNode(context=context, parameter_overrides=params)
+        self.peer = Node("peer", context=context)
+        self.array_mode = array_mode
+        nominal_type = Float64MultiArray if array_mode else JointState
+        self.state_pub = self.peer.create_publisher(JointState, "franka/joint_states",
+                                                    CONTROL_QOS)
+        self.nominal_pub = self.peer.create_publisher(nominal_type, "kecbf/nominal_torque",
+                                                      CONTROL_QOS)
+        self.wrench_pub = self.peer.create_publisher(WrenchStamped, "franka/external_wrench",
+                                                     CONTROL_QOS)
+        self.k_max_pub = self.peer.create_publisher(Float64, "kecbf/k_max", 10)
+        self.commands, self.status, self.diagnostics = [], [], []
+        self.peer.create_subscription(Float64MultiArray if array_mode else JointState,
+                                      "franka/torque_command", self.commands.append,
+                                      CONTROL_QOS)
+        self.peer.create_subscription(Float64MultiArray, "kecbf/status", self.status.append,
+                                      CONTROL_QOS)
+        self.peer.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append,
+                                      10)
+        self.executor = make_executor(context)
+        self.executor.add_node(self.filter)
+        self.executor.add_node(self.peer)
+        self.spin_until(lambda: self.peer.count_subscribers("franka/joint_states") >= 1
+                        and self.filter.count_subscribers("franka/torque_command") >= 1)
+        self.spin(0.3)
+
+    def spin(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def spin_until(self, condition, timeout=10.0):
+        end = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < end, "timed out waiting"
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def now(self):
+        return self.peer.get_clock().now().to_msg()
+
+    def send_state(self, q=Q, dq=DQ, names=PANDA_JOINTS, stamp=None):
+        msg = joint_state(names, stamp or self.now(), q, dq, np.zeros(len(q)))
+        self.state_pub.publish(msg)
+        return msg.header.stamp
+
+    def send_nominal(self, u=U_NOM, stamp=None):
+        if self.array_mode:
+            self.nominal_pub.publish(Float64MultiArray(data=[float(x) for x in u]))
+        else:
+            self.nominal_pub.publish(joint_state(PANDA_JOINTS, stamp, effort=u))
+
+    def step(self, u=U_NOM, **state):
+        """One state then its nominal; returns the command that answers them."""
+        n = len(self.commands)
+        n_status = len(self.status)
+        stamp = self.send_state(**state)
+        self.spin(0.02)
+        self.send_nominal(u, stamp)
+        self.spin_until(lambda: len(self.commands) > n and len(self.status) > n_status)
+        return self.command(-1)
+
+    def command(self, i):
+        msg = self.commands[i]
+        return np.array(msg.data if self.array_mode else msg.effort)
+
+    def last_diagnostic(self) -> DiagnosticStatus:
+        n = len(self.diagnostics)
+        self.spin_until(lambda: len(self.diagnostics) > n + 1)
+        return next(s for s in self.diagnostics[-1].status if s.name.startswith("kecbf_filter"))
+
+    def close(self):
+        self.executor.shutdown()
+        self.filter.destroy_node()
+        self.peer.destroy_node()
+
+
+@pytest.fixture
+def harness(ros_context):
+    h = Harness(ros_context, {"k_max": 0.1})
+    yield h
+    h.close()
+
+
+def expected(u_nom=U_NOM, **params):
+    """What the core computes for the harness state (rate limiter of a first sample: off)."""
+    from kecbf_ros.robot_model import ArmModel
+
+    base = dict(k_max=0.1)
+    base.update(params)
+    return EnergyFilter(ArmModel(), FilterParams(**base)).step(Q, DQ, u_nom, 0.0).torque
+
+
+def test_filters_and_reports_status(harness):
+    u = harness.step()
+    np.testing.assert_allclose(u, expected(), atol=1e-12)
+    status = harness.status[-1]
+    assert status.layout.dim[0].label == ",".join(STATUS_FIELDS)
+    values = dict(zip(STATUS_FIELDS, status.data, strict=True))
+    assert values["active"] == 1.0 and values["gamma"] == 10.0 and values["k_max"] == 0.1
+    assert values["safety_power"] < 0
+    assert values["safety_power"] == pytest.approx(DQ @ (u - U_NOM), abs=1e-9)
+
+
+def test_live_gamma_change_takes_effect_on_the_next_command(harness):
+    first = harness.step()
+    result = harness.filter.set_parameters([Parameter("gamma", value=50.0)])[0]
+    assert result.successful
+    second = harness.step()
+    assert harness.status[-1].data[STATUS_FIELDS.index("gamma")] == 50.0
+    np.testing.assert_allclose(second, expected(gamma=50.0), atol=1e-12)
+    assert not np.allclose(first, second)
+
+
+@pytest.mark.parametrize("name, value, reason", [
+    ("gamma", 0.0, "parameter 'gamma' = 0.0 rejected: must be a finite number > 0 [1/s]"),
+    ("gamma", -3.0, "Parameter gamma out of range"),
+    ("k_max", -1.0, "Parameter k_max out of range"),
+    ("solver", "qp", "parameter 'solver' = 'qp' rejected: must be one of"),
+    ("torque_limits", [1.0, 2.0], "parameter 'torque_limits' = [1.0, 2.0] rejected: must be 7"),
+    ("state_timeout", 0.0, "parameter 'state_timeout' = 0.0 rejected: must be a number > 0"),
+    ("urdf_path", "/x.urdf", "Trying to set a read-only parameter: urdf_path"),
+])
+def test_invalid_parameters_are_refused_with_a_reason(harness, name, value, reason):
+    before = harness.filter.get_parameter(name).value
+    result = harness.filter.set_parameters([Parameter(name, value=value)])[0]
+    assert not result.successful
+    assert reason in result.reason
+    assert harness.filter.get_parameter(name).value == before
+    assert harness.filter.filter.params.gamma == 10.0  # running snapshot unchanged
+
+
+def test_k_max_topic_goes_through_the_same_validation(harness):
+    harness.k_max_pub.publish(Float64(data=0.5))
+    harness.spin_until(lambda: harness.filter.get_parameter("k_max").value == 0.5)
+    harness.k_max_pub.publish(Float64(data=-2.0))
+    harness.spin_until(lambda: harness.filter.stats["rejected_k_max"] == 1)
+    assert harness.filter.get_parameter("k_max").value == 0.5
+
+
+@pytest.mark.parametrize("state, why", [
+    (dict(dq=np.array([np.nan] * 7)), "non-finite"),
+    (dict(q=np.zeros(6), dq=np.zeros(6), names=PANDA_JOINTS[:6]), "6 values; expected 7"),
+    (dict(names=PANDA_JOINTS[:6] + ("panda_joint1",)), "missing: ['panda_joint7']"),
+    (dict(names=("a",) * 7), "unknown"),
+])
+def test_bad_joint_states_are_rejected_without_a_command(harness, state, why):
+    harness.send_state(**state)
+    harness.spin_until(lambda: harness.filter.stats["rejected_state"] == 1)
+    harness.spin(0.05)
+    assert harness.commands == []
+    diag = harness.last_diagnostic()
+    assert diag.level == DiagnosticStatus.ERROR and why in diag.message
+
+
+def test_joint_names_in_another_order_are_mapped(harness):
+    order = [6, 0, 5, 1, 4, 2, 3]
+    u = harness.step(q=Q[order], dq=DQ[order], names=tuple(PANDA_JOINTS[i] for i in order))
+    np.testing.assert_allclose(u, expected(), atol=1e-12)
+
+
+def test_stale_state_gives_zero_torque_and_error(harness):
+    old = harness.peer.get_clock().now() - rclpy_duration(1.0)
+    harness.send_state(stamp=old.to_msg())
+    harness.spin(0.02)
+    harness.send_nominal(U_NOM, old.to_msg())
+    harness.spin_until(lambda: len(harness.commands) > 0)
+    np.testing.assert_array_equal(harness.command(-1), np.zeros(7))
+    diag = harness.last_diagnostic()
+    assert diag.level == DiagnosticStatus.ERROR and "stale joint state" in diag.message
+
+
+def test_stale_nominal_means_braking_only(harness):
+    harness.step()  # one good nominal, then only joint states
+    n = len(harness.commands)
+    time.sleep(0.6)  # the nominal is now older than nominal_timeout (0.5 s here)
+    harness.send_state()
+    harness.spin_until(lambda: len(harness.commands) > n)
+    np.testing.assert_allclose(harness.command(-1), expected(u_nom=np.zeros(7)), atol=1e-12)
+    assert harness.filter.stats["stale_nominal"] >= 1
+
+
+def test_invalid_nominal_is_treated_as_zero_and_output_stays_finite(harness):
+    stamp = harness.send_state()
+    harness.spin(0.02)
+    harness.nominal_pub.publish(joint_state(PANDA_JOINTS, stamp, effort=[np.nan] * 7))
+    harness.spin_until(lambda: len(harness.commands) > 0)
+    u = harness.command(-1)
+    assert np.all(np.isfinite(u))
+    np.testing.assert_allclose(u, expected(u_nom=np.zeros(7)), atol=1e-12)
+
+
+def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
+    h = Harness(ros_context, {"k_max": 0.1, "interaction_aware": True})
+    try:
+        # no wrench yet: agnostic, and it says so
+        u = h.step()
+        np.testing.assert_allclose(u, expected(), atol=1e-12)
+        assert "external wrench stale" in h.last_diagnostic().message
+        stamp = h.send_state()
+        w = WrenchStamped()
+        w.header.stamp = stamp
+        w.wrench.force.y = 20.0
+        h.wrench_pub.publish(w)
+        h.spin(0.03)
+        n, n_status = len(h.commands), len(h.status)
+        h.send_nominal(U_NOM, stamp)
+        h.spin_until(lambda: len(h.commands) > n and len(h.status) > n_status)
+        from kecbf_ros.robot_model import ArmModel
+
+        model = ArmModel()
+        tau_ext = model.ee_jacobian(Q).T @ np.array([0, 20.0, 0, 0, 0, 0])
+        ref = EnergyFilter(model, FilterParams(k_max=0.1, interaction_aware=True)).step(
+            Q, DQ, U_NOM, 0.0, tau_ext_hat=tau_ext).torque
+        np.testing.assert_allclose(h.command(-1), ref, atol=1e-9)
+        assert h.status[-1].data[STATUS_FIELDS.index("external_power")] == pytest.approx(
+            DQ @ tau_ext)
+    finally:
+        h.close()
+
+
+def test_float64multiarray_drop_in_mode(ros_context):
+    h = Harness(ros_context, {"k_max": 0.1, "nominal_msg_type": "Float64MultiArray",
+                              "command_msg_type": "Float64MultiArray"}, array_mode=True)
+    try:
+        u = h.step()
+        np.testing.assert_allclose(u, expected(), atol=1e-12)
+    finally:
+        h.close()
+
+
+def rclpy_duration(seconds):
+    from rclpy.duration import Duration
+
+    return Duration(seconds=seconds)

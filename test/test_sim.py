@@ -1,0 +1,141 @@
+"""The MuJoCo Panda core: the same arm as Pinocchio, and the FCI's behaviours."""
+
+import numpy as np
+import pytest
+
+from kecbf_ros.errors import InvalidInput
+from sim_bridge.disturbances import PowerInjection, PushProfile, StringHold
+from sim_bridge.panda_sim import CommandWatchdog, PandaSim, SimConfig
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return PandaSim()
+
+
+def test_mass_matrix_energy_and_jacobian_match_pinocchio(sim, arm_model):
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.uniform(-2.5, 2.5, 7)
+        dq = rng.normal(size=7)
+        sim.reset(q, dq)
+        np.testing.assert_allclose(sim.mass_matrix(), arm_model.mass_matrix(q), atol=1e-9)
+        assert sim.kinetic_energy() == pytest.approx(arm_model.kinetic_energy(q, dq), abs=1e-9)
+        np.testing.assert_allclose(sim.ee_jacobian(), arm_model.ee_jacobian(q), atol=1e-9)
+        np.testing.assert_allclose(sim.ee_position(), arm_model.ee_pose(q)[0], atol=1e-9)
+
+
+def test_gravity_compensation_holds_the_arm_still(sim):
+    sim.reset()
+    q0 = sim.q
+    for _ in range(2000):
+        sim.step(np.zeros(7))
+    assert np.abs(sim.q - q0).max() < 1e-9
+    assert sim.kinetic_energy() < 1e-15
+
+
+def test_energy_is_conserved_in_free_motion():
+    """RK4 at 1 ms: the drift over 10 s from a moving start (README states the number)."""
+    s = PandaSim()
+    s.reset(dq=[0.05, -0.03, 0.04, 0.03, 0.05, -0.05, 0.05])
+    k0 = s.kinetic_energy()
+    for _ in range(10000):
+        s.step(np.zeros(7))
+    assert abs(s.kinetic_energy() - k0) / k0 < 1e-9
+
+
+def test_torque_limits_and_rate_limit(sim):
+    sim.reset()
+    big = np.array([200.0, -200.0, 0, 0, 50.0, 0, 0])
+    info = sim.step(big)
+    # rate limit first: 1000 Nm/s for 1 ms is 1 Nm per step
+    np.testing.assert_allclose(info.applied_torque, [1.0, -1.0, 0, 0, 1.0, 0, 0])
+    assert info.saturated and info.rate_limited
+    for _ in range(200):
+        info = sim.step(big)
+    np.testing.assert_allclose(info.applied_torque, [87.0, -87.0, 0, 0, 12.0, 0, 0])
+    no_rate = PandaSim(SimConfig(torque_rate_limit=0.0))
+    info = no_rate.step(big)
+    np.testing.assert_allclose(info.applied_torque, [87.0, -87.0, 0, 0, 12.0, 0, 0])
+    assert not info.rate_limited
+
+
+@pytest.mark.parametrize("bad, text", [
+    ([np.nan] * 7, "non-finite"), ([1.0] * 6, "must have 7 values; got 6"),
+    ([np.inf] + [0.0] * 6, "non-finite")])
+def test_bad_commands_are_refused_never_applied(sim, bad, text):
+    sim.reset()
+    with pytest.raises(InvalidInput, match=text):
+        sim.step(np.array(bad))
+    np.testing.assert_array_equal(sim.applied_torque, np.zeros(7))
+
+
+def test_watchdog_fires_after_the_timeout_and_recovers():
+    dog = CommandWatchdog(7, timeout=0.02)
+    u = np.ones(7)
+    dog.accept(u, 0.0)
+    assert dog.command_for(0.02) is u and not dog.violated
+    assert dog.command_for(0.021) is None and dog.violated
+    assert dog.violations == 1
+    dog.accept(u, 0.05)
+    assert dog.command_for(0.05) is u and not dog.violated
+
+
+def test_lockstep_core_is_deterministic():
+    def trajectory():
+        s = PandaSim(SimConfig(wrench_noise_std=[1.0] * 6, seed=3))
+        s.add_disturbance(PushProfile(0.0, 0.3, [0.0, 10.0, 0.0]))
+        out = []
+        for k in range(300):
+            s.step(np.sin(np.arange(7) + k * 0.01))
+            out.append(np.concatenate((s.q, s.wrench_estimate())))
+        return np.array(out)
+
+    np.testing.assert_array_equal(trajectory(), trajectory())
+
+
+def test_wrench_estimate_matches_a_known_applied_wrench():
+    noise = np.array([0.5, 0.5, 0.5, 0.05, 0.05, 0.05])
+    s = PandaSim(SimConfig(wrench_noise_std=noise, seed=1, torque_rate_limit=0.0))
+    wrench = np.array([3.0, -2.0, 5.0, 0.1, 0.0, -0.2])
+    s.set_applied_wrench(wrench)
+    estimates = []
+    for _ in range(2000):
+        s.step(None)
+        estimates.append(s.wrench_estimate())
+    estimates = np.array(estimates)
+    # mean within 4 standard errors, spread equal to the configured noise
+    np.testing.assert_array_less(np.abs(estimates.mean(axis=0) - wrench),
+                                 4 * noise / np.sqrt(len(estimates)))
+    np.testing.assert_allclose(estimates.std(axis=0), noise, rtol=0.1)
+    np.testing.assert_allclose(s.external_joint_torque(), s.ee_jacobian().T @ wrench)
+
+
+def test_string_holds_then_releases():
+    s = PandaSim(SimConfig(torque_rate_limit=0.0))
+    s.add_disturbance(StringHold(release_time=0.3))
+    z0 = s.ee_position()[2]
+    lift = s.ee_jacobian()[:3].T @ np.array([0, 0, 50.0])  # 50 N up
+    for _ in range(300):
+        s.step(lift)
+    assert s.ee_position()[2] - z0 < 0.005  # held (2.5 mm of string stretch)
+    for _ in range(100):
+        s.step(lift)
+    assert s.ee_position()[2] - z0 > 0.01  # released
+
+
+def test_power_injection_is_exact_along_the_motion():
+    s = PandaSim(SimConfig(torque_rate_limit=0.0))
+    s.add_disturbance(PowerInjection(power=0.5))
+    for _ in range(400):
+        s.step(None)
+    external, unmodelled = s.powers()
+    assert unmodelled == pytest.approx(0.5, rel=1e-9)
+    assert external == pytest.approx(0.5, rel=1e-9)
+
+
+def test_offscreen_render(sim):
+    sim.reset()
+    image = sim.render(160, 120)
+    assert image.shape == (120, 160, 3)
+    assert image.std() > 5  # not a blank frame
