@@ -84,6 +84,11 @@ def load_run(bag_path: str | Path) -> RunData:
     return run
 
 
+# Energy above K_max by more than this [J] counts as "above the limit": one millijoule
+# absorbs the 1 ms discretisation of a filter that holds K at K_max.
+ENERGY_TOLERANCE = 1e-3
+
+
 def summarize(run: RunData, k_max: float, dt: float = 0.001,
               steady_window: float | None = None) -> dict:
     """Numbers of summary.json from the bag: energies from the plant's ground truth [J],
@@ -94,7 +99,8 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         "steps": int(len(run.truth)),
         "max_kinetic_energy": float(energy.max()),
         "max_energy_excess": float(max(excess.max(), 0.0)),
-        "time_above_limit_s": float(np.count_nonzero(excess > 1e-9) * dt),
+        "time_above_limit_s": float(np.count_nonzero(excess > ENERGY_TOLERANCE) * dt),
+        "energy_tolerance_J": ENERGY_TOLERANCE,
         "max_safety_power": float(run.status_field("safety_power").max()) if len(run.status)
         else 0.0,
         "fraction_active": float(run.status_field("active").mean()) if len(run.status) else 0.0,

@@ -212,6 +212,9 @@ class ProcessGroup:
         env["PYTHONUNBUFFERED"] = "1"
         self.procs[name] = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
+        # for the user (and the tests): which processes this run owns
+        (self.log_dir / "pids.json").write_text(json.dumps(
+            {n: p.pid for n, p in self.procs.items()}) + "\n")
 
     def exited(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}

@@ -21,7 +21,7 @@ from .errors import InvalidInput, InvalidParameter
 from .impedance import AXES, CartesianImpedance, ImpedanceGains, SquareWave
 from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
 from .ros_io import CONTROL_QOS, JointOrder, joint_state, stamp_to_sec
-from .spinning import spin
+from .spinning import print_help_if_asked, spin
 
 
 class ImpedanceControllerNode(Node):
@@ -95,6 +95,9 @@ class ImpedanceControllerNode(Node):
 
 
 def main(args=None) -> int:
+    if print_help_if_asked(args, "impedance_controller", "impedance_controller", __doc__,
+                           "controller.yaml"):
+        return 0
     rclpy.init(args=args)
     node = None
     try:

@@ -41,7 +41,7 @@ from .ros_io import (
     stamp_to_ns,
     status_message,
 )
-from .spinning import spin
+from .spinning import print_help_if_asked, spin
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
 LIVE = ("gamma", "k_max", "enabled", "interaction_aware", "solver", "torque_limits",
@@ -330,6 +330,8 @@ DiagnosticArray, "/diagnostics", 10)
 
 
 def main(args=None) -> int:
+    if print_help_if_asked(args, "safety_filter", "kecbf_filter", __doc__, "filter.yaml"):
+        return 0
     rclpy.init(args=args)
     node = None
     try:

@@ -101,8 +101,9 @@ class BagPlayer(Node):
         unknown = [t for t in self.topics if t not in available]
         if unknown:
             raise ValueError(f"topics {unknown} are not in the bag (it has {sorted(available)})")
+        # reliable like the stack, with a deep queue: a replay is a burst for slow readers
         self._pubs = {t: self.create_publisher(message_class(available[t]),
-                                               self.remaps.get(t, t), CONTROL_QOS)
+                                               self.remaps.get(t, t), RECORD_QOS)
                       for t in self.topics}
         self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10) if publish_clock \
             else None

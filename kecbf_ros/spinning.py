@@ -28,3 +28,17 @@ def spin(node, executor=None) -> None:
             executor.spin_once(timeout_sec=0.1)
     finally:
         executor.remove_node(node)
+
+
+def print_help_if_asked(argv, executable: str, node_name: str, doc: str, config: str) -> bool:
+    """``EXECUTABLE --help``: what the node does, where its parameters are; True if printed."""
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    if not ({"-h", "--help"} & set(argv[:ros_args])):
+        return False
+    print(f"usage: {executable} [--ros-args -p NAME:=VALUE --params-file FILE -r FROM:=TO ...]"
+          f"\n\nnode '{node_name}'. {doc.strip()}\n\nParameters (defaults, units, rules): "
+          f"config/{config} of kecbf_ros and its README.")
+    return True

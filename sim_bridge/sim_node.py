@@ -33,7 +33,7 @@ from kecbf_ros.ros_io import (
     ns_to_stamp,
     stamp_to_ns,
 )
-from kecbf_ros.spinning import make_executor
+from kecbf_ros.spinning import make_executor, print_help_if_asked
 
 from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import CommandWatchdog, PandaSim, SimConfig
@@ -260,6 +260,8 @@ class FrankaSimNode(Node):
 
 
 def main(args=None) -> int:
+    if print_help_if_asked(args, "franka_sim", "franka_sim", __doc__, "sim.yaml"):
+        return 0
     rclpy.init(args=args)
     node = None
     executor = make_executor()

@@ -6,7 +6,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kecbf_ros.energy_filter import (
-    FilterParams, OsqpEnergyQP, VelocityRateLimiter, kinetic_energy, solve_energy_cbf,
+    FilterParams,
+    OsqpEnergyQP,
+    VelocityRateLimiter,
+    kinetic_energy,
+    solve_energy_cbf,
 )
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 
