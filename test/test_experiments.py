@@ -1,0 +1,33 @@
+"""The short version of `kecbf experiments` (the full run is a command of its own)."""
+
+import json
+import subprocess
+import sys
+
+
+def test_quick_experiments(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "experiments", "--quick",
+                           "--compose", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    results = (tmp_path / "results.md").read_text()
+    for section in ("## 1. Step response", "## 2. Contact loss", "## 3. External interaction",
+                    "## 4. Kinetic energy error"):
+        assert section in results
+    for figure in ("exp1_step_response.png", "exp1_torques.png", "exp2_contact_loss.png",
+                   "exp2_snapshots.png", "exp3_interaction.png", "exp4_energy_error.png"):
+        assert (tmp_path / figure).stat().st_size > 10_000, figure
+    runs = json.loads((tmp_path / "summaries.json").read_text())
+    filtered = [r for r in runs if r["filter"] != "none"]
+    assert all(r["max_safety_power"] <= 1e-9 for r in filtered)
+    by_name = {r["bag"].split("/")[-2]: r for r in runs}
+    # the filter holds K_max where the unfiltered arm goes far over it
+    assert by_name["exp1_none"]["max_kinetic_energy"] > 3.0
+    assert by_name["exp1_gamma10"]["max_kinetic_energy"] <= 1.0 + 1e-3
+    assert by_name["exp2_gamma10"]["max_kinetic_energy"] <= 1.0 + 1e-3
+    # interaction-aware beats agnostic under a push
+    assert (by_name["exp3_aware"]["time_above_limit_s"]
+            < by_name["exp3_agnostic"]["time_above_limit_s"])
+    fits = json.loads((tmp_path / "exp4_fits.json").read_text())
+    for fit in fits:
+        assert abs(fit["ratio"] - 1.0) < 0.05, fit

@@ -1,0 +1,121 @@
+"""The real stack: three processes (sim, controller, filter) plus the recording bringup,
+DDS on loopback; each summary is checked against its bag read by rosbags."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+KECBF = [sys.executable, "-m", "kecbf_ros.cli"]
+
+
+def kecbf_run(out: Path, *args, timeout=240):
+    proc = subprocess.run([*KECBF, "run", "--out", str(out), "--no-plots", *args],
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return json.loads((out / "summary.json").read_text()), proc.stdout
+
+
+def bag_series(path):
+    """Ground truth, status, joint positions and commands as read by rosbags."""
+    series = {"truth": [], "status": [], "q": [], "commands": []}
+    with AnyReader([Path(path)]) as reader:
+        for connection, _, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            if connection.topic == "sim/ground_truth":
+                series["truth"].append(msg.data.copy())
+            elif connection.topic == "kecbf/status":
+                series["status"].append(msg.data.copy())
+            elif connection.topic == "franka/joint_states":
+                series["q"].append(msg.position.copy())
+            elif connection.topic == "franka/torque_command":
+                series["commands"].append(msg.effort.copy())
+    return {k: np.array(v) for k, v in series.items()}
+
+
+def assert_no_orphans(out: Path):
+    pids = json.loads((out / "logs" / "pids.json").read_text())
+    for name, pid in pids.items():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        stat = Path(f"/proc/{pid}/stat").read_text().split()[2]
+        assert stat == "Z", f"{name} (pid {pid}) still running"
+
+
+def check_summary_against_bag(summary, series, k_max):
+    truth, status = series["truth"], series["status"]
+    assert summary["steps"] == len(truth)
+    assert summary["commands"] == len(series["commands"])
+    assert summary["max_kinetic_energy"] == pytest.approx(truth[:, 1].max(), rel=1e-12)
+    assert summary["time_above_limit_s"] == pytest.approx(
+        np.count_nonzero(truth[:, 1] - k_max > summary["energy_tolerance_J"]) * 1e-3)
+    if len(status):
+        assert summary["max_safety_power"] == pytest.approx(status[:, 5].max(), abs=1e-12)
+        assert summary["fraction_active"] == pytest.approx(status[:, 7].mean())
+        assert status[:, 5].max() <= 1e-9  # the filter never adds energy
+
+
+def test_lockstep_three_processes(tmp_path):
+    out = tmp_path / "lockstep"
+    summary, stdout = kecbf_run(out, "--scenario", "step", "--duration", "1.2")
+    assert "kecbf run: wrote" in stdout
+    series = bag_series(summary["bag"])
+    check_summary_against_bag(summary, series, 1.0)
+    assert summary["steps"] == 1201 and summary["missed_commands"] == 0
+    assert summary["max_kinetic_energy"] <= 1.0 + 1e-3  # the filter held K_max
+    assert summary["fraction_active"] > 0.1
+    assert_no_orphans(out)
+    # lockstep is deterministic: the same scenario composed in one process gives the same
+    # joint trajectory, bit for bit
+    composed, _ = kecbf_run(tmp_path / "composed", "--scenario", "step", "--duration", "1.2",
+                            "--compose")
+    np.testing.assert_array_equal(bag_series(composed["bag"])["q"], series["q"])
+
+
+def test_realtime_three_processes(tmp_path):
+    out = tmp_path / "realtime"
+    summary, _ = kecbf_run(out, "--scenario", "push", "--filter", "aware", "--mode", "realtime",
+                           "--duration", "1.5")
+    series = bag_series(summary["bag"])
+    check_summary_against_bag(summary, series, 0.3)
+    assert summary["mode"] == "realtime"
+    # 1 kHz of wall time: about one step per millisecond, and commands for most of them
+    assert 1400 <= summary["steps"] <= 1600
+    assert summary["commands"] > 0.5 * summary["steps"]
+    assert_no_orphans(out)
+
+
+def test_a_crashing_node_stops_the_run_cleanly(tmp_path):
+    out = tmp_path / "crash"
+    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
+                             "step", "--duration", "30"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids_file = out / "logs" / "pids.json"
+    end = time.monotonic() + 60
+    while not (pids_file.exists() and "franka_sim" in pids_file.read_text()):
+        assert time.monotonic() < end and proc.poll() is None
+        time.sleep(0.1)
+    time.sleep(3.0)
+    os.kill(json.loads(pids_file.read_text())["safety_filter"], signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert "safety_filter died with exit code -9" in stderr
+    assert_no_orphans(out)
+    # what was recorded until then is a valid bag
+    assert (out / "step.mcap").stat().st_size > 0
+    bag_series(out / "step.mcap")
+
+
+def test_bad_run_arguments_are_refused(tmp_path):
+    proc = subprocess.run([*KECBF, "run", "--gamma", "-1", "--out", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "--gamma -1.0: must be > 0 [1/s]" in proc.stderr
