@@ -31,3 +31,14 @@ def test_quick_experiments(tmp_path):
     fits = json.loads((tmp_path / "exp4_fits.json").read_text())
     for fit in fits:
         assert abs(fit["ratio"] - 1.0) < 0.05, fit
+
+
+def test_quick_bench(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--quick",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((tmp_path / "bench.json").read_text())
+    for solver in ("closed_form", "osqp"):
+        assert 0 < report["filter_step"][solver]["p50_us"] < 1000  # inside the 1 ms budget
+    for mode in ("processes", "composed"):
+        assert report["stack_lockstep"][mode]["steps"] == 501

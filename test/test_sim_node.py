@@ -1,0 +1,73 @@
+"""The franka_sim node over DDS: watchdog, refused commands, missed lockstep steps."""
+
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+
+from kecbf_ros.robot_model import PANDA_JOINTS
+from kecbf_ros.ros_io import CONTROL_QOS, joint_state
+from kecbf_ros.spinning import make_executor
+from sim_bridge.sim_node import FrankaSimNode
+
+
+def make_sim(context, **params):
+    overrides = [Parameter(k, value=v) for k, v in params.items()]
+    return FrankaSimNode(context=context, parameter_overrides=overrides)
+
+
+def test_watchdog_over_ros_fires_and_recovers_in_realtime(ros_context):
+    sim = make_sim(ros_context, mode="realtime", duration=0.9, wait_for_subscribers=1)
+    peer = Node("commander", context=ros_context)
+    pub = peer.create_publisher(JointState, "franka/torque_command", CONTROL_QOS)
+    levels = []
+    peer.create_subscription(
+        DiagnosticArray, "/diagnostics",
+        lambda m: levels.extend((time.monotonic(), s.level, s.message) for s in m.status
+                                if s.name.startswith("franka_sim")), 10)
+    start = [None]
+
+    def on_state(_):
+        if start[0] is None:  # the sim's loop has begun
+            start[0] = time.monotonic()
+
+    peer.create_subscription(JointState, "franka/joint_states", on_state, CONTROL_QOS)
+
+    def command():
+        if start[0] is None:
+            return
+        t = time.monotonic() - start[0]
+        if t < 0.2 or t > 0.5:  # a gap of 0.3 s: far past the 20 ms timeout
+            u = [0.0] * 7 if int(t * 1000) % 50 else [np.nan] * 7  # now and then a bad one
+            pub.publish(joint_state(PANDA_JOINTS, sim.get_clock().now().to_msg(), effort=u))
+
+    peer.create_timer(0.002, command, clock=Clock(clock_type=ClockType.STEADY_TIME))
+    executor = make_executor(ros_context)
+    executor.add_node(sim)
+    executor.add_node(peer)
+    sim.run(executor)
+    assert sim.stats["refused"] >= 1
+    assert sim.watchdog.violations >= 1
+    messages = [m for _, level, m in levels if level == DiagnosticStatus.ERROR]
+    assert any("communication constraints violation" in m for m in messages)
+    assert levels[-1][1] != DiagnosticStatus.ERROR  # recovered once commands returned
+    executor.shutdown()
+    sim.destroy_node()
+    peer.destroy_node()
+
+
+def test_lockstep_without_commands_counts_missed_steps(ros_context):
+    sim = make_sim(ros_context, mode="lockstep", duration=0.03, lockstep_timeout=0.01)
+    executor = make_executor(ros_context)
+    executor.add_node(sim)
+    start = time.monotonic()
+    sim.run(executor)
+    assert sim.stats["missed"] == 30 and sim.stats["steps"] == 30
+    assert time.monotonic() - start < 5.0
+    assert sim.watchdog.violated is False  # never had a command: waiting, not violated
+    executor.shutdown()
+    sim.destroy_node()
