@@ -1,4 +1,5 @@
-"""``kecbf``: bringup and tools. ``kecbf SUBCOMMAND --help`` for each."""
+"""kecbf: bringup and tools of kecbf_ros (run, demo, experiments, record, play, refilter,
+report, recover, param, bench). ``kecbf SUBCOMMAND --help`` for each."""
 
 import argparse
 import json
@@ -151,6 +152,53 @@ def cmd_recover(a) -> int:
     return 0
 
 
+def cmd_param(a) -> int:
+    """Get or set a node's parameter without ros2cli (what `ros2 param get/set` does)."""
+    import rclpy
+    import yaml
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    rclpy.init()
+    node = Node("kecbf_param_client")
+    try:
+        client = AsyncParameterClient(node, a.node)
+        if not client.wait_for_services(timeout_sec=a.timeout):
+            raise KecbfError(f"node {a.node!r} not found (is it running, same ROS_DOMAIN_ID?)")
+        if a.value is None:
+            future = client.get_parameters([a.name])
+            rclpy.spin_until_future_complete(node, future, timeout_sec=a.timeout)
+            value = Parameter.from_parameter_msg(
+                __import__("rcl_interfaces.msg", fromlist=["Parameter"]).Parameter(
+                    name=a.name, value=future.result().values[0])).value
+            print(f"{a.node} {a.name} = {value!r}")
+            return 0
+        value = yaml.safe_load(a.value)  # as `ros2 param set` parses it
+        from rcl_interfaces.msg import ParameterType
+
+        types = client.get_parameter_types([a.name])
+        rclpy.spin_until_future_complete(node, types, timeout_sec=a.timeout)
+        declared = types.result().types[0] if types.result() else None
+        # `gamma 20` means 20.0 for a double parameter (ros2 param set would refuse it)
+        if declared == ParameterType.PARAMETER_DOUBLE and isinstance(value, int) \
+                and not isinstance(value, bool):
+            value = float(value)
+        if declared == ParameterType.PARAMETER_DOUBLE_ARRAY and isinstance(value, list):
+            value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+                     for v in value]
+        future = client.set_parameters([Parameter(a.name, value=value)])
+        rclpy.spin_until_future_complete(node, future, timeout_sec=a.timeout)
+        result = future.result().results[0]
+        if not result.successful:
+            raise KecbfError(f"{a.node} refused {a.name} = {value!r}: {result.reason}")
+        print(f"{a.node} {a.name} = {value!r}: set")
+        return 0
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 def cmd_bench(a) -> int:
     from .bench import bench
 
@@ -219,6 +267,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bag")
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=cmd_recover)
+
+    p = sub.add_parser("param", help="get or set a node's parameter (no ros2cli needed)")
+    p.add_argument("node", help="node name, e.g. /kecbf_filter")
+    p.add_argument("name")
+    p.add_argument("value", nargs="?", help="YAML value to set; omit to get")
+    p.add_argument("--timeout", type=float, default=5.0, help="[s]")
+    p.set_defaults(func=cmd_param)
 
     p = sub.add_parser("bench", help="filter latency and stack throughput")
     p.add_argument("--out", default="runs/bench")

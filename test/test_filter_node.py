@@ -263,3 +263,25 @@ def rclpy_duration(seconds):
     from rclpy.duration import Duration
 
     return Duration(seconds=seconds)
+
+
+def test_runtime_tuning_from_the_command_line():
+    """The README's tuning walkthrough: a running filter process, `kecbf param` as the
+    user types it (what `ros2 param set` does in a full ROS install)."""
+    import subprocess
+    import sys
+
+    node = subprocess.Popen([sys.executable, "-m", "kecbf_ros.filter_node"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    kecbf = [sys.executable, "-m", "kecbf_ros.cli", "param", "/kecbf_filter", "--timeout", "20"]
+    try:
+        run = lambda *a: subprocess.run([*kecbf, *a], capture_output=True, text=True)  # noqa: E731
+        assert "gamma = 10.0" in run("gamma").stdout
+        assert run("gamma", "25").returncode == 0
+        assert "gamma = 25.0" in run("gamma").stdout
+        refused = run("k_max", "-1")
+        assert refused.returncode == 2 and "Parameter k_max out of range" in refused.stderr
+        assert "k_max = 1.0" in run("k_max").stdout
+    finally:
+        node.terminate()
+        node.wait(timeout=10)
