@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import load_run
+from .analysis import ENERGY_TOLERANCE, load_run
 from .bringup import RunOptions, run_scenario
 from .plots import plt
 
@@ -147,8 +147,9 @@ def experiment_3(out: Path, cfg: dict, compose: bool) -> list[dict]:
         ax = axes[r][0]
         ax.plot(t, energy, label="K")
         ax.axhline(0.3, color="r", ls=":", label="K_max = 0.3 J")
-        ax.fill_between(t, 0, energy.max() * 1.05 + 1e-9, where=energy > 0.3, color="r",
-                        alpha=0.12, label="over the limit")
+        ax.fill_between(t, 0, energy.max() * 1.05 + 1e-9,
+                        where=energy > 0.3 + ENERGY_TOLERANCE, color="r", alpha=0.12,
+                        label=f"over the limit (+{ENERGY_TOLERANCE * 1e3:g} mJ)")
         ax.set_ylabel("kinetic energy [J]")
         ax.set_title(_label(s))
         ax = axes[r][1]
