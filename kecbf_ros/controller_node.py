@@ -9,11 +9,8 @@ import sys
 
 import numpy as np
 import pinocchio as pin
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
@@ -21,7 +18,7 @@ from .errors import InvalidInput, InvalidParameter
 from .impedance import AXES, CartesianImpedance, ImpedanceGains, SquareWave
 from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
 from .ros_io import CONTROL_QOS, JointOrder, joint_state, stamp_to_sec
-from .spinning import print_help_if_asked, spin
+from .spinning import print_help_if_asked, run_node
 
 
 class ImpedanceControllerNode(Node):
@@ -98,23 +95,7 @@ def main(args=None) -> int:
     if print_help_if_asked(args, "impedance_controller", "impedance_controller", __doc__,
                            "controller.yaml"):
         return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ImpedanceControllerNode()
-        spin(node)
-    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
-            FileNotFoundError) as err:
-        print(f"impedance_controller: {err}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(ImpedanceControllerNode, "impedance_controller", args)
 
 if __name__ == "__main__":
     sys.exit(main())

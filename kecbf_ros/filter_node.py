@@ -10,13 +10,10 @@ import sys
 import time
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -41,7 +38,7 @@ from .ros_io import (
     stamp_to_ns,
     status_message,
 )
-from .spinning import print_help_if_asked, spin
+from .spinning import print_help_if_asked, run_node
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
 LIVE = ("gamma", "k_max", "enabled", "interaction_aware", "solver", "torque_limits",
@@ -165,8 +162,7 @@ DiagnosticArray, "/diagnostics", 10)
                                        "one of ['wrench', 'joint_torques']")
             self._check_extra(values)
             params = self._params_from(values)
-        except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
-            FileNotFoundError) as err:
+        except InvalidParameter as err:
             return SetParametersResult(successful=False, reason=str(err))
         # All-or-nothing: the next step sees either the old or the whole new snapshot.
         self.filter.set_params(params)
@@ -332,23 +328,7 @@ DiagnosticArray, "/diagnostics", 10)
 def main(args=None) -> int:
     if print_help_if_asked(args, "safety_filter", "kecbf_filter", __doc__, "filter.yaml"):
         return 0
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SafetyFilterNode()
-        spin(node)
-    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
-            FileNotFoundError) as err:
-        print(f"safety_filter: {err}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(SafetyFilterNode, "safety_filter", args)
 
 if __name__ == "__main__":
     sys.exit(main())

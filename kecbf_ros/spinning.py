@@ -42,3 +42,36 @@ def print_help_if_asked(argv, executable: str, node_name: str, doc: str, config:
           f"\n\nnode '{node_name}'. {doc.strip()}\n\nParameters (defaults, units, rules): "
           f"config/{config} of kecbf_ros and its README.")
     return True
+
+
+def run_node(make_node, executable: str, args=None, run=None) -> int:
+    """The body of a node's ``main``: init, build, spin (or ``run(node, executor)``), and
+    always shut down. A bad parameter or model path is one clear line and exit code 2."""
+    import sys
+
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+    from rclpy.executors import ExternalShutdownException
+
+    from .errors import InvalidParameter
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        if run is None:
+            spin(node)
+        else:
+            executor = make_executor(node.context)
+            executor.add_node(node)
+            run(node, executor)
+    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
+            FileNotFoundError) as err:
+        print(f"{executable}: {err}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

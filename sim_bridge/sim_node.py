@@ -14,8 +14,6 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -33,7 +31,7 @@ from kecbf_ros.ros_io import (
     ns_to_stamp,
     stamp_to_ns,
 )
-from kecbf_ros.spinning import make_executor, print_help_if_asked
+from kecbf_ros.spinning import print_help_if_asked, run_node
 
 from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import CommandWatchdog, PandaSim, SimConfig
@@ -259,34 +257,22 @@ class FrankaSimNode(Node):
         self.publish_diagnostics()
 
 
-def main(args=None) -> int:
-    if print_help_if_asked(args, "franka_sim", "franka_sim", __doc__, "sim.yaml"):
-        return 0
-    rclpy.init(args=args)
-    node = None
-    executor = make_executor()
+def _run_sim(node: "FrankaSimNode", executor) -> None:
     try:
-        node = FrankaSimNode()
-        executor.add_node(node)
         node.run(executor)
         # give the last messages a moment to leave before the process goes
         end = time.monotonic() + 0.2
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         print(f"franka_sim: done, {node.stats}", flush=True)
-    except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
-            FileNotFoundError) as err:
-        print(f"franka_sim: {err}", file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     finally:
-        if node is not None:
-            node.sim.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        node.sim.close()
 
+
+def main(args=None) -> int:
+    if print_help_if_asked(args, "franka_sim", "franka_sim", __doc__, "sim.yaml"):
+        return 0
+    return run_node(FrankaSimNode, "franka_sim", args, run=_run_sim)
 
 if __name__ == "__main__":
     sys.exit(main())

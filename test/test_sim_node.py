@@ -37,12 +37,15 @@ def test_watchdog_over_ros_fires_and_recovers_in_realtime(ros_context):
 
     peer.create_subscription(JointState, "franka/joint_states", on_state, CONTROL_QOS)
 
+    sent = [0]
+
     def command():
         if start[0] is None:
             return
         t = time.monotonic() - start[0]
         if t < 0.2 or t > 0.5:  # a gap of 0.3 s: far past the 20 ms timeout
-            u = [0.0] * 7 if int(t * 1000) % 50 else [np.nan] * 7  # now and then a bad one
+            sent[0] += 1
+            u = [np.nan] * 7 if sent[0] % 10 == 0 else [0.0] * 7  # every 10th is bad
             pub.publish(joint_state(PANDA_JOINTS, sim.get_clock().now().to_msg(), effort=u))
 
     peer.create_timer(0.002, command, clock=Clock(clock_type=ClockType.STEADY_TIME))
