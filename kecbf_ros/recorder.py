@@ -132,4 +132,9 @@ class BagPlayer(Node):
             self._pubs[msg.topic].publish(msg.data)
             count += 1
         self.published += count
+        # reliable delivery of the tail too: the process may exit right after this
+        from rclpy.duration import Duration
+
+        for pub in self._pubs.values():
+            pub.wait_for_all_acked(Duration(seconds=2.0))
         return count
