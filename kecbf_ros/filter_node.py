@@ -101,7 +101,6 @@ class SafetyFilterNode(Node):
         self._pending_nominal = None  # (stamp_ns, u) newer than the newest state
         self._wrench = None  # (stamp_ns, (6,))
         self._ext_torque = None  # (stamp_ns, (n,))
-        self._last_command_ns = None
         self.stats = dict(commands=0, active=0, infeasible=0, rejected_state=0,
                           rejected_nominal=0, rejected_wrench=0, rejected_k_max=0,
                           stale_state=0, stale_nominal=0, stale_wrench=0)
@@ -115,8 +114,7 @@ class SafetyFilterNode(Node):
             JointState if self._command_is_joint_state else Float64MultiArray,
             "franka/torque_command", CONTROL_QOS)
         self.status_pub = self.create_publisher(Float64MultiArray, "kecbf/status", CONTROL_QOS)
-        self.diag_pub = self.create_publisher(
-DiagnosticArray, "/diagnostics", 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(JointState, "franka/joint_states", self._on_state, CONTROL_QOS)
         self.create_subscription(nominal_type, "kecbf/nominal_torque", self._on_nominal,
                                  CONTROL_QOS)
@@ -300,7 +298,6 @@ DiagnosticArray, "/diagnostics", 10)
                                              effort=torque))
         else:
             self.cmd_pub.publish(float_array(torque))
-        self._last_command_ns = stamp_ns
 
     def _publish_zero(self, stamp_ns: int) -> None:
         self._publish(stamp_ns, np.zeros(self.dof))

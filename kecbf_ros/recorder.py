@@ -19,9 +19,9 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from .bag import BagReader, BagWriter, message_class, normalize_type, offered_qos_yaml
 from .ros_io import CONTROL_QOS, ns_to_stamp
 
-# Topics whose publishers use CONTROL_QOS (reliable, depth 10); others get depth 100.
+# Reliable like the stack's publishers (CONTROL_QOS), with a deep queue so a burst is
+# buffered rather than dropped.
 RECORD_QOS = QoSProfile(depth=1000, reliability=CONTROL_QOS.reliability)
-
 
 GLOBAL_TOPICS = ("/clock", "/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static")
 
@@ -29,10 +29,8 @@ GLOBAL_TOPICS = ("/clock", "/diagnostics", "/rosout", "/parameter_events", "/tf"
 def bag_topic_name(name: str) -> str:
     """Names as the stack uses them: relative (``franka/joint_states``, so a namespace or
     remap moves them on replay), except the global topics, which keep their slash."""
-    if name in GLOBAL_TOPICS:
-        return name
-    return name.lstrip("/") if name.lstrip("/") not in (g.lstrip("/") for g in GLOBAL_TOPICS) \
-        else "/" + name.lstrip("/")
+    bare = name.lstrip("/")
+    return "/" + bare if "/" + bare in GLOBAL_TOPICS else bare
 
 
 class BagRecorder(Node):

@@ -258,3 +258,12 @@ def test_serialize_gives_the_wire_length_for_every_sample_message():
 
     for m in BagReader(SAMPLE).messages():
         assert len(serialize(m.decode())) == len(m.data), m.topic
+
+
+def test_bag_topic_names():
+    from kecbf_ros.recorder import bag_topic_name
+
+    assert bag_topic_name("/franka/joint_states") == "franka/joint_states"
+    assert bag_topic_name("franka/joint_states") == "franka/joint_states"
+    assert bag_topic_name("diagnostics") == "/diagnostics"
+    assert bag_topic_name("/clock") == "/clock"
