@@ -19,6 +19,7 @@ class RunData:
     nominal_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     nominal: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     command_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    command_log_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # recorder clock
     command: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     status: np.ndarray = field(default_factory=lambda: np.zeros((0, len(STATUS_FIELDS))))
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(GROUND_TRUTH_FIELDS))))
@@ -49,6 +50,7 @@ def load_run(bag_path: str | Path) -> RunData:
     topics = reader.topics()
     run = RunData(metadata=reader.metadata())
     joints, nominal, command, status, truth, wrench = [], [], [], [], [], []
+    command_log = []
     wanted = [t for t in ("franka/joint_states", "kecbf/nominal_torque", "franka/torque_command",
                           "kecbf/status", "sim/ground_truth", "franka/external_wrench",
                           "/diagnostics") if t in topics]
@@ -60,6 +62,7 @@ def load_run(bag_path: str | Path) -> RunData:
             nominal.append((stamp_to_sec(m.header.stamp), *m.effort))
         elif msg.topic == "franka/torque_command":
             command.append((stamp_to_sec(m.header.stamp), *m.effort))
+            command_log.append(msg.log_time_ns * 1e-9)
         elif msg.topic == "kecbf/status":
             status.append(tuple(m.data))
         elif msg.topic == "sim/ground_truth":
@@ -77,6 +80,7 @@ def load_run(bag_path: str | Path) -> RunData:
     run.nominal_t, run.nominal = n[:, 0], n[:, 1:]
     c = _stack(command, 8)
     run.command_t, run.command = c[:, 0], c[:, 1:]
+    run.command_log_t = np.array(command_log)
     run.status = _stack(status, len(STATUS_FIELDS))
     run.truth = _stack(truth, len(GROUND_TRUTH_FIELDS))
     w = _stack(wrench, 7)
@@ -87,6 +91,14 @@ def load_run(bag_path: str | Path) -> RunData:
 # Energy above K_max by more than this [J] counts as "above the limit": one millijoule
 # absorbs the 1 ms discretisation of a filter that holds K at K_max.
 ENERGY_TOLERANCE = 1e-3
+
+
+def _latency(run: RunData) -> dict:
+    if not len(run.command_t):
+        return {"command_latency_ms_p50": None, "command_latency_ms_p99": None}
+    latency = (run.command_log_t - run.command_t) * 1e3
+    return {"command_latency_ms_p50": round(float(np.percentile(latency, 50)), 3),
+            "command_latency_ms_p99": round(float(np.percentile(latency, 99)), 3)}
 
 
 def summarize(run: RunData, k_max: float, dt: float = 0.001,
@@ -105,6 +117,9 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         else 0.0,
         "fraction_active": float(run.status_field("active").mean()) if len(run.status) else 0.0,
         "commands": int(len(run.command_t)),
+        # sim time between a state and the recorder's receipt of its command: 0 in lockstep
+        # (time waits for the command), the stack's real latency in realtime mode
+        **_latency(run),
         "missed_commands": int(float(run.sim_diagnostics.get("missed", "nan")))
         if "missed" in run.sim_diagnostics else None,
     }
