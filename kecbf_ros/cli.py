@@ -5,6 +5,7 @@ import argparse
 import json
 import signal
 import sys
+import time
 from pathlib import Path
 
 from . import __version__
@@ -110,8 +111,11 @@ def cmd_play(a) -> int:
     executor = SingleThreadedExecutor()
     executor.add_node(player)
     try:
-        # let subscribers match before the first message
-        for _ in range(int(a.wait / 0.05)):
+        # let subscribers match before the first message: until every played topic has a
+        # matched subscriber, at most --wait seconds (a recorder started with --all needs
+        # more than a second to see, subscribe and be matched)
+        deadline = time.monotonic() + a.wait
+        while time.monotonic() < deadline and not player.all_matched():
             executor.spin_once(timeout_sec=0.05)
         while True:
             n = player.play_once(executor)
@@ -244,8 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--remap", action="append", metavar="FROM:=TO")
     p.add_argument("--start-offset", type=float, default=0.0, help="[s] into the bag")
     p.add_argument("--clock", action="store_true", help="also publish /clock")
-    p.add_argument("--wait", type=float, default=1.0,
-                   help="[s] to wait for subscribers before playing")
+    p.add_argument("--wait", type=float, default=5.0,
+                   help="[s] at most to wait for a subscriber on every played topic")
     p.set_defaults(func=cmd_play)
 
     p = sub.add_parser("refilter", help="re-run the filter offline on a bag")

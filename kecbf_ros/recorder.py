@@ -107,6 +107,10 @@ class BagPlayer(Node):
             else None
         self.published = 0
 
+    def all_matched(self) -> bool:
+        """Every played topic has at least one matched subscription."""
+        return all(pub.get_subscription_count() > 0 for pub in self._pubs.values())
+
     def play_once(self, executor=None) -> int:
         """Publish the bag once; returns the number of messages published."""
         first = None

@@ -267,3 +267,23 @@ def test_bag_topic_names():
     assert bag_topic_name("franka/joint_states") == "franka/joint_states"
     assert bag_topic_name("diagnostics") == "/diagnostics"
     assert bag_topic_name("/clock") == "/clock"
+
+
+def test_record_all_takes_what_play_publishes(tmp_path):
+    path = tmp_path / "all.mcap"
+    recorder = subprocess.Popen([*KECBF, "record", "-o", str(path), "--all"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(2.0)
+        play = subprocess.run([*KECBF, "play", str(SAMPLE), "--topics", "franka/joint_states",
+                               "kecbf/status", "--rate", "2"],
+                              capture_output=True, text=True, timeout=60)
+        assert play.returncode == 0, play.stderr
+        time.sleep(1.0)
+    finally:
+        recorder.send_signal(signal.SIGINT)
+        out, _ = recorder.communicate(timeout=20)
+    got = read_with_rosbags(path)
+    assert len(got["franka/joint_states"]) == 1501, out
+    assert len(got["kecbf/status"]) == 1501
+    assert got["kecbf/status"][0][0] == "std_msgs/msg/Float64MultiArray"
