@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +48,15 @@ def assert_no_orphans(out: Path):
             continue
         stat = Path(f"/proc/{pid}/stat").read_text().split()[2]
         assert stat == "Z", f"{name} (pid {pid}) still running"
+
+
+def wait_for_progress(proc, sim_seconds=0.3):
+    """Read the bringup's progress lines until the sim is past ``sim_seconds``."""
+    while True:
+        line = proc.stdout.readline()
+        assert line, "the run ended before it made progress"
+        if "t = " in line and float(line.split("t =")[1].split("/")[0]) > sim_seconds:
+            return
 
 
 def check_summary_against_bag(summary, series, k_max):
@@ -99,13 +107,9 @@ def test_a_crashing_node_stops_the_run_cleanly(tmp_path):
     proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
                              "step", "--duration", "30"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pids_file = out / "logs" / "pids.json"
-    end = time.monotonic() + 60
-    while not (pids_file.exists() and "franka_sim" in pids_file.read_text()):
-        assert time.monotonic() < end and proc.poll() is None
-        time.sleep(0.1)
-    time.sleep(3.0)
-    os.kill(json.loads(pids_file.read_text())["safety_filter"], signal.SIGKILL)
+    wait_for_progress(proc)
+    os.kill(json.loads((out / "logs" / "pids.json").read_text())["safety_filter"],
+            signal.SIGKILL)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 2
     assert "safety_filter died with exit code -9" in stderr
@@ -119,3 +123,17 @@ def test_bad_run_arguments_are_refused(tmp_path):
     proc = subprocess.run([*KECBF, "run", "--gamma", "-1", "--out", str(tmp_path)],
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "--gamma -1.0: must be > 0 [1/s]" in proc.stderr
+
+
+def test_ctrl_c_stops_everything_and_keeps_the_bag(tmp_path):
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
+                             "step", "--duration", "30"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for_progress(proc)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in stderr
+    assert_no_orphans(out)
+    series = bag_series(out / "step.mcap")  # closed properly: the summary index is there
+    assert len(series["truth"]) > 100
