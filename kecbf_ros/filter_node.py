@@ -118,14 +118,24 @@ class SafetyFilterNode(Node):
         self.create_subscription(JointState, "franka/joint_states", self._on_state, CONTROL_QOS)
         self.create_subscription(nominal_type, "kecbf/nominal_torque", self._on_nominal,
                                  CONTROL_QOS)
-        self.create_subscription(WrenchStamped, "franka/external_wrench", self._on_wrench,
-                                 CONTROL_QOS)
-        self.create_subscription(JointState, "franka/external_joint_torques",
-                                 self._on_ext_torque, CONTROL_QOS)
+        # The external-load topics cost CPU at 1 kHz: subscribed once aware mode needs them.
+        self._external_subscriptions = {}
+        self._subscribe_external()
         self.create_subscription(Float64, "kecbf/k_max", self._on_k_max, 10)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
         self.create_timer(0.01, self._check_state_timeout, clock=steady)
+
+    def _subscribe_external(self) -> None:
+        if not self.filter.params.interaction_aware:
+            return
+        if self._external_input == "wrench" and "wrench" not in self._external_subscriptions:
+            self._external_subscriptions["wrench"] = self.create_subscription(
+                WrenchStamped, "franka/external_wrench", self._on_wrench, CONTROL_QOS)
+        if self._external_input == "joint_torques" and \
+                "joint_torques" not in self._external_subscriptions:
+            self._external_subscriptions["joint_torques"] = self.create_subscription(
+                JointState, "franka/external_joint_torques", self._on_ext_torque, CONTROL_QOS)
 
     # --- parameters -----------------------------------------------------------------
     def _value(self, name):
@@ -166,6 +176,7 @@ class SafetyFilterNode(Node):
         self.filter.set_params(params)
         self._timeouts = (float(values["state_timeout"]), float(values["nominal_timeout"]))
         self._external_input = external_input
+        self._subscribe_external()
         return SetParametersResult(successful=True)
 
     def _on_k_max(self, msg: Float64) -> None:
