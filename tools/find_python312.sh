@@ -4,12 +4,17 @@
 # a pyenv shim may exist and still fail.
 set -u
 candidates=(python3.12)
+roots=()
 if command -v pyenv >/dev/null 2>&1; then
-    root=$(pyenv root 2>/dev/null || true)
+    roots+=("$(pyenv root 2>/dev/null || true)")
+fi
+roots+=("${PYENV_ROOT:-}" "$HOME/.pyenv")  # also when pyenv itself is not on PATH
+for root in "${roots[@]}"; do
+    [ -n "$root" ] || continue
     for p in "$root"/versions/3.12*/bin/python3.12; do
         [ -x "$p" ] && candidates+=("$p")
     done
-fi
+done
 candidates+=(python3 python)
 for c in "${candidates[@]}"; do
     if out=$("$c" -c 'import sys; print(sys.executable if sys.version_info[:2] == (3, 12) else "")' 2>/dev/null) && [ -n "$out" ]; then
