@@ -30,10 +30,12 @@ from .errors import InvalidInput, InvalidParameter
 from .robot_model import PANDA_JOINTS, ArmModel
 from .ros_io import (
     CONTROL_QOS,
+    STATUS_FIELDS,
     JointOrder,
     diagnostics,
     float_array,
     joint_state,
+    labelled_array,
     ns_to_stamp,
     stamp_to_ns,
     status_message,
@@ -311,7 +313,15 @@ class SafetyFilterNode(Node):
             self.cmd_pub.publish(float_array(torque))
 
     def _publish_zero(self, stamp_ns: int) -> None:
+        """Zero torque (the robot's gravity compensation holds the arm), with a status: the
+        energy is that of the last, stale, state; nothing was filtered."""
         self._publish(stamp_ns, np.zeros(self.dof))
+        params = self.filter.params
+        _, q, dq = self._state
+        energy = self.model.kinetic_energy(q, dq)
+        self.status_pub.publish(labelled_array(STATUS_FIELDS, (
+            stamp_ns * 1e-9, energy, params.k_max, params.k_max - energy, 0.0, 0.0, 0.0, 0.0,
+            0.0, params.gamma)))
 
     def _check_state_timeout(self) -> None:
         """Joint states stopped while the clock runs: zero torque, ERROR."""

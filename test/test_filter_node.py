@@ -196,6 +196,8 @@ def test_stale_state_gives_zero_torque_and_error(harness):
     harness.send_nominal(U_NOM, old.to_msg())
     harness.spin_until(lambda: len(harness.commands) > 0)
     np.testing.assert_array_equal(harness.command(-1), np.zeros(7))
+    harness.spin_until(lambda: len(harness.status) > 0)  # one status per command, still
+    assert harness.status[-1].data[STATUS_FIELDS.index("active")] == 0.0
     diag = harness.last_diagnostic()
     assert diag.level == DiagnosticStatus.ERROR and "stale joint state" in diag.message
 

@@ -95,10 +95,15 @@ def test_realtime_three_processes(tmp_path):
                            "--duration", "1.5")
     series = bag_series(summary["bag"])
     check_summary_against_bag(summary, series, 0.3)
-    assert summary["mode"] == "realtime"
-    # 1 kHz of wall time: about one step per millisecond, and commands for most of them
-    assert 1400 <= summary["steps"] <= 1600
-    assert summary["commands"] > 0.5 * summary["steps"]
+    assert summary["mode"] == "realtime" and summary["steps"] == 1501
+    # paced at 1 kHz of wall time: 1.5 s of sim took about 1.5 s of wall time (the
+    # recorder's publish times are wall clock), where lockstep takes several times longer
+    from kecbf_ros.bag import BagReader
+
+    wall = [m.publish_time_ns for m in BagReader(summary["bag"]).messages(["sim/ground_truth"])]
+    assert 1.3 < (wall[-1] - wall[0]) * 1e-9 < 1.9
+    assert summary["commands"] > 0.5 * summary["steps"]  # most steps answered in time
+    assert summary["command_latency_ms_p50"] is not None
     assert_no_orphans(out)
 
 
