@@ -15,3 +15,6 @@ kecbf_filter:
     state_timeout: 0.01        # [s] > 0
     nominal_timeout: 0.01      # [s] > 0
     gravity_compensated: true  # read-only: the robot (FCI) compensates gravity
+    # read-only [kg m^2]: reflected rotor inertia added to D(q); 0 matches the sim's default
+    # plant (no armature). On a real arm, its motors' reflected inertias.
+    armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]

@@ -79,6 +79,8 @@ class SafetyFilterNode(Node):
         P("gravity_compensated", True, _descriptor("the robot compensates gravity (FCI)", True))
         P("urdf_path", "", _descriptor("'' = the Panda of example-robot-data", True))
         P("joint_names", list(PANDA_JOINTS), _descriptor("joint order of commands", True))
+        P("armature", [0.0] * 7, _descriptor(
+            "reflected rotor inertia added to D(q), >= 0 [kg m^2]; 0 = the URDF's links", True))
         P("nominal_msg_type", "JointState", _descriptor(f"one of {list(MSG_TYPES)}", True))
         P("command_msg_type", "JointState", _descriptor(f"one of {list(MSG_TYPES)}", True))
 
@@ -87,7 +89,8 @@ class SafetyFilterNode(Node):
                 raise InvalidParameter(name, self._value(name), f"one of {list(MSG_TYPES)}")
         self.joint_names = tuple(self._value("joint_names"))
         self.order = JointOrder(self.joint_names)
-        self.model = ArmModel(self._value("urdf_path"), self.joint_names)
+        self.model = ArmModel(self._value("urdf_path"), self.joint_names,
+                              armature=self._value("armature"))
         self.dof = self.model.dof
         values = {name: self._value(name) for name in LIVE}
         self._check_extra(values)

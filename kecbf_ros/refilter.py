@@ -83,7 +83,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     wrench_stamps = [wrench_stamps[i] for i in order]
     wrenches = [wrenches[i] for i in order]
 
-    model = ArmModel()
+    model = ArmModel(armature=recorded.get("armature", 0.0))
     core = EnergyFilter(model, params)
     out = Path(out)
     rows, diffs = [], []

@@ -32,6 +32,7 @@ class ArmModel:
         urdf_path: str | Path = "",
         joint_names: Sequence[str] = PANDA_JOINTS,
         ee_frame: str = PANDA_EE_FRAME,
+        armature: Sequence[float] | float = 0.0,
     ):
         self.urdf_path = resolve_urdf(str(urdf_path))
         full = pin.buildModelFromUrdf(str(self.urdf_path))
@@ -61,6 +62,17 @@ class ArmModel:
         self.ee_frame = ee_frame
         self._ee_id = self.model.getFrameId(ee_frame)
         self.dof = len(self.joint_names)
+        # Reflected rotor inertia [kg m^2] on each joint's diagonal of D(q) (Pinocchio's
+        # crba and aba include it); 0 = the rigid links of the URDF alone.
+        try:
+            rotor = np.broadcast_to(np.asarray(armature, dtype=float), (self.dof,))
+        except ValueError:
+            raise InvalidParameter("armature", armature, f"{self.dof} numbers >= 0 [kg m^2]")\
+                from None
+        if not np.all(np.isfinite(rotor)) or np.any(rotor < 0):
+            raise InvalidParameter("armature", rotor.tolist(), f"{self.dof} numbers >= 0 "
+                                   "[kg m^2]")
+        self.model.armature[self._index] = rotor
 
     def _to_model(self, v: np.ndarray) -> np.ndarray:
         out = np.empty(self.dof)

@@ -59,3 +59,39 @@ def test_steady_error_is_power_over_gamma(arm_model, gamma, power):
                        dq0=np.full(7, 0.05))
     steady = energies[-300:].mean()
     assert steady - k_max == pytest.approx(power / gamma, rel=0.02)
+
+
+def test_rotor_inertia_in_the_model_matches_the_plant_and_tolerates_a_cycle_of_delay():
+    """With the plant's armature in the filter's model, K is the plant's and one 1 ms cycle
+    of command delay (a real robot's) keeps the limit; without armature the light wrist
+    links make the delayed braking oscillate (README, "Benchmarks")."""
+    from collections import deque
+
+    from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SquareWave
+    from kecbf_ros.robot_model import ArmModel
+    from sim_bridge.panda_sim import PandaSim, SimConfig
+
+    rotor = 0.05
+    model = ArmModel(armature=rotor)
+    controller = CartesianImpedance(model, ImpedanceGains(), np.array(PANDA_HOME))
+    wave = SquareWave("y", 0.4, 6.0, 0.2)
+
+    def peak(plant_armature, delay_steps):
+        sim = PandaSim(SimConfig(armature=plant_armature))
+        core = EnergyFilter(ArmModel(armature=plant_armature),
+                            FilterParams(gamma=10.0, k_max=1.0, velocity_rate_limit=(0.0,) * 7))
+        pipe = deque([np.zeros(7)] * delay_steps)
+        energies = []
+        for _ in range(1200):
+            q, dq = sim.q, sim.dq
+            u = controller.torque(q, dq, controller.home_position + wave.offset(sim.time),
+                                  controller.home_rotation)
+            pipe.append(core.step(q, dq, u, sim.time).torque)
+            sim.step(pipe.popleft())
+            energies.append(sim.kinetic_energy())
+        return max(energies)
+
+    np.testing.assert_allclose(PandaSim(SimConfig(armature=rotor)).mass_matrix(),
+                               model.mass_matrix(np.array(PANDA_HOME)), atol=1e-9)
+    assert peak(rotor, 1) <= 1.0 + 0.01
+    assert peak(0.0, 1) > 2.0  # the same delay without rotor inertia
