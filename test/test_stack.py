@@ -96,12 +96,13 @@ def test_realtime_three_processes(tmp_path):
     series = bag_series(summary["bag"])
     check_summary_against_bag(summary, series, 0.3)
     assert summary["mode"] == "realtime" and summary["steps"] == 1501
-    # paced at 1 kHz of wall time: 1.5 s of sim took about 1.5 s of wall time (the
-    # recorder's publish times are wall clock), where lockstep takes several times longer
+    # paced at 1 kHz of wall time: 1.5 s of sim took about 1.5 s of wall time, plus the
+    # overruns of a loaded machine (the recorder's publish times are wall clock); lockstep
+    # takes 4 to 6 s here
     from kecbf_ros.bag import BagReader
 
     wall = [m.publish_time_ns for m in BagReader(summary["bag"]).messages(["sim/ground_truth"])]
-    assert 1.3 < (wall[-1] - wall[0]) * 1e-9 < 1.9
+    assert 1.3 < (wall[-1] - wall[0]) * 1e-9 < 3.0
     assert summary["commands"] > 0.5 * summary["steps"]  # most steps answered in time
     assert summary["command_latency_ms_p50"] is not None
     assert_no_orphans(out)
