@@ -93,6 +93,12 @@ def load_run(bag_path: str | Path) -> RunData:
 ENERGY_TOLERANCE = 1e-3
 
 
+def _sim_count(run: RunData, key: str) -> int | None:
+    """A counter from the sim's last diagnostics in the bag (None if it is not there)."""
+    value = run.sim_diagnostics.get(key)
+    return None if value is None else int(float(value))
+
+
 def _latency(run: RunData) -> dict:
     if not len(run.command_t):
         return {"command_latency_ms_p50": None, "command_latency_ms_p99": None}
@@ -120,8 +126,9 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         # sim time between a state and the recorder's receipt of its command: 0 in lockstep
         # (time waits for the command), the stack's real latency in realtime mode
         **_latency(run),
-        "missed_commands": int(float(run.sim_diagnostics.get("missed", "nan")))
-        if "missed" in run.sim_diagnostics else None,
+        "missed_commands": _sim_count(run, "missed"),
+        "saturated_steps": _sim_count(run, "saturated"),
+        "rate_limited_steps": _sim_count(run, "rate_limited"),
     }
     if steady_window:
         t = run.truth_field("stamp_s")

@@ -306,8 +306,6 @@ def run_scenario(opts: RunOptions) -> dict:
         **summarize(run, opts.limit,
                     steady_window=min(1.0, opts.length / 3)
                     if opts.scenario == "power_injection" else None),
-        "saturated_steps": _int_or_none(run.sim_diagnostics.get("saturated")),
-        "rate_limited_steps": _int_or_none(run.sim_diagnostics.get("rate_limited")),
         "wall_time_s": round(wall, 2),
         "bag": str(bag_path),
     }
@@ -324,10 +322,6 @@ def run_scenario(opts: RunOptions) -> dict:
                  f"{summary['max_kinetic_energy']:.3f} J (K_max {opts.limit:g} J), "
                  f"{summary['missed_commands']} missed commands")
     return summary
-
-
-def _int_or_none(value):
-    return None if value is None else int(float(value))
 
 
 def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions) -> None:

@@ -173,9 +173,10 @@ def cmd_param(a) -> int:
         if a.value is None:
             future = client.get_parameters([a.name])
             rclpy.spin_until_future_complete(node, future, timeout_sec=a.timeout)
+            from rcl_interfaces.msg import Parameter as ParameterMsg
+
             value = Parameter.from_parameter_msg(
-                __import__("rcl_interfaces.msg", fromlist=["Parameter"]).Parameter(
-                    name=a.name, value=future.result().values[0])).value
+                ParameterMsg(name=a.name, value=future.result().values[0])).value
             print(f"{a.node} {a.name} = {value!r}")
             return 0
         value = yaml.safe_load(a.value)  # as `ros2 param set` parses it

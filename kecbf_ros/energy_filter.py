@@ -24,7 +24,7 @@ leaves a steady error ``K - K_max = P_ext / gamma`` (Theorem 2).
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import osqp
@@ -123,8 +123,7 @@ class FilterResult:
     status: str
     solve_time_us: float
     gamma: float
-    psi: float = 0.0
-    multipliers: np.ndarray | None = field(default=None, repr=False)
+    psi: float = 0.0  # Psi at the returned torque [W]
 
     @property
     def infeasible(self) -> bool:
@@ -174,7 +173,7 @@ def solve_energy_cbf(
     offset = float(dq @ g) - external_power + params.gamma * h
     psi_nominal = offset - float(dq @ u_nom)
 
-    def result(u, status, multipliers=None):
+    def result(u, status):
         u = np.asarray(u, dtype=float)
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
@@ -182,7 +181,7 @@ def solve_energy_cbf(
             external_power=external_power, active=status not in ("inactive", "zero_velocity",
                                                                   "disabled"),
             status=status, solve_time_us=(time.perf_counter() - start) * 1e6,
-            gamma=params.gamma, psi=offset - float(dq @ u), multipliers=multipliers,
+            gamma=params.gamma, psi=offset - float(dq @ u),
         )
 
     if not params.enabled:
@@ -199,11 +198,10 @@ def solve_energy_cbf(
         return result(u_nom + dq * (psi_nominal / speed_sq), "active")
     if qp is None:
         qp = OsqpEnergyQP(n)
-    solution = qp.solve(dq, u_nom, offset, limits)
-    if solution is None:
+    u = qp.solve(dq, u_nom, offset, limits)
+    if u is None:
         return result(max_braking_torque(dq, limits), "solver_failed")
-    u, multipliers = solution
-    return result(u, "active", multipliers)
+    return result(u, "active")
 
 
 class OsqpEnergyQP:
@@ -248,8 +246,8 @@ class OsqpEnergyQP:
 
     def solve(
         self, dq: np.ndarray, u_nom: np.ndarray, offset: float, limits: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray] | None:
-        """u and the multipliers, or None when OSQP gives no answer that satisfies the rows."""
+    ) -> np.ndarray | None:
+        """u [Nm], or None when OSQP gives no answer that satisfies the rows."""
         self._a_values[0, :] = dq
         self._a_values[1 + self.dof :, :] = self._extra_G
         upper = np.concatenate(([offset], limits, self._extra_b))
@@ -273,7 +271,7 @@ class OsqpEnergyQP:
             return None
         if self.extra_rows and np.any(self._extra_G @ u > self._extra_b + CONSTRAINT_TOLERANCE):
             return None
-        return np.clip(u, -limits, limits), np.asarray(res.y, dtype=float)
+        return np.clip(u, -limits, limits)
 
 
 class VelocityRateLimiter:

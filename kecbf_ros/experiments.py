@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .analysis import ENERGY_TOLERANCE, load_run
-from .bringup import RunOptions, run_scenario
+from .bringup import SCENARIOS, RunOptions, run_scenario
 from .plots import plt
 
 FULL = dict(
@@ -46,72 +46,65 @@ def _label(summary: dict) -> str:
     return f"{summary['filter']}, gamma {summary['gamma']:g}"
 
 
+def _gamma_sweep(out: Path, prefix: str, scenario: str, cfg: dict, duration,
+                 compose: bool) -> list[dict]:
+    """The scenario without the filter, then with it at each of the sweep's gammas."""
+    runs = [_run(out, f"{prefix}_none", compose, scenario=scenario, filter="none",
+                 duration=duration)]
+    runs += [_run(out, f"{prefix}_gamma{g:g}", compose, scenario=scenario, gamma=g,
+                  duration=duration) for g in cfg["gammas"]]
+    return runs
+
+
+def _plot_energy_and_safety_power(energy_ax, power_ax, runs: list[dict], k_max: float) -> None:
+    for s in runs:
+        run = load_run(s["bag"])
+        line, = energy_ax.plot(run.truth_field("stamp_s"), run.truth_field("kinetic_energy"),
+                               label=_label(s))
+        if len(run.status):  # same colour per run in both panels
+            power_ax.plot(run.status_field("stamp_s"), run.status_field("safety_power"),
+                          label=_label(s), color=line.get_color())
+    energy_ax.axhline(k_max, color="r", ls=":", label="K_max")
+    energy_ax.set_ylabel("kinetic energy [J]")
+    power_ax.set(ylabel="safety filter power [W]", xlabel="time [s]")
+
+
+def _finish(fig, axes, title: str, path: Path) -> None:
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[0].set_title(title)
+    _save(fig, path)
+
+
 def experiment_1(out: Path, cfg: dict, compose: bool) -> list[dict]:
     """Step response: 40 cm setpoint step in y, K_max 1 J."""
-    runs = [_run(out, "exp1_none", compose, scenario="step", filter="none",
-                 duration=cfg["durations"][1])]
-    for g in cfg["gammas"]:
-        runs.append(_run(out, f"exp1_gamma{g:g}", compose, scenario="step", gamma=g,
-                         duration=cfg["durations"][1]))
-    from .plots import ee_positions
+    from .plots import ee_positions, plot_torques
 
+    runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], compose)
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     for s in runs:
         run = load_run(s["bag"])
         axes[0].plot(run.joint_t, ee_positions(run.q)[:, 1], label=_label(s))
-        axes[1].plot(run.truth_field("stamp_s"), run.truth_field("kinetic_energy"),
-                     label=_label(s))
-        if len(run.status):
-            axes[2].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
-                         label=_label(s))
-    axes[1].axhline(1.0, color="r", ls=":", label="K_max")
     axes[0].set_ylabel("end-effector y [m]")
-    axes[1].set_ylabel("kinetic energy [J]")
-    axes[2].set(ylabel="safety filter power [W]", xlabel="time [s]")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
-    axes[0].set_title("Experiment 1: step response (K_max = 1 J)")
-    _save(fig, out / "exp1_step_response.png")
-    # u vs u_nom at the highest gamma
-    top = load_run(runs[-1]["bag"])
-    fig, axes = plt.subplots(7, 1, figsize=(9, 10), sharex=True)
-    for j, ax in enumerate(axes):
-        ax.plot(top.nominal_t, top.nominal[:, j], label="u_nom")
-        ax.plot(top.command_t, top.command[:, j], "--", label="u")
-        ax.set_ylabel(f"j{j + 1} [Nm]")
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper right")
-    axes[0].set_title(f"Experiment 1: u vs u_nom, gamma = {runs[-1]['gamma']:g}")
-    axes[-1].set_xlabel("time [s]")
-    _save(fig, out / "exp1_torques.png")
+    _plot_energy_and_safety_power(axes[1], axes[2], runs, SCENARIOS["step"].k_max)
+    _finish(fig, axes, "Experiment 1: step response (K_max = 1 J)",
+            out / "exp1_step_response.png")
+    plot_torques(load_run(runs[-1]["bag"]), out / "exp1_torques.png",
+                 f"Experiment 1: u vs u_nom, gamma = {runs[-1]['gamma']:g}")
     return runs
 
 
 def experiment_2(out: Path, cfg: dict, compose: bool) -> list[dict]:
     """Contact loss: a string holds the end effector against a 25 cm lifted setpoint."""
-    runs = [_run(out, "exp2_none", compose, scenario="contact_loss", filter="none",
-                 duration=cfg["durations"][2])]
-    for g in cfg["gammas"]:
-        runs.append(_run(out, f"exp2_gamma{g:g}", compose, scenario="contact_loss", gamma=g,
-                         duration=cfg["durations"][2]))
+    spec = SCENARIOS["contact_loss"]
+    release = spec.sim["release_time"]
+    runs = _gamma_sweep(out, "exp2", "contact_loss", cfg, cfg["durations"][2], compose)
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
-    for s in runs:
-        run = load_run(s["bag"])
-        axes[0].plot(run.truth_field("stamp_s"), run.truth_field("kinetic_energy"),
-                     label=_label(s))
-        if len(run.status):
-            axes[1].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
-                         label=_label(s))
-    axes[0].axhline(1.0, color="r", ls=":", label="K_max")
-    axes[0].set_ylabel("kinetic energy [J]")
-    axes[1].set(ylabel="safety filter power [W]", xlabel="time [s]")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
-    axes[0].set_title("Experiment 2: contact loss (string cut at 1.5 s)")
-    _save(fig, out / "exp2_contact_loss.png")
-    _snapshots(out, [runs[0], runs[-1]], release=1.5)
+    _plot_energy_and_safety_power(axes[0], axes[1], runs, spec.k_max)
+    _finish(fig, axes, f"Experiment 2: contact loss (string cut at {release:g} s)",
+            out / "exp2_contact_loss.png")
+    _snapshots(out, [runs[0], runs[-1]], release=release)
     return runs
 
 

@@ -308,7 +308,6 @@ class SafetyFilterNode(Node):
         self.status_pub.publish(status_message(state_ns * 1e-9, result))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
-        torque = np.where(np.isfinite(torque), torque, 0.0)  # belt and braces
         if self._command_is_joint_state:
             self.cmd_pub.publish(joint_state(self.joint_names, ns_to_stamp(stamp_ns),
                                              effort=torque))

@@ -58,6 +58,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         gravity_compensated=bool(recorded.get("gravity_compensated", True)),
     ).validate()
     external_input = recorded.get("external_input", "wrench")
+    fresh_ns = int(float(recorded.get("state_timeout", 0.01)) * 1e9)  # as the node
 
     states, nominals, commands = {}, {}, []
     wrench_stamps, wrenches = [], []
@@ -96,7 +97,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         tau_ext = None
         if params.interaction_aware:
             i = bisect.bisect_right(wrench_stamps, stamp) - 1
-            if i >= 0 and stamp - wrench_stamps[i] <= 10_000_000:
+            if i >= 0 and stamp - wrench_stamps[i] <= fresh_ns:
                 kind, value = wrenches[i]
                 tau_ext = core.external_torque_from_wrench(q, value) if kind == "wrench" \
                     else value

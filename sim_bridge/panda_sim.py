@@ -169,10 +169,6 @@ class PandaSim:
         camera.pos = [1.8, 1.2, 1.0]
         camera.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
         camera.targetbody = "panda_link4"
-        if self.config.gravity_compensation:
-            spec.option.disableflags = 0
-        for joint in spec.joints:
-            joint.actgravcomp = False
 
     # --- state ----------------------------------------------------------------------
     def reset(self, q: Sequence[float] | None = None, dq: Sequence[float] | None = None) -> None:

@@ -36,7 +36,7 @@ from kecbf_ros.spinning import print_help_if_asked, run_node
 from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import CommandWatchdog, PandaSim, SimConfig
 
-SCENARIOS = ("none", "step", "contact_loss", "push", "power_injection")
+SCENARIOS = ("none", "contact_loss", "push", "power_injection")
 
 
 class FrankaSimNode(Node):

@@ -139,7 +139,7 @@ def test_extra_constraint_rows_are_respected():
     G = np.zeros((1, 7))
     G[0, 0] = 1.0
     qp.set_extra_constraints(G, np.array([-2.0]))  # u_0 <= -2
-    u, _ = qp.solve(np.ones(7) * 0.1, np.zeros(7), 100.0, np.full(7, 87.0))
+    u = qp.solve(np.ones(7) * 0.1, np.zeros(7), 100.0, np.full(7, 87.0))
     assert u[0] == pytest.approx(-2.0, abs=1e-6)
     with pytest.raises(InvalidInput, match=r"G \(1, 7\)"):
         qp.set_extra_constraints(np.zeros((2, 7)), np.zeros(2))

@@ -50,6 +50,15 @@ def assert_no_orphans(out: Path):
         assert stat == "Z", f"{name} (pid {pid}) still running"
 
 
+def start_long_run(out: Path):
+    """A 30 s step run in the background, returned once its sim is stepping."""
+    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
+                             "step", "--duration", "30"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for_progress(proc)
+    return proc
+
+
 def wait_for_progress(proc, sim_seconds=0.3):
     """Read the bringup's progress lines until the sim is past ``sim_seconds``."""
     while True:
@@ -110,10 +119,7 @@ def test_realtime_three_processes(tmp_path):
 
 def test_a_crashing_node_stops_the_run_cleanly(tmp_path):
     out = tmp_path / "crash"
-    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
-                             "step", "--duration", "30"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_for_progress(proc)
+    proc = start_long_run(out)
     os.kill(json.loads((out / "logs" / "pids.json").read_text())["safety_filter"],
             signal.SIGKILL)
     _, stderr = proc.communicate(timeout=60)
@@ -133,10 +139,7 @@ def test_bad_run_arguments_are_refused(tmp_path):
 
 def test_ctrl_c_stops_everything_and_keeps_the_bag(tmp_path):
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
-                             "step", "--duration", "30"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_for_progress(proc)
+    proc = start_long_run(out)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "interrupted" in stderr
