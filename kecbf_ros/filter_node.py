@@ -103,7 +103,7 @@ class SafetyFilterNode(Node):
         self._state = None  # (stamp_ns, q, dq)
         self._first_state_ns = None
         self._nominal = None  # (stamp_ns, u)
-        self._pending_nominal = None  # (stamp_ns, u) newer than the newest state
+        self._pending_nominal = None  # (stamp_ns, u) waiting for its state (and wrench)
         self._wrench = None  # (stamp_ns, (6,))
         self._ext_torque = None  # (stamp_ns, (n,))
         self.stats = dict(commands=0, active=0, infeasible=0, rejected_state=0,
@@ -207,17 +207,37 @@ class SafetyFilterNode(Node):
             self._warn("state", f"rejected joint state: {err}")
             return
         stamp = stamp_to_ns(msg.header.stamp)
+        self._try_pending(flush=True)  # a nominal still waiting for the old state's wrench
         self._state = (stamp, q, dq)
         if self._first_state_ns is None:
             self._first_state_ns = stamp
-        if self._pending_nominal is not None and self._pending_nominal[0] <= stamp:
-            # the nominal for this state came in before the state itself
-            _, u = self._pending_nominal
-            self._pending_nominal = None
-            self._compute_and_publish(u)
-        elif self._nominal_is_stale(stamp):
+        self._try_pending()
+        if self._pending_nominal is None and self._nominal_is_stale(stamp):
             self.stats["stale_nominal"] += 1
             self._compute_and_publish(None)
+
+    def _try_pending(self, flush: bool = False) -> None:
+        """Filter the waiting nominal once the joint state it answers is in and, in aware
+        mode, the wrench estimate of that state too (DDS does not order topics, and lockstep
+        runs must not depend on arrival order). ``flush``: filter it with what is there."""
+        if self._pending_nominal is None or self._state is None:
+            return
+        stamp, u = self._pending_nominal
+        if stamp > self._state[0]:
+            return  # its state has not come yet
+        if not flush and not self._external_ready(self._state[0]):
+            return
+        self._pending_nominal = None
+        self._compute_and_publish(u)
+
+    def _external_ready(self, state_ns: int) -> bool:
+        """Aware mode: the estimate of this state is in, or the stream is not live (stale or
+        absent: then waiting would only delay the agnostic fallback)."""
+        if not self.filter.params.interaction_aware:
+            return True
+        latest = self._wrench if self._external_input == "wrench" else self._ext_torque
+        return latest is None or latest[0] >= state_ns or \
+            state_ns - latest[0] > int(self._timeouts[0] * 1e9)
 
     def _nominal_is_stale(self, state_ns: int) -> bool:
         timeout_ns = int(self._timeouts[1] * 1e9)
@@ -239,11 +259,8 @@ class SafetyFilterNode(Node):
             self._compute_and_publish(None)
             return
         self._nominal = (stamp, u)
-        if self._state is None or stamp > self._state[0]:
-            # DDS does not order topics: wait for the joint state this nominal answers
-            self._pending_nominal = (stamp, u)
-            return
-        self._compute_and_publish(u)
+        self._pending_nominal = (stamp, u)
+        self._try_pending()
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
         f, t = msg.wrench.force, msg.wrench.torque
@@ -253,6 +270,7 @@ class SafetyFilterNode(Node):
             self._warn("wrench", f"rejected external wrench with non-finite values {w.tolist()}")
             return
         self._wrench = (stamp_to_ns(msg.header.stamp), w)
+        self._try_pending()
 
     def _on_ext_torque(self, msg: JointState) -> None:
         try:
@@ -260,6 +278,8 @@ class SafetyFilterNode(Node):
         except InvalidInput as err:
             self.stats["rejected_wrench"] += 1
             self._warn("ext_torque", f"rejected external joint torques: {err}")
+            return
+        self._try_pending()
 
     # --- the step -------------------------------------------------------------------
     def _state_is_stale(self, state_ns: int) -> bool:

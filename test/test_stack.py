@@ -146,3 +146,14 @@ def test_ctrl_c_stops_everything_and_keeps_the_bag(tmp_path):
     assert_no_orphans(out)
     series = bag_series(out / "step.mcap")  # closed properly: the summary index is there
     assert len(series["truth"]) > 100
+
+
+def test_lockstep_aware_mode_does_not_depend_on_arrival_order(tmp_path):
+    """Aware, the filter waits for the wrench estimate of the state it answers, so the
+    processes and the composed stack give the same trajectory under a push."""
+    args = ("--scenario", "push", "--filter", "aware", "--duration", "1.2")
+    a, _ = kecbf_run(tmp_path / "processes", *args)
+    b, _ = kecbf_run(tmp_path / "composed", *args, "--compose")
+    qa, qb = bag_series(a["bag"]), bag_series(b["bag"])
+    assert qa["status"][:, 6].max() > 1.0  # the push was in the filter's estimate [W]
+    np.testing.assert_array_equal(qa["q"], qb["q"])
