@@ -34,6 +34,7 @@ test: setup lint
 
 experiments: setup
 	$(BIN)/kecbf experiments --out runs/experiments
+	$(BIN)/kecbf experiments --plant ideal --out runs/experiments_ideal
 
 bench: setup
 	$(BIN)/kecbf bench --out runs/bench

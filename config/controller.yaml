@@ -12,3 +12,6 @@ impedance_controller:
     square_step: 0.0                # [m], 0 = hold the home pose
     square_period: 0.0              # [s], 0 = a single step
     square_start: 0.5               # [s]
+    # (0, 1]: each 1 ms cycle the equilibrium moves this fraction of the way to its target.
+    # 0.005 = franka_ros' example impedance controllers (and the paper's); 1 = a true step.
+    setpoint_filter: 0.005

@@ -2,6 +2,17 @@
 franka_sim:
   ros__parameters:
     mode: lockstep             # lockstep | realtime
+    # panda: the arm as it behaves under the FCI (default); ideal: the URDF's links alone.
+    # The plant sets armature, joint_damping, joint_friction and command_cutoff_hz; set
+    # any of them here (or with kecbf run --set sim.NAME=VALUE) to override the plant's.
+    #   panda, from MuJoCo Menagerie franka_fr3/fr3.xml ("identified in torque control"):
+    #     armature        [0.195, 0.195, 0.195, 0.195, 0.074, 0.074, 0.074]  # [kg m^2]
+    #     joint_damping   0.21 on every joint                               # [Nm s/rad]
+    #     joint_friction  [1.137, 1.137, 1.137, 1.137, 0.763, 0.44, 0.248]  # [Nm] Coulomb
+    #     command_cutoff_hz 100  # [Hz] libfranka's kDefaultCutoffFrequency
+    #   ideal: all zero (MuJoCo's mass matrix = Pinocchio's, no friction, no low-pass)
+    plant: panda
+    friction_velocity: 0.02    # [rad/s] Coulomb friction fc tanh(dq / v): smooth near 0
     timestep: 0.001            # [s]
     integrator: rk4            # rk4 | euler | implicit | implicitfast
     home: [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]  # [rad]

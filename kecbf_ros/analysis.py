@@ -45,6 +45,16 @@ def _stack(rows, width) -> np.ndarray:
     return np.array(rows, dtype=float).reshape(-1, width) if rows else np.zeros((0, width))
 
 
+def _stack_fields(rows, width) -> np.ndarray:
+    """Rows of an append-only field list: a bag from an older version has fewer fields,
+    filled with NaN here; fields a newer version appended are cut."""
+    out = np.full((len(rows), width), np.nan)
+    for i, row in enumerate(rows):
+        n = min(len(row), width)
+        out[i, :n] = row[:n]
+    return out
+
+
 def load_run(bag_path: str | Path) -> RunData:
     reader = BagReader(bag_path)
     topics = reader.topics()
@@ -81,8 +91,8 @@ def load_run(bag_path: str | Path) -> RunData:
     c = _stack(command, 8)
     run.command_t, run.command = c[:, 0], c[:, 1:]
     run.command_log_t = np.array(command_log)
-    run.status = _stack(status, len(STATUS_FIELDS))
-    run.truth = _stack(truth, len(GROUND_TRUTH_FIELDS))
+    run.status = _stack_fields(status, len(STATUS_FIELDS))
+    run.truth = _stack_fields(truth, len(GROUND_TRUTH_FIELDS))
     w = _stack(wrench, 7)
     run.wrench_t, run.wrench = w[:, 0], w[:, 1:]
     return run
@@ -126,6 +136,7 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         # sim time between a state and the recorder's receipt of its command: 0 in lockstep
         # (time waits for the command), the stack's real latency in realtime mode
         **_latency(run),
+        "plant": run.sim_diagnostics.get("plant"),
         "missed_commands": _sim_count(run, "missed"),
         "saturated_steps": _sim_count(run, "saturated"),
         "rate_limited_steps": _sim_count(run, "rate_limited"),
@@ -135,4 +146,10 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         tail = t >= t[-1] - steady_window
         out["steady_kinetic_energy"] = float(energy[tail].mean())
         out["steady_window_s"] = steady_window
+        # Theorem 2 holds for the net unmodelled inflow: what the scenario injects minus
+        # what joint friction takes (0 on the ideal plant; NaN in bags without the field)
+        injected = float(run.truth_field("disturbance_power")[tail].mean())
+        friction = float(np.nan_to_num(run.truth_field("friction_power")[tail]).mean())
+        out["steady_friction_power"] = friction
+        out["steady_net_power"] = injected + friction
     return out

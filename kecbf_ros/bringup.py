@@ -82,6 +82,36 @@ SCENARIOS = {
 }
 
 
+# --set NODE.NAME=VALUE: the short node names and the executables they mean.
+SET_NODES = {"sim": "franka_sim", "controller": "impedance_controller",
+             "filter": "safety_filter"}
+
+
+def parse_set(items) -> dict[str, dict]:
+    """``["sim.plant=ideal", ...]`` -> ``{"sim": {"plant": "ideal"}}``; VALUE is YAML.
+    Raises RunError naming the item and the rule."""
+    import yaml
+
+    out: dict[str, dict] = {}
+    for item in items or ():
+        key, sep, raw = item.partition("=")
+        node, dot, name = key.partition(".")
+        if not sep or not dot or not name:
+            raise RunError(f"--set {item!r}: use NODE.NAME=VALUE, NODE one of "
+                           f"{list(SET_NODES)}")
+        if node not in SET_NODES:
+            raise RunError(f"--set {item!r}: unknown node {node!r}; use one of "
+                           f"{list(SET_NODES)}")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as err:
+            raise RunError(f"--set {item!r}: VALUE is not YAML ({err})") from None
+        if value is None or isinstance(value, dict):
+            raise RunError(f"--set {item!r}: VALUE must be a number, string, bool or list")
+        out.setdefault(node, {})[name] = value
+    return out
+
+
 @dataclass
 class RunOptions:
     scenario: str = "step"
@@ -96,6 +126,8 @@ class RunOptions:
     compose: bool = False
     progress: bool = True
     plots: bool = True
+    # per short node name (SET_NODES), parameters that override every other source
+    overrides: dict = field(default_factory=dict)
 
     def validate(self) -> "RunOptions":
         if self.scenario not in SCENARIOS:
@@ -110,6 +142,11 @@ class RunOptions:
             raise RunError(f"--k-max {self.k_max}: must be >= 0 [J]")
         if self.duration is not None and not self.duration > 0:
             raise RunError(f"--duration {self.duration}: must be > 0 [s]")
+        unknown = [n for n in self.overrides if n not in SET_NODES]
+        if unknown:
+            raise RunError(f"--set: unknown node {unknown[0]!r}; use one of {list(SET_NODES)}")
+        if self.filter == "none" and self.overrides.get("filter"):
+            raise RunError("--set filter.*: this run has no filter (--filter none)")
         return self
 
     @property
@@ -155,11 +192,12 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
     sim_params.setdefault("scenario", "none")
     if opts.scenario == "power_injection":
         sim_params["power"] = float(opts.power)
+    sim_params.update(opts.overrides.get("sim", {}))
     sim_params["use_sim_time"] = False  # the sim owns the clock
     args = {
         "franka_sim": ros_args("sim.yaml", sim_params),
         "impedance_controller": ros_args(
-            "controller.yaml", spec.controller,
+            "controller.yaml", {**spec.controller, **opts.overrides.get("controller", {})},
             {"kecbf/nominal_torque": "franka/torque_command"} if opts.filter == "none" else None),
     }
     if opts.filter != "none":
@@ -177,7 +215,65 @@ def filter_parameters(opts: RunOptions) -> dict:
     params.update(opts.spec.filter)
     params.update(gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
                   interaction_aware=opts.filter == "aware")
+    params.update(opts.overrides.get("filter", {}))
     return params
+
+
+def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:
+    """Build each node named by ``--set`` with the run's arguments, in a private context,
+    before anything starts: an unknown parameter or a refused value is a RunError with the
+    node's own reason."""
+    if not opts.overrides:
+        return
+    import rclpy
+    from rclpy.exceptions import (
+        InvalidParameterTypeException,
+        InvalidParameterValueException,
+        ParameterException,
+    )
+
+    from .errors import InvalidParameter
+
+    classes = _node_classes()
+    context = rclpy.Context()
+    rclpy.init(context=context, args=[])
+    try:
+        for short, params in opts.overrides.items():
+            executable = SET_NODES[short]
+            try:
+                node = classes[executable](context=context, cli_args=args[executable],
+                                           use_global_arguments=False)
+            except (InvalidParameter, InvalidParameterTypeException,
+                    InvalidParameterValueException, ParameterException, FileNotFoundError) as err:
+                raise RunError(f"--set {short}.*: {executable} refuses it: {err}") from None
+            try:
+                unknown = [n for n in params if not node.has_parameter(n)]
+                if unknown:
+                    known = sorted(n for n in node.list_parameters([], 0).names
+                                   if n != "use_sim_time")
+                    raise RunError(f"--set {short}.{unknown[0]}: {executable} has no parameter "
+                                   f"{unknown[0]!r} (it has {known})")
+            finally:
+                _close_node(node)
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def _close_node(node) -> None:
+    sim = getattr(node, "sim", None)
+    if sim is not None:
+        sim.close()
+    node.destroy_node()
+
+
+def _node_classes() -> dict:
+    from sim_bridge.sim_node import FrankaSimNode
+
+    from .controller_node import ImpedanceControllerNode
+    from .filter_node import SafetyFilterNode
+
+    return {"impedance_controller": ImpedanceControllerNode,
+            "safety_filter": SafetyFilterNode, "franka_sim": FrankaSimNode}
 
 
 MODULES = {
@@ -262,6 +358,7 @@ def run_scenario(opts: RunOptions) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     bag_path = out / f"{opts.scenario}.mcap"
     args = node_arguments(opts)
+    check_overrides(opts, args)
     context = rclpy.Context()
     rclpy.init(context=context)
     executor = make_executor(context)
@@ -379,13 +476,7 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
 
 
 def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:
-    from sim_bridge.sim_node import FrankaSimNode
-
-    from .controller_node import ImpedanceControllerNode
-    from .filter_node import SafetyFilterNode
-
-    classes = {"impedance_controller": ImpedanceControllerNode,
-               "safety_filter": SafetyFilterNode, "franka_sim": FrankaSimNode}
+    classes = _node_classes()
     nodes = {}
     for name in ("impedance_controller", "safety_filter", "franka_sim"):
         if name in args:

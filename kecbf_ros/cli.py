@@ -33,15 +33,19 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the three nodes in this process instead of one process each")
     p.add_argument("--out", default=None, help="output folder (default runs/<scenario>)")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="NODE.NAME=VALUE",
+                   help="override one parameter of one node (NODE: sim, controller, filter; "
+                        "VALUE in YAML), e.g. --set sim.plant=ideal; repeatable")
 
 
 def cmd_run(a) -> int:
-    from .bringup import RunOptions, run_scenario
+    from .bringup import RunOptions, parse_set, run_scenario
 
     summary = run_scenario(RunOptions(
         scenario=a.scenario, filter=a.filter, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
         power=a.power, duration=a.duration, mode=a.mode, compose=a.compose,
-        out=a.out or f"runs/{a.scenario}", plots=not a.no_plots))
+        out=a.out or f"runs/{a.scenario}", plots=not a.no_plots,
+        overrides=parse_set(a.set)))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
     return 0
@@ -56,7 +60,7 @@ def cmd_demo(a) -> int:
 def cmd_experiments(a) -> int:
     from .experiments import run_all
 
-    return run_all(Path(a.out), quick=a.quick, only=a.only, compose=a.compose)
+    return run_all(Path(a.out), quick=a.quick, only=a.only, compose=a.compose, plant=a.plant)
 
 
 def cmd_record(a) -> int:
@@ -231,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only these experiments (repeatable)")
     p.add_argument("--compose", action="store_true",
                    help="the nodes of each run in one process (faster; same results)")
+    p.add_argument("--plant", choices=["panda", "ideal"], default="panda",
+                   help="the sim's plant for every run (default panda)")
     p.set_defaults(func=cmd_experiments)
 
     p = sub.add_parser("record", help="record topics into an MCAP bag")

@@ -10,12 +10,18 @@ import sys
 import numpy as np
 import pinocchio as pin
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from .errors import InvalidInput, InvalidParameter
-from .impedance import AXES, CartesianImpedance, ImpedanceGains, SquareWave
+from .impedance import (
+    AXES,
+    CartesianImpedance,
+    ImpedanceGains,
+    SetpointFilter,
+    SquareWave,
+)
 from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
 from .ros_io import CONTROL_QOS, JointOrder, joint_state, stamp_to_sec
 from .spinning import print_help_if_asked, run_node
@@ -43,6 +49,11 @@ class ImpedanceControllerNode(Node):
                                   read_only=True))
         P("square_start", 0.5, d(description="time of the first step [s]", read_only=True))
         P("urdf_path", "", d(description="'' = the Panda of example-robot-data", read_only=True))
+        P("setpoint_filter", 0.005, d(
+            description="each 1 ms cycle the equilibrium moves this fraction of the way to its "
+                        "target, in (0, 1]; 0.005 = franka_ros' example controllers, 1 = a step",
+            read_only=True, floating_point_range=[FloatingPointRange(
+                from_value=0.0, to_value=1.0, step=0.0)]))
 
         v = lambda name: self.get_parameter(name).value  # noqa: E731
         if v("square_axis") not in AXES:
@@ -52,6 +63,7 @@ class ImpedanceControllerNode(Node):
         self.controller = CartesianImpedance(self.model, gains, np.array(v("home")))
         self.wave = SquareWave(v("square_axis"), v("square_step"), v("square_period"),
                                v("square_start"))
+        self.setpoint_filter = SetpointFilter(v("setpoint_filter"))
         self.order = JointOrder(PANDA_JOINTS)
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
         self.pub = self.create_publisher(JointState, "kecbf/nominal_torque", CONTROL_QOS)
@@ -70,7 +82,8 @@ class ImpedanceControllerNode(Node):
         quat.normalize()
         self._pose = (values[:3], quat.toRotationMatrix())
 
-    def setpoint(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where the equilibrium is heading at ``t`` [s]: the newest pose, else the wave."""
         if self._pose is not None:
             return self._pose
         c = self.controller
@@ -83,8 +96,11 @@ class ImpedanceControllerNode(Node):
         except InvalidInput as err:
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
             return
+        t = stamp_to_sec(msg.header.stamp)
+        if not self.setpoint_filter.started:  # the equilibrium starts where the robot is
+            self.setpoint_filter.reset(t, *self.model.ee_pose(q))
+        position, rotation = self.setpoint_filter.update(t, *self.target(t))
         if self.get_parameter("enabled").value:
-            position, rotation = self.setpoint(stamp_to_sec(msg.header.stamp))
             u = self.controller.torque(q, dq, position, rotation)
         else:
             u = np.zeros(self.model.dof)

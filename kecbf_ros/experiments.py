@@ -29,8 +29,9 @@ QUICK = dict(
 )
 
 
-def _run(out: Path, name: str, compose: bool, **kwargs) -> dict:
-    opts = RunOptions(out=str(out / name), compose=compose, progress=False, **kwargs)
+def _run(out: Path, name: str, compose: bool, plant: str = "panda", **kwargs) -> dict:
+    opts = RunOptions(out=str(out / name), compose=compose, progress=False,
+                      overrides={"sim": {"plant": plant}}, **kwargs)
     start = time.monotonic()
     summary = run_scenario(opts)
     print(f"  {name:<28} max K {summary['max_kinetic_energy']:7.3f} J  above limit "
@@ -49,10 +50,10 @@ def _label(summary: dict) -> str:
 def _gamma_sweep(out: Path, prefix: str, scenario: str, cfg: dict, duration,
                  compose: bool) -> list[dict]:
     """The scenario without the filter, then with it at each of the sweep's gammas."""
-    runs = [_run(out, f"{prefix}_none", compose, scenario=scenario, filter="none",
-                 duration=duration)]
-    runs += [_run(out, f"{prefix}_gamma{g:g}", compose, scenario=scenario, gamma=g,
-                  duration=duration) for g in cfg["gammas"]]
+    runs = [_run(out, f"{prefix}_none", compose, cfg["plant"], scenario=scenario,
+                 filter="none", duration=duration)]
+    runs += [_run(out, f"{prefix}_gamma{g:g}", compose, cfg["plant"], scenario=scenario,
+                  gamma=g, duration=duration) for g in cfg["gammas"]]
     return runs
 
 
@@ -130,8 +131,8 @@ def _snapshots(out: Path, runs: list[dict], release: float) -> None:
 def experiment_3(out: Path, cfg: dict, compose: bool) -> list[dict]:
     """External interaction: controller off, a push; no filter, agnostic, aware."""
     d = cfg["durations"][3]
-    runs = [_run(out, f"exp3_{f}", compose, scenario="push", filter=f, gamma=50.0, duration=d)
-            for f in ("none", "agnostic", "aware")]
+    runs = [_run(out, f"exp3_{f}", compose, cfg["plant"], scenario="push", filter=f,
+                 gamma=50.0, duration=d) for f in ("none", "agnostic", "aware")]
     fig, axes = plt.subplots(len(runs), 2, figsize=(12, 3 * len(runs)), sharex=True)
     for r, s in enumerate(runs):
         run = load_run(s["bag"])
@@ -167,25 +168,30 @@ def experiment_4(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[
     """Kinetic energy error: K_max 0, constant unmodelled power; slope of K_ss vs P."""
     runs, fits = [], []
     for g in cfg["exp4_gammas"]:
-        per_gamma = [_run(out, f"exp4_gamma{g:g}_P{p:g}", compose, scenario="power_injection",
-                          gamma=g, power=p, duration=cfg["durations"][4])
+        per_gamma = [_run(out, f"exp4_gamma{g:g}_P{p:g}", compose, cfg["plant"],
+                          scenario="power_injection", gamma=g, power=p,
+                          duration=cfg["durations"][4])
                      for p in cfg["exp4_powers"]]
         runs += per_gamma
-        powers = np.array([s["power"] for s in per_gamma])
+        # Theorem 2 against the net inflow: injected minus what friction takes
+        powers = np.array([s["steady_net_power"] for s in per_gamma])
         steady = np.array([s["steady_kinetic_energy"] for s in per_gamma])
         slope, intercept = np.polyfit(powers, steady, 1)
         fits.append(dict(gamma=g, slope=float(slope), intercept=float(intercept),
-                         expected=1.0 / g, ratio=float(slope * g)))
+                         expected=1.0 / g, ratio=float(slope * g),
+                         injected_powers=[s["power"] for s in per_gamma],
+                         net_powers=powers.tolist()))
     fig, ax = plt.subplots(figsize=(8, 5))
     for fit in fits:
         sel = [s for s in runs if s["gamma"] == fit["gamma"]]
-        p = np.array([s["power"] for s in sel])
+        p = np.array([s["steady_net_power"] for s in sel])
         line = ax.plot(p, [s["steady_kinetic_energy"] for s in sel], "o")[0]
         grid = np.linspace(0, p.max(), 20)
         ax.plot(grid, fit["slope"] * grid + fit["intercept"], color=line.get_color(),
                 label=f"gamma {fit['gamma']:g}: slope {fit['slope']:.4f} "
                       f"(1/gamma {fit['expected']:.4f})")
-    ax.set(xlabel="unmodelled power P_ext [W]", ylabel="steady kinetic energy [J]",
+    ax.set(xlabel="net unmodelled power P_ext + P_friction [W]",
+           ylabel="steady kinetic energy [J]",
            title="Experiment 4: K - K_max = P_ext / gamma (K_max = 0)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -217,8 +223,8 @@ def _table(runs: list[dict]) -> list[str]:
 
 
 def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
-            compose: bool = False) -> int:
-    cfg = QUICK if quick else FULL
+            compose: bool = False, plant: str = "panda") -> int:
+    cfg = dict(QUICK if quick else FULL, plant=plant)
     out.mkdir(parents=True, exist_ok=True)
     wanted = set(only or [1, 2, 3, 4])
     start = time.monotonic()
@@ -226,7 +232,7 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
     lines = [f"# Experiments ({'quick' if quick else 'full'})", "",
              f"Run on {date.today().isoformat()} on {platform.node()} "
              f"({platform.machine()}, {platform.python_implementation()} "
-             f"{platform.python_version()}); mode lockstep, "
+             f"{platform.python_version()}); plant {plant}, mode lockstep, "
              f"{'composed' if compose else 'one process per node'}.", ""]
     for n, title, fn in ((1, "Step response", experiment_1), (2, "Contact loss", experiment_2),
                          (3, "External interaction", experiment_3)):
@@ -239,10 +245,15 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
         runs, fits = experiment_4(out, cfg, compose)
         results[4] = runs
         lines += ["## 4. Kinetic energy error (K_max = 0)", "",
+                  "Slope of the steady K against the net unmodelled power (injected minus "
+                  "what friction takes, both from sim/ground_truth).", "",
                   "| gamma [1/s] | fitted slope [J/W] | 1/gamma | slope x gamma | "
-                  "intercept [J] |", "|---|---|---|---|---|"]
+                  "intercept [J] | net power for P_ext = "
+                  + ", ".join(f"{p:g}" for p in cfg["exp4_powers"]) + " W |",
+                  "|---|---|---|---|---|---|"]
         lines += [f"| {f['gamma']:g} | {f['slope']:.5f} | {f['expected']:.5f} | "
-                  f"{f['ratio']:.3f} | {f['intercept']:.2e} |" for f in fits]
+                  f"{f['ratio']:.3f} | {f['intercept']:.2e} | "
+                  + ", ".join(f"{p:.3f}" for p in f["net_powers"]) + " |" for f in fits]
         lines += ["", *_table(runs), ""]
         (out / "exp4_fits.json").write_text(json.dumps(fits, indent=2) + "\n")
     all_runs = [s for rs in results.values() for s in rs]

@@ -54,6 +54,45 @@ class SquareWave:
         return out
 
 
+class SetpointFilter:
+    """The equilibrium moves ``alpha`` of the way to its target every ``cycle`` [s] (the
+    franka_ros example impedance controllers: alpha 0.005 at 1 ms; orientation by slerp).
+    Cycles are counted from the state stamps, so a missed state does not slow it down.
+    alpha 1 = a true step: the equilibrium is the target."""
+
+    def __init__(self, alpha: float, cycle: float = 0.001):
+        if not (np.isfinite(alpha) and 0.0 < alpha <= 1.0):
+            raise InvalidParameter("setpoint_filter", alpha, "a number in (0, 1]")
+        self.alpha, self.cycle = float(alpha), cycle
+        self._t: float | None = None
+        self._position: np.ndarray | None = None
+        self._quaternion = None
+
+    @property
+    def started(self) -> bool:
+        return self._t is not None
+
+    def reset(self, t: float, position: np.ndarray, rotation: np.ndarray) -> None:
+        """Start the equilibrium at a pose (the robot's, at start-up)."""
+        self._t = t
+        self._position = np.asarray(position, dtype=float).copy()
+        self._quaternion = pin.Quaternion(np.asarray(rotation))
+
+    def update(self, t: float, position: np.ndarray,
+               rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The equilibrium at ``t`` [s] for the target pose (position [m], rotation)."""
+        if self.alpha == 1.0 or not self.started:
+            self.reset(t, position, rotation)
+            return self._position.copy(), np.asarray(rotation).copy()
+        cycles = max(0, int(round((t - self._t) / self.cycle)))
+        self._t = t
+        if cycles:
+            a = 1.0 - (1.0 - self.alpha) ** cycles
+            self._position = a * np.asarray(position) + (1.0 - a) * self._position
+            self._quaternion = self._quaternion.slerp(a, pin.Quaternion(np.asarray(rotation)))
+        return self._position.copy(), self._quaternion.toRotationMatrix()
+
+
 class CartesianImpedance:
     """u_nom [Nm] from q [rad], dq [rad/s] and a pose setpoint (position [m], rotation)."""
 

@@ -21,7 +21,9 @@ STATUS_FIELDS = (
     "stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal", "safety_power",
     "external_power", "active", "solve_time_us", "gamma",
 )
-GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power")
+# Fields are only ever appended, never reordered (INTERFACE.md).
+GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
+                       "rotor_kinetic_energy", "friction_power")
 
 
 def stamp_to_ns(stamp: Time) -> int:

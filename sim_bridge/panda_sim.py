@@ -1,12 +1,23 @@
 """MuJoCo Panda that behaves like the Franka Control Interface (FCI): pure MuJoCo, no rclpy.
 
-The plant is built from the same example-robot-data URDF the filter's Pinocchio model
-reads, with the two finger joints fixed at 0 m, no armature and no joint damping by
-default: MuJoCo's mass matrix is then Pinocchio's, and the plant's true kinetic energy is
-the filter's K. Like the FCI, the robot compensates gravity itself (MuJoCo ``gravcomp``),
-saturates and rate-limits the commanded torque, and estimates the external wrench.
+The links are built from the same example-robot-data URDF the filter's Pinocchio model
+reads, with the two finger joints fixed at 0 m. Two plants (``PLANTS``):
+
+- ``panda`` (default): the arm as it behaves under the FCI. Each joint carries its motor's
+  reflected rotor inertia (MuJoCo ``armature``) and the residual friction the joint torque
+  controller leaves (viscous plus Coulomb, smoothed near zero velocity); the command path
+  is libfranka's: a first-order low-pass of the commanded torque at 100 Hz and the
+  1000 Nm/s rate limit. MuJoCo's mass matrix is then Pinocchio's plus ``diag(armature)``.
+- ``ideal``: the URDF's links alone, no friction, no low-pass: MuJoCo's mass matrix is
+  Pinocchio's, and the plant's energy is exactly the filter's K.
+
+In both, the robot compensates gravity itself (MuJoCo ``gravcomp``), saturates and
+rate-limits the commanded torque, and estimates the external wrench. ``kinetic_energy`` is
+always the links' energy ``1/2 dq^T D(q) dq`` (the paper's K); the rotors' energy is
+reported apart.
 """
 
+import math
 import os
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -29,19 +40,57 @@ INTEGRATORS = {
 }
 
 
+@dataclass(frozen=True)
+class Plant:
+    """Joint-side dynamics and command path of one plant; per joint, units in brackets."""
+
+    armature: tuple[float, ...]  # [kg m^2] reflected rotor inertia
+    joint_damping: tuple[float, ...]  # [Nm s/rad] viscous friction
+    joint_friction: tuple[float, ...]  # [Nm] Coulomb friction
+    command_cutoff_hz: float  # [Hz] low-pass of the commanded torque, 0 = off
+    source: str
+
+
+PLANTS = {
+    # MuJoCo Menagerie franka_fr3/fr3.xml (google-deepmind/mujoco_menagerie): armature,
+    # damping and frictionloss "identified in torque control", i.e. what is left of the
+    # joint dynamics under the FCI's joint torque controller. Chosen over Menagerie's
+    # franka_emika_panda/panda.xml (armature 0.1, hand-set, no friction) because these were
+    # identified, and over Gaz et al. 2019 (RA-L, "Dynamic Identification of the Franka
+    # Emika Panda Robot With Retrieval of Feasible Parameters Using Penalty-Based
+    # Optimization"), whose friction is fitted to the sensed joint torques of a robot that
+    # was not under torque control and has no rotor inertia (its model folds them into the
+    # links). FR3 and Panda share the drive units (87 Nm / 12 Nm joints). The 100 Hz
+    # cutoff is libfranka's kDefaultCutoffFrequency (franka_ros2 cutoff_frequency).
+    "panda": Plant(armature=(0.195,) * 4 + (0.074,) * 3,
+                   joint_damping=(0.21,) * 7,
+                   joint_friction=(1.137, 1.137, 1.137, 1.137, 0.763, 0.44, 0.248),
+                   command_cutoff_hz=100.0,
+                   source="MuJoCo Menagerie franka_fr3 (identified in torque control); "
+                          "libfranka's 100 Hz torque low-pass"),
+    "ideal": Plant(armature=(0.0,) * 7, joint_damping=(0.0,) * 7, joint_friction=(0.0,) * 7,
+                   command_cutoff_hz=0.0, source="the URDF's links alone"),
+}
+
+
 @dataclass
 class SimConfig:
-    """Plant and FCI settings; units in brackets."""
+    """Plant and FCI settings; units in brackets. ``None`` = the plant's value."""
 
+    plant: str = "panda"  # a key of PLANTS
     timestep: float = 0.001  # [s]
     integrator: str = "rk4"
     home: Sequence[float] = PANDA_HOME  # [rad]
-    joint_damping: Sequence[float] | float = 0.0  # [Nm s/rad], model mismatch studies
-    joint_friction: Sequence[float] | float = 0.0  # [Nm] Coulomb (frictionloss)
-    armature: Sequence[float] | float = 0.0  # [kg m^2] reflected rotor inertia
+    armature: Sequence[float] | float | None = None  # [kg m^2] reflected rotor inertia
+    joint_damping: Sequence[float] | float | None = None  # [Nm s/rad] viscous friction
+    joint_friction: Sequence[float] | float | None = None  # [Nm] Coulomb friction
+    # [rad/s] Coulomb friction is fc tanh(dq / friction_velocity): smooth through zero, so
+    # the explicit friction torque held over a step never reverses the motion it brakes.
+    friction_velocity: float = 0.02
+    command_cutoff_hz: float | None = None  # [Hz] low-pass of the command, 0 = off
     gravity_compensation: bool = True  # the FCI adds g(q) to the command
     torque_limits: Sequence[float] = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
-    torque_rate_limit: float = 1000.0  # [Nm/s], 0 = off (franka_ros2 default 1000)
+    torque_rate_limit: float = 1000.0  # [Nm/s], 0 = off (libfranka's kMaxTorqueRate)
     wrench_noise_std: Sequence[float] = (0.0,) * 6  # [N, N, N, Nm, Nm, Nm]
     wrench_bias: Sequence[float] = (0.0,) * 6  # [N, Nm]
     wrench_cutoff_hz: float = 0.0  # first-order low-pass of the estimate, 0 = off
@@ -51,6 +100,28 @@ class SimConfig:
     ee_frame: str = PANDA_EE_FRAME
 
     def validate(self) -> "SimConfig":
+        if self.plant not in PLANTS:
+            raise InvalidParameter("plant", self.plant, f"one of {list(PLANTS)}")
+        preset = PLANTS[self.plant]
+        dof = len(self.joint_names)
+        for name in ("armature", "joint_damping", "joint_friction"):
+            value = getattr(self, name)
+            unit = {"armature": "kg m^2", "joint_damping": "Nm s/rad",
+                    "joint_friction": "Nm"}[name]
+            try:
+                arr = _per_joint(getattr(preset, name) if value is None else value, dof)
+            except ValueError:
+                raise InvalidParameter(name, value, f"{dof} numbers >= 0 [{unit}]") from None
+            if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+                raise InvalidParameter(name, list(arr), f"{dof} numbers >= 0 [{unit}]")
+            setattr(self, name, tuple(float(x) for x in arr))
+        if self.command_cutoff_hz is None:
+            self.command_cutoff_hz = preset.command_cutoff_hz
+        if not (math.isfinite(self.command_cutoff_hz) and self.command_cutoff_hz >= 0):
+            raise InvalidParameter("command_cutoff_hz", self.command_cutoff_hz,
+                                   ">= 0 [Hz], 0 = off")
+        if not self.friction_velocity > 0:
+            raise InvalidParameter("friction_velocity", self.friction_velocity, "> 0 [rad/s]")
         if not self.timestep > 0:
             raise InvalidParameter("timestep", self.timestep, "> 0 [s]")
         if self.integrator not in INTEGRATORS:
@@ -133,10 +204,21 @@ class PandaSim:
         if self.model.nv != self.dof:
             raise InvalidParameter("joint_names", list(self.joint_names),
                                    f"all {self.model.nv} moving joints of the model")
-        for i, adr in enumerate(self._vadr):
-            self.model.dof_damping[adr] = _per_joint(cfg.joint_damping, self.dof)[i]
-            self.model.dof_frictionloss[adr] = _per_joint(cfg.joint_friction, self.dof)[i]
-            self.model.dof_armature[adr] = _per_joint(cfg.armature, self.dof)[i]
+        self.armature = np.asarray(cfg.armature)
+        self.model.dof_armature[self._vadr] = self.armature
+        # Friction is applied explicitly (friction_torque), so that its power is exact; the
+        # URDF's <dynamics> values are not MuJoCo's to apply.
+        self.model.dof_damping[self._vadr] = 0.0
+        self.model.dof_frictionloss[self._vadr] = 0.0
+        self._damping = np.asarray(cfg.joint_damping)
+        self._coulomb = np.asarray(cfg.joint_friction)
+        self._has_friction = bool(np.any(self._damping > 0) or np.any(self._coulomb > 0))
+        if cfg.command_cutoff_hz > 0:
+            # libfranka's lowpassFilter: y = a x + (1 - a) y_last, a = dt / (dt + 1/(2 pi f))
+            tau = 1.0 / (2.0 * math.pi * cfg.command_cutoff_hz)
+            self._lowpass_gain = cfg.timestep / (cfg.timestep + tau)
+        else:
+            self._lowpass_gain = 1.0
         self._ee_body = self.model.body(cfg.ee_frame).id
         self.torque_limits = np.asarray(cfg.torque_limits, dtype=float)
         self.loads = ExternalLoads()
@@ -198,17 +280,34 @@ class PandaSim:
         return self.data.qvel[self._vadr].copy()
 
     def mass_matrix(self) -> np.ndarray:
-        """MuJoCo's D(q) [kg m^2], shape (n, n), joint order of ``joint_names``."""
+        """MuJoCo's mass matrix [kg m^2], shape (n, n), joint order of ``joint_names``: the
+        links' D(q) plus ``diag(armature)``."""
         full = np.zeros((self.model.nv, self.model.nv))
         mujoco.mj_fullM(self.model, self.data, full)
         return full[np.ix_(self._vadr, self._vadr)]
 
+    def rotor_kinetic_energy(self) -> float:
+        """Energy in the reflected rotor inertia, 1/2 sum a_i dq_i^2 [J]."""
+        dq = self.dq
+        return 0.5 * float(self.armature @ (dq * dq))
+
     def kinetic_energy(self) -> float:
-        """True kinetic energy of the plant [J]."""
+        """The links' kinetic energy 1/2 dq^T D(q) dq [J] (the paper's K; rotors excluded)."""
         dq = self.data.qvel.copy()
         out = np.zeros(self.model.nv)
         mujoco.mj_mulM(self.model, self.data, out, dq)
-        return 0.5 * float(dq @ out)
+        return 0.5 * float(dq @ out) - self.rotor_kinetic_energy()
+
+    def friction_torque(self) -> np.ndarray:
+        """Joint friction at the current velocity [Nm]: -d dq - fc tanh(dq / v_s)."""
+        if not self._has_friction:
+            return np.zeros(self.dof)
+        dq = self.dq
+        return -self._damping * dq - self._coulomb * np.tanh(dq / self.config.friction_velocity)
+
+    def friction_power(self) -> float:
+        """Power of joint friction now [W], never positive."""
+        return float(self.dq @ self.friction_torque()) if self._has_friction else 0.0
 
     def ee_position(self) -> np.ndarray:
         """End-effector reference point in base [m]."""
@@ -265,10 +364,14 @@ class PandaSim:
         return u
 
     def step(self, command: np.ndarray | None) -> StepInfo:
-        """Apply ``command`` [Nm] (None = zero torque) for one timestep, FCI-style:
-        saturation at torque_limits, then the torque-rate limit, plus gravity compensation."""
+        """Apply ``command`` [Nm] (None = zero torque) for one timestep, FCI-style: the
+        low-pass (libfranka's, against the last applied torque), saturation at
+        torque_limits, then the torque-rate limit, plus gravity compensation. Friction is
+        evaluated at the step's start and held over it."""
         cfg = self.config
         u = np.zeros(self.dof) if command is None else self.check_command(command)
+        if self._lowpass_gain < 1.0:
+            u = self._lowpass_gain * u + (1.0 - self._lowpass_gain) * self.applied_torque
         saturated_u = np.clip(u, -self.torque_limits, self.torque_limits)
         saturated = bool(np.any(saturated_u != u))
         limited = saturated_u
@@ -282,6 +385,8 @@ class PandaSim:
 
         self.data.qfrc_applied[:] = 0.0
         self.data.qfrc_applied[self._vadr] = limited + self.ee_jacobian().T @ self.loads.total()
+        if self._has_friction:
+            self.data.qfrc_applied[self._vadr] += self.friction_torque()
         info = StepInfo(applied_torque=limited.copy(), saturated=saturated,
                         rate_limited=rate_limited)
         mujoco.mj_step(self.model, self.data)

@@ -34,7 +34,7 @@ from kecbf_ros.ros_io import (
 from kecbf_ros.spinning import print_help_if_asked, run_node
 
 from .disturbances import PowerInjection, PushProfile, StringHold
-from .panda_sim import CommandWatchdog, PandaSim, SimConfig
+from .panda_sim import PLANTS, CommandWatchdog, PandaSim, SimConfig
 
 SCENARIOS = ("none", "contact_loss", "push", "power_injection")
 
@@ -51,15 +51,33 @@ class FrankaSimNode(Node):
         P("integrator", "rk4", d(description="rk4 | euler | implicit | implicitfast",
                                  read_only=True))
         P("home", list(PANDA_HOME), d(description="initial joint angles [rad]", read_only=True))
-        P("torque_limits", [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0], d(description="[Nm]"))
-        P("torque_rate_limit", 1000.0, d(description="[Nm/s], 0 = off"))
+        P("torque_limits", [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0],
+          d(description="[Nm]", read_only=True))
+        P("torque_rate_limit", 1000.0, d(description="[Nm/s], 0 = off", read_only=True))
         P("command_timeout", 0.02, d(description="watchdog: no valid command for this long "
-                                                 "(sim time) = zero torque [s]"))
+                                                 "(sim time) = zero torque [s]", read_only=True))
         P("lockstep_timeout", 0.5, d(description="wall time to wait for the command of a step "
-                                                 "before counting it missed [s]"))
-        P("joint_damping", [0.0] * 7, d(description="[Nm s/rad]", read_only=True))
-        P("joint_friction", [0.0] * 7, d(description="Coulomb [Nm]", read_only=True))
-        P("armature", [0.0] * 7, d(description="[kg m^2]", read_only=True))
+                                                 "before counting it missed [s]", read_only=True))
+        P("plant", "panda", d(description=f"one of {list(PLANTS)}: 'panda' = rotor inertia, "
+                                          "friction and the FCI's low-pass; 'ideal' = the "
+                                          "URDF's links alone", read_only=True))
+        plant = self._value("plant")
+        if plant not in PLANTS:
+            raise InvalidParameter("plant", plant, f"one of {list(PLANTS)}")
+        preset = PLANTS[plant]
+        # the plant sets the defaults; a given value overrides it
+        P("armature", list(preset.armature), d(description="reflected rotor inertia "
+                                                           "[kg m^2]", read_only=True))
+        P("joint_damping", list(preset.joint_damping), d(description="viscous friction "
+                                                                     "[Nm s/rad]",
+                                                         read_only=True))
+        P("joint_friction", list(preset.joint_friction), d(description="Coulomb friction [Nm]",
+                                                           read_only=True))
+        P("friction_velocity", 0.02, d(description="Coulomb friction smoothing, "
+                                                   "fc tanh(dq / v) [rad/s]", read_only=True))
+        P("command_cutoff_hz", preset.command_cutoff_hz,
+          d(description="first-order low-pass of the commanded torque, 0 = off [Hz]",
+            read_only=True))
         P("wrench_noise_std", [0.0] * 6, d(description="estimate noise [N, Nm]", read_only=True))
         P("wrench_bias", [0.0] * 6, d(description="estimate bias [N, Nm]", read_only=True))
         P("wrench_cutoff_hz", 0.0, d(description="estimate low-pass, 0 = off [Hz]",
@@ -86,9 +104,10 @@ class FrankaSimNode(Node):
             raise InvalidParameter("scenario", v("scenario"), f"one of {list(SCENARIOS)}")
         self.mode = v("mode")
         self.sim = PandaSim(SimConfig(
-            timestep=v("timestep"), integrator=v("integrator"), home=v("home"),
+            plant=plant, timestep=v("timestep"), integrator=v("integrator"), home=v("home"),
             joint_damping=v("joint_damping"), joint_friction=v("joint_friction"),
-            armature=v("armature"), torque_limits=v("torque_limits"),
+            armature=v("armature"), friction_velocity=v("friction_velocity"),
+            command_cutoff_hz=v("command_cutoff_hz"), torque_limits=v("torque_limits"),
             torque_rate_limit=v("torque_rate_limit"), wrench_noise_std=v("wrench_noise_std"),
             wrench_bias=v("wrench_bias"), wrench_cutoff_hz=v("wrench_cutoff_hz"),
             seed=v("seed")))
@@ -173,7 +192,8 @@ class FrankaSimNode(Node):
                                              effort=sim.external_joint_torque_estimate()))
         external, unmodelled = sim.powers()
         self.truth_pub.publish(labelled_array(GROUND_TRUTH_FIELDS, (
-            sim.time, sim.kinetic_energy(), external, unmodelled)))
+            sim.time, sim.kinetic_energy(), external, unmodelled, sim.rotor_kinetic_energy(),
+            sim.friction_power())))
 
     def publish_diagnostics(self) -> None:
         if self.watchdog.violated:
@@ -185,6 +205,7 @@ class FrankaSimNode(Node):
         else:
             level, text = "OK", f"{self.mode} at t = {self.sim.time:.3f} s"
         values = dict(self.stats, sim_time=self.sim.time, mode=self.mode,
+                      plant=self.sim.config.plant,
                       kinetic_energy=self.sim.kinetic_energy())
         self.diag_pub.publish(diagnostics("franka_sim: MuJoCo Panda (FCI)",
                                           ns_to_stamp(self._now_ns()), level, text, values))

@@ -77,7 +77,7 @@ def test_rotor_inertia_in_the_model_matches_the_plant_and_tolerates_a_cycle_of_d
     wave = SquareWave("y", 0.4, 6.0, 0.2)
 
     def peak(plant_armature, delay_steps):
-        sim = PandaSim(SimConfig(armature=plant_armature))
+        sim = PandaSim(SimConfig(plant="ideal", armature=plant_armature))
         core = EnergyFilter(ArmModel(armature=plant_armature),
                             FilterParams(gamma=10.0, k_max=1.0, velocity_rate_limit=(0.0,) * 7))
         pipe = deque([np.zeros(7)] * delay_steps)
@@ -91,7 +91,7 @@ def test_rotor_inertia_in_the_model_matches_the_plant_and_tolerates_a_cycle_of_d
             energies.append(sim.kinetic_energy())
         return max(energies)
 
-    np.testing.assert_allclose(PandaSim(SimConfig(armature=rotor)).mass_matrix(),
+    np.testing.assert_allclose(PandaSim(SimConfig(plant="ideal", armature=rotor)).mass_matrix(),
                                model.mass_matrix(np.array(PANDA_HOME)), atol=1e-9)
     assert peak(rotor, 1) <= 1.0 + 0.01
     assert peak(0.0, 1) > 2.0  # the same delay without rotor inertia

@@ -22,7 +22,7 @@ def test_quick_experiments(tmp_path):
     assert all(r["max_safety_power"] <= 1e-9 for r in filtered)
     by_name = {r["bag"].split("/")[-2]: r for r in runs}
     # the filter holds K_max where the unfiltered arm goes far over it
-    assert by_name["exp1_none"]["max_kinetic_energy"] > 3.0
+    assert by_name["exp1_none"]["max_kinetic_energy"] > 1.5
     assert by_name["exp1_gamma10"]["max_kinetic_energy"] <= 1.0 + 1e-3
     assert by_name["exp2_gamma10"]["max_kinetic_energy"] <= 1.0 + 1e-3
     # interaction-aware beats agnostic under a push

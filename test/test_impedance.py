@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kecbf_ros.errors import InvalidParameter
-from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SquareWave
+from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SetpointFilter, SquareWave
 from kecbf_ros.robot_model import PANDA_HOME
 
 
@@ -52,3 +52,41 @@ def test_square_wave():
 def test_gains_are_validated():
     with pytest.raises(InvalidParameter, match="translational_damping"):
         ImpedanceGains(translational_damping=-1.0).validate()
+
+
+def test_setpoint_filter_moves_alpha_of_the_way_each_cycle(controller):
+    """franka_ros' example controllers: 0.005 of the remaining distance per 1 ms cycle; a
+    missed state does not slow the equilibrium down (cycles come from the stamps)."""
+    p0, R0 = controller.home_position, controller.home_rotation
+    target = p0 + np.array([0.0, 0.4, 0.0])
+    smooth = SetpointFilter(0.005)
+    smooth.reset(0.0, p0, R0)
+    positions = [smooth.update(k * 1e-3, target, R0)[0] for k in range(1, 201)]
+    remaining = np.array([np.linalg.norm(target - p) for p in positions])
+    np.testing.assert_allclose(remaining, 0.4 * 0.995 ** np.arange(1, 201), rtol=1e-9)
+    skipping = SetpointFilter(0.005)
+    skipping.reset(0.0, p0, R0)
+    for k in range(2, 201, 2):  # every other state lost
+        p = skipping.update(k * 1e-3, target, R0)[0]
+    np.testing.assert_allclose(p, positions[-1], rtol=1e-12)
+    step = SetpointFilter(1.0)
+    step.reset(0.0, p0, R0)
+    np.testing.assert_array_equal(step.update(1e-3, target, R0)[0], target)
+
+
+def test_setpoint_filter_turns_the_orientation_along_the_shortest_arc(controller):
+    import pinocchio as pin
+
+    R0 = controller.home_rotation
+    turn = pin.exp3(np.array([0.0, 0.0, 0.5])) @ R0
+    f = SetpointFilter(0.1)
+    f.reset(0.0, controller.home_position, R0)
+    _, R = f.update(1e-3, controller.home_position, turn)
+    angle = np.linalg.norm(pin.log3(R @ R0.T))
+    assert angle == pytest.approx(0.05, rel=1e-6)
+
+
+@pytest.mark.parametrize("alpha", [0.0, -0.1, 1.5, float("nan")])
+def test_setpoint_filter_refuses_values_outside_0_1(alpha):
+    with pytest.raises(InvalidParameter, match=r"setpoint_filter.*in \(0, 1\]"):
+        SetpointFilter(alpha)

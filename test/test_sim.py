@@ -1,16 +1,24 @@
 """The MuJoCo Panda core: the same arm as Pinocchio, and the FCI's behaviours."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from kecbf_ros.errors import InvalidInput
+from kecbf_ros.errors import InvalidInput, InvalidParameter
 from sim_bridge.disturbances import PowerInjection, PushProfile, StringHold
-from sim_bridge.panda_sim import CommandWatchdog, PandaSim, SimConfig
+from sim_bridge.panda_sim import PLANTS, CommandWatchdog, PandaSim, SimConfig
+
+DATA = Path(__file__).parent / "data"
+
+
+def ideal(**kwargs) -> SimConfig:
+    return SimConfig(plant="ideal", **kwargs)
 
 
 @pytest.fixture(scope="module")
 def sim():
-    return PandaSim()
+    return PandaSim(ideal())
 
 
 def test_mass_matrix_energy_and_jacobian_match_pinocchio(sim, arm_model):
@@ -36,7 +44,7 @@ def test_gravity_compensation_holds_the_arm_still(sim):
 
 def test_energy_is_conserved_in_free_motion():
     """RK4 at 1 ms: the drift over 10 s from a moving start (README states the number)."""
-    s = PandaSim()
+    s = PandaSim(ideal())
     s.reset(dq=[0.05, -0.03, 0.04, 0.03, 0.05, -0.05, 0.05])
     k0 = s.kinetic_energy()
     for _ in range(10000):
@@ -54,7 +62,7 @@ def test_torque_limits_and_rate_limit(sim):
     for _ in range(200):
         info = sim.step(big)
     np.testing.assert_allclose(info.applied_torque, [87.0, -87.0, 0, 0, 12.0, 0, 0])
-    no_rate = PandaSim(SimConfig(torque_rate_limit=0.0))
+    no_rate = PandaSim(ideal(torque_rate_limit=0.0))
     info = no_rate.step(big)
     np.testing.assert_allclose(info.applied_torque, [87.0, -87.0, 0, 0, 12.0, 0, 0])
     assert not info.rate_limited
@@ -96,7 +104,7 @@ def test_lockstep_core_is_deterministic():
 
 def test_wrench_estimate_matches_a_known_applied_wrench():
     noise = np.array([0.5, 0.5, 0.5, 0.05, 0.05, 0.05])
-    s = PandaSim(SimConfig(wrench_noise_std=noise, seed=1, torque_rate_limit=0.0))
+    s = PandaSim(ideal(wrench_noise_std=noise, seed=1, torque_rate_limit=0.0))
     wrench = np.array([3.0, -2.0, 5.0, 0.1, 0.0, -0.2])
     s.set_applied_wrench(wrench)
     estimates = []
@@ -112,7 +120,7 @@ def test_wrench_estimate_matches_a_known_applied_wrench():
 
 
 def test_string_holds_then_releases():
-    s = PandaSim(SimConfig(torque_rate_limit=0.0))
+    s = PandaSim(ideal(torque_rate_limit=0.0))
     s.add_disturbance(StringHold(release_time=0.3))
     z0 = s.ee_position()[2]
     lift = s.ee_jacobian()[:3].T @ np.array([0, 0, 50.0])  # 50 N up
@@ -125,7 +133,7 @@ def test_string_holds_then_releases():
 
 
 def test_power_injection_is_exact_along_the_motion():
-    s = PandaSim(SimConfig(torque_rate_limit=0.0))
+    s = PandaSim(ideal(torque_rate_limit=0.0))
     s.add_disturbance(PowerInjection(power=0.5))
     for _ in range(400):
         s.step(None)
@@ -139,3 +147,76 @@ def test_offscreen_render(sim):
     image = sim.render(160, 120)
     assert image.shape == (120, 160, 3)
     assert image.std() > 5  # not a blank frame
+
+
+# --- the plants ---------------------------------------------------------------------------
+def test_ideal_plant_gives_the_trajectories_of_the_armature_free_sim():
+    """Bit for bit what the sim gave before plants existed (reference recorded from that
+    code: 600 steps of a sine command, a push and a noisy estimate)."""
+    reference = np.load(DATA / "ideal_plant_reference.npy")
+    s = PandaSim(ideal(wrench_noise_std=[0.5] * 6, seed=7))
+    s.add_disturbance(PushProfile(0.05, 0.3, [0.0, 10.0, 0.0]))
+    rows = []
+    for k in range(600):
+        s.step(3.0 * np.sin(np.arange(7) + k * 0.02))
+        rows.append(np.concatenate((s.q, s.dq, s.applied_torque, s.wrench_estimate(),
+                                    [s.kinetic_energy()])))
+    np.testing.assert_array_equal(np.array(rows), reference)
+
+
+def test_panda_plant_mass_matrix_is_pinocchio_plus_rotor_inertia(arm_model):
+    s = PandaSim()
+    assert s.config.plant == "panda"
+    np.testing.assert_array_equal(s.armature, PLANTS["panda"].armature)
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        q, dq = rng.uniform(-2.5, 2.5, 7), rng.normal(size=7)
+        s.reset(q, dq)
+        np.testing.assert_allclose(s.mass_matrix(),
+                                   arm_model.mass_matrix(q) + np.diag(s.armature), atol=1e-9)
+        # K stays the links' energy; the rotors' is reported apart
+        assert s.kinetic_energy() == pytest.approx(arm_model.kinetic_energy(q, dq), abs=1e-9)
+        assert s.rotor_kinetic_energy() == pytest.approx(0.5 * s.armature @ dq**2, rel=1e-12)
+
+
+def test_friction_power_is_never_positive_and_brakes_free_motion():
+    s = PandaSim()
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        s.reset(dq=rng.normal(size=7) * rng.choice([1e-4, 1e-2, 1.0]))
+        assert s.friction_power() <= 0.0
+    s.reset(dq=[0.3] * 7)
+    total = [s.kinetic_energy() + s.rotor_kinetic_energy()]
+    for _ in range(300):
+        assert s.friction_power() <= 0.0
+        s.step(None)
+        total.append(s.kinetic_energy() + s.rotor_kinetic_energy())
+    assert np.all(np.diff(total) <= 1e-12)  # friction only removes energy
+    assert total[-1] < 0.2 * total[0]
+    assert PandaSim(ideal()).friction_power() == 0.0
+
+
+def test_command_lowpass_has_the_configured_time_constant():
+    """libfranka's first-order low-pass: the step response of y = a x + (1 - a) y_last,
+    a = dt / (dt + tau), tau = 1 / (2 pi f)."""
+    for cutoff in (100.0, 20.0):
+        s = PandaSim(SimConfig(command_cutoff_hz=cutoff, torque_rate_limit=0.0))
+        tau = 1.0 / (2 * np.pi * cutoff)
+        response = [s.step(np.full(7, 5.0)).applied_torque[0] for _ in range(60)]
+        k = np.arange(1, 61)
+        np.testing.assert_allclose(response, 5.0 * (1 - (tau / (0.001 + tau)) ** k),
+                                   rtol=1e-12)
+    off = PandaSim(SimConfig(command_cutoff_hz=0.0, torque_rate_limit=0.0))
+    assert off.step(np.full(7, 5.0)).applied_torque[0] == 5.0
+
+
+@pytest.mark.parametrize("field, value, rule", [
+    ("plant", "franka", "one of ['panda', 'ideal']"),
+    ("armature", [0.1] * 6, "7 numbers >= 0 [kg m^2]"),
+    ("joint_friction", -1.0, "7 numbers >= 0 [Nm]"),
+    ("command_cutoff_hz", -5.0, ">= 0 [Hz]"),
+])
+def test_bad_plant_settings_are_refused_with_the_rule(field, value, rule):
+    with pytest.raises(InvalidParameter, match=field) as err:
+        SimConfig(**{field: value}).validate()
+    assert rule in str(err.value)

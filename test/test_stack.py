@@ -157,3 +157,36 @@ def test_lockstep_aware_mode_does_not_depend_on_arrival_order(tmp_path):
     qa, qb = bag_series(a["bag"]), bag_series(b["bag"])
     assert qa["status"][:, 6].max() > 1.0  # the push was in the filter's estimate [W]
     np.testing.assert_array_equal(qa["q"], qb["q"])
+
+
+@pytest.mark.parametrize("item, reason", [
+    ("robot.plant=ideal", "unknown node 'robot'; use one of ['sim', 'controller', 'filter']"),
+    ("sim.plantt=ideal", "franka_sim has no parameter 'plantt'"),
+    ("sim.plant=franka", "parameter 'plant' = 'franka' rejected: must be one of"),
+    ("filter.gamma=-3", "gamma"),
+    ("controller.setpoint_filter=2.0", "setpoint_filter"),
+    ("sim.plant", "use NODE.NAME=VALUE"),
+])
+def test_set_refuses_unknown_nodes_parameters_and_values_before_starting(tmp_path, item,
+                                                                         reason):
+    out = tmp_path / "refused"
+    proc = subprocess.run([*KECBF, "run", "--out", str(out), "--set", item],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert reason in proc.stderr
+    assert not (out / "logs").exists()  # nothing was started
+
+
+def test_set_overrides_reach_the_nodes(tmp_path):
+    """--set sim.plant=ideal and a controller step: the summary and the bag say so."""
+    summary, _ = kecbf_run(tmp_path / "ideal", "--scenario", "step", "--duration", "0.8",
+                           "--filter", "none", "--set", "sim.plant=ideal",
+                           "--set", "controller.setpoint_filter=1.0")
+    assert summary["plant"] == "ideal"
+    default, _ = kecbf_run(tmp_path / "panda", "--scenario", "step", "--duration", "0.8",
+                           "--filter", "none")
+    assert default["plant"] == "panda"
+    truth = bag_series(default["bag"])["truth"]
+    assert truth.shape[1] == 6 and truth[:, 4].max() > 0 and truth[:, 5].max() <= 0.0
+    # a true step on the ideal plant is much faster than the smoothed one on the panda
+    assert summary["max_kinetic_energy"] > 3 * default["max_kinetic_energy"]
