@@ -19,7 +19,7 @@ class RunData:
     nominal_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     nominal: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     command_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    command_log_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # recorder clock
+    truth_wall_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # recorder's wall clock
     command: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     status: np.ndarray = field(default_factory=lambda: np.zeros((0, len(STATUS_FIELDS))))
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(GROUND_TRUTH_FIELDS))))
@@ -60,7 +60,7 @@ def load_run(bag_path: str | Path) -> RunData:
     topics = reader.topics()
     run = RunData(metadata=reader.metadata())
     joints, nominal, command, status, truth, wrench = [], [], [], [], [], []
-    command_log = []
+    truth_wall = []
     wanted = [t for t in ("franka/joint_states", "kecbf/nominal_torque", "franka/torque_command",
                           "kecbf/status", "sim/ground_truth", "franka/external_wrench",
                           "/diagnostics") if t in topics]
@@ -72,11 +72,11 @@ def load_run(bag_path: str | Path) -> RunData:
             nominal.append((stamp_to_sec(m.header.stamp), *m.effort))
         elif msg.topic == "franka/torque_command":
             command.append((stamp_to_sec(m.header.stamp), *m.effort))
-            command_log.append(msg.log_time_ns * 1e-9)
         elif msg.topic == "kecbf/status":
             status.append(tuple(m.data))
         elif msg.topic == "sim/ground_truth":
             truth.append(tuple(m.data))
+            truth_wall.append(msg.publish_time_ns * 1e-9)
         elif msg.topic == "franka/external_wrench":
             f, tq = m.wrench.force, m.wrench.torque
             wrench.append((stamp_to_sec(m.header.stamp), f.x, f.y, f.z, tq.x, tq.y, tq.z))
@@ -90,11 +90,19 @@ def load_run(bag_path: str | Path) -> RunData:
     run.nominal_t, run.nominal = n[:, 0], n[:, 1:]
     c = _stack(command, 8)
     run.command_t, run.command = c[:, 0], c[:, 1:]
-    run.command_log_t = np.array(command_log)
+    run.truth_wall_t = np.array(truth_wall)
     run.status = _stack_fields(status, len(STATUS_FIELDS))
     run.truth = _stack_fields(truth, len(GROUND_TRUTH_FIELDS))
     w = _stack(wrench, 7)
     run.wrench_t, run.wrench = w[:, 0], w[:, 1:]
+    if run.sim_diagnostics.get("clock") == "wall" and len(run.truth):
+        # stamps from the robot's wall clock: times from the first state, as in sim time
+        origin = run.truth[0, 0]
+        for name in ("joint_t", "nominal_t", "command_t", "wrench_t"):
+            setattr(run, name, getattr(run, name) - origin)
+        run.truth[:, 0] -= origin
+        if len(run.status):
+            run.status[:, 0] -= origin
     return run
 
 
@@ -109,12 +117,33 @@ def _sim_count(run: RunData, key: str) -> int | None:
     return None if value is None else int(float(value))
 
 
-def _latency(run: RunData) -> dict:
-    if not len(run.command_t):
-        return {"command_latency_ms_p50": None, "command_latency_ms_p99": None}
-    latency = (run.command_log_t - run.command_t) * 1e3
-    return {"command_latency_ms_p50": round(float(np.percentile(latency, 50)), 3),
-            "command_latency_ms_p99": round(float(np.percentile(latency, 99)), 3)}
+def _sim_value(run: RunData, key: str) -> float | None:
+    value = run.sim_diagnostics.get(key)
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return round(value, 3) if np.isfinite(value) else None
+
+
+def loop_figures(run: RunData, dt: float = 0.001) -> dict:
+    """How well the stack kept the robot's loop: sim seconds per wall second of the
+    stepping loop (from the recorder's wall clock at each ground-truth message), the
+    wall time from a state's publication to the arrival of its command at the sim
+    (measured by the sim), and the share of steps whose applied command answers one of
+    the two newest states."""
+    steps = len(run.truth)
+    wall = run.truth_wall_t
+    span = float(wall[-1] - wall[0]) if len(wall) > 1 else 0.0
+    fresh = _sim_count(run, "fresh_commands")
+    sim_steps = _sim_count(run, "steps")
+    return {
+        "realtime_factor": round((steps - 1) * dt / span, 4) if span > 0 else None,
+        "command_latency_ms_p50": _sim_value(run, "command_latency_ms_p50"),
+        "command_latency_ms_p99": _sim_value(run, "command_latency_ms_p99"),
+        "fresh_command_fraction": round(fresh / sim_steps, 5)
+        if fresh is not None and sim_steps else None,
+    }
 
 
 def summarize(run: RunData, k_max: float, dt: float = 0.001,
@@ -133,9 +162,7 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         else 0.0,
         "fraction_active": float(run.status_field("active").mean()) if len(run.status) else 0.0,
         "commands": int(len(run.command_t)),
-        # sim time between a state and the recorder's receipt of its command: 0 in lockstep
-        # (time waits for the command), the stack's real latency in realtime mode
-        **_latency(run),
+        **loop_figures(run, dt),
         "plant": run.sim_diagnostics.get("plant"),
         "missed_commands": _sim_count(run, "missed"),
         "saturated_steps": _sim_count(run, "saturated"),

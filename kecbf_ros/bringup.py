@@ -27,7 +27,6 @@ RECORDED_TOPICS = {
     "franka/torque_command": "sensor_msgs/msg/JointState",
     "kecbf/status": "std_msgs/msg/Float64MultiArray",
     "franka/external_wrench": "geometry_msgs/msg/WrenchStamped",
-    "franka/external_joint_torques": "sensor_msgs/msg/JointState",
     "sim/ground_truth": "std_msgs/msg/Float64MultiArray",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
@@ -172,13 +171,20 @@ def _ros_value(value) -> str:
     return str(value)
 
 
+def uses_sim_time(opts: RunOptions, node: str) -> bool:
+    """Which clock each node of the run keeps. Lockstep: the sim's time (/clock), for the
+    filter's staleness checks and the recorder's log times; the controller only needs the
+    stamps. Realtime: the wall clock, as on a robot: the sim stamps its states with it and
+    publishes no /clock, so no node spends a callback per step on it."""
+    return opts.mode == "lockstep" and node in ("safety_filter", "recorder")
+
+
 def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
     """The ``--ros-args`` of each node of the run."""
     cfg = config_dir()
 
     def ros_args(params_file: str, params: dict, remaps: dict | None = None) -> list[str]:
-        args = ["--ros-args", "--params-file", str(cfg / params_file),
-                "-p", "use_sim_time:=true"]
+        args = ["--ros-args", "--params-file", str(cfg / params_file)]
         for k, v in params.items():
             args += ["-p", f"{k}:={_ros_value(v)}"]
         for a, b in (remaps or {}).items():
@@ -188,20 +194,24 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
     spec = opts.spec
     subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
     sim_params = dict(spec.sim, mode=opts.mode, duration=opts.length,
-                      wait_for_subscribers=subscribers)
+                      wait_for_subscribers=subscribers,
+                      clock="sim" if opts.mode == "lockstep" else "wall")
     sim_params.setdefault("scenario", "none")
     if opts.scenario == "power_injection":
         sim_params["power"] = float(opts.power)
     sim_params.update(opts.overrides.get("sim", {}))
     sim_params["use_sim_time"] = False  # the sim owns the clock
+    controller = {**spec.controller, "use_sim_time": uses_sim_time(opts, "impedance_controller"),
+                  **opts.overrides.get("controller", {})}
     args = {
         "franka_sim": ros_args("sim.yaml", sim_params),
         "impedance_controller": ros_args(
-            "controller.yaml", {**spec.controller, **opts.overrides.get("controller", {})},
+            "controller.yaml", controller,
             {"kecbf/nominal_torque": "franka/torque_command"} if opts.filter == "none" else None),
     }
     if opts.filter != "none":
-        args["safety_filter"] = ros_args("filter.yaml", filter_parameters(opts))
+        args["safety_filter"] = ros_args("filter.yaml", {
+            "use_sim_time": uses_sim_time(opts, "safety_filter"), **filter_parameters(opts)})
     return args
 
 
@@ -363,8 +373,7 @@ def run_scenario(opts: RunOptions) -> dict:
     rclpy.init(context=context)
     executor = make_executor(context)
     recorder = BagRecorder(bag_path, RECORDED_TOPICS, context=context,
-                           parameter_overrides=[rclpy.parameter.Parameter("use_sim_time",
-                                                                          value=True)])
+                           sim_time=uses_sim_time(opts, "recorder"))
     executor.add_node(recorder)
     group = ProcessGroup(out / "logs")
     wall_start = time.monotonic()
@@ -448,7 +457,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
             raise RunError(f"the run took longer than {wall_limit:.0f} s of wall time")
         if time.monotonic() > next_report:
             next_report = time.monotonic() + 2.0
-            t = recorder.get_clock().now().nanoseconds * 1e-9
+            t = recorder.counts.get("sim/ground_truth", 0) * 1e-3  # one per 1 ms step
             _print(opts, f"  ... t = {t:5.2f} / {opts.length:g} s sim")
 
 

@@ -66,7 +66,6 @@ def cmd_experiments(a) -> int:
 def cmd_record(a) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
 
     from .recorder import BagRecorder
 
@@ -74,7 +73,7 @@ def cmd_record(a) -> int:
         raise KecbfError("kecbf record: name topics or give --all")
     rclpy.init()
     recorder = BagRecorder(a.output, a.topics, all_topics=a.all, compression=a.compression,
-                           parameter_overrides=[Parameter("use_sim_time", value=a.use_sim_time)])
+                           sim_time=a.use_sim_time)
     executor = SingleThreadedExecutor()
     executor.add_node(recorder)
     print(f"kecbf record: writing {a.output} ({'all topics' if a.all else ', '.join(a.topics)})"

@@ -23,7 +23,13 @@ from .impedance import (
     SquareWave,
 )
 from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
-from .ros_io import CONTROL_QOS, JointOrder, joint_state, stamp_to_sec
+from .ros_io import (
+    CONTROL_INPUT_QOS,
+    CONTROL_QOS,
+    JointOrder,
+    JointStateWriter,
+    stamp_to_sec,
+)
 from .spinning import print_help_if_asked, run_node
 
 
@@ -65,9 +71,12 @@ class ImpedanceControllerNode(Node):
                                v("square_start"))
         self.setpoint_filter = SetpointFilter(v("setpoint_filter"))
         self.order = JointOrder(PANDA_JOINTS)
+        self._writer = JointStateWriter(PANDA_JOINTS)
+        self._t0: float | None = None  # stamp of the first state [s]: the wave's time origin
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
         self.pub = self.create_publisher(JointState, "kecbf/nominal_torque", CONTROL_QOS)
-        self.create_subscription(JointState, "franka/joint_states", self._on_state, CONTROL_QOS)
+        self.create_subscription(JointState, "franka/joint_states", self._on_state,
+                                 CONTROL_INPUT_QOS)
         self.create_subscription(PoseStamped, "impedance/equilibrium_pose", self._on_pose, 10)
 
     def _on_pose(self, msg: PoseStamped) -> None:
@@ -96,7 +105,11 @@ class ImpedanceControllerNode(Node):
         except InvalidInput as err:
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
             return
-        t = stamp_to_sec(msg.header.stamp)
+        # time since the first state: the robot's stamps may be sim time or its wall clock
+        stamp = stamp_to_sec(msg.header.stamp)
+        if self._t0 is None:
+            self._t0 = stamp
+        t = stamp - self._t0
         if not self.setpoint_filter.started:  # the equilibrium starts where the robot is
             self.setpoint_filter.reset(t, *self.model.ee_pose(q))
         position, rotation = self.setpoint_filter.update(t, *self.target(t))
@@ -104,7 +117,7 @@ class ImpedanceControllerNode(Node):
             u = self.controller.torque(q, dq, position, rotation)
         else:
             u = np.zeros(self.model.dof)
-        self.pub.publish(joint_state(PANDA_JOINTS, msg.header.stamp, effort=u))
+        self.pub.publish(self._writer.fill(msg.header.stamp, effort=u))
 
 
 def main(args=None) -> int:

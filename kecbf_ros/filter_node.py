@@ -29,16 +29,17 @@ from .energy_filter import (
 from .errors import InvalidInput, InvalidParameter
 from .robot_model import PANDA_JOINTS, ArmModel
 from .ros_io import (
+    CONTROL_INPUT_QOS,
     CONTROL_QOS,
     STATUS_FIELDS,
     JointOrder,
+    JointStateWriter,
+    LabelledArrayWriter,
     diagnostics,
     float_array,
-    joint_state,
-    labelled_array,
     ns_to_stamp,
     stamp_to_ns,
-    status_message,
+    status_values,
 )
 from .spinning import print_help_if_asked, run_node
 
@@ -115,14 +116,17 @@ class SafetyFilterNode(Node):
         nominal_type = JointState if self._value("nominal_msg_type") == "JointState" \
             else Float64MultiArray
         self._command_is_joint_state = self._value("command_msg_type") == "JointState"
+        self._command_writer = JointStateWriter(self.joint_names)
+        self._status_writer = LabelledArrayWriter(STATUS_FIELDS)
         self.cmd_pub = self.create_publisher(
             JointState if self._command_is_joint_state else Float64MultiArray,
             "franka/torque_command", CONTROL_QOS)
         self.status_pub = self.create_publisher(Float64MultiArray, "kecbf/status", CONTROL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(JointState, "franka/joint_states", self._on_state, CONTROL_QOS)
+        self.create_subscription(JointState, "franka/joint_states", self._on_state,
+                                 CONTROL_INPUT_QOS)
         self.create_subscription(nominal_type, "kecbf/nominal_torque", self._on_nominal,
-                                 CONTROL_QOS)
+                                 CONTROL_INPUT_QOS)
         # The external-load topics cost CPU at 1 kHz: subscribed once aware mode needs them.
         self._external_subscriptions = {}
         self._subscribe_external()
@@ -136,11 +140,13 @@ class SafetyFilterNode(Node):
             return
         if self._external_input == "wrench" and "wrench" not in self._external_subscriptions:
             self._external_subscriptions["wrench"] = self.create_subscription(
-                WrenchStamped, "franka/external_wrench", self._on_wrench, CONTROL_QOS)
+                WrenchStamped, "franka/external_wrench", self._on_wrench,
+                CONTROL_INPUT_QOS)
         if self._external_input == "joint_torques" and \
                 "joint_torques" not in self._external_subscriptions:
             self._external_subscriptions["joint_torques"] = self.create_subscription(
-                JointState, "franka/external_joint_torques", self._on_ext_torque, CONTROL_QOS)
+                JointState, "franka/external_joint_torques", self._on_ext_torque,
+                CONTROL_INPUT_QOS)
 
     # --- parameters -----------------------------------------------------------------
     def _value(self, name):
@@ -325,12 +331,11 @@ class SafetyFilterNode(Node):
             faults.append(f"{result.status}: most braking torque in the box")
         self._fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
         self._publish(state_ns, result.torque)
-        self.status_pub.publish(status_message(state_ns * 1e-9, result))
+        self.status_pub.publish(self._status_writer.fill(status_values(state_ns * 1e-9, result)))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
         if self._command_is_joint_state:
-            self.cmd_pub.publish(joint_state(self.joint_names, ns_to_stamp(stamp_ns),
-                                             effort=torque))
+            self.cmd_pub.publish(self._command_writer.fill(ns_to_stamp(stamp_ns), effort=torque))
         else:
             self.cmd_pub.publish(float_array(torque))
 
@@ -341,7 +346,7 @@ class SafetyFilterNode(Node):
         params = self.filter.params
         _, q, dq = self._state
         energy = self.model.kinetic_energy(q, dq)
-        self.status_pub.publish(labelled_array(STATUS_FIELDS, (
+        self.status_pub.publish(self._status_writer.fill((
             stamp_ns * 1e-9, energy, params.k_max, params.k_max - energy, 0.0, 0.0, 0.0, 0.0,
             0.0, params.gamma)))
 

@@ -105,8 +105,7 @@ class CartesianImpedance:
     def torque(self, q: np.ndarray, dq: np.ndarray, position: np.ndarray,
                rotation: np.ndarray) -> np.ndarray:
         g = self.gains
-        J = self.model.ee_jacobian(q)
-        p, R = self.model.ee_pose(q)
+        J, p, R = self.model.ee_jacobian_and_pose(q)
         twist = J @ dq
         error = np.concatenate((position - p, pin.log3(rotation @ R.T)))
         wrench = np.concatenate((
@@ -114,7 +113,11 @@ class CartesianImpedance:
             g.rotational_stiffness * error[3:] - g.rotational_damping * twist[3:],
         ))
         tau_task = J.T @ wrench
-        projector = np.eye(self.model.dof) - J.T @ np.linalg.pinv(J.T)
-        tau_null = projector @ (g.nullspace_stiffness * (self.q_home - q)
-                                - g.nullspace_damping * dq)
+        # null-space projector I - J^T J^T#, with J^T# = (J J^T)^-1 J for a full-rank J:
+        # a 6x6 solve instead of an SVD of J^T (the same matrix away from singularities)
+        tau_ns = g.nullspace_stiffness * (self.q_home - q) - g.nullspace_damping * dq
+        try:
+            tau_null = tau_ns - J.T @ np.linalg.solve(J @ J.T, J @ tau_ns)
+        except np.linalg.LinAlgError:
+            tau_null = tau_ns - J.T @ (np.linalg.pinv(J.T) @ tau_ns)
         return tau_task + tau_null

@@ -1,12 +1,19 @@
 """Record topics into an MCAP bag (``kecbf record``) and play them back (``kecbf play``).
 
-The recorder subscribes with ``raw=True``: messages stay CDR bytes on the hot path and go
-straight into the bag. Log time is the node's clock at reception (sim time when
-``use_sim_time``), publish time the wall clock. A chunk is closed at least every
+The recorder works like rosbag2's: it takes serialized CDR bytes (no deserialization) and
+writes them as they are. It does not wake up for each message: its subscriptions belong to
+an inner node that no executor spins, and a timer takes everything queued every
+``poll_period`` (on a 2-core machine a thread wake-up costs more than the message; the
+readers' queues hold far more than a period). Each message keeps the times DDS gave it:
+publish time = the publisher's source timestamp, log time = the reception time (wall
+clock), or with ``sim_time`` the sim time of the newest ``/clock`` received before it, as
+a recorder on the sim clock stamps it (taken raw like the rest: the node itself keeps the
+wall clock, so no callback runs per clock tick). A chunk is closed at least every
 ``flush_period`` seconds, so a SIGKILL loses at most that much (``kecbf recover`` saves
 the rest).
 """
 
+import struct
 import time
 from collections.abc import Iterable
 
@@ -17,10 +24,10 @@ from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from .bag import BagReader, BagWriter, message_class, normalize_type, offered_qos_yaml
-from .ros_io import CONTROL_QOS, ns_to_stamp
+from .ros_io import CONTROL_QOS, inbox_node, ns_to_stamp, take_all
 
-# Reliable like the stack's publishers (CONTROL_QOS), with a deep queue so a burst is
-# buffered rather than dropped.
+# Reliable like the stack's publishers (CONTROL_QOS), with a deep queue: a poll period's
+# messages, and a burst, wait in it rather than being dropped.
 RECORD_QOS = QoSProfile(depth=1000, reliability=CONTROL_QOS.reliability)
 
 GLOBAL_TOPICS = ("/clock", "/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static")
@@ -33,12 +40,20 @@ def bag_topic_name(name: str) -> str:
     return "/" + bare if "/" + bare in GLOBAL_TOPICS else bare
 
 
+def clock_stamp_ns(cdr: bytes) -> int:
+    """rosgraph_msgs/Clock in CDR: a 4-byte encapsulation header, then int32 sec and
+    uint32 nanosec (little endian, the only encoding rclpy publishes here)."""
+    sec, nanosec = struct.unpack_from("<iI", cdr, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
 class BagRecorder(Node):
     """Subscribes to topics (given, or all that appear with ``all_topics``) into a bag."""
 
     def __init__(self, path, topics: dict[str, str] | Iterable[str] = (),
                  all_topics: bool = False, compression: str = "zstd",
-                 flush_period: float = 1.0, node_name: str = "kecbf_recorder", **kwargs):
+                 flush_period: float = 1.0, poll_period: float = 0.01,
+                 sim_time: bool = False, node_name: str = "kecbf_recorder", **kwargs):
         super().__init__(node_name, **kwargs)
         self.writer = BagWriter(path, compression=compression)
         self.all_topics = all_topics
@@ -46,10 +61,18 @@ class BagRecorder(Node):
         self._wanted = set(self._typed) | (set() if isinstance(topics, dict) else set(topics))
         self._recorded = {}
         self.counts: dict[str, int] = {}
-        self._wall = Clock(clock_type=ClockType.SYSTEM_TIME)
+        # The subscriptions live on a node no executor spins: only poll() takes from them.
+        self._inbox = inbox_node(self, "inbox")
+        self.sim_time = sim_time
+        self._clock_sub = None
+        self._sim_now_ns = 0
+        if self.sim_time:  # the sim clock, raw: log times without a callback per tick
+            self._clock_sub = self._inbox.create_subscription(
+                ClockMsg, "/clock", lambda _: None, RECORD_QOS, raw=True)
         for topic, type_name in self._typed.items():
             self._subscribe(topic, type_name)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(poll_period, self.poll, clock=steady)
         self.create_timer(flush_period, self.writer.flush_chunk, clock=steady)
         if all_topics or len(self._recorded) < len(self._wanted):
             self.create_timer(0.2, self._discover, clock=steady)
@@ -69,17 +92,38 @@ class BagRecorder(Node):
         record_name = bag_topic_name(topic)
         self.writer.add_topic(record_name, type_name, offered_qos_yaml(depth=10))
         self.counts[record_name] = 0
+        self._recorded[record_name] = self._inbox.create_subscription(
+            message_class(type_name), record_name, lambda _: None, RECORD_QOS, raw=True)
 
-        def callback(data: bytes, topic=record_name) -> None:
-            self.writer.write(topic, data, self.get_clock().now().nanoseconds,
-                              self._wall.now().nanoseconds)
+    def poll(self) -> int:
+        """Write everything received since the last poll, in reception order; returns the
+        number of messages written."""
+        arrivals = []
+        for topic, sub in self._recorded.items():
+            arrivals += [(info["received_timestamp"], topic, data, info)
+                         for data, info in take_all(sub)]
+        if self._clock_sub is not None:
+            arrivals += [(info["received_timestamp"], None, data, info)
+                         for data, info in take_all(self._clock_sub)]
+        arrivals.sort(key=lambda a: a[0])
+        written = 0
+        for received, topic, data, info in arrivals:
+            if topic is None:
+                self._sim_now_ns = clock_stamp_ns(data)
+                continue
+            self.writer.write(topic, data, self._sim_now_ns if self.sim_time else received,
+                              info["source_timestamp"])
             self.counts[topic] += 1
-
-        self._recorded[record_name] = self.create_subscription(
-            message_class(type_name), record_name, callback, RECORD_QOS, raw=True)
+            written += 1
+        return written
 
     def close(self) -> None:
+        self.poll()
         self.writer.close()
+
+    def destroy_node(self):
+        self._inbox.destroy_node()
+        return super().destroy_node()
 
 
 class BagPlayer(Node):

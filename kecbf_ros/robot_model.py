@@ -106,6 +106,16 @@ class ArmModel:
         )
         return J[:, self._index]
 
+    def ee_jacobian_and_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``ee_jacobian(q)`` and ``ee_pose(q)`` from one forward kinematics pass."""
+        qm = self._to_model(q)
+        pin.computeJointJacobians(self.model, self.data, qm)  # includes forward kinematics
+        pin.updateFramePlacement(self.model, self.data, self._ee_id)
+        J = pin.getFrameJacobian(self.model, self.data, self._ee_id,
+                                 pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        placement = self.data.oMf[self._ee_id]
+        return J[:, self._index], placement.translation.copy(), placement.rotation.copy()
+
     def ee_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position [m], shape (3,), and rotation matrix, shape (3, 3), in base."""
         pin.framesForwardKinematics(self.model, self.data, self._to_model(q))

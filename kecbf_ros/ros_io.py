@@ -1,6 +1,7 @@
 """Message <-> numpy conversion shared by the nodes. Thin on purpose: no math here."""
 
 import math
+from array import array
 from collections.abc import Sequence
 
 import numpy as np
@@ -12,10 +13,15 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from .errors import InvalidInput
 
-# 1 kHz control topics: reliable (lockstep must not lose a command), shallow queue so a
-# slow reader gets the newest data rather than a backlog.
+# 1 kHz control topics: reliable (lockstep must not lose a command). Publishers keep ten
+# samples for their reliable readers (the recorder); the control loop's own readers keep
+# only the newest: a late reader computes from the newest state, not from a backlog of
+# states that are already stale (in realtime, a backlog feeds on itself: every stale state
+# answered costs the CPU the next one needed).
 CONTROL_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
+CONTROL_INPUT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                               history=HistoryPolicy.KEEP_LAST)
 
 STATUS_FIELDS = (
     "stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal", "safety_power",
@@ -24,6 +30,29 @@ STATUS_FIELDS = (
 # Fields are only ever appended, never reordered (INTERFACE.md).
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")
+
+
+def take_all(subscription, raw: bool = True) -> list[tuple[object, dict]]:
+    """Every message queued on a subscription nobody spins: (message, or its CDR bytes when
+    ``raw``; message info with ``source_timestamp`` and ``received_timestamp`` [ns, wall
+    clock]). Taking in batches is how a process avoids a thread wake-up per message.
+    rclpy has no public call for it: this is what its executors do
+    (``Executor._take_subscription``); test_ros_io checks the call and its fields, so a
+    change in rclpy fails there first."""
+    taken = []
+    with subscription.handle:
+        while (item := subscription.handle.take_message(subscription.msg_type, raw)) \
+                is not None:
+            taken.append(item)
+    return taken
+
+
+def inbox_node(node, name: str):
+    """A node for subscriptions that only ``take_all`` reads: no executor spins it."""
+    from rclpy.node import Node
+
+    return Node(f"{node.get_name()}_{name}", namespace=node.get_namespace(),
+                context=node.context, start_parameter_services=False)
 
 
 def stamp_to_ns(stamp: Time) -> int:
@@ -99,6 +128,44 @@ def joint_state(names: Sequence[str], stamp: Time, position=None, velocity=None,
     return msg
 
 
+def _doubles(values) -> array:
+    """float64[] field value: generated messages take an ``array('d')`` without checking
+    each element (a list of floats is checked one by one)."""
+    return array("d", np.asarray(values, dtype=np.float64).tobytes())
+
+
+class JointStateWriter:
+    """One JointState reused for every publication at 1 kHz: the names are set once and the
+    arrays assigned as ``array('d')`` (a fresh message with lists costs 4x as much)."""
+
+    def __init__(self, names: Sequence[str]):
+        self.msg = JointState()
+        self.msg.name = list(names)
+
+    def fill(self, stamp: Time, position=None, velocity=None, effort=None) -> JointState:
+        msg = self.msg
+        msg.header.stamp = stamp
+        msg.position = _doubles(position) if position is not None else array("d")
+        msg.velocity = _doubles(velocity) if velocity is not None else array("d")
+        msg.effort = _doubles(effort) if effort is not None else array("d")
+        return msg
+
+
+class LabelledArrayWriter:
+    """A Float64MultiArray with a fixed labelled layout, reused for every publication."""
+
+    def __init__(self, labels: Sequence[str]):
+        self.msg = labelled_array(labels, [0.0] * len(labels))
+        self.size = len(labels)
+
+    def fill(self, values) -> Float64MultiArray:
+        data = _doubles(values)
+        if len(data) != self.size:
+            raise ValueError(f"{len(data)} values for {self.size} labelled fields")
+        self.msg.data = data
+        return self.msg
+
+
 def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64MultiArray:
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=",".join(labels), size=len(labels),
@@ -107,12 +174,16 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
     return msg
 
 
+def status_values(stamp_s: float, result) -> tuple[float, ...]:
+    """The kecbf/status fields (STATUS_FIELDS) of one FilterResult."""
+    return (stamp_s, result.kinetic_energy, result.k_max, result.h, result.psi_nominal,
+            result.safety_power, result.external_power, float(result.active),
+            result.solve_time_us, result.gamma)
+
+
 def status_message(stamp_s: float, result) -> Float64MultiArray:
     """kecbf/status of one FilterResult; fields STATUS_FIELDS."""
-    return labelled_array(STATUS_FIELDS, (
-        stamp_s, result.kinetic_energy, result.k_max, result.h, result.psi_nominal,
-        result.safety_power, result.external_power, float(result.active),
-        result.solve_time_us, result.gamma))
+    return labelled_array(STATUS_FIELDS, status_values(stamp_s, result))
 
 
 def float_array(values) -> Float64MultiArray:

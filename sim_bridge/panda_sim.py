@@ -226,6 +226,7 @@ class PandaSim:
         self._rng = np.random.default_rng(cfg.seed)
         self._wrench_filtered = np.zeros(6)
         self._renderer = None
+        self._jacobian = None
         self.reset()
 
     def _decorate(self, spec: "mujoco.MjSpec") -> None:
@@ -262,6 +263,7 @@ class PandaSim:
         self.loads = ExternalLoads()
         self._wrench_filtered = np.zeros(6)
         mujoco.mj_forward(self.model, self.data)
+        self._jacobian = None
         for disturbance in self.disturbances:
             disturbance.reset(self)
         self.refresh_loads()
@@ -314,11 +316,14 @@ class PandaSim:
         return self.data.xpos[self._ee_body].copy()
 
     def ee_jacobian(self) -> np.ndarray:
-        """(6, n) Jacobian at the end-effector point, base axes (rows v then w)."""
-        jacp = np.zeros((3, self.model.nv))
-        jacr = np.zeros((3, self.model.nv))
-        mujoco.mj_jac(self.model, self.data, jacp, jacr, self.ee_position(), self._ee_body)
-        return np.vstack((jacp, jacr))[:, self._vadr]
+        """(6, n) Jacobian at the end-effector point, base axes (rows v then w); computed once
+        per state (every step needs it three times)."""
+        if self._jacobian is None:
+            jacp = np.zeros((3, self.model.nv))
+            jacr = np.zeros((3, self.model.nv))
+            mujoco.mj_jac(self.model, self.data, jacp, jacr, self.ee_position(), self._ee_body)
+            self._jacobian = np.vstack((jacp, jacr))[:, self._vadr]
+        return self._jacobian.copy()
 
     def ee_velocity(self) -> np.ndarray:
         """End-effector linear velocity [m/s] in base."""
@@ -390,6 +395,7 @@ class PandaSim:
         info = StepInfo(applied_torque=limited.copy(), saturated=saturated,
                         rate_limited=rate_limited)
         mujoco.mj_step(self.model, self.data)
+        self._jacobian = None
         self.refresh_loads()
         return info
 

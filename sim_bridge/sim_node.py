@@ -10,6 +10,7 @@ The sim drives its own loop and the executor, so it also runs composed in one pr
 import sys
 import time
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
@@ -22,14 +23,17 @@ from std_msgs.msg import Float64MultiArray
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 from kecbf_ros.robot_model import BASE_FRAME, PANDA_HOME, PANDA_JOINTS
 from kecbf_ros.ros_io import (
+    CONTROL_INPUT_QOS,
     CONTROL_QOS,
     GROUND_TRUTH_FIELDS,
     JointOrder,
+    JointStateWriter,
+    LabelledArrayWriter,
     diagnostics,
-    joint_state,
-    labelled_array,
+    inbox_node,
     ns_to_stamp,
     stamp_to_ns,
+    take_all,
 )
 from kecbf_ros.spinning import print_help_if_asked, run_node
 
@@ -96,10 +100,21 @@ class FrankaSimNode(Node):
         P("wait_for_subscribers", 0, d(description="lockstep: joint_states subscribers to wait "
                                                    "for before the first step", read_only=True))
         P("start_timeout", 30.0, d(description="wall time to wait for them [s]", read_only=True))
+        P("clock", "sim", d(description="'sim': stamps are sim time and /clock is published "
+                                        "(nodes use use_sim_time); 'wall' (realtime only): "
+                                        "stamps are this node's clock at each step, as a "
+                                        "robot stamps its states, and no /clock",
+                            read_only=True))
 
         v = self._value
         if v("mode") not in ("lockstep", "realtime"):
             raise InvalidParameter("mode", v("mode"), "'lockstep' or 'realtime'")
+        if v("clock") not in ("sim", "wall"):
+            raise InvalidParameter("clock", v("clock"), "'sim' or 'wall'")
+        if v("clock") == "wall" and v("mode") != "realtime":
+            raise InvalidParameter("clock", "wall", "'sim' in lockstep (wall stamps need a "
+                                                    "sim that keeps the wall clock's pace)")
+        self.wall_clock = v("clock") == "wall"
         if v("scenario") not in SCENARIOS:
             raise InvalidParameter("scenario", v("scenario"), f"one of {list(SCENARIOS)}")
         self.mode = v("mode")
@@ -123,12 +138,24 @@ class FrankaSimNode(Node):
         self.order = JointOrder(PANDA_JOINTS)
         self.step_index = 0
         self.stats = dict(steps=0, missed=0, refused=0, stale_commands=0, overruns=0,
-                          watchdog_violations=0, saturated=0, rate_limited=0)
+                          watchdog_violations=0, saturated=0, rate_limited=0,
+                          fresh_commands=0)
         self._pending = None  # lockstep: the command for the current step
         self._refused_current = False
         self._diag_due = 0.0
+        # state stamp [ns] -> (step index, wall clock at publication [ns]), newest states
+        self._published: dict[int, tuple[int, float]] = {}
+        self._latencies: list[float] = []  # [s] state publication -> its command's arrival
+        self._command_step = -1  # step index of the state the held command answers
+        self._stamp_ns = 0  # stamp of the newest published state
+        self._publish_ext_tau = True  # rechecked with the diagnostics: only when subscribed
+        self._state_writer = JointStateWriter(self.sim.joint_names)
+        self._ext_tau_writer = JointStateWriter(self.sim.joint_names)
+        self._truth_writer = LabelledArrayWriter(GROUND_TRUTH_FIELDS)
+        self._wrench_msg = WrenchStamped()
+        self._wrench_msg.header.frame_id = BASE_FRAME
 
-        self.clock_pub = self.create_publisher(Clock, "/clock", 10)
+        self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, "/clock", 10)
         self.state_pub = self.create_publisher(JointState, "franka/joint_states", CONTROL_QOS)
         self.wrench_pub = self.create_publisher(WrenchStamped, "franka/external_wrench",
                                                 CONTROL_QOS)
@@ -137,32 +164,50 @@ class FrankaSimNode(Node):
         self.truth_pub = self.create_publisher(Float64MultiArray, "sim/ground_truth",
                                                CONTROL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(JointState, "franka/torque_command", self._on_command,
-                                 CONTROL_QOS)
+        if self.mode == "lockstep":  # wake up for the command: time waits for it
+            self._command_inbox = None
+            self.create_subscription(JointState, "franka/torque_command", self._on_command,
+                                     CONTROL_INPUT_QOS)
+        else:  # taken at each tick: the robot applies the newest command at its own pace
+            self._command_inbox = inbox_node(self, "commands")
+            self._command_sub = self._command_inbox.create_subscription(
+                JointState, "franka/torque_command", lambda _: None, CONTROL_INPUT_QOS)
         self.create_subscription(WrenchStamped, "sim/applied_wrench", self._on_applied_wrench,
                                  10)
 
     def _value(self, name):
         return self.get_parameter(name).value
 
+    def destroy_node(self):
+        if self._command_inbox is not None:
+            self._command_inbox.destroy_node()
+        return super().destroy_node()
+
     # --- inputs ---------------------------------------------------------------------
-    def _on_command(self, msg: JointState) -> None:
+    def _on_command(self, msg: JointState, received_ns: int | None = None) -> None:
+        """A torque command; ``received_ns``: when DDS received it [ns, wall clock]."""
+        stamp = stamp_to_ns(msg.header.stamp)
         try:
             u = self.sim.check_command(self.order.field(msg, "effort"))
         except InvalidInput as err:
             self.stats["refused"] += 1
             self.get_logger().warning(f"refused torque command: {err}",
                                       throttle_duration_sec=1.0)
-            if stamp_to_ns(msg.header.stamp) == self._now_ns():
+            if stamp == self._stamp_ns:
                 self._refused_current = True
             return
+        answered = self._published.pop(stamp, None)
+        if answered is not None:  # the first command answering one of our states
+            received_ns = time.time_ns() if received_ns is None else received_ns
+            self._latencies.append((received_ns - answered[1]) * 1e-9)
         if self.mode == "lockstep":
-            if stamp_to_ns(msg.header.stamp) == self._now_ns():
+            if stamp == self._stamp_ns:
                 self._pending = u
             else:
                 self.stats["stale_commands"] += 1
         else:
             self.watchdog.accept(u, self.sim.time)
+            self._command_step = answered[0] if answered is not None else -1
 
     def _on_applied_wrench(self, msg: WrenchStamped) -> None:
         f, t = msg.wrench.force, msg.wrench.torque
@@ -173,27 +218,35 @@ class FrankaSimNode(Node):
 
     # --- outputs --------------------------------------------------------------------
     def _now_ns(self) -> int:
+        """The stamp of the state now: sim time, or (clock 'wall') this node's clock."""
+        if self.wall_clock:
+            return self.get_clock().now().nanoseconds
         return int(round(self.sim.time * 1e9))
 
     def publish_state(self) -> None:
-        stamp = ns_to_stamp(self._now_ns())
-        self.clock_pub.publish(Clock(clock=stamp))
+        """The state first (the controller and the filter wait for it), then the rest."""
         sim = self.sim
-        self.state_pub.publish(joint_state(sim.joint_names, stamp, sim.q, sim.dq,
-                                           sim.applied_torque))
+        self._stamp_ns = self._now_ns()
+        stamp = ns_to_stamp(self._stamp_ns)
+        if self.clock_pub is not None:
+            self.clock_pub.publish(Clock(clock=stamp))
+        self.state_pub.publish(self._state_writer.fill(stamp, sim.q, sim.dq, sim.applied_torque))
+        self._published[self._stamp_ns] = (self.step_index, time.time_ns())
+        if len(self._published) > 64:  # states nobody answered
+            del self._published[next(iter(self._published))]
         w = sim.wrench_estimate()
-        msg = WrenchStamped()
+        msg = self._wrench_msg
         msg.header.stamp = stamp
-        msg.header.frame_id = BASE_FRAME
         (msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z,
          msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z) = (float(x) for x in w)
         self.wrench_pub.publish(msg)
-        self.ext_tau_pub.publish(joint_state(sim.joint_names, stamp,
-                                             effort=sim.external_joint_torque_estimate()))
+        if self._publish_ext_tau:
+            self.ext_tau_pub.publish(self._ext_tau_writer.fill(
+                stamp, effort=sim.external_joint_torque_estimate()))
         external, unmodelled = sim.powers()
-        self.truth_pub.publish(labelled_array(GROUND_TRUTH_FIELDS, (
-            sim.time, sim.kinetic_energy(), external, unmodelled, sim.rotor_kinetic_energy(),
-            sim.friction_power())))
+        self.truth_pub.publish(self._truth_writer.fill((
+            self._stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
+            sim.rotor_kinetic_energy(), sim.friction_power())))
 
     def publish_diagnostics(self) -> None:
         if self.watchdog.violated:
@@ -204,11 +257,17 @@ class FrankaSimNode(Node):
                                   "refused commands"
         else:
             level, text = "OK", f"{self.mode} at t = {self.sim.time:.3f} s"
+        latency = np.array(self._latencies[-100_000:]) * 1e3
         values = dict(self.stats, sim_time=self.sim.time, mode=self.mode,
-                      plant=self.sim.config.plant,
-                      kinetic_energy=self.sim.kinetic_energy())
+                      plant=self.sim.config.plant, clock="wall" if self.wall_clock else "sim",
+                      kinetic_energy=self.sim.kinetic_energy(),
+                      command_latency_ms_p50=float(np.percentile(latency, 50))
+                      if len(latency) else float("nan"),
+                      command_latency_ms_p99=float(np.percentile(latency, 99))
+                      if len(latency) else float("nan"))
         self.diag_pub.publish(diagnostics("franka_sim: MuJoCo Panda (FCI)",
                                           ns_to_stamp(self._now_ns()), level, text, values))
+        self._publish_ext_tau = self.ext_tau_pub.get_subscription_count() > 0
 
     # --- the loop -------------------------------------------------------------------
     def _step(self, command) -> None:
@@ -234,11 +293,28 @@ class FrankaSimNode(Node):
             while time.monotonic() < settle:
                 executor.spin_once(timeout_sec=0.05)
 
+    def _wait_for_tick(self, executor, tick: float, shared_executor: bool) -> float:
+        """Realtime: wait until ``tick`` (perf_counter [s]); returns the time left then [s]
+        (negative: late). Alone in its process the sim sleeps and takes the commands at the
+        tick (no wake-up per command; its other callbacks, rare, run every 10 ticks);
+        composed, it spins the executor meanwhile, for the other nodes."""
+        if shared_executor:
+            while (remaining := tick - time.perf_counter()) > 0:
+                executor.spin_once(timeout_sec=remaining)
+            return remaining
+        if self.step_index % 10 == 0:
+            executor.spin_once(timeout_sec=0.0)
+        remaining = tick - time.perf_counter()
+        if remaining > 0:
+            time.sleep(remaining)
+        return remaining
+
     def run(self, executor) -> None:
         """Step until ``duration`` (sim time) or shutdown."""
         duration = self._value("duration")
         dt = self.sim.config.timestep
         lockstep_timeout = self._value("lockstep_timeout")
+        shared_executor = len(executor.get_nodes()) > 1  # composed with other nodes
         self.wait_for_peers(executor)
         next_tick = time.perf_counter()
         while rclpy.ok(context=self.context) and (
@@ -257,19 +333,21 @@ class FrankaSimNode(Node):
                     self.stats["missed"] += 1
                     self.watchdog.command_for(self.sim.time)  # keeps the violation count
                 else:
+                    self.stats["fresh_commands"] += 1
                     self.watchdog.accept(command, self.sim.time)
                     self.watchdog.command_for(self.sim.time)
             else:
                 next_tick += dt
-                while True:
-                    remaining = next_tick - time.perf_counter()
-                    if remaining <= 0:
-                        break
-                    executor.spin_once(timeout_sec=remaining)
+                remaining = self._wait_for_tick(executor, next_tick, shared_executor)
                 if -remaining > 0.005:  # more than 5 ms behind: count it, do not catch up
                     self.stats["overruns"] += 1
                     next_tick = time.perf_counter()
+                for msg, info in take_all(self._command_sub, raw=False):
+                    self._on_command(msg, info["received_timestamp"])
                 command = self.watchdog.command_for(self.sim.time)
+                # fresh: it answers the newest state or the one before
+                if command is not None and self._command_step >= self.step_index - 1:
+                    self.stats["fresh_commands"] += 1
             self._step(command)
             if time.monotonic() >= self._diag_due:
                 self._diag_due = time.monotonic() + 0.1
