@@ -1,8 +1,22 @@
-"""``kecbf bench``: what a step costs. Filter core latency per solver (the part of the 1 ms
-budget the math takes) and the stack's lockstep throughput, processes vs composed."""
+"""``kecbf bench``: what a step costs, and how well the stack keeps the robot's loop.
+
+- ``filter_step``: the filter core alone (mass matrix + solve) per solver [us].
+- ``filter_vs_relay``: one probe sends the same state + nominal pairs on a 1 kHz wall-clock
+  schedule to a ``safety_filter`` process and to a bare relay process (nominal copied to
+  command), in the same run, and times state -> command for each: the ratio is what the
+  filter node costs beyond DDS itself.
+- ``stack_lockstep``: lockstep throughput of the step scenario, processes and composed.
+- ``stack_realtime``: the realtime step scenario, three processes + recorder: the
+  summary's realtime_factor, command latency and fresh_command_fraction.
+
+Timings on a shared machine are noisy: compare ratios measured in one run.
+"""
 
 import json
+import os
 import platform
+import subprocess
+import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -11,7 +25,7 @@ import numpy as np
 
 from .bringup import RunOptions, run_scenario
 from .energy_filter import EnergyFilter, FilterParams
-from .robot_model import PANDA_HOME, ArmModel
+from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
 
 
 def filter_latency(samples: int) -> dict:
@@ -37,6 +51,132 @@ def filter_latency(samples: int) -> dict:
     return out
 
 
+def relay_main() -> None:
+    """``python -m kecbf_ros.bench relay``: the bare relay of ``filter_vs_relay``; it
+    subscribes like the filter (joint states and nominal) and copies nominal to command."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from .ros_io import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter
+    from .spinning import spin
+
+    rclpy.init()
+    node = Node("bare_relay")
+    writer = JointStateWriter(PANDA_JOINTS)
+    pub = node.create_publisher(JointState, "franka/torque_command", CONTROL_QOS)
+    node.create_subscription(JointState, "franka/joint_states", lambda m: None,
+                             CONTROL_INPUT_QOS)
+    node.create_subscription(JointState, "kecbf/nominal_torque", lambda m: pub.publish(
+        writer.fill(m.header.stamp, effort=m.effort)), CONTROL_INPUT_QOS)
+    try:
+        spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        rclpy.try_shutdown()
+
+
+def filter_vs_relay(steps: int) -> dict:
+    """State -> command latency [ms] of a safety_filter process and of a bare relay, timed
+    by one probe in the same run (the same states, the same schedule)."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from .ros_io import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter, ns_to_stamp, stamp_to_ns
+    from .spinning import make_executor
+
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    targets = {
+        # a state timeout of 1 s: the probe's schedule slips on a loaded machine, and this
+        # measures the filtering path, not the stale-state one
+        "filter": [sys.executable, "-m", "kecbf_ros.filter_node", "--ros-args", "-r",
+                   "__ns:=/bench_filter", "-p", "state_timeout:=1.0",
+                   "-p", "nominal_timeout:=1.0"],
+        "relay": [sys.executable, "-m", "kecbf_ros.bench", "relay", "--ros-args", "-r",
+                  "__ns:=/bench_relay"],
+    }
+    procs = {name: subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL)
+             for name, argv in targets.items()}
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node("bench_probe", context=context)
+    executor = make_executor(context)
+    executor.add_node(node)
+    sent: dict[int, float] = {}
+    got = {name: {} for name in targets}
+    pubs = {}
+    writer = JointStateWriter(PANDA_JOINTS)
+    for name in targets:
+        ns = f"/bench_{name}"
+        pubs[name] = (node.create_publisher(JointState, f"{ns}/franka/joint_states",
+                                            CONTROL_QOS),
+                      node.create_publisher(JointState, f"{ns}/kecbf/nominal_torque",
+                                            CONTROL_QOS))
+        node.create_subscription(
+            JointState, f"{ns}/franka/torque_command",
+            lambda m, name=name: got[name].setdefault(stamp_to_ns(m.header.stamp),
+                                                      time.perf_counter()),
+            CONTROL_INPUT_QOS)
+    try:
+        deadline = time.monotonic() + 60.0
+        while any(p.get_subscription_count() < 1 for pair in pubs.values() for p in pair) \
+                or any(node.count_publishers(f"/bench_{n}/franka/torque_command") < 1
+                       for n in targets):
+            if time.monotonic() > deadline:
+                raise RuntimeError("bench: the filter or the relay did not come up in 60 s")
+            executor.spin_once(timeout_sec=0.05)
+        settle = time.monotonic() + 1.0
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
+        q, dq = np.array(PANDA_HOME), np.full(7, 0.01)
+        tick = time.perf_counter()
+        start_ns = time.time_ns()
+        for k in range(steps):
+            stamp_ns = start_ns + k * 1_000_000
+            stamp = ns_to_stamp(stamp_ns)
+            sent[stamp_ns] = time.perf_counter()
+            for state_pub, nominal_pub in pubs.values():
+                state_pub.publish(writer.fill(stamp, q, dq, np.zeros(7)))
+                nominal_pub.publish(writer.fill(stamp, effort=np.zeros(7)))
+            tick += 1e-3
+            while (left := tick - time.perf_counter()) > 0:
+                executor.spin_once(timeout_sec=left)
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        for p in procs.values():
+            p.terminate()
+        for p in procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    out = {}
+    for name in targets:
+        lat = np.array([got[name][s] - sent[s] for s in sent if s in got[name]]) * 1e3
+        out[name] = {"answered": round(len(lat) / steps, 4),
+                     "p50_ms": round(float(np.percentile(lat, 50)), 3) if len(lat) else None,
+                     "p99_ms": round(float(np.percentile(lat, 99)), 3) if len(lat) else None}
+    if out["filter"]["p50_ms"] and out["relay"]["p50_ms"]:
+        out["p50_ratio_filter_to_relay"] = round(out["filter"]["p50_ms"]
+                                                 / out["relay"]["p50_ms"], 3)
+    return out
+
+
+LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50",
+             "command_latency_ms_p99", "fresh_command_fraction", "missed_commands",
+             "recorder_lost_messages", "max_kinetic_energy")
+
+
 def stack_throughput(out: Path, duration: float) -> dict:
     """Lockstep steps per wall second of the step scenario with the filter on."""
     result = {}
@@ -44,10 +184,15 @@ def stack_throughput(out: Path, duration: float) -> dict:
         name = "composed" if compose else "processes"
         s = run_scenario(RunOptions(scenario="step", duration=duration, compose=compose,
                                     out=str(out / name), progress=False, plots=False))
-        result[name] = {"steps": s["steps"], "wall_time_s": s["wall_time_s"],
-                        "steps_per_s": round(s["steps"] / s["wall_time_s"], 1),
-                        "missed_commands": s["missed_commands"]}
+        result[name] = {k: s[k] for k in LOOP_KEYS}
     return result
+
+
+def stack_realtime(out: Path, duration: float) -> dict:
+    """The realtime step scenario, three processes + recorder."""
+    s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
+                                out=str(out / "realtime"), progress=False, plots=False))
+    return {k: s[k] for k in LOOP_KEYS}
 
 
 def bench(out: Path, quick: bool = False) -> dict:
@@ -55,9 +200,15 @@ def bench(out: Path, quick: bool = False) -> dict:
     report = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": f"{platform.node()} {platform.machine()}, "
-                   f"{__import__('os').cpu_count()} cores, Python {platform.python_version()}",
+                   f"{os.cpu_count()} cores, Python {platform.python_version()}",
         "filter_step": filter_latency(200 if quick else 5000),
+        "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
+        "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),
     }
     (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
+
+
+if __name__ == "__main__" and sys.argv[1:2] == ["relay"]:
+    relay_main()

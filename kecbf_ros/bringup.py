@@ -144,6 +144,12 @@ class RunOptions:
         unknown = [n for n in self.overrides if n not in SET_NODES]
         if unknown:
             raise RunError(f"--set: unknown node {unknown[0]!r}; use one of {list(SET_NODES)}")
+        if self.compose and self.mode == "realtime":
+            raise RunError(
+                "--compose with --mode realtime: one Python thread cannot run the sim, the "
+                "controller, the filter and the recorder at 1 kHz on this machine (measured "
+                "2026-12-14: 0.47-0.53 x real time, and the recorder's queues overflowed); "
+                "run them as processes (drop --compose), or compose in lockstep")
         if self.filter == "none" and self.overrides.get("filter"):
             raise RunError("--set filter.*: this run has no filter (--filter none)")
         return self
@@ -413,6 +419,8 @@ def run_scenario(opts: RunOptions) -> dict:
                     steady_window=min(1.0, opts.length / 3)
                     if opts.scenario == "power_injection" else None),
         "wall_time_s": round(wall, 2),
+        # messages published while the recorder listened that are not in the bag
+        "recorder_lost_messages": sum(recorder.lost.values()),
         "bag": str(bag_path),
     }
     if opts.scenario == "power_injection":

@@ -31,6 +31,14 @@ import osqp
 import scipy.sparse as sp
 
 from .errors import InvalidInput, InvalidParameter
+from .sampled import (
+    CommandHistory,
+    SampledSolution,
+    SampledState,
+    predict,
+    sampled_state,
+    solve_sampled,
+)
 
 SOLVERS = ("closed_form", "osqp")
 PANDA_TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
@@ -58,6 +66,16 @@ class FilterParams:
     torque_limits: tuple[float, ...] = PANDA_TORQUE_LIMITS
     velocity_rate_limit: tuple[float, ...] = PANDA_VELOCITY_RATE_LIMITS
     gravity_compensated: bool = True
+    # [s] >= 0: how late the command acts after the state it answers (predictor, sampled.py)
+    command_delay: float = 0.0
+    # the hold-interval (discrete-time) condition over one control period (sampled.py)
+    hold_condition: bool = False
+    control_period: float = 0.001  # [s] > 0: the robot's cycle, the hold of each torque
+
+    @property
+    def sampled(self) -> bool:
+        """Any compensation on; off = the paper's filter, bit for bit."""
+        return self.hold_condition or self.command_delay > 0.0
 
     def validate(self, dof: int = 7) -> "FilterParams":
         """Return self, or raise InvalidParameter naming the first broken rule."""
@@ -67,6 +85,14 @@ class FilterParams:
             raise InvalidParameter("solver", self.solver, f"one of {list(SOLVERS)}")
         check_vector("torque_limits", self.torque_limits, dof, strictly_positive=True)
         check_vector("velocity_rate_limit", self.velocity_rate_limit, dof, strictly_positive=False)
+        if not _is_real(self.command_delay) or not math.isfinite(self.command_delay) or \
+                not 0.0 <= self.command_delay <= 1.0:
+            raise InvalidParameter("command_delay", self.command_delay,
+                                   "a number in [0, 1] [s], 0 = no delay assumed")
+        if not _is_real(self.control_period) or not math.isfinite(self.control_period) or \
+                not 0.0 < self.control_period <= 0.1:
+            raise InvalidParameter("control_period", self.control_period, "a number in "
+                                   "(0, 0.1] [s]")
         return self
 
     def with_changes(self, **changes) -> "FilterParams":
@@ -124,6 +150,12 @@ class FilterResult:
     solve_time_us: float
     gamma: float
     psi: float = 0.0  # Psi at the returned torque [W]
+    # compensation (sampled.py): the energy at the state the condition was imposed at [J]
+    # (the predicted one with a command delay), the delay assumed [s], and the energy a
+    # held torque adds within a period, per second [W] (0 with the hold condition off)
+    predicted_kinetic_energy: float = math.nan
+    command_delay: float = 0.0
+    hold_energy: float = 0.0
 
     @property
     def infeasible(self) -> bool:
@@ -311,7 +343,8 @@ class VelocityRateLimiter:
 class EnergyFilter:
     """The filter on an arm model: measurements in, FilterResult out.
 
-    Keeps the OSQP problem and the rate limiter between steps; stateless otherwise.
+    Keeps the OSQP problem, the rate limiter and the newest state's model terms between
+    steps; stateless otherwise.
     """
 
     def __init__(self, model, params: FilterParams | None = None):
@@ -319,6 +352,8 @@ class EnergyFilter:
         self.params = (params or FilterParams()).validate(model.dof)
         self.rate_limiter = VelocityRateLimiter(self.params.velocity_rate_limit)
         self._qp: OsqpEnergyQP | None = None
+        self._prepared = None  # (stamp, q, dq, dq rate-limited, D(q), g(q)) of one state
+        self.history = CommandHistory()  # what was sent: the predictor's input
 
     def set_params(self, params: FilterParams) -> None:
         """Swap in a new snapshot atomically (validated first)."""
@@ -331,6 +366,24 @@ class EnergyFilter:
         end-effector reference point."""
         return self.model.ee_jacobian(q).T @ wrench
 
+    def prepare(self, q: np.ndarray, dq: np.ndarray, stamp: float) -> None:
+        """What a state alone determines (rate-limited velocity, D(q), g(q)), computed when
+        the state arrives: the nominal answering it comes later, and then only the solve is
+        left. ``step`` with the same state reuses it. q [rad], dq [rad/s], stamp [s]."""
+        for name, v in (("q", q), ("dq", dq)):
+            if v.shape != (self.model.dof,) or not np.all(np.isfinite(v)):
+                raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
+        gravity = None if self.params.gravity_compensated else self.model.gravity(q)
+        self._prepared = (stamp, q.copy(), dq.copy(), self.rate_limiter(dq, stamp),
+                          self.model.mass_matrix(q), gravity)
+
+    def _prepared_for(self, q: np.ndarray, dq: np.ndarray, stamp: float):
+        p = self._prepared
+        if p is None or p[0] != stamp or not np.array_equal(p[1], q) or \
+                not np.array_equal(p[2], dq):
+            self.prepare(q, dq, stamp)
+        return self._prepared[3:]
+
     def step(
         self,
         q: np.ndarray,
@@ -342,22 +395,77 @@ class EnergyFilter:
     ) -> FilterResult:
         """Filter one command. q [rad], dq [rad/s], u_nom [Nm], stamp [s] of the state."""
         params = params or self.params
-        for name, v in (("q", q), ("dq", dq), ("u_nom", u_nom)):
-            if v.shape != (self.model.dof,) or not np.all(np.isfinite(v)):
-                raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
+        if u_nom.shape != (self.model.dof,) or not np.all(np.isfinite(u_nom)):
+            raise InvalidInput(f"u_nom must be {self.model.dof} finite numbers; got {u_nom!r}")
         if tau_ext_hat is not None and (
             tau_ext_hat.shape != (self.model.dof,) or not np.all(np.isfinite(tau_ext_hat))
         ):
             raise InvalidInput(f"tau_ext_hat must be {self.model.dof} finite numbers")
-        dq_limited = self.rate_limiter(dq, stamp)
-        mass = self.model.mass_matrix(q)
-        gravity = None if params.gravity_compensated else self.model.gravity(q)
+        dq_limited, mass, gravity = self._prepared_for(q, dq, stamp)
+        if params.gravity_compensated:
+            gravity = None
+        elif gravity is None:
+            gravity = self.model.gravity(q)
         if params.solver == "osqp" and self._qp is None:
             self._qp = OsqpEnergyQP(self.model.dof)
-        result = solve_energy_cbf(
-            dq_limited, mass, u_nom, params, tau_ext_hat=tau_ext_hat, gravity=gravity,
-            qp=self._qp,
-        )
+        if params.sampled and params.enabled:
+            result = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
+                                         tau_ext_hat, gravity)
+        else:
+            result = solve_energy_cbf(
+                dq_limited, mass, u_nom, params, tau_ext_hat=tau_ext_hat, gravity=gravity,
+                qp=self._qp,
+            )
         if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
-            return replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
+            result = replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
+        self.history.add(stamp, result.torque)
         return result
+
+    def _solve_sampled(self, q, dq, mass, u_nom, stamp, params, tau_ext_hat, gravity):
+        """The hold-interval condition and/or the delay predictor (sampled.py), with the
+        correction along the measured dq."""
+        start = time.perf_counter()
+        n = self.model.dof
+        limits = np.asarray(params.torque_limits, dtype=float)
+        tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
+        energy = kinetic_energy(dq, mass)
+        if params.command_delay > 0.0:
+            q_at, dq_at = predict(self.model, q, dq, stamp, params.command_delay, self.history,
+                                  params.command_delay, params.control_period, limits, tau_ext)
+            state = sampled_state(self.model, q_at, dq_at, params.command_delay)
+        else:
+            state = SampledState(q, dq, mass, np.linalg.inv(mass), self.model.coriolis(q, dq),
+                                 energy, 0.0)
+        hold = params.control_period if params.hold_condition else 0.0
+        speed_sq = float(dq @ dq)
+        if speed_sq < ZERO_VELOCITY**2:  # no damping direction: the nominal passes
+            sol = SampledSolution(u_nom.copy(), 0.0, "zero_velocity", 0.0, 0.0, 0.0)
+        else:
+            sol = solve_sampled(state, state.dq, u_nom, params.gamma, params.k_max, hold,
+                                tau_ext, gravity)
+        u, status = sol.torque, sol.status
+        if status == "active" and params.solver == "osqp":
+            # the box too: the condition linearised at the closed-form torque (its hold
+            # energy kept as a margin), so OSQP solves the paper's QP with tightened rows
+            c = state.dq - 0.5 * hold * (state.inverse_mass @ state.coriolis) if hold else \
+                state.dq
+            shift = np.zeros(n)
+            if tau_ext is not None:
+                shift = shift + tau_ext
+            if gravity is not None:
+                shift = shift - gravity
+            offset = params.gamma * (params.k_max - state.kinetic_energy) - sol.hold_energy \
+                - float(c @ shift)
+            boxed = self._qp.solve(c, u_nom, offset, limits)
+            u, status = (boxed, "active") if boxed is not None else \
+                (np.clip(u, -limits, limits), "solver_failed")
+        external_power = float(dq @ tau_ext) if tau_ext is not None else 0.0
+        h = params.k_max - energy
+        return FilterResult(
+            torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
+            psi_nominal=-sol.condition_nominal,
+            safety_power=float(state.dq @ (u - u_nom)), external_power=external_power,
+            active=status not in ("inactive", "zero_velocity"), status=status,
+            solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
+            psi=-sol.condition, predicted_kinetic_energy=state.kinetic_energy,
+            command_delay=params.command_delay, hold_energy=sol.hold_energy)

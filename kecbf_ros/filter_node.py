@@ -97,6 +97,7 @@ class SafetyFilterNode(Node):
         self._check_extra(values)
         self.filter = EnergyFilter(self.model, self._params_from(values))
         self._timeouts = (values["state_timeout"], values["nominal_timeout"])
+        self._wall_clock = not self.get_parameter("use_sim_time").value
         self._external_input = self._value("external_input")
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -215,6 +216,7 @@ class SafetyFilterNode(Node):
         stamp = stamp_to_ns(msg.header.stamp)
         self._try_pending(flush=True)  # a nominal still waiting for the old state's wrench
         self._state = (stamp, q, dq)
+        self.filter.prepare(q, dq, stamp * 1e-9)  # now, while the nominal is on its way
         if self._first_state_ns is None:
             self._first_state_ns = stamp
         self._try_pending()
@@ -288,8 +290,14 @@ class SafetyFilterNode(Node):
         self._try_pending()
 
     # --- the step -------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        """The node's clock [ns]; on the wall clock, without building a Time object."""
+        if self._wall_clock:
+            return time.time_ns()
+        return self.get_clock().now().nanoseconds
+
     def _state_is_stale(self, state_ns: int) -> bool:
-        now = self.get_clock().now().nanoseconds
+        now = self._now_ns()
         return now > 0 and now - state_ns > int(self._timeouts[0] * 1e9)
 
     def _external_torque(self, q: np.ndarray, state_ns: int) -> np.ndarray | None:

@@ -61,6 +61,10 @@ class BagRecorder(Node):
         self._wanted = set(self._typed) | (set() if isinstance(topics, dict) else set(topics))
         self._recorded = {}
         self.counts: dict[str, int] = {}
+        # messages a publisher sent that never reached the bag (gaps in its sequence
+        # numbers), per topic; and the last sequence number seen per topic
+        self.lost: dict[str, int] = {}
+        self._last_sequence: dict[str, int] = {}
         # The subscriptions live on a node no executor spins: only poll() takes from them.
         self._inbox = inbox_node(self, "inbox")
         self.sim_time = sim_time
@@ -92,6 +96,7 @@ class BagRecorder(Node):
         record_name = bag_topic_name(topic)
         self.writer.add_topic(record_name, type_name, offered_qos_yaml(depth=10))
         self.counts[record_name] = 0
+        self.lost[record_name] = 0
         self._recorded[record_name] = self._inbox.create_subscription(
             message_class(type_name), record_name, lambda _: None, RECORD_QOS, raw=True)
 
@@ -114,8 +119,22 @@ class BagRecorder(Node):
             self.writer.write(topic, data, self._sim_now_ns if self.sim_time else received,
                               info["source_timestamp"])
             self.counts[topic] += 1
+            self._count_gap(topic, info)
             written += 1
         return written
+
+    def _count_gap(self, topic: str, info: dict) -> None:
+        """A gap in a publisher's sequence numbers is messages that never reached the bag.
+        Message info does not name the publisher, so a gap counts only on a topic with a
+        single publisher (asked only when a gap shows)."""
+        sequence = info.get("publication_sequence_number")
+        if not sequence:
+            return
+        last = self._last_sequence.get(topic)
+        self._last_sequence[topic] = sequence
+        if last is not None and sequence > last + 1 and \
+                self._inbox.count_publishers(topic) == 1:
+            self.lost[topic] += sequence - last - 1
 
     def close(self) -> None:
         self.poll()

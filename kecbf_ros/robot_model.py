@@ -98,6 +98,13 @@ class ArmModel:
         return self._from_model(pin.computeGeneralizedGravity(self.model, self.data,
                                                               self._to_model(q))).copy()
 
+    def coriolis(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """C(q, dq) dq [Nm], shape (n,): the non-linear effects without gravity."""
+        qm, dqm = self._to_model(q), self._to_model(dq)
+        nle = pin.nonLinearEffects(self.model, self.data, qm, dqm)
+        gravity = pin.computeGeneralizedGravity(self.model, self.data, qm)
+        return self._from_model(nle - gravity).copy()
+
     def ee_jacobian(self, q: np.ndarray) -> np.ndarray:
         """Jacobian of the end-effector frame, base-aligned axes: rows (v, w), shape (6, n)."""
         qm = self._to_model(q)

@@ -298,7 +298,8 @@ class FrankaSimNode(Node):
         (negative: late). Alone in its process the sim sleeps and takes the commands at the
         tick (no wake-up per command; its other callbacks, rare, run every 10 ticks);
         composed, it spins the executor meanwhile, for the other nodes."""
-        if shared_executor:
+        if shared_executor:  # at least one callback a tick, even when late
+            executor.spin_once(timeout_sec=0.0)
             while (remaining := tick - time.perf_counter()) > 0:
                 executor.spin_once(timeout_sec=remaining)
             return remaining

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 
 def test_quick_experiments(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "experiments", "--quick",
@@ -41,4 +43,17 @@ def test_quick_bench(tmp_path):
     for solver in ("closed_form", "osqp"):
         assert 0 < report["filter_step"][solver]["p50_us"] < 1000  # inside the 1 ms budget
     for mode in ("processes", "composed"):
-        assert report["stack_lockstep"][mode]["steps"] == 501
+        lockstep = report["stack_lockstep"][mode]
+        assert lockstep["steps"] == 501 and lockstep["missed_commands"] == 0
+        assert lockstep["fresh_command_fraction"] == 1.0  # lockstep answers every state
+        assert lockstep["recorder_lost_messages"] == 0
+    realtime = report["stack_realtime"]
+    assert realtime["steps"] == 1001 and realtime["recorder_lost_messages"] == 0
+    assert 0 < realtime["realtime_factor"] and 0 <= realtime["fresh_command_fraction"] <= 1
+    assert realtime["command_latency_ms_p50"] <= realtime["command_latency_ms_p99"]
+    probe = report["filter_vs_relay"]
+    for target in ("filter", "relay"):
+        assert probe[target]["answered"] > 0.3
+        assert 0 < probe[target]["p50_ms"] <= probe[target]["p99_ms"]
+    assert probe["p50_ratio_filter_to_relay"] == pytest.approx(
+        probe["filter"]["p50_ms"] / probe["relay"]["p50_ms"], abs=1e-3)

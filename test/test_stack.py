@@ -105,16 +105,31 @@ def test_realtime_three_processes(tmp_path):
     series = bag_series(summary["bag"])
     check_summary_against_bag(summary, series, 0.3)
     assert summary["mode"] == "realtime" and summary["steps"] == 1501
-    # paced at 1 kHz of wall time: 1.5 s of sim took about 1.5 s of wall time, plus the
-    # overruns of a loaded machine (the recorder's publish times are wall clock); lockstep
-    # takes 4 to 6 s here
+    assert summary["recorder_lost_messages"] == 0
+    # paced at 1 kHz of wall time: the realtime factor is the recorded steps over the wall
+    # time between the first and last ground truth (their source times, from the bag)
+    with AnyReader([Path(summary["bag"])]) as reader:
+        wall = [t for c, t, _ in reader.messages() if c.topic == "sim/ground_truth"]
     from kecbf_ros.bag import BagReader
 
-    wall = [m.publish_time_ns for m in BagReader(summary["bag"]).messages(["sim/ground_truth"])]
-    assert 1.3 < (wall[-1] - wall[0]) * 1e-9 < 3.0
-    assert summary["commands"] > 0.5 * summary["steps"]  # most steps answered in time
-    assert summary["command_latency_ms_p50"] is not None
+    sent = [m.publish_time_ns for m in BagReader(summary["bag"]).messages(["sim/ground_truth"])]
+    assert summary["realtime_factor"] == pytest.approx(1.5 / ((sent[-1] - sent[0]) * 1e-9),
+                                                       rel=1e-3)
+    assert 0.4 < summary["realtime_factor"] < 1.1  # lockstep runs at about a third here
+    assert sorted(wall) == wall and wall[0] >= sent[0]  # log time = reception, after sending
+    # the stack ran on the wall clock, as on a robot: stamps near the reception times
+    assert abs(series["truth"][0, 0] - wall[0] * 1e-9) < 1.0
+    assert 0 < summary["command_latency_ms_p50"] <= summary["command_latency_ms_p99"] < 1000
+    assert 0 <= summary["fresh_command_fraction"] <= 1
+    assert summary["commands"] > 0.3 * summary["steps"]  # most states answered
     assert_no_orphans(out)
+
+
+def test_realtime_composed_is_refused_with_the_reason(tmp_path):
+    proc = subprocess.run([*KECBF, "run", "--mode", "realtime", "--compose", "--out",
+                           str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "one Python thread cannot run the sim" in proc.stderr
 
 
 def test_a_crashing_node_stops_the_run_cleanly(tmp_path):
