@@ -15,6 +15,16 @@ kecbf_filter:
     state_timeout: 0.01        # [s] > 0
     nominal_timeout: 0.01      # [s] > 0
     gravity_compensated: true  # read-only: the robot (FCI) compensates gravity
-    # read-only [kg m^2]: reflected rotor inertia added to D(q); 0 matches the sim's default
-    # plant (no armature). On a real arm, its motors' reflected inertias.
+    # read-only [kg m^2]: reflected rotor inertia added to D(q). 0 = the links' energy, the
+    # paper's K (what sim/ground_truth's kinetic_energy is). Set it to the rotors' values
+    # (the sim's panda plant: 0.195 x4, 0.074 x3) to bound the energy including the rotors.
     armature: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # [s] in [0, 1]: how late the command acts after the state it answers; the condition is
+    # imposed at the state predicted then. 0 = no delay assumed (lockstep, or a filter
+    # inside the robot's cycle). In realtime, the stack's measured latency (summary.json).
+    command_delay: 0.0
+    # the discrete-time condition over each torque's hold (control_period): holds K_max on
+    # light links and at high gamma where the continuous-time one overshoots (README).
+    # false together with command_delay 0 = the paper's filter, bit for bit.
+    hold_condition: true
+    control_period: 0.001      # [s] the robot's cycle (1 kHz FCI)

@@ -137,7 +137,8 @@ def cmd_refilter(a) -> int:
     from .refilter import refilter
 
     result = refilter(a.bag, a.output, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
-                      interaction_aware=True if a.interaction_aware else None)
+                      interaction_aware=True if a.interaction_aware else None,
+                      command_delay=a.command_delay, hold_condition=a.hold_condition)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -265,6 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k-max", type=float)
     p.add_argument("--solver", choices=["closed_form", "osqp"])
     p.add_argument("--interaction-aware", action="store_true")
+    p.add_argument("--command-delay", type=float, metavar="S",
+                   help="[s] replay as if each command acted this late (the predictor)")
+    p.add_argument("--hold-condition", action=argparse.BooleanOptionalAction, default=None,
+                   help="the hold-interval condition on or off (default: the recording's)")
     p.set_defaults(func=cmd_refilter)
 
     p = sub.add_parser("report", help="standard figures of a run from its bag")

@@ -33,11 +33,12 @@ import scipy.sparse as sp
 from .errors import InvalidInput, InvalidParameter
 from .sampled import (
     CommandHistory,
-    SampledSolution,
     SampledState,
+    condition,
     predict,
     sampled_state,
     solve_sampled,
+    torque_shift,
 )
 
 SOLVERS = ("closed_form", "osqp")
@@ -421,11 +422,26 @@ class EnergyFilter:
         self.history.add(stamp, result.torque)
         return result
 
+    def _sampled_box(self, G, A, c, shift, u_nom, u, hold, limits):
+        """OSQP with the torque box on the condition linearised at ``u`` (a supporting
+        plane of the convex set {G <= 0}), re-linearised at OSQP's answer until the
+        condition holds there (a few sequential QP steps). Returns (u, status)."""
+        point = u + shift
+        boxed = None
+        for _ in range(4):
+            row = hold * (A @ point) + c
+            # G(point) + row . (w - point) <= 0, in u: row . u <= row . (point - shift) - G
+            boxed = self._qp.solve(row, u_nom, float(row @ (point - shift)) - G(point), limits)
+            if boxed is None:
+                return np.clip(u, -limits, limits), "solver_failed"
+            point = boxed + shift
+            if G(point) <= CONSTRAINT_TOLERANCE:
+                break
+        return boxed, "active"
+
     def _solve_sampled(self, q, dq, mass, u_nom, stamp, params, tau_ext_hat, gravity):
-        """The hold-interval condition and/or the delay predictor (sampled.py), with the
-        correction along the measured dq."""
+        """The hold-interval condition and/or the delay predictor (sampled.py)."""
         start = time.perf_counter()
-        n = self.model.dof
         limits = np.asarray(params.torque_limits, dtype=float)
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         energy = kinetic_energy(dq, mass)
@@ -437,35 +453,20 @@ class EnergyFilter:
             state = SampledState(q, dq, mass, np.linalg.inv(mass), self.model.coriolis(q, dq),
                                  energy, 0.0)
         hold = params.control_period if params.hold_condition else 0.0
-        speed_sq = float(dq @ dq)
-        if speed_sq < ZERO_VELOCITY**2:  # no damping direction: the nominal passes
-            sol = SampledSolution(u_nom.copy(), 0.0, "zero_velocity", 0.0, 0.0, 0.0)
-        else:
-            sol = solve_sampled(state, state.dq, u_nom, params.gamma, params.k_max, hold,
-                                tau_ext, gravity)
+        sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity)
         u, status = sol.torque, sol.status
-        if status == "active" and params.solver == "osqp":
-            # the box too: the condition linearised at the closed-form torque (its hold
-            # energy kept as a margin), so OSQP solves the paper's QP with tightened rows
-            c = state.dq - 0.5 * hold * (state.inverse_mass @ state.coriolis) if hold else \
-                state.dq
-            shift = np.zeros(n)
-            if tau_ext is not None:
-                shift = shift + tau_ext
-            if gravity is not None:
-                shift = shift - gravity
-            offset = params.gamma * (params.k_max - state.kinetic_energy) - sol.hold_energy \
-                - float(c @ shift)
-            boxed = self._qp.solve(c, u_nom, offset, limits)
-            u, status = (boxed, "active") if boxed is not None else \
-                (np.clip(u, -limits, limits), "solver_failed")
-        external_power = float(dq @ tau_ext) if tau_ext is not None else 0.0
-        h = params.k_max - energy
+        G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
+        shift = torque_shift(u_nom, tau_ext, gravity)
+        if status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
+            u, status = self._sampled_box(G, A, c, shift, u_nom, u, hold, limits)
+        w = u + shift
         return FilterResult(
-            torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
+            torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
             psi_nominal=-sol.condition_nominal,
-            safety_power=float(state.dq @ (u - u_nom)), external_power=external_power,
+            # the energy per second the correction changes over the hold (sampled.py)
+            safety_power=G(w) - sol.condition_nominal if status != "inactive" else 0.0,
+            external_power=float(dq @ tau_ext) if tau_ext is not None else 0.0,
             active=status not in ("inactive", "zero_velocity"), status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
-            psi=-sol.condition, predicted_kinetic_energy=state.kinetic_energy,
-            command_delay=params.command_delay, hold_energy=sol.hold_energy)
+            psi=-G(w), predicted_kinetic_energy=state.kinetic_energy,
+            command_delay=params.command_delay, hold_energy=0.5 * hold * float(w @ A @ w))

@@ -45,7 +45,8 @@ from .spinning import print_help_if_asked, run_node
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
 LIVE = ("gamma", "k_max", "enabled", "interaction_aware", "solver", "torque_limits",
-        "velocity_rate_limit", "state_timeout", "nominal_timeout")
+        "velocity_rate_limit", "state_timeout", "nominal_timeout", "command_delay",
+        "hold_condition", "control_period")
 
 
 def _descriptor(description: str, read_only: bool = False, low=None, high=None):
@@ -82,6 +83,16 @@ class SafetyFilterNode(Node):
         P("joint_names", list(PANDA_JOINTS), _descriptor("joint order of commands", True))
         P("armature", [0.0] * 7, _descriptor(
             "reflected rotor inertia added to D(q), >= 0 [kg m^2]; 0 = the URDF's links", True))
+        P("command_delay", 0.0, _descriptor(
+            "how late the command acts after the state it answers, [0, 1] [s]; the filter "
+            "imposes the condition at the state predicted then (0 = no delay assumed)",
+            low=0.0, high=1.0))
+        P("hold_condition", True, _descriptor(
+            "the discrete-time condition over the hold of each torque (control_period); "
+            "false with command_delay 0 = the paper's filter, bit for bit"))
+        P("control_period", 0.001, _descriptor(
+            "the robot's control period: each torque is held this long, (0, 0.1] [s]",
+            low=1e-5, high=0.1))
         P("nominal_msg_type", "JointState", _descriptor(f"one of {list(MSG_TYPES)}", True))
         P("command_msg_type", "JointState", _descriptor(f"one of {list(MSG_TYPES)}", True))
 
@@ -160,6 +171,8 @@ class SafetyFilterNode(Node):
             torque_limits=tuple(float(x) for x in v["torque_limits"]),
             velocity_rate_limit=tuple(float(x) for x in v["velocity_rate_limit"]),
             gravity_compensated=bool(self._value("gravity_compensated")),
+            command_delay=float(v["command_delay"]), hold_condition=bool(v["hold_condition"]),
+            control_period=float(v["control_period"]),
         ).validate(self.dof)
 
     @staticmethod
@@ -351,12 +364,13 @@ class SafetyFilterNode(Node):
         """Zero torque (the robot's gravity compensation holds the arm), with a status: the
         energy is that of the last, stale, state; nothing was filtered."""
         self._publish(stamp_ns, np.zeros(self.dof))
+        self.filter.history.add(stamp_ns * 1e-9, np.zeros(self.dof))  # it acts too
         params = self.filter.params
         _, q, dq = self._state
         energy = self.model.kinetic_energy(q, dq)
         self.status_pub.publish(self._status_writer.fill((
             stamp_ns * 1e-9, energy, params.k_max, params.k_max - energy, 0.0, 0.0, 0.0, 0.0,
-            0.0, params.gamma)))
+            0.0, params.gamma, energy, params.command_delay, 0.0)))
 
     def _check_state_timeout(self) -> None:
         """Joint states stopped while the clock runs: zero torque, ERROR."""

@@ -17,7 +17,14 @@ from .bag import BagReader, BagWriter
 from .energy_filter import EnergyFilter, FilterParams
 from .errors import BagError
 from .robot_model import PANDA_JOINTS, ArmModel
-from .ros_io import STATUS_FIELDS, joint_state, ns_to_stamp, stamp_to_ns, status_message
+from .ros_io import (
+    STATUS_FIELDS,
+    joint_state,
+    ns_to_stamp,
+    stamp_to_ns,
+    status_message,
+    status_values,
+)
 
 
 def recorded_parameters(reader: BagReader) -> dict:
@@ -37,7 +44,12 @@ def recorded_parameters(reader: BagReader) -> dict:
 
 
 def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=None,
-             plot: bool = True) -> dict:
+             command_delay=None, hold_condition=None, plot: bool = True) -> dict:
+    """Re-run the filter on a bag; parameters not given are the recording's (a recording
+    older than the compensation ran without it). ``command_delay`` [s]: replay as if the
+    commands acted that late (the predictor's horizon); ``hold_condition``: on or off. An
+    ``out`` that is neither ``.csv`` nor ``.mcap`` gets ``.mcap`` appended, so that standard
+    readers recognise the file."""
     reader = BagReader(bag)
     topics = reader.topics()
     for needed in ("franka/joint_states", "franka/torque_command"):
@@ -56,6 +68,11 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         velocity_rate_limit=tuple(recorded.get("velocity_rate_limit",
                                                base.velocity_rate_limit)),
         gravity_compensated=bool(recorded.get("gravity_compensated", True)),
+        command_delay=float(command_delay if command_delay is not None
+                            else recorded.get("command_delay", 0.0)),
+        hold_condition=bool(hold_condition if hold_condition is not None
+                            else recorded.get("hold_condition", False)),
+        control_period=float(recorded.get("control_period", base.control_period)),
     ).validate()
     external_input = recorded.get("external_input", "wrench")
     fresh_ns = int(float(recorded.get("state_timeout", 0.01)) * 1e9)  # as the node
@@ -87,6 +104,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     model = ArmModel(armature=recorded.get("armature", 0.0))
     core = EnergyFilter(model, params)
     out = Path(out)
+    if out.suffix not in (".csv", ".mcap"):
+        out = out.with_name(out.name + ".mcap")
     rows, diffs = [], []
     new_commands = []
     for stamp, recorded_u in commands:
@@ -113,9 +132,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
             w = csv.writer(f)
             w.writerow([*STATUS_FIELDS, *[f"u{j + 1}" for j in range(model.dof)]])
             for t, r in rows:
-                w.writerow([t, r.kinetic_energy, r.k_max, r.h, r.psi_nominal, r.safety_power,
-                            r.external_power, int(r.active), r.solve_time_us, r.gamma,
-                            *r.torque])
+                w.writerow([*status_values(t, r), *r.torque])
     else:
         with BagWriter(out) as writer:
             for stamp, result in new_commands:
@@ -125,16 +142,21 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                                      stamp)
             writer.add_metadata("kecbf_refilter", {
                 "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
-                "solver": params.solver, "interaction_aware": params.interaction_aware})
+                "solver": params.solver, "interaction_aware": params.interaction_aware,
+                "command_delay": params.command_delay,
+                "hold_condition": params.hold_condition})
             writer.add_metadata("kecbf_filter", {
                 "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
                 "interaction_aware": params.interaction_aware,
+                "command_delay": params.command_delay, "hold_condition": params.hold_condition,
+                "control_period": params.control_period,
                 "torque_limits": list(params.torque_limits),
                 "velocity_rate_limit": list(params.velocity_rate_limit)})
     summary = {
         "source": str(bag), "output": str(out), "commands": len(new_commands),
         "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
         "interaction_aware": params.interaction_aware,
+        "command_delay": params.command_delay, "hold_condition": params.hold_condition,
         "max_abs_diff_to_recorded_Nm": max(diffs) if diffs else None,
         "max_kinetic_energy_J": max((r.kinetic_energy for _, r in rows), default=None),
         "max_safety_power_W": max((r.safety_power for _, r in rows), default=None),

@@ -23,9 +23,14 @@ CONTROL_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
 CONTROL_INPUT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                history=HistoryPolicy.KEEP_LAST)
 
+# Fields are only ever appended, never reordered (INTERFACE.md).
 STATUS_FIELDS = (
     "stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal", "safety_power",
     "external_power", "active", "solve_time_us", "gamma",
+    # delay compensation and the hold condition: the energy at the state the condition was
+    # imposed at (predicted command_delay ahead) [J], the delay assumed [s], and the energy
+    # one held torque adds within a period beyond first order, per second [W]
+    "predicted_kinetic_energy", "command_delay", "hold_energy",
 )
 # Fields are only ever appended, never reordered (INTERFACE.md).
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
@@ -176,9 +181,12 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
 
 def status_values(stamp_s: float, result) -> tuple[float, ...]:
     """The kecbf/status fields (STATUS_FIELDS) of one FilterResult."""
+    predicted = result.predicted_kinetic_energy
     return (stamp_s, result.kinetic_energy, result.k_max, result.h, result.psi_nominal,
             result.safety_power, result.external_power, float(result.active),
-            result.solve_time_us, result.gamma)
+            result.solve_time_us, result.gamma,
+            result.kinetic_energy if math.isnan(predicted) else predicted,
+            result.command_delay, result.hold_energy)
 
 
 def status_message(stamp_s: float, result) -> Float64MultiArray:

@@ -26,14 +26,17 @@ so the filter, which knows them, predicts the state at ``t + d`` with the model 
 dynamics from Pinocchio, the external torque estimate held, the torque box applied) and
 imposes the condition there.
 
-**The correction.** As in the paper, the filter only damps: ``u = u_nom - mu dq`` with
-``mu >= 0`` along the *measured* velocity, so the safety power ``dq^T (u - u_nom) =
--mu |dq|^2`` is never positive. ``G(w_nom - mu dq)`` is a quadratic in ``mu``; the smallest
-root is the least intervention. When no ``mu >= 0`` satisfies it, the ``mu`` that makes
-``G`` smallest is taken and flagged ``infeasible``.
+**The correction** is the least one, ``min ||u - u_nom||^2 s.t. G <= 0``: a projection onto
+a convex set, one multiplier to find. Along the paper's direction ``-dq`` alone it would
+not do: a large torque on light links adds ``dt/2 w^T D^-1 w`` whatever the velocity, and
+only lowering the torque itself removes that. The filter still only takes energy out: its
+safety power, the energy per second the correction changes over the hold,
+``G(w) - G(w_nom)``, is negative whenever it acts (``dq^T (u - u_nom)`` at ``dt -> 0``).
+Measured on the predicted state, the velocity used is the one the torque will meet: a
+delayed brake along the stale velocity pushes the wrong way once a light joint reverses
+within the delay (measured: worse than no compensation at all).
 """
 
-import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -64,32 +67,34 @@ def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0) ->
 
 @dataclass(frozen=True)
 class SampledSolution:
-    """torque [Nm]; mu [Nm s/rad] the damping gain used; status 'inactive', 'active' or
-    'infeasible'; condition G at the returned torque [W] (<= 0 when it holds) and
-    condition_nominal at the nominal;
-    hold_energy: dt/2 w^T D^-1 w at the returned torque, the energy one held torque adds
-    within a period beyond the first-order term, divided by dt [W]."""
+    """torque [Nm]; status 'inactive', 'active', 'infeasible' (no torque meets the
+    condition: the one that makes G smallest) or 'zero_velocity' (continuous-time at
+    dq = 0: no torque adds energy, the nominal passes); condition G at the returned torque
+    and condition_nominal at the nominal [W] (<= 0 when it holds); hold_energy: dt/2 w^T
+    D^-1 w at the returned torque [W]; safety_power: G(w) - G(w_nom) [W], the energy per
+    second the correction removes over the hold (dq^T (u - u_nom) when hold = 0)."""
 
     torque: np.ndarray
-    mu: float
     status: str
     condition: float
+    condition_nominal: float
     hold_energy: float
-    condition_nominal: float = 0.0
+    safety_power: float
 
 
-def solve_sampled(state: SampledState, direction: np.ndarray, u_nom: np.ndarray,
-                  gamma: float, k_max: float, hold: float,
-                  tau_ext: np.ndarray | None = None,
-                  gravity: np.ndarray | None = None) -> SampledSolution:
-    """The least damping ``mu >= 0`` along ``direction`` (the measured dq [rad/s]) for which
-    ``G(w) <= 0`` at ``state``; ``hold`` [s] the control period (0 = the continuous-time
-    condition at ``state``); gamma [1/s]; k_max [J]; tau_ext, gravity [Nm] (None = 0)."""
+def torque_shift(u_nom: np.ndarray, tau_ext: np.ndarray | None,
+                 gravity: np.ndarray | None) -> np.ndarray:
+    """w - u = tau_ext - g [Nm] (None = 0)."""
     shift = np.zeros_like(u_nom)
     if tau_ext is not None:
         shift = shift + tau_ext
     if gravity is not None:
         shift = shift - gravity
+    return shift
+
+
+def condition(state: SampledState, gamma: float, k_max: float, hold: float):
+    """(G, A, c, offset): G(w) = hold/2 w^T A w + c^T w - offset [W], A = D^-1."""
     A = state.inverse_mass
     c = state.dq - 0.5 * hold * (A @ state.coriolis) if hold > 0 else state.dq
     offset = gamma * (k_max - state.kinetic_energy)
@@ -97,29 +102,68 @@ def solve_sampled(state: SampledState, direction: np.ndarray, u_nom: np.ndarray,
     def G(w):
         return 0.5 * hold * float(w @ A @ w) + float(c @ w) - offset
 
+    return G, A, c, offset
+
+
+def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: float,
+                  hold: float, tau_ext: np.ndarray | None = None,
+                  gravity: np.ndarray | None = None) -> SampledSolution:
+    """min ||u - u_nom||^2 s.t. G(u + tau_ext - g) <= 0 at ``state``; ``hold`` [s] the
+    control period (0 = the continuous-time condition: the paper's closed form there);
+    gamma [1/s]; k_max [J]; tau_ext, gravity [Nm] (None = 0).
+
+    G is convex (D^-1 is positive definite), so the minimiser is the projection of w_nom
+    onto {G <= 0}: ``w(lam) = (I + lam dt D^-1)^-1 (w_nom - lam c)`` with the multiplier
+    ``lam >= 0`` the root of the decreasing ``G(w(lam))``, found by a safeguarded Newton
+    iteration in the eigenbasis of D^-1."""
+    shift = torque_shift(u_nom, tau_ext, gravity)
+    G, A, c, offset = condition(state, gamma, k_max, hold)
+
+    def result(w, status):
+        g = G(w)
+        return SampledSolution(w - shift, status, g, g0, 0.5 * hold * float(w @ A @ w),
+                               g - g0 if status != "inactive" else 0.0)
+
     w_nom = u_nom + shift
     g0 = G(w_nom)
     if g0 <= 0.0:
-        return SampledSolution(u_nom.copy(), 0.0, "inactive", g0,
-                               0.5 * hold * float(w_nom @ A @ w_nom), g0)
-    v = direction
-    # G(w_nom - mu v) = a mu^2 + b mu + g0
-    a = 0.5 * hold * float(v @ A @ v)
-    b = -(hold * float(v @ A @ w_nom) + float(c @ v))
-    status = "active"
-    if a <= 0.0:  # continuous-time: linear in mu
-        mu = g0 / -b if b < 0.0 else 0.0
-        if b >= 0.0:
-            status = "infeasible"
-    else:
-        disc = b * b - 4.0 * a * g0
-        if disc >= 0.0 and b < 0.0:
-            mu = 2.0 * g0 / (-b + math.sqrt(disc))  # the smaller root, stable form
-        else:  # no mu >= 0 satisfies G <= 0: the mu >= 0 that makes G smallest
-            mu, status = max(0.0, -b / (2.0 * a)), "infeasible"
-    u = u_nom - mu * v
-    w = u + shift
-    return SampledSolution(u, mu, status, G(w), 0.5 * hold * float(w @ A @ w), g0)
+        return result(w_nom, "inactive")
+    if hold <= 0.0:  # linear: the paper's closed form along c
+        cc = float(c @ c)
+        if cc < 1e-18:
+            return result(w_nom, "zero_velocity")
+        return result(w_nom - (g0 / cc) * c, "active")
+    evals, V = np.linalg.eigh(A)
+    n_t, c_t = V.T @ w_nom, V.T @ c
+    he = hold * evals
+
+    def w_t(lam):
+        return (n_t - lam * c_t) / (1.0 + lam * he)
+
+    def G_t(lam):
+        w = w_t(lam)
+        return 0.5 * float(he @ (w * w)) + float(c_t @ w) - offset
+
+    if -0.5 * float(c_t @ (c_t / he)) - offset > 0.0:  # even argmin G violates it
+        return result(V @ (-c_t / he), "infeasible")
+    lo, hi = 0.0, 1.0
+    while G_t(hi) > 0.0:
+        lo, hi = hi, hi * 4.0
+    lam = hi
+    for _ in range(60):
+        w = w_t(lam)
+        g = 0.5 * float(he @ (w * w)) + float(c_t @ w) - offset
+        if abs(g) <= 1e-9 * max(1.0, abs(g0)):  # on the boundary, to rounding
+            return result(V @ w, "active")
+        if g > 0.0:
+            lo = lam
+        else:
+            hi = lam
+        dw = -(c_t + he * n_t) / (1.0 + lam * he) ** 2
+        slope = float((he * w + c_t) @ dw)
+        step = lam - g / slope if slope < 0.0 else 0.5 * (lo + hi)
+        lam = step if lo < step < hi else 0.5 * (lo + hi)
+    return result(V @ w_t(hi), "active")  # not converged: the feasible end of the bracket
 
 
 class CommandHistory:

@@ -14,7 +14,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -41,6 +41,35 @@ from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import PLANTS, CommandWatchdog, PandaSim, SimConfig
 
 SCENARIOS = ("none", "contact_loss", "push", "power_injection")
+
+
+class CommandDelay:
+    """Lockstep command delay: the command answering the state of step k acts from step
+    k + d (+ a seeded uniform jitter of 0..jitter steps); until the first one acts, zero
+    torque. Each step applies the newest command that is due."""
+
+    def __init__(self, steps: int, jitter: int = 0, seed: int = 0):
+        if steps < 0 or jitter < 0:
+            raise InvalidParameter("command_delay_steps", (steps, jitter), ">= 0 steps")
+        self.steps, self.jitter = steps, jitter
+        self._rng = np.random.default_rng(seed + 7919)
+        self._waiting: list[tuple[int, int, np.ndarray]] = []  # (due step, answered step, u)
+        self._acting: tuple[int, np.ndarray | None] = (-1, None)
+
+    def apply(self, step: int, command: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """The torque to apply at ``step`` given the command answering it; returns it (None
+        = zero torque) and the step whose state it answers (-1: none yet)."""
+        if self.steps == 0 and self.jitter == 0:
+            return command, step
+        delay = self.steps + (int(self._rng.integers(0, self.jitter + 1)) if self.jitter else 0)
+        self._waiting.append((step + delay, step, command))
+        due = [w for w in self._waiting if w[0] <= step]
+        if due:
+            newest = max(due, key=lambda w: w[1])
+            if newest[1] > self._acting[0]:
+                self._acting = (newest[1], newest[2])
+            self._waiting = [w for w in self._waiting if w[0] > step]
+        return self._acting[1], self._acting[0]
 
 
 class FrankaSimNode(Node):
@@ -100,6 +129,14 @@ class FrankaSimNode(Node):
         P("wait_for_subscribers", 0, d(description="lockstep: joint_states subscribers to wait "
                                                    "for before the first step", read_only=True))
         P("start_timeout", 30.0, d(description="wall time to wait for them [s]", read_only=True))
+        P("command_delay_steps", 0, d(
+            description="lockstep: the command answering the state of step k is applied from "
+                        "step k + d (>= 0)", read_only=True,
+            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
+        P("command_delay_jitter_steps", 0, d(
+            description="lockstep: each command's delay is command_delay_steps plus a uniform "
+                        "0..this many steps (seeded by 'seed')", read_only=True,
+            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
         P("clock", "sim", d(description="'sim': stamps are sim time and /clock is published "
                                         "(nodes use use_sim_time); 'wall' (realtime only): "
                                         "stamps are this node's clock at each step, as a "
@@ -115,6 +152,12 @@ class FrankaSimNode(Node):
             raise InvalidParameter("clock", "wall", "'sim' in lockstep (wall stamps need a "
                                                     "sim that keeps the wall clock's pace)")
         self.wall_clock = v("clock") == "wall"
+        if (v("command_delay_steps") or v("command_delay_jitter_steps")) and \
+                v("mode") != "lockstep":
+            raise InvalidParameter("command_delay_steps", v("command_delay_steps"),
+                                   "0 in realtime (the delay there is the stack's own)")
+        self.delay = CommandDelay(v("command_delay_steps"), v("command_delay_jitter_steps"),
+                                  v("seed"))
         if v("scenario") not in SCENARIOS:
             raise InvalidParameter("scenario", v("scenario"), f"one of {list(SCENARIOS)}")
         self.mode = v("mode")
@@ -334,9 +377,11 @@ class FrankaSimNode(Node):
                     self.stats["missed"] += 1
                     self.watchdog.command_for(self.sim.time)  # keeps the violation count
                 else:
-                    self.stats["fresh_commands"] += 1
                     self.watchdog.accept(command, self.sim.time)
                     self.watchdog.command_for(self.sim.time)
+                    command, answered = self.delay.apply(self.step_index, command)
+                    if answered >= self.step_index - 1:
+                        self.stats["fresh_commands"] += 1
             else:
                 next_tick += dt
                 remaining = self._wait_for_tick(executor, next_tick, shared_executor)

@@ -1,0 +1,153 @@
+"""The sampled-data energy barrier (kecbf_ros/sampled.py): the hold-interval condition and
+the delay predictor, without ROS."""
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from kecbf_ros.energy_filter import EnergyFilter, FilterParams, solve_energy_cbf
+from kecbf_ros.errors import InvalidParameter
+from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SquareWave
+from kecbf_ros.robot_model import PANDA_HOME
+from kecbf_ros.sampled import CommandHistory, condition, sampled_state, solve_sampled
+
+NO_LIMITER = (0.0,) * 7
+
+
+def random_state(rng):
+    return np.array(PANDA_HOME) + rng.normal(size=7) * 0.3, rng.normal(size=7) * 0.5
+
+
+def test_hold_energy_is_the_second_order_energy_change(arm_model):
+    """Delta K over one held period from the exact dynamics (fine integration) against
+    dt c^T w + dt^2/2 w^T D^-1 w: the error is third order, far below the second-order
+    term the paper's condition leaves out."""
+    rng = np.random.default_rng(3)
+    dt = 1e-3
+    for _ in range(10):
+        q, dq = random_state(rng)
+        w = rng.normal(size=7) * 5.0
+        st = sampled_state(arm_model, q, dq)
+        qi, dqi = q.copy(), dq.copy()
+        for _ in range(100):  # 10 us substeps
+            ddq = arm_model.forward_dynamics(qi, dqi, w, gravity=False)
+            dqi = dqi + 1e-5 * ddq
+            qi = qi + 1e-5 * dqi
+        exact = arm_model.kinetic_energy(qi, dqi) - st.kinetic_energy
+        c = dq - 0.5 * dt * st.inverse_mass @ st.coriolis
+        second = dt * c @ w + 0.5 * dt**2 * w @ st.inverse_mass @ w
+        first = dt * dq @ w
+        assert abs(exact - second) < 0.05 * abs(exact - first) + 1e-9
+
+
+def test_without_hold_and_delay_the_solution_is_the_papers(arm_model):
+    rng = np.random.default_rng(4)
+    params = FilterParams(gamma=10.0, k_max=0.2, velocity_rate_limit=NO_LIMITER)
+    for _ in range(50):
+        q, dq = random_state(rng)
+        u_nom = 5.0 * dq + rng.normal(size=7)
+        paper = solve_energy_cbf(dq, arm_model.mass_matrix(q), u_nom, params)
+        ours = solve_sampled(sampled_state(arm_model, q, dq), u_nom, 10.0, 0.2, hold=0.0)
+        np.testing.assert_allclose(ours.torque, paper.torque, rtol=1e-10, atol=1e-10)
+
+
+def test_the_filter_with_every_compensation_off_is_the_papers_bit_for_bit(arm_model):
+    rng = np.random.default_rng(5)
+    params = FilterParams(gamma=10.0, k_max=0.2, velocity_rate_limit=NO_LIMITER,
+                          hold_condition=False, command_delay=0.0)
+    core = EnergyFilter(arm_model, params)
+    for k in range(50):
+        q, dq = random_state(rng)
+        u_nom = 5.0 * dq + rng.normal(size=7)
+        paper = solve_energy_cbf(dq, arm_model.mass_matrix(q), u_nom, params)
+        np.testing.assert_array_equal(core.step(q, dq, u_nom, k * 1e-3).torque, paper.torque)
+
+
+@pytest.mark.parametrize("hold", [0.0, 1e-3])
+def test_sampled_solution_is_the_least_correction_that_meets_the_condition(arm_model, hold):
+    """Finite, G <= 0 when active, only takes energy out (safety power <= 0), and no
+    feasible torque nearer to u_nom (checked against random feasible points)."""
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        q, dq = random_state(rng)
+        u_nom = rng.normal(size=7) * 20.0
+        st = sampled_state(arm_model, q, dq)
+        k_max = rng.uniform(0.0, 0.5)
+        sol = solve_sampled(st, u_nom, 10.0, k_max, hold)
+        assert np.all(np.isfinite(sol.torque))
+        assert sol.safety_power <= 1e-9
+        if sol.status == "inactive":
+            np.testing.assert_array_equal(sol.torque, u_nom)
+        if sol.status != "active":
+            continue
+        assert abs(sol.condition) <= 1e-6 * max(1.0, abs(sol.condition_nominal))
+        G, *_ = condition(st, 10.0, k_max, hold)
+        distance = np.linalg.norm(sol.torque - u_nom)
+        for _ in range(20):
+            other = sol.torque + rng.normal(size=7) * 0.3 * distance
+            if G(other) <= 0.0:
+                assert np.linalg.norm(other - u_nom) >= distance - 1e-9
+
+
+def test_command_history_gives_what_acts_after_the_delay():
+    h = CommandHistory()
+    for k in range(5):
+        h.add(k * 1e-3, np.full(7, float(k)))
+    assert h.acting_at(4e-3, 0.0)[0] == 4.0
+    assert h.acting_at(4e-3, 2e-3)[0] == 2.0  # the command of t - d
+    assert h.acting_at(0.5e-3, 2e-3) is None  # before the first command acts
+    h.add(0.0, np.zeros(7))  # time went back: a restart
+    assert h.acting_at(4e-3, 2e-3)[0] == 0.0
+
+
+def test_bad_compensation_parameters_are_refused():
+    with pytest.raises(InvalidParameter, match="command_delay.*in \\[0, 1\\]"):
+        FilterParams(command_delay=-0.001).validate()
+    with pytest.raises(InvalidParameter, match="control_period"):
+        FilterParams(control_period=0.0).validate()
+
+
+def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, steps=2500):
+    """Peak links' energy [J] of the step scenario: sim core + impedance law + filter core,
+    the command of the state of step k applied from step k + delay_steps."""
+    from kecbf_ros.impedance import SetpointFilter
+    from kecbf_ros.robot_model import ArmModel
+    from sim_bridge.panda_sim import PandaSim, SimConfig
+
+    sim = PandaSim(SimConfig(plant=plant))
+    model = ArmModel()
+    controller = CartesianImpedance(model, ImpedanceGains(), np.array(PANDA_HOME))
+    wave, setpoint = SquareWave("y", 0.4, 6.0, 0.5), SetpointFilter(alpha)
+    core = EnergyFilter(model, params)
+    pipe = deque([None] * delay_steps)
+    peak = 0.0
+    for _ in range(steps):
+        q, dq, t = sim.q, sim.dq, sim.time
+        if not setpoint.started:
+            setpoint.reset(t, *model.ee_pose(q))
+        position, rotation = setpoint.update(t, controller.home_position + wave.offset(t),
+                                             controller.home_rotation)
+        pipe.append(core.step(q, dq, controller.torque(q, dq, position, rotation), t).torque)
+        sim.step(pipe.popleft())
+        peak = max(peak, sim.kinetic_energy())
+    return peak
+
+
+@pytest.mark.parametrize("delay_steps", [1, 2, 5])
+def test_a_compensated_delay_keeps_k_max_on_the_ideal_plant(delay_steps):
+    """Without compensation 1 ms of delay already breaks the limit on the rotor-free arm;
+    with command_delay = the delay the predictor keeps it (README has the table)."""
+    base = dict(gamma=10.0, k_max=1.0, velocity_rate_limit=NO_LIMITER)
+    compensated = FilterParams(**base, command_delay=delay_steps * 1e-3, hold_condition=True)
+    assert step_peak("ideal", delay_steps, compensated) <= 1.05
+    if delay_steps == 2:
+        assert step_peak("ideal", delay_steps, FilterParams(**base)) > 1.5
+
+
+def test_the_hold_condition_holds_where_the_papers_overshoots():
+    """Ideal plant, a true setpoint step, K_max 0.3 J, gamma 5: the continuous-time
+    condition overshoots by more than 10 %, the hold-interval one stays within 3 %."""
+    base = dict(gamma=5.0, k_max=0.3, velocity_rate_limit=NO_LIMITER)
+    assert step_peak("ideal", 0, FilterParams(**base), alpha=1.0) > 0.33
+    assert step_peak("ideal", 0, FilterParams(**base, hold_condition=True), alpha=1.0) <= 0.309
