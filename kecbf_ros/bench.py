@@ -27,14 +27,22 @@ from .bringup import RunOptions, run_scenario
 from .energy_filter import EnergyFilter, FilterParams
 from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
 
+FILTER_VARIANTS = {
+    "closed_form": dict(solver="closed_form"),  # the paper's
+    "osqp": dict(solver="osqp"),
+    "closed_form_hold": dict(solver="closed_form", hold_condition=True),  # the node default
+    "closed_form_hold_delay_2ms": dict(solver="closed_form", hold_condition=True,
+                                       command_delay=0.002),
+}
+
 
 def filter_latency(samples: int) -> dict:
     """Wall time of EnergyFilter.step (mass matrix + solve) [us], active constraint."""
     model = ArmModel()
     rng = np.random.default_rng(0)
     out = {}
-    for solver in ("closed_form", "osqp"):
-        core = EnergyFilter(model, FilterParams(solver=solver, k_max=0.05))
+    for name, variant in FILTER_VARIANTS.items():
+        core = EnergyFilter(model, FilterParams(k_max=0.05, **variant))
         times, active = [], 0
         for k in range(samples):
             q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
@@ -45,7 +53,7 @@ def filter_latency(samples: int) -> dict:
             times.append((time.perf_counter() - start) * 1e6)
             active += int(result.active)
         t = np.array(times)
-        out[solver] = {"fraction_active": active / samples,
+        out[name] = {"fraction_active": active / samples,
                        "p50_us": float(np.percentile(t, 50)),
                        "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
     return out

@@ -490,6 +490,22 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
     settle = time.monotonic() + 0.3  # discovery is done; let the subscriptions match
     while time.monotonic() < settle:
         executor.spin_once(timeout_sec=0.05)
+    _refuse_another_stack(recorder, opts)
+
+
+def _refuse_another_stack(recorder, opts: RunOptions) -> None:
+    """Two stacks on one ROS domain hear each other: the bag, and the filter, would mix
+    both robots' states. Before the sim starts, this run's topics have exactly its own
+    publishers, and no robot publishes states yet."""
+    own = {t: 1 for t in _expected_publishers(opts)}
+    own["franka/joint_states"] = 1 if opts.compose else 0  # composed, the sim node exists
+    crowded = {t: recorder.count_publishers(t) for t, n in own.items()
+               if recorder.count_publishers(t) > n}
+    if crowded:
+        domain = os.environ.get("ROS_DOMAIN_ID", "0")
+        raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: publishers "
+                       f"{crowded} before this run's sim started; stop it, or run this one "
+                       "with another ROS_DOMAIN_ID")
 
 
 def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:

@@ -354,6 +354,7 @@ class EnergyFilter:
         self.rate_limiter = VelocityRateLimiter(self.params.velocity_rate_limit)
         self._qp: OsqpEnergyQP | None = None
         self._prepared = None  # (stamp, q, dq, dq rate-limited, D(q), g(q)) of one state
+        self._sampled = None  # (key, SampledState) for that state: see _sampled_state
         self.history = CommandHistory()  # what was sent: the predictor's input
 
     def set_params(self, params: FilterParams) -> None:
@@ -375,8 +376,12 @@ class EnergyFilter:
             if v.shape != (self.model.dof,) or not np.all(np.isfinite(v)):
                 raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
         gravity = None if self.params.gravity_compensated else self.model.gravity(q)
-        self._prepared = (stamp, q.copy(), dq.copy(), self.rate_limiter(dq, stamp),
-                          self.model.mass_matrix(q), gravity)
+        dq_limited = self.rate_limiter(dq, stamp)
+        mass = self.model.mass_matrix(q)
+        self._prepared = (stamp, q.copy(), dq.copy(), dq_limited, mass, gravity)
+        self._sampled = None
+        if self.params.sampled and self.params.enabled:  # the hold/delay terms too
+            self._sampled_state(q, dq_limited, mass, stamp, self.params, None)
 
     def _prepared_for(self, q: np.ndarray, dq: np.ndarray, stamp: float):
         p = self._prepared
@@ -439,19 +444,32 @@ class EnergyFilter:
                 break
         return boxed, "active"
 
+    def _sampled_state(self, q, dq, mass, stamp, params, tau_ext) -> SampledState:
+        """The state the condition is imposed at, with its model terms: the measured one,
+        or the one predicted command_delay ahead. Computed once per state (prepare), again
+        only if the delay, the external torque or the commands sent since have changed."""
+        last = self.history.last_stamp()
+        key = (stamp, params.command_delay, params.control_period, last,
+               None if tau_ext is None else tau_ext.tobytes())
+        if self._sampled is not None and self._sampled[0] == key:
+            return self._sampled[1]
+        if params.command_delay > 0.0:
+            limits = np.asarray(params.torque_limits, dtype=float)
+            q_at, dq_at = predict(self.model, q, dq, stamp, params.command_delay, self.history,
+                                  params.command_delay, params.control_period, limits, tau_ext)
+            state = sampled_state(self.model, q_at, dq_at, params.command_delay)
+        else:
+            state = sampled_state(self.model, q, dq, 0.0, mass=mass)
+        self._sampled = (key, state)
+        return state
+
     def _solve_sampled(self, q, dq, mass, u_nom, stamp, params, tau_ext_hat, gravity):
         """The hold-interval condition and/or the delay predictor (sampled.py)."""
         start = time.perf_counter()
         limits = np.asarray(params.torque_limits, dtype=float)
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         energy = kinetic_energy(dq, mass)
-        if params.command_delay > 0.0:
-            q_at, dq_at = predict(self.model, q, dq, stamp, params.command_delay, self.history,
-                                  params.command_delay, params.control_period, limits, tau_ext)
-            state = sampled_state(self.model, q_at, dq_at, params.command_delay)
-        else:
-            state = SampledState(q, dq, mass, np.linalg.inv(mass), self.model.coriolis(q, dq),
-                                 energy, 0.0)
+        state = self._sampled_state(q, dq, mass, stamp, params, tau_ext)
         hold = params.control_period if params.hold_condition else 0.0
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity)
         u, status = sol.torque, sol.status

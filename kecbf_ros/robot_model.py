@@ -73,6 +73,10 @@ class ArmModel:
             raise InvalidParameter("armature", rotor.tolist(), f"{self.dof} numbers >= 0 "
                                    "[kg m^2]")
         self.model.armature[self._index] = rotor
+        # the same arm without gravity: its non-linear effects are C(q, dq) dq in one call
+        self._no_gravity = self.model.copy()
+        self._no_gravity.gravity.linear[:] = 0.0
+        self._no_gravity_data = self._no_gravity.createData()
 
     def _to_model(self, v: np.ndarray) -> np.ndarray:
         out = np.empty(self.dof)
@@ -101,9 +105,8 @@ class ArmModel:
     def coriolis(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """C(q, dq) dq [Nm], shape (n,): the non-linear effects without gravity."""
         qm, dqm = self._to_model(q), self._to_model(dq)
-        nle = pin.nonLinearEffects(self.model, self.data, qm, dqm)
-        gravity = pin.computeGeneralizedGravity(self.model, self.data, qm)
-        return self._from_model(nle - gravity).copy()
+        return self._from_model(pin.nonLinearEffects(self._no_gravity, self._no_gravity_data,
+                                                     qm, dqm)).copy()
 
     def ee_jacobian(self, q: np.ndarray) -> np.ndarray:
         """Jacobian of the end-effector frame, base-aligned axes: rows (v, w), shape (6, n)."""

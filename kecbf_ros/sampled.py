@@ -56,13 +56,21 @@ class SampledState:
     coriolis: np.ndarray
     kinetic_energy: float
     horizon: float
+    # D^-1 = V diag(inverse_eigenvalues) V^T: the basis the solver works in
+    inverse_eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
 
 
-def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0) -> SampledState:
-    mass = model.mass_matrix(q)
-    return SampledState(q=q, dq=dq, mass=mass, inverse_mass=np.linalg.inv(mass),
+def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
+                  mass: np.ndarray | None = None) -> SampledState:
+    """The terms at (q, dq): D(q) (or the one given), its inverse and eigenbasis, C dq."""
+    mass = model.mass_matrix(q) if mass is None else mass
+    evals, V = np.linalg.eigh(mass)
+    inverse_evals = 1.0 / evals
+    return SampledState(q=q, dq=dq, mass=mass, inverse_mass=(V * inverse_evals) @ V.T,
                         coriolis=model.coriolis(q, dq),
-                        kinetic_energy=0.5 * float(dq @ mass @ dq), horizon=horizon)
+                        kinetic_energy=0.5 * float(dq @ mass @ dq), horizon=horizon,
+                        inverse_eigenvalues=inverse_evals, eigenvectors=V)
 
 
 @dataclass(frozen=True)
@@ -133,9 +141,9 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
         if cc < 1e-18:
             return result(w_nom, "zero_velocity")
         return result(w_nom - (g0 / cc) * c, "active")
-    evals, V = np.linalg.eigh(A)
+    V = state.eigenvectors
     n_t, c_t = V.T @ w_nom, V.T @ c
-    he = hold * evals
+    he = hold * state.inverse_eigenvalues
 
     def w_t(lam):
         return (n_t - lam * c_t) / (1.0 + lam * he)
@@ -180,6 +188,9 @@ class CommandHistory:
         if self._items and stamp < self._items[-1][0]:
             self._items.clear()  # time went backwards (a restart, a replay): start again
         self._items.append((stamp, np.asarray(torque, dtype=float).copy()))
+
+    def last_stamp(self) -> float | None:
+        return self._items[-1][0] if self._items else None
 
     def acting_at(self, t: float, delay: float) -> np.ndarray | None:
         """The newest torque whose state stamp is <= t - delay (it acts from then on)."""

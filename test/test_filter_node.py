@@ -112,13 +112,18 @@ def harness(ros_context):
     h.close()
 
 
-def expected(u_nom=U_NOM, **params):
-    """What the core computes for the harness state (rate limiter of a first sample: off)."""
+def expected_result(u_nom=U_NOM, **params):
+    """What the core computes for the harness state, with the node's defaults (the hold
+    condition on; the rate limiter of a first sample is off)."""
     from kecbf_ros.robot_model import ArmModel
 
-    base = dict(k_max=0.1)
+    base = dict(k_max=0.1, hold_condition=True)
     base.update(params)
-    return EnergyFilter(ArmModel(), FilterParams(**base)).step(Q, DQ, u_nom, 0.0).torque
+    return EnergyFilter(ArmModel(), FilterParams(**base)).step(Q, DQ, u_nom, 0.0)
+
+
+def expected(u_nom=U_NOM, **params):
+    return expected_result(u_nom, **params).torque
 
 
 def test_filters_and_reports_status(harness):
@@ -129,7 +134,24 @@ def test_filters_and_reports_status(harness):
     values = dict(zip(STATUS_FIELDS, status.data, strict=True))
     assert values["active"] == 1.0 and values["gamma"] == 10.0 and values["k_max"] == 0.1
     assert values["safety_power"] < 0
-    assert values["safety_power"] == pytest.approx(DQ @ (u - U_NOM), abs=1e-9)
+    assert values["safety_power"] == pytest.approx(expected_result().safety_power, abs=1e-9)
+    assert values["command_delay"] == 0.0 and values["hold_energy"] > 0.0
+
+
+def test_with_every_compensation_off_the_node_is_the_papers_filter(ros_context):
+    h = Harness(ros_context, {"k_max": 0.1, "hold_condition": False})
+    try:
+        u = h.step()
+        np.testing.assert_allclose(u, expected(hold_condition=False), atol=1e-12)
+        values = dict(zip(STATUS_FIELDS, h.status[-1].data, strict=True))
+        assert values["safety_power"] == pytest.approx(DQ @ (u - U_NOM), abs=1e-9)
+        assert values["hold_energy"] == 0.0
+        result = h.filter.set_parameters([Parameter("command_delay", value=0.002)])[0]
+        assert result.successful  # live
+        h.step()
+        assert h.status[-1].data[STATUS_FIELDS.index("command_delay")] == 0.002
+    finally:
+        h.close()
 
 
 def test_live_gamma_change_takes_effect_on_the_next_command(harness):
@@ -149,6 +171,8 @@ def test_live_gamma_change_takes_effect_on_the_next_command(harness):
     ("solver", "qp", "parameter 'solver' = 'qp' rejected: must be one of"),
     ("torque_limits", [1.0, 2.0], "parameter 'torque_limits' = [1.0, 2.0] rejected: must be 7"),
     ("state_timeout", 0.0, "parameter 'state_timeout' = 0.0 rejected: must be a number > 0"),
+    ("command_delay", 2.0, "Parameter command_delay out of range"),
+    ("control_period", 0.0, "Parameter control_period out of range"),
     ("urdf_path", "/x.urdf", "Trying to set a read-only parameter: urdf_path"),
 ])
 def test_invalid_parameters_are_refused_with_a_reason(harness, name, value, reason):
@@ -242,7 +266,8 @@ def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
 
         model = ArmModel()
         tau_ext = model.ee_jacobian(Q).T @ np.array([0, 20.0, 0, 0, 0, 0])
-        ref = EnergyFilter(model, FilterParams(k_max=0.1, interaction_aware=True)).step(
+        ref = EnergyFilter(model, FilterParams(k_max=0.1, interaction_aware=True,
+                                               hold_condition=True)).step(
             Q, DQ, U_NOM, 0.0, tau_ext_hat=tau_ext).torque
         np.testing.assert_allclose(h.command(-1), ref, atol=1e-9)
         assert h.status[-1].data[STATUS_FIELDS.index("external_power")] == pytest.approx(

@@ -220,3 +220,18 @@ def test_bad_plant_settings_are_refused_with_the_rule(field, value, rule):
     with pytest.raises(InvalidParameter, match=field) as err:
         SimConfig(**{field: value}).validate()
     assert rule in str(err.value)
+
+
+def test_command_delay_applies_each_command_d_steps_later():
+    from sim_bridge.sim_node import CommandDelay
+
+    delay = CommandDelay(2)
+    applied = [delay.apply(k, np.full(7, float(k))) for k in range(6)]
+    assert [a[1] for a in applied] == [-1, -1, 0, 1, 2, 3]  # the state each answers
+    assert applied[0][0] is None and applied[4][0][0] == 2.0
+    jittered = CommandDelay(1, jitter=2, seed=4)
+    answered = [jittered.apply(k, np.full(7, float(k)))[1] for k in range(200)]
+    assert all(k - 3 <= a <= k - 1 for k, a in enumerate(answered) if a >= 0)
+    assert answered == sorted(answered)  # never an older command after a newer one
+    again = CommandDelay(1, jitter=2, seed=4)
+    assert [again.apply(k, np.zeros(7))[1] for k in range(200)] == answered  # seeded

@@ -205,3 +205,40 @@ def test_set_overrides_reach_the_nodes(tmp_path):
     assert truth.shape[1] == 6 and truth[:, 4].max() > 0 and truth[:, 5].max() <= 0.0
     # a true step on the ideal plant is much faster than the smoothed one on the panda
     assert summary["max_kinetic_energy"] > 3 * default["max_kinetic_energy"]
+
+
+def test_a_delayed_command_is_compensated_end_to_end(tmp_path):
+    """Lockstep, the ideal plant, every command applied 2 steps late: the paper's filter
+    (no compensation) lets the energy run far over K_max; with command_delay = 2 ms it
+    stays within 5 % (energies from the bag, read by rosbags)."""
+    common = ("--scenario", "step", "--duration", "1.6", "--set", "sim.plant=ideal",
+              "--set", "sim.command_delay_steps=2")
+    late, _ = kecbf_run(tmp_path / "late", *common, "--set", "filter.hold_condition=false")
+    compensated, _ = kecbf_run(tmp_path / "compensated", *common,
+                               "--set", "filter.command_delay=0.002")
+    for summary in (late, compensated):
+        series = bag_series(summary["bag"])
+        check_summary_against_bag(summary, series, 1.0)
+        assert summary["missed_commands"] == 0
+    assert late["max_kinetic_energy"] > 1.3
+    assert compensated["max_kinetic_energy"] <= 1.05
+    status = bag_series(compensated["bag"])["status"]
+    assert np.all(status[:, 11] == 0.002)  # command_delay in every status
+
+
+def test_a_second_stack_on_the_same_domain_is_refused(tmp_path):
+    """Two stacks on one ROS domain would hear each other's robot: the second refuses to
+    start, naming the domain, and the first goes on undisturbed."""
+    first = start_long_run(tmp_path / "first")
+    try:
+        proc = subprocess.run([*KECBF, "run", "--out", str(tmp_path / "second"),
+                               "--no-plots", "--duration", "0.5"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stdout + proc.stderr
+        assert "another stack is running on ROS_DOMAIN_ID=" in proc.stderr
+        assert first.poll() is None  # still running
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=60)
+    assert_no_orphans(tmp_path / "first")
+    assert_no_orphans(tmp_path / "second")
