@@ -37,6 +37,7 @@ delayed brake along the stale velocity pushes the wrong way once a light joint r
 within the delay (measured: worse than no compensation at all).
 """
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -123,7 +124,7 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
     G is convex (D^-1 is positive definite), so the minimiser is the projection of w_nom
     onto {G <= 0}: ``w(lam) = (I + lam dt D^-1)^-1 (w_nom - lam c)`` with the multiplier
     ``lam >= 0`` the root of the decreasing ``G(w(lam))``, found by a safeguarded Newton
-    iteration in the eigenbasis of D^-1."""
+    iteration in the eigenbasis of D^-1 (a handful of steps)."""
     shift = torque_shift(u_nom, tau_ext, gravity)
     G, A, c, offset = condition(state, gamma, k_max, hold)
 
@@ -145,33 +146,31 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
     n_t, c_t = V.T @ w_nom, V.T @ c
     he = hold * state.inverse_eigenvalues
 
-    def w_t(lam):
-        return (n_t - lam * c_t) / (1.0 + lam * he)
-
-    def G_t(lam):
-        w = w_t(lam)
-        return 0.5 * float(he @ (w * w)) + float(c_t @ w) - offset
-
     if -0.5 * float(c_t @ (c_t / he)) - offset > 0.0:  # even argmin G violates it
         return result(V @ (-c_t / he), "infeasible")
-    lo, hi = 0.0, 1.0
-    while G_t(hi) > 0.0:
-        lo, hi = hi, hi * 4.0
-    lam = hi
+    # Newton from lam = 0, where G > 0: on a convex decreasing G(w(lam)) each step lands at
+    # or before the root, so it converges from one side; a bracket guards the rest
+    tol = 1e-9 * max(1.0, abs(g0))
+    lo, hi, lam = 0.0, math.inf, 0.0
+    kc = c_t + he * n_t
     for _ in range(60):
-        w = w_t(lam)
-        g = 0.5 * float(he @ (w * w)) + float(c_t @ w) - offset
-        if abs(g) <= 1e-9 * max(1.0, abs(g0)):  # on the boundary, to rounding
+        d = 1.0 + lam * he
+        w = (n_t - lam * c_t) / d
+        g = 0.5 * float(np.dot(he, w * w)) + float(np.dot(c_t, w)) - offset
+        if abs(g) <= tol:  # on the boundary, to rounding
             return result(V @ w, "active")
         if g > 0.0:
             lo = lam
         else:
             hi = lam
-        dw = -(c_t + he * n_t) / (1.0 + lam * he) ** 2
-        slope = float((he * w + c_t) @ dw)
-        step = lam - g / slope if slope < 0.0 else 0.5 * (lo + hi)
-        lam = step if lo < step < hi else 0.5 * (lo + hi)
-    return result(V @ w_t(hi), "active")  # not converged: the feasible end of the bracket
+        slope = -float(np.dot(he * w + c_t, kc / (d * d)))
+        step = lam - g / slope if slope < 0.0 else math.inf
+        if not lo < step < hi:
+            step = 0.5 * (lo + hi) if math.isfinite(hi) else max(2.0 * lo, 1.0)
+        lam = step
+    if not math.isfinite(hi):  # no feasible multiplier seen: the most braking torque
+        return result(V @ (-c_t / he), "infeasible")
+    return result(V @ ((n_t - hi * c_t) / (1.0 + hi * he)), "active")  # the feasible end
 
 
 class CommandHistory:
