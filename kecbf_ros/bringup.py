@@ -74,8 +74,11 @@ SCENARIOS = {
         sim=dict(scenario="power_injection"),
         controller=dict(enabled=False),
         # The paper's velocity rate limiter: at K_max = 0 and high gamma the braking term
-        # -gamma K dq / |dq|^2 chatters on the light wrist joint without it (README).
-        filter=dict(velocity_rate_limit=[18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0]),
+        # -gamma K dq / |dq|^2 chatters on the light wrist joint without it (README). And the
+        # paper's continuous-time condition: Theorem 2 (K - K_max = P / gamma) is its
+        # property; with the hold condition the steady state is (P - hold_energy) / gamma.
+        filter=dict(velocity_rate_limit=[18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0],
+                    hold_condition=False),
         description="controller off; an 8 N push along y for 0.15 s, then a constant "
                     "unmodelled power P_ext along the end-effector velocity"),
 }
