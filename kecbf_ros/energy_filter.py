@@ -381,7 +381,10 @@ class EnergyFilter:
         self._prepared = (stamp, q.copy(), dq.copy(), dq_limited, mass, gravity)
         self._sampled = None
         if self.params.sampled and self.params.enabled:  # the hold/delay terms too
-            self._sampled_state(q, dq_limited, mass, stamp, self.params, None)
+            try:
+                self._sampled_state(q, dq_limited, mass, stamp, self.params, None)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                self._sampled = None  # step tries again, and says so
 
     def _prepared_for(self, q: np.ndarray, dq: np.ndarray, stamp: float):
         p = self._prepared
@@ -415,8 +418,16 @@ class EnergyFilter:
         if params.solver == "osqp" and self._qp is None:
             self._qp = OsqpEnergyQP(self.model.dof)
         if params.sampled and params.enabled:
-            result = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
-                                         tau_ext_hat, gravity)
+            try:
+                result = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
+                                             tau_ext_hat, gravity)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                # a model evaluated at an absurd state (non-finite D(q)): brake nothing,
+                # push nothing, say so
+                result = replace(solve_energy_cbf(dq_limited, np.eye(self.model.dof),
+                                                  np.zeros(self.model.dof),
+                                                  params.with_changes(enabled=False)),
+                                 status="solver_failed", active=True)
         else:
             result = solve_energy_cbf(
                 dq_limited, mass, u_nom, params, tau_ext_hat=tau_ext_hat, gravity=gravity,

@@ -151,3 +151,16 @@ def test_the_hold_condition_holds_where_the_papers_overshoots():
     base = dict(gamma=5.0, k_max=0.3, velocity_rate_limit=NO_LIMITER)
     assert step_peak("ideal", 0, FilterParams(**base), alpha=1.0) > 0.33
     assert step_peak("ideal", 0, FilterParams(**base, hold_condition=True), alpha=1.0) <= 0.309
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning",
+                            "ignore:invalid value:RuntimeWarning")
+def test_an_absurd_state_gives_a_finite_zero_torque_not_an_exception(arm_model):
+    """Finite but absurd velocities overflow the Coriolis terms and the prediction (a
+    non-finite D(q) at the predicted state): zero torque, flagged, never an exception."""
+    for params in (FilterParams(hold_condition=True),
+                   FilterParams(hold_condition=True, command_delay=0.002)):
+        core = EnergyFilter(arm_model, params)
+        result = core.step(np.array(PANDA_HOME), np.full(7, 1e200), np.ones(7), 0.0)
+        assert np.all(np.isfinite(result.torque))
+        assert result.status == "solver_failed" and np.all(result.torque == 0.0)
