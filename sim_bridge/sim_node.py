@@ -9,6 +9,7 @@ The sim drives its own loop and the executor, so it also runs composed in one pr
 
 import sys
 import time
+from array import array
 
 import numpy as np
 import rclpy
@@ -188,7 +189,7 @@ class FrankaSimNode(Node):
         self._diag_due = 0.0
         # state stamp [ns] -> (step index, wall clock at publication [ns]), newest states
         self._published: dict[int, tuple[int, float]] = {}
-        self._latencies: list[float] = []  # [s] state publication -> its command's arrival
+        self._latencies = array("d")  # [s] state publication -> its command's arrival
         self._command_step = -1  # step index of the state the held command answers
         self._stamp_ns = 0  # stamp of the newest published state
         self._publish_ext_tau = True  # rechecked with the diagnostics: only when subscribed
@@ -291,7 +292,9 @@ class FrankaSimNode(Node):
             self._stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
             sim.rotor_kinetic_energy(), sim.friction_power())))
 
-    def publish_diagnostics(self) -> None:
+    def publish_diagnostics(self, final: bool = False) -> None:
+        """~10 Hz; the latency percentiles of the last 1000 commands (a cheap window for the
+        1 kHz loop), and of the whole run in the ``final`` one."""
         if self.watchdog.violated:
             level, text = "ERROR", "communication constraints violation: no valid command " \
                                    f"for {self.watchdog.timeout * 1e3:.0f} ms, zero torque"
@@ -300,7 +303,8 @@ class FrankaSimNode(Node):
                                   "refused commands"
         else:
             level, text = "OK", f"{self.mode} at t = {self.sim.time:.3f} s"
-        latency = np.array(self._latencies[-100_000:]) * 1e3
+        latency = np.frombuffer(self._latencies, dtype=np.float64)
+        latency = (latency if final else latency[-1000:]) * 1e3
         values = dict(self.stats, sim_time=self.sim.time, mode=self.mode,
                       plant=self.sim.config.plant, clock="wall" if self.wall_clock else "sim",
                       kinetic_energy=self.sim.kinetic_energy(),
@@ -399,7 +403,7 @@ class FrankaSimNode(Node):
                 self._diag_due = time.monotonic() + 0.1
                 self.publish_diagnostics()
         self.publish_state()  # the final state, so recorders see t = duration
-        self.publish_diagnostics()
+        self.publish_diagnostics(final=True)
 
 
 def _run_sim(node: "FrankaSimNode", executor) -> None:
