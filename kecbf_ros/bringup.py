@@ -496,18 +496,26 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
     _refuse_another_stack(recorder, opts)
 
 
+STACK_NODES = ("franka_sim", "impedance_controller", "kecbf_filter")
+
+
 def _refuse_another_stack(recorder, opts: RunOptions) -> None:
     """Two stacks on one ROS domain hear each other: the bag, and the filter, would mix
-    both robots' states. Before the sim starts, this run's topics have exactly its own
-    publishers, and no robot publishes states yet."""
+    both robots' states. Before the sim starts, the stack's nodes publishing this run's
+    topics are exactly its own (other publishers, a test's or a tool's, are not a stack)."""
     own = {t: 1 for t in _expected_publishers(opts)}
     own["franka/joint_states"] = 1 if opts.compose else 0  # composed, the sim node exists
-    crowded = {t: recorder.count_publishers(t) for t, n in own.items()
-               if recorder.count_publishers(t) > n}
+    crowded = {}
+    for topic, expected in own.items():
+        nodes = [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                 for i in recorder.get_publishers_info_by_topic(topic)
+                 if i.node_name in STACK_NODES]
+        if len(nodes) > expected:
+            crowded[topic] = nodes
     if crowded:
         domain = os.environ.get("ROS_DOMAIN_ID", "0")
-        raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: publishers "
-                       f"{crowded} before this run's sim started; stop it, or run this one "
+        raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: {crowded} "
+                       "publish before this run's sim started; stop it, or run this one "
                        "with another ROS_DOMAIN_ID")
 
 

@@ -65,7 +65,7 @@ def cmd_experiments(a) -> int:
 
 def cmd_record(a) -> int:
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from .recorder import BagRecorder
 
@@ -81,7 +81,7 @@ def cmd_record(a) -> int:
     try:
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C, SIGINT via rclpy
         pass
     finally:
         recorder.close()

@@ -137,7 +137,9 @@ class BagRecorder(Node):
             self.lost[topic] += sequence - last - 1
 
     def close(self) -> None:
-        self.poll()
+        """Write what is still queued (when the context still runs) and close the file."""
+        if self.context.ok():
+            self.poll()
         self.writer.close()
 
     def destroy_node(self):
