@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,6 +35,14 @@ RECORDED_TOPICS = {
 
 class RunError(KecbfError):
     """The stack could not run the scenario to its end."""
+
+
+STOP = threading.Event()  # set by Ctrl-C / SIGTERM during a run
+
+
+def _raise_if_stopped() -> None:
+    if STOP.is_set():
+        raise KeyboardInterrupt
 
 
 @dataclass(frozen=True)
@@ -379,7 +388,15 @@ def run_scenario(opts: RunOptions) -> dict:
     args = node_arguments(opts)
     check_overrides(opts, args)
     context = rclpy.Context()
-    rclpy.init(context=context)
+    # Ctrl-C and SIGTERM only set a flag that this script's own loops check: raised as
+    # KeyboardInterrupt it would land inside an executor callback (the recorder's poll
+    # timer runs most of the time) and the C++ executor would swallow it.
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    STOP.clear()
+    handlers = {sig: signal.signal(sig, lambda *_: STOP.set())
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     executor = make_executor(context)
     recorder = BagRecorder(bag_path, RECORDED_TOPICS, context=context,
                            sim_time=uses_sim_time(opts, "recorder"))
@@ -399,6 +416,8 @@ def run_scenario(opts: RunOptions) -> dict:
         while time.monotonic() < settle:
             executor.spin_once(timeout_sec=0.05)
     finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
         group.stop_all()
         for node in composed:
             node.destroy_node()
@@ -453,6 +472,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     next_report = time.monotonic() + 2.0
     while True:
         executor.spin_once(timeout_sec=0.05)
+        _raise_if_stopped()
         exited = group.exited()
         if "franka_sim" in exited:
             if exited["franka_sim"] != 0:
@@ -483,6 +503,7 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
     deadline = time.monotonic() + timeout
     topics = _expected_publishers(opts)
     while any(recorder.count_publishers(t) < 1 for t in topics):
+        _raise_if_stopped()
         if group is not None and group.exited():
             name, rc = next(iter(group.exited().items()))
             raise RunError(f"{name} exited with {rc} at start:\n{group.log_tail(name)}")
@@ -493,30 +514,40 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
     settle = time.monotonic() + 0.3  # discovery is done; let the subscriptions match
     while time.monotonic() < settle:
         executor.spin_once(timeout_sec=0.05)
-    _refuse_another_stack(recorder, opts)
+    _refuse_another_stack(recorder, executor, opts)
 
 
 STACK_NODES = ("franka_sim", "impedance_controller", "kecbf_filter")
 
 
-def _refuse_another_stack(recorder, opts: RunOptions) -> None:
+def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 25.0) -> None:
     """Two stacks on one ROS domain hear each other: the bag, and the filter, would mix
     both robots' states. Before the sim starts, the stack's nodes publishing this run's
-    topics are exactly its own (other publishers, a test's or a tool's, are not a stack)."""
+    topics are exactly its own (other publishers, a test's or a tool's, are not a stack).
+    A killed node stays in discovery until its DDS lease runs out (about 20 s): extra ones
+    are given ``grace`` [s] to leave before the run is refused."""
     own = {t: 1 for t in _expected_publishers(opts)}
     own["franka/joint_states"] = 1 if opts.compose else 0  # composed, the sim node exists
-    crowded = {}
-    for topic, expected in own.items():
-        nodes = [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                 for i in recorder.get_publishers_info_by_topic(topic)
-                 if i.node_name in STACK_NODES]
-        if len(nodes) > expected:
-            crowded[topic] = nodes
-    if crowded:
+
+    def crowded() -> dict:
+        out = {}
+        for topic, expected in own.items():
+            nodes = [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                     for i in recorder.get_publishers_info_by_topic(topic)
+                     if i.node_name in STACK_NODES]
+            if len(nodes) > expected:
+                out[topic] = nodes
+        return out
+
+    deadline = time.monotonic() + grace
+    while (extra := crowded()) and time.monotonic() < deadline:
+        _raise_if_stopped()
+        executor.spin_once(timeout_sec=0.25)
+    if extra:
         domain = os.environ.get("ROS_DOMAIN_ID", "0")
-        raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: {crowded} "
-                       "publish before this run's sim started; stop it, or run this one "
-                       "with another ROS_DOMAIN_ID")
+        raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: {extra} "
+                       f"publish before this run's sim started (for {grace:.0f} s); stop it, "
+                       "or run this one with another ROS_DOMAIN_ID")
 
 
 def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:
@@ -528,5 +559,6 @@ def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:
                                         use_global_arguments=False)
             executor.add_node(nodes[name])
     _wait_for_publishers(recorder, executor, opts)
-    nodes["franka_sim"].run(executor)
+    nodes["franka_sim"].run(executor, stop=STOP.is_set)
+    _raise_if_stopped()
     return list(nodes.values())

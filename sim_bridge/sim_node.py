@@ -357,15 +357,15 @@ class FrankaSimNode(Node):
             time.sleep(remaining)
         return remaining
 
-    def run(self, executor) -> None:
-        """Step until ``duration`` (sim time) or shutdown."""
+    def run(self, executor, stop=lambda: False) -> None:
+        """Step until ``duration`` (sim time), shutdown or ``stop()`` (composed runs)."""
         duration = self._value("duration")
         dt = self.sim.config.timestep
         lockstep_timeout = self._value("lockstep_timeout")
         shared_executor = len(executor.get_nodes()) > 1  # composed with other nodes
         self.wait_for_peers(executor)
         next_tick = time.perf_counter()
-        while rclpy.ok(context=self.context) and (
+        while rclpy.ok(context=self.context) and not stop() and (
                 duration <= 0 or self.sim.time < duration - 0.5 * dt):
             self._pending, self._refused_current = None, False
             self.publish_state()
