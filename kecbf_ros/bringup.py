@@ -433,6 +433,13 @@ def run_scenario(opts: RunOptions) -> dict:
         rclpy.try_shutdown(context=context)
     wall = time.monotonic() - wall_start
     run = load_run(bag_path)
+    expected_steps = int(round(opts.length / 0.001)) + 1  # one ground truth per 1 ms step
+    if len(run.truth) > expected_steps:
+        raise RunError(
+            f"another stack published on ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')} "
+            f"during this run: {bag_path} holds {len(run.truth)} ground-truth messages for "
+            f"{expected_steps} steps (two robots mixed); run each stack with its own "
+            "ROS_DOMAIN_ID")
     summary = {
         "scenario": opts.scenario, "filter": opts.filter, "gamma": opts.gamma,
         "k_max": opts.limit, "solver": opts.solver, "mode": opts.mode,

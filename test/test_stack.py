@@ -235,7 +235,10 @@ def test_a_second_stack_on_the_same_domain_is_refused(tmp_path):
                                "--no-plots", "--duration", "0.5"],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2, proc.stdout + proc.stderr
-        assert "another stack is running on ROS_DOMAIN_ID=" in proc.stderr
+        # refused at start when discovery has seen the first stack by then, else at the
+        # end from the bag itself (more ground truth than steps)
+        assert "another stack is running on ROS_DOMAIN_ID=" in proc.stderr or \
+            "another stack published on ROS_DOMAIN_ID=" in proc.stderr
         assert first.poll() is None  # still running
     finally:
         first.send_signal(signal.SIGINT)
