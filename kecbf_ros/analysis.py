@@ -111,19 +111,18 @@ def load_run(bag_path: str | Path) -> RunData:
 ENERGY_TOLERANCE = 1e-3
 
 
-def _sim_count(run: RunData, key: str) -> int | None:
-    """A counter from the sim's last diagnostics in the bag (None if it is not there)."""
-    value = run.sim_diagnostics.get(key)
-    return None if value is None else int(float(value))
-
-
 def _sim_value(run: RunData, key: str) -> float | None:
-    value = run.sim_diagnostics.get(key)
+    """A number from the sim's last diagnostics in the bag (None if absent or not finite)."""
     try:
-        value = float(value)
+        value = float(run.sim_diagnostics.get(key))
     except (TypeError, ValueError):
         return None
     return round(value, 3) if np.isfinite(value) else None
+
+
+def _sim_count(run: RunData, key: str) -> int | None:
+    value = _sim_value(run, key)
+    return None if value is None else int(value)
 
 
 def loop_figures(run: RunData, dt: float = 0.001) -> dict:

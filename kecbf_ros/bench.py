@@ -186,7 +186,8 @@ LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50"
 
 
 def stack_throughput(out: Path, duration: float) -> dict:
-    """Lockstep steps per wall second of the step scenario with the filter on."""
+    """The lockstep step scenario with the filter on, processes and composed: the
+    summary's loop figures (LOOP_KEYS)."""
     result = {}
     for compose in (False, True):
         name = "composed" if compose else "processes"

@@ -178,6 +178,16 @@ class RunOptions:
     def length(self) -> float:
         return self.spec.duration if self.duration is None else self.duration
 
+    @property
+    def timestep(self) -> float:
+        """The sim's step [s]: config/sim.yaml's, or the run's --set sim.timestep."""
+        import yaml
+
+        if "timestep" in self.overrides.get("sim", {}):
+            return float(self.overrides["sim"]["timestep"])
+        params = yaml.safe_load((config_dir() / "sim.yaml").read_text())
+        return float(params["franka_sim"]["ros__parameters"]["timestep"])
+
 
 def _ros_value(value) -> str:
     if isinstance(value, bool):
@@ -433,7 +443,7 @@ def run_scenario(opts: RunOptions) -> dict:
         rclpy.try_shutdown(context=context)
     wall = time.monotonic() - wall_start
     run = load_run(bag_path)
-    expected_steps = int(round(opts.length / 0.001)) + 1  # one ground truth per 1 ms step
+    expected_steps = int(round(opts.length / opts.timestep)) + 1  # one ground truth a step
     if len(run.truth) > expected_steps:
         raise RunError(
             f"another stack published on ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')} "
@@ -444,7 +454,7 @@ def run_scenario(opts: RunOptions) -> dict:
         "scenario": opts.scenario, "filter": opts.filter, "gamma": opts.gamma,
         "k_max": opts.limit, "solver": opts.solver, "mode": opts.mode,
         "composed": opts.compose, "duration_s": opts.length,
-        **summarize(run, opts.limit,
+        **summarize(run, opts.limit, dt=opts.timestep,
                     steady_window=min(1.0, opts.length / 3)
                     if opts.scenario == "power_injection" else None),
         "wall_time_s": round(wall, 2),
@@ -495,7 +505,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
             raise RunError(f"the run took longer than {wall_limit:.0f} s of wall time")
         if time.monotonic() > next_report:
             next_report = time.monotonic() + 2.0
-            t = recorder.counts.get("sim/ground_truth", 0) * 1e-3  # one per 1 ms step
+            t = recorder.counts.get("sim/ground_truth", 0) * opts.timestep  # one a step
             _print(opts, f"  ... t = {t:5.2f} / {opts.length:g} s sim")
 
 

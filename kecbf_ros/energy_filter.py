@@ -168,6 +168,17 @@ def kinetic_energy(dq: np.ndarray, mass_matrix: np.ndarray) -> float:
     return 0.5 * float(dq @ mass_matrix @ dq)
 
 
+def zero_torque_result(dq: np.ndarray, mass: np.ndarray, params: FilterParams,
+                       status: str) -> FilterResult:
+    """Zero torque (the robot's gravity compensation holds the arm), flagged ``status``."""
+    with np.errstate(all="ignore"):
+        energy = kinetic_energy(dq, mass)
+    return FilterResult(
+        torque=np.zeros(dq.shape[0]), kinetic_energy=energy, k_max=params.k_max,
+        h=params.k_max - energy, psi_nominal=0.0, safety_power=0.0, external_power=0.0,
+        active=True, status=status, solve_time_us=0.0, gamma=params.gamma)
+
+
 def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray) -> np.ndarray:
     """The torque of the box |u_i| <= limit_i that extracts the most power: -limit sign(dq)."""
     return -np.asarray(torque_limits) * np.sign(dq)
@@ -422,12 +433,8 @@ class EnergyFilter:
                 result = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
                                              tau_ext_hat, gravity)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError):
-                # a model evaluated at an absurd state (non-finite D(q)): brake nothing,
-                # push nothing, say so
-                result = replace(solve_energy_cbf(dq_limited, np.eye(self.model.dof),
-                                                  np.zeros(self.model.dof),
-                                                  params.with_changes(enabled=False)),
-                                 status="solver_failed", active=True)
+                # the model's terms overflowed (an absurd state): zero torque, flagged
+                result = zero_torque_result(dq_limited, mass, params, "solver_failed")
         else:
             result = solve_energy_cbf(
                 dq_limited, mass, u_nom, params, tau_ext_hat=tau_ext_hat, gravity=gravity,
@@ -484,18 +491,21 @@ class EnergyFilter:
         hold = params.control_period if params.hold_condition else 0.0
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity)
         u, status = sol.torque, sol.status
-        G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
-        shift = torque_shift(u_nom, tau_ext, gravity)
+        condition_at_u, hold_energy = sol.condition, sol.hold_energy
         if status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
+            G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
+            shift = torque_shift(u_nom, tau_ext, gravity)
             u, status = self._sampled_box(G, A, c, shift, u_nom, u, hold, limits)
-        w = u + shift
+            w = u + shift
+            condition_at_u, hold_energy = G(w), 0.5 * hold * float(w @ A @ w)
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
             psi_nominal=-sol.condition_nominal,
             # the energy per second the correction changes over the hold (sampled.py)
-            safety_power=G(w) - sol.condition_nominal if status != "inactive" else 0.0,
+            safety_power=condition_at_u - sol.condition_nominal if status != "inactive"
+            else 0.0,
             external_power=float(dq @ tau_ext) if tau_ext is not None else 0.0,
             active=status not in ("inactive", "zero_velocity"), status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
-            psi=-G(w), predicted_kinetic_energy=state.kinetic_energy,
-            command_delay=params.command_delay, hold_energy=0.5 * hold * float(w @ A @ w))
+            psi=-condition_at_u, predicted_kinetic_energy=state.kinetic_energy,
+            command_delay=params.command_delay, hold_energy=hold_energy)
