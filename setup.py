@@ -2,14 +2,14 @@
 
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 PACKAGE = "kecbf_ros"
 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=[PACKAGE, "sim_bridge"],
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "sim_bridge"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -23,8 +23,8 @@ setup(
     license="BSD-3-Clause",
     entry_points={
         "console_scripts": [
-            "safety_filter = kecbf_ros.filter_node:main",
-            "impedance_controller = kecbf_ros.controller_node:main",
+            "safety_filter = kecbf_ros.ros.filter_node:main",
+            "impedance_controller = kecbf_ros.ros.controller_node:main",
             "franka_sim = sim_bridge.sim_node:main",
             "kecbf = kecbf_ros.cli:main",
         ],

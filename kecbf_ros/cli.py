@@ -8,8 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-from . import __version__
-from .errors import KecbfError
+from kecbf_ros import __version__
+from kecbf_ros.environment import set_defaults
+from kecbf_ros.errors import KecbfError
 
 
 def _sigterm_as_interrupt(*_):
@@ -17,7 +18,7 @@ def _sigterm_as_interrupt(*_):
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from .bringup import FILTERS, MODES, SCENARIOS
+    from kecbf_ros.bringup.run import FILTERS, MODES, SCENARIOS
 
     p.add_argument("--scenario", choices=list(SCENARIOS), default="step")
     p.add_argument("--filter", choices=list(FILTERS), default="agnostic")
@@ -39,7 +40,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_run(a) -> int:
-    from .bringup import RunOptions, parse_set, run_scenario
+    from kecbf_ros.bringup.run import RunOptions, parse_set, run_scenario
 
     summary = run_scenario(RunOptions(
         scenario=a.scenario, filter=a.filter, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
@@ -52,13 +53,13 @@ def cmd_run(a) -> int:
 
 
 def cmd_demo(a) -> int:
-    from .experiments import demo
+    from kecbf_ros.bringup.experiments import demo
 
     return demo(Path(a.out))
 
 
 def cmd_experiments(a) -> int:
-    from .experiments import run_all
+    from kecbf_ros.bringup.experiments import run_all
 
     return run_all(Path(a.out), quick=a.quick, only=a.only, compose=a.compose, plant=a.plant)
 
@@ -67,7 +68,7 @@ def cmd_record(a) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    from .recorder import BagRecorder
+    from kecbf_ros.bags.recorder import BagRecorder
 
     if not a.topics and not a.all:
         raise KecbfError("kecbf record: name topics or give --all")
@@ -96,7 +97,7 @@ def cmd_play(a) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from .recorder import BagPlayer
+    from kecbf_ros.bags.recorder import BagPlayer
 
     remaps = {}
     for item in a.remap or []:
@@ -134,7 +135,7 @@ def cmd_play(a) -> int:
 
 
 def cmd_refilter(a) -> int:
-    from .refilter import refilter
+    from kecbf_ros.offline.refilter import refilter
 
     result = refilter(a.bag, a.output, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
                       interaction_aware=True if a.interaction_aware else None,
@@ -144,7 +145,7 @@ def cmd_refilter(a) -> int:
 
 
 def cmd_report(a) -> int:
-    from .report import report
+    from kecbf_ros.offline.report import report
 
     paths = report(a.bag, Path(a.out) if a.out else None, csv=a.csv)
     for p in paths:
@@ -153,10 +154,14 @@ def cmd_report(a) -> int:
 
 
 def cmd_recover(a) -> int:
-    from .bag import recover
+    from kecbf_ros.bags.bagfile import recover
 
-    n = recover(a.bag, a.output)
-    print(f"kecbf recover: {n} messages saved into {a.output}")
+    result = recover(a.bag, a.output)
+    print(f"kecbf recover: {result.messages} messages on {result.topics} topics saved into "
+          f"{a.output}")
+    if result.damage:
+        print(f"kecbf recover: {a.bag} is readable up to about byte {result.intact_bytes} of "
+              f"{result.input_bytes}; there: {result.damage}")
     return 0
 
 
@@ -209,7 +214,7 @@ def cmd_param(a) -> int:
 
 
 def cmd_bench(a) -> int:
-    from .bench import bench
+    from kecbf_ros.bringup.bench import bench
 
     print(json.dumps(bench(Path(a.out), quick=a.quick), indent=2))
     return 0
@@ -298,6 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    set_defaults()
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     args = build_parser().parse_args(argv)
     try:

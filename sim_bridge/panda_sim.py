@@ -26,9 +26,16 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from kecbf_ros.contract import (
+    CONTROL_PERIOD,
+    PANDA_EE_FRAME,
+    PANDA_HOME,
+    PANDA_JOINTS,
+    PANDA_TORQUE_LIMITS,
+    PANDA_TORQUE_RATE_LIMIT,
+)
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 from kecbf_ros.paths import cmeel_share_dir, resolve_urdf
-from kecbf_ros.robot_model import PANDA_EE_FRAME, PANDA_HOME, PANDA_JOINTS
 
 from .disturbances import Disturbance
 
@@ -78,7 +85,7 @@ class SimConfig:
     """Plant and FCI settings; units in brackets. ``None`` = the plant's value."""
 
     plant: str = "panda"  # a key of PLANTS
-    timestep: float = 0.001  # [s]
+    timestep: float = CONTROL_PERIOD  # [s]
     integrator: str = "rk4"
     home: Sequence[float] = PANDA_HOME  # [rad]
     armature: Sequence[float] | float | None = None  # [kg m^2] reflected rotor inertia
@@ -89,8 +96,8 @@ class SimConfig:
     friction_velocity: float = 0.02
     command_cutoff_hz: float | None = None  # [Hz] low-pass of the command, 0 = off
     gravity_compensation: bool = True  # the FCI adds g(q) to the command
-    torque_limits: Sequence[float] = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
-    torque_rate_limit: float = 1000.0  # [Nm/s], 0 = off (libfranka's kMaxTorqueRate)
+    torque_limits: Sequence[float] = PANDA_TORQUE_LIMITS  # [Nm]
+    torque_rate_limit: float = PANDA_TORQUE_RATE_LIMIT  # [Nm/s], 0 = off (kMaxTorqueRate)
     wrench_noise_std: Sequence[float] = (0.0,) * 6  # [N, N, N, Nm, Nm, Nm]
     wrench_bias: Sequence[float] = (0.0,) * 6  # [N, Nm]
     wrench_cutoff_hz: float = 0.0  # first-order low-pass of the estimate, 0 = off

@@ -15,18 +15,32 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
-from rcl_interfaces.msg import IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from kecbf_ros.contract import (
+    APPLIED_WRENCH,
+    BASE_FRAME,
+    CLOCK,
+    CONTROL_PERIOD,
+    DIAGNOSTICS,
+    EXTERNAL_JOINT_TORQUES,
+    EXTERNAL_WRENCH,
+    GROUND_TRUTH,
+    GROUND_TRUTH_FIELDS,
+    JOINT_STATES,
+    PANDA_HOME,
+    PANDA_JOINTS,
+    PANDA_TORQUE_LIMITS,
+    PANDA_TORQUE_RATE_LIMIT,
+    TORQUE_COMMAND,
+)
 from kecbf_ros.errors import InvalidInput, InvalidParameter
-from kecbf_ros.robot_model import BASE_FRAME, PANDA_HOME, PANDA_JOINTS
-from kecbf_ros.ros_io import (
+from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
-    GROUND_TRUTH_FIELDS,
     JointOrder,
     JointStateWriter,
     LabelledArrayWriter,
@@ -36,12 +50,75 @@ from kecbf_ros.ros_io import (
     stamp_to_ns,
     take_all,
 )
-from kecbf_ros.spinning import print_help_if_asked, run_node
+from kecbf_ros.ros.parameters import Param, declare
+from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 from .disturbances import PowerInjection, PushProfile, StringHold
-from .panda_sim import PLANTS, CommandWatchdog, PandaSim, SimConfig
+from .panda_sim import INTEGRATORS, PLANTS, CommandWatchdog, PandaSim, SimConfig
 
 SCENARIOS = ("none", "contact_loss", "push", "power_injection")
+
+PANDA_PLANT = PLANTS["panda"]
+PLANT_PARAMETER = Param(
+    "plant", "panda", "`panda` = rotor inertia, friction and the FCI's low-pass; `ideal` = "
+    "the URDF's links alone; sets the defaults of armature, joint_damping, joint_friction "
+    "and command_cutoff_hz", choices=tuple(PLANTS))
+_PLANTS_NOTE = "plant `panda`; `ideal`: 0"
+PARAMETERS = (
+    Param("mode", "lockstep", "`lockstep`: each step waits for its command; `realtime`: "
+          "1 kHz of wall time, the newest command held", choices=("lockstep", "realtime")),
+    Param("clock", "sim", "`sim`: stamps are sim time and /clock is published (nodes use "
+          "use_sim_time); `wall` (realtime only): each state stamped with this node's clock "
+          "at its step, as a robot does, no /clock", choices=("sim", "wall")),
+    Param("timestep", CONTROL_PERIOD, "sim step [s]", low=0.0, high=0.01, above_low=True),
+    Param("integrator", "rk4", "MuJoCo integrator", choices=INTEGRATORS),
+    Param("home", list(PANDA_HOME), "initial joint angles [rad]", size=7),
+    Param("torque_limits", list(PANDA_TORQUE_LIMITS), "saturation of the command [Nm]",
+          low=0.0, above_low=True, size=7),
+    Param("torque_rate_limit", PANDA_TORQUE_RATE_LIMIT, "rate limit of the command, 0 = off "
+          "[Nm/s]", low=0.0),
+    Param("command_timeout", 0.02, "watchdog: no valid command for this long (sim time) = "
+          "zero torque [s]", low=0.0, above_low=True),
+    Param("lockstep_timeout", 0.5, "wall time to wait for the command of a step before "
+          "counting it missed [s]", low=0.0, above_low=True),
+    PLANT_PARAMETER,
+    Param("armature", list(PANDA_PLANT.armature), "reflected rotor inertia [kg m^2]",
+          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("joint_damping", list(PANDA_PLANT.joint_damping), "viscous friction [Nm s/rad]",
+          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("joint_friction", list(PANDA_PLANT.joint_friction), "Coulomb friction [Nm]",
+          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("friction_velocity", 0.02, "Coulomb friction smoothing, fc tanh(dq / v) [rad/s]",
+          low=0.0, above_low=True),
+    Param("command_cutoff_hz", PANDA_PLANT.command_cutoff_hz, "first-order low-pass of the "
+          "commanded torque, 0 = off [Hz]", low=0.0, default_note=_PLANTS_NOTE),
+    Param("wrench_noise_std", [0.0] * 6, "external wrench estimate noise [N, Nm]", low=0.0,
+          size=6),
+    Param("wrench_bias", [0.0] * 6, "external wrench estimate bias [N, Nm]", size=6),
+    Param("wrench_cutoff_hz", 0.0, "estimate low-pass, 0 = off [Hz]", low=0.0),
+    Param("seed", 0, "noise and jitter seed"),
+    Param("scenario", "none", "built-in disturbance", choices=SCENARIOS),
+    Param("release_time", 2.0, "contact_loss: the string is cut at [s]", low=0.0),
+    Param("push_start", 0.5, "push: start [s]", low=0.0),
+    Param("push_duration", 0.6, "push: half-sine length [s]", low=0.0, above_low=True),
+    Param("push_peak", [0.0, 12.0, 0.0], "push: peak force, base frame [N]", size=3),
+    Param("power", 0.5, "power_injection: P_ext [W]"),
+    Param("duration", 0.0, "stop after this much sim time, 0 = never [s]", low=0.0),
+    Param("wait_for_subscribers", 0, "lockstep: joint_states subscribers to wait for before "
+          "the first step", low=0, high=100),
+    Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
+    Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
+          "is applied from step k + d", low=0, high=1000),
+    Param("command_delay_jitter_steps", 0, "lockstep: each command's delay is "
+          "command_delay_steps plus a uniform 0..this many steps (seeded by seed)", low=0,
+          high=1000),
+)
+
+# the parameters that are SimConfig fields of the same name
+SIM_CONFIG_PARAMETERS = (
+    "timestep", "integrator", "home", "armature", "joint_damping", "joint_friction",
+    "friction_velocity", "command_cutoff_hz", "torque_limits", "torque_rate_limit",
+    "wrench_noise_std", "wrench_bias", "wrench_cutoff_hz", "seed")
 
 
 class CommandDelay:
@@ -78,107 +155,38 @@ class FrankaSimNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("franka_sim", **kwargs)
-        d = ParameterDescriptor
-        P = self.declare_parameter
-        P("mode", "lockstep", d(description="lockstep | realtime", read_only=True))
-        P("timestep", 0.001, d(description="[s]", read_only=True))
-        P("integrator", "rk4", d(description="rk4 | euler | implicit | implicitfast",
-                                 read_only=True))
-        P("home", list(PANDA_HOME), d(description="initial joint angles [rad]", read_only=True))
-        P("torque_limits", [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0],
-          d(description="[Nm]", read_only=True))
-        P("torque_rate_limit", 1000.0, d(description="[Nm/s], 0 = off", read_only=True))
-        P("command_timeout", 0.02, d(description="watchdog: no valid command for this long "
-                                                 "(sim time) = zero torque [s]", read_only=True))
-        P("lockstep_timeout", 0.5, d(description="wall time to wait for the command of a step "
-                                                 "before counting it missed [s]", read_only=True))
-        P("plant", "panda", d(description=f"one of {list(PLANTS)}: 'panda' = rotor inertia, "
-                                          "friction and the FCI's low-pass; 'ideal' = the "
-                                          "URDF's links alone", read_only=True))
-        plant = self._value("plant")
-        if plant not in PLANTS:
-            raise InvalidParameter("plant", plant, f"one of {list(PLANTS)}")
+        plant = self.declare_parameter("plant", PLANT_PARAMETER.default,
+                                       PLANT_PARAMETER.descriptor()).value
+        PLANT_PARAMETER.validate(plant)
         preset = PLANTS[plant]
-        # the plant sets the defaults; a given value overrides it
-        P("armature", list(preset.armature), d(description="reflected rotor inertia "
-                                                           "[kg m^2]", read_only=True))
-        P("joint_damping", list(preset.joint_damping), d(description="viscous friction "
-                                                                     "[Nm s/rad]",
-                                                         read_only=True))
-        P("joint_friction", list(preset.joint_friction), d(description="Coulomb friction [Nm]",
-                                                           read_only=True))
-        P("friction_velocity", 0.02, d(description="Coulomb friction smoothing, "
-                                                   "fc tanh(dq / v) [rad/s]", read_only=True))
-        P("command_cutoff_hz", preset.command_cutoff_hz,
-          d(description="first-order low-pass of the commanded torque, 0 = off [Hz]",
-            read_only=True))
-        P("wrench_noise_std", [0.0] * 6, d(description="estimate noise [N, Nm]", read_only=True))
-        P("wrench_bias", [0.0] * 6, d(description="estimate bias [N, Nm]", read_only=True))
-        P("wrench_cutoff_hz", 0.0, d(description="estimate low-pass, 0 = off [Hz]",
-                                     read_only=True))
-        P("seed", 0, d(description="noise seed", read_only=True))
-        P("scenario", "none", d(description=f"built-in disturbance: {list(SCENARIOS)}",
-                                read_only=True))
-        P("release_time", 2.0, d(description="contact_loss: string cut at [s]", read_only=True))
-        P("push_start", 0.5, d(description="push: start [s]", read_only=True))
-        P("push_duration", 0.6, d(description="push: half-sine length [s]", read_only=True))
-        P("push_peak", [0.0, 12.0, 0.0], d(description="push: peak force, base [N]",
-                                            read_only=True))
-        P("power", 0.5, d(description="power_injection: P_ext [W]", read_only=True))
-        P("duration", 0.0, d(description="stop after this much sim time, 0 = never [s]",
-                             read_only=True))
-        P("wait_for_subscribers", 0, d(description="lockstep: joint_states subscribers to wait "
-                                                   "for before the first step", read_only=True))
-        P("start_timeout", 30.0, d(description="wall time to wait for them [s]", read_only=True))
-        P("command_delay_steps", 0, d(
-            description="lockstep: the command answering the state of step k is applied from "
-                        "step k + d (>= 0)", read_only=True,
-            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
-        P("command_delay_jitter_steps", 0, d(
-            description="lockstep: each command's delay is command_delay_steps plus a uniform "
-                        "0..this many steps (seeded by 'seed')", read_only=True,
-            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)]))
-        P("clock", "sim", d(description="'sim': stamps are sim time and /clock is published "
-                                        "(nodes use use_sim_time); 'wall' (realtime only): "
-                                        "stamps are this node's clock at each step, as a "
-                                        "robot stamps its states, and no /clock",
-                            read_only=True))
-
-        v = self._value
-        if v("mode") not in ("lockstep", "realtime"):
-            raise InvalidParameter("mode", v("mode"), "'lockstep' or 'realtime'")
-        if v("clock") not in ("sim", "wall"):
-            raise InvalidParameter("clock", v("clock"), "'sim' or 'wall'")
-        if v("clock") == "wall" and v("mode") != "realtime":
+        # the plant sets these defaults; a given value overrides it
+        rest = [p for p in PARAMETERS if p is not PLANT_PARAMETER]
+        values = declare(self, rest, defaults=dict(
+            armature=list(preset.armature), joint_damping=list(preset.joint_damping),
+            joint_friction=list(preset.joint_friction),
+            command_cutoff_hz=preset.command_cutoff_hz))
+        if values["clock"] == "wall" and values["mode"] != "realtime":
             raise InvalidParameter("clock", "wall", "'sim' in lockstep (wall stamps need a "
                                                     "sim that keeps the wall clock's pace)")
-        self.wall_clock = v("clock") == "wall"
-        if (v("command_delay_steps") or v("command_delay_jitter_steps")) and \
-                v("mode") != "lockstep":
-            raise InvalidParameter("command_delay_steps", v("command_delay_steps"),
+        self.wall_clock = values["clock"] == "wall"
+        if (values["command_delay_steps"] or values["command_delay_jitter_steps"]) and \
+                values["mode"] != "lockstep":
+            raise InvalidParameter("command_delay_steps", values["command_delay_steps"],
                                    "0 in realtime (the delay there is the stack's own)")
-        self.delay = CommandDelay(v("command_delay_steps"), v("command_delay_jitter_steps"),
-                                  v("seed"))
-        if v("scenario") not in SCENARIOS:
-            raise InvalidParameter("scenario", v("scenario"), f"one of {list(SCENARIOS)}")
-        self.mode = v("mode")
-        self.sim = PandaSim(SimConfig(
-            plant=plant, timestep=v("timestep"), integrator=v("integrator"), home=v("home"),
-            joint_damping=v("joint_damping"), joint_friction=v("joint_friction"),
-            armature=v("armature"), friction_velocity=v("friction_velocity"),
-            command_cutoff_hz=v("command_cutoff_hz"), torque_limits=v("torque_limits"),
-            torque_rate_limit=v("torque_rate_limit"), wrench_noise_std=v("wrench_noise_std"),
-            wrench_bias=v("wrench_bias"), wrench_cutoff_hz=v("wrench_cutoff_hz"),
-            seed=v("seed")))
-        scenario = v("scenario")
+        self.delay = CommandDelay(values["command_delay_steps"],
+                                  values["command_delay_jitter_steps"], values["seed"])
+        self.mode = values["mode"]
+        self.sim = PandaSim(SimConfig(plant=plant, **{name: values[name]
+                                                      for name in SIM_CONFIG_PARAMETERS}))
+        scenario = values["scenario"]
         if scenario == "contact_loss":
-            self.sim.add_disturbance(StringHold(release_time=v("release_time")))
+            self.sim.add_disturbance(StringHold(release_time=values["release_time"]))
         elif scenario == "push":
-            self.sim.add_disturbance(PushProfile(v("push_start"), v("push_duration"),
-                                                 v("push_peak")))
+            self.sim.add_disturbance(PushProfile(values["push_start"], values["push_duration"],
+                                                 values["push_peak"]))
         elif scenario == "power_injection":
-            self.sim.add_disturbance(PowerInjection(power=v("power")))
-        self.watchdog = CommandWatchdog(self.sim.dof, v("command_timeout"))
+            self.sim.add_disturbance(PowerInjection(power=values["power"]))
+        self.watchdog = CommandWatchdog(self.sim.dof, values["command_timeout"])
         self.order = JointOrder(PANDA_JOINTS)
         self.step_index = 0
         self.stats = dict(steps=0, missed=0, refused=0, stale_commands=0, overruns=0,
@@ -199,24 +207,24 @@ class FrankaSimNode(Node):
         self._wrench_msg = WrenchStamped()
         self._wrench_msg.header.frame_id = BASE_FRAME
 
-        self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, "/clock", 10)
-        self.state_pub = self.create_publisher(JointState, "franka/joint_states", CONTROL_QOS)
-        self.wrench_pub = self.create_publisher(WrenchStamped, "franka/external_wrench",
+        self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, CLOCK, 10)
+        self.state_pub = self.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
+        self.wrench_pub = self.create_publisher(WrenchStamped, EXTERNAL_WRENCH,
                                                 CONTROL_QOS)
-        self.ext_tau_pub = self.create_publisher(JointState, "franka/external_joint_torques",
+        self.ext_tau_pub = self.create_publisher(JointState, EXTERNAL_JOINT_TORQUES,
                                                  CONTROL_QOS)
-        self.truth_pub = self.create_publisher(Float64MultiArray, "sim/ground_truth",
+        self.truth_pub = self.create_publisher(Float64MultiArray, GROUND_TRUTH,
                                                CONTROL_QOS)
-        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         if self.mode == "lockstep":  # wake up for the command: time waits for it
             self._command_inbox = None
-            self.create_subscription(JointState, "franka/torque_command", self._on_command,
+            self.create_subscription(JointState, TORQUE_COMMAND, self._on_command,
                                      CONTROL_INPUT_QOS)
         else:  # taken at each tick: the robot applies the newest command at its own pace
             self._command_inbox = inbox_node(self, "commands")
             self._command_sub = self._command_inbox.create_subscription(
-                JointState, "franka/torque_command", lambda _: None, CONTROL_INPUT_QOS)
-        self.create_subscription(WrenchStamped, "sim/applied_wrench", self._on_applied_wrench,
+                JointState, TORQUE_COMMAND, lambda _: None, CONTROL_INPUT_QOS)
+        self.create_subscription(WrenchStamped, APPLIED_WRENCH, self._on_applied_wrench,
                                  10)
 
     def _value(self, name):
@@ -328,7 +336,7 @@ class FrankaSimNode(Node):
     def wait_for_peers(self, executor) -> None:
         wanted = self._value("wait_for_subscribers")
         deadline = time.monotonic() + self._value("start_timeout")
-        while wanted and self.count_subscribers("franka/joint_states") < wanted:
+        while wanted and self.count_subscribers(JOINT_STATES) < wanted:
             if time.monotonic() > deadline:
                 self.get_logger().warning(
                     f"start: only {self.count_subscribers('franka/joint_states')} of {wanted} "

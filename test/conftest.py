@@ -5,17 +5,18 @@ import random
 
 # Before anything imports rclpy: never discover over a network interface, and never hear
 # another test session (parallel or repeated runs) on the same machine.
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+from kecbf_ros.environment import set_defaults  # noqa: E402 - imports nothing else
+
+set_defaults()
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("KECBF_TEST_DOMAIN_ID",
                                              str(random.SystemRandom().randint(1, 100)))
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def arm_model():
-    from kecbf_ros.robot_model import ArmModel
+    from kecbf_ros.core.robot_model import ArmModel
 
     return ArmModel()
 

@@ -10,10 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from rclpy.duration import Duration
+from rclpy.qos import QoSProfile
 from rosbags.highlevel import AnyReader
 
-from kecbf_ros.bag import BagReader, BagWriter, message_definition
-from kecbf_ros.ros_io import CONTROL_QOS, joint_state, labelled_array, ns_to_stamp
+from kecbf_ros.bags.bagfile import BagReader, BagWriter, message_definition
+from kecbf_ros.ros.messages import CONTROL_QOS, joint_state, labelled_array, ns_to_stamp
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "step_sample.mcap"
@@ -92,7 +95,9 @@ class Publisher:
 
         self.rclpy = rclpy
         self.node = Node("test_pub", context=context)
-        self.pub = self.node.create_publisher(JointState, topic, CONTROL_QOS)
+        # a history deeper than what a test sends: reliable delivery of every sample
+        self.pub = self.node.create_publisher(JointState, topic, QoSProfile(
+            depth=5000, reliability=CONTROL_QOS.reliability))
 
     def wait_for_subscriber(self, timeout=20.0):
         end = time.monotonic() + timeout
@@ -121,7 +126,7 @@ def test_record_closes_the_bag_on_sigint(tmp_path, ros_context):
         for k in range(300):
             pub.publish(k)
             time.sleep(0.002)
-        time.sleep(0.5)
+        assert pub.pub.wait_for_all_acked(Duration(seconds=30))  # all in the recorder
     finally:
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=20)
@@ -160,44 +165,50 @@ def test_record_survives_sigkill_and_recovers(tmp_path, ros_context):
 
 
 def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
+    """Every message, in order, paced by the recording: the player's own publication times
+    (DDS source timestamps) span the recording's 1.5 s divided by the rate; a player cannot
+    be early, so the lower bound is exact, and the upper bound is loose for a loaded
+    machine."""
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from kecbf_ros.spinning import make_executor
+    from kecbf_ros.ros.messages import inbox_node, take_all
 
     node = Node("listener", context=ros_context)
-    received = []
-    node.create_subscription(JointState, "replayed/joint_states",
-                             lambda m: received.append((time.monotonic(), m)),
-                             QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE))
-    executor = make_executor(ros_context)
-    executor.add_node(node)
+    inbox = inbox_node(node, "inbox")
+    sub = inbox.create_subscription(
+        JointState, "replayed/joint_states", lambda _: None,
+        QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
     proc = subprocess.Popen([*KECBF, "play", str(SAMPLE), "--topics", "franka/joint_states",
                              "--remap", "franka/joint_states:=replayed/joint_states",
-                             "--rate", "2.0", "--wait", "2.0"],
+                             "--rate", "0.5", "--wait", "2.0"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    received = []
     try:
-        end = time.monotonic() + 30
-        while proc.poll() is None and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.01)
-        for _ in range(50):
-            executor.spin_once(timeout_sec=0.01)
+        out, _ = proc.communicate(timeout=60)
+        deadline = time.monotonic() + 10
+        while len(received) < 1501 and time.monotonic() < deadline:
+            received += take_all(sub, raw=False)
+            time.sleep(0.05)
     finally:
         if proc.poll() is None:
             proc.kill()
-    out = proc.stdout.read()
+        inbox.destroy_node()
+        node.destroy_node()
     assert proc.returncode == 0, out
     assert "published 1501 messages" in out
     assert len(received) == 1501  # reliable, deep queues on both sides
-    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in received]
+    stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m, _ in received]
     assert stamps == sorted(stamps)
-    elapsed = received[-1][0] - received[0][0]
-    assert 0.6 < elapsed < 1.5  # 1.5 s of recording at rate 2
+    sent = [info["source_timestamp"] * 1e-9 for _, info in received]
+    span = stamps[-1] - stamps[0]  # 1.5 s of recording, played at rate 0.5
+    assert sent[-1] - sent[0] >= span / 0.5 - 0.01
+    assert sent[-1] - sent[0] < 2 * span / 0.5
 
 
 def test_refilter_reproduces_the_recorded_commands(tmp_path):
-    from kecbf_ros.refilter import refilter
+    from kecbf_ros.offline.refilter import refilter
 
     out = tmp_path / "same.mcap"
     result = refilter(SAMPLE, out)
@@ -254,14 +265,14 @@ def test_play_refuses_bad_arguments(args, text):
 
 def test_serialize_gives_the_wire_length_for_every_sample_message():
     """rclpy's serialize_message may pad or leave junk; ours matches what DDS sent."""
-    from kecbf_ros.bag import serialize
+    from kecbf_ros.bags.bagfile import serialize
 
     for m in BagReader(SAMPLE).messages():
         assert len(serialize(m.decode())) == len(m.data), m.topic
 
 
 def test_bag_topic_names():
-    from kecbf_ros.recorder import bag_topic_name
+    from kecbf_ros.bags.recorder import bag_topic_name
 
     assert bag_topic_name("/franka/joint_states") == "franka/joint_states"
     assert bag_topic_name("franka/joint_states") == "franka/joint_states"
@@ -287,3 +298,79 @@ def test_record_all_takes_what_play_publishes(tmp_path):
     assert len(got["franka/joint_states"]) == 1501, out
     assert len(got["kecbf/status"]) == 1501
     assert got["kecbf/status"][0][0] == "std_msgs/msg/Float64MultiArray"
+
+
+def _damaged_bags(folder: Path) -> dict[str, Path]:
+    """An empty file, random bytes, the sample cut at 60 %, the sample with 4 kB in the
+    middle of its largest chunk overwritten."""
+    data = SAMPLE.read_bytes()
+    rng = np.random.default_rng(7)
+    bags = {"empty": b"", "random": rng.bytes(5000), "truncated": data[: len(data) * 6 // 10]}
+    with open(SAMPLE, "rb") as f:  # the middle of its largest chunk (compressed messages)
+        chunk = max(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_length)
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    bags["corrupted"] = data[:middle] + rng.bytes(4096) + data[middle + 4096:]
+    out = {}
+    for name, content in bags.items():
+        out[name] = folder / f"{name}.mcap"
+        out[name].write_bytes(content)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["empty", "random", "truncated", "corrupted"])
+@pytest.mark.parametrize("tool", ["report", "refilter", "play"])
+def test_damaged_bags_are_clear_errors_in_every_tool(tmp_path, tool, kind):
+    bag = _damaged_bags(tmp_path)[kind]
+    args = {"report": ["report", str(bag), "--out", str(tmp_path / "r")],
+            "refilter": ["refilter", str(bag), "-o", str(tmp_path / "x.mcap")],
+            "play": ["play", str(bag), "--rate", "100", "--wait", "0"]}[tool]
+    proc = subprocess.run([*KECBF, *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert str(bag) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    reason = {"empty": "is empty (0 bytes)", "random": "is not an MCAP file",
+              "truncated": "kecbf recover", "corrupted": "is damaged"}[kind]
+    assert reason in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("kind", ["empty", "random"])
+def test_recover_refuses_what_is_not_a_bag(tmp_path, kind):
+    bag = _damaged_bags(tmp_path)[kind]
+    proc = subprocess.run([*KECBF, "recover", str(bag), "-o", str(tmp_path / "out.mcap")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and str(bag) in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("kind", ["truncated", "corrupted"])
+def test_recover_saves_the_intact_messages_and_says_where_the_damage_is(tmp_path, kind):
+    bag, out = _damaged_bags(tmp_path)[kind], tmp_path / "out.mcap"
+    proc = subprocess.run([*KECBF, "recover", str(bag), "-o", str(out)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "readable up to about byte" in proc.stdout
+    got = read_with_rosbags(out)
+    states = [m.header.stamp for _, m in got["franka/joint_states"]]
+    original = [m.header.stamp for _, m in read_with_rosbags(SAMPLE)["franka/joint_states"]]
+    assert 0 < len(states) < len(original)
+    assert states == original[: len(states)]  # a prefix, nothing garbled
+
+
+def test_a_flushed_chunk_is_readable_while_the_writer_is_open(tmp_path):
+    """The recorder's durability rests on mcap's private chunk flush: if a new mcap drops
+    or changes it, this fails."""
+    import shutil
+
+    from kecbf_ros.bags.bagfile import recover
+
+    path = tmp_path / "open.mcap"
+    writer = BagWriter(path)
+    for k in range(20):
+        writer.write_message("franka/joint_states", joint_state(
+            ["a"], ns_to_stamp(k), [float(k)], [0.0], [0.0]), k)
+    writer.flush_chunk()
+    shutil.copy(path, tmp_path / "copy.mcap")  # what a SIGKILL now would leave
+    result = recover(tmp_path / "copy.mcap", tmp_path / "saved.mcap")
+    writer.close()
+    assert result.messages == 20
+    assert [m.position[0] for _, m in read_with_rosbags(tmp_path / "saved.mcap")[
+        "franka/joint_states"]] == list(range(20))

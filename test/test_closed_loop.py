@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from kecbf_ros.energy_filter import EnergyFilter, FilterParams
-from kecbf_ros.robot_model import PANDA_HOME
+from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 
 DT = 0.001  # [s]
 
@@ -67,8 +67,8 @@ def test_rotor_inertia_in_the_model_matches_the_plant_and_tolerates_a_cycle_of_d
     links make the delayed braking oscillate (README, "Benchmarks")."""
     from collections import deque
 
-    from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SquareWave
-    from kecbf_ros.robot_model import ArmModel
+    from kecbf_ros.core.impedance import CartesianImpedance, ImpedanceGains, SquareWave
+    from kecbf_ros.core.robot_model import ArmModel
     from sim_bridge.panda_sim import PandaSim, SimConfig
 
     rotor = 0.05

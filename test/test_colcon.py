@@ -37,7 +37,7 @@ def test_colcon_build_installs_and_runs(tmp_path):
     def sourced(command: str) -> subprocess.CompletedProcess:
         return subprocess.run(["bash", "-c", f"source {ws}/install/setup.bash && {command}"],
                               capture_output=True, text=True, timeout=120,
-                              env=dict(os.environ))
+                              env=dict(os.environ), cwd=tmp_path)  # not the source tree
 
     lib = prefix / "lib" / "kecbf_ros"
     for exe in EXECUTABLES:
@@ -49,5 +49,9 @@ def test_colcon_build_installs_and_runs(tmp_path):
     assert result.returncode == 2 and "gamma" in result.stderr
     # the installed package (not the source tree) is what runs, and finds its config
     result = sourced(f"{sys.executable} -c 'import kecbf_ros.paths as p; "
-                     "print(p.__file__); print(p.config_dir())'")
-    assert str(prefix) in result.stdout and str(share / "config") in result.stdout
+                     "import kecbf_ros.ros.filter_node as f, sim_bridge.sim_node as s; "
+                     "print(p.__file__); print(f.__file__); print(s.__file__); "
+                     "print(p.config_dir())'")
+    lines = result.stdout.splitlines()
+    assert len(lines) == 4 and all(str(prefix) in line for line in lines[:3]), result
+    assert str(share / "config") in lines[3]

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from kecbf_ros.energy_filter import (
+from kecbf_ros.core.energy_filter import (
     FilterParams,
     OsqpEnergyQP,
     VelocityRateLimiter,

@@ -11,11 +11,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from kecbf_ros.energy_filter import EnergyFilter, FilterParams
-from kecbf_ros.filter_node import SafetyFilterNode
-from kecbf_ros.robot_model import PANDA_HOME, PANDA_JOINTS
-from kecbf_ros.ros_io import CONTROL_QOS, STATUS_FIELDS, joint_state
-from kecbf_ros.spinning import make_executor
+from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS, STATUS_FIELDS
+from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.ros.filter_node import SafetyFilterNode
+from kecbf_ros.ros.messages import CONTROL_QOS, joint_state
+from kecbf_ros.ros.spinning import make_executor
 
 Q = np.array(PANDA_HOME)
 DQ = np.array([0.8, -0.5, 0.6, 0.7, -0.9, 0.5, 0.4])  # K well above 0.1 J
@@ -115,7 +115,7 @@ def harness(ros_context):
 def expected_result(u_nom=U_NOM, **params):
     """What the core computes for the harness state, with the node's defaults (the hold
     condition on; the rate limiter of a first sample is off)."""
-    from kecbf_ros.robot_model import ArmModel
+    from kecbf_ros.core.robot_model import ArmModel
 
     base = dict(k_max=0.1, hold_condition=True)
     base.update(params)
@@ -165,14 +165,15 @@ def test_live_gamma_change_takes_effect_on_the_next_command(harness):
 
 
 @pytest.mark.parametrize("name, value, reason", [
-    ("gamma", 0.0, "parameter 'gamma' = 0.0 rejected: must be a finite number > 0 [1/s]"),
+    ("gamma", 0.0, "parameter 'gamma' = 0.0 rejected: must be in (0, 10000] [1/s]"),
     ("gamma", -3.0, "Parameter gamma out of range"),
     ("k_max", -1.0, "Parameter k_max out of range"),
     ("solver", "qp", "parameter 'solver' = 'qp' rejected: must be one of"),
     ("torque_limits", [1.0, 2.0], "parameter 'torque_limits' = [1.0, 2.0] rejected: must be 7"),
-    ("state_timeout", 0.0, "parameter 'state_timeout' = 0.0 rejected: must be a number > 0"),
+    ("state_timeout", 0.0, "parameter 'state_timeout' = 0.0 rejected: must be in (0, 10] [s]"),
+    ("external_input", "force", "parameter 'external_input' = 'force' rejected: must be one of"),
     ("command_delay", 2.0, "Parameter command_delay out of range"),
-    ("control_period", 0.0, "Parameter control_period out of range"),
+    ("control_period", 0.0, "parameter 'control_period' = 0.0 rejected: must be in (0, 0.1] [s]"),
     ("urdf_path", "/x.urdf", "Trying to set a read-only parameter: urdf_path"),
 ])
 def test_invalid_parameters_are_refused_with_a_reason(harness, name, value, reason):
@@ -262,7 +263,7 @@ def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
         n, n_status = len(h.commands), len(h.status)
         h.send_nominal(U_NOM, stamp)
         h.spin_until(lambda: len(h.commands) > n and len(h.status) > n_status)
-        from kecbf_ros.robot_model import ArmModel
+        from kecbf_ros.core.robot_model import ArmModel
 
         model = ArmModel()
         tau_ext = model.ee_jacobian(Q).T @ np.array([0, 20.0, 0, 0, 0, 0])
@@ -298,7 +299,7 @@ def test_runtime_tuning_from_the_command_line():
     import subprocess
     import sys
 
-    node = subprocess.Popen([sys.executable, "-m", "kecbf_ros.filter_node"],
+    node = subprocess.Popen([sys.executable, "-m", "kecbf_ros.ros.filter_node"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     kecbf = [sys.executable, "-m", "kecbf_ros.cli", "param", "/kecbf_filter", "--timeout", "20"]
     try:

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core.impedance import CartesianImpedance, ImpedanceGains, SetpointFilter, SquareWave
 from kecbf_ros.errors import InvalidParameter
-from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SetpointFilter, SquareWave
-from kecbf_ros.robot_model import PANDA_HOME
 
 
 @pytest.fixture(scope="module")

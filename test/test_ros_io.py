@@ -5,13 +5,15 @@ import time
 
 import numpy as np
 import pytest
+from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 
-from kecbf_ros.recorder import BagRecorder, clock_stamp_ns
-from kecbf_ros.robot_model import PANDA_JOINTS
-from kecbf_ros.ros_io import (
+from kecbf_ros.bags.recorder import BagRecorder, clock_stamp_ns
+from kecbf_ros.contract import PANDA_JOINTS
+from kecbf_ros.ros.messages import (
     CONTROL_QOS,
     JointStateWriter,
     LabelledArrayWriter,
@@ -19,7 +21,7 @@ from kecbf_ros.ros_io import (
     ns_to_stamp,
     take_all,
 )
-from kecbf_ros.spinning import make_executor
+from kecbf_ros.ros.spinning import make_executor
 
 
 def _wait(predicate, executor=None, timeout=10.0):
@@ -88,7 +90,9 @@ def test_recorder_keeps_reception_times_and_counts_lost_messages(tmp_path, ros_c
     source time as publish time; a publisher whose messages overflow the recorder's queue
     shows up as lost (rosbags reads the bag)."""
     sender = Node("sender", context=ros_context)
-    pub = sender.create_publisher(JointState, "rec/x", CONTROL_QOS)
+    # a history as deep as a burst: every sample reaches the recorder's queue, acked
+    pub = sender.create_publisher(JointState, "rec/x", QoSProfile(
+        depth=3000, reliability=CONTROL_QOS.reliability))
     recorder = BagRecorder(tmp_path / "r.mcap", {"rec/x": "sensor_msgs/msg/JointState"},
                            context=ros_context, poll_period=3600.0)  # polled by hand
     executor = make_executor(ros_context)
@@ -99,17 +103,17 @@ def test_recorder_keeps_reception_times_and_counts_lost_messages(tmp_path, ros_c
     for k in range(1500):  # more than the 1000 the recorder's queue holds
         sent.append(time.time_ns())
         pub.publish(writer.fill(ns_to_stamp(k), position=np.full(7, float(k))))
-    time.sleep(0.5)
+    assert pub.wait_for_all_acked(Duration(seconds=30))  # all in the recorder's queue
     written = recorder.poll()
     assert written == 1000  # the newest thousand; the rest were overwritten in the queue
     for k in range(1500, 1510):
         pub.publish(writer.fill(ns_to_stamp(k), position=np.full(7, float(k))))
-    time.sleep(0.3)
+    assert pub.wait_for_all_acked(Duration(seconds=30))
     assert recorder.poll() == 10
     assert recorder.lost["rec/x"] == 0  # the gap is older than what it saw first
     for k in range(1510, 2600):
         pub.publish(writer.fill(ns_to_stamp(k), position=np.full(7, float(k))))
-    time.sleep(0.5)
+    assert pub.wait_for_all_acked(Duration(seconds=30))
     assert recorder.poll() == 1000
     assert recorder.lost["rec/x"] == 90
     recorder.close()

@@ -6,11 +6,11 @@ from collections import deque
 import numpy as np
 import pytest
 
-from kecbf_ros.energy_filter import EnergyFilter, FilterParams, solve_energy_cbf
+from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams, solve_energy_cbf
+from kecbf_ros.core.impedance import CartesianImpedance, ImpedanceGains, SquareWave
+from kecbf_ros.core.sampled import CommandHistory, condition, sampled_state, solve_sampled
 from kecbf_ros.errors import InvalidParameter
-from kecbf_ros.impedance import CartesianImpedance, ImpedanceGains, SquareWave
-from kecbf_ros.robot_model import PANDA_HOME
-from kecbf_ros.sampled import CommandHistory, condition, sampled_state, solve_sampled
 
 NO_LIMITER = (0.0,) * 7
 
@@ -111,8 +111,8 @@ def test_bad_compensation_parameters_are_refused():
 def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, steps=2500):
     """Peak links' energy [J] of the step scenario: sim core + impedance law + filter core,
     the command of the state of step k applied from step k + delay_steps."""
-    from kecbf_ros.impedance import SetpointFilter
-    from kecbf_ros.robot_model import ArmModel
+    from kecbf_ros.core.impedance import SetpointFilter
+    from kecbf_ros.core.robot_model import ArmModel
     from sim_bridge.panda_sim import PandaSim, SimConfig
 
     sim = PandaSim(SimConfig(plant=plant))

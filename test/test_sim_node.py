@@ -9,9 +9,9 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from kecbf_ros.robot_model import PANDA_JOINTS
-from kecbf_ros.ros_io import CONTROL_QOS, joint_state
-from kecbf_ros.spinning import make_executor
+from kecbf_ros.contract import PANDA_JOINTS
+from kecbf_ros.ros.messages import CONTROL_QOS, joint_state
+from kecbf_ros.ros.spinning import make_executor
 from sim_bridge.sim_node import FrankaSimNode
 
 

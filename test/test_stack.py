@@ -110,7 +110,7 @@ def test_realtime_three_processes(tmp_path):
     # time between the first and last ground truth (their source times, from the bag)
     with AnyReader([Path(summary["bag"])]) as reader:
         wall = [t for c, t, _ in reader.messages() if c.topic == "sim/ground_truth"]
-    from kecbf_ros.bag import BagReader
+    from kecbf_ros.bags.bagfile import BagReader
 
     sent = [m.publish_time_ns for m in BagReader(summary["bag"]).messages(["sim/ground_truth"])]
     assert summary["realtime_factor"] == pytest.approx(1.5 / ((sent[-1] - sent[0]) * 1e-9),

@@ -23,9 +23,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .bringup import RunOptions, run_scenario
-from .energy_filter import EnergyFilter, FilterParams
-from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
+from kecbf_ros.bringup.run import RunOptions, run_scenario
+from kecbf_ros.contract import (
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    PANDA_HOME,
+    PANDA_JOINTS,
+    TORQUE_COMMAND,
+)
+from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.core.robot_model import ArmModel
+from kecbf_ros.environment import set_defaults
 
 FILTER_VARIANTS = {
     "closed_form": dict(solver="closed_form"),  # the paper's
@@ -60,23 +68,24 @@ def filter_latency(samples: int) -> dict:
 
 
 def relay_main() -> None:
-    """``python -m kecbf_ros.bench relay``: the bare relay of ``filter_vs_relay``; it
+    """``python -m kecbf_ros.bringup.bench relay``: the bare relay of ``filter_vs_relay``; it
     subscribes like the filter (joint states and nominal) and copies nominal to command."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from .ros_io import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter
-    from .spinning import spin
+    from kecbf_ros.ros.messages import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter
+    from kecbf_ros.ros.spinning import spin
 
+    set_defaults()
     rclpy.init()
     node = Node("bare_relay")
     writer = JointStateWriter(PANDA_JOINTS)
-    pub = node.create_publisher(JointState, "franka/torque_command", CONTROL_QOS)
-    node.create_subscription(JointState, "franka/joint_states", lambda m: None,
+    pub = node.create_publisher(JointState, TORQUE_COMMAND, CONTROL_QOS)
+    node.create_subscription(JointState, JOINT_STATES, lambda m: None,
                              CONTROL_INPUT_QOS)
-    node.create_subscription(JointState, "kecbf/nominal_torque", lambda m: pub.publish(
+    node.create_subscription(JointState, NOMINAL_TORQUE, lambda m: pub.publish(
         writer.fill(m.header.stamp, effort=m.effort)), CONTROL_INPUT_QOS)
     try:
         spin(node)
@@ -93,18 +102,24 @@ def filter_vs_relay(steps: int) -> dict:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from .ros_io import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter, ns_to_stamp, stamp_to_ns
-    from .spinning import make_executor
+    from kecbf_ros.ros.messages import (
+        CONTROL_INPUT_QOS,
+        CONTROL_QOS,
+        JointStateWriter,
+        ns_to_stamp,
+        stamp_to_ns,
+    )
+    from kecbf_ros.ros.spinning import make_executor
 
     env = dict(os.environ)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    set_defaults(env)  # also when called from Python, not kecbf
     targets = {
         # a state timeout of 1 s: the probe's schedule slips on a loaded machine, and this
         # measures the filtering path, not the stale-state one
-        "filter": [sys.executable, "-m", "kecbf_ros.filter_node", "--ros-args", "-r",
+        "filter": [sys.executable, "-m", "kecbf_ros.ros.filter_node", "--ros-args", "-r",
                    "__ns:=/bench_filter", "-p", "state_timeout:=1.0",
                    "-p", "nominal_timeout:=1.0"],
-        "relay": [sys.executable, "-m", "kecbf_ros.bench", "relay", "--ros-args", "-r",
+        "relay": [sys.executable, "-m", "kecbf_ros.bringup.bench", "relay", "--ros-args", "-r",
                   "__ns:=/bench_relay"],
     }
     procs = {name: subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,

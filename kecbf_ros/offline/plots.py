@@ -8,12 +8,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .analysis import RunData  # noqa: E402
+from kecbf_ros.offline.analysis import RunData  # noqa: E402
 
 
 def ee_positions(q: np.ndarray) -> np.ndarray:
     """End-effector positions [m], shape (N, 3), from joint angles (N, 7)."""
-    from .robot_model import ArmModel
+    from kecbf_ros.core.robot_model import ArmModel
 
     model = ArmModel()
     return np.array([model.ee_pose(row)[0] for row in q]) if len(q) else np.zeros((0, 3))

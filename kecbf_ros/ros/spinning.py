@@ -52,8 +52,10 @@ def run_node(make_node, executable: str, args=None, run=None) -> int:
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.executors import ExternalShutdownException
 
-    from .errors import InvalidParameter
+    from kecbf_ros.environment import set_defaults
+    from kecbf_ros.errors import InvalidParameter
 
+    set_defaults()  # before rclpy.init: DDS discovery stays on loopback by default
     rclpy.init(args=args)
     node = None
     try:

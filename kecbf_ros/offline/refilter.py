@@ -13,12 +13,21 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag import BagReader, BagWriter
-from .energy_filter import EnergyFilter, FilterParams
-from .errors import BagError
-from .robot_model import PANDA_JOINTS, ArmModel
-from .ros_io import (
+from kecbf_ros.bags.bagfile import BagReader, BagWriter
+from kecbf_ros.contract import (
+    EXTERNAL_JOINT_TORQUES,
+    EXTERNAL_WRENCH,
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    PANDA_JOINTS,
+    STATUS,
     STATUS_FIELDS,
+    TORQUE_COMMAND,
+)
+from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.core.robot_model import ArmModel
+from kecbf_ros.errors import BagError
+from kecbf_ros.ros.messages import (
     joint_state,
     ns_to_stamp,
     stamp_to_ns,
@@ -33,7 +42,7 @@ def recorded_parameters(reader: BagReader) -> dict:
     meta = reader.metadata_values("kecbf_filter")
     if meta:
         return meta
-    status = [m.decode().data for m in reader.messages(["kecbf/status"])]
+    status = [m.decode().data for m in reader.messages([STATUS])]
     if not status:
         raise BagError("the bag has neither kecbf_filter metadata nor kecbf/status: give "
                        "--gamma and --k-max")
@@ -52,7 +61,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     readers recognise the file."""
     reader = BagReader(bag)
     topics = reader.topics()
-    for needed in ("franka/joint_states", "franka/torque_command"):
+    for needed in (JOINT_STATES, TORQUE_COMMAND):
         if needed not in topics:
             raise BagError(f"{bag} has no {needed} (it has {sorted(topics)})")
     recorded = recorded_parameters(reader)
@@ -79,22 +88,22 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
 
     states, nominals, commands = {}, {}, []
     wrench_stamps, wrenches = [], []
-    for msg in reader.messages(["franka/joint_states", "kecbf/nominal_torque",
-                                "franka/torque_command", "franka/external_wrench",
-                                "franka/external_joint_torques"]):
+    for msg in reader.messages([JOINT_STATES, NOMINAL_TORQUE,
+                                TORQUE_COMMAND, EXTERNAL_WRENCH,
+                                EXTERNAL_JOINT_TORQUES]):
         m = msg.decode()
         stamp = stamp_to_ns(m.header.stamp)
-        if msg.topic == "franka/joint_states":
+        if msg.topic == JOINT_STATES:
             states[stamp] = (np.array(m.position), np.array(m.velocity))
-        elif msg.topic == "kecbf/nominal_torque":
+        elif msg.topic == NOMINAL_TORQUE:
             nominals.setdefault(stamp, np.array(m.effort))
-        elif msg.topic == "franka/torque_command":
+        elif msg.topic == TORQUE_COMMAND:
             commands.append((stamp, np.array(m.effort)))
-        elif msg.topic == "franka/external_wrench" and external_input == "wrench":
+        elif msg.topic == EXTERNAL_WRENCH and external_input == "wrench":
             f, t = m.wrench.force, m.wrench.torque
             wrench_stamps.append(stamp)
             wrenches.append(("wrench", np.array([f.x, f.y, f.z, t.x, t.y, t.z])))
-        elif msg.topic == "franka/external_joint_torques" and external_input == "joint_torques":
+        elif msg.topic == EXTERNAL_JOINT_TORQUES and external_input == "joint_torques":
             wrench_stamps.append(stamp)
             wrenches.append(("torque", np.array(m.effort)))
     order = np.argsort(wrench_stamps, kind="stable")
@@ -136,9 +145,9 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     else:
         with BagWriter(out) as writer:
             for stamp, result in new_commands:
-                writer.write_message("franka/torque_command", joint_state(
+                writer.write_message(TORQUE_COMMAND, joint_state(
                     PANDA_JOINTS, ns_to_stamp(stamp), effort=result.torque), stamp)
-                writer.write_message("kecbf/status", status_message(stamp * 1e-9, result),
+                writer.write_message(STATUS, status_message(stamp * 1e-9, result),
                                      stamp)
             writer.add_metadata("kecbf_refilter", {
                 "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
@@ -168,8 +177,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
 
 
 def _plot(bag, rows, commands, params, out: Path) -> Path:
-    from .analysis import load_run
-    from .plots import plt
+    from kecbf_ros.offline.analysis import load_run
+    from kecbf_ros.offline.plots import plt
 
     run = load_run(bag)
     t_new = np.array([t for t, _ in rows])

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from .errors import InvalidParameter
+from kecbf_ros.errors import InvalidParameter
 
 AXES = {"x": 0, "y": 1, "z": 2}
 

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import ENERGY_TOLERANCE, load_run
-from .bringup import SCENARIOS, RunOptions, run_scenario
-from .plots import plt
+from kecbf_ros.bringup.run import SCENARIOS, RunOptions, run_scenario
+from kecbf_ros.offline.analysis import ENERGY_TOLERANCE, load_run
+from kecbf_ros.offline.plots import plt
 
 FULL = dict(
     gammas=[1.0, 2.0, 10.0, 50.0],
@@ -80,7 +80,7 @@ def _finish(fig, axes, title: str, path: Path) -> None:
 
 def experiment_1(out: Path, cfg: dict, compose: bool) -> list[dict]:
     """Step response: 40 cm setpoint step in y, K_max 1 J."""
-    from .plots import ee_positions, plot_torques
+    from kecbf_ros.offline.plots import ee_positions, plot_torques
 
     runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], compose)
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)

@@ -10,74 +10,74 @@ import sys
 import numpy as np
 import pinocchio as pin
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .errors import InvalidInput, InvalidParameter
-from .impedance import (
+from kecbf_ros.contract import (
+    EQUILIBRIUM_POSE,
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    PANDA_HOME,
+    PANDA_JOINTS,
+)
+from kecbf_ros.core.impedance import (
     AXES,
     CartesianImpedance,
     ImpedanceGains,
     SetpointFilter,
     SquareWave,
 )
-from .robot_model import PANDA_HOME, PANDA_JOINTS, ArmModel
-from .ros_io import (
+from kecbf_ros.core.robot_model import ArmModel
+from kecbf_ros.errors import InvalidInput
+from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
     JointStateWriter,
     stamp_to_sec,
 )
-from .spinning import print_help_if_asked, run_node
+from kecbf_ros.ros.parameters import Param, declare
+from kecbf_ros.ros.spinning import print_help_if_asked, run_node
+
+GAIN_UNITS = {"translational_stiffness": "N/m", "translational_damping": "N s/m",
+              "rotational_stiffness": "Nm/rad", "rotational_damping": "Nm s/rad",
+              "nullspace_stiffness": "Nm/rad", "nullspace_damping": "Nm s/rad"}
+
+PARAMETERS = (
+    *(Param(name, value, f"{name.replace('_', ' ')} [{GAIN_UNITS[name]}]", low=0.0)
+      for name, value in vars(ImpedanceGains()).items()),
+    Param("enabled", True, "false = publish zero nominal torque", live=True),
+    Param("home", list(PANDA_HOME), "null-space target and setpoint pose [rad]", size=7),
+    Param("square_axis", "y", "square wave axis (base frame)", choices=AXES),
+    Param("square_step", 0.0, "square wave step, 0 = hold the home pose [m]", low=-1.0,
+          high=1.0),
+    Param("square_period", 0.0, "square wave period, 0 = one step [s]", low=0.0),
+    Param("square_start", 0.5, "time of the first step [s]", low=0.0),
+    Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
+    Param("setpoint_filter", 0.005, "each 1 ms cycle the equilibrium moves this fraction of "
+          "the way to its target; 0.005 = franka_ros' example controllers, 1 = a step",
+          low=0.0, high=1.0, above_low=True),
+)
 
 
 class ImpedanceControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("impedance_controller", **kwargs)
-        d = ParameterDescriptor
-        P = self.declare_parameter
-        defaults = ImpedanceGains()
-        for name, value in vars(defaults).items():
-            unit = {"translational_stiffness": "[N/m]", "translational_damping": "[N s/m]",
-                    "rotational_stiffness": "[Nm/rad]", "rotational_damping": "[Nm s/rad]",
-                    "nullspace_stiffness": "[Nm/rad]", "nullspace_damping": "[Nm s/rad]"}[name]
-            P(name, value, d(description=f"{name.replace('_', ' ')} {unit}", read_only=True))
-        P("enabled", True, d(description="false = publish zero nominal torque"))
-        P("home", list(PANDA_HOME), d(description="null-space target and setpoint pose [rad]",
-                                      read_only=True))
-        P("square_axis", "y", d(description="square wave axis x|y|z (base frame)",
-                                read_only=True))
-        P("square_step", 0.0, d(description="square wave step [m], 0 = hold the home pose",
-                                read_only=True))
-        P("square_period", 0.0, d(description="square wave period [s], 0 = one step",
-                                  read_only=True))
-        P("square_start", 0.5, d(description="time of the first step [s]", read_only=True))
-        P("urdf_path", "", d(description="'' = the Panda of example-robot-data", read_only=True))
-        P("setpoint_filter", 0.005, d(
-            description="each 1 ms cycle the equilibrium moves this fraction of the way to its "
-                        "target, in (0, 1]; 0.005 = franka_ros' example controllers, 1 = a step",
-            read_only=True, floating_point_range=[FloatingPointRange(
-                from_value=0.0, to_value=1.0, step=0.0)]))
-
-        v = lambda name: self.get_parameter(name).value  # noqa: E731
-        if v("square_axis") not in AXES:
-            raise InvalidParameter("square_axis", v("square_axis"), f"one of {list(AXES)}")
-        self.model = ArmModel(v("urdf_path"), PANDA_JOINTS)
-        gains = ImpedanceGains(**{name: float(v(name)) for name in vars(defaults)})
-        self.controller = CartesianImpedance(self.model, gains, np.array(v("home")))
-        self.wave = SquareWave(v("square_axis"), v("square_step"), v("square_period"),
-                               v("square_start"))
-        self.setpoint_filter = SetpointFilter(v("setpoint_filter"))
+        values = declare(self, PARAMETERS)
+        self.model = ArmModel(values["urdf_path"], PANDA_JOINTS)
+        gains = ImpedanceGains(**{name: float(values[name]) for name in GAIN_UNITS})
+        self.controller = CartesianImpedance(self.model, gains, np.array(values["home"]))
+        self.wave = SquareWave(values["square_axis"], values["square_step"],
+                               values["square_period"], values["square_start"])
+        self.setpoint_filter = SetpointFilter(values["setpoint_filter"])
         self.order = JointOrder(PANDA_JOINTS)
         self._writer = JointStateWriter(PANDA_JOINTS)
         self._t0: float | None = None  # stamp of the first state [s]: the wave's time origin
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
-        self.pub = self.create_publisher(JointState, "kecbf/nominal_torque", CONTROL_QOS)
-        self.create_subscription(JointState, "franka/joint_states", self._on_state,
+        self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)
+        self.create_subscription(JointState, JOINT_STATES, self._on_state,
                                  CONTROL_INPUT_QOS)
-        self.create_subscription(PoseStamped, "impedance/equilibrium_pose", self._on_pose, 10)
+        self.create_subscription(PoseStamped, EQUILIBRIUM_POSE, self._on_pose, 10)
 
     def _on_pose(self, msg: PoseStamped) -> None:
         p, o = msg.pose.position, msg.pose.orientation

@@ -30,8 +30,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from .errors import InvalidInput, InvalidParameter
-from .sampled import (
+from kecbf_ros.contract import CONTROL_PERIOD, PANDA_TORQUE_LIMITS, PANDA_VELOCITY_RATE_LIMITS
+from kecbf_ros.core.sampled import (
     CommandHistory,
     SampledState,
     condition,
@@ -40,10 +40,9 @@ from .sampled import (
     solve_sampled,
     torque_shift,
 )
+from kecbf_ros.errors import InvalidInput, InvalidParameter
 
 SOLVERS = ("closed_form", "osqp")
-PANDA_TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # [Nm]
-PANDA_VELOCITY_RATE_LIMITS = (18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0)  # [rad/s^2]
 # Below this joint speed [rad/s] the constraint no longer depends on u (dq ~ 0), so the
 # nominal passes: at zero velocity no torque can add energy.
 ZERO_VELOCITY = 1e-9
@@ -71,7 +70,7 @@ class FilterParams:
     command_delay: float = 0.0
     # the hold-interval (discrete-time) condition over one control period (sampled.py)
     hold_condition: bool = False
-    control_period: float = 0.001  # [s] > 0: the robot's cycle, the hold of each torque
+    control_period: float = CONTROL_PERIOD  # [s] > 0: the cycle, the hold of each torque
 
     @property
     def sampled(self) -> bool:

@@ -17,20 +17,21 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from .errors import KecbfError
-from .paths import config_dir
+from kecbf_ros.contract import (
+    GROUND_TRUTH,
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    PANDA_VELOCITY_RATE_LIMITS,
+    RECORDED_TOPICS,
+    STATUS,
+    TORQUE_COMMAND,
+)
+from kecbf_ros.environment import set_defaults
+from kecbf_ros.errors import KecbfError
+from kecbf_ros.paths import config_dir
 
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
-RECORDED_TOPICS = {
-    "franka/joint_states": "sensor_msgs/msg/JointState",
-    "kecbf/nominal_torque": "sensor_msgs/msg/JointState",
-    "franka/torque_command": "sensor_msgs/msg/JointState",
-    "kecbf/status": "std_msgs/msg/Float64MultiArray",
-    "franka/external_wrench": "geometry_msgs/msg/WrenchStamped",
-    "sim/ground_truth": "std_msgs/msg/Float64MultiArray",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
 
 
 class RunError(KecbfError):
@@ -86,7 +87,7 @@ SCENARIOS = {
         # -gamma K dq / |dq|^2 chatters on the light wrist joint without it (README). And the
         # paper's continuous-time condition: Theorem 2 (K - K_max = P / gamma) is its
         # property; with the hold condition the steady state is (P - hold_energy) / gamma.
-        filter=dict(velocity_rate_limit=[18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0],
+        filter=dict(velocity_rate_limit=list(PANDA_VELOCITY_RATE_LIMITS),
                     hold_condition=False),
         description="controller off; an 8 N push along y for 0.15 s, then a constant "
                     "unmodelled power P_ext along the end-effector velocity"),
@@ -235,7 +236,7 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
         "franka_sim": ros_args("sim.yaml", sim_params),
         "impedance_controller": ros_args(
             "controller.yaml", controller,
-            {"kecbf/nominal_torque": "franka/torque_command"} if opts.filter == "none" else None),
+            {NOMINAL_TORQUE: TORQUE_COMMAND} if opts.filter == "none" else None),
     }
     if opts.filter != "none":
         args["safety_filter"] = ros_args("filter.yaml", {
@@ -270,7 +271,7 @@ def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:
         ParameterException,
     )
 
-    from .errors import InvalidParameter
+    from kecbf_ros.errors import InvalidParameter
 
     classes = _node_classes()
     context = rclpy.Context()
@@ -305,10 +306,9 @@ def _close_node(node) -> None:
 
 
 def _node_classes() -> dict:
+    from kecbf_ros.ros.controller_node import ImpedanceControllerNode
+    from kecbf_ros.ros.filter_node import SafetyFilterNode
     from sim_bridge.sim_node import FrankaSimNode
-
-    from .controller_node import ImpedanceControllerNode
-    from .filter_node import SafetyFilterNode
 
     return {"impedance_controller": ImpedanceControllerNode,
             "safety_filter": SafetyFilterNode, "franka_sim": FrankaSimNode}
@@ -316,8 +316,8 @@ def _node_classes() -> dict:
 
 MODULES = {
     "franka_sim": "sim_bridge.sim_node",
-    "impedance_controller": "kecbf_ros.controller_node",
-    "safety_filter": "kecbf_ros.filter_node",
+    "impedance_controller": "kecbf_ros.ros.controller_node",
+    "safety_filter": "kecbf_ros.ros.filter_node",
 }
 
 
@@ -342,7 +342,7 @@ class ProcessGroup:
         log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 - closed in stop_all
         self._logs[name] = log
         env = dict(os.environ)
-        env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        set_defaults(env)  # also when called from Python, not kecbf
         env["PYTHONUNBUFFERED"] = "1"
         self.procs[name] = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
@@ -387,9 +387,9 @@ def run_scenario(opts: RunOptions) -> dict:
     """Run one scenario of the whole stack; returns the summary (also in summary.json)."""
     import rclpy
 
-    from .analysis import load_run, summarize
-    from .recorder import BagRecorder
-    from .spinning import make_executor
+    from kecbf_ros.bags.recorder import BagRecorder
+    from kecbf_ros.offline.analysis import load_run, summarize
+    from kecbf_ros.ros.spinning import make_executor
 
     opts.validate()
     out = Path(opts.out)
@@ -465,7 +465,7 @@ def run_scenario(opts: RunOptions) -> dict:
     if opts.scenario == "power_injection":
         summary["power"] = opts.power
     if opts.plots:
-        from .plots import plot_run
+        from kecbf_ros.offline.plots import plot_run
 
         title = f"{opts.scenario}, filter {opts.filter}" + (
             f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
@@ -505,14 +505,14 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
             raise RunError(f"the run took longer than {wall_limit:.0f} s of wall time")
         if time.monotonic() > next_report:
             next_report = time.monotonic() + 2.0
-            t = recorder.counts.get("sim/ground_truth", 0) * opts.timestep  # one a step
+            t = recorder.counts.get(GROUND_TRUTH, 0) * opts.timestep  # one a step
             _print(opts, f"  ... t = {t:5.2f} / {opts.length:g} s sim")
 
 
 def _expected_publishers(opts: RunOptions) -> list[str]:
     if opts.filter == "none":
-        return ["franka/torque_command"]
-    return ["kecbf/nominal_torque", "franka/torque_command", "kecbf/status"]
+        return [TORQUE_COMMAND]
+    return [NOMINAL_TORQUE, TORQUE_COMMAND, STATUS]
 
 
 def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
@@ -544,7 +544,7 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
     A killed node stays in discovery until its DDS lease runs out (about 20 s): extra ones
     are given ``grace`` [s] to leave before the run is refused."""
     own = {t: 1 for t in _expected_publishers(opts)}
-    own["franka/joint_states"] = 1 if opts.compose else 0  # composed, the sim node exists
+    own[JOINT_STATES] = 1 if opts.compose else 0  # composed, the sim node exists
 
     def crowded() -> dict:
         out = {}

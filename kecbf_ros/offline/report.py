@@ -3,9 +3,9 @@
 import csv
 from pathlib import Path
 
-from .analysis import load_run
-from .bag import BagReader
-from .plots import plot_run
+from kecbf_ros.bags.bagfile import BagReader
+from kecbf_ros.offline.analysis import load_run
+from kecbf_ros.offline.plots import plot_run
 
 
 def _flatten(msg, prefix: str = "") -> dict:

@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from .errors import BagError
+from kecbf_ros.errors import BagError
 
 SEPARATOR = "=" * 80
 PRIMITIVES = {
@@ -238,9 +238,15 @@ class BagWriter:
         self._writer.add_metadata(name, dict(values))
 
     def flush_chunk(self) -> None:
+        """Write the open chunk to the file now: what the recorder's durability rests on (a
+        killed writer loses at most what came after the last flush). mcap keeps this call
+        private (``Writer.__finalize_chunk``; version pinned in constraints.txt); a missing
+        one is an error, and test_bag_tools checks that a flushed chunk is readable."""
         finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
-        if finalize is not None:  # mcap 1.x keeps this private; pinned in constraints.txt
-            finalize()
+        if finalize is None:
+            raise BagError("this mcap library has no Writer.__finalize_chunk: the recorder "
+                           "cannot flush chunks; install the version pinned in constraints.txt")
+        finalize()
         self._file.flush()
 
     def close(self) -> None:
@@ -267,7 +273,13 @@ class BagMessage:
     def decode(self):
         from rclpy.serialization import deserialize_message
 
-        return deserialize_message(self.data, message_class(self.type_name))
+        try:
+            return deserialize_message(self.data, message_class(self.type_name))
+        except BagError:
+            raise
+        except Exception as err:  # noqa: BLE001 - rclpy raises several kinds on bad CDR
+            raise BagError(f"a {self.type_name} message on {self.topic} (log time "
+                           f"{self.log_time_ns} ns) is not valid CDR: {err}") from err
 
 
 class BagReader:
@@ -282,20 +294,32 @@ class BagReader:
             self.path = files[0]
         if not self.path.is_file():
             raise BagError(f"bag {self.path} does not exist")
+        check_mcap_file(self.path)
+
+    def _damaged(self, err: Exception, where: str) -> BagError:
+        return BagError(f"{self.path} is damaged ({where}: {type(err).__name__}: {err}); "
+                        f"kecbf recover {self.path} -o OUT.mcap saves the intact messages")
 
     def topics(self) -> dict[str, str]:
         with open(self.path, "rb") as f:
-            summary = make_reader(f).get_summary()
+            try:
+                summary = make_reader(f).get_summary()
+            except Exception as err:  # noqa: BLE001 - any library error: the file is bad
+                raise self._damaged(err, "reading its summary") from err
             if summary is None:
-                raise BagError(f"{self.path} has no summary (unfinished?): run kecbf recover")
+                raise BagError(f"{self.path} has no summary (its writer did not close it): "
+                               f"kecbf recover {self.path} -o OUT.mcap saves what is intact")
             return {c.topic: summary.schemas[c.schema_id].name
                     for c in summary.channels.values()}
 
     def metadata(self) -> dict[str, dict]:
         with open(self.path, "rb") as f:
             out = {}
-            for record in make_reader(f).iter_metadata():
-                out[record.name] = dict(record.metadata)
+            try:
+                for record in make_reader(f).iter_metadata():
+                    out[record.name] = dict(record.metadata)
+            except Exception as err:  # noqa: BLE001 - any library error: the file is bad
+                raise self._damaged(err, "reading its metadata") from err
             return out
 
     def metadata_values(self, name: str) -> dict:
@@ -309,25 +333,64 @@ class BagReader:
         return out
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-        """Messages in log-time order."""
+        """Messages in log-time order; BagError naming the file and where it breaks if it
+        is damaged."""
+        self.topics()  # a file without its summary: the clear error, before any message
         wanted = set(topics) if topics is not None else None
+        count = 0
         with open(self.path, "rb") as f:
-            reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages(
-                    topics=list(wanted) if wanted is not None else None, log_time_order=True):
-                yield BagMessage(channel.topic, schema.name, message.data, message.log_time,
-                                 message.publish_time)
+            reader = make_reader(f, validate_crcs=True)  # damage is an error, not garbage
+            try:
+                for schema, channel, message in reader.iter_messages(
+                        topics=list(wanted) if wanted is not None else None,
+                        log_time_order=True):
+                    count += 1
+                    yield BagMessage(channel.topic, schema.name, message.data,
+                                     message.log_time, message.publish_time)
+            except Exception as err:  # noqa: BLE001 - any library error: the file is bad
+                raise self._damaged(err, f"after {count} messages") from err
 
     def decoded(self, topic: str) -> list:
         return [(m.log_time_ns, m.decode()) for m in self.messages([topic])]
 
 
-def recover(path: str | Path, out: str | Path) -> int:
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_mcap_file(path: Path) -> None:
+    """BagError unless ``path`` starts like an MCAP file (empty and foreign files named)."""
+    size = path.stat().st_size
+    if size == 0:
+        raise BagError(f"{path} is empty (0 bytes): not an MCAP bag")
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        raise BagError(f"{path} is not an MCAP file: it starts with {head!r}, an MCAP file "
+                       f"with {MCAP_MAGIC!r}")
+
+
+@dataclass
+class Recovered:
+    """What ``recover`` saved: messages, and where the input stopped being readable."""
+
+    messages: int
+    topics: int
+    input_bytes: int
+    intact_bytes: int  # the input up to the last complete record read
+    damage: str  # why reading stopped ('' = the file ended cleanly)
+
+
+def recover(path: str | Path, out: str | Path) -> Recovered:
     """Copy every complete message of a bag whose writer died (no summary, truncated last
-    chunk) into a new, properly closed bag. Returns the number of messages saved."""
+    chunk) or whose tail is damaged into a new, properly closed bag."""
     from mcap.records import Channel, Message, Metadata, Schema
 
+    path = Path(path)
+    if not path.is_file():
+        raise BagError(f"bag {path} does not exist")
+    check_mcap_file(path)
     schemas, channels, count = {}, {}, 0
+    damage, intact = "", 0
     with open(path, "rb") as f, BagWriter(out) as writer:
         stream = StreamReader(f, emit_chunks=False, validate_crcs=True)
         try:
@@ -346,6 +409,7 @@ def recover(path: str | Path, out: str | Path) -> int:
                     count += 1
                 elif isinstance(record, Metadata):
                     writer.add_raw_metadata(record.name, dict(record.metadata))
-        except Exception:  # noqa: BLE001 - the truncated tail ends the stream
-            pass
-    return count
+                intact = f.tell()
+        except Exception as err:  # noqa: BLE001 - a truncated or damaged tail ends the stream
+            damage = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+    return Recovered(count, len(channels), path.stat().st_size, intact, damage)

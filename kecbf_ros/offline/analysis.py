@@ -5,8 +5,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag import BagReader
-from .ros_io import GROUND_TRUTH_FIELDS, STATUS_FIELDS, stamp_to_sec
+from kecbf_ros.bags.bagfile import BagReader
+from kecbf_ros.contract import (
+    DIAGNOSTICS,
+    EXTERNAL_WRENCH,
+    GROUND_TRUTH,
+    GROUND_TRUTH_FIELDS,
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    STATUS,
+    STATUS_FIELDS,
+    TORQUE_COMMAND,
+)
+from kecbf_ros.ros.messages import stamp_to_sec
 
 
 @dataclass
@@ -61,26 +72,26 @@ def load_run(bag_path: str | Path) -> RunData:
     run = RunData(metadata=reader.metadata())
     joints, nominal, command, status, truth, wrench = [], [], [], [], [], []
     truth_wall = []
-    wanted = [t for t in ("franka/joint_states", "kecbf/nominal_torque", "franka/torque_command",
-                          "kecbf/status", "sim/ground_truth", "franka/external_wrench",
-                          "/diagnostics") if t in topics]
+    wanted = [t for t in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND,
+                          STATUS, GROUND_TRUTH, EXTERNAL_WRENCH,
+                          DIAGNOSTICS) if t in topics]
     for msg in reader.messages(wanted):
         m = msg.decode()
-        if msg.topic == "franka/joint_states":
+        if msg.topic == JOINT_STATES:
             joints.append((stamp_to_sec(m.header.stamp), *m.position, *m.velocity))
-        elif msg.topic == "kecbf/nominal_torque":
+        elif msg.topic == NOMINAL_TORQUE:
             nominal.append((stamp_to_sec(m.header.stamp), *m.effort))
-        elif msg.topic == "franka/torque_command":
+        elif msg.topic == TORQUE_COMMAND:
             command.append((stamp_to_sec(m.header.stamp), *m.effort))
-        elif msg.topic == "kecbf/status":
+        elif msg.topic == STATUS:
             status.append(tuple(m.data))
-        elif msg.topic == "sim/ground_truth":
+        elif msg.topic == GROUND_TRUTH:
             truth.append(tuple(m.data))
             truth_wall.append(msg.publish_time_ns * 1e-9)
-        elif msg.topic == "franka/external_wrench":
+        elif msg.topic == EXTERNAL_WRENCH:
             f, tq = m.wrench.force, m.wrench.torque
             wrench.append((stamp_to_sec(m.header.stamp), f.x, f.y, f.z, tq.x, tq.y, tq.z))
-        elif msg.topic == "/diagnostics":
+        elif msg.topic == DIAGNOSTICS:
             for s in m.status:
                 if s.name.startswith("franka_sim"):
                     run.sim_diagnostics = {kv.key: kv.value for kv in s.values}

@@ -23,14 +23,21 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from .bag import BagReader, BagWriter, message_class, normalize_type, offered_qos_yaml
-from .ros_io import CONTROL_QOS, inbox_node, ns_to_stamp, take_all
+from kecbf_ros.bags.bagfile import (
+    BagReader,
+    BagWriter,
+    message_class,
+    normalize_type,
+    offered_qos_yaml,
+)
+from kecbf_ros.contract import CLOCK, DIAGNOSTICS
+from kecbf_ros.ros.messages import CONTROL_QOS, inbox_node, ns_to_stamp, take_all
 
 # Reliable like the stack's publishers (CONTROL_QOS), with a deep queue: a poll period's
 # messages, and a burst, wait in it rather than being dropped.
 RECORD_QOS = QoSProfile(depth=1000, reliability=CONTROL_QOS.reliability)
 
-GLOBAL_TOPICS = ("/clock", "/diagnostics", "/rosout", "/parameter_events", "/tf", "/tf_static")
+GLOBAL_TOPICS = (CLOCK, DIAGNOSTICS, "/rosout", "/parameter_events", "/tf", "/tf_static")
 
 
 def bag_topic_name(name: str) -> str:
@@ -72,7 +79,7 @@ class BagRecorder(Node):
         self._sim_now_ns = 0
         if self.sim_time:  # the sim clock, raw: log times without a callback per tick
             self._clock_sub = self._inbox.create_subscription(
-                ClockMsg, "/clock", lambda _: None, RECORD_QOS, raw=True)
+                ClockMsg, CLOCK, lambda _: None, RECORD_QOS, raw=True)
         for topic, type_name in self._typed.items():
             self._subscribe(topic, type_name)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -168,7 +175,7 @@ class BagPlayer(Node):
         self._pubs = {t: self.create_publisher(message_class(available[t]),
                                                self.remaps.get(t, t), RECORD_QOS)
                       for t in self.topics}
-        self._clock_pub = self.create_publisher(ClockMsg, "/clock", 10) if publish_clock \
+        self._clock_pub = self.create_publisher(ClockMsg, CLOCK, 10) if publish_clock \
             else None
         self.published = 0
 

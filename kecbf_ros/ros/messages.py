@@ -11,7 +11,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from .errors import InvalidInput
+from kecbf_ros.contract import STATUS_FIELDS, labelled_row
+from kecbf_ros.errors import InvalidInput
 
 # 1 kHz control topics: reliable (lockstep must not lose a command). Publishers keep ten
 # samples for their reliable readers (the recorder); the control loop's own readers keep
@@ -22,20 +23,6 @@ CONTROL_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
 CONTROL_INPUT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                                history=HistoryPolicy.KEEP_LAST)
-
-# Fields are only ever appended, never reordered (INTERFACE.md).
-STATUS_FIELDS = (
-    "stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal", "safety_power",
-    "external_power", "active", "solve_time_us", "gamma",
-    # delay compensation and the hold condition: the energy at the state the condition was
-    # imposed at (predicted command_delay ahead) [J], the delay assumed [s], and the energy
-    # one held torque adds within a period beyond first order, per second [W]
-    "predicted_kinetic_energy", "command_delay", "hold_energy",
-)
-# Fields are only ever appended, never reordered (INTERFACE.md).
-GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
-                       "rotor_kinetic_energy", "friction_power")
-
 
 def take_all(subscription, raw: bool = True) -> list[tuple[object, dict]]:
     """Every message queued on a subscription nobody spins: (message, or its CDR bytes when
@@ -180,13 +167,26 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
 
 
 def status_values(stamp_s: float, result) -> tuple[float, ...]:
-    """The kecbf/status fields (STATUS_FIELDS) of one FilterResult."""
+    """The kecbf/status fields (STATUS_FIELDS) of one FilterResult, by name."""
     predicted = result.predicted_kinetic_energy
-    return (stamp_s, result.kinetic_energy, result.k_max, result.h, result.psi_nominal,
-            result.safety_power, result.external_power, float(result.active),
-            result.solve_time_us, result.gamma,
-            result.kinetic_energy if math.isnan(predicted) else predicted,
-            result.command_delay, result.hold_energy)
+    return labelled_row(STATUS_FIELDS, dict(
+        stamp_s=stamp_s, kinetic_energy=result.kinetic_energy, k_max=result.k_max,
+        h=result.h, psi_nominal=result.psi_nominal, safety_power=result.safety_power,
+        external_power=result.external_power, active=float(result.active),
+        solve_time_us=result.solve_time_us, gamma=result.gamma,
+        predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
+        command_delay=result.command_delay, hold_energy=result.hold_energy))
+
+
+def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[float, ...]:
+    """The kecbf/status of a zero torque sent without filtering (stale state): the energy
+    is that of the last state [J]; no power, no solve."""
+    return labelled_row(STATUS_FIELDS, dict(
+        stamp_s=stamp_s, kinetic_energy=kinetic_energy, k_max=params.k_max,
+        h=params.k_max - kinetic_energy, psi_nominal=0.0, safety_power=0.0,
+        external_power=0.0, active=0.0, solve_time_us=0.0, gamma=params.gamma,
+        predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
+        hold_energy=0.0))
 
 
 def status_message(stamp_s: float, result) -> Float64MultiArray:

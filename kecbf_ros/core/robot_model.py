@@ -10,15 +10,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import InvalidParameter
-from .paths import resolve_urdf
-
-PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
-PANDA_HOME = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # [rad]
-# The wrench reference point: the origin of the Panda's tool centre point frame
-# (10.34 cm beyond the flange along its z axis), axes of the base frame panda_link0.
-PANDA_EE_FRAME = "panda_hand_tcp"
-BASE_FRAME = "panda_link0"
+from kecbf_ros.contract import PANDA_EE_FRAME, PANDA_JOINTS
+from kecbf_ros.errors import InvalidParameter
+from kecbf_ros.paths import resolve_urdf
 
 
 class ArmModel:

@@ -1,0 +1,1 @@
+"""Starting the stack: scenarios, processes, ``kecbf run``, the experiments and the bench."""

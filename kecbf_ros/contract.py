@@ -1,0 +1,71 @@
+"""The outside contract, defined once: topic names and types, the labelled fields of
+``kecbf/status`` and ``sim/ground_truth``, and the Panda's constants (INTERFACE.md).
+
+Plain data, no rclpy: the math, the nodes, the bag tools and the tests all read it here.
+Labelled fields are only ever appended, never reordered: readers of older bags take the
+fields they find.
+"""
+
+from collections.abc import Mapping
+
+# --- topics (relative names are resolved in the node's namespace) ----------------------
+JOINT_STATES = "franka/joint_states"
+NOMINAL_TORQUE = "kecbf/nominal_torque"
+TORQUE_COMMAND = "franka/torque_command"
+EXTERNAL_WRENCH = "franka/external_wrench"
+EXTERNAL_JOINT_TORQUES = "franka/external_joint_torques"
+K_MAX_TOPIC = "kecbf/k_max"
+STATUS = "kecbf/status"
+GROUND_TRUTH = "sim/ground_truth"
+APPLIED_WRENCH = "sim/applied_wrench"
+EQUILIBRIUM_POSE = "impedance/equilibrium_pose"
+DIAGNOSTICS = "/diagnostics"
+CLOCK = "/clock"
+
+# What `kecbf run` records, with the rosbag2 type names.
+RECORDED_TOPICS = {
+    JOINT_STATES: "sensor_msgs/msg/JointState",
+    NOMINAL_TORQUE: "sensor_msgs/msg/JointState",
+    TORQUE_COMMAND: "sensor_msgs/msg/JointState",
+    STATUS: "std_msgs/msg/Float64MultiArray",
+    EXTERNAL_WRENCH: "geometry_msgs/msg/WrenchStamped",
+    GROUND_TRUTH: "std_msgs/msg/Float64MultiArray",
+    DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+# --- labelled arrays -------------------------------------------------------------------
+STATUS_FIELDS = (
+    "stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal", "safety_power",
+    "external_power", "active", "solve_time_us", "gamma",
+    # delay compensation and the hold condition: the energy at the state the condition was
+    # imposed at (predicted command_delay ahead) [J], the delay assumed [s], and the energy
+    # one held torque adds within a period beyond first order, per second [W]
+    "predicted_kinetic_energy", "command_delay", "hold_energy",
+)
+GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
+                       "rotor_kinetic_energy", "friction_power")
+
+
+def labelled_row(fields: tuple[str, ...], values: Mapping[str, float]) -> tuple[float, ...]:
+    """The values of a labelled array in its field order, by name: every field given, no
+    other (a KeyError or ValueError names the difference)."""
+    unknown = set(values) - set(fields)
+    if unknown:
+        raise ValueError(f"unknown fields {sorted(unknown)}; the fields are {list(fields)}")
+    missing = [f for f in fields if f not in values]
+    if missing:
+        raise KeyError(f"missing fields {missing}")
+    return tuple(float(values[f]) for f in fields)
+
+
+# --- the Panda ---------------------------------------------------------------------------
+PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+PANDA_HOME = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # [rad]
+PANDA_EE_FRAME = "panda_hand_tcp"  # the point the external wrench estimate refers to
+BASE_FRAME = "panda_link0"
+# Franka's datasheet (libfranka's limits): joint torques [Nm], torque rate [Nm/s], and the
+# joint acceleration limits the velocity rate limiter uses [rad/s^2].
+PANDA_TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+PANDA_TORQUE_RATE_LIMIT = 1000.0
+PANDA_VELOCITY_RATE_LIMITS = (18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0)
+CONTROL_PERIOD = 0.001  # the FCI's cycle [s]

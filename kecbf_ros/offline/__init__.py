@@ -1,0 +1,1 @@
+"""Tools that work from a bag, with no running stack: analysis, plots, report, refilter."""

@@ -1,0 +1,344 @@
+"""Node ``kecbf_filter`` (executable ``safety_filter``): the kinetic-energy CBF safety filter.
+
+Subscribes to the nominal torque, the joint states and the external wrench estimate and
+publishes one filtered command per new nominal torque (or per joint state while the
+nominal is stale). The math is :mod:`kecbf_ros.core.energy_filter`, the matching of inputs
+:mod:`kecbf_ros.ros.input_matching`; this module converts messages, runs what the matcher
+returns, and reports.
+"""
+
+import sys
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import WrenchStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray
+
+from kecbf_ros.contract import (
+    CONTROL_PERIOD,
+    DIAGNOSTICS,
+    EXTERNAL_JOINT_TORQUES,
+    EXTERNAL_WRENCH,
+    JOINT_STATES,
+    K_MAX_TOPIC,
+    NOMINAL_TORQUE,
+    PANDA_JOINTS,
+    PANDA_TORQUE_LIMITS,
+    PANDA_VELOCITY_RATE_LIMITS,
+    STATUS,
+    STATUS_FIELDS,
+    TORQUE_COMMAND,
+)
+from kecbf_ros.core.energy_filter import SOLVERS, EnergyFilter, FilterParams
+from kecbf_ros.core.robot_model import ArmModel
+from kecbf_ros.errors import InvalidInput, InvalidParameter
+from kecbf_ros.ros.input_matching import EXTERNAL_SOURCES, Compute, InputMatcher
+from kecbf_ros.ros.messages import (
+    CONTROL_INPUT_QOS,
+    CONTROL_QOS,
+    JointOrder,
+    JointStateWriter,
+    LabelledArrayWriter,
+    diagnostics,
+    float_array,
+    ns_to_stamp,
+    stamp_to_ns,
+    status_values,
+    zero_torque_status,
+)
+from kecbf_ros.ros.parameters import Param, declare, live_names, validate_changes
+from kecbf_ros.ros.spinning import print_help_if_asked, run_node
+
+MSG_TYPES = ("JointState", "Float64MultiArray")
+
+PARAMETERS = (
+    Param("gamma", 10.0, "CBF gain, alpha(h) = gamma h [1/s]", live=True, low=0.0,
+          high=1e4, above_low=True),
+    Param("k_max", 1.0, "kinetic energy limit [J]", live=True, low=0.0, high=1e3),
+    Param("enabled", True, "false = pass-through (status still published)", live=True),
+    Param("interaction_aware", False, "use the external load estimate", live=True),
+    Param("external_input", "wrench", "aware mode source: `wrench` (J^T F of "
+          "franka/external_wrench) or `joint_torques` (franka/external_joint_torques)",
+          live=True, choices=EXTERNAL_SOURCES),
+    Param("solver", "closed_form", "`osqp` adds the torque box to the QP", live=True,
+          choices=SOLVERS),
+    Param("torque_limits", list(PANDA_TORQUE_LIMITS), "one per joint: the OSQP box and the "
+          "braking fallback [Nm]", live=True, low=0.0, above_low=True),
+    Param("velocity_rate_limit", list(PANDA_VELOCITY_RATE_LIMITS), "one per joint: "
+          "acceleration bound of the velocity rate limiter, 0 = off [rad/s^2]", live=True,
+          low=0.0),
+    Param("state_timeout", 0.01, "a joint state older than this is stale [s]", live=True,
+          low=0.0, high=10.0, above_low=True),
+    Param("nominal_timeout", 0.01, "a nominal older than this is stale: braking only [s]",
+          live=True, low=0.0, high=10.0, above_low=True),
+    Param("gravity_compensated", True, "the robot compensates gravity (FCI): g = 0 in the "
+          "constraint"),
+    Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
+    Param("joint_names", list(PANDA_JOINTS), "joint order of states and commands"),
+    Param("armature", [0.0] * 7, "one per joint: reflected rotor inertia added to D(q); "
+          "0 = the URDF's links [kg m^2]", low=0.0),
+    Param("command_delay", 0.0, "how late the command acts after the state it answers; the "
+          "condition is imposed at the state predicted then, 0 = no delay assumed [s]",
+          live=True, low=0.0, high=1.0),
+    Param("hold_condition", True, "the discrete-time condition over each torque's hold; "
+          "false with command_delay 0 = the paper's filter, bit for bit", live=True),
+    Param("control_period", CONTROL_PERIOD, "the robot's cycle: each torque is held this "
+          "long [s]", live=True, low=0.0, high=0.1, above_low=True),
+    Param("nominal_msg_type", "JointState", "type of kecbf/nominal_torque (a "
+          "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
+    Param("command_msg_type", "JointState", "type of franka/torque_command (a "
+          "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
+)
+LIVE = live_names(PARAMETERS)
+TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout")
+
+
+class SafetyFilterNode(Node):
+    """ROS wrapper of :class:`EnergyFilter`; parameters: ``PARAMETERS`` (INTERFACE.md)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("kecbf_filter", **kwargs)
+        values = declare(self, PARAMETERS)
+        self.joint_names = tuple(values["joint_names"])
+        self.order = JointOrder(self.joint_names)
+        self.model = ArmModel(values["urdf_path"], self.joint_names,
+                              armature=values["armature"])
+        self.dof = self.model.dof
+        self._gravity_compensated = bool(values["gravity_compensated"])
+        self.filter = EnergyFilter(self.model, self._params_from(values))
+        self.inputs = InputMatcher(*self._timeouts_ns(values),
+                                   interaction_aware=self.filter.params.interaction_aware,
+                                   external_source=values["external_input"])
+        self._wall_clock = not self.get_parameter("use_sim_time").value
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self.stats = dict(commands=0, active=0, infeasible=0, rejected_state=0,
+                          rejected_nominal=0, rejected_wrench=0, rejected_k_max=0,
+                          stale_state=0, stale_nominal=0, stale_wrench=0)
+        self._fault = ("OK", "waiting for joint states")
+        self._last_log = {}
+
+        nominal_type = JointState if values["nominal_msg_type"] == "JointState" \
+            else Float64MultiArray
+        self._command_is_joint_state = values["command_msg_type"] == "JointState"
+        self._command_writer = JointStateWriter(self.joint_names)
+        self._status_writer = LabelledArrayWriter(STATUS_FIELDS)
+        self.cmd_pub = self.create_publisher(
+            JointState if self._command_is_joint_state else Float64MultiArray,
+            TORQUE_COMMAND, CONTROL_QOS)
+        self.status_pub = self.create_publisher(Float64MultiArray, STATUS, CONTROL_QOS)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self.create_subscription(JointState, JOINT_STATES, self._on_state, CONTROL_INPUT_QOS)
+        self.create_subscription(nominal_type, NOMINAL_TORQUE, self._on_nominal,
+                                 CONTROL_INPUT_QOS)
+        # The external-load topics cost CPU at 1 kHz: subscribed once aware mode needs them.
+        self._external_subscriptions = {}
+        self._subscribe_external()
+        self.create_subscription(Float64, K_MAX_TOPIC, self._on_k_max, 10)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(0.1, self._publish_diagnostics, clock=steady)
+        self.create_timer(0.01, self._check_state_timeout, clock=steady)
+
+    def _subscribe_external(self) -> None:
+        source = self.inputs.external_source
+        if not self.filter.params.interaction_aware or source in self._external_subscriptions:
+            return
+        if source == "wrench":
+            self._external_subscriptions[source] = self.create_subscription(
+                WrenchStamped, EXTERNAL_WRENCH, self._on_wrench, CONTROL_INPUT_QOS)
+        else:
+            self._external_subscriptions[source] = self.create_subscription(
+                JointState, EXTERNAL_JOINT_TORQUES, self._on_ext_torque, CONTROL_INPUT_QOS)
+
+    # --- parameters -----------------------------------------------------------------
+    def _params_from(self, v: dict) -> FilterParams:
+        return FilterParams(
+            gamma=float(v["gamma"]), k_max=float(v["k_max"]), enabled=bool(v["enabled"]),
+            interaction_aware=bool(v["interaction_aware"]), solver=str(v["solver"]),
+            torque_limits=tuple(float(x) for x in v["torque_limits"]),
+            velocity_rate_limit=tuple(float(x) for x in v["velocity_rate_limit"]),
+            gravity_compensated=self._gravity_compensated,
+            command_delay=float(v["command_delay"]), hold_condition=bool(v["hold_condition"]),
+            control_period=float(v["control_period"]),
+        ).validate(self.dof)
+
+    @staticmethod
+    def _timeouts_ns(v: dict) -> tuple[int, int]:
+        return tuple(int(float(v[name]) * 1e9) for name in TIMEOUT_PARAMETERS)
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        values = {name: self.get_parameter(name).value for name in LIVE}
+        try:
+            values.update(validate_changes(PARAMETERS, parameters))
+            params = self._params_from(values)
+        except InvalidParameter as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        # All-or-nothing: the next step sees either the old or the whole new snapshot.
+        self.filter.set_params(params)
+        self.inputs.configure(*self._timeouts_ns(values), params.interaction_aware,
+                              values["external_input"])
+        self._subscribe_external()
+        return SetParametersResult(successful=True)
+
+    def _on_k_max(self, msg: Float64) -> None:
+        result = self.set_parameters([Parameter("k_max", Parameter.Type.DOUBLE, msg.data)])[0]
+        if not result.successful:
+            self.stats["rejected_k_max"] += 1
+            self._warn("k_max", f"kecbf/k_max refused: {result.reason}")
+
+    # --- inputs ---------------------------------------------------------------------
+    def _warn(self, key: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_log.get(key, -1e9) > 1.0:  # throttled: at most 1 line/s per kind
+            self._last_log[key] = now
+            self.get_logger().warning(text)
+
+    def _on_state(self, msg: JointState) -> None:
+        try:
+            q = self.order.field(msg, "position")
+            dq = self.order.field(msg, "velocity")
+        except InvalidInput as err:
+            self.stats["rejected_state"] += 1
+            self._fault = ("ERROR", f"rejected joint state: {err}")
+            self._warn("state", f"rejected joint state: {err}")
+            return
+        stamp = stamp_to_ns(msg.header.stamp)
+        self._run(self.inputs.flush())  # the old state's nominal, before the new state
+        self.filter.prepare(q, dq, stamp * 1e-9)  # now, while the nominal is on its way
+        self._run(self.inputs.on_state(stamp, q, dq))
+
+    def _on_nominal(self, msg) -> None:
+        try:
+            if isinstance(msg, JointState):
+                u = self.order.field(msg, "effort")
+                stamp = stamp_to_ns(msg.header.stamp)
+            else:
+                u = self.order.from_array(msg)
+                state = self.inputs.state
+                stamp = state.stamp_ns if state else self.get_clock().now().nanoseconds
+        except InvalidInput as err:
+            self.stats["rejected_nominal"] += 1
+            self._warn("nominal", f"rejected nominal torque (treated as zero): {err}")
+            self._run(self.inputs.on_rejected_nominal())
+            return
+        self._run(self.inputs.on_nominal(stamp, u))
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        f, t = msg.wrench.force, msg.wrench.torque
+        w = np.array([f.x, f.y, f.z, t.x, t.y, t.z])
+        if not np.all(np.isfinite(w)):
+            self.stats["rejected_wrench"] += 1
+            self._warn("wrench", f"rejected external wrench with non-finite values {w.tolist()}")
+            return
+        self._run(self.inputs.on_external("wrench", stamp_to_ns(msg.header.stamp), w))
+
+    def _on_ext_torque(self, msg: JointState) -> None:
+        try:
+            tau = self.order.field(msg, "effort")
+        except InvalidInput as err:
+            self.stats["rejected_wrench"] += 1
+            self._warn("ext_torque", f"rejected external joint torques: {err}")
+            return
+        self._run(self.inputs.on_external("joint_torques", stamp_to_ns(msg.header.stamp), tau))
+
+    # --- the step -------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        """The node's clock [ns]; on the wall clock, without building a Time object."""
+        if self._wall_clock:
+            return time.time_ns()
+        return self.get_clock().now().nanoseconds
+
+    def _run(self, actions: list[Compute]) -> None:
+        for action in actions:
+            if action.reason == "stale_nominal":
+                self.stats["stale_nominal"] += 1
+            self._compute_and_publish(action)
+
+    def _external_torque(self, action: Compute) -> np.ndarray | None:
+        value = self.inputs.external_for(action.state)
+        if value is None or self.inputs.external_source == "joint_torques":
+            return value
+        return self.filter.external_torque_from_wrench(action.state.q, value)
+
+    def _compute_and_publish(self, action: Compute) -> None:
+        if self.inputs.state_is_stale(self._now_ns()):
+            self._stale_state()
+            return
+        state = action.state
+        params = self.filter.params
+        faults = []
+        u_nom = action.nominal
+        if u_nom is None:
+            u_nom = np.zeros(self.dof)
+            faults.append("nominal stale or invalid: braking only")
+        tau_ext = None
+        if params.interaction_aware:
+            tau_ext = self._external_torque(action)
+            if tau_ext is None:
+                self.stats["stale_wrench"] += 1
+                faults.append("external wrench stale: interaction-agnostic")
+                params = params.with_changes(interaction_aware=False)
+        result = self.filter.step(state.q, state.dq, u_nom, state.stamp_ns * 1e-9,
+                                  tau_ext_hat=tau_ext, params=params)
+        self.stats["commands"] += 1
+        self.stats["active"] += int(result.active)
+        if result.infeasible:
+            self.stats["infeasible"] += 1
+            faults.append(f"{result.status}: most braking torque in the box")
+        self._fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
+        self._publish(state.stamp_ns, result.torque)
+        self.status_pub.publish(self._status_writer.fill(
+            status_values(state.stamp_ns * 1e-9, result)))
+
+    def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
+        if self._command_is_joint_state:
+            self.cmd_pub.publish(self._command_writer.fill(ns_to_stamp(stamp_ns), effort=torque))
+        else:
+            self.cmd_pub.publish(float_array(torque))
+
+    def _stale_state(self) -> None:
+        """The newest joint state is older than state_timeout: zero torque (the robot's
+        gravity compensation holds the arm), ERROR, and a status whose energy is that of
+        the stale state; nothing is filtered."""
+        self.stats["stale_state"] += 1
+        self._fault = ("ERROR", "stale joint state: publishing zero torque")
+        stamp_ns = self.get_clock().now().nanoseconds
+        self._publish(stamp_ns, np.zeros(self.dof))
+        self.filter.history.add(stamp_ns * 1e-9, np.zeros(self.dof))  # it acts too
+        state = self.inputs.state
+        energy = self.model.kinetic_energy(state.q, state.dq)
+        self.status_pub.publish(self._status_writer.fill(
+            zero_torque_status(stamp_ns * 1e-9, energy, self.filter.params)))
+
+    def _check_state_timeout(self) -> None:
+        """Joint states stopped while the clock runs."""
+        if self.inputs.state_is_stale(self._now_ns()):
+            self._stale_state()
+
+    def _publish_diagnostics(self) -> None:
+        level, message = self._fault
+        commands = self.stats["commands"]
+        values = dict(self.stats)
+        values["fraction_active"] = self.stats["active"] / commands if commands else 0.0
+        params = self.filter.params
+        values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,
+                      solver=params.solver, interaction_aware=params.interaction_aware)
+        self.diag_pub.publish(diagnostics("kecbf_filter: kinetic-energy safety filter",
+                                          self.get_clock().now().to_msg(), level, message,
+                                          values))
+
+
+def main(args=None) -> int:
+    if print_help_if_asked(args, "safety_filter", "kecbf_filter", __doc__, "filter.yaml"):
+        return 0
+    return run_node(SafetyFilterNode, "safety_filter", args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""Which command the filter node computes, and from what: the matching of its inputs by
+stamp. Plain Python, no rclpy: the node feeds it stamps and values and runs what it
+returns, and the rules are unit-tested on made-up stamps (test_input_matching.py).
+
+The rules (README, "The safety filter node"):
+
+- One command per new nominal torque, computed from the joint state that nominal answers
+  (same stamp). A nominal that arrives before its state (DDS does not order topics) waits
+  for it.
+- Interaction-aware, the nominal also waits for the external-load estimate of its state
+  while that stream is live (its newest sample is within ``state_timeout`` of the state):
+  lockstep runs must not depend on arrival order. The next joint state ends the wait: the
+  nominal is then filtered with what is there.
+- While no nominal has come for ``nominal_timeout``, one command per joint state with zero
+  nominal (braking only). A nominal that cannot be used is treated the same way at once.
+- A joint state older than ``state_timeout`` by the node's clock is stale: no command is
+  computed from it (the node sends zero torque and says why).
+
+All stamps and timeouts are integers in nanoseconds.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+EXTERNAL_SOURCES = ("wrench", "joint_torques")
+
+
+@dataclass(frozen=True)
+class JointStateSample:
+    """One joint state: stamp [ns], q [rad], dq [rad/s]."""
+
+    stamp_ns: int
+    q: np.ndarray
+    dq: np.ndarray
+
+
+@dataclass(frozen=True)
+class Compute:
+    """Compute and publish one command from ``state``; ``nominal`` [Nm] or None for zero
+    nominal (braking only). ``reason``: 'nominal', 'stale_nominal' or 'rejected_nominal'."""
+
+    state: JointStateSample
+    nominal: np.ndarray | None
+    reason: str
+
+
+class InputMatcher:
+    """Keeps the newest inputs and says what to compute when one arrives."""
+
+    def __init__(self, state_timeout_ns: int, nominal_timeout_ns: int,
+                 interaction_aware: bool = False, external_source: str = "wrench"):
+        self.state: JointStateSample | None = None
+        self.nominal: tuple[int, np.ndarray] | None = None  # newest (stamp, u)
+        self.pending: tuple[int, np.ndarray] | None = None  # waiting for its state (and load)
+        self.external: dict[str, tuple[int, np.ndarray]] = {}  # source -> newest (stamp, value)
+        self._first_state_ns: int | None = None
+        self.configure(state_timeout_ns, nominal_timeout_ns, interaction_aware,
+                       external_source)
+
+    def configure(self, state_timeout_ns: int, nominal_timeout_ns: int,
+                  interaction_aware: bool, external_source: str) -> None:
+        """New timeouts [ns] and aware-mode settings; what is held stays."""
+        if external_source not in EXTERNAL_SOURCES:
+            raise ValueError(f"external_source {external_source!r}: one of "
+                             f"{list(EXTERNAL_SOURCES)}")
+        self.state_timeout_ns = int(state_timeout_ns)
+        self.nominal_timeout_ns = int(nominal_timeout_ns)
+        self.interaction_aware = bool(interaction_aware)
+        self.external_source = external_source
+
+    # --- arrivals -----------------------------------------------------------------------
+    def flush(self) -> list[Compute]:
+        """A nominal still waiting for the current state's external estimate, computed with
+        what is there. ``on_state`` does this itself; calling it first lets the caller act
+        on the old state before it prepares the new one."""
+        return self._try_pending(flush=True)
+
+    def on_state(self, stamp_ns: int, q: np.ndarray, dq: np.ndarray) -> list[Compute]:
+        actions = self.flush()
+        self.state = JointStateSample(int(stamp_ns), q, dq)
+        if self._first_state_ns is None:
+            self._first_state_ns = self.state.stamp_ns
+        actions += self._try_pending()
+        if self.pending is None and self.nominal_is_stale(self.state.stamp_ns):
+            actions.append(Compute(self.state, None, "stale_nominal"))
+        return actions
+
+    def on_nominal(self, stamp_ns: int, u: np.ndarray) -> list[Compute]:
+        self.nominal = (int(stamp_ns), u)
+        self.pending = self.nominal
+        return self._try_pending()
+
+    def on_rejected_nominal(self) -> list[Compute]:
+        """A nominal that cannot be used: brake at once from the newest state."""
+        return [Compute(self.state, None, "rejected_nominal")] if self.state else []
+
+    def on_external(self, source: str, stamp_ns: int, value: np.ndarray) -> list[Compute]:
+        """An external-load sample: a wrench (6,) [N, Nm] or joint torques (n,) [Nm]."""
+        if source not in EXTERNAL_SOURCES:
+            raise ValueError(f"source {source!r}: one of {list(EXTERNAL_SOURCES)}")
+        self.external[source] = (int(stamp_ns), value)
+        return self._try_pending()
+
+    # --- questions ----------------------------------------------------------------------
+    def nominal_is_stale(self, state_ns: int) -> bool:
+        """No nominal within nominal_timeout of this state (before the first nominal: since
+        the first state)."""
+        newest = self._first_state_ns if self.nominal is None else self.nominal[0]
+        return newest is not None and state_ns - newest > self.nominal_timeout_ns
+
+    def state_is_stale(self, now_ns: int) -> bool:
+        """The newest state is older than state_timeout at ``now_ns`` (a clock at 0 has not
+        started: nothing is stale yet)."""
+        return self.state is not None and now_ns > 0 and \
+            now_ns - self.state.stamp_ns > self.state_timeout_ns
+
+    def external_for(self, state: JointStateSample) -> np.ndarray | None:
+        """The external-load sample of the configured source within state_timeout of this
+        state, or None (then the filter falls back to interaction-agnostic)."""
+        sample = self.external.get(self.external_source)
+        if sample is not None and abs(state.stamp_ns - sample[0]) <= self.state_timeout_ns:
+            return sample[1]
+        return None
+
+    def _external_ready(self, state_ns: int) -> bool:
+        """The estimate of this state is in, or the stream is not live (stale or absent:
+        waiting would only delay the agnostic fallback)."""
+        if not self.interaction_aware:
+            return True
+        sample = self.external.get(self.external_source)
+        return sample is None or sample[0] >= state_ns or \
+            state_ns - sample[0] > self.state_timeout_ns
+
+    def _try_pending(self, flush: bool = False) -> list[Compute]:
+        if self.pending is None or self.state is None:
+            return []
+        stamp, u = self.pending
+        if stamp > self.state.stamp_ns:
+            return []  # its state has not come yet
+        if not flush and not self._external_ready(self.state.stamp_ns):
+            return []
+        self.pending = None
+        return [Compute(self.state, u, "nominal")]

@@ -1,0 +1,133 @@
+"""The filter node's input matching, on made-up stamps (no rclpy, no DDS, no sleeps)."""
+
+import numpy as np
+import pytest
+
+from kecbf_ros.ros.input_matching import InputMatcher
+
+MS = 1_000_000  # [ns]
+Q, DQ = np.zeros(7), np.ones(7)
+
+
+def u(value: float) -> np.ndarray:
+    return np.full(7, value)
+
+
+def matcher(aware: bool = False, source: str = "wrench") -> InputMatcher:
+    return InputMatcher(10 * MS, 10 * MS, interaction_aware=aware, external_source=source)
+
+
+def summary(actions) -> list[tuple[int, float | None, str]]:
+    """(state stamp [ms], nominal value or None, reason) of each action."""
+    return [(a.state.stamp_ns // MS, None if a.nominal is None else float(a.nominal[0]),
+             a.reason) for a in actions]
+
+
+def test_a_nominal_after_its_state_is_computed_at_once_from_that_state():
+    m = matcher()
+    assert m.on_state(1 * MS, Q, DQ) == []
+    assert summary(m.on_nominal(1 * MS, u(2.0))) == [(1, 2.0, "nominal")]
+
+
+def test_a_nominal_before_its_state_waits_for_it():
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    assert m.on_nominal(2 * MS, u(3.0)) == []  # answers state 2, not yet in
+    assert summary(m.on_state(2 * MS, Q, DQ)) == [(2, 3.0, "nominal")]
+
+
+def test_one_command_per_nominal():
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(1.0))
+    assert m.on_state(2 * MS, Q, DQ) == []  # the nominal is fresh: wait for the next one
+    assert m.flush() == []
+
+
+def test_without_a_nominal_the_filter_brakes_once_the_nominal_timeout_passes():
+    m = matcher()
+    assert m.on_state(0, Q, DQ) == []
+    assert m.on_state(10 * MS, Q, DQ) == []  # exactly the timeout: not yet stale
+    assert summary(m.on_state(11 * MS, Q, DQ)) == [(11, None, "stale_nominal")]
+
+
+def test_a_nominal_that_stops_means_braking_on_each_state_after_the_timeout():
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(1.0))
+    assert m.on_state(5 * MS, Q, DQ) == []
+    assert summary(m.on_state(12 * MS, Q, DQ)) == [(12, None, "stale_nominal")]
+    assert summary(m.on_state(13 * MS, Q, DQ)) == [(13, None, "stale_nominal")]
+    assert summary(m.on_nominal(13 * MS, u(4.0))) == [(13, 4.0, "nominal")]  # back
+
+
+def test_a_rejected_nominal_brakes_at_once_from_the_newest_state():
+    m = matcher()
+    assert m.on_rejected_nominal() == []  # no state: nothing to compute from
+    m.on_state(3 * MS, Q, DQ)
+    assert summary(m.on_rejected_nominal()) == [(3, None, "rejected_nominal")]
+
+
+def test_aware_mode_waits_for_the_wrench_of_the_state_while_the_stream_is_live():
+    m = matcher(aware=True)
+    m.on_state(1 * MS, Q, DQ)
+    m.on_external("wrench", 1 * MS, np.ones(6))
+    m.on_nominal(1 * MS, u(1.0))
+    m.on_state(2 * MS, Q, DQ)
+    assert m.on_nominal(2 * MS, u(2.0)) == []  # the wrench of state 2 is not in
+    assert summary(m.on_external("wrench", 2 * MS, np.ones(6))) == [(2, 2.0, "nominal")]
+
+
+def test_aware_mode_the_next_state_ends_the_wait_with_the_old_state():
+    m = matcher(aware=True)
+    m.on_state(1 * MS, Q, DQ)
+    m.on_external("wrench", 1 * MS, np.ones(6))
+    m.on_state(2 * MS, Q, DQ)
+    assert m.on_nominal(2 * MS, u(2.0)) == []
+    flushed = m.flush()  # what the node runs before it prepares state 3
+    assert summary(flushed) == [(2, 2.0, "nominal")]
+    assert m.on_state(3 * MS, Q, DQ) == []
+
+
+def test_aware_mode_does_not_wait_for_a_stale_or_absent_stream():
+    m = matcher(aware=True)
+    m.on_state(1 * MS, Q, DQ)
+    assert summary(m.on_nominal(1 * MS, u(1.0))) == [(1, 1.0, "nominal")]  # none yet
+    m.on_external("wrench", 1 * MS, np.ones(6))
+    m.on_state(20 * MS, Q, DQ)  # the wrench is 19 ms old: the stream is not live
+    assert summary(m.on_nominal(20 * MS, u(2.0))) == [(20, 2.0, "nominal")]
+
+
+def test_the_external_sample_is_used_only_within_the_state_timeout_and_of_its_source():
+    m = matcher(aware=True, source="joint_torques")
+    m.on_state(1 * MS, Q, DQ)
+    m.on_external("wrench", 1 * MS, np.ones(6))
+    assert m.external_for(m.state) is None  # the other source
+    m.on_external("joint_torques", 1 * MS, np.full(7, 0.5))
+    np.testing.assert_array_equal(m.external_for(m.state), np.full(7, 0.5))
+    m.on_state(12 * MS, Q, DQ)
+    assert m.external_for(m.state) is None  # 11 ms apart
+
+
+def test_state_staleness_by_the_clock():
+    m = matcher()
+    assert not m.state_is_stale(100 * MS)  # no state yet
+    m.on_state(1 * MS, Q, DQ)
+    assert not m.state_is_stale(0)  # a clock at zero has not started
+    assert not m.state_is_stale(11 * MS)
+    assert m.state_is_stale(12 * MS)
+
+
+def test_configure_changes_the_timeouts_and_keeps_what_is_held():
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(1.0))
+    m.configure(2 * MS, 2 * MS, False, "wrench")
+    assert summary(m.on_state(4 * MS, Q, DQ)) == [(4, None, "stale_nominal")]
+
+
+def test_unknown_sources_are_refused():
+    with pytest.raises(ValueError, match="external_source 'force'"):
+        InputMatcher(MS, MS, external_source="force")
+    with pytest.raises(ValueError, match="source 'force'"):
+        matcher().on_external("force", 0, np.zeros(6))
