@@ -27,7 +27,7 @@ demo: setup
 	$(BIN)/kecbf demo --out $(DEMO_OUT)
 
 lint: setup
-	$(BIN)/ruff check kecbf_ros sim_bridge test setup.py
+	$(BIN)/ruff check kecbf_ros sim_bridge test tools setup.py
 
 test: setup lint
 	$(BIN)/python -m pytest test

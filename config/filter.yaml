@@ -28,3 +28,16 @@ kecbf_filter:
     # false together with command_delay 0 = the paper's filter, bit for bit.
     hold_condition: true
     control_period: 0.001      # [s] the robot's cycle (1 kHz FCI)
+    # contact energy (README, "Contact energy"): URDF frames whose contact energy is
+    # limited, each with an energy limit [J] or an ISO/TS 15066 body region (one list or
+    # the other, one entry per frame); contact_reduced_mass: ISO's reduced mass with the
+    # region's human mass. kecbf/human_point (PointStamped, panda_link0) aims the rows at a
+    # person while fresh (human_point_timeout [s]), else along each point's motion.
+    contact_frames: []
+    contact_energy_limits: []
+    contact_body_regions: []
+    contact_reduced_mass: false
+    # [Nm] per joint: unmodelled joint torque (friction) the contact rows hold against in the
+    # worst case; the Panda's Coulomb friction (0 for a frictionless arm, e.g. plant ideal)
+    contact_torque_uncertainty: [1.137, 1.137, 1.137, 1.137, 0.763, 0.44, 0.248]
+    human_point_timeout: 0.5

@@ -139,7 +139,10 @@ def cmd_refilter(a) -> int:
 
     result = refilter(a.bag, a.output, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
                       interaction_aware=True if a.interaction_aware else None,
-                      command_delay=a.command_delay, hold_condition=a.hold_condition)
+                      command_delay=a.command_delay, hold_condition=a.hold_condition,
+                      contact_frames=a.contact_frames, contact_energy_limits=a.contact_limits,
+                      contact_body_regions=a.contact_regions,
+                      contact_reduced_mass=a.contact_reduced_mass)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -165,6 +168,27 @@ def cmd_recover(a) -> int:
     return 0
 
 
+def _typed_parameter(name: str, value, declared):
+    """A Parameter of the declared type: ``gamma 20`` means 20.0 for a double (ros2 param
+    set would refuse it), ``[]`` an empty list of the declared element type."""
+    from rcl_interfaces.msg import ParameterType
+    from rclpy.parameter import Parameter
+
+    if declared == ParameterType.PARAMETER_DOUBLE and isinstance(value, int) \
+            and not isinstance(value, bool):
+        value = float(value)
+    if declared == ParameterType.PARAMETER_DOUBLE_ARRAY and isinstance(value, list):
+        value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+                 for v in value]
+    arrays = {ParameterType.PARAMETER_DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY,
+              ParameterType.PARAMETER_STRING_ARRAY: Parameter.Type.STRING_ARRAY,
+              ParameterType.PARAMETER_INTEGER_ARRAY: Parameter.Type.INTEGER_ARRAY,
+              ParameterType.PARAMETER_BOOL_ARRAY: Parameter.Type.BOOL_ARRAY}
+    if value == [] and declared in arrays:
+        return Parameter(name, arrays[declared], [])
+    return Parameter(name, value=value)
+
+
 def cmd_param(a) -> int:
     """Get or set a node's parameter without ros2cli (what `ros2 param get/set` does)."""
     import rclpy
@@ -188,25 +212,24 @@ def cmd_param(a) -> int:
                 ParameterMsg(name=a.name, value=future.result().values[0])).value
             print(f"{a.node} {a.name} = {value!r}")
             return 0
-        value = yaml.safe_load(a.value)  # as `ros2 param set` parses it
-        from rcl_interfaces.msg import ParameterType
-
-        types = client.get_parameter_types([a.name])
+        pairs = [(a.name, a.value), *[tuple(x) for x in a.also]]
+        names = [name for name, _ in pairs]
+        types = client.get_parameter_types(names)
         rclpy.spin_until_future_complete(node, types, timeout_sec=a.timeout)
-        declared = types.result().types[0] if types.result() else None
-        # `gamma 20` means 20.0 for a double parameter (ros2 param set would refuse it)
-        if declared == ParameterType.PARAMETER_DOUBLE and isinstance(value, int) \
-                and not isinstance(value, bool):
-            value = float(value)
-        if declared == ParameterType.PARAMETER_DOUBLE_ARRAY and isinstance(value, list):
-            value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v
-                     for v in value]
-        future = client.set_parameters([Parameter(a.name, value=value)])
+        declared = types.result().types if types.result() else [None] * len(names)
+        params = [_typed_parameter(name, yaml.safe_load(text), kind)  # as ros2 param set
+                  for (name, text), kind in zip(pairs, declared, strict=True)]
+        # several: one atomic change (contact_frames with their limits, say)
+        future = client.set_parameters_atomically(params) if len(params) > 1 else \
+            client.set_parameters(params)
         rclpy.spin_until_future_complete(node, future, timeout_sec=a.timeout)
-        result = future.result().results[0]
-        if not result.successful:
-            raise KecbfError(f"{a.node} refused {a.name} = {value!r}: {result.reason}")
-        print(f"{a.node} {a.name} = {value!r}: set")
+        if future.result() is None:
+            raise KecbfError(f"{a.node} did not answer within {a.timeout:g} s")
+        results = future.result().results if len(params) == 1 else [future.result().result]
+        shown = ", ".join(f"{p.name} = {p.value!r}" for p in params)
+        if not results[0].successful:
+            raise KecbfError(f"{a.node} refused {shown}: {results[0].reason}")
+        print(f"{a.node} {shown}: set")
         return 0
     finally:
         node.destroy_node()
@@ -236,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("experiments", help="the paper's four experiments, figures, results.md")
     p.add_argument("--out", default="runs/experiments")
     p.add_argument("--quick", action="store_true", help="short runs, fewer gammas (tests)")
-    p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4],
+    p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4, 5],
                    help="run only these experiments (repeatable)")
     p.add_argument("--compose", action="store_true",
                    help="the nodes of each run in one process (faster; same results)")
@@ -273,6 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interaction-aware", action="store_true")
     p.add_argument("--command-delay", type=float, metavar="S",
                    help="[s] replay as if each command acted this late (the predictor)")
+    p.add_argument("--contact-frames", nargs="+", metavar="FRAME",
+                   help="limit the contact energy of these URDF frames (replaces the run's)")
+    p.add_argument("--contact-limits", nargs="+", type=float, metavar="J",
+                   help="one energy limit per contact frame [J]")
+    p.add_argument("--contact-regions", nargs="+", metavar="REGION",
+                   help="one ISO/TS 15066 body region per contact frame")
+    p.add_argument("--contact-reduced-mass", action="store_true", default=None,
+                   help="ISO's reduced mass with the regions' human masses")
     p.add_argument("--hold-condition", action=argparse.BooleanOptionalAction, default=None,
                    help="the hold-interval condition on or off (default: the recording's)")
     p.set_defaults(func=cmd_refilter)
@@ -292,6 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("node", help="node name, e.g. /kecbf_filter")
     p.add_argument("name")
     p.add_argument("value", nargs="?", help="YAML value to set; omit to get")
+    p.add_argument("--and", dest="also", nargs=2, action="append", default=[],
+                   metavar=("NAME", "VALUE"),
+                   help="set this one too, in the same atomic change (repeatable)")
     p.add_argument("--timeout", type=float, default=5.0, help="[s]")
     p.set_defaults(func=cmd_param)
 

@@ -15,6 +15,7 @@ TORQUE_COMMAND = "franka/torque_command"
 EXTERNAL_WRENCH = "franka/external_wrench"
 EXTERNAL_JOINT_TORQUES = "franka/external_joint_torques"
 K_MAX_TOPIC = "kecbf/k_max"
+HUMAN_POINT = "kecbf/human_point"
 STATUS = "kecbf/status"
 GROUND_TRUTH = "sim/ground_truth"
 APPLIED_WRENCH = "sim/applied_wrench"
@@ -31,6 +32,7 @@ RECORDED_TOPICS = {
     EXTERNAL_WRENCH: "geometry_msgs/msg/WrenchStamped",
     GROUND_TRUTH: "std_msgs/msg/Float64MultiArray",
     DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    HUMAN_POINT: "geometry_msgs/msg/PointStamped",
 }
 
 # --- labelled arrays -------------------------------------------------------------------
@@ -41,6 +43,9 @@ STATUS_FIELDS = (
     # imposed at (predicted command_delay ahead) [J], the delay assumed [s], and the energy
     # one held torque adds within a period beyond first order, per second [W]
     "predicted_kinetic_energy", "command_delay", "hold_energy",
+    # contact energy: the point closest to its limit (its index in contact_frames, -1 =
+    # none configured), its energy [J] and its limit [J] (0 and 0 without points)
+    "contact_energy", "contact_energy_limit", "contact_point",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")
@@ -69,3 +74,9 @@ PANDA_TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 PANDA_TORQUE_RATE_LIMIT = 1000.0
 PANDA_VELOCITY_RATE_LIMITS = (18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0)
 CONTROL_PERIOD = 0.001  # the FCI's cycle [s]
+# The joint dynamics left under the FCI's torque control (MuJoCo Menagerie franka_fr3,
+# "identified in torque control"; sim_bridge.panda_sim explains the choice): reflected
+# rotor inertia [kg m^2], viscous [Nm s/rad] and Coulomb [Nm] friction per joint.
+PANDA_ARMATURE = (0.195,) * 4 + (0.074,) * 3
+PANDA_JOINT_DAMPING = (0.21,) * 7
+PANDA_JOINT_FRICTION = (1.137, 1.137, 1.137, 1.137, 0.763, 0.44, 0.248)

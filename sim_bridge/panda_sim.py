@@ -28,8 +28,11 @@ import numpy as np
 
 from kecbf_ros.contract import (
     CONTROL_PERIOD,
+    PANDA_ARMATURE,
     PANDA_EE_FRAME,
     PANDA_HOME,
+    PANDA_JOINT_DAMPING,
+    PANDA_JOINT_FRICTION,
     PANDA_JOINTS,
     PANDA_TORQUE_LIMITS,
     PANDA_TORQUE_RATE_LIMIT,
@@ -69,9 +72,8 @@ PLANTS = {
     # was not under torque control and has no rotor inertia (its model folds them into the
     # links). FR3 and Panda share the drive units (87 Nm / 12 Nm joints). The 100 Hz
     # cutoff is libfranka's kDefaultCutoffFrequency (franka_ros2 cutoff_frequency).
-    "panda": Plant(armature=(0.195,) * 4 + (0.074,) * 3,
-                   joint_damping=(0.21,) * 7,
-                   joint_friction=(1.137, 1.137, 1.137, 1.137, 0.763, 0.44, 0.248),
+    "panda": Plant(armature=PANDA_ARMATURE, joint_damping=PANDA_JOINT_DAMPING,
+                   joint_friction=PANDA_JOINT_FRICTION,
                    command_cutoff_hz=100.0,
                    source="MuJoCo Menagerie franka_fr3 (identified in torque control); "
                           "libfranka's 100 Hz torque low-pass"),

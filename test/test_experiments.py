@@ -14,14 +14,16 @@ def test_quick_experiments(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     results = (tmp_path / "results.md").read_text()
     for section in ("## 1. Step response", "## 2. Contact loss", "## 3. External interaction",
-                    "## 4. Kinetic energy error"):
+                    "## 4. Kinetic energy error", "## 5. Contact energy"):
         assert section in results
     for figure in ("exp1_step_response.png", "exp1_torques.png", "exp2_contact_loss.png",
-                   "exp2_snapshots.png", "exp3_interaction.png", "exp4_energy_error.png"):
+                   "exp2_snapshots.png", "exp3_interaction.png", "exp4_energy_error.png",
+                   "exp5_contact_energy.png"):
         assert (tmp_path / figure).stat().st_size > 10_000, figure
     runs = json.loads((tmp_path / "summaries.json").read_text())
     filtered = [r for r in runs if r["filter"] != "none"]
-    assert all(r["max_safety_power"] <= 1e-9 for r in filtered)
+    # never positive, up to the solvers' tolerance (1e-6 W: the stacked QP's)
+    assert all(r["max_safety_power"] <= 1e-6 for r in filtered)
     by_name = {r["bag"].split("/")[-2]: r for r in runs}
     # the filter holds K_max where the unfiltered arm goes far over it
     assert by_name["exp1_none"]["max_kinetic_energy"] > 1.5
@@ -33,6 +35,18 @@ def test_quick_experiments(tmp_path):
     fits = json.loads((tmp_path / "exp4_fits.json").read_text())
     for fit in fits:
         assert abs(fit["ratio"] - 1.0) < 0.05, fit
+    # contact energy, recomputed from the bags: every limited point within 2 %, and the
+    # contact-limited step arrives sooner than the total-limited one at the same E
+    contact = {r["run"]: r for r in json.loads((tmp_path / "exp5_contact.json").read_text())}
+    assert contact["exp5_none"]["panda_hand_tcp"]["max_ratio"] > 1.05
+    for name in ("exp5_contact", "exp5_two_points"):
+        for frame in contact[name]["points"]:
+            energy = contact[name][frame]["max_energy_J"]
+            assert energy <= 1.02 * contact[name][frame]["limit_J"], (name, frame, energy)
+    assert contact["exp5_two_points"]["panda_link4"]["max_energy_J"] < \
+        contact["exp5_contact"]["panda_link4"]["max_energy_J"]  # the elbow's row acts
+    assert contact["exp5_total"]["time_to_90_percent_s"] > \
+        1.3 * contact["exp5_contact"]["time_to_90_percent_s"]
 
 
 def test_quick_bench(tmp_path):
@@ -40,8 +54,10 @@ def test_quick_bench(tmp_path):
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads((tmp_path / "bench.json").read_text())
-    for solver in ("closed_form", "osqp"):
+    for solver in ("closed_form", "osqp", "osqp_hold_2_contacts"):
         assert 0 < report["filter_step"][solver]["p50_us"] < 1000  # inside the 1 ms budget
+    stacked = report["stacked_qp"]
+    assert stacked["statuses"] == {"active": stacked["samples"]}
     for mode in ("processes", "composed"):
         lockstep = report["stack_lockstep"][mode]
         assert lockstep["steps"] == 501 and lockstep["missed_commands"] == 0

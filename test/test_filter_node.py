@@ -310,6 +310,105 @@ def test_runtime_tuning_from_the_command_line():
         refused = run("k_max", "-1")
         assert refused.returncode == 2 and "Parameter k_max out of range" in refused.stderr
         assert "k_max = 1.0" in run("k_max").stdout
+        # contact limits: frames and regions in one atomic change; one alone is refused
+        alone = run("contact_frames", "[panda_hand_tcp]")
+        assert alone.returncode == 2 and "exactly one of" in alone.stderr
+        both = run("contact_frames", "[panda_hand_tcp]", "--and", "contact_body_regions",
+                   "[hand]")
+        assert both.returncode == 0, both.stderr
+        assert "['panda_hand_tcp']" in run("contact_frames").stdout
+        cleared = run("contact_frames", "[]", "--and", "contact_body_regions", "[]")
+        assert cleared.returncode == 0, cleared.stderr
+        assert "contact_frames = []" in run("contact_frames").stdout
     finally:
         node.terminate()
         node.wait(timeout=10)
+
+
+def _contact_expected(params, human_point=None):
+    from kecbf_ros.core.robot_model import ArmModel
+
+    return EnergyFilter(ArmModel(), params).step(Q, DQ, U_NOM, 0.0, human_point=human_point)
+
+
+def test_contact_rows_over_ros_status_diagnostics_and_the_human_point(ros_context):
+    """Contact limits set live as one atomic change; the status carries the binding point;
+    a fresh kecbf/human_point aims the rows at it; a non-finite one is refused."""
+    from geometry_msgs.msg import PointStamped
+
+    from kecbf_ros.core.contact_energy import contact_points
+
+    # a long state timeout: the diagnostics read at the end must not see a stale state
+    h = Harness(ros_context, {"k_max": 1000.0, "state_timeout": 5.0})
+    try:
+        result = h.filter.set_parameters_atomically([
+            Parameter("contact_frames", Parameter.Type.STRING_ARRAY,
+                      ["panda_hand_tcp", "panda_link4"]),
+            Parameter("contact_energy_limits", Parameter.Type.DOUBLE_ARRAY, [0.02, 0.01])])
+        assert result.successful, result.reason
+        points = contact_points(["panda_hand_tcp", "panda_link4"], [0.02, 0.01])
+        params = FilterParams(k_max=1000.0, hold_condition=True, contact_points=points)
+        want = _contact_expected(params)
+        assert want.status == "active"
+        np.testing.assert_allclose(h.step(), want.torque, atol=1e-9)
+        values = dict(zip(STATUS_FIELDS, h.status[-1].data, strict=True))
+        assert values["contact_point"] == want.contact_point
+        assert values["contact_energy"] == pytest.approx(want.contact_energy)
+        assert values["contact_energy_limit"] == pytest.approx(want.contact_energy_limit)
+        diag = h.last_diagnostic()
+        keys = {kv.key: kv.value for kv in diag.values}
+        assert keys["binding_contact_point"] == want.contact_frame
+        assert keys["contact_points"] == "panda_hand_tcp,panda_link4"
+
+        # a person: fresh, the rows aim at them
+        person = PointStamped()
+        person.header.frame_id = "panda_link0"
+        person.point.x, person.point.y, person.point.z = 0.5, 0.5, 0.5
+        stamp = h.now()
+        person.header.stamp = stamp
+        pub = h.peer.create_publisher(PointStamped, "kecbf/human_point", 10)
+        h.spin_until(lambda: pub.get_subscription_count() >= 1)
+        pub.publish(person)
+        h.spin(0.1)
+        aimed = _contact_expected(params, human_point=np.array([0.5, 0.5, 0.5]))
+        np.testing.assert_allclose(h.step(stamp=stamp), aimed.torque, atol=1e-9)
+
+        # non-finite: refused and counted, the previous point stays
+        person.point.x = float("nan")
+        pub.publish(person)
+        h.spin_until(lambda: h.filter.stats["rejected_human_point"] == 1)
+        # stale (a point 1 s older than the state): the motion direction again, and it
+        # says so
+        from kecbf_ros.ros.messages import ns_to_stamp
+
+        person.point.x = 0.5
+        person.header.stamp = ns_to_stamp(h.peer.get_clock().now().nanoseconds - 10**9)
+        pub.publish(person)
+        h.spin(0.1)
+        np.testing.assert_allclose(h.step(), want.torque, atol=1e-9)
+        assert h.filter.stats["stale_human_point"] >= 1
+        assert "human point stale" in h.last_diagnostic().message
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("changes, reason", [
+    ([("contact_frames", ["panda_nose"]), ("contact_energy_limits", [0.5])],
+     "known:"),
+    ([("contact_frames", ["panda_hand_tcp"]), ("contact_body_regions", ["elbow"])],
+     "each one of"),
+    ([("contact_frames", ["panda_hand_tcp", "panda_link4"]),
+      ("contact_energy_limits", [0.5])], "2 values, one per contact_frames"),
+    ([("contact_frames", ["panda_hand_tcp"])], "exactly one of"),
+])
+def test_bad_contact_parameters_are_refused_and_the_running_ones_stay(harness, changes,
+                                                                      reason):
+    kinds = {list: Parameter.Type.STRING_ARRAY}
+    params = []
+    for name, value in changes:
+        kind = Parameter.Type.DOUBLE_ARRAY if isinstance(value[0], float) else kinds[list]
+        params.append(Parameter(name, kind, value))
+    result = harness.filter.set_parameters_atomically(params)
+    assert not result.successful and reason in result.reason, result.reason
+    assert harness.filter.filter.params.contact_points == ()
+    assert harness.filter.get_parameter("contact_frames").value == []

@@ -21,7 +21,8 @@ TABLES = {"kecbf_filter": filter_node.PARAMETERS, "franka_sim": sim_node.PARAMET
 def test_the_readme_table_is_the_code_table(node):
     expected = markdown_table(TABLES[node])
     assert expected in README, (
-        f"README's parameter table of {node} differs from the code's; the code's is:\n"
+        f"README's parameter table of {node} differs from the code's (run tools/"
+        f"update_readme_tables.py); the code's is:\n"
         f"{expected}")
 
 

@@ -1,6 +1,7 @@
 """``kecbf bench``: what a step costs, and how well the stack keeps the robot's loop.
 
 - ``filter_step``: the filter core alone (mass matrix + solve) per solver [us].
+- ``stacked_qp``: the OSQP problem with the total condition, two contact rows and the box.
 - ``filter_vs_relay``: one probe sends the same state + nominal pairs on a 1 kHz wall-clock
   schedule to a ``safety_filter`` process and to a bare relay process (nominal copied to
   command), in the same run, and times state -> command for each: the ratio is what the
@@ -31,6 +32,7 @@ from kecbf_ros.contract import (
     PANDA_JOINTS,
     TORQUE_COMMAND,
 )
+from kecbf_ros.core.contact_energy import ContactPoint
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.environment import set_defaults
@@ -41,6 +43,9 @@ FILTER_VARIANTS = {
     "closed_form_hold": dict(solver="closed_form", hold_condition=True),  # the node default
     "closed_form_hold_delay_2ms": dict(solver="closed_form", hold_condition=True,
                                        command_delay=0.002),
+    # total + two contact rows (TCP, elbow) + the box: the stacked QP of contact_energy.py
+    "osqp_hold_2_contacts": dict(solver="osqp", hold_condition=True, contact_points=(
+        ContactPoint("panda_hand_tcp", 0.01), ContactPoint("panda_link4", 0.005))),
 }
 
 
@@ -65,6 +70,55 @@ def filter_latency(samples: int) -> dict:
                        "p50_us": float(np.percentile(t, 50)),
                        "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
     return out
+
+
+def stacked_qp_latency(samples: int) -> dict:
+    """The stacked QP alone [us]: the total condition with the hold (K_max binding), two
+    contact rows (TCP, elbow) whose limits are 80 % of their energies now (binding), the
+    box. The model terms (Jacobians, D^-1, the rows) are outside the timing."""
+    from kecbf_ros.core.sampled import condition, sampled_state, solve_sampled
+
+    model = ArmModel()
+    base = FilterParams(solver="osqp", hold_condition=True,
+                        contact_points=FILTER_VARIANTS["osqp_hold_2_contacts"]["contact_points"])
+    core = EnergyFilter(model, base)
+    limits = np.asarray(base.torque_limits)
+    rng = np.random.default_rng(1)
+    times, statuses = [], []
+    while len(times) < samples:
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
+        dq = rng.normal(size=7) * 0.5
+        u_nom = 5.0 * dq + rng.normal(size=7)
+        state = sampled_state(model, q, dq)
+        energies = [r.energy for r in core.contact_rows(q, dq, base, state.inverse_mass)]
+        if min(energies) <= 0.0:
+            continue
+        params = base.with_changes(
+            k_max=0.9 * state.kinetic_energy,
+            contact_points=tuple(ContactPoint(p.frame, 0.8 * e)
+                                 for p, e in zip(base.contact_points, energies, strict=True)))
+        G, A, c, _ = condition(state, params.gamma, params.k_max, params.control_period)
+        rows = core.contact_rows(q, dq, params, state.inverse_mass)
+        bound = min(0.0, G(u_nom))
+
+        def g_total(v, G=G, bound=bound):
+            return G(v) - bound
+
+        def grad(v, A=A, c=c, hold=params.control_period):
+            return hold * (A @ v) + c
+
+        # from the total condition's own answer, as the filter does
+        first = solve_sampled(state, u_nom, params.gamma, params.k_max,
+                              params.control_period).torque
+        start = time.perf_counter()
+        _, status = core.stacked_qp(rows, g_total, grad, u_nom, first, limits,
+                                    state.mass @ dq)
+        times.append((time.perf_counter() - start) * 1e6)
+        statuses.append(status)
+    t = np.array(times)
+    return {"samples": samples, "p50_us": float(np.percentile(t, 50)),
+            "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max()),
+            "statuses": {s: statuses.count(s) for s in sorted(set(statuses))}}
 
 
 def relay_main() -> None:
@@ -226,6 +280,7 @@ def bench(out: Path, quick: bool = False) -> dict:
         "machine": f"{platform.node()} {platform.machine()}, "
                    f"{os.cpu_count()} cores, Python {platform.python_version()}",
         "filter_step": filter_latency(200 if quick else 5000),
+        "stacked_qp": stacked_qp_latency(200 if quick else 5000),
         "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
         "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),

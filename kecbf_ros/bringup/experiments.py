@@ -1,4 +1,5 @@
-"""The paper's four experiments on the simulated stack (``kecbf experiments``), and the demo.
+"""The paper's four experiments on the simulated stack (``kecbf experiments``), a fifth on
+contact energy (beyond the paper), and the demo.
 
 Every number in the figures and in ``results.md`` comes from the bags these runs record.
 """
@@ -19,19 +20,23 @@ FULL = dict(
     gammas=[1.0, 2.0, 10.0, 50.0],
     exp4_gammas=[5.0, 10.0, 20.0, 30.0, 40.0, 50.0],
     exp4_powers=[0.25, 0.5, 0.75, 1.0],
-    durations={1: None, 2: None, 3: None, 4: None},
+    durations={1: None, 2: None, 3: None, 4: None, 5: 3.0},
 )
 QUICK = dict(
     gammas=[10.0],
     exp4_gammas=[10.0, 50.0],
     exp4_powers=[0.25, 0.5],
-    durations={1: 1.5, 2: 2.5, 3: 1.5, 4: 1.5},
+    durations={1: 1.5, 2: 2.5, 3: 1.5, 4: 1.5, 5: 2.0},
 )
 
 
-def _run(out: Path, name: str, compose: bool, plant: str = "panda", **kwargs) -> dict:
+def _run(out: Path, name: str, compose: bool, plant: str = "panda",
+         filter_overrides: dict | None = None, **kwargs) -> dict:
+    overrides = {"sim": {"plant": plant}}
+    if filter_overrides:
+        overrides["filter"] = filter_overrides
     opts = RunOptions(out=str(out / name), compose=compose, progress=False,
-                      overrides={"sim": {"plant": plant}}, **kwargs)
+                      overrides=overrides, **kwargs)
     start = time.monotonic()
     summary = run_scenario(opts)
     print(f"  {name:<28} max K {summary['max_kinetic_energy']:7.3f} J  above limit "
@@ -199,6 +204,67 @@ def experiment_4(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[
     return runs, fits
 
 
+TCP, ELBOW = "panda_hand_tcp", "panda_link4"
+CONTACT_RUNS = {  # name: (total K_max [J], contact points {frame: ISO/TS 15066 region})
+    "exp5_none": (None, {}),
+    "exp5_total": ("hand", {}),
+    "exp5_contact": (1000.0, {TCP: "hand"}),
+    # the elbow with a region whose limit (0.52 J) the step's elbow breaks (0.63 J)
+    "exp5_two_points": (1000.0, {TCP: "hand", ELBOW: "lower_legs"}),
+}
+REFERENCE_REGIONS = {TCP: "hand", ELBOW: "lower_legs"}  # the ratios of the table
+
+
+def experiment_5(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[dict]]:
+    """Contact energy (beyond the paper): the 40 cm step with the total limit K_max = E
+    against the contact limit E at the TCP (ISO/TS 15066 hand, E = 0.49 J), and with two
+    points (TCP: hand, elbow: lower legs, 0.52 J). Energies recomputed from the bags; the
+    time to 90 % of the step's travel."""
+    from kecbf_ros.core.contact_energy import ISO_TS_15066_REGIONS
+    from kecbf_ros.offline.analysis import contact_energies, travel_time
+
+    hand = ISO_TS_15066_REGIONS["hand"].energy
+    zero = [0.0] * 7
+    # the plant's friction is the contact rows' uncertainty; the ideal plant has none
+    uncertainty = {} if cfg["plant"] == "panda" else {"contact_torque_uncertainty": zero}
+    runs, rows = [], []
+    for name, (k_max, points) in CONTACT_RUNS.items():
+        kwargs = dict(scenario="step", duration=cfg["durations"][5])
+        if k_max is None:
+            kwargs["filter"] = "none"
+        else:
+            kwargs["k_max"] = hand if k_max == "hand" else k_max
+        overrides = dict(contact_frames=list(points), contact_body_regions=list(points.values()),
+                         **uncertainty) if points else None
+        summary = _run(out, name, compose, cfg["plant"], filter_overrides=overrides, **kwargs)
+        run = load_run(summary["bag"])
+        energies = contact_energies(run, [TCP, ELBOW])
+        row = dict(run=name, k_max=summary["k_max"], points=points,
+                   time_to_90_percent_s=travel_time(run, axis=1, start=0.5, distance=0.4))
+        for frame in (TCP, ELBOW):
+            limit = ISO_TS_15066_REGIONS[points.get(frame, REFERENCE_REGIONS[frame])].energy
+            row[frame] = dict(max_energy_J=float(energies[frame].max()), limit_J=limit,
+                              max_ratio=float(energies[frame].max() / limit))
+        runs.append(summary)
+        rows.append(row)
+        summary["contact_energies"] = {f: row[f] for f in (TCP, ELBOW)}
+        summary["time_to_90_percent_s"] = row["time_to_90_percent_s"]
+        summary["_series"] = (run.joint_t, energies)
+    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    for s, row in zip(runs, rows, strict=True):
+        t, energies = s.pop("_series")
+        line, = axes[0].plot(t, energies[TCP], label=row["run"])
+        axes[1].plot(t, energies[ELBOW], color=line.get_color(), label=row["run"])
+    axes[0].axhline(hand, color="r", ls=":", label=f"hand limit {hand:g} J")
+    elbow = ISO_TS_15066_REGIONS[REFERENCE_REGIONS[ELBOW]].energy
+    axes[1].axhline(elbow, color="r", ls=":", label=f"lower legs limit {elbow:g} J")
+    axes[0].set_ylabel("TCP contact energy [J]")
+    axes[1].set(ylabel="elbow contact energy [J]", xlabel="time [s]")
+    _finish(fig, axes, "Experiment 5: the step under a total vs a contact-energy limit",
+            out / "exp5_contact_energy.png")
+    return runs, rows
+
+
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -226,7 +292,7 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
             compose: bool = False, plant: str = "panda") -> int:
     cfg = dict(QUICK if quick else FULL, plant=plant)
     out.mkdir(parents=True, exist_ok=True)
-    wanted = set(only or [1, 2, 3, 4])
+    wanted = set(only or [1, 2, 3, 4, 5])
     start = time.monotonic()
     results: dict = {}
     lines = [f"# Experiments ({'quick' if quick else 'full'})", "",
@@ -256,6 +322,29 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
                   + ", ".join(f"{p:.3f}" for p in f["net_powers"]) + " |" for f in fits]
         lines += ["", *_table(runs), ""]
         (out / "exp4_fits.json").write_text(json.dumps(fits, indent=2) + "\n")
+    if 5 in wanted:
+        print("experiment 5: contact energy", flush=True)
+        runs, rows = experiment_5(out, cfg, compose)
+        results[5] = runs
+        by_name = {r["run"]: r for r in rows}
+        ratio = by_name["exp5_total"]["time_to_90_percent_s"] / \
+            by_name["exp5_contact"]["time_to_90_percent_s"]
+        lines += ["## 5. Contact energy (ISO/TS 15066 hand at the TCP, E = 0.49 J)", "",
+                  "Energies along each point's motion, recomputed from the bags (links' "
+                  "mass matrix); time from the step (0.5 s) to 90 % of its 40 cm travel.", "",
+                  "| run | total K_max [J] | contact limits | TCP peak [J] (/ hand 0.49) | "
+                  "elbow peak [J] (/ lower legs 0.52) | time to 90 % [s] |",
+                  "|---|---|---|---|---|---|"]
+        for r in rows:
+            limits = ", ".join(f"{f} {g}" for f, g in r["points"].items()) or "-"
+            lines.append(
+                f"| {r['run']} | {r['k_max']:g} | {limits} | "
+                f"{r[TCP]['max_energy_J']:.3f} ({r[TCP]['max_ratio']:.3f}) | "
+                f"{r[ELBOW]['max_energy_J']:.3f} ({r[ELBOW]['max_ratio']:.3f}) | "
+                f"{r['time_to_90_percent_s']:.3f} |")
+        lines += ["", f"Time to 90 % under the total limit / under the contact limit: "
+                      f"{ratio:.2f}.", "", *_table(runs), ""]
+        (out / "exp5_contact.json").write_text(json.dumps(rows, indent=2) + "\n")
     all_runs = [s for rs in results.values() for s in rs]
     worst = max((s["max_safety_power"] for s in all_runs if s["filter"] != "none"),
                 default=0.0)

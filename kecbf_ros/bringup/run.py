@@ -258,6 +258,28 @@ def filter_parameters(opts: RunOptions) -> dict:
     return params
 
 
+def contact_summary(run, params: dict) -> dict:
+    """Each contact point's peak energy along its motion, recomputed from the bag, against
+    its limit (empty without contact points)."""
+    from kecbf_ros.core.contact_energy import contact_points, energy_ratio
+    from kecbf_ros.offline.analysis import contact_energies
+
+    points = contact_points(list(params.get("contact_frames") or []),
+                            [float(x) for x in params.get("contact_energy_limits") or []],
+                            list(params.get("contact_body_regions") or []),
+                            bool(params.get("contact_reduced_mass", False)))
+    if not points:
+        return {}
+    energies = contact_energies(run, [p.frame for p in points],
+                                human_masses={p.frame: p.human_mass for p in points})
+    return {"contact": {p.frame: {
+        "limit_J": p.limit, "region": p.region or None,
+        "max_energy_J": float(energies[p.frame].max()) if len(run.q) else 0.0,
+        "max_ratio": energy_ratio(float(energies[p.frame].max()), p.limit)
+        if len(run.q) else 0.0}
+        for p in points}}
+
+
 def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:
     """Build each node named by ``--set`` with the run's arguments, in a private context,
     before anything starts: an unknown parameter or a refused value is a RunError with the
@@ -464,6 +486,8 @@ def run_scenario(opts: RunOptions) -> dict:
     }
     if opts.scenario == "power_injection":
         summary["power"] = opts.power
+    if opts.filter != "none":
+        summary.update(contact_summary(run, filter_parameters(opts)))
     if opts.plots:
         from kecbf_ros.offline.plots import plot_run
 

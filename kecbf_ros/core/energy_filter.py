@@ -30,7 +30,19 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from kecbf_ros.contract import CONTROL_PERIOD, PANDA_TORQUE_LIMITS, PANDA_VELOCITY_RATE_LIMITS
+from kecbf_ros.contract import (
+    CONTROL_PERIOD,
+    PANDA_JOINT_FRICTION,
+    PANDA_TORQUE_LIMITS,
+    PANDA_VELOCITY_RATE_LIMITS,
+)
+from kecbf_ros.core.contact_energy import (
+    ContactPoint,
+    ContactRow,
+    binding,
+    contact_row,
+    project_onto_row,
+)
 from kecbf_ros.core.sampled import (
     CommandHistory,
     SampledState,
@@ -46,6 +58,10 @@ SOLVERS = ("closed_form", "osqp")
 # Below this joint speed [rad/s] the constraint no longer depends on u (dq ~ 0), so the
 # nominal passes: at zero velocity no torque can add energy.
 ZERO_VELOCITY = 1e-9
+# OSQP's tolerance and iteration cap for the stacked problem: polishing makes the answer
+# exact on its active set; a problem OSQP cannot solve within the cap ends in braking, so
+# the cap bounds the time of a step (bench: stacked_qp)
+STACK_EPS, STACK_MAX_ITER, STACK_CHECK = 1e-6, 2000, 5
 # Slack [W] allowed on Psi(u) >= 0 when checking a numerical solver's answer.
 CONSTRAINT_TOLERANCE = 1e-6
 
@@ -71,6 +87,11 @@ class FilterParams:
     # the hold-interval (discrete-time) condition over one control period (sampled.py)
     hold_condition: bool = False
     control_period: float = CONTROL_PERIOD  # [s] > 0: the cycle, the hold of each torque
+    # points whose contact energy is limited too (contact_energy.py); () = the paper's filter
+    contact_points: tuple[ContactPoint, ...] = ()
+    # [Nm] >= 0, shape (n,): a bound on unmodelled joint torques (friction) the contact rows
+    # hold against in the worst case (the total row needs none: friction only brakes)
+    contact_torque_uncertainty: tuple[float, ...] = PANDA_JOINT_FRICTION
 
     @property
     def sampled(self) -> bool:
@@ -93,6 +114,14 @@ class FilterParams:
                 not 0.0 < self.control_period <= 0.1:
             raise InvalidParameter("control_period", self.control_period, "a number in "
                                    "(0, 0.1] [s]")
+        check_vector("contact_torque_uncertainty", self.contact_torque_uncertainty, dof,
+                     strictly_positive=False)
+        for point in self.contact_points:
+            if not isinstance(point, ContactPoint) or not math.isfinite(point.limit) or \
+                    point.limit < 0 or (point.human_mass is not None and
+                                         not point.human_mass > 0):
+                raise InvalidParameter("contact_points", point, "ContactPoints with a "
+                                       "limit >= 0 [J] and a human mass > 0 [kg] or None")
         return self
 
     def with_changes(self, **changes) -> "FilterParams":
@@ -156,6 +185,14 @@ class FilterResult:
     predicted_kinetic_energy: float = math.nan
     command_delay: float = 0.0
     hold_energy: float = 0.0
+    # contact energy (contact_energy.py): the binding point (closest to its limit) among
+    # params.contact_points: its index (-1: none), frame, energy [J], limit [J], and the
+    # direction its row used ('motion' or 'point')
+    contact_point: int = -1
+    contact_frame: str = ""
+    contact_energy: float = math.nan
+    contact_energy_limit: float = math.nan
+    contact_direction: str = ""
 
     @property
     def infeasible(self) -> bool:
@@ -255,7 +292,8 @@ class OsqpEnergyQP:
     dense so the sparsity pattern never changes between updates.
     """
 
-    def __init__(self, dof: int, extra_rows: int = 0):
+    def __init__(self, dof: int, extra_rows: int = 0, eps: float = 1e-10,
+                 max_iter: int = 20000, check_termination: int = 25):
         self.dof, self.extra_rows = dof, extra_rows
         rows = 1 + dof + extra_rows
         pattern = np.zeros((rows, dof))
@@ -270,7 +308,8 @@ class OsqpEnergyQP:
         self._solver.setup(
             P=sp.csc_matrix(sp.eye(dof)), q=np.zeros(dof), A=a_pattern,
             l=np.full(rows, -np.inf), u=np.full(rows, np.inf),
-            eps_abs=1e-10, eps_rel=1e-10, max_iter=20000, polishing=True,
+            eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True,
+            check_termination=check_termination,
             warm_starting=True, verbose=False,
         )
         self._extra_G = np.zeros((extra_rows, dof))
@@ -361,16 +400,31 @@ class EnergyFilter:
     def __init__(self, model, params: FilterParams | None = None):
         self.model = model
         self.params = (params or FilterParams()).validate(model.dof)
+        self._contact_ids = self._frame_ids(self.params)
         self.rate_limiter = VelocityRateLimiter(self.params.velocity_rate_limit)
         self._qp: OsqpEnergyQP | None = None
+        self._stack_qps: dict[int, OsqpEnergyQP] = {}  # by number of contact rows
         self._prepared = None  # (stamp, q, dq, dq rate-limited, D(q), g(q)) of one state
         self._sampled = None  # (key, SampledState) for that state: see _sampled_state
         self.history = CommandHistory()  # what was sent: the predictor's input
 
+    def _frame_ids(self, params: FilterParams) -> tuple[int, ...]:
+        """The model's frame index of each contact point (InvalidParameter if unknown)."""
+        ids = []
+        for point in params.contact_points:
+            try:
+                ids.append(self.model.frame_id(point.frame))
+            except InvalidParameter as err:
+                raise InvalidParameter("contact_frames", [p.frame for p in
+                                                          params.contact_points],
+                                       err.rule) from None
+        return tuple(ids)
+
     def set_params(self, params: FilterParams) -> None:
         """Swap in a new snapshot atomically (validated first)."""
         params.validate(self.model.dof)
-        self.params = params
+        ids = self._frame_ids(params)
+        self.params, self._contact_ids = params, ids
         self.rate_limiter.a_max = np.asarray(params.velocity_rate_limit, dtype=float)
 
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
@@ -411,9 +465,15 @@ class EnergyFilter:
         stamp: float,
         tau_ext_hat: np.ndarray | None = None,
         params: FilterParams | None = None,
+        human_point: np.ndarray | None = None,
     ) -> FilterResult:
-        """Filter one command. q [rad], dq [rad/s], u_nom [Nm], stamp [s] of the state."""
+        """Filter one command. q [rad], dq [rad/s], u_nom [Nm], stamp [s] of the state;
+        ``human_point`` [m], base frame: contact rows aim at it (None: each point's own
+        direction of motion)."""
         params = params or self.params
+        if human_point is not None and (np.shape(human_point) != (3,) or
+                                        not np.all(np.isfinite(human_point))):
+            raise InvalidInput(f"human_point must be 3 finite numbers [m]; got {human_point!r}")
         if u_nom.shape != (self.model.dof,) or not np.all(np.isfinite(u_nom)):
             raise InvalidInput(f"u_nom must be {self.model.dof} finite numbers; got {u_nom!r}")
         if tau_ext_hat is not None and (
@@ -427,10 +487,11 @@ class EnergyFilter:
             gravity = self.model.gravity(q)
         if params.solver == "osqp" and self._qp is None:
             self._qp = OsqpEnergyQP(self.model.dof)
+        total = None  # the total-energy condition as (G(u) <= 0, its gradient), for stacking
         if params.sampled and params.enabled:
             try:
-                result = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
-                                             tau_ext_hat, gravity)
+                result, total = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
+                                                    tau_ext_hat, gravity)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError):
                 # the model's terms overflowed (an absurd state): zero torque, flagged
                 result = zero_torque_result(dq_limited, mass, params, "solver_failed")
@@ -439,27 +500,32 @@ class EnergyFilter:
                 dq_limited, mass, u_nom, params, tau_ext_hat=tau_ext_hat, gravity=gravity,
                 qp=self._qp,
             )
+            if params.contact_points and params.enabled:
+                offset = result.psi + float(dq_limited @ result.torque)
+                total = (lambda u: float(dq_limited @ u) - offset, lambda u: dq_limited,
+                         None, (q, dq_limited, None, mass))
+        if total is not None and params.contact_points and \
+                result.status not in ("infeasible", "solver_failed"):
+            try:
+                result = self._with_contact_rows(result, total, u_nom, params, tau_ext_hat,
+                                                 gravity, human_point)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                result = zero_torque_result(dq_limited, mass, params, "solver_failed")
         if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
             result = replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
         self.history.add(stamp, result.torque)
         return result
 
-    def _sampled_box(self, G, A, c, shift, u_nom, u, hold, limits):
-        """OSQP with the torque box on the condition linearised at ``u`` (a supporting
-        plane of the convex set {G <= 0}), re-linearised at OSQP's answer until the
-        condition holds there (a few sequential QP steps). Returns (u, status)."""
-        point = u + shift
-        boxed = None
-        for _ in range(4):
-            row = hold * (A @ point) + c
-            # G(point) + row . (w - point) <= 0, in u: row . u <= row . (point - shift) - G
-            boxed = self._qp.solve(row, u_nom, float(row @ (point - shift)) - G(point), limits)
-            if boxed is None:
-                return np.clip(u, -limits, limits), "solver_failed"
-            point = boxed + shift
-            if G(point) <= CONSTRAINT_TOLERANCE:
-                break
-        return boxed, "active"
+    def _sampled_box(self, G, A, c, shift, u_nom, u, hold, limits, dq, damping):
+        """OSQP with the torque box on the hold condition G(u + shift) <= 0 (its tangent
+        planes, see stacked_qp). Returns (u, status); the most braking box torque when no
+        answer meets the condition."""
+        boxed, status = self.stacked_qp([], lambda v: G(v + shift),
+                                         lambda v: hold * (A @ (v + shift)) + c, u_nom, u,
+                                         limits, damping)
+        if boxed is None:
+            return max_braking_torque(dq, limits), status
+        return boxed, status
 
     def _sampled_state(self, q, dq, mass, stamp, params, tau_ext) -> SampledState:
         """The state the condition is imposed at, with its model terms: the measured one,
@@ -494,9 +560,17 @@ class EnergyFilter:
         if status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
             G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
             shift = torque_shift(u_nom, tau_ext, gravity)
-            u, status = self._sampled_box(G, A, c, shift, u_nom, u, hold, limits)
+            u, status = self._sampled_box(G, A, c, shift, u_nom, u, hold, limits, state.dq,
+                                          state.mass @ state.dq)
             w = u + shift
             condition_at_u, hold_energy = G(w), 0.5 * hold * float(w @ A @ w)
+        total = None
+        if params.contact_points:
+            G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
+            shift = torque_shift(u_nom, tau_ext, gravity)
+            total = (lambda v: G(v + shift), lambda v: hold * (A @ (v + shift)) + c,
+                     lambda v: 0.5 * hold * float((v + shift) @ A @ (v + shift)),
+                     (state.q, state.dq, state.inverse_mass, state.mass))
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
             psi_nominal=-sol.condition_nominal,
@@ -507,4 +581,118 @@ class EnergyFilter:
             active=status not in ("inactive", "zero_velocity"), status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
             psi=-condition_at_u, predicted_kinetic_energy=state.kinetic_energy,
-            command_delay=params.command_delay, hold_energy=hold_energy)
+            command_delay=params.command_delay, hold_energy=hold_energy), total
+
+    def contact_rows(self, q: np.ndarray, dq: np.ndarray, params: FilterParams,
+                     mass_inv: np.ndarray | None = None, tau_ext: np.ndarray | None = None,
+                     gravity: np.ndarray | None = None,
+                     human_point: np.ndarray | None = None) -> list[ContactRow]:
+        """The barrier row of each contact point at (q [rad], dq [rad/s])."""
+        if mass_inv is None:
+            mass_inv = np.linalg.inv(self.model.mass_matrix(q))
+        kinematics, C = self.model.point_kinematics(q, dq, self._frame_ids(params)
+                                                    if params is not self.params
+                                                    else self._contact_ids)
+        drift = -(C @ dq)
+        if tau_ext is not None:
+            drift = drift + tau_ext
+        if gravity is not None:
+            drift = drift - gravity
+        uncertainty = np.asarray(params.contact_torque_uncertainty, dtype=float)
+        return [contact_row(point, J, dJ, p, mass_inv, C, dq, params.gamma, drift,
+                            human_point, uncertainty)
+                for point, (p, J, dJ) in zip(params.contact_points, kinematics, strict=True)]
+
+    def _with_contact_rows(self, result: FilterResult, total, u_nom, params, tau_ext_hat,
+                           gravity, human_point) -> FilterResult:
+        """Stack the contact rows on the total-energy condition ``total`` = (G, grad G,
+        hold energy or None, (q, dq, D^-1 or None, D) of the state it was imposed at),
+        damping only (G(u) <= G(u_nom): the correction adds no energy): the filter's
+        answer if it meets every row; else one violated row's closed form if that meets the
+        rest; else OSQP with the box and the total condition's tangent planes; if no
+        torque meets them all, the most braking torque of the box, flagged."""
+        G_energy, grad_total, hold_energy_of, (q_c, dq_c, mass_inv, mass) = total
+        # damping only: the correction may not add energy either (G(u) <= G(u_nom) is the
+        # safety power <= 0), so the total condition becomes G(u) <= min(0, G(u_nom))
+        bound = min(0.0, G_energy(u_nom))
+
+        def G_total(v):
+            return G_energy(v) - bound
+
+        tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
+        if mass_inv is None:
+            mass_inv = np.linalg.inv(mass)
+        rows = self.contact_rows(q_c, dq_c, params, mass_inv, tau_ext, gravity, human_point)
+        limits = np.asarray(params.torque_limits, dtype=float)
+        boxed = params.solver == "osqp"
+        u, status = result.torque, result.status
+
+        def meets_all(v) -> bool:
+            return G_total(v) <= CONSTRAINT_TOLERANCE and all(r.holds(v) for r in rows) and \
+                (not boxed or bool(np.all(np.abs(v) <= limits + CONSTRAINT_TOLERANCE)))
+
+        violated = [r for r in rows if not r.holds(u)]
+        if violated:
+            candidate = project_onto_row(u_nom, violated[0]) if len(violated) == 1 else None
+            if candidate is not None and meets_all(candidate):
+                u, status = candidate, "active"
+            else:
+                u, status = self.stacked_qp(rows, G_total, grad_total, u_nom, u, limits,
+                                            mass @ dq_c)
+                if u is None:  # no torque found that meets them all: brake
+                    u = max_braking_torque(dq_c, limits)
+        k = binding(rows)
+        w_energy = hold_energy_of(u) if hold_energy_of is not None else result.hold_energy
+        return replace(
+            result, torque=u, status=status,
+            active=status not in ("inactive", "zero_velocity", "disabled"),
+            safety_power=G_energy(u) - G_energy(u_nom), psi=-G_energy(u), hold_energy=w_energy,
+            contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
+            contact_energy_limit=rows[k].limit, contact_direction=rows[k].direction)
+
+    def stacked_qp(self, rows, G_total, grad_total, u_nom, start, limits, damping):
+        """OSQP with the contact rows, the box, and the total condition G <= 0 by its tangent
+        plane at ``start`` (the total condition's own answer: exact for the linear,
+        continuous-time G). The hold's curvature can leave G slightly positive at OSQP's
+        answer; then a step along the damping direction ``-damping`` (= -D dq [Nm]),
+        which lowers the total energy and every contact row's energy rate at once, to
+        G = 0 (G is a quadratic along it: the root in closed form). Returns (u, 'active'),
+        or (None, status) when OSQP finds no answer ('infeasible') or the step leaves the
+        box ('solver_failed')."""
+        m = len(rows)
+        qp = self._stack_qps.get(m)
+        if qp is None:
+            qp = self._stack_qps[m] = OsqpEnergyQP(self.model.dof, m, eps=STACK_EPS,
+                                                   max_iter=STACK_MAX_ITER,
+                                                   check_termination=STACK_CHECK)
+        if m:
+            qp.set_extra_constraints(np.array([r.r for r in rows]),
+                                     np.array([r.b if r.live else np.inf for r in rows]))
+        point = np.clip(start, -limits, limits)
+        grad = grad_total(point)
+        u = qp.solve(grad, u_nom, float(grad @ point) - G_total(point), limits)
+        if u is None:
+            return None, "infeasible"
+        excess = G_total(u)
+        if excess <= CONSTRAINT_TOLERANCE:
+            return u, "active"
+        # G(u - mu d) = excess - mu slope + mu^2 curvature, slope = grad G(u) . d > 0
+        d = np.asarray(damping, dtype=float)
+        slope = float(grad_total(u) @ d)
+        curvature = G_total(u - d) - excess + slope
+        if slope <= 0.0:
+            return None, "solver_failed"
+        if curvature > 1e-12 * slope:
+            disc = slope * slope - 4.0 * curvature * excess
+            if disc < 0.0:
+                return None, "solver_failed"
+            mu = (slope - math.sqrt(disc)) / (2.0 * curvature)
+        else:
+            mu = excess / slope
+        u = u - mu * d
+        if np.any(np.abs(u) > limits + CONSTRAINT_TOLERANCE) or \
+                G_total(u) > CONSTRAINT_TOLERANCE or not all(r.holds(u) for r in rows):
+            return None, "solver_failed"
+        return u, "active"
+
+

@@ -134,3 +134,31 @@ class ArmModel:
         if not gravity:
             taum = taum + pin.computeGeneralizedGravity(self.model, self.data, qm)
         return self._from_model(pin.aba(self.model, self.data, qm, dqm, taum)).copy()
+
+    def frame_id(self, frame: str) -> int:
+        """Pinocchio's index of a URDF frame; InvalidParameter naming the known ones."""
+        if not self.model.existFrame(frame):
+            known = [f.name for f in self.model.frames][1:]
+            raise InvalidParameter("frame", frame, f"a frame of {self.urdf_path.name} "
+                                   f"(known: {known})")
+        return self.model.getFrameId(frame)
+
+    def point_kinematics(self, q: np.ndarray, dq: np.ndarray, frame_ids: Sequence[int]):
+        """For each frame origin: position p [m] (3,), the linear Jacobian J [m/rad]
+        (3, n) and its time variation dJ/dt [m/(rad s)] (3, n), base-aligned axes; and the
+        Coriolis matrix C(q, dq) [kg m^2/s] (n, n) with dD/dt = C + C^T. One forward pass
+        of Pinocchio for all frames (analytic: no finite differences)."""
+        qm, dqm = self._to_model(q), self._to_model(dq)
+        pin.computeJointJacobiansTimeVariation(self.model, self.data, qm, dqm)
+        pin.computeJointJacobians(self.model, self.data, qm)
+        pin.updateFramePlacements(self.model, self.data)
+        frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        out = []
+        for fid in frame_ids:
+            J = pin.getFrameJacobian(self.model, self.data, fid, frame)[:3, self._index]
+            dJ = pin.getFrameJacobianTimeVariation(self.model, self.data, fid,
+                                                   frame)[:3, self._index]
+            out.append((self.data.oMf[fid].translation.copy(), J, dJ))
+        C = pin.computeCoriolisMatrix(self.model, self.data, qm, dqm)
+        return out, C[np.ix_(self._index, self._index)]
+

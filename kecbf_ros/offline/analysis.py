@@ -156,6 +156,47 @@ def loop_figures(run: RunData, dt: float = 0.001) -> dict:
     }
 
 
+def contact_energies(run: RunData, frames, human_points=None,
+                     human_masses=None) -> dict[str, np.ndarray]:
+    """Each frame's contact energy [J] at each recorded joint state, recomputed from the bag
+    with the links' mass matrix (the paper's K): along the point's own motion, or towards
+    ``human_points`` [m] (N, 3) when given (approach only); ``human_masses`` {frame: kg}
+    for ISO's reduced mass."""
+    from kecbf_ros.core.contact_energy import point_energy
+    from kecbf_ros.core.robot_model import ArmModel
+
+    model = ArmModel()
+    ids = [model.frame_id(f) for f in frames]
+    out = {f: np.zeros(len(run.q)) for f in frames}
+    for i, (q, dq) in enumerate(zip(run.q, run.dq, strict=True)):
+        inverse_mass = np.linalg.inv(model.mass_matrix(q))
+        kinematics, _ = model.point_kinematics(q, dq, ids)
+        for frame, (p, J, _) in zip(frames, kinematics, strict=True):
+            direction = None
+            if human_points is not None:
+                d = human_points[i] - p
+                direction = d / np.linalg.norm(d)
+            out[frame][i] = point_energy(J, inverse_mass, dq, direction,
+                                         (human_masses or {}).get(frame))
+    return out
+
+
+def travel_time(run: RunData, axis: int, start: float, distance: float,
+                fraction: float = 0.9) -> float:
+    """Time [s] from ``start`` [s] until the end effector has moved ``fraction`` of
+    ``distance`` [m] along base ``axis`` (0 x, 1 y, 2 z) from where it was at ``start``;
+    NaN if it never does."""
+    from kecbf_ros.offline.plots import ee_positions
+
+    after = run.joint_t >= start
+    if not np.any(after):
+        return float("nan")
+    position = ee_positions(run.q[after])[:, axis]
+    moved = (position - position[0]) * np.sign(distance)
+    reached = np.flatnonzero(moved >= fraction * abs(distance))
+    return float(run.joint_t[after][reached[0]] - start) if len(reached) else float("nan")
+
+
 def summarize(run: RunData, k_max: float, dt: float = 0.001,
               steady_window: float | None = None) -> dict:
     """Numbers of summary.json from the bag: energies from the plant's ground truth [J],

@@ -17,6 +17,7 @@ from kecbf_ros.bags.bagfile import BagReader, BagWriter
 from kecbf_ros.contract import (
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
+    HUMAN_POINT,
     JOINT_STATES,
     NOMINAL_TORQUE,
     PANDA_JOINTS,
@@ -24,6 +25,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
+from kecbf_ros.core.contact_energy import contact_points, energy_ratio
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import BagError
@@ -52,13 +54,42 @@ def recorded_parameters(reader: BagReader) -> dict:
                 k_max=first[STATUS_FIELDS.index("k_max")], interaction_aware=aware)
 
 
+def contact_metadata(params: FilterParams) -> dict:
+    """The contact parameters of ``params`` as the node's parameters."""
+    points = params.contact_points
+    regions = [p.region for p in points]
+    given = {"contact_frames": [p.frame for p in points],
+             "contact_reduced_mass": any(p.human_mass is not None for p in points),
+             "contact_torque_uncertainty": list(params.contact_torque_uncertainty)}
+    if points and all(regions):
+        return {**given, "contact_body_regions": regions, "contact_energy_limits": []}
+    return {**given, "contact_energy_limits": [p.limit for p in points],
+            "contact_body_regions": []}
+
+
+def _contact_points(recorded: dict, frames, limits, regions, reduced_mass):
+    """The run's contact points, or those given (any one given replaces them all)."""
+    given = (frames, limits, regions, reduced_mass)
+    source = dict(zip(("contact_frames", "contact_energy_limits", "contact_body_regions",
+                       "contact_reduced_mass"), given, strict=True)) \
+        if any(x is not None for x in given) else recorded
+    return contact_points(list(source.get("contact_frames") or []),
+                          [float(x) for x in source.get("contact_energy_limits") or []],
+                          list(source.get("contact_body_regions") or []),
+                          bool(source.get("contact_reduced_mass") or False))
+
+
 def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=None,
-             command_delay=None, hold_condition=None, plot: bool = True) -> dict:
+             command_delay=None, hold_condition=None, plot: bool = True,
+             contact_frames=None, contact_energy_limits=None, contact_body_regions=None,
+             contact_reduced_mass=None) -> dict:
     """Re-run the filter on a bag; parameters not given are the recording's (a recording
     older than the compensation ran without it). ``command_delay`` [s]: replay as if the
     commands acted that late (the predictor's horizon); ``hold_condition``: on or off. An
     ``out`` that is neither ``.csv`` nor ``.mcap`` gets ``.mcap`` appended, so that standard
-    readers recognise the file."""
+    readers recognise the file. ``contact_*``: the filter node's contact parameters; any
+    one given replaces the recording's contact configuration (frames needed); the
+    recorded ``kecbf/human_point`` is used as the node would."""
     reader = BagReader(bag)
     topics = reader.topics()
     for needed in (JOINT_STATES, TORQUE_COMMAND):
@@ -82,15 +113,21 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         hold_condition=bool(hold_condition if hold_condition is not None
                             else recorded.get("hold_condition", False)),
         control_period=float(recorded.get("control_period", base.control_period)),
+        contact_points=_contact_points(recorded, contact_frames, contact_energy_limits,
+                                       contact_body_regions, contact_reduced_mass),
+        contact_torque_uncertainty=tuple(recorded.get("contact_torque_uncertainty",
+                                                      base.contact_torque_uncertainty)),
     ).validate()
     external_input = recorded.get("external_input", "wrench")
     fresh_ns = int(float(recorded.get("state_timeout", 0.01)) * 1e9)  # as the node
+    human_timeout_ns = int(float(recorded.get("human_point_timeout", 0.5)) * 1e9)
 
     states, nominals, commands = {}, {}, []
     wrench_stamps, wrenches = [], []
+    human_stamps, humans = [], []
     for msg in reader.messages([JOINT_STATES, NOMINAL_TORQUE,
                                 TORQUE_COMMAND, EXTERNAL_WRENCH,
-                                EXTERNAL_JOINT_TORQUES]):
+                                EXTERNAL_JOINT_TORQUES, HUMAN_POINT]):
         m = msg.decode()
         stamp = stamp_to_ns(m.header.stamp)
         if msg.topic == JOINT_STATES:
@@ -103,6 +140,9 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
             f, t = m.wrench.force, m.wrench.torque
             wrench_stamps.append(stamp)
             wrenches.append(("wrench", np.array([f.x, f.y, f.z, t.x, t.y, t.z])))
+        elif msg.topic == HUMAN_POINT:
+            human_stamps.append(stamp)
+            humans.append(np.array([m.point.x, m.point.y, m.point.z]))
         elif msg.topic == EXTERNAL_JOINT_TORQUES and external_input == "joint_torques":
             wrench_stamps.append(stamp)
             wrenches.append(("torque", np.array(m.effort)))
@@ -131,7 +171,13 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                     else value
         step_params = params if tau_ext is not None or not params.interaction_aware \
             else params.with_changes(interaction_aware=False)
-        result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params)
+        human_point = None
+        if params.contact_points and human_stamps:  # the newest, if fresh (as the node)
+            i = bisect.bisect_right(human_stamps, stamp) - 1
+            if i >= 0 and stamp - human_stamps[i] <= human_timeout_ns:
+                human_point = humans[i]
+        result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params,
+                           human_point=human_point)
         new_commands.append((stamp, result))
         diffs.append(float(np.max(np.abs(result.torque - recorded_u))))
         rows.append((stamp * 1e-9, result))
@@ -160,7 +206,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 "command_delay": params.command_delay, "hold_condition": params.hold_condition,
                 "control_period": params.control_period,
                 "torque_limits": list(params.torque_limits),
-                "velocity_rate_limit": list(params.velocity_rate_limit)})
+                "velocity_rate_limit": list(params.velocity_rate_limit),
+                **contact_metadata(params)})
     summary = {
         "source": str(bag), "output": str(out), "commands": len(new_commands),
         "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
@@ -171,6 +218,11 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         "max_safety_power_W": max((r.safety_power for _, r in rows), default=None),
         "fraction_active": float(np.mean([r.active for _, r in rows])) if rows else None,
     }
+    if params.contact_points:
+        summary["contact_points"] = contact_metadata(params)
+        summary["max_contact_energy_ratio"] = max(
+            (energy_ratio(r.contact_energy, r.contact_energy_limit) for _, r in rows),
+            default=None)
     if plot and rows:
         summary["plot"] = str(_plot(bag, rows, commands, params, out))
     return summary

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import WrenchStamped
+from geometry_msgs.msg import PointStamped, WrenchStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -21,13 +21,16 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from kecbf_ros.contract import (
+    BASE_FRAME,
     CONTROL_PERIOD,
     DIAGNOSTICS,
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
+    HUMAN_POINT,
     JOINT_STATES,
     K_MAX_TOPIC,
     NOMINAL_TORQUE,
+    PANDA_JOINT_FRICTION,
     PANDA_JOINTS,
     PANDA_TORQUE_LIMITS,
     PANDA_VELOCITY_RATE_LIMITS,
@@ -35,6 +38,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
+from kecbf_ros.core.contact_energy import ISO_TS_15066_REGIONS, contact_points
 from kecbf_ros.core.energy_filter import SOLVERS, EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput, InvalidParameter
@@ -52,7 +56,13 @@ from kecbf_ros.ros.messages import (
     status_values,
     zero_torque_status,
 )
-from kecbf_ros.ros.parameters import Param, declare, live_names, validate_changes
+from kecbf_ros.ros.parameters import (
+    Param,
+    current_values,
+    declare,
+    live_names,
+    validate_changes,
+)
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
@@ -94,6 +104,22 @@ PARAMETERS = (
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
+    Param("contact_frames", [], "URDF frames whose contact energy is limited (their "
+          "origins), [] = none", live=True, element="string"),
+    Param("contact_energy_limits", [], "one per contact frame, or [] to use "
+          "contact_body_regions [J]", live=True, element="double", low=0.0),
+    Param("contact_body_regions", [], "one ISO/TS 15066 region per contact frame (its "
+          "energy limit), or [] to use contact_energy_limits", live=True, element="string",
+          check=lambda v: all(r in ISO_TS_15066_REGIONS for r in v),
+          rule=f"each one of {list(ISO_TS_15066_REGIONS)}"),
+    Param("contact_reduced_mass", False, "regions only: ISO's reduced mass of arm and body "
+          "region instead of the arm's effective mass", live=True),
+    Param("contact_torque_uncertainty", list(PANDA_JOINT_FRICTION), "one per joint: a bound "
+          "on unmodelled joint torques (friction) the contact rows hold against; default the "
+          "Panda's Coulomb friction, 0 = a frictionless arm [Nm]", live=True, low=0.0),
+    Param("human_point_timeout", 0.5, "kecbf/human_point older than this (from the state's "
+          "stamp) is stale: the rows use each point's motion [s]", live=True, low=0.0,
+          high=60.0, above_low=True),
 )
 LIVE = live_names(PARAMETERS)
 TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout")
@@ -115,12 +141,15 @@ class SafetyFilterNode(Node):
         self.inputs = InputMatcher(*self._timeouts_ns(values),
                                    interaction_aware=self.filter.params.interaction_aware,
                                    external_source=values["external_input"])
+        self.inputs.human_point_timeout_ns = int(values["human_point_timeout"] * 1e9)
         self._wall_clock = not self.get_parameter("use_sim_time").value
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.stats = dict(commands=0, active=0, infeasible=0, rejected_state=0,
                           rejected_nominal=0, rejected_wrench=0, rejected_k_max=0,
-                          stale_state=0, stale_nominal=0, stale_wrench=0)
+                          rejected_human_point=0, stale_state=0, stale_nominal=0,
+                          stale_wrench=0, stale_human_point=0)
+        self._binding = ""  # the contact point closest to its limit at the last command
         self._fault = ("OK", "waiting for joint states")
         self._last_log = {}
 
@@ -141,6 +170,7 @@ class SafetyFilterNode(Node):
         self._external_subscriptions = {}
         self._subscribe_external()
         self.create_subscription(Float64, K_MAX_TOPIC, self._on_k_max, 10)
+        self.create_subscription(PointStamped, HUMAN_POINT, self._on_human_point, 10)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
         self.create_timer(0.01, self._check_state_timeout, clock=steady)
@@ -166,6 +196,10 @@ class SafetyFilterNode(Node):
             gravity_compensated=self._gravity_compensated,
             command_delay=float(v["command_delay"]), hold_condition=bool(v["hold_condition"]),
             control_period=float(v["control_period"]),
+            contact_points=contact_points(
+                list(v["contact_frames"]), [float(x) for x in v["contact_energy_limits"]],
+                list(v["contact_body_regions"]), bool(v["contact_reduced_mass"])),
+            contact_torque_uncertainty=tuple(float(x) for x in v["contact_torque_uncertainty"]),
         ).validate(self.dof)
 
     @staticmethod
@@ -173,16 +207,18 @@ class SafetyFilterNode(Node):
         return tuple(int(float(v[name]) * 1e9) for name in TIMEOUT_PARAMETERS)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        values = {name: self.get_parameter(name).value for name in LIVE}
+        values = current_values(self, LIVE)
         try:
             values.update(validate_changes(PARAMETERS, parameters))
-            params = self._params_from(values)
+            # All-or-nothing: the next step sees either the old or the whole new snapshot
+            # (set_params checks the contact frames against the model before it swaps).
+            self.filter.set_params(self._params_from(values))
         except InvalidParameter as err:
             return SetParametersResult(successful=False, reason=str(err))
-        # All-or-nothing: the next step sees either the old or the whole new snapshot.
-        self.filter.set_params(params)
+        params = self.filter.params
         self.inputs.configure(*self._timeouts_ns(values), params.interaction_aware,
                               values["external_input"])
+        self.inputs.human_point_timeout_ns = int(values["human_point_timeout"] * 1e9)
         self._subscribe_external()
         return SetParametersResult(successful=True)
 
@@ -238,6 +274,16 @@ class SafetyFilterNode(Node):
             return
         self._run(self.inputs.on_external("wrench", stamp_to_ns(msg.header.stamp), w))
 
+    def _on_human_point(self, msg: PointStamped) -> None:
+        p = np.array([msg.point.x, msg.point.y, msg.point.z])
+        frame = msg.header.frame_id.lstrip("/")
+        if not np.all(np.isfinite(p)) or frame not in ("", BASE_FRAME):
+            self.stats["rejected_human_point"] += 1
+            self._warn("human_point", f"rejected human point {p.tolist()} in frame "
+                       f"'{msg.header.frame_id}': needs finite values in '{BASE_FRAME}'")
+            return
+        self.inputs.on_human_point(stamp_to_ns(msg.header.stamp), p)
+
     def _on_ext_torque(self, msg: JointState) -> None:
         try:
             tau = self.order.field(msg, "effort")
@@ -284,8 +330,15 @@ class SafetyFilterNode(Node):
                 self.stats["stale_wrench"] += 1
                 faults.append("external wrench stale: interaction-agnostic")
                 params = params.with_changes(interaction_aware=False)
+        human_point = None
+        if params.contact_points:
+            human_point = self.inputs.human_point_for(state)
+            if human_point is None and self.inputs.human_point is not None:
+                self.stats["stale_human_point"] += 1
+                faults.append("human point stale: contact rows along each point's motion")
         result = self.filter.step(state.q, state.dq, u_nom, state.stamp_ns * 1e-9,
-                                  tau_ext_hat=tau_ext, params=params)
+                                  tau_ext_hat=tau_ext, params=params, human_point=human_point)
+        self._binding = result.contact_frame
         self.stats["commands"] += 1
         self.stats["active"] += int(result.active)
         if result.infeasible:
@@ -329,6 +382,11 @@ class SafetyFilterNode(Node):
         params = self.filter.params
         values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,
                       solver=params.solver, interaction_aware=params.interaction_aware)
+        if params.contact_points:
+            values.update(contact_points=",".join(p.frame for p in params.contact_points),
+                          contact_limits_J=",".join(f"{p.limit:g}"
+                                                    for p in params.contact_points),
+                          binding_contact_point=self._binding or "none")
         self.diag_pub.publish(diagnostics("kecbf_filter: kinetic-energy safety filter",
                                           self.get_clock().now().to_msg(), level, message,
                                           values))

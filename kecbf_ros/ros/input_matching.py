@@ -15,6 +15,9 @@ The rules (README, "The safety filter node"):
   nominal (braking only). A nominal that cannot be used is treated the same way at once.
 - A joint state older than ``state_timeout`` by the node's clock is stale: no command is
   computed from it (the node sends zero torque and says why).
+- A person's point (``kecbf/human_point``) is used for a state while its stamp is within
+  ``human_point_timeout`` of the state's; otherwise the contact rows fall back to each
+  point's own direction of motion.
 
 All stamps and timeouts are integers in nanoseconds.
 """
@@ -54,6 +57,8 @@ class InputMatcher:
         self.nominal: tuple[int, np.ndarray] | None = None  # newest (stamp, u)
         self.pending: tuple[int, np.ndarray] | None = None  # waiting for its state (and load)
         self.external: dict[str, tuple[int, np.ndarray]] = {}  # source -> newest (stamp, value)
+        self.human_point: tuple[int, np.ndarray] | None = None  # newest (stamp, p [m])
+        self.human_point_timeout_ns = 0
         self._first_state_ns: int | None = None
         self.configure(state_timeout_ns, nominal_timeout_ns, interaction_aware,
                        external_source)
@@ -102,7 +107,18 @@ class InputMatcher:
         self.external[source] = (int(stamp_ns), value)
         return self._try_pending()
 
+    def on_human_point(self, stamp_ns: int, point: np.ndarray) -> None:
+        """A person's point [m] in the base frame; it changes no pending computation."""
+        self.human_point = (int(stamp_ns), point)
+
     # --- questions ----------------------------------------------------------------------
+    def human_point_for(self, state: JointStateSample) -> np.ndarray | None:
+        """The person's point for this state, or None when there is none or it is stale."""
+        if self.human_point is None or \
+                abs(state.stamp_ns - self.human_point[0]) > self.human_point_timeout_ns:
+            return None
+        return self.human_point[1]
+
     def nominal_is_stale(self, state_ns: int) -> bool:
         """No nominal within nominal_timeout of this state (before the first nominal: since
         the first state)."""

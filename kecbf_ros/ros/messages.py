@@ -175,7 +175,17 @@ def status_values(stamp_s: float, result) -> tuple[float, ...]:
         external_power=result.external_power, active=float(result.active),
         solve_time_us=result.solve_time_us, gamma=result.gamma,
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
-        command_delay=result.command_delay, hold_energy=result.hold_energy))
+        command_delay=result.command_delay, hold_energy=result.hold_energy,
+        **contact_fields(result)))
+
+
+def contact_fields(result) -> dict:
+    """The status's contact fields of one FilterResult (0, 0, -1 without points)."""
+    if result.contact_point < 0:
+        return dict(contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0)
+    return dict(contact_energy=result.contact_energy,
+                contact_energy_limit=result.contact_energy_limit,
+                contact_point=float(result.contact_point))
 
 
 def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[float, ...]:
@@ -186,7 +196,7 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         h=params.k_max - kinetic_energy, psi_nominal=0.0, safety_power=0.0,
         external_power=0.0, active=0.0, solve_time_us=0.0, gamma=params.gamma,
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
-        hold_energy=0.0))
+        hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0))
 
 
 def status_message(stamp_s: float, result) -> Float64MultiArray:

@@ -33,6 +33,7 @@ class Param:
     check: Callable[[object], bool] | None = None
     rule: str = ""
     default_note: str = ""  # shown after the default in the README (e.g. "the plant's")
+    element: str = ""  # 'string' or 'double': the type of a list whose default is empty
 
     @property
     def ros_type(self) -> str:
@@ -45,8 +46,10 @@ class Param:
             return "double"
         if isinstance(d, str):
             return "string"
-        first = d[0] if len(d) else 0.0
-        kind = "string" if isinstance(first, str) else "double"
+        if len(d):
+            kind = "string" if isinstance(d[0], str) else "double"
+        else:
+            kind = self.element or "double"
         return f"{kind}[{self.size}]" if self.size else f"{kind}[]"
 
     @property
@@ -122,13 +125,29 @@ class Param:
 def declare(node, table: Sequence[Param], defaults: dict | None = None) -> dict:
     """Declare every parameter of ``table`` on ``node`` (``defaults`` overrides the table's
     default, e.g. a preset's), validate the values it starts with, return them by name."""
+    from rclpy.parameter import Parameter
+
     values = {}
     for p in table:
         default = (defaults or {}).get(p.name, p.default)
-        node.declare_parameter(p.name, default, p.descriptor())
+        if isinstance(default, list | tuple) and not default:
+            # an empty list has no type of its own in ROS: declare the type, then set the
+            # empty value (unless the start-up overrides gave one)
+            kind = Parameter.Type.STRING_ARRAY if p.element == "string" else \
+                Parameter.Type.DOUBLE_ARRAY
+            declared = node.declare_parameter(p.name, kind, p.descriptor())
+            if declared.type_ == Parameter.Type.NOT_SET:
+                node.set_parameters([Parameter(p.name, kind, [])])
+        else:
+            node.declare_parameter(p.name, default, p.descriptor())
         values[p.name] = node.get_parameter(p.name).value
         p.validate(values[p.name])
     return values
+
+
+def current_values(node, names) -> dict:
+    """The node's values of these parameters, by name."""
+    return {name: node.get_parameter(name).value for name in names}
 
 
 def validate_changes(table: Sequence[Param], parameters) -> dict:

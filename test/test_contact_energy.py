@@ -1,0 +1,269 @@
+"""Contact-energy barriers: the ISO/TS 15066 table, the effective-mass energy and its
+analytic derivative (against a numerical one), the rows in the filter, and the 40 cm step
+in a closed loop without ROS (the stack's run is in test_stack)."""
+
+import numpy as np
+import pytest
+
+from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core.contact_energy import (
+    ISO_TS_15066_REGIONS,
+    ContactPoint,
+    contact_points,
+    contact_row,
+    point_energy,
+    project_onto_row,
+)
+from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.errors import InvalidInput, InvalidParameter
+
+TCP = "panda_hand_tcp"
+ELBOW = "panda_link4"
+
+
+def test_the_iso_table_follows_e_equals_f_squared_over_2k():
+    assert len(ISO_TS_15066_REGIONS) == 12
+    for region in ISO_TS_15066_REGIONS.values():
+        from_force = region.force ** 2 / (2 * region.spring)
+        assert region.energy == pytest.approx(from_force, rel=0.10), region.name
+    cited = {"hand": 0.49, "lower_arm": 1.3, "upper_arm": 1.5, "chest": 1.6}
+    assert {name: ISO_TS_15066_REGIONS[name].energy for name in cited} == cited
+    assert not ISO_TS_15066_REGIONS["face"].transient_permitted
+    assert not ISO_TS_15066_REGIONS["skull_forehead"].transient_permitted
+
+
+def _state(seed):
+    rng = np.random.default_rng(seed)
+    q = np.array(PANDA_HOME) + rng.normal(0, 0.3, 7)
+    return q, rng.normal(0, 0.8, 7), rng.normal(0, 5, 7)
+
+
+def _terms(model, q, dq, frame):
+    (p, J, dJ), = model.point_kinematics(q, dq, [model.frame_id(frame)])[0]
+    _, C = model.point_kinematics(q, dq, [model.frame_id(frame)])
+    return p, J, dJ, C, np.linalg.inv(model.mass_matrix(q))
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_contact_energy_never_exceeds_the_kinetic_energy(arm_model, seed):
+    """Cauchy-Schwarz in the mass metric: E_u <= K for every point and direction."""
+    q, dq, _ = _state(seed)
+    K = arm_model.kinetic_energy(q, dq)
+    rng = np.random.default_rng(100 + seed)
+    for frame in (TCP, ELBOW, "panda_link6"):
+        _, J, _, _, Mi = _terms(arm_model, q, dq, frame)
+        assert point_energy(J, Mi, dq) <= K * (1 + 1e-12)
+        u = rng.normal(size=3)
+        assert point_energy(J, Mi, dq, u / np.linalg.norm(u)) <= K * (1 + 1e-12)
+        assert point_energy(J, Mi, dq, human_mass=0.6) < point_energy(J, Mi, dq)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("aim, human_mass", [(False, None), (False, 0.6), (True, None),
+                                             (True, 2.0)])
+def test_the_analytic_energy_rate_matches_a_numerical_one(arm_model, seed, aim, human_mass):
+    """dE/dt = r^T u - b + gamma (E_max - E) along the dynamics, against a central
+    difference of E along D ddq + C dq = u (no finite differences in the code)."""
+    q, dq, u = _state(seed)
+    p, J, dJ, C, Mi = _terms(arm_model, q, dq, TCP)
+    human = p + np.array([0.3, 0.4, -0.2]) if aim else None
+    if aim and (human - p) @ (J @ dq) <= 0:
+        human = p - np.array([0.3, 0.4, -0.2])  # make the point approach the person
+    point = ContactPoint(TCP, 1.0, human_mass)
+    row = contact_row(point, J, dJ, p, Mi, C, dq, 0.0, -(C @ dq), human)
+    assert row.live
+
+    def energy(q_, dq_):
+        p_, J_, _, _, Mi_ = _terms(arm_model, q_, dq_, TCP)
+        d = None if human is None else (human - p_) / np.linalg.norm(human - p_)
+        return point_energy(J_, Mi_, dq_, d, human_mass)
+
+    assert row.energy == pytest.approx(energy(q, dq), rel=1e-12)
+    ddq = arm_model.forward_dynamics(q, dq, u, gravity=False)
+    h = 1e-6
+    numerical = (energy(q + h * dq + 0.5 * h * h * ddq, dq + h * ddq)
+                 - energy(q - h * dq + 0.5 * h * h * ddq, dq - h * ddq)) / (2 * h)
+    assert float(row.r @ u) - row.b == pytest.approx(numerical, rel=1e-5, abs=1e-7)
+
+
+def test_receding_from_the_person_carries_no_energy(arm_model):
+    q, dq, _ = _state(3)
+    p, J, dJ, C, Mi = _terms(arm_model, q, dq, TCP)
+    behind = p - 0.5 * (J @ dq) / np.linalg.norm(J @ dq)
+    row = contact_row(ContactPoint(TCP, 1.0), J, dJ, p, Mi, C, dq, 10.0, -(C @ dq), behind)
+    assert not row.live and row.energy == 0.0 and row.holds(np.full(7, 1e3))
+
+
+def test_one_row_has_a_closed_form(arm_model):
+    q, dq, u = _state(4)
+    p, J, dJ, C, Mi = _terms(arm_model, q, dq, TCP)
+    row = contact_row(ContactPoint(TCP, 1e-3), J, dJ, p, Mi, C, dq, 10.0, -(C @ dq))
+    assert not row.holds(u)
+    fixed = project_onto_row(u, row)
+    assert float(row.r @ fixed) == pytest.approx(row.b, abs=1e-9)
+    # least norm: the change is along r
+    change = fixed - u
+    assert np.linalg.norm(change - row.r * (change @ row.r) / (row.r @ row.r)) < 1e-9
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(frames=[TCP], limits=[0.5], regions=["hand"]), "exactly one of"),
+    (dict(frames=[TCP]), "exactly one of"),
+    (dict(frames=[TCP, ELBOW], limits=[0.5]), "2 values, one per contact_frames"),
+    (dict(frames=[TCP], regions=["elbow"]), "'elbow' is not one"),
+    (dict(frames=[TCP], regions=["face"]), "'face' is not one"),
+    (dict(frames=[TCP], limits=[-1.0]), ">= 0 [J]"),
+    (dict(frames=[TCP], limits=[float("nan")]), ">= 0 [J]"),
+    (dict(frames=[TCP, TCP], limits=[1.0, 1.0]), "distinct frames"),
+    (dict(frames=[TCP], limits=[1.0], reduced_mass=True), "comes with a body region"),
+    (dict(frames=[], limits=[1.0]), "one frame per contact limit"),
+])
+def test_bad_contact_settings_are_refused_with_the_reason(kwargs, message):
+    with pytest.raises(InvalidParameter) as err:
+        contact_points(**kwargs)
+    assert message in str(err.value)
+
+
+def test_regions_give_their_limits_and_human_masses():
+    points = contact_points([TCP, ELBOW], regions=["hand", "upper_arm"], reduced_mass=True)
+    assert [(p.limit, p.human_mass, p.region) for p in points] == [
+        (0.49, 0.6, "hand"), (1.5, 3.0, "upper_arm")]
+
+
+def test_an_unknown_frame_is_refused_and_the_running_configuration_stays(arm_model):
+    core = EnergyFilter(arm_model, FilterParams(contact_points=contact_points([TCP], [0.5])))
+    with pytest.raises(InvalidParameter, match="contact_frames.*known:"):
+        core.set_params(FilterParams(contact_points=contact_points(["panda_nose"], [0.5])))
+    assert core.params.contact_points[0].frame == TCP
+    with pytest.raises(InvalidParameter, match="contact_frames"):
+        EnergyFilter(arm_model, FilterParams(contact_points=contact_points(["x"], [0.5])))
+
+
+def test_a_non_finite_human_point_is_refused(arm_model):
+    core = EnergyFilter(arm_model, FilterParams(contact_points=contact_points([TCP], [0.5])))
+    q, dq, u = _state(1)
+    with pytest.raises(InvalidInput, match="human_point"):
+        core.step(q, dq, u, 0.0, human_point=np.array([0.0, np.nan, 1.0]))
+
+
+@pytest.mark.parametrize("solver, hold", [("closed_form", False), ("closed_form", True),
+                                          ("osqp", True)])
+def test_every_row_holds_at_the_filtered_torque(arm_model, solver, hold):
+    """Total + two contact rows (+ the box with OSQP): the torque meets every row, or it is
+    the most braking box torque, flagged."""
+    params = FilterParams(k_max=0.6, solver=solver, hold_condition=hold,
+                          velocity_rate_limit=(0.0,) * 7,
+                          contact_points=contact_points([TCP, ELBOW], [0.05, 0.02]))
+    core = EnergyFilter(arm_model, params)
+    statuses = set()
+    for seed in range(30):
+        q, dq, u = _state(seed)
+        dq *= 0.3
+        result = core.step(q, dq, 20 * u, float(seed))
+        statuses.add(result.status)
+        if result.status in ("infeasible", "solver_failed"):
+            np.testing.assert_allclose(result.torque, -np.array(params.torque_limits)
+                                       * np.sign(dq))
+            continue
+        rows = core.contact_rows(q, dq, params)
+        assert all(row.holds(result.torque, 1e-5) for row in rows), seed
+        assert result.psi >= -1e-4  # [W]: OSQP's accuracy on the boxed hold condition
+        assert result.safety_power <= 1e-4  # damping only: the rows add no energy either
+        assert result.contact_point in (0, 1)
+        assert result.contact_energy / result.contact_energy_limit == pytest.approx(max(
+            r.energy / r.limit for r in rows))  # limits > 0 here
+    assert "active" in statuses
+
+
+def _step_run(params, human_point=None, steps=2600, plant="ideal"):
+    """The 40 cm step of `kecbf run --scenario step` without ROS: the sim's plant, the
+    impedance controller with its setpoint filter, the filter. Returns (peak TCP contact
+    energy along its motion [J], along the direction to ``human_point`` [J], time from the
+    step to 90 % of its travel [s])."""
+    from kecbf_ros.core.impedance import (
+        CartesianImpedance,
+        ImpedanceGains,
+        SetpointFilter,
+        SquareWave,
+    )
+    from kecbf_ros.core.robot_model import ArmModel
+    from sim_bridge.panda_sim import PandaSim, SimConfig
+
+    model = ArmModel()
+    sim = PandaSim(SimConfig(plant=plant))
+    controller = CartesianImpedance(model, ImpedanceGains(), np.array(PANDA_HOME))
+    wave, setpoint = SquareWave("y", 0.4, 6.0, 0.5), SetpointFilter(0.005)
+    core = EnergyFilter(model, params)
+    fid = model.frame_id(TCP)
+    motion, towards, y, statuses = [], [], [], set()
+    for _ in range(steps):
+        q, dq, t = sim.q.copy(), sim.dq.copy(), sim.time
+        if not setpoint.started:
+            setpoint.reset(t, *model.ee_pose(q))
+        target = setpoint.update(t, controller.home_position + wave.offset(t),
+                                 controller.home_rotation)
+        u = controller.torque(q, dq, *target)
+        result = core.step(q, dq, u, t, human_point=human_point)
+        statuses.add(result.status)
+        sim.step(result.torque)
+        (p, J, _), = model.point_kinematics(sim.q, sim.dq, [fid])[0]
+        Mi = np.linalg.inv(model.mass_matrix(sim.q))
+        motion.append(point_energy(J, Mi, sim.dq))
+        if human_point is not None:
+            d = human_point - p
+            towards.append(point_energy(J, Mi, sim.dq, d / np.linalg.norm(d)))
+        y.append(p[1])
+    travel = np.array(y) - y[0]
+    reached = int(np.argmax(travel >= 0.9 * 0.4))
+    assert travel[reached] >= 0.9 * 0.4, "the step never reached 90 % of its travel"
+    assert not statuses & {"infeasible", "solver_failed"}, statuses  # every row met
+    return max(motion), max(towards, default=0.0), reached * 0.001 - 0.5
+
+
+FRICTIONLESS = (0.0,) * 7
+
+
+@pytest.mark.parametrize("plant, uncertainty", [("panda", None), ("ideal", FRICTIONLESS)])
+def test_the_step_under_a_contact_limit_keeps_it_and_arrives_sooner(arm_model, plant,
+                                                                    uncertainty):
+    """The hand's limit at the TCP against the same number as a total limit. On the panda
+    plant (friction) with the default uncertainty (its Coulomb friction), on the ideal one
+    with none."""
+    E = ISO_TS_15066_REGIONS["hand"].energy
+    extra = {} if uncertainty is None else {"contact_torque_uncertainty": uncertainty}
+    off = FilterParams(velocity_rate_limit=(0.0,) * 7, enabled=False)
+    unfiltered, _, _ = _step_run(off, plant=plant)
+    assert unfiltered > E * 1.05  # the step breaks the limit without the filter
+    total, _, t_total = _step_run(FilterParams(k_max=E, velocity_rate_limit=(0.0,) * 7),
+                                  plant=plant)
+    contact, _, t_contact = _step_run(FilterParams(
+        k_max=1000.0, velocity_rate_limit=(0.0,) * 7,
+        contact_points=contact_points([TCP], regions=["hand"]), **extra), plant=plant)
+    assert total <= E * 1.02 and contact <= E * 1.02
+    assert t_contact < 0.7 * t_total  # the total limit brakes for energy no contact has
+
+
+def test_without_the_friction_bound_friction_breaks_the_contact_limit(arm_model):
+    """Why the bound exists: friction only takes energy from K, but it turns the motion,
+    and the contact rows' model (D^-1) does not see it: 10 % over on the panda plant."""
+    contact, _, _ = _step_run(FilterParams(
+        k_max=1000.0, velocity_rate_limit=(0.0,) * 7, contact_torque_uncertainty=FRICTIONLESS,
+        contact_points=contact_points([TCP], regions=["hand"])), plant="panda")
+    assert contact > ISO_TS_15066_REGIONS["hand"].energy * 1.05
+
+
+@pytest.mark.parametrize("person", [(0.307, 0.6, 0.59), (0.307, 0.5, 0.3)])
+def test_the_rows_aim_at_a_person_when_given_one(arm_model, person):
+    """Towards a person ahead of the step. The total row stays on (2 J) as the backstop:
+    a row towards a person leaves the motion across that direction free, and without any
+    total limit the arm runs into its joint limits (13 J in this step), whose impacts no
+    filter without a contact sensor sees."""
+    E, person = 0.2, np.array(person)
+    off = FilterParams(enabled=False, velocity_rate_limit=(0.0,) * 7)
+    _, unfiltered, _ = _step_run(off, human_point=person)
+    assert unfiltered > 1.5 * E
+    params = FilterParams(k_max=2.0, velocity_rate_limit=(0.0,) * 7,
+                          contact_torque_uncertainty=FRICTIONLESS,
+                          contact_points=contact_points([TCP], [E]))
+    _, towards, _ = _step_run(params, human_point=person)
+    assert towards <= E * 1.02
