@@ -37,16 +37,20 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NODE.NAME=VALUE",
                    help="override one parameter of one node (NODE: sim, controller, filter; "
                         "VALUE in YAML), e.g. --set sim.plant=ideal; repeatable")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:ARG@T",
+                   help="inject a fault at sim time T [s]: kill:controller@1.2, "
+                        "restart:filter@1.5, k_max:0.3@1.0 (publish a lower limit); "
+                        "repeatable")
 
 
 def cmd_run(a) -> int:
-    from kecbf_ros.bringup.run import RunOptions, parse_set, run_scenario
+    from kecbf_ros.bringup.run import RunOptions, parse_fault, parse_set, run_scenario
 
     summary = run_scenario(RunOptions(
         scenario=a.scenario, filter=a.filter, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
         power=a.power, duration=a.duration, mode=a.mode, compose=a.compose,
         out=a.out or f"runs/{a.scenario}", plots=not a.no_plots,
-        overrides=parse_set(a.set)))
+        overrides=parse_set(a.set), faults=tuple(parse_fault(f) for f in a.fault)))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
     return 0
@@ -237,8 +241,14 @@ def cmd_param(a) -> int:
 
 
 def cmd_bench(a) -> int:
-    from kecbf_ros.bringup.bench import bench
+    from kecbf_ros.bringup.bench import bench, soak
 
+    if a.soak is not None:
+        if not a.soak > 0:
+            raise KecbfError(f"--soak {a.soak}: must be > 0 [s]")
+        report = soak(Path(a.out), a.soak)
+        print(json.dumps({k: v for k, v in report.items() if k != "samples"}, indent=2))
+        return 0
     print(json.dumps(bench(Path(a.out), quick=a.quick), indent=2))
     return 0
 
@@ -332,6 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="filter latency and stack throughput")
     p.add_argument("--out", default="runs/bench")
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--soak", type=float, metavar="SECONDS",
+                   help="instead: the realtime stack for this long (memory, loop, bag)")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -61,6 +61,10 @@ class Plant:
     source: str
 
 
+# An applied wrench beyond these is refused: the arm's own joints bear far less, and an
+# absurd value would only make the integration blow up.
+MAX_APPLIED_FORCE, MAX_APPLIED_TORQUE = 1e4, 1e3  # [N], [Nm]
+
 PLANTS = {
     # MuJoCo Menagerie franka_fr3/fr3.xml (google-deepmind/mujoco_menagerie): armature,
     # damping and frictionloss "identified in torque control", i.e. what is left of the
@@ -342,8 +346,12 @@ class PandaSim:
     def set_applied_wrench(self, wrench: Sequence[float]) -> None:
         """Hold a wrench (f [N], t [Nm]) on the end effector, base frame, until replaced."""
         w = np.asarray(wrench, dtype=float)
-        if w.shape != (6,) or not np.all(np.isfinite(w)):
-            raise InvalidInput(f"applied wrench must be 6 finite numbers; got {wrench!r}")
+        if w.shape != (6,) or not np.all(np.isfinite(w)) or \
+                np.any(np.abs(w[:3]) > MAX_APPLIED_FORCE) or \
+                np.any(np.abs(w[3:]) > MAX_APPLIED_TORQUE):
+            raise InvalidInput(f"applied wrench must be 6 finite numbers, forces within "
+                               f"{MAX_APPLIED_FORCE:g} N and torques within "
+                               f"{MAX_APPLIED_TORQUE:g} Nm; got {list(w)}")
         self.loads.applied = w
 
     def external_joint_torque(self) -> np.ndarray:

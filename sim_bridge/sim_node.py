@@ -57,6 +57,29 @@ from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import INTEGRATORS, PLANTS, CommandWatchdog, PandaSim, SimConfig
 
 SCENARIOS = ("none", "contact_loss", "push", "power_injection")
+STATE_FAULTS = ("duplicate", "reorder", "jump")
+CLOCK_JUMP_NS = 500_000_000  # the 'jump' state fault [ns]
+
+
+class StateFaults:
+    """Seeded faults on the published joint states (lockstep): at each step, with the
+    given probability, one of the kinds; a clock jump happens at most once."""
+
+    def __init__(self, kinds, probability: float, seed: int):
+        self.kinds = [k for k in kinds if k in STATE_FAULTS]
+        self.probability = float(probability)
+        self._rng = np.random.default_rng(seed + 104729)
+        self.jumped = False
+
+    def draw(self) -> str | None:
+        if not self.kinds or self._rng.random() >= self.probability:
+            return None
+        kind = self.kinds[int(self._rng.integers(len(self.kinds)))]
+        if kind == "jump":
+            if self.jumped:
+                return None
+            self.jumped = True
+        return kind
 
 PANDA_PLANT = PLANTS["panda"]
 PLANT_PARAMETER = Param(
@@ -109,6 +132,13 @@ PARAMETERS = (
     Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
     Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
           "is applied from step k + d", low=0, high=1000),
+    Param("state_faults", [], "lockstep: faults injected on the published joint states, "
+          "seeded by seed: `duplicate` (a state sent twice), `reorder` (the previous state "
+          "sent again after the new one), `jump` (from then on every stamp 0.5 s later, "
+          "once)", element="string", check=lambda v: all(k in STATE_FAULTS for k in v),
+          rule=f"each one of {list(STATE_FAULTS)}"),
+    Param("state_fault_probability", 0.0, "lockstep: the chance of a fault at each step",
+          low=0.0, high=1.0),
     Param("command_delay_jitter_steps", 0, "lockstep: each command's delay is "
           "command_delay_steps plus a uniform 0..this many steps (seeded by seed)", low=0,
           high=1000),
@@ -173,6 +203,14 @@ class FrankaSimNode(Node):
                 values["mode"] != "lockstep":
             raise InvalidParameter("command_delay_steps", values["command_delay_steps"],
                                    "0 in realtime (the delay there is the stack's own)")
+        if (values["state_faults"] and values["state_fault_probability"] > 0) and \
+                values["mode"] != "lockstep":
+            raise InvalidParameter("state_faults", list(values["state_faults"]),
+                                   "[] in realtime (injected faults need the lockstep clock)")
+        self.state_faults = StateFaults(values["state_faults"],
+                                        values["state_fault_probability"], values["seed"])
+        self._clock_offset_ns = 0
+        self._previous_state = None  # (stamp, q, dq, tau) for the 'reorder' fault
         self.delay = CommandDelay(values["command_delay_steps"],
                                   values["command_delay_jitter_steps"], values["seed"])
         self.mode = values["mode"]
@@ -189,9 +227,10 @@ class FrankaSimNode(Node):
         self.watchdog = CommandWatchdog(self.sim.dof, values["command_timeout"])
         self.order = JointOrder(PANDA_JOINTS)
         self.step_index = 0
-        self.stats = dict(steps=0, missed=0, refused=0, stale_commands=0, overruns=0,
-                          watchdog_violations=0, saturated=0, rate_limited=0,
-                          fresh_commands=0)
+        self.stats = dict(steps=0, missed=0, refused=0, refused_wrench=0, stale_commands=0,
+                          overruns=0, watchdog_violations=0, saturated=0, rate_limited=0,
+                          fresh_commands=0, injected_duplicate=0, injected_reorder=0,
+                          injected_jump=0)
         self._pending = None  # lockstep: the command for the current step
         self._refused_current = False
         self._diag_due = 0.0
@@ -202,6 +241,7 @@ class FrankaSimNode(Node):
         self._stamp_ns = 0  # stamp of the newest published state
         self._publish_ext_tau = True  # rechecked with the diagnostics: only when subscribed
         self._state_writer = JointStateWriter(self.sim.joint_names)
+        self._old_state_writer = JointStateWriter(self.sim.joint_names)
         self._ext_tau_writer = JointStateWriter(self.sim.joint_names)
         self._truth_writer = LabelledArrayWriter(GROUND_TRUTH_FIELDS)
         self._wrench_msg = WrenchStamped()
@@ -266,14 +306,15 @@ class FrankaSimNode(Node):
         try:
             self.sim.set_applied_wrench([f.x, f.y, f.z, t.x, t.y, t.z])
         except InvalidInput as err:
-            self.get_logger().warning(f"refused applied wrench: {err}")
+            self.stats["refused_wrench"] += 1
+            self.get_logger().warning(f"refused applied wrench: {err}", throttle_duration_sec=1.0)
 
     # --- outputs --------------------------------------------------------------------
     def _now_ns(self) -> int:
         """The stamp of the state now: sim time, or (clock 'wall') this node's clock."""
         if self.wall_clock:
             return self.get_clock().now().nanoseconds
-        return int(round(self.sim.time * 1e9))
+        return int(round(self.sim.time * 1e9)) + self._clock_offset_ns
 
     def publish_state(self) -> None:
         """The state first (the controller and the filter wait for it), then the rest."""
@@ -282,8 +323,10 @@ class FrankaSimNode(Node):
         stamp = ns_to_stamp(self._stamp_ns)
         if self.clock_pub is not None:
             self.clock_pub.publish(Clock(clock=stamp))
-        self.state_pub.publish(self._state_writer.fill(stamp, sim.q, sim.dq, sim.applied_torque))
+        state = self._state_writer.fill(stamp, sim.q, sim.dq, sim.applied_torque)
+        self.state_pub.publish(state)
         self._published[self._stamp_ns] = (self.step_index, time.time_ns())
+        self._inject_state_fault(state)
         if len(self._published) > 64:  # states nobody answered
             del self._published[next(iter(self._published))]
         w = sim.wrench_estimate()
@@ -299,6 +342,20 @@ class FrankaSimNode(Node):
         self.truth_pub.publish(self._truth_writer.fill((
             self._stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
             sim.rotor_kinetic_energy(), sim.friction_power())))
+
+    def _inject_state_fault(self, state: JointState) -> None:
+        kind = self.state_faults.draw()
+        if kind == "duplicate":
+            self.state_pub.publish(state)
+        elif kind == "reorder" and self._previous_state is not None:
+            old = self._previous_state
+            self.state_pub.publish(self._old_state_writer.fill(ns_to_stamp(old[0]), *old[1:]))
+        elif kind == "jump":
+            self._clock_offset_ns += CLOCK_JUMP_NS
+        if kind and (kind != "reorder" or self._previous_state is not None):
+            self.stats[f"injected_{kind}"] += 1
+        self._previous_state = (self._stamp_ns, self.sim.q.copy(), self.sim.dq.copy(),
+                                self.sim.applied_torque.copy())
 
     def publish_diagnostics(self, final: bool = False) -> None:
         """~10 Hz; the latency percentiles of the last 1000 commands (a cheap window for the

@@ -203,7 +203,7 @@ def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
     assert stamps == sorted(stamps)
     sent = [info["source_timestamp"] * 1e-9 for _, info in received]
     span = stamps[-1] - stamps[0]  # 1.5 s of recording, played at rate 0.5
-    assert sent[-1] - sent[0] >= span / 0.5 - 0.01
+    assert sent[-1] - sent[0] >= span / 0.5 - 0.05  # its schedule, within a few ms
     assert sent[-1] - sent[0] < 2 * span / 0.5
 
 

@@ -73,3 +73,19 @@ def test_quick_bench(tmp_path):
         assert 0 < probe[target]["p50_ms"] <= probe[target]["p99_ms"]
     assert probe["p50_ratio_filter_to_relay"] == pytest.approx(
         probe["filter"]["p50_ms"] / probe["relay"]["p50_ms"], abs=1e-3)
+
+
+def test_quick_soak(tmp_path):
+    """`kecbf bench --soak` for 3 s: memory samples of every process, the bag read back
+    whole by rosbags (the 10-minute soak is a command of its own)."""
+    proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--soak", "3",
+                           "--out", str(tmp_path)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((tmp_path / "soak.json").read_text())
+    assert set(report["memory"]) >= {"bringup", "franka_sim", "impedance_controller",
+                                      "safety_filter"}
+    assert all(m["max_mb"] > 10 for m in report["memory"].values())
+    assert report["bag_intact"] and report["steps"] == 3001
+    assert report["bag_messages"]["sim/ground_truth"] == 3001
+    assert report["recorder_lost_messages"] == 0

@@ -1,5 +1,6 @@
 """The kecbf_filter node with real rclpy and DDS on loopback."""
 
+import os
 import time
 
 import numpy as np
@@ -412,3 +413,73 @@ def test_bad_contact_parameters_are_refused_and_the_running_ones_stay(harness, c
     assert not result.successful and reason in result.reason, result.reason
     assert harness.filter.filter.params.contact_points == ()
     assert harness.filter.get_parameter("contact_frames").value == []
+
+
+def test_when_the_sim_stops_the_filter_sends_zero_torque_says_error_and_idles(ros_context):
+    """A filter process fed joint states and nominals (a robot), then nothing (the sim
+    died): within state_timeout its commands are zero torque, /diagnostics says ERROR,
+    and it does not spin a core while it waits (CPU time over 2 s)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "kecbf_ros.ros.filter_node"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    peer = Node("robot", context=ros_context)
+    try:
+        state_pub = peer.create_publisher(JointState, "franka/joint_states", CONTROL_QOS)
+        nominal_pub = peer.create_publisher(JointState, "kecbf/nominal_torque", CONTROL_QOS)
+        commands, diagnostics = [], []
+        peer.create_subscription(JointState, "franka/torque_command",
+                                 lambda m: commands.append((time.monotonic(), m)), CONTROL_QOS)
+        peer.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
+        executor = make_executor(ros_context)
+        executor.add_node(peer)
+        deadline = time.monotonic() + 30
+        while state_pub.get_subscription_count() < 1 or nominal_pub.get_subscription_count() < 1:
+            assert time.monotonic() < deadline, "the filter never subscribed"
+            executor.spin_once(timeout_sec=0.05)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:  # 1 s of a robot at ~200 Hz
+            stamp = peer.get_clock().now().to_msg()
+            state_pub.publish(joint_state(PANDA_JOINTS, stamp, Q, DQ, np.zeros(7)))
+            nominal_pub.publish(joint_state(PANDA_JOINTS, stamp, effort=U_NOM))
+            executor.spin_once(timeout_sec=0.005)
+        stopped = time.monotonic()
+        assert any(np.any(np.array(m.effort) != 0) for _, m in commands)  # it was filtering
+
+        def cpu_seconds() -> float:
+            fields = open(f"/proc/{proc.pid}/stat").read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+        while time.monotonic() < stopped + 0.5:
+            executor.spin_once(timeout_sec=0.01)
+        cpu0, wall0 = cpu_seconds(), time.monotonic()
+        while time.monotonic() < wall0 + 2.0:
+            executor.spin_once(timeout_sec=0.01)
+        cpu_share = (cpu_seconds() - cpu0) / (time.monotonic() - wall0)
+        late = [m for t, m in commands if t > stopped + 0.2]
+        assert late and all(np.all(np.array(m.effort) == 0.0) for m in late)
+        status = [s for d in diagnostics for s in d.status if s.name.startswith("kecbf_filter")]
+        assert status[-1].level == DiagnosticStatus.ERROR
+        assert "stale joint state" in status[-1].message
+        assert cpu_share < 0.3, f"the waiting filter used {cpu_share:.0%} of a core"
+    finally:
+        peer.destroy_node()
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def test_a_state_from_the_future_is_refused_and_does_not_block_the_real_ones(harness):
+    """One state stamped an hour ahead would make every real state after it look out of
+    order: it is refused and counted, and the next real pair is answered."""
+    from kecbf_ros.ros.messages import ns_to_stamp
+
+    ahead = ns_to_stamp(harness.peer.get_clock().now().nanoseconds + 3600 * 10**9)
+    harness.send_state(stamp=ahead)
+    harness.spin_until(lambda: harness.filter.stats["rejected_state"] == 1)
+    np.testing.assert_allclose(harness.step(), expected(), atol=1e-12)
+    # and a duplicate of a real state is dropped, counted, and answers nothing new
+    stamp = harness.send_state()
+    harness.spin(0.05)
+    harness.send_state(stamp=stamp)
+    harness.spin_until(lambda: harness.filter.inputs.counts["duplicate_state"] == 1)

@@ -131,3 +131,24 @@ def test_unknown_sources_are_refused():
         InputMatcher(MS, MS, external_source="force")
     with pytest.raises(ValueError, match="source 'force'"):
         matcher().on_external("force", 0, np.zeros(6))
+
+
+def test_duplicate_and_out_of_order_states_are_dropped_and_gaps_counted():
+    m = matcher()
+    assert m.accepts_state(5 * MS)
+    m.on_state(5 * MS, Q, DQ)
+    assert not m.accepts_state(5 * MS) and not m.accepts_state(4 * MS)
+    assert m.accepts_state(6 * MS)
+    m.on_state(6 * MS, Q, DQ)
+    assert m.accepts_state(30 * MS)  # 24 ms later: a gap, accepted
+    assert m.counts == dict(duplicate_state=1, out_of_order_state=1, state_gap=1,
+                            out_of_order_nominal=0)
+
+
+def test_duplicate_or_older_nominals_are_dropped_unless_their_stamp_is_borrowed():
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    assert summary(m.on_nominal(1 * MS, u(1.0))) == [(1, 1.0, "nominal")]
+    assert m.on_nominal(1 * MS, u(2.0)) == [] and m.on_nominal(0, u(2.0)) == []
+    assert m.counts["out_of_order_nominal"] == 2
+    assert summary(m.on_nominal(1 * MS, u(3.0), ordered=False)) == [(1, 3.0, "nominal")]

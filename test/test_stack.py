@@ -245,3 +245,145 @@ def test_a_second_stack_on_the_same_domain_is_refused(tmp_path):
         first.communicate(timeout=60)
     assert_no_orphans(tmp_path / "first")
     assert_no_orphans(tmp_path / "second")
+
+
+def _filter_messages(path) -> set[str]:
+    """Every message the filter's /diagnostics carried, read by rosbags."""
+    out = set()
+    with AnyReader([Path(path)]) as reader:
+        connections = [c for c in reader.connections if c.topic == "/diagnostics"]
+        for connection, _, raw in reader.messages(connections=connections):
+            for status in reader.deserialize(raw, connection.msgtype).status:
+                if status.name.startswith("kecbf_filter"):
+                    out.add(status.message)
+    return out
+
+
+def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_falls(tmp_path):
+    """SIGKILL to the controller at 1 s of the step (the arm moving): the filter treats the
+    nominal as stale and brakes on a zero nominal; from the kill on the plant's energy never
+    rises; /diagnostics says why."""
+    summary, stdout = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "1.6",
+                                "--fault", "kill:controller@1.0",
+                                "--set", "sim.lockstep_timeout=0.05")
+    assert "fault: kill controller" in stdout
+    (fault,) = summary["faults"]
+    series = bag_series(summary["bag"])
+    t, energy = series["truth"][:, 0], series["truth"][:, 1]
+    after = energy[t >= fault["applied_at_s"]]
+    assert after[0] > 0.3  # it was moving
+    assert np.all(np.diff(after) <= 1e-9), np.diff(after).max()
+    assert summary["steps"] == 1601
+    assert "nominal stale or invalid: braking only" in _filter_messages(summary["bag"])
+
+
+def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_path):
+    """SIGKILL to the filter at 1 s, started again at 1.02 s: the sim misses the commands,
+    its watchdog reports the violation, and the restarted filter answers again; the applied
+    torque never jumps by more than the rate limit (1000 Nm/s, 1 Nm a step)."""
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "1.6",
+                           "--fault", "kill:filter@1.0", "--fault", "restart:filter@1.02",
+                           "--set", "sim.lockstep_timeout=0.05")
+    assert [f["kind"] for f in summary["faults"]] == ["kill", "restart"]
+    assert summary["missed_commands"] >= 20 and summary["watchdog_violations"] >= 1
+    with AnyReader([Path(summary["bag"])]) as reader:
+        connections = [c for c in reader.connections if c.topic == "franka/joint_states"]
+        applied = np.array([reader.deserialize(raw, c.msgtype).effort.copy()
+                            for c, _, raw in reader.messages(connections=connections)])
+    assert np.abs(np.diff(applied, axis=0)).max() <= 1.0 + 1e-9
+    series = bag_series(summary["bag"])
+    restarted = series["status"][:, 0] > summary["faults"][1]["applied_at_s"]
+    assert np.count_nonzero(restarted) > 300  # the new filter commands to the end
+    assert summary["max_kinetic_energy"] <= 1.0 + 1e-3
+
+
+def test_k_max_lowered_live_the_energy_falls_at_the_barrier_rate(tmp_path):
+    """kecbf/k_max from 1 to 0.2 J at 0.8 s of the step, while K is about 0.68 J: K falls
+    towards the new limit no slower than the barrier allows, (K - K_max) <= (K0 - K_max)
+    e^(-gamma t) (5 % slack for the hold and friction), the summary measures the excess
+    against the limit in force, and no torque is saturated."""
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "1.8",
+                           "--fault", "k_max:0.2@0.8")
+    series = bag_series(summary["bag"])
+    t, energy = series["truth"][:, 0], series["truth"][:, 1]
+    status_t, status_limit = series["status"][:, 0], series["status"][:, 2]
+    changed = status_t[np.argmax(status_limit < 0.5)]
+    tail = t >= changed
+    excess0 = energy[tail][0] - 0.2
+    assert excess0 > 0.3
+    bound = 1.05 * excess0 * np.exp(-10.0 * (t[tail] - changed)) + 1e-3
+    assert np.all(energy[tail] - 0.2 <= bound)
+    assert summary["min_k_max_in_force"] == 0.2 and summary["k_max_changes"] == 1
+    assert summary["max_energy_excess"] == pytest.approx(
+        max(0.0, (energy[tail] - 0.2).max()), rel=1e-9)
+    assert summary["time_above_limit_s"] > 0.05  # against the start value it would be 0
+    assert summary["saturated_steps"] == 0
+
+
+@pytest.mark.parametrize("fault, message", [
+    ("kill:sim@1", "only the controller or the filter"),
+    ("kill:controller", "KIND:ARG@T"),
+    ("k_max:abc@1", "is not a number"),
+    ("explode:filter@1", "KIND:ARG@T"),
+])
+def test_bad_faults_are_refused(tmp_path, fault, message):
+    proc = subprocess.run([*KECBF, "run", "--out", str(tmp_path), "--fault", fault],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+
+
+def _last_diagnostics(path) -> dict[str, dict[str, str]]:
+    """The newest /diagnostics values of each node, read by rosbags."""
+    out = {}
+    with AnyReader([Path(path)]) as reader:
+        connections = [c for c in reader.connections if c.topic == "/diagnostics"]
+        for connection, _, raw in reader.messages(connections=connections):
+            for status in reader.deserialize(raw, connection.msgtype).status:
+                out[status.name.split(":")[0]] = {kv.key: kv.value for kv in status.values}
+    return out
+
+
+def test_duplicated_reordered_and_jumping_joint_states_are_dropped_and_counted(tmp_path):
+    """The sim sends some states twice, some old states again after new ones, and jumps
+    its clock once (seeded): the filter computes nothing from them, counts each kind, and
+    keeps K_max."""
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "1.5",
+                           "--set", "sim.state_faults=[duplicate,reorder,jump]",
+                           "--set", "sim.state_fault_probability=0.03", "--set", "sim.seed=5")
+    diagnostics = _last_diagnostics(summary["bag"])
+    sim, filt = diagnostics["franka_sim"], diagnostics["kecbf_filter"]
+    injected = {k: int(sim[f"injected_{k}"]) for k in ("duplicate", "reorder", "jump")}
+    assert injected["duplicate"] > 3 and injected["reorder"] > 3 and injected["jump"] == 1
+    # each kind seen and counted; never more than were sent. Fewer can reach the filter:
+    # its reader keeps one sample, so a re-sent state can take the place of the one before
+    # it (a duplicate then vanishes; a re-sent old state can displace the newest, whose
+    # command the sim then misses: zero torque for that step, counted)
+    for theirs, ours in (("duplicate", "duplicate_state"), ("reorder", "out_of_order_state")):
+        assert 0 < int(filt[ours]) <= injected[theirs], (theirs, injected, filt)
+    missed = summary["missed_commands"]
+    assert missed <= injected["reorder"], (missed, injected)
+    numbers = (injected, missed, filt)
+    assert int(filt["state_gap"]) == 1
+    assert int(filt["rejected_state"]) == 0
+    assert summary["max_kinetic_energy"] <= 1.0 + 1e-3
+    # nothing computed from an old state: the commands' stamps never go back
+    with AnyReader([Path(summary["bag"])]) as reader:
+        connections = [c for c in reader.connections if c.topic == "franka/torque_command"]
+        stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in (
+            reader.deserialize(raw, c.msgtype)
+            for c, _, raw in reader.messages(connections=connections))]
+    assert stamps == sorted(stamps), numbers
+    assert len(stamps) >= summary["steps"] - 1 - missed, numbers
+
+
+def test_realtime_controller_killed_the_energy_stays_under_the_limit(tmp_path):
+    """The same fault in realtime: until the filter sees the nominal stale (10 ms) the
+    robot holds the last filtered command, so the energy may still rise a little; it
+    never passes K_max, and then falls. Measured on this machine: at most 7 mJ."""
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--mode", "realtime",
+                           "--duration", "1.6", "--fault", "kill:controller@1.0")
+    series = bag_series(summary["bag"])
+    t, energy = series["truth"][:, 0] - series["truth"][0, 0], series["truth"][:, 1]
+    after = energy[t >= summary["faults"][0]["applied_at_s"]]
+    assert after.max() - after[0] <= 0.05
+    assert summary["max_kinetic_energy"] <= 1.0 + 0.05

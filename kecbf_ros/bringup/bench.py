@@ -9,6 +9,8 @@
 - ``stack_lockstep``: lockstep throughput of the step scenario, processes and composed.
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
   summary's realtime_factor, command latency and fresh_command_fraction.
+- ``--soak SECONDS`` (alone): the realtime stack for that long; memory of each process over
+  time, the loop's figures, energy, and the bag's integrity (``soak``).
 
 Timings on a shared machine are noisy: compare ratios measured in one run.
 """
@@ -26,6 +28,7 @@ import numpy as np
 
 from kecbf_ros.bringup.run import RunOptions, run_scenario
 from kecbf_ros.contract import (
+    GROUND_TRUTH,
     JOINT_STATES,
     NOMINAL_TORQUE,
     PANDA_HOME,
@@ -271,6 +274,73 @@ def stack_realtime(out: Path, duration: float) -> dict:
     s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
                                 out=str(out / "realtime"), progress=False, plots=False))
     return {k: s[k] for k in LOOP_KEYS}
+
+
+def _rss_mb(pid: int) -> float | None:
+    """Resident memory of a process [MB] (Linux /proc), None once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return None
+
+
+def soak(out: Path, seconds: float) -> dict:
+    """The whole stack in realtime for ``seconds`` of the step scenario (a 40 cm step every
+    3 s): each process's memory over time, the loop's figures, energy against K_max, and
+    the bag's size and integrity at the end (read back by rosbags, an independent reader,
+    message for message against the recorder's counts)."""
+    from rosbags.highlevel import AnyReader
+
+    samples: list[dict] = []
+
+    def monitor(sim_time: float, pids: dict) -> None:
+        sample = {"wall_s": time.monotonic(), "sim_s": round(sim_time, 3),
+                  "bringup": _rss_mb(os.getpid())}
+        sample.update({name: _rss_mb(pid) for name, pid in pids.items()})
+        samples.append(sample)
+
+    summary = run_scenario(RunOptions(scenario="step", mode="realtime", duration=seconds,
+                                      out=str(out / "soak"), plots=False), monitor=monitor)
+    start = samples[0]["wall_s"] if samples else 0.0
+    for s in samples:
+        s["wall_s"] = round(s["wall_s"] - start, 2)
+    bag = Path(summary["bag"])
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for connection, _, raw in reader.messages():
+            reader.deserialize(raw, connection.msgtype)  # every message decodes
+            counts[connection.topic] = counts.get(connection.topic, 0) + 1
+    names = [k for k in samples[-1] if k not in ("wall_s", "sim_s")] if samples else []
+    memory = {}
+    for name in names:
+        series = [(s["wall_s"], s[name]) for s in samples if s.get(name) is not None]
+        if len(series) >= 2:
+            (_, m0), (t1, m1) = series[0], series[-1]
+            # growth over the second half: start-up allocations are done by then
+            half = [x for x in series if x[0] >= t1 / 2]
+            slope = (half[-1][1] - half[0][1]) / max(half[-1][0] - half[0][0], 1e-9) * 60
+            memory[name] = {"first_mb": round(m0, 1), "last_mb": round(m1, 1),
+                            "max_mb": round(max(m for _, m in series), 1),
+                            "second_half_growth_mb_per_min": round(slope, 3)}
+    report = {
+        "seconds": seconds, "memory": memory, "samples": samples,
+        "steps": summary["steps"], "realtime_factor": summary["realtime_factor"],
+        "command_latency_ms_p50": summary["command_latency_ms_p50"],
+        "command_latency_ms_p99": summary["command_latency_ms_p99"],
+        "fresh_command_fraction": summary["fresh_command_fraction"],
+        "watchdog_violations": summary["watchdog_violations"],
+        "max_kinetic_energy": summary["max_kinetic_energy"],
+        "max_energy_excess": summary["max_energy_excess"],
+        "time_above_limit_s": summary["time_above_limit_s"],
+        "recorder_lost_messages": summary["recorder_lost_messages"],
+        "bag_bytes": bag.stat().st_size, "bag_messages": counts,
+        "bag_intact": counts.get(GROUND_TRUTH, 0) == summary["steps"],
+    }
+    (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
 
 
 def bench(out: Path, quick: bool = False) -> dict:

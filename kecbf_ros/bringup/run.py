@@ -8,6 +8,7 @@ killed), and writes the bag, ``summary.json`` and plots into the output folder.
 
 import ctypes
 import json
+import math
 import os
 import signal
 import subprocess
@@ -20,6 +21,7 @@ from pathlib import Path
 from kecbf_ros.contract import (
     GROUND_TRUTH,
     JOINT_STATES,
+    K_MAX_TOPIC,
     NOMINAL_TORQUE,
     PANDA_VELOCITY_RATE_LIMITS,
     RECORDED_TOPICS,
@@ -124,6 +126,48 @@ def parse_set(items) -> dict[str, dict]:
     return out
 
 
+FAULT_KINDS = ("kill", "restart", "k_max")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault injected at sim time ``at`` [s]: ``kill`` a node's process (SIGKILL),
+    ``restart`` it (its process again, same arguments), or publish ``k_max`` = ``value``
+    [J] on kecbf/k_max (a limit lowered live). ``node``: a short name of SET_NODES."""
+
+    kind: str
+    at: float
+    node: str = ""
+    value: float = 0.0
+
+    def describe(self) -> str:
+        what = f"k_max {self.value:g} J" if self.kind == "k_max" else f"{self.kind} {self.node}"
+        return f"{what} at {self.at:g} s"
+
+
+def parse_fault(text: str) -> Fault:
+    """``--fault KIND:ARG@T``: kill:controller@1.2, restart:filter@1.5, k_max:0.3@1.0."""
+    rule = ("KIND:ARG@T with KIND kill or restart and ARG controller or filter, or KIND "
+            "k_max and ARG a limit [J]; T the sim time [s]")
+    try:
+        head, at = text.rsplit("@", 1)
+        kind, arg = head.split(":", 1)
+        at_s = float(at)
+    except ValueError:
+        raise RunError(f"--fault {text!r}: use {rule}") from None
+    if kind not in FAULT_KINDS or not at_s >= 0:
+        raise RunError(f"--fault {text!r}: use {rule}")
+    if kind == "k_max":
+        try:
+            return Fault(kind, at_s, value=float(arg))
+        except ValueError:
+            raise RunError(f"--fault {text!r}: {arg!r} is not a number [J]") from None
+    if arg not in ("controller", "filter"):
+        raise RunError(f"--fault {text!r}: only the controller or the filter can be killed "
+                       "or restarted (the sim ends the run)")
+    return Fault(kind, at_s, node=arg)
+
+
 @dataclass
 class RunOptions:
     scenario: str = "step"
@@ -140,6 +184,7 @@ class RunOptions:
     plots: bool = True
     # per short node name (SET_NODES), parameters that override every other source
     overrides: dict = field(default_factory=dict)
+    faults: tuple[Fault, ...] = ()  # injected during the run (--fault)
 
     def validate(self) -> "RunOptions":
         if self.scenario not in SCENARIOS:
@@ -165,6 +210,14 @@ class RunOptions:
                 "run them as processes (drop --compose), or compose in lockstep")
         if self.filter == "none" and self.overrides.get("filter"):
             raise RunError("--set filter.*: this run has no filter (--filter none)")
+        for fault in self.faults:
+            if fault.kind in ("kill", "restart") and self.compose:
+                raise RunError(f"--fault {fault.describe()}: composed, the nodes share this "
+                               "process; run them as processes (drop --compose)")
+            if fault.node == "filter" and self.filter == "none":
+                raise RunError(f"--fault {fault.describe()}: this run has no filter")
+            if fault.kind == "k_max" and not (math.isfinite(fault.value) and fault.value >= 0):
+                raise RunError(f"--fault {fault.describe()}: K_max must be >= 0 [J]")
         return self
 
     @property
@@ -358,11 +411,18 @@ class ProcessGroup:
         self.log_dir = log_dir
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
+        self.argv: dict[str, list[str]] = {}
+        self.killed: set[str] = set()  # killed on purpose (a fault): not a failure
         self._logs = {}
 
     def start(self, name: str, argv: list[str]) -> None:
-        log = open(self.log_dir / f"{name}.log", "w")  # noqa: SIM115 - closed in stop_all
+        mode = "a" if name in self._logs else "w"  # a restart appends to its log
+        if name in self._logs:
+            self._logs[name].close()
+        log = open(self.log_dir / f"{name}.log", mode)  # noqa: SIM115 - closed in stop_all
         self._logs[name] = log
+        self.argv[name] = argv
+        self.killed.discard(name)
         env = dict(os.environ)
         set_defaults(env)  # also when called from Python, not kecbf
         env["PYTHONUNBUFFERED"] = "1"
@@ -373,7 +433,16 @@ class ProcessGroup:
             {n: p.pid for n, p in self.procs.items()}) + "\n")
 
     def exited(self) -> dict[str, int]:
-        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+        return {n: p.returncode for n, p in self.procs.items()
+                if p.poll() is not None and n not in self.killed}
+
+    def kill(self, name: str) -> None:
+        self.killed.add(name)
+        self.procs[name].send_signal(signal.SIGKILL)
+        self.procs[name].wait(timeout=10)
+
+    def restart(self, name: str) -> None:
+        self.start(name, self.argv[name])
 
     def log_tail(self, name: str, lines: int = 15) -> str:
         path = self.log_dir / f"{name}.log"
@@ -405,8 +474,10 @@ def _print(opts: RunOptions, text: str) -> None:
         print(text, flush=True)
 
 
-def run_scenario(opts: RunOptions) -> dict:
-    """Run one scenario of the whole stack; returns the summary (also in summary.json)."""
+def run_scenario(opts: RunOptions, monitor=None) -> dict:
+    """Run one scenario of the whole stack; returns the summary (also in summary.json).
+    ``monitor(sim_time_s, pids)``, if given, is called about once a second while the sim
+    steps, with the process id of each node (``kecbf bench --soak`` samples memory)."""
     import rclpy
 
     from kecbf_ros.bags.recorder import BagRecorder
@@ -438,12 +509,12 @@ def run_scenario(opts: RunOptions) -> dict:
     _print(opts, f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}"
                  f", gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim,"
                  f" {opts.mode}{', composed' if opts.compose else ''}")
-    composed = []
+    composed, faults = [], []
     try:
         if opts.compose:
             composed = _run_composed(args, context, executor, recorder, opts)
         else:
-            _run_processes(args, group, executor, recorder, opts)
+            faults = _run_processes(args, group, executor, recorder, opts, monitor)
         settle = time.monotonic() + 0.3
         while time.monotonic() < settle:
             executor.spin_once(timeout_sec=0.05)
@@ -459,6 +530,8 @@ def run_scenario(opts: RunOptions) -> dict:
             "node_arguments": args})
         if opts.filter != "none":
             recorder.writer.add_metadata("kecbf_filter", filter_parameters(opts))
+        if faults:
+            recorder.writer.add_metadata("kecbf_faults", {"faults": faults})
         recorder.close()
         executor.shutdown()
         recorder.destroy_node()
@@ -482,6 +555,7 @@ def run_scenario(opts: RunOptions) -> dict:
         "wall_time_s": round(wall, 2),
         # messages published while the recorder listened that are not in the bag
         "recorder_lost_messages": sum(recorder.lost.values()),
+        **({"faults": faults} if opts.faults else {}),
         "bag": str(bag_path),
     }
     if opts.scenario == "power_injection":
@@ -501,7 +575,8 @@ def run_scenario(opts: RunOptions) -> dict:
     return summary
 
 
-def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions) -> None:
+def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions,
+                   monitor=None) -> list[dict]:
     # Controller and filter first, and their publishers seen by the recorder (or the bag
     # misses the first commands); the sim waits for the subscribers of its joint states.
     for name in ("impedance_controller", "safety_filter"):
@@ -510,16 +585,26 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     _wait_for_publishers(recorder, executor, opts, group)
     group.start("franka_sim", [sys.executable, "-m", MODULES["franka_sim"], *args["franka_sim"]])
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
-    next_report = time.monotonic() + 2.0
+    next_report = next_sample = time.monotonic() + 2.0
+    pending = sorted(opts.faults, key=lambda f: f.at)
+    applied = []
+    k_max_pub = None
+    if any(f.kind == "k_max" for f in pending):
+        from std_msgs.msg import Float64
+
+        k_max_pub = recorder.create_publisher(Float64, K_MAX_TOPIC, 10)
     while True:
         executor.spin_once(timeout_sec=0.05)
         _raise_if_stopped()
+        now = recorder.counts.get(GROUND_TRUTH, 0) * opts.timestep  # one a step
+        while pending and now >= pending[0].at:
+            applied.append(_inject(pending.pop(0), group, k_max_pub, now, opts))
         exited = group.exited()
         if "franka_sim" in exited:
             if exited["franka_sim"] != 0:
                 raise RunError(f"franka_sim exited with {exited['franka_sim']}:\n"
                                f"{group.log_tail('franka_sim')}")
-            return
+            return applied
         dead = {n: rc for n, rc in exited.items() if n != "franka_sim"}
         if dead:
             name, rc = next(iter(dead.items()))
@@ -527,10 +612,27 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
                            f"{group.log_tail(name)}")
         if time.monotonic() > wall_limit:
             raise RunError(f"the run took longer than {wall_limit:.0f} s of wall time")
+        if monitor is not None and time.monotonic() > next_sample:
+            next_sample = time.monotonic() + 1.0
+            monitor(now, {name: proc.pid for name, proc in group.procs.items()
+                          if proc.poll() is None})
         if time.monotonic() > next_report:
             next_report = time.monotonic() + 2.0
-            t = recorder.counts.get(GROUND_TRUTH, 0) * opts.timestep  # one a step
-            _print(opts, f"  ... t = {t:5.2f} / {opts.length:g} s sim")
+            _print(opts, f"  ... t = {now:5.2f} / {opts.length:g} s sim")
+
+
+def _inject(fault: Fault, group: ProcessGroup, k_max_pub, now: float,
+            opts: RunOptions) -> dict:
+    """Apply one fault; returns it with the sim time [s] it was applied at."""
+    if fault.kind == "k_max":
+        from std_msgs.msg import Float64
+
+        k_max_pub.publish(Float64(data=float(fault.value)))
+    else:
+        name = SET_NODES[fault.node]
+        group.kill(name) if fault.kind == "kill" else group.restart(name)
+    _print(opts, f"  fault: {fault.describe()} (applied at {now:.3f} s sim)")
+    return {**asdict(fault), "applied_at_s": now}
 
 
 def _expected_publishers(opts: RunOptions) -> list[str]:

@@ -197,18 +197,37 @@ def travel_time(run: RunData, axis: int, start: float, distance: float,
     return float(run.joint_t[after][reached[0]] - start) if len(reached) else float("nan")
 
 
+def limit_in_force(run: RunData, times: np.ndarray, k_max: float) -> np.ndarray:
+    """The K_max [J] in force at each of ``times`` [s]: the one of the newest
+    ``kecbf/status`` at or before it (the filter reports the limit each command was
+    computed with, so a limit tuned live counts from when it took effect), ``k_max`` before
+    the first status or without any."""
+    if not len(run.status):
+        return np.full(len(times), float(k_max))
+    stamps, limits = run.status_field("stamp_s"), run.status_field("k_max")
+    order = np.argsort(stamps, kind="stable")
+    stamps, limits = stamps[order], limits[order]
+    index = np.searchsorted(stamps, times, side="right") - 1
+    return np.where(index >= 0, limits[np.clip(index, 0, None)], float(k_max))
+
+
 def summarize(run: RunData, k_max: float, dt: float = 0.001,
               steady_window: float | None = None) -> dict:
     """Numbers of summary.json from the bag: energies from the plant's ground truth [J],
-    powers from the filter's status [W]."""
+    powers from the filter's status [W]. The excess is against the K_max in force at each
+    step (``limit_in_force``), ``k_max`` [J] being the run's start value."""
     energy = run.truth_field("kinetic_energy") if len(run.truth) else np.zeros(1)
-    excess = energy - k_max
+    times = run.truth_field("stamp_s") if len(run.truth) else np.zeros(1)
+    limits = limit_in_force(run, times, k_max)
+    excess = energy - limits
     out = {
         "steps": int(len(run.truth)),
         "max_kinetic_energy": float(energy.max()),
         "max_energy_excess": float(max(excess.max(), 0.0)),
         "time_above_limit_s": float(np.count_nonzero(excess > ENERGY_TOLERANCE) * dt),
         "energy_tolerance_J": ENERGY_TOLERANCE,
+        "min_k_max_in_force": float(limits.min()),
+        "k_max_changes": int(np.count_nonzero(np.diff(limits))) if len(limits) > 1 else 0,
         "max_safety_power": float(run.status_field("safety_power").max()) if len(run.status)
         else 0.0,
         "fraction_active": float(run.status_field("active").mean()) if len(run.status) else 0.0,
@@ -218,6 +237,7 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         "missed_commands": _sim_count(run, "missed"),
         "saturated_steps": _sim_count(run, "saturated"),
         "rate_limited_steps": _sim_count(run, "rate_limited"),
+        "watchdog_violations": _sim_count(run, "watchdog_violations"),
     }
     if steady_window:
         t = run.truth_field("stamp_s")

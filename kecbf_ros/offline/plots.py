@@ -34,7 +34,11 @@ def plot_energy(run: RunData, k_max: float, path: Path, title: str = "") -> Path
     if len(run.status):
         ax.plot(run.status_field("stamp_s"), run.status_field("kinetic_energy"), "--",
                 label="K (filter's estimate)", alpha=0.8)
-    ax.axhline(k_max, color="r", ls=":", label=f"K_max = {k_max:g} J")
+    if len(run.status) and np.ptp(run.status_field("k_max")) > 0:  # tuned live: as in force
+        ax.step(run.status_field("stamp_s"), run.status_field("k_max"), "r:", where="post",
+                label="K_max in force")
+    else:
+        ax.axhline(k_max, color="r", ls=":", label=f"K_max = {k_max:g} J")
     ax.set(xlabel="time [s]", ylabel="kinetic energy [J]", title=title or "kinetic energy")
     ax.legend(loc="upper right")
     ax.grid(alpha=0.3)

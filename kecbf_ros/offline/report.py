@@ -53,8 +53,8 @@ def report(bag, out_dir: Path | None = None, csv: bool = False) -> list[Path]:
     out_dir = Path(out_dir) if out_dir else bag.parent / f"{bag.stem}_report"
     out_dir.mkdir(parents=True, exist_ok=True)
     run = load_run(bag)
-    if len(run.status):
-        k_max = float(run.status_field("k_max")[-1])
+    if len(run.status):  # the start value; the plots follow the limit in force
+        k_max = float(run.status_field("k_max")[0])
     else:
         k_max = float(run.metadata_value("kecbf_run", "k_max", float("nan")))
     paths = plot_run(run, k_max, out_dir, title=bag.stem)

@@ -9,11 +9,14 @@ import sys
 
 import numpy as np
 import pinocchio as pin
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from kecbf_ros.contract import (
+    DIAGNOSTICS,
     EQUILIBRIUM_POSE,
     JOINT_STATES,
     NOMINAL_TORQUE,
@@ -34,10 +37,14 @@ from kecbf_ros.ros.messages import (
     CONTROL_QOS,
     JointOrder,
     JointStateWriter,
+    diagnostics,
     stamp_to_sec,
 )
 from kecbf_ros.ros.parameters import Param, declare
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
+
+# A setpoint farther than this from the base [m] is refused: far outside any arm's reach.
+MAX_SETPOINT_DISTANCE = 10.0
 
 GAIN_UNITS = {"translational_stiffness": "N/m", "translational_damping": "N s/m",
               "rotational_stiffness": "Nm/rad", "rotational_damping": "Nm s/rad",
@@ -73,19 +80,38 @@ class ImpedanceControllerNode(Node):
         self.order = JointOrder(PANDA_JOINTS)
         self._writer = JointStateWriter(PANDA_JOINTS)
         self._t0: float | None = None  # stamp of the first state [s]: the wave's time origin
+        self._newest: float | None = None  # stamp of the newest state answered [s]
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
         self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)
         self.create_subscription(JointState, JOINT_STATES, self._on_state,
                                  CONTROL_INPUT_QOS)
         self.create_subscription(PoseStamped, EQUILIBRIUM_POSE, self._on_pose, 10)
+        self.stats = dict(nominals=0, rejected_state=0, rejected_pose=0, nonfinite_nominal=0,
+                          out_of_order_state=0)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        self.create_timer(0.1, self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _publish_diagnostics(self) -> None:
+        rejected = self.stats["rejected_state"] + self.stats["rejected_pose"]
+        level, message = ("WARN", f"{rejected} inputs rejected") if rejected else \
+            ("OK", "waiting for joint states" if not self.stats["nominals"] else "running")
+        self.diag_pub.publish(diagnostics("impedance_controller: Cartesian impedance",
+                                          self.get_clock().now().to_msg(), level, message,
+                                          dict(self.stats)))
 
     def _on_pose(self, msg: PoseStamped) -> None:
         p, o = msg.pose.position, msg.pose.orientation
         values = np.array([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
-        norm = float(np.linalg.norm(values[3:]))
-        if not np.all(np.isfinite(values)) or norm < 1e-6:
-            self.get_logger().warning(f"refused equilibrium pose {values.tolist()}: "
-                                      "needs finite values and a non-zero quaternion")
+        finite = bool(np.all(np.isfinite(values)))
+        with np.errstate(over="ignore"):
+            norm = float(np.linalg.norm(values[3:])) if finite else 0.0
+        if not finite or norm < 1e-6 or np.any(np.abs(values[:3]) > MAX_SETPOINT_DISTANCE):
+            self.stats["rejected_pose"] += 1
+            self.get_logger().warning(f"refused equilibrium pose {values.tolist()}: needs "
+                                      "finite values, a position within "
+                                      f"{MAX_SETPOINT_DISTANCE:g} m of the base and a "
+                                      "non-zero quaternion", throttle_duration_sec=1.0)
             return
         quat = pin.Quaternion(values[6], values[3], values[4], values[5])
         quat.normalize()
@@ -103,20 +129,29 @@ class ImpedanceControllerNode(Node):
             q = self.order.field(msg, "position")
             dq = self.order.field(msg, "velocity")
         except InvalidInput as err:
+            self.stats["rejected_state"] += 1
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
             return
         # time since the first state: the robot's stamps may be sim time or its wall clock
         stamp = stamp_to_sec(msg.header.stamp)
+        if self._newest is not None and stamp <= self._newest:  # duplicate, out of order
+            self.stats["out_of_order_state"] += 1
+            return
+        self._newest = stamp
         if self._t0 is None:
             self._t0 = stamp
         t = stamp - self._t0
         if not self.setpoint_filter.started:  # the equilibrium starts where the robot is
             self.setpoint_filter.reset(t, *self.model.ee_pose(q))
         position, rotation = self.setpoint_filter.update(t, *self.target(t))
+        u = np.zeros(self.model.dof)
         if self.get_parameter("enabled").value:
-            u = self.controller.torque(q, dq, position, rotation)
-        else:
-            u = np.zeros(self.model.dof)
+            with np.errstate(all="ignore"):
+                u = self.controller.torque(q, dq, position, rotation)
+            if not np.all(np.isfinite(u)):  # an absurd state: no torque rather than inf
+                self.stats["nonfinite_nominal"] += 1
+                u = np.zeros(self.model.dof)
+        self.stats["nominals"] += 1
         self.pub.publish(self._writer.fill(msg.header.stamp, effort=u))
 
 

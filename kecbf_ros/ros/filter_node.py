@@ -245,6 +245,12 @@ class SafetyFilterNode(Node):
             self._warn("state", f"rejected joint state: {err}")
             return
         stamp = stamp_to_ns(msg.header.stamp)
+        if self._from_the_future(stamp):
+            self.stats["rejected_state"] += 1
+            self._warn("state", "rejected joint state stamped in the future")
+            return
+        if not self.inputs.accepts_state(stamp):  # a duplicate or out of order: counted
+            return
         self._run(self.inputs.flush())  # the old state's nominal, before the new state
         self.filter.prepare(q, dq, stamp * 1e-9)  # now, while the nominal is on its way
         self._run(self.inputs.on_state(stamp, q, dq))
@@ -263,7 +269,11 @@ class SafetyFilterNode(Node):
             self._warn("nominal", f"rejected nominal torque (treated as zero): {err}")
             self._run(self.inputs.on_rejected_nominal())
             return
-        self._run(self.inputs.on_nominal(stamp, u))
+        if self._from_the_future(stamp):
+            self.stats["rejected_nominal"] += 1
+            self._warn("nominal", "rejected nominal torque stamped in the future")
+            return
+        self._run(self.inputs.on_nominal(stamp, u, ordered=isinstance(msg, JointState)))
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
         f, t = msg.wrench.force, msg.wrench.torque
@@ -299,6 +309,13 @@ class SafetyFilterNode(Node):
         if self._wall_clock:
             return time.time_ns()
         return self.get_clock().now().nanoseconds
+
+    def _from_the_future(self, stamp_ns: int) -> bool:
+        """Stamped later than state_timeout beyond the node's clock: one such message
+        would make every real one after it look out of order. (A clock at 0 has not
+        started: nothing is refused.)"""
+        now = self._now_ns()
+        return now > 0 and stamp_ns - now > self.inputs.state_timeout_ns
 
     def _run(self, actions: list[Compute]) -> None:
         for action in actions:
@@ -378,6 +395,7 @@ class SafetyFilterNode(Node):
         level, message = self._fault
         commands = self.stats["commands"]
         values = dict(self.stats)
+        values.update(self.inputs.counts)
         values["fraction_active"] = self.stats["active"] / commands if commands else 0.0
         params = self.filter.params
         values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,

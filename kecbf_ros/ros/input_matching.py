@@ -11,10 +11,15 @@ The rules (README, "The safety filter node"):
   while that stream is live (its newest sample is within ``state_timeout`` of the state):
   lockstep runs must not depend on arrival order. The next joint state ends the wait: the
   nominal is then filtered with what is there.
+- A nominal stamped no later than the newest nominal (a duplicate, or out of order) is
+  dropped and counted.
 - While no nominal has come for ``nominal_timeout``, one command per joint state with zero
   nominal (braking only). A nominal that cannot be used is treated the same way at once.
 - A joint state older than ``state_timeout`` by the node's clock is stale: no command is
   computed from it (the node sends zero torque and says why).
+- A joint state whose stamp is not newer than the newest one (a duplicate, or one
+  delivered out of order) is dropped and counted: nothing is computed from it. A forward
+  gap of more than ``state_timeout`` (a late robot, a clock jump) is counted and accepted.
 - A person's point (``kecbf/human_point``) is used for a state while its stamp is within
   ``human_point_timeout`` of the state's; otherwise the contact rows fall back to each
   point's own direction of motion.
@@ -60,6 +65,8 @@ class InputMatcher:
         self.human_point: tuple[int, np.ndarray] | None = None  # newest (stamp, p [m])
         self.human_point_timeout_ns = 0
         self._first_state_ns: int | None = None
+        self.counts = dict(duplicate_state=0, out_of_order_state=0, state_gap=0,
+                           out_of_order_nominal=0)
         self.configure(state_timeout_ns, nominal_timeout_ns, interaction_aware,
                        external_source)
 
@@ -81,7 +88,24 @@ class InputMatcher:
         on the old state before it prepares the new one."""
         return self._try_pending(flush=True)
 
+    def accepts_state(self, stamp_ns: int) -> bool:
+        """False (and counted) for a state not newer than the newest: a duplicate or one
+        out of order; a forward gap beyond state_timeout is counted and accepted."""
+        if self.state is None:
+            return True
+        newest = self.state.stamp_ns
+        if stamp_ns == newest:
+            self.counts["duplicate_state"] += 1
+            return False
+        if stamp_ns < newest:
+            self.counts["out_of_order_state"] += 1
+            return False
+        if stamp_ns - newest > self.state_timeout_ns:
+            self.counts["state_gap"] += 1
+        return True
+
     def on_state(self, stamp_ns: int, q: np.ndarray, dq: np.ndarray) -> list[Compute]:
+        """A new joint state (the caller asked ``accepts_state`` first)."""
         actions = self.flush()
         self.state = JointStateSample(int(stamp_ns), q, dq)
         if self._first_state_ns is None:
@@ -91,7 +115,13 @@ class InputMatcher:
             actions.append(Compute(self.state, None, "stale_nominal"))
         return actions
 
-    def on_nominal(self, stamp_ns: int, u: np.ndarray) -> list[Compute]:
+    def on_nominal(self, stamp_ns: int, u: np.ndarray, ordered: bool = True) -> list[Compute]:
+        """A nominal torque [Nm]. ``ordered``: its stamp is its own (a JointState's), so
+        one not newer than the newest nominal (a duplicate, or delivered out of order) is
+        dropped and counted; a Float64MultiArray's borrowed stamp is not checked."""
+        if ordered and self.nominal is not None and stamp_ns <= self.nominal[0]:
+            self.counts["out_of_order_nominal"] += 1
+            return []
         self.nominal = (int(stamp_ns), u)
         self.pending = self.nominal
         return self._try_pending()

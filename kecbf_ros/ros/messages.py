@@ -120,6 +120,9 @@ def joint_state(names: Sequence[str], stamp: Time, position=None, velocity=None,
     return msg
 
 
+FLOAT_MAX = float(np.finfo(np.float64).max)
+
+
 def _doubles(values) -> array:
     """float64[] field value: generated messages take an ``array('d')`` without checking
     each element (a list of floats is checked one by one)."""
@@ -144,14 +147,17 @@ class JointStateWriter:
 
 
 class LabelledArrayWriter:
-    """A Float64MultiArray with a fixed labelled layout, reused for every publication."""
+    """A Float64MultiArray with a fixed labelled layout, reused for every publication.
+    Values are published finite: an overflowed one (an absurd input state) is clipped to
+    the largest double, a NaN is 0, so no reader gets a non-finite number."""
 
     def __init__(self, labels: Sequence[str]):
         self.msg = labelled_array(labels, [0.0] * len(labels))
         self.size = len(labels)
 
     def fill(self, values) -> Float64MultiArray:
-        data = _doubles(values)
+        data = _doubles(np.nan_to_num(np.asarray(values, dtype=np.float64), nan=0.0,
+                                      posinf=FLOAT_MAX, neginf=-FLOAT_MAX))
         if len(data) != self.size:
             raise ValueError(f"{len(data)} values for {self.size} labelled fields")
         self.msg.data = data

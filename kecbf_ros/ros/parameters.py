@@ -135,9 +135,14 @@ def declare(node, table: Sequence[Param], defaults: dict | None = None) -> dict:
             # empty value (unless the start-up overrides gave one)
             kind = Parameter.Type.STRING_ARRAY if p.element == "string" else \
                 Parameter.Type.DOUBLE_ARRAY
-            declared = node.declare_parameter(p.name, kind, p.descriptor())
+            descriptor = p.descriptor()
+            writable = ParameterDescriptor(description=descriptor.description,
+                                           additional_constraints=descriptor.additional_constraints)
+            declared = node.declare_parameter(p.name, kind, writable)
             if declared.type_ == Parameter.Type.NOT_SET:
                 node.set_parameters([Parameter(p.name, kind, [])])
+            descriptor.type = kind.value
+            node.set_descriptor(p.name, descriptor)  # read-only from here if it is
         else:
             node.declare_parameter(p.name, default, p.descriptor())
         values[p.name] = node.get_parameter(p.name).value
