@@ -53,14 +53,16 @@ GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturban
 
 def labelled_row(fields: tuple[str, ...], values: Mapping[str, float]) -> tuple[float, ...]:
     """The values of a labelled array in its field order, by name: every field given, no
-    other (a KeyError or ValueError names the difference)."""
-    unknown = set(values) - set(fields)
-    if unknown:
-        raise ValueError(f"unknown fields {sorted(unknown)}; the fields are {list(fields)}")
-    missing = [f for f in fields if f not in values]
-    if missing:
-        raise KeyError(f"missing fields {missing}")
-    return tuple(float(values[f]) for f in fields)
+    other (a KeyError or ValueError names the difference). Cheap on the valid path: it
+    runs for every status at 1 kHz."""
+    try:
+        row = tuple([float(values[f]) for f in fields])
+    except KeyError:
+        raise KeyError(f"missing fields {[f for f in fields if f not in values]}") from None
+    if len(values) != len(fields):
+        unknown = sorted(set(values) - set(fields))
+        raise ValueError(f"unknown fields {unknown}; the fields are {list(fields)}")
+    return row
 
 
 # --- the Panda ---------------------------------------------------------------------------

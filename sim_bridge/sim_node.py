@@ -57,8 +57,10 @@ from .disturbances import PowerInjection, PushProfile, StringHold
 from .panda_sim import INTEGRATORS, PLANTS, CommandWatchdog, PandaSim, SimConfig
 
 SCENARIOS = ("none", "contact_loss", "push", "power_injection")
-STATE_FAULTS = ("duplicate", "reorder", "jump")
+STATE_FAULTS = ("duplicate", "reorder", "jump", "late")
+REALTIME_STATE_FAULTS = ("late",)  # the others need the lockstep clock; 'late' the wall's
 CLOCK_JUMP_NS = 500_000_000  # the 'jump' state fault [ns]
+LATE_STEPS = 15  # the 'late' state fault: held back 15 steps (state_timeout < 15 ms < 20 ms)
 
 
 class StateFaults:
@@ -132,12 +134,14 @@ PARAMETERS = (
     Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
     Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
           "is applied from step k + d", low=0, high=1000),
-    Param("state_faults", [], "lockstep: faults injected on the published joint states, "
-          "seeded by seed: `duplicate` (a state sent twice), `reorder` (the previous state "
+    Param("state_faults", [], "faults injected on the published joint states, seeded by "
+          "seed; lockstep: `duplicate` (a state sent twice), `reorder` (the previous state "
           "sent again after the new one), `jump` (from then on every stamp 0.5 s later, "
-          "once)", element="string", check=lambda v: all(k in STATE_FAULTS for k in v),
+          "once); realtime: `late` (a state held back 15 ms, no state meanwhile, then sent "
+          "with its own stamp)", element="string",
+          check=lambda v: all(k in STATE_FAULTS for k in v),
           rule=f"each one of {list(STATE_FAULTS)}"),
-    Param("state_fault_probability", 0.0, "lockstep: the chance of a fault at each step",
+    Param("state_fault_probability", 0.0, "the chance of a state fault at each step",
           low=0.0, high=1.0),
     Param("command_delay_jitter_steps", 0, "lockstep: each command's delay is "
           "command_delay_steps plus a uniform 0..this many steps (seeded by seed)", low=0,
@@ -203,14 +207,18 @@ class FrankaSimNode(Node):
                 values["mode"] != "lockstep":
             raise InvalidParameter("command_delay_steps", values["command_delay_steps"],
                                    "0 in realtime (the delay there is the stack's own)")
-        if (values["state_faults"] and values["state_fault_probability"] > 0) and \
-                values["mode"] != "lockstep":
+        realtime_only = set(values["state_faults"]) <= set(REALTIME_STATE_FAULTS)
+        lockstep_only = not set(values["state_faults"]) & set(REALTIME_STATE_FAULTS)
+        if values["state_faults"] and not (realtime_only if values["mode"] == "realtime"
+                                           else lockstep_only):
             raise InvalidParameter("state_faults", list(values["state_faults"]),
-                                   "[] in realtime (injected faults need the lockstep clock)")
+                                   f"in realtime only {list(REALTIME_STATE_FAULTS)}, in "
+                                   "lockstep the others")
         self.state_faults = StateFaults(values["state_faults"],
                                         values["state_fault_probability"], values["seed"])
         self._clock_offset_ns = 0
         self._previous_state = None  # (stamp, q, dq, tau) for the 'reorder' fault
+        self._late = None  # (release step, stamp, q, dq, tau) of a state held back
         self.delay = CommandDelay(values["command_delay_steps"],
                                   values["command_delay_jitter_steps"], values["seed"])
         self.mode = values["mode"]
@@ -230,7 +238,7 @@ class FrankaSimNode(Node):
         self.stats = dict(steps=0, missed=0, refused=0, refused_wrench=0, stale_commands=0,
                           overruns=0, watchdog_violations=0, saturated=0, rate_limited=0,
                           fresh_commands=0, injected_duplicate=0, injected_reorder=0,
-                          injected_jump=0)
+                          injected_jump=0, injected_late=0)
         self._pending = None  # lockstep: the command for the current step
         self._refused_current = False
         self._diag_due = 0.0
@@ -323,10 +331,17 @@ class FrankaSimNode(Node):
         stamp = ns_to_stamp(self._stamp_ns)
         if self.clock_pub is not None:
             self.clock_pub.publish(Clock(clock=stamp))
-        state = self._state_writer.fill(stamp, sim.q, sim.dq, sim.applied_torque)
-        self.state_pub.publish(state)
-        self._published[self._stamp_ns] = (self.step_index, time.time_ns())
-        self._inject_state_fault(state)
+        if self._late is None or self.step_index >= self._late[0]:
+            if self._late is not None:  # the held-back state, late, with its own stamp
+                self.state_pub.publish(self._old_state_writer.fill(
+                    ns_to_stamp(self._late[1]), *self._late[2:]))
+                self._late = None
+            state = self._state_writer.fill(stamp, sim.q, sim.dq, sim.applied_torque)
+            if self.state_faults.kinds:
+                self._publish_with_fault(state)
+            else:
+                self.state_pub.publish(state)
+                self._published[self._stamp_ns] = (self.step_index, time.time_ns())
         if len(self._published) > 64:  # states nobody answered
             del self._published[next(iter(self._published))]
         w = sim.wrench_estimate()
@@ -343,8 +358,19 @@ class FrankaSimNode(Node):
             self._stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
             sim.rotor_kinetic_energy(), sim.friction_power())))
 
-    def _inject_state_fault(self, state: JointState) -> None:
+    def _publish_with_fault(self, state: JointState) -> None:
+        """Publish this state with a seeded fault, or none: held back ('late', sent
+        LATE_STEPS later with its own stamp, no state meanwhile), sent twice, followed by
+        the previous one, or a clock jump from the next step on."""
         kind = self.state_faults.draw()
+        held = kind == "late"
+        if held:
+            sim = self.sim
+            self._late = (self.step_index + LATE_STEPS, self._stamp_ns, sim.q.copy(),
+                          sim.dq.copy(), sim.applied_torque.copy())
+        else:
+            self.state_pub.publish(state)
+            self._published[self._stamp_ns] = (self.step_index, time.time_ns())
         if kind == "duplicate":
             self.state_pub.publish(state)
         elif kind == "reorder" and self._previous_state is not None:

@@ -90,3 +90,30 @@ def test_setpoint_filter_turns_the_orientation_along_the_shortest_arc(controller
 def test_setpoint_filter_refuses_values_outside_0_1(alpha):
     with pytest.raises(InvalidParameter, match=r"setpoint_filter.*in \(0, 1\]"):
         SetpointFilter(alpha)
+
+
+def test_the_setpoint_filter_does_not_leak(arm_model):
+    """Found by the soak: a pin.Quaternion built from a matrix every cycle leaked ~80 B
+    (the controller grew 39 MB in 10 minutes). 30 000 cycles must not grow the process by
+    1 MB (the leak made it 2.4 MB)."""
+    import numpy as np
+
+    from kecbf_ros.contract import PANDA_HOME
+    from kecbf_ros.core.impedance import SetpointFilter
+
+    def rss_mb() -> float:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+        raise AssertionError("no VmRSS")
+
+    position, rotation = arm_model.ee_pose(np.array(PANDA_HOME))
+    setpoint = SetpointFilter(0.005)
+    setpoint.reset(0.0, position, rotation)
+    far = rotation @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    for k in range(3000):  # warm up numpy's and Python's caches
+        setpoint.update(k * 1e-3, position, far if k % 2 else rotation)
+    before = rss_mb()
+    for k in range(3000, 33000):
+        setpoint.update(k * 1e-3, position, far if (k // 500) % 2 else rotation)
+    assert rss_mb() - before < 1.0

@@ -387,3 +387,34 @@ def test_realtime_controller_killed_the_energy_stays_under_the_limit(tmp_path):
     after = energy[t >= summary["faults"][0]["applied_at_s"]]
     assert after.max() - after[0] <= 0.05
     assert summary["max_kinetic_energy"] <= 1.0 + 0.05
+
+
+def test_late_joint_states_in_realtime_give_zero_torque_not_a_computed_one(tmp_path):
+    """The realtime sim holds some states back 15 ms (nothing meanwhile) and then sends
+    them with their own stamps: the filter, past its state_timeout, sends zero torque and
+    says so; no command carries a late state's stamp (none was computed from one)."""
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--mode", "realtime",
+                           "--duration", "2.0", "--set", "sim.state_faults=[late]",
+                           "--set", "sim.state_fault_probability=0.003", "--set", "sim.seed=3")
+    diagnostics = _last_diagnostics(summary["bag"])
+    injected = int(diagnostics["franka_sim"]["injected_late"])
+    assert injected >= 2
+    assert int(diagnostics["kecbf_filter"]["stale_state"]) >= 1
+    with AnyReader([Path(summary["bag"])]) as reader:
+        connections = [c for c in reader.connections if c.topic == "franka/torque_command"]
+        commands = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in (
+            reader.deserialize(raw, c.msgtype)
+            for c, _, raw in reader.messages(connections=connections))}
+    # a late state: published (its DDS source time, the bag's publish time) 15 ms after
+    # its stamp; the recorder keeps both
+    from kecbf_ros.bags.bagfile import BagReader
+
+    late = set()
+    for message in BagReader(summary["bag"]).messages(["franka/joint_states"]):
+        msg = message.decode()
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if message.publish_time_ns - stamp > 10_000_000:
+            late.add(stamp)
+    assert len(late) >= injected - 1  # the last one may fall after the end
+    assert not late & commands
+    assert summary["max_kinetic_energy"] <= 1.0 + 0.05

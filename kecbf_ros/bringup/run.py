@@ -586,6 +586,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     group.start("franka_sim", [sys.executable, "-m", MODULES["franka_sim"], *args["franka_sim"]])
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
     next_report = next_sample = time.monotonic() + 2.0
+    timestep = opts.timestep  # [s] read once: it parses the sim's config
     pending = sorted(opts.faults, key=lambda f: f.at)
     applied = []
     k_max_pub = None
@@ -596,7 +597,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     while True:
         executor.spin_once(timeout_sec=0.05)
         _raise_if_stopped()
-        now = recorder.counts.get(GROUND_TRUTH, 0) * opts.timestep  # one a step
+        now = recorder.counts.get(GROUND_TRUTH, 0) * timestep  # one a step
         while pending and now >= pending[0].at:
             applied.append(_inject(pending.pop(0), group, k_max_pub, now, opts))
         exited = group.exited()

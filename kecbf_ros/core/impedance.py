@@ -66,7 +66,7 @@ class SetpointFilter:
         self.alpha, self.cycle = float(alpha), cycle
         self._t: float | None = None
         self._position: np.ndarray | None = None
-        self._quaternion = None
+        self._rotation: np.ndarray | None = None
 
     @property
     def started(self) -> bool:
@@ -76,7 +76,7 @@ class SetpointFilter:
         """Start the equilibrium at a pose (the robot's, at start-up)."""
         self._t = t
         self._position = np.asarray(position, dtype=float).copy()
-        self._quaternion = pin.Quaternion(np.asarray(rotation))
+        self._rotation = np.asarray(rotation, dtype=float).copy()
 
     def update(self, t: float, position: np.ndarray,
                rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -89,8 +89,12 @@ class SetpointFilter:
         if cycles:
             a = 1.0 - (1.0 - self.alpha) ** cycles
             self._position = a * np.asarray(position) + (1.0 - a) * self._position
-            self._quaternion = self._quaternion.slerp(a, pin.Quaternion(np.asarray(rotation)))
-        return self._position.copy(), self._quaternion.toRotationMatrix()
+            # slerp as the geodesic on SO(3): R exp(a log(R^T R_target)). (Not via
+            # pin.Quaternion: building one from a matrix leaks ~80 B in this Pinocchio,
+            # 40 MB in a 10-minute soak.)
+            step = pin.log3(self._rotation.T @ np.asarray(rotation, dtype=float))
+            self._rotation = self._rotation @ pin.exp3(a * step)
+        return self._position.copy(), self._rotation.copy()
 
 
 class CartesianImpedance:

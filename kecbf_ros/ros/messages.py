@@ -156,8 +156,10 @@ class LabelledArrayWriter:
         self.size = len(labels)
 
     def fill(self, values) -> Float64MultiArray:
-        data = _doubles(np.nan_to_num(np.asarray(values, dtype=np.float64), nan=0.0,
-                                      posinf=FLOAT_MAX, neginf=-FLOAT_MAX))
+        values = np.asarray(values, dtype=np.float64)
+        if not np.isfinite(values).all():  # rare: checked first, cleaned only then
+            values = np.nan_to_num(values, nan=0.0, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
+        data = array("d", values.tobytes())
         if len(data) != self.size:
             raise ValueError(f"{len(data)} values for {self.size} labelled fields")
         self.msg.data = data
