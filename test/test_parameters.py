@@ -68,3 +68,19 @@ def test_a_node_refuses_to_start_with_a_value_that_breaks_its_rule(module, args,
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_parameters_read_only_at_start_refuse_a_change_with_the_reason(ros_context):
+    """`kecbf param /franka_sim torque_limits ...` must not say "set" and change nothing:
+    every sim parameter is read at start, so all are read-only; the filter's live ones
+    take changes."""
+    from rclpy.parameter import Parameter as RosParameter
+
+    node = sim_node.FrankaSimNode(context=ros_context)
+    try:
+        result = node.set_parameters([RosParameter("torque_limits", value=[1.0] * 7)])[0]
+        assert not result.successful and "read-only" in result.reason
+        assert list(node.get_parameter("torque_limits").value) == [87.0] * 4 + [12.0] * 3
+        assert all(not p.live for p in sim_node.PARAMETERS)
+    finally:
+        node.destroy_node()
