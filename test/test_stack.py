@@ -291,9 +291,11 @@ def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_pa
         applied = np.array([reader.deserialize(raw, c.msgtype).effort.copy()
                             for c, _, raw in reader.messages(connections=connections)])
     assert np.abs(np.diff(applied, axis=0)).max() <= 1.0 + 1e-9
-    series = bag_series(summary["bag"])
-    restarted = series["status"][:, 0] > summary["faults"][1]["applied_at_s"]
-    assert np.count_nonzero(restarted) > 300  # the new filter commands to the end
+    # the new filter commands to the end: the sim misses nothing more and applies torque
+    # again (read from the robot's side: the bag may miss the new process's first
+    # messages while DDS matches it to the recorder, as with `kecbf record`)
+    assert summary["missed_commands"] < 300  # of the 600 steps after the kill
+    assert np.all(np.linalg.norm(applied[-200:], axis=1) > 1e-3)
     assert summary["max_kinetic_energy"] <= 1.0 + 1e-3
 
 
