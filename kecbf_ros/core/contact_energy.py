@@ -52,7 +52,6 @@ from kecbf_ros.errors import InvalidParameter
 
 # Below this point speed [m/s] the motion direction is undefined and E ~ 0: the row is void.
 ZERO_SPEED = 1e-9
-DIRECTIONS = ("motion", "point")
 
 
 @dataclass(frozen=True)
@@ -153,15 +152,14 @@ def contact_points(frames: Sequence[str], limits: Sequence[float] = (),
 @dataclass(frozen=True)
 class ContactRow:
     """One point's energy and barrier row ``r^T u <= b`` (r [1/s], b [W]): E [J], its
-    limit [J], the direction used ('motion' or 'point'), and whether the row binds at
-    all (False: the point is still or recedes, the row is void)."""
+    limit [J], and whether the row binds at all (False: the point is still or recedes,
+    the row is void)."""
 
     frame: str
     energy: float
     limit: float
     r: np.ndarray
     b: float
-    direction: str
     live: bool
 
     def holds(self, u: np.ndarray, tolerance: float = 1e-6) -> bool:
@@ -204,8 +202,7 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
     dlam_inv = dlam_inv + dlam_inv.T - JMi @ (coriolis + coriolis.T) @ JMi.T
     c = 0.0 if point.human_mass is None else 1.0 / point.human_mass
     n = dq.shape[0]
-    void = ContactRow(point.frame, 0.0, point.limit, np.zeros(n), math.inf,
-                      "motion" if human_point is None else "point", False)
+    void = ContactRow(point.frame, 0.0, point.limit, np.zeros(n), math.inf, False)
     if human_point is None:
         speed = float(np.linalg.norm(v))
         if speed < ZERO_SPEED:
@@ -226,8 +223,7 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
         u = d / distance
         s = float(u @ v)
         if s <= ZERO_SPEED:  # receding (or still): no energy towards the person
-            return ContactRow(point.frame, 0.0, point.limit, np.zeros(n), math.inf,
-                              "point", False)
+            return void
         du = -(v - u * s) / distance
         a = float(u @ lam_inv @ u)
         k = a + c
@@ -239,8 +235,7 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
     b = gamma * (point.limit - energy) - float(alpha @ (JMi @ drift + dJ @ dq)) - beta
     if uncertainty is not None:
         b -= float(np.abs(r) @ uncertainty)
-    return ContactRow(point.frame, energy, point.limit, r, b,
-                      "motion" if human_point is None else "point", True)
+    return ContactRow(point.frame, energy, point.limit, r, b, True)
 
 
 def project_onto_row(u_nom: np.ndarray, row: ContactRow) -> np.ndarray:

@@ -186,13 +186,11 @@ class FilterResult:
     command_delay: float = 0.0
     hold_energy: float = 0.0
     # contact energy (contact_energy.py): the binding point (closest to its limit) among
-    # params.contact_points: its index (-1: none), frame, energy [J], limit [J], and the
-    # direction its row used ('motion' or 'point')
+    # params.contact_points: its index (-1: none), frame, energy [J] and limit [J]
     contact_point: int = -1
     contact_frame: str = ""
     contact_energy: float = math.nan
     contact_energy_limit: float = math.nan
-    contact_direction: str = ""
 
     @property
     def infeasible(self) -> bool:
@@ -648,7 +646,7 @@ class EnergyFilter:
             active=status not in ("inactive", "zero_velocity", "disabled"),
             safety_power=G_energy(u) - G_energy(u_nom), psi=-G_energy(u), hold_energy=w_energy,
             contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
-            contact_energy_limit=rows[k].limit, contact_direction=rows[k].direction)
+            contact_energy_limit=rows[k].limit)
 
     def stacked_qp(self, rows, G_total, grad_total, u_nom, start, limits, damping):
         """OSQP with the contact rows, the box, and the total condition G <= 0 by its tangent

@@ -126,8 +126,7 @@ class ImpedanceControllerNode(Node):
 
     def _on_state(self, msg: JointState) -> None:
         try:
-            q = self.order.field(msg, "position")
-            dq = self.order.field(msg, "velocity")
+            q, dq = self.order.position_velocity(msg)
         except InvalidInput as err:
             self.stats["rejected_state"] += 1
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)

@@ -56,13 +56,7 @@ from kecbf_ros.ros.messages import (
     status_values,
     zero_torque_status,
 )
-from kecbf_ros.ros.parameters import (
-    Param,
-    current_values,
-    declare,
-    live_names,
-    validate_changes,
-)
+from kecbf_ros.ros.parameters import Param, declare, live_names, validate_changes
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
@@ -122,7 +116,7 @@ PARAMETERS = (
           high=60.0, above_low=True),
 )
 LIVE = live_names(PARAMETERS)
-TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout")
+TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout", "human_point_timeout")
 
 
 class SafetyFilterNode(Node):
@@ -138,10 +132,9 @@ class SafetyFilterNode(Node):
         self.dof = self.model.dof
         self._gravity_compensated = bool(values["gravity_compensated"])
         self.filter = EnergyFilter(self.model, self._params_from(values))
-        self.inputs = InputMatcher(*self._timeouts_ns(values),
-                                   interaction_aware=self.filter.params.interaction_aware,
-                                   external_source=values["external_input"])
-        self.inputs.human_point_timeout_ns = int(values["human_point_timeout"] * 1e9)
+        state_ns, nominal_ns, human_ns = self._timeouts_ns(values)
+        self.inputs = InputMatcher(state_ns, nominal_ns, self.filter.params.interaction_aware,
+                                   values["external_input"], human_ns)
         self._wall_clock = not self.get_parameter("use_sim_time").value
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -203,11 +196,11 @@ class SafetyFilterNode(Node):
         ).validate(self.dof)
 
     @staticmethod
-    def _timeouts_ns(v: dict) -> tuple[int, int]:
+    def _timeouts_ns(v: dict) -> tuple[int, int, int]:
         return tuple(int(float(v[name]) * 1e9) for name in TIMEOUT_PARAMETERS)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        values = current_values(self, LIVE)
+        values = {name: self.get_parameter(name).value for name in LIVE}
         try:
             values.update(validate_changes(PARAMETERS, parameters))
             # All-or-nothing: the next step sees either the old or the whole new snapshot
@@ -216,9 +209,9 @@ class SafetyFilterNode(Node):
         except InvalidParameter as err:
             return SetParametersResult(successful=False, reason=str(err))
         params = self.filter.params
-        self.inputs.configure(*self._timeouts_ns(values), params.interaction_aware,
-                              values["external_input"])
-        self.inputs.human_point_timeout_ns = int(values["human_point_timeout"] * 1e9)
+        state_ns, nominal_ns, human_ns = self._timeouts_ns(values)
+        self.inputs.configure(state_ns, nominal_ns, params.interaction_aware,
+                              values["external_input"], human_ns)
         self._subscribe_external()
         return SetParametersResult(successful=True)
 
@@ -237,8 +230,7 @@ class SafetyFilterNode(Node):
 
     def _on_state(self, msg: JointState) -> None:
         try:
-            q = self.order.field(msg, "position")
-            dq = self.order.field(msg, "velocity")
+            q, dq = self.order.position_velocity(msg)
         except InvalidInput as err:
             self.stats["rejected_state"] += 1
             self._fault = ("ERROR", f"rejected joint state: {err}")

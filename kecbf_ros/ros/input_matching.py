@@ -57,21 +57,22 @@ class InputMatcher:
     """Keeps the newest inputs and says what to compute when one arrives."""
 
     def __init__(self, state_timeout_ns: int, nominal_timeout_ns: int,
-                 interaction_aware: bool = False, external_source: str = "wrench"):
+                 interaction_aware: bool = False, external_source: str = "wrench",
+                 human_point_timeout_ns: int = 0):
         self.state: JointStateSample | None = None
         self.nominal: tuple[int, np.ndarray] | None = None  # newest (stamp, u)
         self.pending: tuple[int, np.ndarray] | None = None  # waiting for its state (and load)
         self.external: dict[str, tuple[int, np.ndarray]] = {}  # source -> newest (stamp, value)
         self.human_point: tuple[int, np.ndarray] | None = None  # newest (stamp, p [m])
-        self.human_point_timeout_ns = 0
         self._first_state_ns: int | None = None
         self.counts = dict(duplicate_state=0, out_of_order_state=0, state_gap=0,
                            out_of_order_nominal=0)
         self.configure(state_timeout_ns, nominal_timeout_ns, interaction_aware,
-                       external_source)
+                       external_source, human_point_timeout_ns)
 
     def configure(self, state_timeout_ns: int, nominal_timeout_ns: int,
-                  interaction_aware: bool, external_source: str) -> None:
+                  interaction_aware: bool, external_source: str,
+                  human_point_timeout_ns: int = 0) -> None:
         """New timeouts [ns] and aware-mode settings; what is held stays."""
         if external_source not in EXTERNAL_SOURCES:
             raise ValueError(f"external_source {external_source!r}: one of "
@@ -80,6 +81,7 @@ class InputMatcher:
         self.nominal_timeout_ns = int(nominal_timeout_ns)
         self.interaction_aware = bool(interaction_aware)
         self.external_source = external_source
+        self.human_point_timeout_ns = int(human_point_timeout_ns)
 
     # --- arrivals -----------------------------------------------------------------------
     def flush(self) -> list[Compute]:

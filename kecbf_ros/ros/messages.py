@@ -97,6 +97,10 @@ class JointOrder:
             raise InvalidInput(f"{field_name} has non-finite values: {values.tolist()}")
         return values
 
+    def position_velocity(self, msg: JointState) -> tuple[np.ndarray, np.ndarray]:
+        """q [rad] and dq [rad/s] of a JointState in our order, or InvalidInput."""
+        return self.field(msg, "position"), self.field(msg, "velocity")
+
     def from_array(self, msg: Float64MultiArray) -> np.ndarray:
         values = np.asarray(msg.data, dtype=float)
         if values.size != len(self.names):

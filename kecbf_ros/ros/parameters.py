@@ -150,11 +150,6 @@ def declare(node, table: Sequence[Param], defaults: dict | None = None) -> dict:
     return values
 
 
-def current_values(node, names) -> dict:
-    """The node's values of these parameters, by name."""
-    return {name: node.get_parameter(name).value for name in names}
-
-
 def validate_changes(table: Sequence[Param], parameters) -> dict:
     """The changed values by name, each checked against its row; InvalidParameter for the
     first that breaks its rule (read-only ones ROS refuses before this is called)."""
