@@ -1,6 +1,7 @@
 """The real stack: three processes (sim, controller, filter) plus the recording bringup,
 DDS on loopback; each summary is checked against its bag read by rosbags."""
 
+import ast
 import json
 import os
 import signal
@@ -278,14 +279,18 @@ def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_fall
 
 
 def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_path):
-    """SIGKILL to the filter at 1 s, started again at 1.02 s: the sim misses the commands,
-    its watchdog reports the violation, and the restarted filter answers again; the applied
-    torque never jumps by more than the rate limit (1000 Nm/s, 1 Nm a step)."""
-    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "1.6",
-                           "--fault", "kill:filter@1.0", "--fault", "restart:filter@1.02",
-                           "--set", "sim.lockstep_timeout=0.05")
-    assert [f["kind"] for f in summary["faults"]] == ["kill", "restart"]
-    assert summary["missed_commands"] >= 20 and summary["watchdog_violations"] >= 1
+    """SIGKILL to the filter at 1 s, started again at 1.03 s: the sim misses the commands,
+    its watchdog reports the violation, the restarted filter is seen again in the graph and
+    answers again; the applied torque never jumps by more than the rate limit (1000 Nm/s,
+    1 Nm a step)."""
+    # 0.1 s of wall time a missed step: the restart (seconds under load) costs few steps
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "2.0",
+                           "--fault", "kill:filter@1.0", "--fault", "restart:filter@1.03",
+                           "--set", "sim.lockstep_timeout=0.1")
+    kill, restart = summary["faults"]
+    assert (kill["kind"], restart["kind"]) == ("kill", "restart")
+    assert restart["applied_at_s"] <= restart["rejoined_at_s"] < 1.8
+    assert summary["missed_commands"] >= 30 and summary["watchdog_violations"] >= 1
     with AnyReader([Path(summary["bag"])]) as reader:
         connections = [c for c in reader.connections if c.topic == "franka/joint_states"]
         applied = np.array([reader.deserialize(raw, c.msgtype).effort.copy()
@@ -294,7 +299,7 @@ def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_pa
     # the new filter commands to the end: the sim misses nothing more and applies torque
     # again (read from the robot's side: the bag may miss the new process's first
     # messages while DDS matches it to the recorder, as with `kecbf record`)
-    assert summary["missed_commands"] < 300  # of the 600 steps after the kill
+    assert summary["missed_commands"] < 500  # of the 1000 steps after the kill
     assert np.all(np.linalg.norm(applied[-200:], axis=1) > 1e-3)
     assert summary["max_kinetic_energy"] <= 1.0 + 1e-3
 
@@ -334,15 +339,21 @@ def test_bad_faults_are_refused(tmp_path, fault, message):
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr
 
 
-def _last_diagnostics(path) -> dict[str, dict[str, str]]:
-    """The newest /diagnostics values of each node, read by rosbags."""
+def _diagnostics(path) -> dict[str, list[dict[str, str]]]:
+    """Each node's /diagnostics values in the order recorded, read by rosbags."""
     out = {}
     with AnyReader([Path(path)]) as reader:
         connections = [c for c in reader.connections if c.topic == "/diagnostics"]
         for connection, _, raw in reader.messages(connections=connections):
             for status in reader.deserialize(raw, connection.msgtype).status:
-                out[status.name.split(":")[0]] = {kv.key: kv.value for kv in status.values}
+                out.setdefault(status.name.split(":")[0], []).append(
+                    {kv.key: kv.value for kv in status.values})
     return out
+
+
+def _last_diagnostics(path) -> dict[str, dict[str, str]]:
+    """The newest /diagnostics values of each node."""
+    return {node: values[-1] for node, values in _diagnostics(path).items()}
 
 
 def test_duplicated_reordered_and_jumping_joint_states_are_dropped_and_counted(tmp_path):
@@ -352,8 +363,11 @@ def test_duplicated_reordered_and_jumping_joint_states_are_dropped_and_counted(t
     summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "1.5",
                            "--set", "sim.state_faults=[duplicate,reorder,jump]",
                            "--set", "sim.state_fault_probability=0.03", "--set", "sim.seed=5")
-    diagnostics = _last_diagnostics(summary["bag"])
-    sim, filt = diagnostics["franka_sim"], diagnostics["kecbf_filter"]
+    filter_diagnostics = _diagnostics(summary["bag"])["kecbf_filter"]
+    filt = filter_diagnostics[-1]
+    # the sim's final counts (its last diagnostics in the bag can be older than the filter's)
+    done = (tmp_path / "run" / "logs" / "franka_sim.log").read_text().split("done, ")[-1]
+    sim = ast.literal_eval(done.strip())
     injected = {k: int(sim[f"injected_{k}"]) for k in ("duplicate", "reorder", "jump")}
     assert injected["duplicate"] > 3 and injected["reorder"] > 3 and injected["jump"] == 1
     # each kind seen and counted; never more than were sent. Fewer can reach the filter:
@@ -367,6 +381,10 @@ def test_duplicated_reordered_and_jumping_joint_states_are_dropped_and_counted(t
     numbers = (injected, missed, filt)
     assert int(filt["state_gap"]) == 1
     assert int(filt["rejected_state"]) == 0
+    # its sources as DDS matched them while the run went on: one sim, one controller (at
+    # the end the sim has left)
+    for key in ("state_publishers", "nominal_publishers"):
+        assert max(int(d[key]) for d in filter_diagnostics) == 1, key
     assert summary["max_kinetic_energy"] <= 1.0 + 1e-3
     # nothing computed from an old state: the commands' stamps never go back
     with AnyReader([Path(summary["bag"])]) as reader:

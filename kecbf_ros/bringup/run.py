@@ -594,12 +594,25 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
         from std_msgs.msg import Float64
 
         k_max_pub = recorder.create_publisher(Float64, K_MAX_TOPIC, 10)
+    rejoining: list[tuple[dict, set]] = []  # restarted, not yet seen again in the graph
     while True:
         executor.spin_once(timeout_sec=0.05)
         _raise_if_stopped()
         now = recorder.counts.get(GROUND_TRUTH, 0) * timestep  # one a step
         while pending and now >= pending[0].at:
-            applied.append(_inject(pending.pop(0), group, k_max_pub, now, opts))
+            fault = pending.pop(0)
+            known = _publisher_gids(recorder, opts, fault) if fault.kind == "restart" else None
+            applied.append(_inject(fault, group, k_max_pub, now, opts))
+            if known is not None:
+                applied[-1]["rejoined_at_s"] = None
+                rejoining.append((applied[-1], known))
+        for record, known in list(rejoining):
+            new = _publisher_gids(recorder, opts, record) - known
+            if {topic for topic, _ in new} == _publisher_topics(opts, record):
+                record["rejoined_at_s"] = now
+                rejoining.remove((record, known))
+                _print(opts, f"  fault: {record['node']} restarted, its publishers seen again "
+                             f"at {now:.3f} s sim")
         exited = group.exited()
         if "franka_sim" in exited:
             if exited["franka_sim"] != 0:
@@ -634,6 +647,25 @@ def _inject(fault: Fault, group: ProcessGroup, k_max_pub, now: float,
         group.kill(name) if fault.kind == "kill" else group.restart(name)
     _print(opts, f"  fault: {fault.describe()} (applied at {now:.3f} s sim)")
     return {**asdict(fault), "applied_at_s": now}
+
+
+def _publisher_topics(opts: RunOptions, fault) -> set[str]:
+    """The topics whose publishers tell that a restarted ``fault`` node is back."""
+    node = fault.node if isinstance(fault, Fault) else fault["node"]
+    if node == "controller":
+        return {NOMINAL_TORQUE} if opts.filter != "none" else {TORQUE_COMMAND}
+    return {TORQUE_COMMAND, STATUS}
+
+
+def _publisher_gids(recorder, opts: RunOptions, fault) -> set[tuple[str, bytes]]:
+    """(topic, endpoint GID) of the publishers of the node of ``fault`` in the recorder's
+    view of the graph. A killed node's entries stay until its DDS lease ends (about 20 s),
+    so a restart is back when every topic has a publisher with a new GID."""
+    node = SET_NODES[fault.node if isinstance(fault, Fault) else fault["node"]]
+    node_name = {"safety_filter": "kecbf_filter"}.get(node, node)
+    return {(topic, bytes(info.endpoint_gid)) for topic in _publisher_topics(opts, fault)
+            for info in recorder.get_publishers_info_by_topic(topic)
+            if info.node_name == node_name}
 
 
 def _expected_publishers(opts: RunOptions) -> list[str]:

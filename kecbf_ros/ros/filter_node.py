@@ -156,9 +156,10 @@ class SafetyFilterNode(Node):
             TORQUE_COMMAND, CONTROL_QOS)
         self.status_pub = self.create_publisher(Float64MultiArray, STATUS, CONTROL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
-        self.create_subscription(JointState, JOINT_STATES, self._on_state, CONTROL_INPUT_QOS)
-        self.create_subscription(nominal_type, NOMINAL_TORQUE, self._on_nominal,
-                                 CONTROL_INPUT_QOS)
+        self._state_sub = self.create_subscription(JointState, JOINT_STATES, self._on_state,
+                                                   CONTROL_INPUT_QOS)
+        self._nominal_sub = self.create_subscription(nominal_type, NOMINAL_TORQUE,
+                                                     self._on_nominal, CONTROL_INPUT_QOS)
         # The external-load topics cost CPU at 1 kHz: subscribed once aware mode needs them.
         self._external_subscriptions = {}
         self._subscribe_external()
@@ -389,6 +390,9 @@ class SafetyFilterNode(Node):
         values = dict(self.stats)
         values.update(self.inputs.counts)
         values["fraction_active"] = self.stats["active"] / commands if commands else 0.0
+        # DDS-matched sources: 0 nominal publishers explains a filter that only brakes
+        values.update(state_publishers=self._state_sub.get_publisher_count(),
+                      nominal_publishers=self._nominal_sub.get_publisher_count())
         params = self.filter.params
         values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,
                       solver=params.solver, interaction_aware=params.interaction_aware)
