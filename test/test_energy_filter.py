@@ -145,6 +145,35 @@ def test_extra_constraint_rows_are_respected():
         qp.set_extra_constraints(np.zeros((2, 7)), np.zeros(2))
 
 
+def test_the_direct_osqp_calls_give_the_public_wrappers_answer():
+    """OsqpEnergyQP drives OSQP's compiled solver object (the wrapper's checks cost more
+    than the solve): the same problems through osqp's public update/solve give the same
+    torque, and an unreachable row is refused, not answered."""
+    import osqp
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(3)
+    qp = OsqpEnergyQP(7, extra_rows=2, eps=1e-9)
+    limits = np.full(7, 20.0)
+    for _ in range(30):
+        dq, u_nom, G = rng.normal(size=7), rng.normal(size=7) * 30, rng.normal(size=(2, 7))
+        offset, b = float(rng.normal()), rng.normal(size=2)
+        qp.set_extra_constraints(G, b)
+        u = qp.solve(dq, u_nom, offset, limits)
+        public = osqp.OSQP()
+        public.setup(P=sp.csc_matrix(sp.eye(7)), q=-u_nom,
+                     A=sp.csc_matrix(np.vstack([dq, np.eye(7), G])),
+                     l=np.concatenate(([-np.inf], -limits, [-np.inf] * 2)),
+                     u=np.concatenate(([offset], limits, b)), eps_abs=1e-9, eps_rel=1e-9,
+                     max_iter=20000, polishing=True, verbose=False)
+        res = public.solve(raise_error=False)
+        if res.info.status == "solved":
+            assert u is not None and np.allclose(u, res.x, atol=1e-5)
+    qp.set_extra_constraints(np.vstack([np.eye(7)[0], -np.eye(7)[0]]), np.array([-1.0, -1.0]))
+    assert qp.solve(np.zeros(7), np.zeros(7), 1.0, limits) is None  # u0 <= -1 and u0 >= 1
+    assert qp.last_status != "solved"
+
+
 @pytest.mark.parametrize("changes, text", [
     (dict(gamma=0.0), "parameter 'gamma' = 0.0 rejected: must be a finite number > 0 [1/s]"),
     (dict(gamma=float("nan")), "parameter 'gamma' = nan rejected"),

@@ -288,6 +288,12 @@ class OsqpEnergyQP:
     Variables u (n). Rows: ``dq^T u <= offset`` (Psi(u) >= 0), the box ``-limit <= u <= limit``,
     and optional further rows ``G u <= b`` (stacked CBFs). The dq row stays structurally
     dense so the sparsity pattern never changes between updates.
+
+    The 1 kHz path calls OSQP's compiled solver object (``OSQP._solver``: update_data_vec,
+    update_data_mat, solve) rather than the Python wrapper's ``update``/``solve``: the
+    wrapper's argument checks, constant look-ups and result namespaces cost about 4x the
+    solve itself on this 7-variable problem. osqp is pinned (constraints.txt) and
+    test_energy_filter pins these calls.
     """
 
     def __init__(self, dof: int, extra_rows: int = 0, eps: float = 1e-10,
@@ -302,16 +308,22 @@ class OsqpEnergyQP:
         self._rows_of_data = a_pattern.indices.copy()
         self._cols_of_data = np.repeat(np.arange(dof), np.diff(a_pattern.indptr))
         self._a_values = pattern.copy()
-        self._solver = osqp.OSQP()
-        self._solver.setup(
+        wrapper = osqp.OSQP()
+        wrapper.setup(
             P=sp.csc_matrix(sp.eye(dof)), q=np.zeros(dof), A=a_pattern,
             l=np.full(rows, -np.inf), u=np.full(rows, np.inf),
             eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=True,
             check_termination=check_termination,
             warm_starting=True, verbose=False,
         )
+        self._wrapper = wrapper  # owns the solver's data
+        self._solver = wrapper._solver
+        infinity = float(wrapper.constant("OSQP_INFTY"))  # OSQP's own "no bound"
+        self._lower = np.full(rows, -infinity)
+        self._upper = np.full(rows, infinity)
         self._extra_G = np.zeros((extra_rows, dof))
         self._extra_b = np.zeros(extra_rows)
+        self._infinity = infinity
         self.last_status = ""
 
     def set_extra_constraints(self, G: np.ndarray, b: np.ndarray) -> None:
@@ -328,30 +340,36 @@ class OsqpEnergyQP:
         self, dq: np.ndarray, u_nom: np.ndarray, offset: float, limits: np.ndarray
     ) -> np.ndarray | None:
         """u [Nm], or None when OSQP gives no answer that satisfies the rows."""
+        n = self.dof
         self._a_values[0, :] = dq
-        self._a_values[1 + self.dof :, :] = self._extra_G
-        upper = np.concatenate(([offset], limits, self._extra_b))
-        lower = np.concatenate(([-np.inf], -limits, np.full(self.extra_rows, -np.inf)))
-        self._solver.update(
-            q=-np.asarray(u_nom, dtype=float),
-            Ax=self._a_values[self._rows_of_data, self._cols_of_data],
-            l=lower, u=upper,
-        )
-        res = self._solver.solve(raise_error=False)
-        self.last_status = str(res.info.status)
-        if res.x is None or not np.all(np.isfinite(res.x)):
+        self._a_values[1 + n :, :] = self._extra_G
+        lower, upper, infinity = self._lower, self._upper, self._infinity
+        upper[0] = min(offset, infinity)
+        upper[1 : 1 + n] = limits
+        lower[1 : 1 + n] = -limits
+        np.minimum(self._extra_b, infinity, out=upper[1 + n :])
+        solver = self._solver
+        solver.update_data_vec(q=-np.asarray(u_nom, dtype=float), l=lower, u=upper)
+        solver.update_data_mat(P_x=None, P_i=None,
+                               A_x=self._a_values[self._rows_of_data, self._cols_of_data],
+                               A_i=None)
+        solver.solve()
+        info = solver.info
+        self.last_status = info.status
+        # Trust x only when it satisfies the rows (status alone may say "solved inaccurate");
+        # a NaN fails both comparisons. One product checks every row (the box rows are u).
+        if info.status_val not in _OSQP_ANSWERED:
             return None
-        u = np.asarray(res.x, dtype=float)
-        # Trust x only when it satisfies the rows (status alone may say "solved inaccurate").
-        if self.last_status not in ("solved", "solved inaccurate"):
+        u = np.array(solver.solution.x, dtype=float)
+        rows = self._a_values @ u
+        if not ((rows <= upper + CONSTRAINT_TOLERANCE).all()
+                and (rows >= lower - CONSTRAINT_TOLERANCE).all()):
             return None
-        if offset - float(dq @ u) < -CONSTRAINT_TOLERANCE or np.any(
-            np.abs(u) > limits + CONSTRAINT_TOLERANCE
-        ):
-            return None
-        if self.extra_rows and np.any(self._extra_G @ u > self._extra_b + CONSTRAINT_TOLERANCE):
-            return None
-        return np.clip(u, -limits, limits)
+        return u.clip(-limits, limits)
+
+
+_OSQP_ANSWERED = (int(osqp.SolverStatus.OSQP_SOLVED),
+                  int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
 
 
 class VelocityRateLimiter:
