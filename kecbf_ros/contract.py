@@ -74,6 +74,7 @@ BASE_FRAME = "panda_link0"
 # joint acceleration limits the velocity rate limiter uses [rad/s^2].
 PANDA_TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 PANDA_TORQUE_RATE_LIMIT = 1000.0
+PANDA_COMMAND_CUTOFF = 100.0  # [Hz] libfranka's default low-pass of the commanded torque
 PANDA_VELOCITY_RATE_LIMITS = (18.0, 9.0, 12.0, 15.0, 18.0, 24.0, 24.0)
 CONTROL_PERIOD = 0.001  # the FCI's cycle [s]
 # The joint dynamics left under the FCI's torque control (MuJoCo Menagerie franka_fr3,

@@ -29,6 +29,7 @@ import numpy as np
 from kecbf_ros.contract import (
     CONTROL_PERIOD,
     PANDA_ARMATURE,
+    PANDA_COMMAND_CUTOFF,
     PANDA_EE_FRAME,
     PANDA_HOME,
     PANDA_JOINT_DAMPING,
@@ -78,7 +79,7 @@ PLANTS = {
     # cutoff is libfranka's kDefaultCutoffFrequency (franka_ros2 cutoff_frequency).
     "panda": Plant(armature=PANDA_ARMATURE, joint_damping=PANDA_JOINT_DAMPING,
                    joint_friction=PANDA_JOINT_FRICTION,
-                   command_cutoff_hz=100.0,
+                   command_cutoff_hz=PANDA_COMMAND_CUTOFF,
                    source="MuJoCo Menagerie franka_fr3 (identified in torque control); "
                           "libfranka's 100 Hz torque low-pass"),
     "ideal": Plant(armature=(0.0,) * 7, joint_damping=(0.0,) * 7, joint_friction=(0.0,) * 7,

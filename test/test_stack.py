@@ -193,6 +193,21 @@ def test_set_refuses_unknown_nodes_parameters_and_values_before_starting(tmp_pat
     assert not (out / "logs").exists()  # nothing was started
 
 
+def test_set_reads_a_whole_number_for_a_float_parameter_as_a_float():
+    """YAML reads `0` as an int, which ROS refuses for a double parameter: --set converts
+    it where the node declares a float (or a list of floats), nothing else."""
+    from kecbf_ros.bringup.run import parse_set
+
+    parsed = parse_set(["filter.robot_command_cutoff=0", "filter.k_max=2",
+                        "filter.torque_limits=[87, 87, 87, 87, 12, 12, 12.5]",
+                        "sim.seed=5", "filter.hold_condition=true"])
+    assert parsed["filter"]["robot_command_cutoff"] == 0.0
+    assert isinstance(parsed["filter"]["k_max"], float)
+    assert all(isinstance(v, float) for v in parsed["filter"]["torque_limits"])
+    assert parsed["sim"]["seed"] == 5 and isinstance(parsed["sim"]["seed"], int)
+    assert parsed["filter"]["hold_condition"] is True
+
+
 def test_set_overrides_reach_the_nodes(tmp_path):
     """--set sim.plant=ideal and a controller step: the summary and the bag say so."""
     summary, _ = kecbf_run(tmp_path / "ideal", "--scenario", "step", "--duration", "0.8",
@@ -216,7 +231,9 @@ def test_a_delayed_command_is_compensated_end_to_end(tmp_path):
               "--set", "sim.command_delay_steps=2")
     late, _ = kecbf_run(tmp_path / "late", *common, "--set", "filter.hold_condition=false")
     compensated, _ = kecbf_run(tmp_path / "compensated", *common,
-                               "--set", "filter.command_delay=0.002")
+                               "--set", "filter.command_delay=0.002",
+                               "--set", "filter.estimate_command_delay=true",
+                               "--set", "filter.robot_command_cutoff=0")
     for summary in (late, compensated):
         series = bag_series(summary["bag"])
         check_summary_against_bag(summary, series, 1.0)
@@ -225,6 +242,10 @@ def test_a_delayed_command_is_compensated_end_to_end(tmp_path):
     assert compensated["max_kinetic_energy"] <= 1.05
     status = bag_series(compensated["bag"])["status"]
     assert np.all(status[:, 11] == 0.002)  # command_delay in every status
+    # the delay the filter estimated online from the torques the sim reported: exact
+    filt = _last_diagnostics(compensated["bag"])["kecbf_filter"]
+    assert float(filt["estimated_command_delay_s"]) == pytest.approx(0.002)
+    assert float(filt["command_delay_fit_rms_Nm"]) < 1e-9
 
 
 def test_a_second_stack_on_the_same_domain_is_refused(tmp_path):

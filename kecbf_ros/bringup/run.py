@@ -122,8 +122,28 @@ def parse_set(items) -> dict[str, dict]:
             raise RunError(f"--set {item!r}: VALUE is not YAML ({err})") from None
         if value is None or isinstance(value, dict):
             raise RunError(f"--set {item!r}: VALUE must be a number, string, bool or list")
-        out.setdefault(node, {})[name] = value
+        out.setdefault(node, {})[name] = _as_declared(node, name, value)
     return out
+
+
+def _as_declared(node: str, name: str, value):
+    """A whole number given for a floating-point parameter (``filter.k_max=2``, YAML reads
+    an int) as a float, element-wise for lists: ROS would refuse the int's type."""
+    from kecbf_ros.ros import controller_node, filter_node
+    from sim_bridge import sim_node
+
+    table = {"sim": sim_node, "controller": controller_node, "filter": filter_node}[node]
+    declared = next((p.default for p in table.PARAMETERS if p.name == name), None)
+
+    def whole(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool)
+
+    if isinstance(declared, float) and whole(value):
+        return float(value)
+    if isinstance(declared, list) and declared and isinstance(declared[0], float) and \
+            isinstance(value, list):
+        return [float(v) if whole(v) else v for v in value]
+    return value
 
 
 FAULT_KINDS = ("kill", "restart", "k_max")

@@ -30,15 +30,18 @@ from kecbf_ros.contract import (
     JOINT_STATES,
     K_MAX_TOPIC,
     NOMINAL_TORQUE,
+    PANDA_COMMAND_CUTOFF,
     PANDA_JOINT_FRICTION,
     PANDA_JOINTS,
     PANDA_TORQUE_LIMITS,
+    PANDA_TORQUE_RATE_LIMIT,
     PANDA_VELOCITY_RATE_LIMITS,
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
 from kecbf_ros.core.contact_energy import ISO_TS_15066_REGIONS, contact_points
+from kecbf_ros.core.delay_estimate import CommandDelayEstimator
 from kecbf_ros.core.energy_filter import SOLVERS, EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput, InvalidParameter
@@ -94,6 +97,12 @@ PARAMETERS = (
           "false with command_delay 0 = the paper's filter, bit for bit", live=True),
     Param("control_period", CONTROL_PERIOD, "the robot's cycle: each torque is held this "
           "long [s]", live=True, low=0.0, high=0.1, above_low=True),
+    Param("estimate_command_delay", False, "estimate how late the commands act from the "
+          "torque the robot reports (joint-state effort), on /diagnostics"),
+    Param("robot_command_cutoff", PANDA_COMMAND_CUTOFF, "the robot's command low-pass, for "
+          "the delay estimate (FCI: 100; the sim's ideal plant: 0 = none) [Hz]", low=0.0),
+    Param("robot_torque_rate_limit", PANDA_TORQUE_RATE_LIMIT, "the robot's torque-rate "
+          "limit, for the delay estimate; 0 = none [Nm/s]", low=0.0),
     Param("nominal_msg_type", "JointState", "type of kecbf/nominal_torque (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
@@ -132,6 +141,13 @@ class SafetyFilterNode(Node):
         self.dof = self.model.dof
         self._gravity_compensated = bool(values["gravity_compensated"])
         self.filter = EnergyFilter(self.model, self._params_from(values))
+        # how late the commands act, from the torque the robot reports (diagnostics only)
+        self._delay_estimator = CommandDelayEstimator(
+            self.filter.params.control_period, self.filter.params.torque_limits,
+            cutoff_hz=values["robot_command_cutoff"],
+            rate_limit=values["robot_torque_rate_limit"]) \
+            if values["estimate_command_delay"] else None
+        self._delay_estimate, self._delay_estimated_at = None, -1e9
         state_ns, nominal_ns, human_ns = self._timeouts_ns(values)
         self.inputs = InputMatcher(state_ns, nominal_ns, self.filter.params.interaction_aware,
                                    values["external_input"], human_ns)
@@ -232,6 +248,8 @@ class SafetyFilterNode(Node):
     def _on_state(self, msg: JointState) -> None:
         try:
             q, dq = self.order.position_velocity(msg)
+            applied = self.order.field(msg, "effort") if self._delay_estimator and \
+                len(msg.effort) else None
         except InvalidInput as err:
             self.stats["rejected_state"] += 1
             self._fault = ("ERROR", f"rejected joint state: {err}")
@@ -245,6 +263,8 @@ class SafetyFilterNode(Node):
         if not self.inputs.accepts_state(stamp):  # a duplicate or out of order: counted
             return
         self._run(self.inputs.flush())  # the old state's nominal, before the new state
+        if applied is not None:
+            self._delay_estimator.on_reported(stamp * 1e-9, applied)
         self.filter.prepare(q, dq, stamp * 1e-9)  # now, while the nominal is on its way
         self._run(self.inputs.on_state(stamp, q, dq))
 
@@ -360,6 +380,8 @@ class SafetyFilterNode(Node):
             status_values(state.stamp_ns * 1e-9, result)))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
+        if self._delay_estimator is not None:
+            self._delay_estimator.on_command(stamp_ns * 1e-9, torque)
         if self._command_is_joint_state:
             self.cmd_pub.publish(self._command_writer.fill(ns_to_stamp(stamp_ns), effort=torque))
         else:
@@ -393,6 +415,8 @@ class SafetyFilterNode(Node):
         # DDS-matched sources: 0 nominal publishers explains a filter that only brakes
         values.update(state_publishers=self._state_sub.get_publisher_count(),
                       nominal_publishers=self._nominal_sub.get_publisher_count())
+        if self._delay_estimator is not None:
+            values.update(self._delay_values())
         params = self.filter.params
         values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,
                       solver=params.solver, interaction_aware=params.interaction_aware)
@@ -404,6 +428,21 @@ class SafetyFilterNode(Node):
         self.diag_pub.publish(diagnostics("kecbf_filter: kinetic-energy safety filter",
                                           self.get_clock().now().to_msg(), level, message,
                                           values))
+
+
+    def _delay_values(self) -> dict:
+        """The delay estimate's diagnostics, recomputed at most every 0.5 s (about 1 ms of
+        work over a 200-step window)."""
+        now = time.monotonic()
+        if now - self._delay_estimated_at >= 0.5:
+            self._delay_estimated_at = now
+            self._delay_estimate = self._delay_estimator.estimate() or self._delay_estimate
+        e = self._delay_estimate
+        if e is None:
+            return {"estimated_command_delay_s": "none yet (needs 200 states in a row with "
+                                                 "effort, and the commands answering them)"}
+        return {"estimated_command_delay_s": e.delay, "command_delay_fit_rms_Nm": e.rms,
+                "command_delay_fit_margin": e.margin}
 
 
 def main(args=None) -> int:
