@@ -12,8 +12,10 @@ from kecbf_ros.core.impedance import CartesianImpedance, ImpedanceGains, Setpoin
 from sim_bridge.panda_sim import PandaSim, SimConfig
 
 
-def closed_loop(arm_model, plant: str, delay_steps: int, steps: int = 900, jitter: int = 0):
-    """Commands (by the stamp of the state each answered) and the reported torques (by
+def closed_loop(arm_model, plant: str, delay_steps: int, steps: int = 900, jitter: int = 0,
+                skip=lambda k: False):
+    """Commands (by the stamp of the state each answered; None where ``skip(k)``: no
+    command for that state, the robot keeps the one acting) and the reported torques (by
     state stamp) of the step scenario, the command of the state of step k acting from step
     k + delay (+ 0..jitter steps, seeded)."""
     sim = PandaSim(SimConfig(plant=plant))
@@ -31,9 +33,10 @@ def closed_loop(arm_model, plant: str, delay_steps: int, steps: int = 900, jitte
         position, rotation = setpoint.update(t, controller.home_position + wave.offset(t),
                                              controller.home_rotation)
         u = core.step(q, dq, controller.torque(q, dq, position, rotation), t).torque
-        log.append((t, reported, u))
+        log.append((t, reported, None if skip(k) else u))
         delay = delay_steps + (int(rng.integers(0, jitter + 1)) if jitter else 0)
-        waiting.append((k + delay, k, u))
+        if not skip(k):
+            waiting.append((k + delay, k, u))
         due = [w for w in waiting if w[0] <= k]
         if due:
             newest = max(due, key=lambda w: w[1])
@@ -78,20 +81,34 @@ def test_a_jittered_delay_gives_its_middle_and_says_the_fit_is_loose(arm_model):
     assert 2 <= estimate.steps <= 5 and estimate.rms > 1e-6
 
 
-def test_no_estimate_without_a_full_window_or_with_missing_states():
+def test_no_estimate_until_the_window_holds_enough_states():
     estimator = CommandDelayEstimator(1e-3, (87.0,) * 7, window=50)
     for k in range(40):
         estimator.on_reported(k * 1e-3, np.zeros(7))
         estimator.on_command(k * 1e-3, np.ones(7))
-    assert estimator.estimate() is None  # 40 of 51 states
-    for k in range(41, 100):  # state 40 never came
+    assert estimator.estimate() is None  # 40 of 51 steps
+    for k in range(41, 100):  # state 40 never came: compared where there is one
         estimator.on_reported(k * 1e-3, np.zeros(7))
         estimator.on_command(k * 1e-3, np.ones(7))
-    assert estimator.estimate() is not None  # the newest 51 are whole again
-    estimator.on_reported(101e-3, np.zeros(7))
-    assert estimator.estimate() is None  # state 100 missing inside the window
+    assert estimator.estimate().samples == 50
+    for k in range(100, 150, 3):  # two of three states missing: too few
+        estimator.on_reported(k * 1e-3, np.zeros(7))
+    assert estimator.estimate() is None
     estimator.on_reported(0.0, np.zeros(7))  # time went back: start again
     assert estimator.estimate() is None and len(estimator._reported) == 1
+
+
+def test_a_filter_that_skips_states_still_finds_the_delay(arm_model):
+    """As in realtime, the filter sees only some states (here one in three dropped, and
+    answers only those): the delay is still found to the step from the ones it saw."""
+    log, cutoff = closed_loop(arm_model, "panda", 3, skip=lambda k: k % 3 == 1)
+    estimator = CommandDelayEstimator(1e-3, FilterParams().torque_limits, cutoff_hz=cutoff)
+    for t, reported, u in log:
+        if u is not None:
+            estimator.on_reported(t, reported)
+            estimator.on_command(t, u)
+    estimate = estimator.estimate()
+    assert estimate.steps == 3 and estimate.samples >= 120 and estimate.rms < 1e-9
 
 
 def test_duplicate_and_reordered_samples_are_ignored():

@@ -23,7 +23,7 @@ import numpy as np
 class DelayEstimate:
     """``delay`` [s] (whole periods) and ``steps``; ``rms`` [Nm], the residual per joint and
     step of the best d; ``margin``: the next best d's residual over the best's (large =
-    clear); ``samples``: the steps compared."""
+    clear); ``samples``: the reported states compared."""
 
     delay: float
     steps: int
@@ -80,14 +80,19 @@ class CommandDelayEstimator:
         self._commands.clear()
 
     def estimate(self) -> DelayEstimate | None:
-        """The best delay over the newest window, or None until a window is full."""
-        if len(self._reported) < self.window + 1 or len(self._commands) < 2:
+        """The best delay over the newest ``window`` steps, or None until they hold enough
+        reported states (the first, and at least half: a filter that skips states, as in
+        realtime, is compared where it has them)."""
+        if len(self._reported) < 2 or len(self._commands) < 2:
             return None
-        reported = list(self._reported)[-(self.window + 1):]
-        steps = np.array([k for k, _ in reported])
-        if np.any(np.diff(steps) != 1):
-            return None  # states missing in the window: their torques are unknown
-        applied = np.array([a for _, a in reported])
+        end = self._reported[-1][0]
+        first = end - self.window
+        reported = {k: a for k, a in self._reported if k >= first}
+        if first not in reported or len(reported) < self.window // 2 + 1:
+            return None
+        steps = np.arange(first, end + 1)
+        seen = np.array([k in reported for k in steps[1:]])  # compared where reported
+        applied = np.array([reported[k] for k in steps[1:][seen]])
         command_steps = np.array([k for k, _ in self._commands])
         commands = np.array([u for _, u in self._commands])
         candidates = np.arange(self.max_steps + 1)
@@ -100,14 +105,14 @@ class CommandDelayEstimator:
             return None
         inputs = commands[np.maximum(which, 0)]  # (C, N, n)
         inputs[~known] = 0.0  # before any command: the robot's zero torque
-        rebuilt = self._robot(inputs, applied[0])
-        error = ((rebuilt - applied[1:][None]) ** 2).mean(axis=(1, 2))
+        rebuilt = self._robot(inputs, reported[first])[:, seen]
+        error = ((rebuilt - applied[None]) ** 2).mean(axis=(1, 2))
         error[~known.all(axis=1)] = np.inf
         order = np.argsort(error)
         best, second = int(order[0]), int(order[1])
         rms = float(np.sqrt(error[best]))
         margin = float(np.sqrt(error[second] / error[best])) if error[best] > 0 else np.inf
-        return DelayEstimate(best * self.period, best, rms, margin, len(steps) - 1)
+        return DelayEstimate(best * self.period, best, rms, margin, int(seen.sum()))
 
     def _robot(self, inputs: np.ndarray, start: np.ndarray) -> np.ndarray:
         """The applied torques [Nm] of each candidate's command sequence, (C, N, n): low-pass

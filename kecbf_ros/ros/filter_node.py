@@ -439,8 +439,8 @@ class SafetyFilterNode(Node):
             self._delay_estimate = self._delay_estimator.estimate() or self._delay_estimate
         e = self._delay_estimate
         if e is None:
-            return {"estimated_command_delay_s": "none yet (needs 200 states in a row with "
-                                                 "effort, and the commands answering them)"}
+            return {"estimated_command_delay_s": "none yet (needs half the states of 200 "
+                                                 "steps, with effort, and commands)"}
         return {"estimated_command_delay_s": e.delay, "command_delay_fit_rms_Nm": e.rms,
                 "command_delay_fit_margin": e.margin}
 
