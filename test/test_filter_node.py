@@ -209,6 +209,28 @@ def test_bad_joint_states_are_rejected_without_a_command(harness, state, why):
     assert diag.level == DiagnosticStatus.ERROR and why in diag.message
 
 
+def test_with_the_delay_estimate_on_a_bad_effort_costs_only_the_estimate(ros_context):
+    """estimate_command_delay reads the joint states' effort: a non-finite or short effort
+    still gives the state's command (the estimate skips that sample), and the
+    diagnostics say an estimate is not ready yet."""
+    h = Harness(ros_context, {"k_max": 0.1, "estimate_command_delay": True})
+    try:
+        for effort in ([np.nan] * 7, [1.0] * 3):
+            n = len(h.commands)
+            msg = joint_state(PANDA_JOINTS, h.now(), Q, DQ, np.zeros(7))
+            msg.effort = effort
+            h.state_pub.publish(msg)
+            h.spin(0.02)
+            h.send_nominal(U_NOM, msg.header.stamp)
+            h.spin_until(lambda n=n: len(h.commands) > n)
+            np.testing.assert_allclose(h.command(-1), expected(), atol=1e-12)
+        assert h.filter.stats["rejected_state"] == 0 and h.filter.stats["commands"] == 2
+        diag = {kv.key: kv.value for kv in h.last_diagnostic().values}
+        assert diag["estimated_command_delay_s"].startswith("none yet")
+    finally:
+        h.close()
+
+
 def test_joint_names_in_another_order_are_mapped(harness):
     order = [6, 0, 5, 1, 4, 2, 3]
     u = harness.step(q=Q[order], dq=DQ[order], names=tuple(PANDA_JOINTS[i] for i in order))

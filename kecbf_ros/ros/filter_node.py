@@ -248,8 +248,6 @@ class SafetyFilterNode(Node):
     def _on_state(self, msg: JointState) -> None:
         try:
             q, dq = self.order.position_velocity(msg)
-            applied = self.order.field(msg, "effort") if self._delay_estimator and \
-                len(msg.effort) else None
         except InvalidInput as err:
             self.stats["rejected_state"] += 1
             self._fault = ("ERROR", f"rejected joint state: {err}")
@@ -263,8 +261,11 @@ class SafetyFilterNode(Node):
         if not self.inputs.accepts_state(stamp):  # a duplicate or out of order: counted
             return
         self._run(self.inputs.flush())  # the old state's nominal, before the new state
-        if applied is not None:
-            self._delay_estimator.on_reported(stamp * 1e-9, applied)
+        if self._delay_estimator is not None and len(msg.effort):
+            try:  # a bad effort only costs the estimate this sample, never the state
+                self._delay_estimator.on_reported(stamp * 1e-9, self.order.field(msg, "effort"))
+            except InvalidInput:
+                pass
         self.filter.prepare(q, dq, stamp * 1e-9)  # now, while the nominal is on its way
         self._run(self.inputs.on_state(stamp, q, dq))
 
@@ -428,7 +429,6 @@ class SafetyFilterNode(Node):
         self.diag_pub.publish(diagnostics("kecbf_filter: kinetic-energy safety filter",
                                           self.get_clock().now().to_msg(), level, message,
                                           values))
-
 
     def _delay_values(self) -> dict:
         """The delay estimate's diagnostics, recomputed at most every 0.5 s (about 1 ms of
