@@ -125,6 +125,10 @@ def cmd_play(a) -> int:
         deadline = time.monotonic() + a.wait
         while time.monotonic() < deadline and not player.all_matched():
             executor.spin_once(timeout_sec=0.05)
+        if not player.all_matched():
+            print(f"kecbf play: no subscriber matched on {player.unmatched()} within "
+                  f"--wait {a.wait:g} s; publishing anyway (what is sent before a match is "
+                  "lost)", file=sys.stderr, flush=True)
         while True:
             n = player.play_once(executor)
             print(f"kecbf play: published {n} messages from {a.bag}", flush=True)

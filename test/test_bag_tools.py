@@ -182,7 +182,7 @@ def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
         QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
     proc = subprocess.Popen([*KECBF, "play", str(SAMPLE), "--topics", "franka/joint_states",
                              "--remap", "franka/joint_states:=replayed/joint_states",
-                             "--rate", "0.5", "--wait", "2.0"],
+                             "--rate", "0.5", "--wait", "30"],  # it starts once matched
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     received = []
     try:
@@ -197,7 +197,7 @@ def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
         inbox.destroy_node()
         node.destroy_node()
     assert proc.returncode == 0, out
-    assert "published 1501 messages" in out
+    assert "published 1501 messages" in out and "no subscriber matched" not in out
     assert len(received) == 1501  # reliable, deep queues on both sides
     stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m, _ in received]
     assert stamps == sorted(stamps)
@@ -251,6 +251,14 @@ def test_bad_bag_paths_are_clear_errors(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "does not exist" in proc.stderr
+
+
+def test_play_says_when_nobody_matched_before_it_started():
+    proc = subprocess.run([*KECBF, "play", str(SAMPLE), "--topics", "franka/joint_states",
+                           "--remap", "franka/joint_states:=nobody/listens", "--rate", "20",
+                           "--wait", "0.2"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "no subscriber matched on ['/nobody/listens'] within --wait 0.2 s" in proc.stderr
 
 
 @pytest.mark.parametrize("args, text", [

@@ -181,7 +181,12 @@ class BagPlayer(Node):
 
     def all_matched(self) -> bool:
         """Every played topic has at least one matched subscription."""
-        return all(pub.get_subscription_count() > 0 for pub in self._pubs.values())
+        return not self.unmatched()
+
+    def unmatched(self) -> list[str]:
+        """The played topics (as published, remapped) without a matched subscription."""
+        return [pub.topic_name for pub in self._pubs.values()
+                if pub.get_subscription_count() == 0]
 
     def play_once(self, executor=None) -> int:
         """Publish the bag once; returns the number of messages published."""
