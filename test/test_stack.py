@@ -269,6 +269,28 @@ def test_a_second_stack_on_the_same_domain_is_refused(tmp_path):
     assert_no_orphans(tmp_path / "second")
 
 
+def test_a_second_sim_appearing_during_a_run_stops_it_with_the_reason(tmp_path,
+                                                                        ros_context):
+    """A robot that joins the domain mid-run (another stack whose start check missed this
+    one) would feed this filter its states: the run stops within seconds, exit 2, naming
+    the domain and the two sims; nothing is left running."""
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    first = start_long_run(tmp_path / "first")
+    intruder = Node("franka_sim", context=ros_context)
+    try:
+        intruder.create_publisher(JointState, "franka/joint_states", 1)
+        _, err = first.communicate(timeout=60)
+    finally:
+        intruder.destroy_node()
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 2, err
+    assert "another stack is running on ROS_DOMAIN_ID=" in err and "seen during the run" in err
+    assert_no_orphans(tmp_path / "first")
+
+
 def _filter_messages(path) -> set[str]:
     """Every message the filter's /diagnostics carried, read by rosbags."""
     out = set()

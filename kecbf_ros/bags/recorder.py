@@ -62,6 +62,7 @@ class BagRecorder(Node):
                  flush_period: float = 1.0, poll_period: float = 0.01,
                  sim_time: bool = False, node_name: str = "kecbf_recorder", **kwargs):
         super().__init__(node_name, **kwargs)
+        self.created_at = time.monotonic()  # [s] since when it takes part in discovery
         self.writer = BagWriter(path, compression=compression)
         self.all_topics = all_topics
         self._typed = dict(topics) if isinstance(topics, dict) else {}

@@ -605,7 +605,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     _wait_for_publishers(recorder, executor, opts, group)
     group.start("franka_sim", [sys.executable, "-m", MODULES["franka_sim"], *args["franka_sim"]])
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
-    next_report = next_sample = time.monotonic() + 2.0
+    next_report = next_sample = next_graph_check = time.monotonic() + 2.0
     timestep = opts.timestep  # [s] read once: it parses the sim's config
     pending = sorted(opts.faults, key=lambda f: f.at)
     applied = []
@@ -646,6 +646,9 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
                            f"{group.log_tail(name)}")
         if time.monotonic() > wall_limit:
             raise RunError(f"the run took longer than {wall_limit:.0f} s of wall time")
+        if time.monotonic() > next_graph_check:
+            next_graph_check = time.monotonic() + 1.0
+            _refuse_a_second_sim(recorder)
         if monitor is not None and time.monotonic() > next_sample:
             next_sample = time.monotonic() + 1.0
             monitor(now, {name: proc.pid for name, proc in group.procs.items()
@@ -714,6 +717,9 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
 
 
 STACK_NODES = ("franka_sim", "impedance_controller", "kecbf_filter")
+# [s] Fast DDS announces a participant a few times at start, then every 3 s: a participant
+# whose first announcements were lost (a loaded machine) is seen within this long
+DISCOVERY_PERIOD = 3.5
 
 
 def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 25.0) -> None:
@@ -724,19 +730,14 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
     are given ``grace`` [s] to leave before the run is refused."""
     own = {t: 1 for t in _expected_publishers(opts)}
     own[JOINT_STATES] = 1 if opts.compose else 0  # composed, the sim node exists
-
-    def crowded() -> dict:
-        out = {}
-        for topic, expected in own.items():
-            nodes = [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
-                     for i in recorder.get_publishers_info_by_topic(topic)
-                     if i.node_name in STACK_NODES]
-            if len(nodes) > expected:
-                out[topic] = nodes
-        return out
+    # at least one announcement period of the bringup's own participant before saying no
+    settled = recorder.created_at + DISCOVERY_PERIOD
+    while time.monotonic() < settled and not _crowded(recorder, own):
+        _raise_if_stopped()
+        executor.spin_once(timeout_sec=0.1)
 
     deadline = time.monotonic() + grace
-    while (extra := crowded()) and time.monotonic() < deadline:
+    while (extra := _crowded(recorder, own)) and time.monotonic() < deadline:
         _raise_if_stopped()
         executor.spin_once(timeout_sec=0.25)
     if extra:
@@ -744,6 +745,30 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
         raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: {extra} "
                        f"publish before this run's sim started (for {grace:.0f} s); stop it, "
                        "or run this one with another ROS_DOMAIN_ID")
+
+
+def _crowded(recorder, own: dict[str, int]) -> dict[str, list[str]]:
+    """The topics with more of the stack's nodes publishing than ``own`` expects, each with
+    those nodes' names."""
+    out = {}
+    for topic, expected in own.items():
+        nodes = [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                 for i in recorder.get_publishers_info_by_topic(topic)
+                 if i.node_name in STACK_NODES]
+        if len(nodes) > expected:
+            out[topic] = nodes
+    return out
+
+
+def _refuse_a_second_sim(recorder) -> None:
+    """During the run: a second franka_sim on the joint states is another stack whose start
+    check did not see this one (its states would reach this filter, and the bag). The sim
+    is never killed by a fault, so its count is exact."""
+    if extra := _crowded(recorder, {JOINT_STATES: 1}):
+        domain = os.environ.get("ROS_DOMAIN_ID", "0")
+        raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: {extra} "
+                       "(seen during the run); stop it, or run this one with another "
+                       "ROS_DOMAIN_ID")
 
 
 def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:
