@@ -148,7 +148,8 @@ def cmd_refilter(a) -> int:
     result = refilter(a.bag, a.output, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
                       interaction_aware=True if a.interaction_aware else None,
                       command_delay=a.command_delay, hold_condition=a.hold_condition,
-                      contact_frames=a.contact_frames, contact_energy_limits=a.contact_limits,
+                      torque_rate_limit=a.torque_rate_limit, contact_frames=a.contact_frames,
+                      contact_energy_limits=a.contact_limits,
                       contact_body_regions=a.contact_regions,
                       contact_reduced_mass=a.contact_reduced_mass)
     print(json.dumps(result, indent=2))
@@ -320,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ISO's reduced mass with the regions' human masses")
     p.add_argument("--hold-condition", action=argparse.BooleanOptionalAction, default=None,
                    help="the hold-interval condition on or off (default: the recording's)")
+    p.add_argument("--torque-rate-limit", type=float, default=None, metavar="NM_PER_S",
+                   help="the robot's torque-rate limit the filter holds for, 0 = not "
+                        "modelled [Nm/s] (default: the recording's)")
     p.set_defaults(func=cmd_refilter)
 
     p = sub.add_parser("report", help="standard figures of a run from its bag")

@@ -1,6 +1,7 @@
 """Bags: written by kecbf_ros, read back by an independent reader (rosbags); record, play,
 recover, refilter and report as a user runs them."""
 
+import json
 import os
 import signal
 import subprocess
@@ -234,6 +235,23 @@ def test_refilter_with_new_parameters_changes_the_commands(tmp_path):
     data = np.loadtxt(tmp_path / "tuned.csv", delimiter=",", skiprows=1)
     assert np.all(data[:, 5] <= 1e-9)  # safety power
     assert np.all(data[:, 2] == 0.5) and np.all(data[:, 9] == 50.0)
+
+
+def test_refilter_with_the_rate_limit_condition_records_it(tmp_path):
+    """--torque-rate-limit replays the condition for a rate-limited robot: it is in the
+    summary and in the output's filter metadata, and the commands differ from the
+    recording's (whose filter did not model it) while staying finite."""
+    from kecbf_ros.offline.refilter import recorded_parameters, refilter
+
+    proc = subprocess.run([*KECBF, "refilter", str(SAMPLE), "--torque-rate-limit", "1000",
+                           "--gamma", "50", "--k-max", "0.3", "-o", str(tmp_path / "rate")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["torque_rate_limit"] == 1000.0
+    assert recorded_parameters(BagReader(tmp_path / "rate.mcap"))["torque_rate_limit"] == 1000.0
+    plain = refilter(SAMPLE, tmp_path / "plain.mcap", gamma=50, k_max=0.3, plot=False)
+    assert result["max_abs_diff_to_recorded_Nm"] > plain["max_abs_diff_to_recorded_Nm"]
 
 
 def test_report_makes_figures_and_tables(tmp_path):

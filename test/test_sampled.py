@@ -106,6 +106,61 @@ def test_bad_compensation_parameters_are_refused():
         FilterParams(command_delay=-0.001).validate()
     with pytest.raises(InvalidParameter, match="control_period"):
         FilterParams(control_period=0.0).validate()
+    with pytest.raises(InvalidParameter, match="torque_rate_limit.*>= 0 \\[Nm/s\\]"):
+        FilterParams(torque_rate_limit=-1.0).validate()
+
+
+def test_the_applied_torque_estimate_is_what_the_rate_limited_robot_applies():
+    """The filter's estimate of the applied torque, from the commands alone, equals the
+    ideal plant's applied torque (FCI box and 1000 Nm/s rate limit, no low-pass) command
+    for command, also across a missed cycle and a restart of time."""
+    from kecbf_ros.core.energy_filter import AppliedTorque
+    from sim_bridge.panda_sim import PandaSim, SimConfig
+
+    sim = PandaSim(SimConfig(plant="ideal"))
+    limits = np.asarray(FilterParams().torque_limits)
+    estimate, rng = AppliedTorque(), np.random.default_rng(4)
+    for k in range(200):
+        command = rng.normal(size=7) * 40.0 * (k % 50 < 25)  # steps up and down
+        estimate.add(sim.time, command, 1000.0, 1e-3, limits)
+        sim.step(command)
+        assert np.allclose(estimate.torque, sim.applied_torque, atol=1e-12), k
+    lower, upper = estimate.box(1000.0, 1e-3, limits, stamp=sim.time + 2e-3)  # 2 cycles late
+    assert np.allclose(upper - estimate.torque, np.minimum(3.0, limits - estimate.torque))
+    estimate.add(0.0, np.full(7, 5.0), 1000.0, 1e-3, limits)  # time went back: from zero
+    assert np.allclose(estimate.torque, 1.0)
+
+
+def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
+    """The sweep's one case over K_max + 3 %: the ideal plant, a true setpoint step, K_max
+    0.3 J, gamma 50; the FCI's rate limit delays the braking torque (8 % over). With
+    torque_rate_limit = the robot's, the braking starts early enough (README)."""
+    base = dict(gamma=50.0, k_max=0.3, velocity_rate_limit=NO_LIMITER, hold_condition=True)
+    assert step_peak("ideal", 0, FilterParams(**base), alpha=1.0, steps=3500) > 0.3 * 1.05
+    modelled = FilterParams(**base, torque_rate_limit=1000.0)
+    assert step_peak("ideal", 0, modelled, alpha=1.0, steps=3500) <= 0.3 * 1.001
+
+
+def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_model):
+    """Random states and nominal torques after a random applied torque: the command is
+    within the rate box (1 Nm of the torque applied before) whenever the plain condition's
+    answer left it, and never non-finite."""
+    rng = np.random.default_rng(8)
+    limits = np.asarray(FilterParams().torque_limits)
+    params = FilterParams(gamma=50.0, k_max=0.2, hold_condition=True, torque_rate_limit=1000.0,
+                          velocity_rate_limit=NO_LIMITER)
+    boxed = 0
+    for _ in range(100):
+        q, dq = random_state(rng)
+        core = EnergyFilter(arm_model, params)
+        previous = np.clip(rng.normal(size=7) * 10.0, -limits, limits)
+        core.applied.add(0.0, previous, 1e9, 1e-3, limits)  # the robot applies this now
+        u = core.step(q, dq, rng.normal(size=7) * 30.0, 1e-3).torque
+        assert np.all(np.isfinite(u))
+        inside = np.all(u >= np.maximum(previous - 1.0, -limits) - 1e-9) and \
+            np.all(u <= np.minimum(previous + 1.0, limits) + 1e-9)
+        boxed += bool(inside)
+    assert boxed > 50
 
 
 def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, steps=2500):

@@ -92,11 +92,16 @@ class FilterParams:
     # [Nm] >= 0, shape (n,): a bound on unmodelled joint torques (friction) the contact rows
     # hold against in the worst case (the total row needs none: friction only brakes)
     contact_torque_uncertainty: tuple[float, ...] = PANDA_JOINT_FRICTION
+    # [Nm/s] >= 0: the robot's torque-rate limit (the FCI's 1000 Nm/s), 0 = not modelled. On,
+    # the condition holds for the torque the robot will apply (the command limited to this
+    # rate from the one before, AppliedTorque) with the energy a pushing torque adds while
+    # the limit ramps it down (EnergyFilter._rate_limited)
+    torque_rate_limit: float = 0.0
 
     @property
     def sampled(self) -> bool:
         """Any compensation on; off = the paper's filter, bit for bit."""
-        return self.hold_condition or self.command_delay > 0.0
+        return self.hold_condition or self.command_delay > 0.0 or self.torque_rate_limit > 0.0
 
     def validate(self, dof: int = 7) -> "FilterParams":
         """Return self, or raise InvalidParameter naming the first broken rule."""
@@ -116,6 +121,10 @@ class FilterParams:
                                    "(0, 0.1] [s]")
         check_vector("contact_torque_uncertainty", self.contact_torque_uncertainty, dof,
                      strictly_positive=False)
+        if not _is_real(self.torque_rate_limit) or not math.isfinite(self.torque_rate_limit) \
+                or self.torque_rate_limit < 0.0:
+            raise InvalidParameter("torque_rate_limit", self.torque_rate_limit,
+                                   "a finite number >= 0 [Nm/s], 0 = not modelled")
         for point in self.contact_points:
             if not isinstance(point, ContactPoint) or not math.isfinite(point.limit) or \
                     point.limit < 0 or (point.human_mass is not None and
@@ -213,9 +222,50 @@ def zero_torque_result(dq: np.ndarray, mass: np.ndarray, params: FilterParams,
         active=True, status=status, solve_time_us=0.0, gamma=params.gamma)
 
 
-def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray) -> np.ndarray:
-    """The torque of the box |u_i| <= limit_i that extracts the most power: -limit sign(dq)."""
-    return -np.asarray(torque_limits) * np.sign(dq)
+def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray,
+                       lower: np.ndarray | None = None) -> np.ndarray:
+    """The torque of the box that extracts the most power: -limit sign(dq) for the box
+    |u_i| <= limit_i; with ``lower``, the box lower_i <= u_i <= limit_i (a rate-limited one):
+    its lower bound where dq_i > 0, its upper where dq_i < 0, the value nearest 0 where
+    dq_i = 0."""
+    upper = np.asarray(torque_limits, dtype=float)
+    if lower is None:
+        return -upper * np.sign(dq)
+    return np.where(dq > 0, lower, np.where(dq < 0, upper, np.clip(0.0, lower, upper)))
+
+
+class AppliedTorque:
+    """The torque [Nm] the robot applies, rebuilt from the commands sent: each limited to
+    ``rate`` [Nm/s] from the one before (the FCI's torque-rate limit, in the robot, after the
+    torque box), over the periods between their stamps (a missed cycle lets it move on).
+    Starts from zero, as the robot does."""
+
+    def __init__(self) -> None:
+        self.torque: np.ndarray | None = None
+        self._stamp: float | None = None
+
+    def reset(self) -> None:
+        self.torque, self._stamp = None, None
+
+    def box(self, rate: float, period: float, limits: np.ndarray, stamp: float | None = None):
+        """(lower, upper) [Nm]: what the robot can apply next (one ``period`` [s] on, or
+        until ``stamp`` [s] when given), within the torque box ``limits``."""
+        previous = np.zeros(len(limits)) if self.torque is None else self.torque
+        periods = 1.0
+        if stamp is not None and self._stamp is not None:
+            periods = max(1.0, round((stamp - self._stamp) / period))
+        step = rate * period * periods
+        return (np.clip(previous - step, -limits, limits),
+                np.clip(previous + step, -limits, limits))
+
+    def add(self, stamp: float, command: np.ndarray, rate: float, period: float,
+            limits: np.ndarray) -> None:
+        """One command [Nm] sent for the state at ``stamp`` [s]."""
+        if self._stamp is not None and stamp < self._stamp:
+            self.reset()  # time went backwards (a restart, a replay): start again
+        lower, upper = self.box(rate, period, limits, stamp)
+        self.torque = np.clip(command, lower, upper)
+        self._stamp = stamp
 
 
 def solve_energy_cbf(
@@ -337,16 +387,18 @@ class OsqpEnergyQP:
         self._extra_G, self._extra_b = G, b
 
     def solve(
-        self, dq: np.ndarray, u_nom: np.ndarray, offset: float, limits: np.ndarray
+        self, dq: np.ndarray, u_nom: np.ndarray, offset: float, limits: np.ndarray,
+        box_lower: np.ndarray | None = None,
     ) -> np.ndarray | None:
-        """u [Nm], or None when OSQP gives no answer that satisfies the rows."""
+        """u [Nm] in the box -limits <= u <= limits (box_lower <= u <= limits when given), or
+        None when OSQP gives no answer that satisfies the rows."""
         n = self.dof
         self._a_values[0, :] = dq
         self._a_values[1 + n :, :] = self._extra_G
         lower, upper, infinity = self._lower, self._upper, self._infinity
         upper[0] = min(offset, infinity)
         upper[1 : 1 + n] = limits
-        lower[1 : 1 + n] = -limits
+        lower[1 : 1 + n] = -limits if box_lower is None else box_lower
         np.minimum(self._extra_b, infinity, out=upper[1 + n :])
         solver = self._solver
         solver.update_data_vec(q=-np.asarray(u_nom, dtype=float), l=lower, u=upper)
@@ -365,7 +417,38 @@ class OsqpEnergyQP:
         if not ((rows <= upper + CONSTRAINT_TOLERANCE).all()
                 and (rows >= lower - CONSTRAINT_TOLERANCE).all()):
             return None
-        return u.clip(-limits, limits)
+        return u.clip(lower[1 : 1 + n], limits)
+
+
+class OsqpBoxQP:
+    """``min 1/2 u^T P u + q^T u`` over the box ``lower <= u <= upper`` (P dense, symmetric
+    positive semi-definite, shape (n, n)): the torque of a box that makes a convex
+    quadratic condition smallest. Built once, updated in place (compiled calls, as
+    OsqpEnergyQP)."""
+
+    def __init__(self, dof: int):
+        self.dof = dof
+        upper_triangle = sp.csc_matrix(np.triu(np.ones((dof, dof))))
+        self._p_rows = upper_triangle.indices.copy()
+        self._p_cols = np.repeat(np.arange(dof), np.diff(upper_triangle.indptr))
+        wrapper = osqp.OSQP()
+        wrapper.setup(P=upper_triangle, q=np.zeros(dof), A=sp.csc_matrix(sp.eye(dof)),
+                      l=-np.ones(dof), u=np.ones(dof), eps_abs=1e-9, eps_rel=1e-9,
+                      max_iter=4000, polishing=True, verbose=False)
+        self._wrapper, self._solver = wrapper, wrapper._solver
+
+    def solve(self, P: np.ndarray, q: np.ndarray, lower: np.ndarray,
+              upper: np.ndarray) -> np.ndarray | None:
+        """The minimiser [Nm], clipped to the box, or None if OSQP gives none."""
+        solver = self._solver
+        solver.update_data_mat(P_x=np.asarray(P, dtype=float)[self._p_rows, self._p_cols],
+                               P_i=None, A_x=None, A_i=None)
+        solver.update_data_vec(q=np.asarray(q, dtype=float), l=lower, u=upper)
+        solver.solve()
+        if solver.info.status_val not in _OSQP_ANSWERED:
+            return None
+        u = np.array(solver.solution.x, dtype=float)
+        return u.clip(lower, upper) if np.all(np.isfinite(u)) else None
 
 
 _OSQP_ANSWERED = (int(osqp.SolverStatus.OSQP_SOLVED),
@@ -423,6 +506,8 @@ class EnergyFilter:
         self._prepared = None  # (stamp, q, dq, dq rate-limited, D(q), g(q)) of one state
         self._sampled = None  # (key, SampledState) for that state: see _sampled_state
         self.history = CommandHistory()  # what was sent: the predictor's input
+        self.applied = AppliedTorque()  # what the robot applies of it (torque_rate_limit)
+        self._box_qp: OsqpBoxQP | None = None  # the most braking torque of a box (hold on)
 
     def _frame_ids(self, params: FilterParams) -> tuple[int, ...]:
         """The model's frame index of each contact point (InvalidParameter if unknown)."""
@@ -529,8 +614,17 @@ class EnergyFilter:
                 result = zero_torque_result(dq_limited, mass, params, "solver_failed")
         if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
             result = replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
-        self.history.add(stamp, result.torque)
+        self.record_command(stamp, result.torque)
         return result
+
+    def record_command(self, stamp: float, torque: np.ndarray) -> None:
+        """A command [Nm] sent for the state at ``stamp`` [s] (by step, or the node's zero
+        torque): the predictor's history and the applied-torque estimate."""
+        self.history.add(stamp, torque)
+        params = self.params
+        if params.torque_rate_limit > 0.0:
+            self.applied.add(stamp, torque, params.torque_rate_limit, params.control_period,
+                             np.asarray(params.torque_limits, dtype=float))
 
     def _sampled_box(self, G, A, c, shift, u_nom, u, hold, limits, dq, damping):
         """OSQP with the torque box on the hold condition G(u + shift) <= 0 (its tangent
@@ -542,6 +636,61 @@ class EnergyFilter:
         if boxed is None:
             return max_braking_torque(dq, limits), status
         return boxed, status
+
+    def _rate_limited(self, state, u, status, condition_at_u, hold_energy, u_nom, params,
+                      hold, limits, stamp, tau_ext, gravity):
+        """The condition for a torque-rate-limited robot (``torque_rate_limit`` r [Nm/s]):
+
+        the command acts as the robot applies it, within r*dt of the torque applied before
+        (AppliedTorque), and braking cannot start at once: a joint torque u_i pushing along
+        dq_i keeps adding energy while the limit ramps it to zero, the reserve
+        R(u) = sum_i |dq_i| max(0, sign(dq_i) u_i)^2 / (2 r) [J] (dq held over the ramp; the
+        sum of the joints' powers, max(0, dq.u)^2 / (2 r ||dq||_1), was measured too
+        optimistic: the filter's later corrections are least ones, not full braking ramps,
+        README). The barrier is
+        h_r = K_max - K - R(a), a the applied torque, and its discrete-time condition
+        h_r(k+1) >= (1 - gamma dt) h_r(k) reads
+        G(u + shift) + gamma R(a_prev) + (R(u) - R(a_prev)) / dt <= 0, G the hold
+        condition (convex; R is convex), solved on the rate box (OSQP on tangent planes,
+        stacked_qp); where no torque of the box meets it, the box torque making it
+        smallest. Returns (u, status, condition at u, hold energy)."""
+        period, rate = params.control_period, params.torque_rate_limit
+        lower, upper = self.applied.box(rate, period, limits, stamp)
+        G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
+        shift = torque_shift(u_nom, tau_ext, gravity)
+        sign, speed = np.sign(state.dq), np.abs(state.dq)
+        previous = self.applied.torque if self.applied.torque is not None else \
+            np.zeros_like(u)
+
+        def reserve(v):
+            pushing = np.maximum(sign * v, 0.0)
+            return float(speed @ (pushing * pushing)) / (2.0 * rate)
+
+        reserve_now = reserve(previous)
+
+        def G_rate(v):
+            return G(v + shift) + params.gamma * reserve_now + \
+                (reserve(v) - reserve_now) / period
+
+        def grad_rate(v):
+            return hold * (A @ (v + shift)) + c + speed * sign * np.maximum(sign * v, 0.0) / (
+                rate * period)
+
+        if G_rate(np.clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
+            return u, status, condition_at_u, hold_energy
+        boxed, status = self.stacked_qp([], G_rate, grad_rate, u_nom, u, upper,
+                                        state.mass @ state.dq, lower)
+        if boxed is None:  # the box torque that makes the condition smallest
+            if self._box_qp is None:
+                self._box_qp = OsqpBoxQP(self.model.dof)
+            # the reserve's quadratic on the joints that push now
+            pushing = (sign * previous > 0.0).astype(float)
+            P = hold * A + np.diag(speed * pushing / (rate * period))
+            boxed = self._box_qp.solve(P, hold * (A @ shift) + c, lower, upper)
+            if boxed is None:
+                boxed = max_braking_torque(state.dq, upper, lower)
+        w = boxed + shift
+        return boxed, status, G_rate(boxed), 0.5 * hold * float(w @ A @ w)
 
     def _sampled_state(self, q, dq, mass, stamp, params, tau_ext) -> SampledState:
         """The state the condition is imposed at, with its model terms: the measured one,
@@ -573,7 +722,11 @@ class EnergyFilter:
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity)
         u, status = sol.torque, sol.status
         condition_at_u, hold_energy = sol.condition, sol.hold_energy
-        if status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
+        if params.torque_rate_limit > 0.0:
+            u, status, condition_at_u, hold_energy = self._rate_limited(
+                state, u, status, condition_at_u, hold_energy, u_nom, params, hold, limits,
+                stamp, tau_ext, gravity)
+        elif status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
             G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
             shift = torque_shift(u_nom, tau_ext, gravity)
             u, status = self._sampled_box(G, A, c, shift, u_nom, u, hold, limits, state.dq,
@@ -666,7 +819,8 @@ class EnergyFilter:
             contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
             contact_energy_limit=rows[k].limit)
 
-    def stacked_qp(self, rows, G_total, grad_total, u_nom, start, limits, damping):
+    def stacked_qp(self, rows, G_total, grad_total, u_nom, start, limits, damping,
+                   lower=None):
         """OSQP with the contact rows, the box, and the total condition G <= 0 by its tangent
         plane at ``start`` (the total condition's own answer: exact for the linear,
         continuous-time G). The hold's curvature can leave G slightly positive at OSQP's
@@ -674,7 +828,8 @@ class EnergyFilter:
         which lowers the total energy and every contact row's energy rate at once, to
         G = 0 (G is a quadratic along it: the root in closed form). Returns (u, 'active'),
         or (None, status) when OSQP finds no answer ('infeasible') or the step leaves the
-        box ('solver_failed')."""
+        box ('solver_failed'). The box is -limits <= u <= limits, or lower <= u <= limits."""
+        lower = -limits if lower is None else lower
         m = len(rows)
         qp = self._stack_qps.get(m)
         if qp is None:
@@ -684,9 +839,9 @@ class EnergyFilter:
         if m:
             qp.set_extra_constraints(np.array([r.r for r in rows]),
                                      np.array([r.b if r.live else np.inf for r in rows]))
-        point = np.clip(start, -limits, limits)
+        point = np.clip(start, lower, limits)
         grad = grad_total(point)
-        u = qp.solve(grad, u_nom, float(grad @ point) - G_total(point), limits)
+        u = qp.solve(grad, u_nom, float(grad @ point) - G_total(point), limits, lower)
         if u is None:
             return None, "infeasible"
         excess = G_total(u)
@@ -706,7 +861,8 @@ class EnergyFilter:
         else:
             mu = excess / slope
         u = u - mu * d
-        if np.any(np.abs(u) > limits + CONSTRAINT_TOLERANCE) or \
+        if np.any(u > limits + CONSTRAINT_TOLERANCE) or \
+                np.any(u < lower - CONSTRAINT_TOLERANCE) or \
                 G_total(u) > CONSTRAINT_TOLERANCE or not all(r.holds(u) for r in rows):
             return None, "solver_failed"
         return u, "active"

@@ -79,13 +79,24 @@ def _contact_points(recorded: dict, frames, limits, regions, reduced_mass):
                           bool(source.get("contact_reduced_mass") or False))
 
 
+def _recorded_rate_limit(recorded: dict) -> float:
+    """The torque-rate limit [Nm/s] the recorded filter held its condition for (0 = none):
+    the node's rate_limit_condition with robot_torque_rate_limit, or a refiltered bag's."""
+    if "rate_limit_condition" in recorded:
+        return float(recorded.get("robot_torque_rate_limit", 1000.0)) \
+            if recorded["rate_limit_condition"] else 0.0
+    return float(recorded.get("torque_rate_limit", 0.0))
+
+
 def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=None,
-             command_delay=None, hold_condition=None, plot: bool = True,
+             command_delay=None, hold_condition=None, torque_rate_limit=None,
+             plot: bool = True,
              contact_frames=None, contact_energy_limits=None, contact_body_regions=None,
              contact_reduced_mass=None) -> dict:
     """Re-run the filter on a bag; parameters not given are the recording's (a recording
     older than the compensation ran without it). ``command_delay`` [s]: replay as if the
-    commands acted that late (the predictor's horizon); ``hold_condition``: on or off. An
+    commands acted that late (the predictor's horizon); ``hold_condition``: on or off;
+    ``torque_rate_limit`` [Nm/s]: the robot's rate limit the condition holds for. An
     ``out`` that is neither ``.csv`` nor ``.mcap`` gets ``.mcap`` appended, so that standard
     readers recognise the file. ``contact_*``: the filter node's contact parameters; any
     one given replaces the recording's contact configuration (frames needed); the
@@ -113,6 +124,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         hold_condition=bool(hold_condition if hold_condition is not None
                             else recorded.get("hold_condition", False)),
         control_period=float(recorded.get("control_period", base.control_period)),
+        torque_rate_limit=float(torque_rate_limit if torque_rate_limit is not None
+                                else _recorded_rate_limit(recorded)),
         contact_points=_contact_points(recorded, contact_frames, contact_energy_limits,
                                        contact_body_regions, contact_reduced_mass),
         contact_torque_uncertainty=tuple(recorded.get("contact_torque_uncertainty",
@@ -199,12 +212,14 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
                 "solver": params.solver, "interaction_aware": params.interaction_aware,
                 "command_delay": params.command_delay,
-                "hold_condition": params.hold_condition})
+                "hold_condition": params.hold_condition,
+                "torque_rate_limit": params.torque_rate_limit})
             writer.add_metadata("kecbf_filter", {
                 "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
                 "interaction_aware": params.interaction_aware,
                 "command_delay": params.command_delay, "hold_condition": params.hold_condition,
                 "control_period": params.control_period,
+                "torque_rate_limit": params.torque_rate_limit,
                 "torque_limits": list(params.torque_limits),
                 "velocity_rate_limit": list(params.velocity_rate_limit),
                 **contact_metadata(params)})
@@ -213,6 +228,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
         "interaction_aware": params.interaction_aware,
         "command_delay": params.command_delay, "hold_condition": params.hold_condition,
+        "torque_rate_limit": params.torque_rate_limit,
         "max_abs_diff_to_recorded_Nm": max(diffs) if diffs else None,
         "max_kinetic_energy_J": max((r.kinetic_energy for _, r in rows), default=None),
         "max_safety_power_W": max((r.safety_power for _, r in rows), default=None),

@@ -102,7 +102,11 @@ PARAMETERS = (
     Param("robot_command_cutoff", PANDA_COMMAND_CUTOFF, "the robot's command low-pass, for "
           "the delay estimate (FCI: 100; the sim's ideal plant: 0 = none) [Hz]", low=0.0),
     Param("robot_torque_rate_limit", PANDA_TORQUE_RATE_LIMIT, "the robot's torque-rate "
-          "limit, for the delay estimate; 0 = none [Nm/s]", low=0.0),
+          "limit, for the delay estimate and rate_limit_condition; 0 = none [Nm/s]",
+          low=0.0),
+    Param("rate_limit_condition", False, "the condition holds for the torque as the robot "
+          "applies it, rate-limited, and counts what a pushing torque adds while the limit "
+          "ramps it down (its low-pass is not modelled)", live=True),
     Param("nominal_msg_type", "JointState", "type of kecbf/nominal_torque (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
@@ -206,6 +210,8 @@ class SafetyFilterNode(Node):
             gravity_compensated=self._gravity_compensated,
             command_delay=float(v["command_delay"]), hold_condition=bool(v["hold_condition"]),
             control_period=float(v["control_period"]),
+            torque_rate_limit=float(v["robot_torque_rate_limit"])
+            if v["rate_limit_condition"] else 0.0,
             contact_points=contact_points(
                 list(v["contact_frames"]), [float(x) for x in v["contact_energy_limits"]],
                 list(v["contact_body_regions"]), bool(v["contact_reduced_mass"])),
@@ -396,7 +402,7 @@ class SafetyFilterNode(Node):
         self._fault = ("ERROR", "stale joint state: publishing zero torque")
         stamp_ns = self.get_clock().now().nanoseconds
         self._publish(stamp_ns, np.zeros(self.dof))
-        self.filter.history.add(stamp_ns * 1e-9, np.zeros(self.dof))  # it acts too
+        self.filter.record_command(stamp_ns * 1e-9, np.zeros(self.dof))  # it acts too
         state = self.inputs.state
         energy = self.model.kinetic_energy(state.q, state.dq)
         self.status_pub.publish(self._status_writer.fill(
