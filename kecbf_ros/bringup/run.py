@@ -717,9 +717,11 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
 
 
 STACK_NODES = ("franka_sim", "impedance_controller", "kecbf_filter")
-# [s] Fast DDS announces a participant a few times at start, then every 3 s: a participant
-# whose first announcements were lost (a loaded machine) is seen within this long
-DISCOVERY_PERIOD = 3.5
+# [s] how long the bringup's own participant looks for another stack before its sim starts:
+# Fast DDS announces a participant five times 100 ms apart at start (then every 3 s), and
+# this covers that burst with room; a stack seen later is caught during the run (a second
+# sim). Composed runs start in about a second, so a longer wait would cost every one.
+DISCOVERY_PERIOD = 1.5
 
 
 def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 25.0) -> None:
