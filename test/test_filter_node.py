@@ -165,6 +165,23 @@ def test_live_gamma_change_takes_effect_on_the_next_command(harness):
     assert not np.allclose(first, second)
 
 
+def test_the_rate_limit_condition_is_switched_live_with_the_robots_rate(ros_context):
+    """rate_limit_condition on, live: the core holds for robot_torque_rate_limit (set at
+    start); a later live change of another parameter keeps it."""
+    h = Harness(ros_context, {"robot_torque_rate_limit": 500.0})
+    try:
+        assert h.filter.filter.params.torque_rate_limit == 0.0
+        assert h.filter.set_parameters([Parameter("rate_limit_condition", value=True)])[0]\
+            .successful
+        assert h.filter.filter.params.torque_rate_limit == 500.0
+        assert h.filter.set_parameters([Parameter("gamma", value=20.0)])[0].successful
+        assert h.filter.filter.params.torque_rate_limit == 500.0
+        assert h.filter.filter.params.gamma == 20.0
+        assert np.all(np.isfinite(h.step()))
+    finally:
+        h.close()
+
+
 @pytest.mark.parametrize("name, value, reason", [
     ("gamma", 0.0, "parameter 'gamma' = 0.0 rejected: must be in (0, 10000] [1/s]"),
     ("gamma", -3.0, "Parameter gamma out of range"),

@@ -129,6 +129,8 @@ PARAMETERS = (
           high=60.0, above_low=True),
 )
 LIVE = live_names(PARAMETERS)
+# read-only parameters a live change still builds the core's snapshot from
+SNAPSHOT_FIXED = ("robot_torque_rate_limit",)
 TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout", "human_point_timeout")
 
 
@@ -223,7 +225,7 @@ class SafetyFilterNode(Node):
         return tuple(int(float(v[name]) * 1e9) for name in TIMEOUT_PARAMETERS)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        values = {name: self.get_parameter(name).value for name in LIVE}
+        values = {name: self.get_parameter(name).value for name in (*LIVE, *SNAPSHOT_FIXED)}
         try:
             values.update(validate_changes(PARAMETERS, parameters))
             # All-or-nothing: the next step sees either the old or the whole new snapshot
