@@ -621,14 +621,15 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
         now = recorder.counts.get(GROUND_TRUTH, 0) * timestep  # one a step
         while pending and now >= pending[0].at:
             fault = pending.pop(0)
-            known = _publisher_gids(recorder, opts, fault) if fault.kind == "restart" else None
+            known = _publisher_gids(recorder, opts, fault.node) \
+                if fault.kind == "restart" else None
             applied.append(_inject(fault, group, k_max_pub, now, opts))
             if known is not None:
                 applied[-1]["rejoined_at_s"] = None
                 rejoining.append((applied[-1], known))
         for record, known in list(rejoining):
-            new = _publisher_gids(recorder, opts, record) - known
-            if {topic for topic, _ in new} == _publisher_topics(opts, record):
+            new = _publisher_gids(recorder, opts, record["node"]) - known
+            if {topic for topic, _ in new} == _publisher_topics(opts, record["node"]):
                 record["rejoined_at_s"] = now
                 rejoining.remove((record, known))
                 _print(opts, f"  fault: {record['node']} restarted, its publishers seen again "
@@ -672,21 +673,20 @@ def _inject(fault: Fault, group: ProcessGroup, k_max_pub, now: float,
     return {**asdict(fault), "applied_at_s": now}
 
 
-def _publisher_topics(opts: RunOptions, fault) -> set[str]:
-    """The topics whose publishers tell that a restarted ``fault`` node is back."""
-    node = fault.node if isinstance(fault, Fault) else fault["node"]
+def _publisher_topics(opts: RunOptions, node: str) -> set[str]:
+    """The topics whose publishers tell that a restarted node (a SET_NODES name) is back."""
     if node == "controller":
         return {NOMINAL_TORQUE} if opts.filter != "none" else {TORQUE_COMMAND}
     return {TORQUE_COMMAND, STATUS}
 
 
-def _publisher_gids(recorder, opts: RunOptions, fault) -> set[tuple[str, bytes]]:
-    """(topic, endpoint GID) of the publishers of the node of ``fault`` in the recorder's
-    view of the graph. A killed node's entries stay until its DDS lease ends (about 20 s),
-    so a restart is back when every topic has a publisher with a new GID."""
-    node = SET_NODES[fault.node if isinstance(fault, Fault) else fault["node"]]
-    node_name = {"safety_filter": "kecbf_filter"}.get(node, node)
-    return {(topic, bytes(info.endpoint_gid)) for topic in _publisher_topics(opts, fault)
+def _publisher_gids(recorder, opts: RunOptions, node: str) -> set[tuple[str, bytes]]:
+    """(topic, endpoint GID) of the publishers of a node (a SET_NODES name) in the
+    recorder's view of the graph. A killed node's entries stay until its DDS lease ends
+    (about 20 s), so a restart is back when every topic has a publisher with a new GID."""
+    executable = SET_NODES[node]
+    node_name = {"safety_filter": "kecbf_filter"}.get(executable, executable)
+    return {(topic, bytes(info.endpoint_gid)) for topic in _publisher_topics(opts, node)
             for info in recorder.get_publishers_info_by_topic(topic)
             if info.node_name == node_name}
 

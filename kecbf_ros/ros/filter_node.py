@@ -59,7 +59,7 @@ from kecbf_ros.ros.messages import (
     status_values,
     zero_torque_status,
 )
-from kecbf_ros.ros.parameters import Param, declare, live_names, validate_changes
+from kecbf_ros.ros.parameters import Param, declare, validate_changes
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 MSG_TYPES = ("JointState", "Float64MultiArray")
@@ -128,9 +128,6 @@ PARAMETERS = (
           "stamp) is stale: the rows use each point's motion [s]", live=True, low=0.0,
           high=60.0, above_low=True),
 )
-LIVE = live_names(PARAMETERS)
-# read-only parameters a live change still builds the core's snapshot from
-SNAPSHOT_FIXED = ("robot_torque_rate_limit",)
 TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout", "human_point_timeout")
 
 
@@ -225,7 +222,8 @@ class SafetyFilterNode(Node):
         return tuple(int(float(v[name]) * 1e9) for name in TIMEOUT_PARAMETERS)
 
     def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        values = {name: self.get_parameter(name).value for name in (*LIVE, *SNAPSHOT_FIXED)}
+        # every parameter's value (the read-only ones too: the snapshot is built from all)
+        values = {p.name: self.get_parameter(p.name).value for p in PARAMETERS}
         try:
             values.update(validate_changes(PARAMETERS, parameters))
             # All-or-nothing: the next step sees either the old or the whole new snapshot

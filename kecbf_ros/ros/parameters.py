@@ -163,10 +163,6 @@ def validate_changes(table: Sequence[Param], parameters) -> dict:
     return changed
 
 
-def live_names(table: Sequence[Param]) -> tuple[str, ...]:
-    return tuple(p.name for p in table if p.live)
-
-
 def markdown_table(table: Sequence[Param]) -> str:
     """The README's table of these parameters."""
     rows = ["| name | type | default | meaning [unit]; rule | live |", "|---|---|---|---|---|"]
