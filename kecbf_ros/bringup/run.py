@@ -739,14 +739,24 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
         executor.spin_once(timeout_sec=0.1)
 
     deadline = time.monotonic() + grace
-    while (extra := _crowded(recorder, own)) and time.monotonic() < deadline:
+    while (extra := _crowded(recorder, own)) and time.monotonic() < deadline \
+            and not _robot_heard(recorder):
         _raise_if_stopped()
         executor.spin_once(timeout_sec=0.25)
     if extra:
         domain = os.environ.get("ROS_DOMAIN_ID", "0")
+        how = "and its robot's states reached this run's recorder" if _robot_heard(recorder) \
+            else f"for {grace:.0f} s"
         raise RunError(f"another stack is running on ROS_DOMAIN_ID={domain}: {extra} "
-                       f"publish before this run's sim started (for {grace:.0f} s); stop it, "
+                       f"publish before this run's sim started ({how}); stop it, "
                        "or run this one with another ROS_DOMAIN_ID")
+
+
+def _robot_heard(recorder) -> bool:
+    """Before this run's sim steps, a joint state or a ground truth in the recorder is
+    another stack's robot, running: a killed node's lingering entry (the reason for the
+    grace) sends nothing."""
+    return recorder.counts.get(JOINT_STATES, 0) + recorder.counts.get(GROUND_TRUTH, 0) > 0
 
 
 def _crowded(recorder, own: dict[str, int]) -> dict[str, list[str]]:
