@@ -1,6 +1,7 @@
 """The short version of `kecbf experiments` (the full run is a command of its own)."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -8,19 +9,38 @@ import pytest
 
 
 def test_quick_experiments(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "experiments", "--quick",
-                           "--compose", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    results = (tmp_path / "results.md").read_text()
+    # Two halves at once, each on its own ROS domain (lockstep: the results do not depend
+    # on the load), to halve the suite's longest test.
+    domain = int(os.environ["ROS_DOMAIN_ID"])
+    halves = {"a": ([1, 2, 3], domain), "b": ([4, 5], domain % 100 + 101)}
+    procs = {}
+    try:
+        for half, (numbers, half_domain) in halves.items():
+            only = [arg for n in numbers for arg in ("--only", str(n))]
+            with open(tmp_path / f"{half}.log", "w") as log:
+                procs[half] = subprocess.Popen(
+                    [sys.executable, "-m", "kecbf_ros.cli", "experiments", "--quick",
+                     "--compose", *only, "--out", str(tmp_path / half)],
+                    stdout=log, stderr=subprocess.STDOUT,
+                    env={**os.environ, "ROS_DOMAIN_ID": str(half_domain)})
+        for half, proc in procs.items():
+            assert proc.wait(timeout=600) == 0, (tmp_path / f"{half}.log").read_text()
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+    results = (tmp_path / "a" / "results.md").read_text() + \
+        (tmp_path / "b" / "results.md").read_text()
     for section in ("## 1. Step response", "## 2. Contact loss", "## 3. External interaction",
                     "## 4. Kinetic energy error", "## 5. Contact energy"):
         assert section in results
-    for figure in ("exp1_step_response.png", "exp1_torques.png", "exp2_contact_loss.png",
-                   "exp2_snapshots.png", "exp3_interaction.png", "exp4_energy_error.png",
-                   "exp5_contact_energy.png"):
-        assert (tmp_path / figure).stat().st_size > 10_000, figure
-    runs = json.loads((tmp_path / "summaries.json").read_text())
+    for half, figure in (("a", "exp1_step_response.png"), ("a", "exp1_torques.png"),
+                         ("a", "exp2_contact_loss.png"), ("a", "exp2_snapshots.png"),
+                         ("a", "exp3_interaction.png"), ("b", "exp4_energy_error.png"),
+                         ("b", "exp5_contact_energy.png")):
+        assert (tmp_path / half / figure).stat().st_size > 10_000, figure
+    runs = [r for half in halves
+            for r in json.loads((tmp_path / half / "summaries.json").read_text())]
     filtered = [r for r in runs if r["filter"] != "none"]
     # never positive, up to the solvers' tolerance (1e-6 W: the stacked QP's)
     assert all(r["max_safety_power"] <= 1e-6 for r in filtered)
@@ -32,12 +52,13 @@ def test_quick_experiments(tmp_path):
     # interaction-aware beats agnostic under a push
     assert (by_name["exp3_aware"]["time_above_limit_s"]
             < by_name["exp3_agnostic"]["time_above_limit_s"])
-    fits = json.loads((tmp_path / "exp4_fits.json").read_text())
+    fits = json.loads((tmp_path / "b" / "exp4_fits.json").read_text())
     for fit in fits:
         assert abs(fit["ratio"] - 1.0) < 0.05, fit
     # contact energy, recomputed from the bags: every limited point within 2 %, and the
     # contact-limited step arrives sooner than the total-limited one at the same E
-    contact = {r["run"]: r for r in json.loads((tmp_path / "exp5_contact.json").read_text())}
+    contact = {r["run"]: r
+               for r in json.loads((tmp_path / "b" / "exp5_contact.json").read_text())}
     assert contact["exp5_none"]["panda_hand_tcp"]["max_ratio"] > 1.05
     for name in ("exp5_contact", "exp5_two_points"):
         for frame in contact[name]["points"]:
