@@ -12,8 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # lowest first; a module may import from its own layer's folder and from lower layers
 LAYERS = [
-    ("kecbf_ros", "kecbf_ros.errors", "kecbf_ros.contract", "kecbf_ros.paths",
-     "kecbf_ros.environment"),
+    ("kecbf_ros", "kecbf_ros.errors", "kecbf_ros.contract", "kecbf_ros.paths"),
+    ("kecbf_ros.environment",),  # it names config/fastdds.xml, from paths
     ("kecbf_ros.core",),
     ("kecbf_ros.ros", "sim_bridge"),
     ("kecbf_ros.bags",),
@@ -91,7 +91,8 @@ def test_the_math_and_the_plant_import_no_ros(path):
 
 def test_importing_the_filter_math_changes_no_environment():
     env = {k: v for k, v in os.environ.items()
-           if k not in ("MUJOCO_GL", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+           if k not in ("MUJOCO_GL", "ROS_AUTOMATIC_DISCOVERY_RANGE",
+                         "FASTRTPS_DEFAULT_PROFILES_FILE")}
     code = ("import os; before = dict(os.environ); import kecbf_ros.core.energy_filter, "
             "kecbf_ros.ros.filter_node, sim_bridge.panda_sim, kecbf_ros.bags.bagfile; "
             "changed = {k for k in set(before) | set(os.environ) "
