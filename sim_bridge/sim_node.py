@@ -131,6 +131,8 @@ PARAMETERS = (
     Param("duration", 0.0, "stop after this much sim time, 0 = never [s]", low=0.0),
     Param("wait_for_subscribers", 0, "lockstep: joint_states subscribers to wait for before "
           "the first step", low=0, high=100),
+    Param("wait_for_nodes", [], "lockstep: nodes (names) whose joint_states subscriptions "
+          "it waits for too before the first step", element="string"),
     Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
     Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
           "is applied from step k + d", low=0, high=1000),
@@ -416,17 +418,27 @@ class FrankaSimNode(Node):
         self.stats["rate_limited"] += int(info.rate_limited)
         self.stats["watchdog_violations"] = self.watchdog.violations
 
+    def _missing_peers(self, wanted: int, nodes: set[str]) -> str:
+        """What the start still waits for ('' when nothing)."""
+        count = self.count_subscribers(JOINT_STATES)
+        missing = nodes - {i.node_name for i in
+                           self.get_subscriptions_info_by_topic(JOINT_STATES)} \
+            if nodes else set()
+        return ", ".join(([f"{count} of {wanted} joint_states subscribers"]
+                          if count < wanted else [])
+                         + [f"no joint_states subscription of {n}" for n in sorted(missing)])
+
     def wait_for_peers(self, executor) -> None:
         wanted = self._value("wait_for_subscribers")
+        nodes = set(self._value("wait_for_nodes"))
         deadline = time.monotonic() + self._value("start_timeout")
-        while wanted and self.count_subscribers(JOINT_STATES) < wanted:
+        while (wanted or nodes) and (missing := self._missing_peers(wanted, nodes)):
             if time.monotonic() > deadline:
                 self.get_logger().warning(
-                    f"start: only {self.count_subscribers('franka/joint_states')} of {wanted} "
-                    "joint_states subscribers after start_timeout; starting anyway")
+                    f"start: {missing} after start_timeout; starting anyway")
                 break
             executor.spin_once(timeout_sec=0.05)
-        if wanted:  # let the other side finish matching our publishers too
+        if wanted or nodes:  # let the other side finish matching our publishers too
             settle = time.monotonic() + 0.5
             while time.monotonic() < settle:
                 executor.spin_once(timeout_sec=0.05)

@@ -74,3 +74,29 @@ def test_lockstep_without_commands_counts_missed_steps(ros_context):
     assert sim.watchdog.violated is False  # never had a command: waiting, not violated
     executor.shutdown()
     sim.destroy_node()
+
+
+def test_the_sim_waits_for_the_named_nodes_subscriptions(ros_context):
+    """`wait_for_nodes`: another node's joint-state subscription does not start the sim;
+    the named node's does (the bringup's gate: its recorder subscribes last)."""
+    sim = make_sim(ros_context, mode="lockstep", duration=0.01, wait_for_subscribers=1,
+                   wait_for_nodes=["gatekeeper"], start_timeout=2.0, lockstep_timeout=0.01)
+    other = Node("bystander", context=ros_context)
+    other.create_subscription(JointState, "franka/joint_states", lambda _: None, CONTROL_QOS)
+    executor = make_executor(ros_context)
+    executor.add_node(sim)
+    executor.add_node(other)
+    deadline = time.monotonic() + 5.0
+    while sim.count_subscribers("franka/joint_states") < 1 and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    assert "no joint_states subscription of gatekeeper" in sim._missing_peers(1, {"gatekeeper"})
+    gate = Node("gatekeeper", context=ros_context)
+    gate.create_subscription(JointState, "franka/joint_states", lambda _: None, CONTROL_QOS)
+    executor.add_node(gate)
+    start = time.monotonic()
+    sim.wait_for_peers(executor)
+    assert time.monotonic() - start < 1.5  # its subscription, not start_timeout (2 s)
+    assert sim._missing_peers(1, {"gatekeeper"}) == ""
+    executor.shutdown()
+    for node in (sim, other, gate):
+        node.destroy_node()

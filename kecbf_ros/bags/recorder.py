@@ -54,13 +54,21 @@ def clock_stamp_ns(cdr: bytes) -> int:
     return sec * 1_000_000_000 + nanosec
 
 
+RECORDER_NODE = "kecbf_recorder"
+
+
+def readers_node(recorder_node: str = RECORDER_NODE) -> str:
+    """The name of the node that holds a BagRecorder's subscriptions (its inbox)."""
+    return f"{recorder_node}_inbox"
+
+
 class BagRecorder(Node):
     """Subscribes to topics (given, or all that appear with ``all_topics``) into a bag."""
 
     def __init__(self, path, topics: dict[str, str] | Iterable[str] = (),
                  all_topics: bool = False, compression: str = "zstd",
                  flush_period: float = 1.0, poll_period: float = 0.01,
-                 sim_time: bool = False, node_name: str = "kecbf_recorder", **kwargs):
+                 sim_time: bool = False, node_name: str = RECORDER_NODE, **kwargs):
         super().__init__(node_name, **kwargs)
         self.created_at = time.monotonic()  # [s] since when it takes part in discovery
         self.writer = BagWriter(path, compression=compression)
@@ -75,6 +83,7 @@ class BagRecorder(Node):
         self._last_sequence: dict[str, int] = {}
         # The subscriptions live on a node no executor spins: only poll() takes from them.
         self._inbox = inbox_node(self, "inbox")
+        assert self._inbox.get_name() == readers_node(node_name)
         self.sim_time = sim_time
         self._clock_sub = None
         self._sim_now_ns = 0
@@ -98,6 +107,11 @@ class BagRecorder(Node):
             if (self.all_topics and name not in ("/rosout", "/parameter_events")) or \
                     record_name in self._wanted or name in self._wanted:
                 self._subscribe(record_name, types[0])
+
+    def record(self, topic: str, type_name: str) -> None:
+        """Record one more topic from now on (nothing if it is recorded already)."""
+        if bag_topic_name(topic) not in self._recorded:
+            self._subscribe(topic, type_name)
 
     def _subscribe(self, topic: str, type_name: str) -> None:
         type_name = normalize_type(type_name)

@@ -283,6 +283,8 @@ def uses_sim_time(opts: RunOptions, node: str) -> bool:
 
 def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
     """The ``--ros-args`` of each node of the run."""
+    from kecbf_ros.bags.recorder import readers_node
+
     cfg = config_dir()
 
     def ros_args(params_file: str, params: dict, remaps: dict | None = None) -> list[str]:
@@ -295,8 +297,10 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
 
     spec = opts.spec
     subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
+    # the sim starts with the others and waits for the gate: the start checks' time too
     sim_params = dict(spec.sim, mode=opts.mode, duration=opts.length,
-                      wait_for_subscribers=subscribers,
+                      wait_for_subscribers=subscribers, start_timeout=START_TIMEOUT,
+                      wait_for_nodes=[readers_node()],
                       clock="sim" if opts.mode == "lockstep" else "wall")
     sim_params.setdefault("scenario", "none")
     if opts.scenario == "power_injection":
@@ -521,8 +525,11 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     handlers = {sig: signal.signal(sig, lambda *_: STOP.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     executor = make_executor(context)
-    recorder = BagRecorder(bag_path, RECORDED_TOPICS, context=context,
-                           sim_time=uses_sim_time(opts, "recorder"))
+    # The recorder's joint-state reader comes last, after the start checks: the sim waits
+    # for it before its first step (_open_the_gate).
+    recorder = BagRecorder(bag_path, {t: v for t, v in RECORDED_TOPICS.items()
+                                      if t != JOINT_STATES},
+                           context=context, sim_time=uses_sim_time(opts, "recorder"))
     executor.add_node(recorder)
     group = ProcessGroup(out / "logs")
     wall_start = time.monotonic()
@@ -597,13 +604,16 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
 
 def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions,
                    monitor=None) -> list[dict]:
-    # Controller and filter first, and their publishers seen by the recorder (or the bag
-    # misses the first commands); the sim waits for the subscribers of its joint states.
-    for name in ("impedance_controller", "safety_filter"):
+    # All three start at once: a new process's DDS discovery takes 0 to 3 s here, and the
+    # sim's would otherwise come after the others'. The sim steps only once it sees the
+    # recorder's joint-state reader, created when the controller's and filter's publishers
+    # are seen by the recorder (or the bag misses the first commands) and the start checks
+    # have passed.
+    for name in ("impedance_controller", "safety_filter", "franka_sim"):
         if name in args:
             group.start(name, [sys.executable, "-m", MODULES[name], *args[name]])
     _wait_for_publishers(recorder, executor, opts, group)
-    group.start("franka_sim", [sys.executable, "-m", MODULES["franka_sim"], *args["franka_sim"]])
+    _open_the_gate(recorder)
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
     next_report = next_sample = next_graph_check = time.monotonic() + 2.0
     timestep = opts.timestep  # [s] read once: it parses the sim's config
@@ -691,6 +701,11 @@ def _publisher_gids(recorder, opts: RunOptions, node: str) -> set[tuple[str, byt
             if info.node_name == node_name}
 
 
+# [s] wall time the sim waits for its subscribers: the publishers' (60 s) and the other
+# stack's (25 s) waits and the announcement period, with room
+START_TIMEOUT = 120.0
+
+
 def _expected_publishers(opts: RunOptions) -> list[str]:
     if opts.filter == "none":
         return [TORQUE_COMMAND]
@@ -716,12 +731,20 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
     _refuse_another_stack(recorder, executor, opts)
 
 
+def _open_the_gate(recorder) -> None:
+    """The recorder's joint-state reader, the last of the sim's ``wait_for_subscribers``:
+    with it the sim starts stepping (a new endpoint of known participants matches in about
+    a millisecond here)."""
+    recorder.record(JOINT_STATES, RECORDED_TOPICS[JOINT_STATES])
+
+
 STACK_NODES = ("franka_sim", "impedance_controller", "kecbf_filter")
 # [s] how long the bringup's own participant looks for another stack before its sim starts:
-# Fast DDS announces a participant five times 100 ms apart at start (then every 3 s), and
-# this covers that burst with room; a stack seen later is caught during the run (a second
-# sim). Composed runs start in about a second, so a longer wait would cost every one.
-DISCOVERY_PERIOD = 1.5
+# every kecbf process announces its participant every 200 ms (config/fastdds.xml), so this
+# is five announcements; a stack seen later (one started with another profile announces
+# every 3 s) is caught during the run (a second sim). Every run, composed ones included,
+# pays this once.
+DISCOVERY_PERIOD = 1.0
 
 
 def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 25.0) -> None:
@@ -731,7 +754,7 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
     A killed node stays in discovery until its DDS lease runs out (about 20 s): extra ones
     are given ``grace`` [s] to leave before the run is refused."""
     own = {t: 1 for t in _expected_publishers(opts)}
-    own[JOINT_STATES] = 1 if opts.compose else 0  # composed, the sim node exists
+    own[JOINT_STATES] = 1  # this run's sim, waiting for the gate (seen here or not yet)
     # at least one announcement period of the bringup's own participant before saying no
     settled = recorder.created_at + DISCOVERY_PERIOD
     while time.monotonic() < settled and not _crowded(recorder, own):
@@ -792,6 +815,7 @@ def _run_composed(args, context, executor, recorder, opts: RunOptions) -> list:
                                         use_global_arguments=False)
             executor.add_node(nodes[name])
     _wait_for_publishers(recorder, executor, opts)
+    _open_the_gate(recorder)
     nodes["franka_sim"].run(executor, stop=STOP.is_set)
     _raise_if_stopped()
     return list(nodes.values())
