@@ -258,7 +258,10 @@ class FrankaSimNode(Node):
         self._wrench_msg.header.frame_id = BASE_FRAME
 
         self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, CLOCK, 10)
-        self.state_pub = self.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
+        # Created when the start's wait ends (wait_for_peers): a sim still waiting for its
+        # peers shows no joint-states publisher, so a stack already running on the domain
+        # does not take it for a second robot.
+        self.state_pub = None
         self.wrench_pub = self.create_publisher(WrenchStamped, EXTERNAL_WRENCH,
                                                 CONTROL_QOS)
         self.ext_tau_pub = self.create_publisher(JointState, EXTERNAL_JOINT_TORQUES,
@@ -438,6 +441,8 @@ class FrankaSimNode(Node):
                     f"start: {missing} after start_timeout; starting anyway")
                 break
             executor.spin_once(timeout_sec=0.05)
+        if self.state_pub is None:
+            self.state_pub = self.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
         if wanted or nodes:  # let the other side finish matching our publishers too
             settle = time.monotonic() + 0.5
             while time.monotonic() < settle:

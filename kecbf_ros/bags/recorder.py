@@ -13,6 +13,7 @@ wall clock, so no callback runs per clock tick). A chunk is closed at least ever
 the rest).
 """
 
+import os
 import struct
 import time
 from collections.abc import Iterable
@@ -58,8 +59,10 @@ RECORDER_NODE = "kecbf_recorder"
 
 
 def readers_node(recorder_node: str = RECORDER_NODE) -> str:
-    """The name of the node that holds a BagRecorder's subscriptions (its inbox)."""
-    return f"{recorder_node}_inbox"
+    """The name of the node that holds the subscriptions of a BagRecorder of this process
+    (its inbox): with the process id, so that a sim waiting for it (the bringup's gate)
+    never takes another run's recorder for its own."""
+    return f"{recorder_node}_inbox_{os.getpid()}"
 
 
 class BagRecorder(Node):
@@ -82,7 +85,7 @@ class BagRecorder(Node):
         self.lost: dict[str, int] = {}
         self._last_sequence: dict[str, int] = {}
         # The subscriptions live on a node no executor spins: only poll() takes from them.
-        self._inbox = inbox_node(self, "inbox")
+        self._inbox = inbox_node(self, f"inbox_{os.getpid()}")
         assert self._inbox.get_name() == readers_node(node_name)
         self.sim_time = sim_time
         self._clock_sub = None

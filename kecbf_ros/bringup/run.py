@@ -754,7 +754,8 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
     A killed node stays in discovery until its DDS lease runs out (about 20 s): extra ones
     are given ``grace`` [s] to leave before the run is refused."""
     own = {t: 1 for t in _expected_publishers(opts)}
-    own[JOINT_STATES] = 1  # this run's sim, waiting for the gate (seen here or not yet)
+    # this run's sim publishes its joint states only once the gate is open: none yet
+    own[JOINT_STATES] = 0
     # at least one announcement period of the bringup's own participant before saying no
     settled = recorder.created_at + DISCOVERY_PERIOD
     while time.monotonic() < settled and not _crowded(recorder, own):
