@@ -249,7 +249,9 @@ def test_refilter_with_the_rate_limit_condition_records_it(tmp_path):
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
     assert result["torque_rate_limit"] == 1000.0
-    assert recorded_parameters(BagReader(tmp_path / "rate.mcap"))["torque_rate_limit"] == 1000.0
+    recorded = recorded_parameters(BagReader(tmp_path / "rate.mcap"))
+    assert recorded["rate_limit_condition"] is True
+    assert recorded["robot_torque_rate_limit"] == 1000.0
     plain = refilter(SAMPLE, tmp_path / "plain.mcap", gamma=50, k_max=0.3, plot=False)
     assert result["max_abs_diff_to_recorded_Nm"] > plain["max_abs_diff_to_recorded_Nm"]
 

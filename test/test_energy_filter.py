@@ -198,3 +198,21 @@ def test_velocity_rate_limiter():
     np.testing.assert_allclose(limiter(np.array([1.0, 1.0]), 0.002), [0.02, 1.0])
     # a stamp that does not advance restarts from the raw value
     np.testing.assert_allclose(limiter(np.array([1.0, 1.0]), 0.002), [1.0, 1.0])
+
+
+def test_node_parameters_map_to_filter_params_with_every_compensation_off_when_absent():
+    """The one mapping of the filter node and of `kecbf refilter`: the node's names, the
+    rate limit only with rate_limit_condition, and an old bag's absent names as off."""
+    old_bag = FilterParams.from_node_parameters({"gamma": 5, "k_max": 0.5})
+    assert old_bag == FilterParams(gamma=5.0, k_max=0.5)
+    assert not old_bag.sampled  # the paper's filter
+    node = FilterParams.from_node_parameters({
+        "hold_condition": True, "command_delay": 0.002, "rate_limit_condition": True,
+        "robot_torque_rate_limit": 800, "contact_frames": ["panda_hand_tcp"],
+        "contact_body_regions": ["hand"], "contact_energy_limits": []}).validate()
+    assert node.torque_rate_limit == 800.0 and node.hold_condition
+    assert node.command_delay == 0.002
+    assert [(p.frame, p.region) for p in node.contact_points] == [("panda_hand_tcp", "hand")]
+    off = FilterParams.from_node_parameters({"rate_limit_condition": False,
+                                             "robot_torque_rate_limit": 800})
+    assert off.torque_rate_limit == 0.0

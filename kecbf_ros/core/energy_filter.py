@@ -34,6 +34,7 @@ from kecbf_ros.contract import (
     CONTROL_PERIOD,
     PANDA_JOINT_FRICTION,
     PANDA_TORQUE_LIMITS,
+    PANDA_TORQUE_RATE_LIMIT,
     PANDA_VELOCITY_RATE_LIMITS,
 )
 from kecbf_ros.core.contact_energy import (
@@ -43,6 +44,7 @@ from kecbf_ros.core.contact_energy import (
     contact_row,
     project_onto_row,
 )
+from kecbf_ros.core.contact_energy import contact_points as contact_points_of
 from kecbf_ros.core.sampled import (
     CommandHistory,
     SampledState,
@@ -132,6 +134,39 @@ class FilterParams:
                 raise InvalidParameter("contact_points", point, "ContactPoints with a "
                                        "limit >= 0 [J] and a human mass > 0 [kg] or None")
         return self
+
+    @classmethod
+    def from_node_parameters(cls, values: dict) -> "FilterParams":
+        """The filter node's parameters (its names: ``rate_limit_condition`` with
+        ``robot_torque_rate_limit`` [Nm/s] give ``torque_rate_limit``; the contact_* ones
+        give ``contact_points``) as FilterParams, not yet validated. A name absent takes
+        the default here, which for every compensation is off: a bag recorded before one
+        existed ran without it. The one mapping of the node and of ``kecbf refilter``."""
+        base = cls()
+        get = values.get
+        rate_limit = float(get("robot_torque_rate_limit", PANDA_TORQUE_RATE_LIMIT)) \
+            if get("rate_limit_condition", False) else 0.0
+        return cls(
+            gamma=float(get("gamma", base.gamma)), k_max=float(get("k_max", base.k_max)),
+            enabled=bool(get("enabled", base.enabled)),
+            interaction_aware=bool(get("interaction_aware", base.interaction_aware)),
+            solver=str(get("solver", base.solver)),
+            torque_limits=tuple(float(x) for x in get("torque_limits", base.torque_limits)),
+            velocity_rate_limit=tuple(float(x) for x in get("velocity_rate_limit",
+                                                             base.velocity_rate_limit)),
+            gravity_compensated=bool(get("gravity_compensated", base.gravity_compensated)),
+            command_delay=float(get("command_delay", base.command_delay)),
+            hold_condition=bool(get("hold_condition", base.hold_condition)),
+            control_period=float(get("control_period", base.control_period)),
+            torque_rate_limit=rate_limit,
+            contact_points=contact_points_of(
+                list(get("contact_frames") or []),
+                [float(x) for x in get("contact_energy_limits") or []],
+                list(get("contact_body_regions") or []),
+                bool(get("contact_reduced_mass", False))),
+            contact_torque_uncertainty=tuple(float(x) for x in get(
+                "contact_torque_uncertainty", base.contact_torque_uncertainty)),
+        )
 
     def with_changes(self, **changes) -> "FilterParams":
         return replace(self, **changes)

@@ -21,11 +21,12 @@ from kecbf_ros.contract import (
     JOINT_STATES,
     NOMINAL_TORQUE,
     PANDA_JOINTS,
+    PANDA_TORQUE_RATE_LIMIT,
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
-from kecbf_ros.core.contact_energy import contact_points, energy_ratio
+from kecbf_ros.core.contact_energy import energy_ratio
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import BagError
@@ -67,25 +68,20 @@ def contact_metadata(params: FilterParams) -> dict:
             "contact_body_regions": []}
 
 
-def _contact_points(recorded: dict, frames, limits, regions, reduced_mass):
-    """The run's contact points, or those given (any one given replaces them all)."""
-    given = (frames, limits, regions, reduced_mass)
-    source = dict(zip(("contact_frames", "contact_energy_limits", "contact_body_regions",
-                       "contact_reduced_mass"), given, strict=True)) \
-        if any(x is not None for x in given) else recorded
-    return contact_points(list(source.get("contact_frames") or []),
-                          [float(x) for x in source.get("contact_energy_limits") or []],
-                          list(source.get("contact_body_regions") or []),
-                          bool(source.get("contact_reduced_mass") or False))
-
-
-def _recorded_rate_limit(recorded: dict) -> float:
-    """The torque-rate limit [Nm/s] the recorded filter held its condition for (0 = none):
-    the node's rate_limit_condition with robot_torque_rate_limit, or a refiltered bag's."""
-    if "rate_limit_condition" in recorded:
-        return float(recorded.get("robot_torque_rate_limit", 1000.0)) \
-            if recorded["rate_limit_condition"] else 0.0
-    return float(recorded.get("torque_rate_limit", 0.0))
+def _as_node_parameters(recorded: dict, frames, limits, regions, reduced_mass) -> dict:
+    """The recording's filter parameters under the node's names (a refiltered bag's
+    ``torque_rate_limit`` [Nm/s] read back as rate_limit_condition with
+    robot_torque_rate_limit); contact parameters given replace all of the recording's."""
+    values = dict(recorded)
+    if "torque_rate_limit" in values and "rate_limit_condition" not in values:
+        rate = float(values.pop("torque_rate_limit"))
+        values.update(rate_limit_condition=rate > 0.0, robot_torque_rate_limit=rate)
+    given = dict(zip(("contact_frames", "contact_energy_limits", "contact_body_regions",
+                      "contact_reduced_mass"), (frames, limits, regions, reduced_mass),
+                     strict=True))
+    if any(x is not None for x in given.values()):
+        values.update(given)
+    return values
 
 
 def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=None,
@@ -107,30 +103,16 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         if needed not in topics:
             raise BagError(f"{bag} has no {needed} (it has {sorted(topics)})")
     recorded = recorded_parameters(reader)
-    base = FilterParams()
-    params = FilterParams(
-        gamma=float(gamma if gamma is not None else recorded.get("gamma", base.gamma)),
-        k_max=float(k_max if k_max is not None else recorded.get("k_max", base.k_max)),
-        enabled=bool(recorded.get("enabled", True)),
-        interaction_aware=bool(interaction_aware if interaction_aware is not None
-                               else recorded.get("interaction_aware", False)),
-        solver=str(solver or recorded.get("solver", base.solver)),
-        torque_limits=tuple(recorded.get("torque_limits", base.torque_limits)),
-        velocity_rate_limit=tuple(recorded.get("velocity_rate_limit",
-                                               base.velocity_rate_limit)),
-        gravity_compensated=bool(recorded.get("gravity_compensated", True)),
-        command_delay=float(command_delay if command_delay is not None
-                            else recorded.get("command_delay", 0.0)),
-        hold_condition=bool(hold_condition if hold_condition is not None
-                            else recorded.get("hold_condition", False)),
-        control_period=float(recorded.get("control_period", base.control_period)),
-        torque_rate_limit=float(torque_rate_limit if torque_rate_limit is not None
-                                else _recorded_rate_limit(recorded)),
-        contact_points=_contact_points(recorded, contact_frames, contact_energy_limits,
-                                       contact_body_regions, contact_reduced_mass),
-        contact_torque_uncertainty=tuple(recorded.get("contact_torque_uncertainty",
-                                                      base.contact_torque_uncertainty)),
-    ).validate()
+    values = _as_node_parameters(recorded, contact_frames, contact_energy_limits,
+                                 contact_body_regions, contact_reduced_mass)
+    given = dict(gamma=gamma, k_max=k_max, solver=solver or None,
+                 interaction_aware=interaction_aware, command_delay=command_delay,
+                 hold_condition=hold_condition)
+    values.update({k: v for k, v in given.items() if v is not None})
+    if torque_rate_limit is not None:
+        values.update(rate_limit_condition=torque_rate_limit > 0.0,
+                      robot_torque_rate_limit=torque_rate_limit)
+    params = FilterParams.from_node_parameters(values).validate()
     external_input = recorded.get("external_input", "wrench")
     fresh_ns = int(float(recorded.get("state_timeout", 0.01)) * 1e9)  # as the node
     human_timeout_ns = int(float(recorded.get("human_point_timeout", 0.5)) * 1e9)
@@ -219,7 +201,9 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 "interaction_aware": params.interaction_aware,
                 "command_delay": params.command_delay, "hold_condition": params.hold_condition,
                 "control_period": params.control_period,
-                "torque_rate_limit": params.torque_rate_limit,
+                # the node's names, as a run's bag (read back by from_node_parameters)
+                "rate_limit_condition": params.torque_rate_limit > 0.0,
+                "robot_torque_rate_limit": params.torque_rate_limit or PANDA_TORQUE_RATE_LIMIT,
                 "torque_limits": list(params.torque_limits),
                 "velocity_rate_limit": list(params.velocity_rate_limit),
                 **contact_metadata(params)})

@@ -40,7 +40,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
-from kecbf_ros.core.contact_energy import ISO_TS_15066_REGIONS, contact_points
+from kecbf_ros.core.contact_energy import ISO_TS_15066_REGIONS
 from kecbf_ros.core.delay_estimate import CommandDelayEstimator
 from kecbf_ros.core.energy_filter import SOLVERS, EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
@@ -201,21 +201,9 @@ class SafetyFilterNode(Node):
 
     # --- parameters -----------------------------------------------------------------
     def _params_from(self, v: dict) -> FilterParams:
-        return FilterParams(
-            gamma=float(v["gamma"]), k_max=float(v["k_max"]), enabled=bool(v["enabled"]),
-            interaction_aware=bool(v["interaction_aware"]), solver=str(v["solver"]),
-            torque_limits=tuple(float(x) for x in v["torque_limits"]),
-            velocity_rate_limit=tuple(float(x) for x in v["velocity_rate_limit"]),
-            gravity_compensated=self._gravity_compensated,
-            command_delay=float(v["command_delay"]), hold_condition=bool(v["hold_condition"]),
-            control_period=float(v["control_period"]),
-            torque_rate_limit=float(v["robot_torque_rate_limit"])
-            if v["rate_limit_condition"] else 0.0,
-            contact_points=contact_points(
-                list(v["contact_frames"]), [float(x) for x in v["contact_energy_limits"]],
-                list(v["contact_body_regions"]), bool(v["contact_reduced_mass"])),
-            contact_torque_uncertainty=tuple(float(x) for x in v["contact_torque_uncertainty"]),
-        ).validate(self.dof)
+        # gravity compensation is the node's (its model's), not a parameter
+        return FilterParams.from_node_parameters(
+            {**v, "gravity_compensated": self._gravity_compensated}).validate(self.dof)
 
     @staticmethod
     def _timeouts_ns(v: dict) -> tuple[int, int, int]:
