@@ -141,6 +141,16 @@ def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
     assert step_peak("ideal", 0, modelled, alpha=1.0, steps=3500) <= 0.3 * 1.001
 
 
+def test_the_rate_limit_condition_costs_no_speed_where_nothing_needs_it():
+    """Ideal plant, the default setpoint filter, K_max 1 J, gamma 10: the reserve never
+    binds, the peak is the plain hold condition's (a reserve per joint held it at 0.76 J)."""
+    base = dict(gamma=10.0, k_max=1.0, velocity_rate_limit=NO_LIMITER, hold_condition=True)
+    plain = step_peak("ideal", 0, FilterParams(**base), steps=1500)
+    limited = step_peak("ideal", 0, FilterParams(**base, torque_rate_limit=1000.0), steps=1500)
+    assert plain > 0.99
+    assert limited == pytest.approx(plain, rel=1e-3)
+
+
 def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_model):
     """Random states and nominal torques after a random applied torque: the command is
     within the rate box (1 Nm of the torque applied before) whenever the plain condition's

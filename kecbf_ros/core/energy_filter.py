@@ -66,6 +66,13 @@ ZERO_VELOCITY = 1e-9
 STACK_EPS, STACK_MAX_ITER, STACK_CHECK = 1e-6, 2000, 5
 # Slack [W] allowed on Psi(u) >= 0 when checking a numerical solver's answer.
 CONSTRAINT_TOLERANCE = 1e-6
+# The fraction of the fastest power ramp (every joint's torque against its velocity at the
+# robot's rate limit, r ||dq||_1) that the rate-limit reserve counts on: the filter's
+# corrections are least ones, not full braking ramps, the velocities change meanwhile, and
+# the nominal may keep pushing. Measured (README, "A rate-limited robot"): 0.5 and 0.25
+# still overshoot at K_max 0.3 J, gamma 50 (1.127 and 1.055 x K_max), 0.1 holds every case
+# of the sweep on both plants, 0.05 starts to slow the arm (0.83 x K_max at gamma 10).
+RATE_RESERVE_FRACTION = 0.1
 
 
 @dataclass(frozen=True)
@@ -459,7 +466,8 @@ class OsqpBoxQP:
     """``min 1/2 u^T P u + q^T u`` over the box ``lower <= u <= upper`` (P dense, symmetric
     positive semi-definite, shape (n, n)): the torque of a box that makes a convex
     quadratic condition smallest. Built once, updated in place (compiled calls, as
-    OsqpEnergyQP)."""
+    OsqpEnergyQP). No polishing: OSQP prints a line to stdout whenever a polish finds no
+    active set (an interior minimiser, common here), and the answer is clipped to the box."""
 
     def __init__(self, dof: int):
         self.dof = dof
@@ -469,7 +477,7 @@ class OsqpBoxQP:
         wrapper = osqp.OSQP()
         wrapper.setup(P=upper_triangle, q=np.zeros(dof), A=sp.csc_matrix(sp.eye(dof)),
                       l=-np.ones(dof), u=np.ones(dof), eps_abs=1e-9, eps_rel=1e-9,
-                      max_iter=4000, polishing=True, verbose=False)
+                      max_iter=4000, polishing=False, verbose=False)
         self._wrapper, self._solver = wrapper, wrapper._solver
 
     def solve(self, P: np.ndarray, q: np.ndarray, lower: np.ndarray,
@@ -677,29 +685,33 @@ class EnergyFilter:
         """The condition for a torque-rate-limited robot (``torque_rate_limit`` r [Nm/s]):
 
         the command acts as the robot applies it, within r*dt of the torque applied before
-        (AppliedTorque), and braking cannot start at once: a joint torque u_i pushing along
-        dq_i keeps adding energy while the limit ramps it to zero, the reserve
-        R(u) = sum_i |dq_i| max(0, sign(dq_i) u_i)^2 / (2 r) [J] (dq held over the ramp; the
-        sum of the joints' powers, max(0, dq.u)^2 / (2 r ||dq||_1), was measured too
-        optimistic: the filter's later corrections are least ones, not full braking ramps,
-        README). The barrier is
-        h_r = K_max - K - R(a), a the applied torque, and its discrete-time condition
-        h_r(k+1) >= (1 - gamma dt) h_r(k) reads
+        (AppliedTorque), and braking cannot start at once: while the limit ramps a torque
+        whose power P = dq.u is positive down, it keeps adding energy. At the fastest ramp
+        (each joint's torque moving against its velocity at r) P falls at r ||dq||_1, and
+        P^2 / (2 r ||dq||_1) is added; the reserve counts on a fraction beta of that ramp,
+        R(u) = max(0, dq.u)^2 / (2 beta r ||dq||_1) [J] (RATE_RESERVE_FRACTION; dq held
+        over the ramp). The barrier is h_r = K_max - K - R(a), a the applied torque, and
+        its discrete-time condition h_r(k+1) >= (1 - gamma dt) h_r(k) reads
         G(u + shift) + gamma R(a_prev) + (R(u) - R(a_prev)) / dt <= 0, G the hold
         condition (convex; R is convex), solved on the rate box (OSQP on tangent planes,
         stacked_qp); where no torque of the box meets it, the box torque making it
-        smallest. Returns (u, status, condition at u, hold energy)."""
+        smallest. (A reserve per joint, sum_i |dq_i| max(0, sign(dq_i) u_i)^2 / (2 r), held
+        every case too but slowed the arm: 0.758 J instead of 0.998 at K_max 1 J,
+        gamma 10; README.) Returns (u, status, the condition imposed at the applied torque,
+        hold energy, the plain condition G there: the safety power's)."""
         period, rate = params.control_period, params.torque_rate_limit
         lower, upper = self.applied.box(rate, period, limits, stamp)
         G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
         shift = torque_shift(u_nom, tau_ext, gravity)
-        sign, speed = np.sign(state.dq), np.abs(state.dq)
+        dq = state.dq
+        # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
+        ramp = RATE_RESERVE_FRACTION * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
         previous = self.applied.torque if self.applied.torque is not None else \
             np.zeros_like(u)
 
         def reserve(v):
-            pushing = np.maximum(sign * v, 0.0)
-            return float(speed @ (pushing * pushing)) / (2.0 * rate)
+            power = max(0.0, float(dq @ v))
+            return power * power / (2.0 * ramp)
 
         reserve_now = reserve(previous)
 
@@ -708,24 +720,25 @@ class EnergyFilter:
                 (reserve(v) - reserve_now) / period
 
         def grad_rate(v):
-            return hold * (A @ (v + shift)) + c + speed * sign * np.maximum(sign * v, 0.0) / (
-                rate * period)
+            return hold * (A @ (v + shift)) + c + dq * (max(0.0, float(dq @ v)) /
+                                                        (ramp * period))
 
         if G_rate(np.clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
-            return u, status, condition_at_u, hold_energy
+            return u, status, condition_at_u, hold_energy, condition_at_u
         boxed, status = self.stacked_qp([], G_rate, grad_rate, u_nom, u, upper,
                                         state.mass @ state.dq, lower)
         if boxed is None:  # the box torque that makes the condition smallest
             if self._box_qp is None:
                 self._box_qp = OsqpBoxQP(self.model.dof)
-            # the reserve's quadratic on the joints that push now
-            pushing = (sign * previous > 0.0).astype(float)
-            P = hold * A + np.diag(speed * pushing / (rate * period))
+            # the reserve's quadratic, where the power of the torque applied now is positive
+            P = hold * A + (np.outer(dq, dq) / (ramp * period)
+                            if float(dq @ previous) > 0.0 else 0.0)
             boxed = self._box_qp.solve(P, hold * (A @ shift) + c, lower, upper)
             if boxed is None:
                 boxed = max_braking_torque(state.dq, upper, lower)
-        w = boxed + shift
-        return boxed, status, G_rate(boxed), 0.5 * hold * float(w @ A @ w)
+        applied = np.clip(boxed, lower, upper)
+        w = applied + shift
+        return boxed, status, G_rate(applied), 0.5 * hold * float(w @ A @ w), G(w)
 
     def _sampled_state(self, q, dq, mass, stamp, params, tau_ext) -> SampledState:
         """The state the condition is imposed at, with its model terms: the measured one,
@@ -757,8 +770,10 @@ class EnergyFilter:
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity)
         u, status = sol.torque, sol.status
         condition_at_u, hold_energy = sol.condition, sol.hold_energy
+        # the plain condition at u (the safety power's), and the one imposed (psi's)
+        plain_at_u = condition_at_u
         if params.torque_rate_limit > 0.0:
-            u, status, condition_at_u, hold_energy = self._rate_limited(
+            u, status, condition_at_u, hold_energy, plain_at_u = self._rate_limited(
                 state, u, status, condition_at_u, hold_energy, u_nom, params, hold, limits,
                 stamp, tau_ext, gravity)
         elif status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
@@ -779,7 +794,7 @@ class EnergyFilter:
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
             psi_nominal=-sol.condition_nominal,
             # the energy per second the correction changes over the hold (sampled.py)
-            safety_power=condition_at_u - sol.condition_nominal if status != "inactive"
+            safety_power=plain_at_u - sol.condition_nominal if status != "inactive"
             else 0.0,
             external_power=float(dq @ tau_ext) if tau_ext is not None else 0.0,
             active=status not in ("inactive", "zero_velocity"), status=status,
