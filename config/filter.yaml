@@ -25,15 +25,16 @@ kecbf_filter:
     command_delay: 0.0
     # the discrete-time condition over each torque's hold (control_period): holds K_max on
     # light links and at high gamma where the continuous-time one overshoots (README).
-    # false together with command_delay 0 = the paper's filter, bit for bit.
+    # false together with command_delay 0 and rate_limit_condition false = the paper's
+    # filter, bit for bit.
     hold_condition: true
     control_period: 0.001      # [s] the robot's cycle (1 kHz FCI)
     # the condition for the torque as the robot applies it, limited to
     # robot_torque_rate_limit (1000 Nm/s, the FCI's) from the one before, counting what a
     # pushing torque adds while the limit ramps it down: holds K_max in every case of the
-    # K_max x gamma sweep, at a price in speed where nothing needs it (README, "A
-    # rate-limited robot"). Off: every figure of the README was measured without it.
-    rate_limit_condition: false
+    # K_max x gamma sweep where the hold condition alone overshoots (README, "A
+    # rate-limited robot").
+    rate_limit_condition: true
     # contact energy (README, "Contact energy"): URDF frames whose contact energy is
     # limited, each with an energy limit [J] or an ISO/TS 15066 body region (one list or
     # the other, one entry per frame); contact_reduced_mass: ISO's reduced mass with the

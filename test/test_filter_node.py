@@ -108,14 +108,17 @@ class Harness:
 
 @pytest.fixture
 def harness(ros_context):
-    h = Harness(ros_context, {"k_max": 0.1})
+    # The rate limit's condition off: with it a command depends on the one before, and
+    # these tests compare each command with a fresh core's (its own tests below).
+    h = Harness(ros_context, {"k_max": 0.1, "rate_limit_condition": False})
     yield h
     h.close()
 
 
 def expected_result(u_nom=U_NOM, **params):
-    """What the core computes for the harness state, with the node's defaults (the hold
-    condition on; the rate limiter of a first sample is off)."""
+    """What the core computes for the harness state, with the harness's parameters (the
+    node's defaults but the rate limit's condition: the hold condition on; the velocity
+    rate limiter of a first sample is off)."""
     from kecbf_ros.core.robot_model import ArmModel
 
     base = dict(k_max=0.1, hold_condition=True)
@@ -140,7 +143,8 @@ def test_filters_and_reports_status(harness):
 
 
 def test_with_every_compensation_off_the_node_is_the_papers_filter(ros_context):
-    h = Harness(ros_context, {"k_max": 0.1, "hold_condition": False})
+    h = Harness(ros_context, {"k_max": 0.1, "hold_condition": False,
+                              "rate_limit_condition": False})
     try:
         u = h.step()
         np.testing.assert_allclose(u, expected(hold_condition=False), atol=1e-12)
@@ -165,10 +169,29 @@ def test_live_gamma_change_takes_effect_on_the_next_command(harness):
     assert not np.allclose(first, second)
 
 
+def test_by_default_the_first_command_is_what_the_rate_limit_lets_the_robot_apply(
+        ros_context):
+    """The node's defaults (rate_limit_condition on): its first command is the core's with
+    the FCI's rate limit, from zero torque, and its status says the condition held."""
+    h = Harness(ros_context, {"k_max": 0.1})
+    try:
+        assert h.filter.filter.params.torque_rate_limit == 1000.0
+        u = h.step()
+        result = expected_result(torque_rate_limit=1000.0)
+        np.testing.assert_allclose(u, result.torque, atol=1e-12)
+        assert np.all(np.abs(u) <= 1.0 + 1e-9)  # 1 Nm a cycle from zero
+        values = dict(zip(STATUS_FIELDS, h.status[-1].data, strict=True))
+        assert values["safety_power"] == pytest.approx(result.safety_power, abs=1e-9)
+        assert values["safety_power"] <= 1e-9
+    finally:
+        h.close()
+
+
 def test_the_rate_limit_condition_is_switched_live_with_the_robots_rate(ros_context):
     """rate_limit_condition on, live: the core holds for robot_torque_rate_limit (set at
     start); a later live change of another parameter keeps it."""
-    h = Harness(ros_context, {"robot_torque_rate_limit": 500.0})
+    h = Harness(ros_context, {"robot_torque_rate_limit": 500.0,
+                              "rate_limit_condition": False})
     try:
         assert h.filter.filter.params.torque_rate_limit == 0.0
         assert h.filter.set_parameters([Parameter("rate_limit_condition", value=True)])[0]\
@@ -230,7 +253,8 @@ def test_with_the_delay_estimate_on_a_bad_effort_costs_only_the_estimate(ros_con
     """estimate_command_delay reads the joint states' effort: a non-finite or short effort
     still gives the state's command (the estimate skips that sample), and the
     diagnostics say an estimate is not ready yet."""
-    h = Harness(ros_context, {"k_max": 0.1, "estimate_command_delay": True})
+    h = Harness(ros_context, {"k_max": 0.1, "estimate_command_delay": True,
+                              "rate_limit_condition": False})
     try:
         for effort in ([np.nan] * 7, [1.0] * 3):
             n = len(h.commands)
@@ -288,7 +312,8 @@ def test_invalid_nominal_is_treated_as_zero_and_output_stays_finite(harness):
 
 
 def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
-    h = Harness(ros_context, {"k_max": 0.1, "interaction_aware": True})
+    h = Harness(ros_context, {"k_max": 0.1, "interaction_aware": True,
+                              "rate_limit_condition": False})
     try:
         # no wrench yet: agnostic, and it says so
         u = h.step()
@@ -318,7 +343,8 @@ def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
 
 
 def test_float64multiarray_drop_in_mode(ros_context):
-    h = Harness(ros_context, {"k_max": 0.1, "nominal_msg_type": "Float64MultiArray",
+    h = Harness(ros_context, {"k_max": 0.1, "rate_limit_condition": False,
+                              "nominal_msg_type": "Float64MultiArray",
                               "command_msg_type": "Float64MultiArray"}, array_mode=True)
     try:
         u = h.step()

@@ -229,7 +229,8 @@ def test_a_delayed_command_is_compensated_end_to_end(tmp_path):
     stays within 5 % (energies from the bag, read by rosbags)."""
     common = ("--scenario", "step", "--duration", "1.6", "--set", "sim.plant=ideal",
               "--set", "sim.command_delay_steps=2")
-    late, _ = kecbf_run(tmp_path / "late", *common, "--set", "filter.hold_condition=false")
+    late, _ = kecbf_run(tmp_path / "late", *common, "--set", "filter.hold_condition=false",
+                        "--set", "filter.rate_limit_condition=false")
     compensated, _ = kecbf_run(tmp_path / "compensated", *common,
                                "--set", "filter.command_delay=0.002",
                                "--set", "filter.estimate_command_delay=true",

@@ -88,9 +88,10 @@ SCENARIOS = {
         # The paper's velocity rate limiter: at K_max = 0 and high gamma the braking term
         # -gamma K dq / |dq|^2 chatters on the light wrist joint without it (README). And the
         # paper's continuous-time condition: Theorem 2 (K - K_max = P / gamma) is its
-        # property; with the hold condition the steady state is (P - hold_energy) / gamma.
+        # property; with the hold condition the steady state is (P - hold_energy) / gamma
+        # (and the rate limit's reserve is a term of its own).
         filter=dict(velocity_rate_limit=list(PANDA_VELOCITY_RATE_LIMITS),
-                    hold_condition=False),
+                    hold_condition=False, rate_limit_condition=False),
         description="controller off; an 8 N push along y for 0.15 s, then a constant "
                     "unmodelled power P_ext along the end-effector velocity"),
 }

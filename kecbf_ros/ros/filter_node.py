@@ -104,9 +104,10 @@ PARAMETERS = (
     Param("robot_torque_rate_limit", PANDA_TORQUE_RATE_LIMIT, "the robot's torque-rate "
           "limit, for the delay estimate and rate_limit_condition; 0 = none [Nm/s]",
           low=0.0),
-    Param("rate_limit_condition", False, "the condition holds for the torque as the robot "
-          "applies it, rate-limited, and counts what a pushing torque adds while the limit "
-          "ramps it down (its low-pass is not modelled)", live=True),
+    Param("rate_limit_condition", True, "the condition holds for the torque as the robot "
+          "applies it, rate-limited to robot_torque_rate_limit, and counts what a pushing "
+          "torque adds while the limit ramps it down (its low-pass is not modelled)",
+          live=True),
     Param("nominal_msg_type", "JointState", "type of kecbf/nominal_torque (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
