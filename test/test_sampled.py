@@ -202,10 +202,13 @@ def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, s
 @pytest.mark.parametrize("delay_steps", [1, 2, 5])
 def test_a_compensated_delay_keeps_k_max_on_the_ideal_plant(delay_steps):
     """Without compensation 1 ms of delay already breaks the limit on the rotor-free arm;
-    with command_delay = the delay the predictor keeps it (README has the table)."""
+    with command_delay = the delay the predictor keeps it, with the rate-limit condition
+    (the node's default) too (README has the table)."""
     base = dict(gamma=10.0, k_max=1.0, velocity_rate_limit=NO_LIMITER)
     compensated = FilterParams(**base, command_delay=delay_steps * 1e-3, hold_condition=True)
     assert step_peak("ideal", delay_steps, compensated) <= 1.05
+    defaults = compensated.with_changes(torque_rate_limit=1000.0)
+    assert step_peak("ideal", delay_steps, defaults) <= 1.05
     if delay_steps == 2:
         assert step_peak("ideal", delay_steps, FilterParams(**base)) > 1.5
 
