@@ -62,8 +62,10 @@ SOLVERS = ("closed_form", "osqp")
 ZERO_VELOCITY = 1e-9
 # OSQP's tolerance and iteration cap for the stacked problem: polishing makes the answer
 # exact on its active set; a problem OSQP cannot solve within the cap ends in braking, so
-# the cap bounds the time of a step (bench: stacked_qp)
-STACK_EPS, STACK_MAX_ITER, STACK_CHECK = 1e-6, 2000, 5
+# the cap bounds the time of a step (bench: stacked_qp). With 1e-4, termination checked
+# every 10 iterations, the bench's 3000 problems took 30 / 50 / 80 iterations (p50 / p99 /
+# max; 35 / 75 / 110 with 1e-6 checked every 5), every one polished, the same answers.
+STACK_EPS, STACK_MAX_ITER, STACK_CHECK = 1e-4, 2000, 10
 # Slack [W] allowed on Psi(u) >= 0 when checking a numerical solver's answer.
 CONSTRAINT_TOLERANCE = 1e-6
 # The fraction of the fastest power ramp (every joint's torque against its velocity at the
