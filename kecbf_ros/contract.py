@@ -46,6 +46,9 @@ STATUS_FIELDS = (
     # contact energy: the point closest to its limit (its index in contact_frames, -1 =
     # none configured), its energy [J] and its limit [J] (0 and 0 without points)
     "contact_energy", "contact_energy_limit", "contact_point",
+    # the robot's torque-rate limit the condition held for [Nm/s] (rate_limit_condition;
+    # 0 = not modelled)
+    "torque_rate_limit",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")

@@ -402,3 +402,35 @@ def test_a_flushed_chunk_is_readable_while_the_writer_is_open(tmp_path):
     assert result.messages == 20
     assert [m.position[0] for _, m in read_with_rosbags(tmp_path / "saved.mcap")[
         "franka/joint_states"]] == list(range(20))
+
+
+def _without_metadata(out, *sources):
+    """A bag of the given (bag, topics) pairs' messages, without any metadata."""
+    with BagWriter(out) as writer:
+        for source, topics in sources:
+            for message in BagReader(source).messages(topics):
+                writer.add_topic(message.topic, message.type_name)
+                writer.write(message.topic, message.data, message.log_time_ns)
+    return out
+
+
+def test_refilter_of_a_bag_without_metadata_takes_the_compensation_from_the_status(tmp_path):
+    """A bag recorded without the bringup (no kecbf_filter metadata): kecbf/status tells
+    command_delay, the hold condition and the rate limit's condition, so a replay gives the
+    recorded commands back (the other parameters are the defaults on both sides)."""
+    from kecbf_ros.offline.refilter import recorded_parameters, refilter
+
+    inputs = (SAMPLE, ("franka/joint_states", "kecbf/nominal_torque"))
+    plain = _without_metadata(tmp_path / "plain.mcap", inputs,
+                              (SAMPLE, ("franka/torque_command", "kecbf/status")))
+    filtered = tmp_path / "filtered.mcap"
+    refilter(plain, filtered, plot=False, hold_condition=True, command_delay=0.001,
+             torque_rate_limit=1000.0)
+    bare = _without_metadata(tmp_path / "bare.mcap", inputs,
+                             (filtered, ("franka/torque_command", "kecbf/status")))
+    found = recorded_parameters(BagReader(bare))
+    assert found["command_delay"] == 0.001 and found["hold_condition"] is True
+    assert found["rate_limit_condition"] is True and found["robot_torque_rate_limit"] == 1000.0
+    again = refilter(bare, tmp_path / "again.mcap", plot=False)
+    assert again["commands"] == 1501
+    assert again["max_abs_diff_to_recorded_Nm"] <= 1e-9

@@ -244,6 +244,8 @@ class FilterResult:
     contact_frame: str = ""
     contact_energy: float = math.nan
     contact_energy_limit: float = math.nan
+    # [Nm/s] the robot's torque-rate limit the condition held for (0 = not modelled)
+    torque_rate_limit: float = 0.0
 
     @property
     def infeasible(self) -> bool:
@@ -802,7 +804,8 @@ class EnergyFilter:
             active=status not in ("inactive", "zero_velocity"), status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
             psi=-condition_at_u, predicted_kinetic_energy=state.kinetic_energy,
-            command_delay=params.command_delay, hold_energy=hold_energy), total
+            command_delay=params.command_delay, hold_energy=hold_energy,
+            torque_rate_limit=params.torque_rate_limit), total
 
     def contact_rows(self, q: np.ndarray, dq: np.ndarray, params: FilterParams,
                      mass_inv: np.ndarray | None = None, tau_ext: np.ndarray | None = None,

@@ -41,7 +41,9 @@ from kecbf_ros.ros.messages import (
 
 def recorded_parameters(reader: BagReader) -> dict:
     """The filter parameters of the recording: the bag's kecbf_filter metadata (bags of
-    ``kecbf run``), else what the status messages tell (gamma, k_max, aware)."""
+    ``kecbf run``), else what the status messages tell (gamma, k_max, aware; and where the
+    bag has the fields, command_delay, the hold condition (a hold energy) and the rate
+    limit's condition)."""
     meta = reader.metadata_values("kecbf_filter")
     if meta:
         return meta
@@ -50,9 +52,19 @@ def recorded_parameters(reader: BagReader) -> dict:
         raise BagError("the bag has neither kecbf_filter metadata nor kecbf/status: give "
                        "--gamma and --k-max")
     first = status[0]
-    aware = any(row[STATUS_FIELDS.index("external_power")] != 0.0 for row in status)
-    return dict(gamma=first[STATUS_FIELDS.index("gamma")],
-                k_max=first[STATUS_FIELDS.index("k_max")], interaction_aware=aware)
+
+    def field(name, row=first):  # None in a bag older than the field
+        i = STATUS_FIELDS.index(name)
+        return row[i] if i < len(row) else None
+
+    aware = any(field("external_power", row) != 0.0 for row in status)
+    found = dict(gamma=field("gamma"), k_max=field("k_max"), interaction_aware=aware)
+    if field("command_delay") is not None:  # the compensation's fields
+        found.update(command_delay=field("command_delay"),
+                     hold_condition=any(field("hold_energy", row) for row in status))
+    if (rate := field("torque_rate_limit")) is not None:
+        found.update(rate_limit_condition=rate > 0.0, robot_torque_rate_limit=rate)
+    return found
 
 
 def contact_metadata(params: FilterParams) -> dict:

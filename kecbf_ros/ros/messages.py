@@ -188,7 +188,7 @@ def status_values(stamp_s: float, result) -> tuple[float, ...]:
         solve_time_us=result.solve_time_us, gamma=result.gamma,
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
         command_delay=result.command_delay, hold_energy=result.hold_energy,
-        **contact_fields(result)))
+        **contact_fields(result), torque_rate_limit=result.torque_rate_limit))
 
 
 def contact_fields(result) -> dict:
@@ -208,7 +208,8 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         h=params.k_max - kinetic_energy, psi_nominal=0.0, safety_power=0.0,
         external_power=0.0, active=0.0, solve_time_us=0.0, gamma=params.gamma,
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
-        hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0))
+        hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
+        torque_rate_limit=params.torque_rate_limit))
 
 
 def status_message(stamp_s: float, result) -> Float64MultiArray:
