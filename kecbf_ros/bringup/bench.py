@@ -43,7 +43,11 @@ from kecbf_ros.environment import set_defaults
 FILTER_VARIANTS = {
     "closed_form": dict(solver="closed_form"),  # the paper's
     "osqp": dict(solver="osqp"),
-    "closed_form_hold": dict(solver="closed_form", hold_condition=True),  # the node default
+    "closed_form_hold": dict(solver="closed_form", hold_condition=True),
+    # the node's default: the hold condition and the rate limit's condition (random states
+    # one after the other: the applied torque is a random walk's, the reserve often binds)
+    "closed_form_hold_rate_limit": dict(solver="closed_form", hold_condition=True,
+                                        torque_rate_limit=1000.0),
     "closed_form_hold_delay_2ms": dict(solver="closed_form", hold_condition=True,
                                        command_delay=0.002),
     # total + two contact rows (TCP, elbow) + the box: the stacked QP of contact_energy.py
