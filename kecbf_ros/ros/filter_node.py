@@ -94,7 +94,8 @@ PARAMETERS = (
           "condition is imposed at the state predicted then, 0 = no delay assumed [s]",
           live=True, low=0.0, high=1.0),
     Param("hold_condition", True, "the discrete-time condition over each torque's hold; "
-          "false with command_delay 0 = the paper's filter, bit for bit", live=True),
+          "false with command_delay 0 and rate_limit_condition false = the paper's filter, "
+          "bit for bit", live=True),
     Param("control_period", CONTROL_PERIOD, "the robot's cycle: each torque is held this "
           "long [s]", live=True, low=0.0, high=0.1, above_low=True),
     Param("estimate_command_delay", False, "estimate how late the commands act from the "
