@@ -173,9 +173,11 @@ def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_mode
     assert boxed > 50
 
 
-def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, steps=2500):
+def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, steps=2500,
+              safety_powers: list | None = None):
     """Peak links' energy [J] of the step scenario: sim core + impedance law + filter core,
-    the command of the state of step k applied from step k + delay_steps."""
+    the command of the state of step k applied from step k + delay_steps; each step's
+    safety power [W] is appended to ``safety_powers`` when given."""
     from kecbf_ros.core.impedance import SetpointFilter
     from kecbf_ros.core.robot_model import ArmModel
     from sim_bridge.panda_sim import PandaSim, SimConfig
@@ -193,7 +195,10 @@ def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, s
             setpoint.reset(t, *model.ee_pose(q))
         position, rotation = setpoint.update(t, controller.home_position + wave.offset(t),
                                              controller.home_rotation)
-        pipe.append(core.step(q, dq, controller.torque(q, dq, position, rotation), t).torque)
+        result = core.step(q, dq, controller.torque(q, dq, position, rotation), t)
+        if safety_powers is not None:
+            safety_powers.append(result.safety_power)
+        pipe.append(result.torque)
         sim.step(pipe.popleft())
         peak = max(peak, sim.kinetic_energy())
     return peak
@@ -207,8 +212,9 @@ def test_a_compensated_delay_keeps_k_max_on_the_ideal_plant(delay_steps):
     base = dict(gamma=10.0, k_max=1.0, velocity_rate_limit=NO_LIMITER)
     compensated = FilterParams(**base, command_delay=delay_steps * 1e-3, hold_condition=True)
     assert step_peak("ideal", delay_steps, compensated) <= 1.05
-    defaults = compensated.with_changes(torque_rate_limit=1000.0)
-    assert step_peak("ideal", delay_steps, defaults) <= 1.05
+    defaults, powers = compensated.with_changes(torque_rate_limit=1000.0), []
+    assert step_peak("ideal", delay_steps, defaults, safety_powers=powers) <= 1.05
+    assert max(powers) <= 1e-9  # it only brakes
     if delay_steps == 2:
         assert step_peak("ideal", delay_steps, FilterParams(**base)) > 1.5
 
