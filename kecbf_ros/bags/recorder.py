@@ -58,11 +58,16 @@ def clock_stamp_ns(cdr: bytes) -> int:
 RECORDER_NODE = "kecbf_recorder"
 
 
+def _inbox_suffix() -> str:
+    """With the process id, so that a sim waiting for a recorder's subscriptions (the
+    bringup's gate) never takes another run's recorder for its own."""
+    return f"inbox_{os.getpid()}"
+
+
 def readers_node(recorder_node: str = RECORDER_NODE) -> str:
     """The name of the node that holds the subscriptions of a BagRecorder of this process
-    (its inbox): with the process id, so that a sim waiting for it (the bringup's gate)
-    never takes another run's recorder for its own."""
-    return f"{recorder_node}_inbox_{os.getpid()}"
+    (its inbox, see inbox_node)."""
+    return f"{recorder_node}_{_inbox_suffix()}"
 
 
 class BagRecorder(Node):
@@ -85,8 +90,7 @@ class BagRecorder(Node):
         self.lost: dict[str, int] = {}
         self._last_sequence: dict[str, int] = {}
         # The subscriptions live on a node no executor spins: only poll() takes from them.
-        self._inbox = inbox_node(self, f"inbox_{os.getpid()}")
-        assert self._inbox.get_name() == readers_node(node_name)
+        self._inbox = inbox_node(self, _inbox_suffix())  # named readers_node(node_name)
         self.sim_time = sim_time
         self._clock_sub = None
         self._sim_now_ns = 0

@@ -733,9 +733,9 @@ def _wait_for_publishers(recorder, executor, opts: RunOptions, group=None,
 
 
 def _open_the_gate(recorder) -> None:
-    """The recorder's joint-state reader, the last of the sim's ``wait_for_subscribers``:
-    with it the sim starts stepping (a new endpoint of known participants matches in about
-    a millisecond here)."""
+    """The recorder's joint-state reader, which the sim waits for by its node's name
+    (``wait_for_nodes``): with it the sim starts stepping (a new endpoint of known
+    participants matches in about a millisecond here)."""
     recorder.record(JOINT_STATES, RECORDED_TOPICS[JOINT_STATES])
 
 
@@ -778,10 +778,10 @@ def _refuse_another_stack(recorder, executor, opts: RunOptions, grace: float = 2
 
 
 def _robot_heard(recorder) -> bool:
-    """Before this run's sim steps, a joint state or a ground truth in the recorder is
-    another stack's robot, running: a killed node's lingering entry (the reason for the
-    grace) sends nothing."""
-    return recorder.counts.get(JOINT_STATES, 0) + recorder.counts.get(GROUND_TRUTH, 0) > 0
+    """Before this run's sim steps, a ground truth in the recorder is another stack's robot,
+    running: a killed node's lingering entry (the reason for the grace) sends nothing. (The
+    recorder reads no joint states before the gate opens.)"""
+    return recorder.counts.get(GROUND_TRUTH, 0) > 0
 
 
 def _crowded(recorder, own: dict[str, int]) -> dict[str, list[str]]:

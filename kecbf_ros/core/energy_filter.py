@@ -265,7 +265,8 @@ def zero_torque_result(dq: np.ndarray, mass: np.ndarray, params: FilterParams,
     return FilterResult(
         torque=np.zeros(dq.shape[0]), kinetic_energy=energy, k_max=params.k_max,
         h=params.k_max - energy, psi_nominal=0.0, safety_power=0.0, external_power=0.0,
-        active=True, status=status, solve_time_us=0.0, gamma=params.gamma)
+        active=True, status=status, solve_time_us=0.0, gamma=params.gamma,
+        command_delay=params.command_delay, torque_rate_limit=params.torque_rate_limit)
 
 
 def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray,
@@ -661,14 +662,16 @@ class EnergyFilter:
                 result = zero_torque_result(dq_limited, mass, params, "solver_failed")
         if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
             result = replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
-        self.record_command(stamp, result.torque)
+        self.record_command(stamp, result.torque, params)
         return result
 
-    def record_command(self, stamp: float, torque: np.ndarray) -> None:
-        """A command [Nm] sent for the state at ``stamp`` [s] (by step, or the node's zero
-        torque): the predictor's history and the applied-torque estimate."""
+    def record_command(self, stamp: float, torque: np.ndarray,
+                       params: FilterParams | None = None) -> None:
+        """A command [Nm] sent for the state at ``stamp`` [s] (by step, with the parameters
+        it ran with, or the node's zero torque): the predictor's history and the
+        applied-torque estimate."""
         self.history.add(stamp, torque)
-        params = self.params
+        params = params or self.params
         if params.torque_rate_limit > 0.0:
             self.applied.add(stamp, torque, params.torque_rate_limit, params.control_period,
                              np.asarray(params.torque_limits, dtype=float))
@@ -685,7 +688,7 @@ class EnergyFilter:
         return boxed, status
 
     def _rate_limited(self, state, u, status, condition_at_u, hold_energy, u_nom, params,
-                      hold, limits, stamp, tau_ext, gravity):
+                      hold, limits, stamp, G, A, c, shift):
         """The condition for a torque-rate-limited robot (``torque_rate_limit`` r [Nm/s]):
 
         the command acts as the robot applies it, within r*dt of the torque applied before
@@ -702,11 +705,10 @@ class EnergyFilter:
         smallest. (A reserve per joint, sum_i |dq_i| max(0, sign(dq_i) u_i)^2 / (2 r), held
         every case too but slowed the arm: 0.758 J instead of 0.998 at K_max 1 J,
         gamma 10; README.) Returns (u, status, the condition imposed at the applied torque,
-        hold energy, the plain condition G there: the safety power's)."""
+        hold energy, the plain condition G there: the safety power's). G, A, c, shift: the
+        hold condition's terms (sampled.condition) and w - u."""
         period, rate = params.control_period, params.torque_rate_limit
         lower, upper = self.applied.box(rate, period, limits, stamp)
-        G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
-        shift = torque_shift(u_nom, tau_ext, gravity)
         dq = state.dq
         # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
         ramp = RATE_RESERVE_FRACTION * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
@@ -776,21 +778,22 @@ class EnergyFilter:
         condition_at_u, hold_energy = sol.condition, sol.hold_energy
         # the plain condition at u (the safety power's), and the one imposed (psi's)
         plain_at_u = condition_at_u
+        boxed = status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits)
+        if params.torque_rate_limit > 0.0 or boxed or params.contact_points:
+            # the condition's terms, once, for whichever of the three below needs them
+            G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
+            shift = torque_shift(u_nom, tau_ext, gravity)
         if params.torque_rate_limit > 0.0:
             u, status, condition_at_u, hold_energy, plain_at_u = self._rate_limited(
                 state, u, status, condition_at_u, hold_energy, u_nom, params, hold, limits,
-                stamp, tau_ext, gravity)
-        elif status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits):
-            G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
-            shift = torque_shift(u_nom, tau_ext, gravity)
+                stamp, G, A, c, shift)
+        elif boxed:
             u, status = self._sampled_box(G, A, c, shift, u_nom, u, hold, limits, state.dq,
                                           state.mass @ state.dq)
             w = u + shift
             condition_at_u, hold_energy = G(w), 0.5 * hold * float(w @ A @ w)
         total = None
         if params.contact_points:
-            G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
-            shift = torque_shift(u_nom, tau_ext, gravity)
             total = (lambda v: G(v + shift), lambda v: hold * (A @ (v + shift)) + c,
                      lambda v: 0.5 * hold * float((v + shift) @ A @ (v + shift)),
                      (state.q, state.dq, state.inverse_mass, state.mass))
