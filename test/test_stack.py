@@ -431,9 +431,12 @@ def test_duplicated_reordered_and_jumping_joint_states_are_dropped_and_counted(t
     # each kind seen and counted; never more than were sent. Fewer can reach the filter:
     # its reader keeps one sample, so a re-sent state can take the place of the one before
     # it (a duplicate then vanishes; a re-sent old state can displace the newest, whose
-    # command the sim then misses: zero torque for that step, counted)
-    for theirs, ours in (("duplicate", "duplicate_state"), ("reorder", "out_of_order_state")):
-        assert 0 < int(filt[ours]) <= injected[theirs], (theirs, injected, filt)
+    # command the sim then misses: zero torque for that step, counted). An old state that
+    # displaced the newest one arrives after its own first copy: the filter counts it as a
+    # duplicate, so duplicates are bounded by both kinds sent (CI saw 19 for 18 + 13).
+    assert 0 < int(filt["duplicate_state"]) <= injected["duplicate"] + injected["reorder"], \
+        (injected, filt)
+    assert 0 < int(filt["out_of_order_state"]) <= injected["reorder"], (injected, filt)
     missed = summary["missed_commands"]
     assert missed <= injected["reorder"], (missed, injected)
     numbers = (injected, missed, filt)
