@@ -49,6 +49,9 @@ STATUS_FIELDS = (
     # the robot's torque-rate limit the condition held for [Nm/s] (rate_limit_condition;
     # 0 = not modelled)
     "torque_rate_limit",
+    # how much older than the state the nominal it filtered is [s] (command_trigger 'state':
+    # the newest nominal; 'nominal': 0), -1 = none (braking only)
+    "nominal_age",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")

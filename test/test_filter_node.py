@@ -301,6 +301,35 @@ def test_stale_nominal_means_braking_only(harness):
     assert harness.filter.stats["stale_nominal"] >= 1
 
 
+def test_trigger_state_answers_each_state_at_once_with_the_newest_nominal(ros_context):
+    """command_trigger 'state': a state alone makes the command, from the nominal held (its
+    age in the status); a nominal alone makes none."""
+    h = Harness(ros_context, {"k_max": 0.1, "rate_limit_condition": False,
+                              "command_trigger": "state"})
+    try:
+        first = h.send_state()
+        h.spin(0.05)
+        assert h.commands == []  # no nominal yet (within nominal_timeout): nothing
+        h.send_nominal(U_NOM, first)
+        h.spin(0.1)
+        assert h.commands == []
+        second = h.send_state()
+        h.spin_until(lambda: len(h.commands) == 1 and len(h.status) == 1)
+        assert h.commands[0].header.stamp == second
+        np.testing.assert_allclose(h.command(0), expected(), atol=1e-12)
+        values = dict(zip(STATUS_FIELDS, h.status[0].data, strict=True))
+        age = (second.sec - first.sec) + (second.nanosec - first.nanosec) * 1e-9
+        assert values["nominal_age"] == pytest.approx(age, abs=1e-6) and age > 0.05
+        h.nominal_pub.publish(joint_state(PANDA_JOINTS, second, effort=[np.nan] * 7))
+        h.spin_until(lambda: len(h.commands) == 2)  # a bad nominal: braking at once
+        h.send_state()  # and from every state after it until a valid one
+        h.spin_until(lambda: len(h.commands) == 3 and len(h.status) == 3)
+        np.testing.assert_allclose(h.command(2), expected(u_nom=np.zeros(7)), atol=1e-12)
+        assert h.status[2].data[STATUS_FIELDS.index("nominal_age")] == -1.0
+    finally:
+        h.close()
+
+
 def test_invalid_nominal_is_treated_as_zero_and_output_stays_finite(harness):
     stamp = harness.send_state()
     harness.spin(0.02)

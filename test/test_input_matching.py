@@ -152,3 +152,77 @@ def test_duplicate_or_older_nominals_are_dropped_unless_their_stamp_is_borrowed(
     assert m.on_nominal(1 * MS, u(2.0)) == [] and m.on_nominal(0, u(2.0)) == []
     assert m.counts["out_of_order_nominal"] == 2
     assert summary(m.on_nominal(1 * MS, u(3.0), ordered=False)) == [(1, 3.0, "nominal")]
+
+
+# --- command_trigger 'state': one command per state at once, with the newest nominal ---
+def state_matcher(aware: bool = False) -> InputMatcher:
+    return InputMatcher(10 * MS, 10 * MS, interaction_aware=aware, command_trigger="state")
+
+
+def test_trigger_state_answers_each_state_at_once_with_the_newest_nominal():
+    m = state_matcher()
+    assert m.on_state(1 * MS, Q, DQ) == []  # no nominal yet, within nominal_timeout: wait
+    assert m.on_nominal(1 * MS, u(2.0)) == []  # a nominal makes no command
+    actions = m.on_state(2 * MS, Q, DQ)
+    assert summary(actions) == [(2, 2.0, "nominal")]
+    assert actions[0].nominal_age == pytest.approx(1e-3)  # a cycle older than the state
+    m.on_nominal(2 * MS, u(3.0))
+    m.on_nominal(3 * MS, u(4.0))  # ahead of its state (a borrowed stamp): the newest anyway
+    assert summary(m.on_state(3 * MS, Q, DQ)) == [(3, 4.0, "nominal")]
+
+
+def test_trigger_state_a_nominal_older_than_the_timeout_brakes_on_each_state():
+    m = state_matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(2.0))
+    assert summary(m.on_state(11 * MS, Q, DQ)) == [(11, 2.0, "nominal")]  # 10 ms: still fresh
+    actions = m.on_state(12 * MS, Q, DQ)
+    assert summary(actions) == [(12, None, "stale_nominal")]
+    assert actions[0].nominal_age == -1.0
+    assert summary(m.on_state(30 * MS, Q, DQ)) == [(30, None, "stale_nominal")]
+    m.on_nominal(30 * MS, u(5.0))
+    assert summary(m.on_state(31 * MS, Q, DQ)) == [(31, 5.0, "nominal")]
+
+
+def test_trigger_state_without_any_nominal_brakes_after_the_timeout():
+    m = state_matcher()
+    assert m.on_state(1 * MS, Q, DQ) == []
+    assert summary(m.on_state(12 * MS, Q, DQ)) == [(12, None, "stale_nominal")]
+
+
+def test_trigger_state_a_rejected_nominal_brakes_until_a_valid_one():
+    m = state_matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(2.0))
+    assert summary(m.on_rejected_nominal()) == [(1, None, "rejected_nominal")]  # at once
+    # the held nominal is older than the rejected one: not used again
+    assert summary(m.on_state(2 * MS, Q, DQ)) == [(2, None, "rejected_nominal")]
+    assert summary(m.on_state(3 * MS, Q, DQ)) == [(3, None, "rejected_nominal")]
+    m.on_nominal(3 * MS, u(6.0))
+    assert summary(m.on_state(4 * MS, Q, DQ)) == [(4, 6.0, "nominal")]
+
+
+def test_trigger_state_drops_old_nominals_and_does_not_wait_for_the_wrench():
+    m = state_matcher(aware=True)
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(2.0))
+    m.on_external("wrench", 1 * MS, np.zeros(6))
+    assert m.on_nominal(1 * MS, u(9.0)) == [] and m.counts["out_of_order_nominal"] == 1
+    # the wrench of state 2 is not in yet: nothing waits, the newest live one is used
+    actions = m.on_state(2 * MS, Q, DQ)
+    assert summary(actions) == [(2, 2.0, "nominal")]
+    assert m.external_for(actions[0].state) is not None
+
+
+def test_trigger_nominal_reports_the_age_of_its_nominal():
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    assert m.on_nominal(1 * MS, u(2.0))[0].nominal_age == 0.0
+    m.on_state(3 * MS, Q, DQ)
+    late = m.on_nominal(2 * MS, u(2.0))  # its state was overtaken: filtered with the newest
+    assert summary(late) == [(3, 2.0, "nominal")] and late[0].nominal_age == pytest.approx(1e-3)
+
+
+def test_an_unknown_trigger_is_refused():
+    with pytest.raises(ValueError, match="command_trigger 'robot': one of"):
+        InputMatcher(10 * MS, 10 * MS, command_trigger="robot")

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
+from kecbf_ros.contract import STATUS_FIELDS
+
 KECBF = [sys.executable, "-m", "kecbf_ros.cli"]
 
 
@@ -468,6 +470,16 @@ def test_realtime_controller_killed_the_energy_stays_under_the_limit(tmp_path):
     after = energy[t >= summary["faults"][0]["applied_at_s"]]
     assert after.max() - after[0] <= 0.05
     assert summary["max_kinetic_energy"] <= 1.0 + 0.05
+    # realtime: the filter answered each state at once with the newest nominal (the status
+    # says how old), braking only (-1) once the controller was gone; a replay of the bag
+    # pairs each state with that same nominal and gives the commands back
+    ages = series["status"][:, STATUS_FIELDS.index("nominal_age")]
+    assert np.median(ages[ages >= 0]) >= 0.5e-3 and ages[-1] == -1.0
+    from kecbf_ros.offline.refilter import refilter
+
+    replay = refilter(summary["bag"], tmp_path / "replay.mcap", plot=False)
+    assert replay["commands"] > 0.3 * summary["steps"]
+    assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9
 
 
 def test_late_joint_states_in_realtime_give_zero_torque_not_a_computed_one(tmp_path):
@@ -499,3 +511,43 @@ def test_late_joint_states_in_realtime_give_zero_torque_not_a_computed_one(tmp_p
     assert len(late) >= injected - 1  # the last one may fall after the end
     assert not late & commands
     assert summary["max_kinetic_energy"] <= 1.0 + 0.05
+
+
+def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it(tmp_path):
+    """Realtime: the filter answers each state (command_trigger 'state') and the controller,
+    outside that loop, runs at a lower priority (niceness, inherited by all its threads,
+    kept on a restart); lockstep, or a user's trigger 'nominal': as the config says."""
+    from kecbf_ros.bringup.run import (
+        CONTROLLER_NICENESS,
+        ProcessGroup,
+        RunOptions,
+        filter_parameters,
+        niceness,
+    )
+
+    realtime, lockstep = RunOptions(mode="realtime"), RunOptions()
+    assert filter_parameters(realtime)["command_trigger"] == "state"
+    assert filter_parameters(lockstep)["command_trigger"] == "nominal"
+    assert niceness(realtime, "impedance_controller") == CONTROLLER_NICENESS > 0
+    for opts, node in ((realtime, "safety_filter"), (realtime, "franka_sim"),
+                       (lockstep, "impedance_controller"),
+                       (RunOptions(mode="realtime", filter="none"), "impedance_controller"),
+                       (RunOptions(mode="realtime",
+                                   overrides={"filter": {"command_trigger": "nominal"}}),
+                        "impedance_controller")):
+        assert niceness(opts, node) == 0, (opts, node)
+    group = ProcessGroup(tmp_path / "logs")
+    script = ("import os, threading; t = threading.Thread(target=lambda: print("
+              "'thread', os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "
+              "print('main', os.nice(0)); t.start(); t.join()")
+    base = os.nice(0)
+    try:
+        group.start("child", [sys.executable, "-c", script], niceness=5)
+        group.procs["child"].wait(timeout=30)
+        group.restart("child")
+        group.procs["child"].wait(timeout=30)
+    finally:
+        group.stop_all()
+    log = (tmp_path / "logs" / "child.log").read_text().split()
+    expected = str(min(base + 5, 19))  # the kernel caps niceness at 19
+    assert log == ["main", expected, "thread", expected] * 2

@@ -34,6 +34,7 @@ from kecbf_ros.paths import config_dir
 
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
+CONTROLLER_NICENESS = 10  # realtime, outside the robot's loop: see niceness()
 
 
 class RunError(KecbfError):
@@ -322,6 +323,16 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
     return args
 
 
+def niceness(opts: RunOptions, node: str) -> int:
+    """How much lower than the robot's loop a node runs. In realtime with the filter
+    answering every joint state (command_trigger 'state'), the controller is outside the
+    loop sim -> filter -> sim: it yields the CPU to it (measured: see README, "Benchmarks").
+    Everything else, and everything in lockstep, runs at the normal priority."""
+    if opts.mode != "realtime" or opts.filter == "none" or node != "impedance_controller":
+        return 0
+    return CONTROLLER_NICENESS if filter_parameters(opts)["command_trigger"] == "state" else 0
+
+
 def filter_parameters(opts: RunOptions) -> dict:
     """Every parameter the filter runs with: config/filter.yaml plus the run's options
     (also stored in the bag, so ``kecbf refilter`` can reproduce the run)."""
@@ -332,6 +343,8 @@ def filter_parameters(opts: RunOptions) -> dict:
     params.update(opts.spec.filter)
     params.update(gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
                   interaction_aware=opts.filter == "aware")
+    if opts.mode == "realtime":  # in the robot's loop: a command per state, at once
+        params["command_trigger"] = "state"
     params.update(opts.overrides.get("filter", {}))
     return params
 
@@ -429,6 +442,16 @@ def _die_with_parent() -> None:
         pass
 
 
+def _child_setup(niceness: int):
+    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority
+    (every thread the node creates inherits it)."""
+    def setup() -> None:
+        _die_with_parent()
+        if niceness:
+            os.nice(niceness)
+    return setup
+
+
 class ProcessGroup:
     """Child processes that are always stopped: SIGINT, then SIGTERM, then SIGKILL."""
 
@@ -437,22 +460,26 @@ class ProcessGroup:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
+        self.niceness: dict[str, int] = {}
         self.killed: set[str] = set()  # killed on purpose (a fault): not a failure
         self._logs = {}
 
-    def start(self, name: str, argv: list[str]) -> None:
+    def start(self, name: str, argv: list[str], niceness: int = 0) -> None:
+        """Start ``name``; ``niceness`` > 0: lower priority (a restart keeps it)."""
         mode = "a" if name in self._logs else "w"  # a restart appends to its log
         if name in self._logs:
             self._logs[name].close()
         log = open(self.log_dir / f"{name}.log", mode)  # noqa: SIM115 - closed in stop_all
         self._logs[name] = log
         self.argv[name] = argv
+        self.niceness[name] = niceness
         self.killed.discard(name)
         env = dict(os.environ)
         set_defaults(env)  # also when called from Python, not kecbf
         env["PYTHONUNBUFFERED"] = "1"
         self.procs[name] = subprocess.Popen(
-            argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
+            argv, stdout=log, stderr=subprocess.STDOUT, env=env,
+            preexec_fn=_child_setup(niceness))
         # for the user (and the tests): which processes this run owns
         (self.log_dir / "pids.json").write_text(json.dumps(
             {n: p.pid for n, p in self.procs.items()}) + "\n")
@@ -467,7 +494,7 @@ class ProcessGroup:
         self.procs[name].wait(timeout=10)
 
     def restart(self, name: str) -> None:
-        self.start(name, self.argv[name])
+        self.start(name, self.argv[name], self.niceness[name])
 
     def log_tail(self, name: str, lines: int = 15) -> str:
         path = self.log_dir / f"{name}.log"
@@ -612,7 +639,8 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     # have passed.
     for name in ("impedance_controller", "safety_filter", "franka_sim"):
         if name in args:
-            group.start(name, [sys.executable, "-m", MODULES[name], *args[name]])
+            group.start(name, [sys.executable, "-m", MODULES[name], *args[name]],
+                        niceness(opts, name))
     _wait_for_publishers(recorder, executor, opts, group)
     _open_the_gate(recorder)
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length

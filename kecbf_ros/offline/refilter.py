@@ -2,9 +2,11 @@
 K_max before touching the robot.
 
 Each recorded command answered one joint state (same stamp); the re-filtered command is
-computed from that state, the nominal torque of the same stamp (zero if there was none:
-the node then brakes only) and, interaction-aware, the newest wrench estimate not newer
-than the state. With the recording's parameters it reproduces the recorded commands.
+computed from that state, the nominal torque the node filtered (the recorded status's
+``nominal_age`` says which: with ``command_trigger`` 'state' the newest one, usually a
+cycle older; in a bag without the field, the nominal of the same stamp), zero if there was
+none (the node then braked only), and, interaction-aware, the newest wrench estimate not
+newer than the state. With the recording's parameters it reproduces the recorded commands.
 """
 
 import bisect
@@ -65,6 +67,43 @@ def recorded_parameters(reader: BagReader) -> dict:
     if (rate := field("torque_rate_limit")) is not None:
         found.update(rate_limit_condition=rate > 0.0, robot_torque_rate_limit=rate)
     return found
+
+
+MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
+
+
+def _nominals_filtered(reader: BagReader, nominals: dict):
+    """``f(state stamp [ns]) -> (u_nom [Nm] or None, age [s])``: the nominal torque the node
+    filtered for that state and how much older than it it is; (None, -1) for braking only.
+    From the status's nominal_age where the bag has it, else the nominal of the same stamp."""
+
+    def same_stamp(stamp: int):
+        u = nominals.get(stamp)
+        return (u, 0.0) if u is not None else (None, -1.0)
+
+    i = STATUS_FIELDS.index("nominal_age")
+    ages = sorted((round(row[0] * 1e9), row[i]) for row in
+                  (m.decode().data for m in reader.messages([STATUS])) if len(row) > i)
+    if not ages:
+        return same_stamp
+    age_stamps = [s for s, _ in ages]
+    nominal_stamps = sorted(nominals)
+
+    def nearest(stamps, value):
+        j = bisect.bisect_left(stamps, value)
+        close = [k for k in (j - 1, j) if 0 <= k < len(stamps)
+                 and abs(stamps[k] - value) <= MATCH_TOLERANCE_NS]
+        return min(close, key=lambda k: abs(stamps[k] - value), default=None)
+
+    def nominal_for(stamp: int):
+        j = nearest(age_stamps, stamp)
+        if j is None:  # no status for this command: the rule of older bags
+            return same_stamp(stamp)
+        age = ages[j][1]
+        k = nearest(nominal_stamps, stamp - round(age * 1e9)) if age >= 0.0 else None
+        return (None, -1.0) if k is None else (nominals[nominal_stamps[k]], age)
+
+    return nominal_for
 
 
 def contact_metadata(params: FilterParams) -> dict:
@@ -153,6 +192,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         elif msg.topic == EXTERNAL_JOINT_TORQUES and external_input == "joint_torques":
             wrench_stamps.append(stamp)
             wrenches.append(("torque", np.array(m.effort)))
+    nominal_of = _nominals_filtered(reader, nominals)
     order = np.argsort(wrench_stamps, kind="stable")
     wrench_stamps = [wrench_stamps[i] for i in order]
     wrenches = [wrenches[i] for i in order]
@@ -168,7 +208,9 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         if stamp not in states:
             continue  # zero torque for a stale state: nothing to re-filter
         q, dq = states[stamp]
-        u_nom = nominals.get(stamp, np.zeros(model.dof))
+        u_nom, age = nominal_of(stamp)
+        if u_nom is None:
+            u_nom = np.zeros(model.dof)
         tau_ext = None
         if params.interaction_aware:
             i = bisect.bisect_right(wrench_stamps, stamp) - 1
@@ -185,22 +227,22 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 human_point = humans[i]
         result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params,
                            human_point=human_point)
-        new_commands.append((stamp, result))
+        new_commands.append((stamp, result, age))
         diffs.append(float(np.max(np.abs(result.torque - recorded_u))))
-        rows.append((stamp * 1e-9, result))
+        rows.append((stamp * 1e-9, result, age))
 
     if out.suffix == ".csv":
         with open(out, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow([*STATUS_FIELDS, *[f"u{j + 1}" for j in range(model.dof)]])
-            for t, r in rows:
-                w.writerow([*status_values(t, r), *r.torque])
+            for t, r, age in rows:
+                w.writerow([*status_values(t, r, age), *r.torque])
     else:
         with BagWriter(out) as writer:
-            for stamp, result in new_commands:
+            for stamp, result, age in new_commands:
                 writer.write_message(TORQUE_COMMAND, joint_state(
                     PANDA_JOINTS, ns_to_stamp(stamp), effort=result.torque), stamp)
-                writer.write_message(STATUS, status_message(stamp * 1e-9, result),
+                writer.write_message(STATUS, status_message(stamp * 1e-9, result, age),
                                      stamp)
             writer.add_metadata("kecbf_refilter", {
                 "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
@@ -226,14 +268,14 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         "command_delay": params.command_delay, "hold_condition": params.hold_condition,
         "torque_rate_limit": params.torque_rate_limit,
         "max_abs_diff_to_recorded_Nm": max(diffs) if diffs else None,
-        "max_kinetic_energy_J": max((r.kinetic_energy for _, r in rows), default=None),
-        "max_safety_power_W": max((r.safety_power for _, r in rows), default=None),
-        "fraction_active": float(np.mean([r.active for _, r in rows])) if rows else None,
+        "max_kinetic_energy_J": max((r.kinetic_energy for _, r, _ in rows), default=None),
+        "max_safety_power_W": max((r.safety_power for _, r, _ in rows), default=None),
+        "fraction_active": float(np.mean([r.active for _, r, _ in rows])) if rows else None,
     }
     if params.contact_points:
         summary["contact_points"] = contact_metadata(params)
         summary["max_contact_energy_ratio"] = max(
-            (energy_ratio(r.contact_energy, r.contact_energy_limit) for _, r in rows),
+            (energy_ratio(r.contact_energy, r.contact_energy_limit) for _, r, _ in rows),
             default=None)
     if plot and rows:
         summary["plot"] = str(_plot(bag, rows, commands, params, out))
@@ -245,11 +287,11 @@ def _plot(bag, rows, commands, params, out: Path) -> Path:
     from kecbf_ros.offline.plots import plt
 
     run = load_run(bag)
-    t_new = np.array([t for t, _ in rows])
+    t_new = np.array([t for t, _, _ in rows])
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     if len(run.command):
         axes[0].plot(run.command_t, np.linalg.norm(run.command, axis=1), label="recorded |u|")
-    axes[0].plot(t_new, [np.linalg.norm(r.torque) for _, r in rows], "--",
+    axes[0].plot(t_new, [np.linalg.norm(r.torque) for _, r, _ in rows], "--",
                  label="re-filtered |u|")
     if len(run.nominal):
         axes[0].plot(run.nominal_t, np.linalg.norm(run.nominal, axis=1), ":", label="|u_nom|")
@@ -257,13 +299,13 @@ def _plot(bag, rows, commands, params, out: Path) -> Path:
     if len(run.status):
         axes[1].plot(run.status_field("stamp_s"), run.status_field("k_max"), "r:",
                      label="recorded K_max")
-    axes[1].plot(t_new, [r.kinetic_energy for _, r in rows], label="K (recorded states)")
+    axes[1].plot(t_new, [r.kinetic_energy for _, r, _ in rows], label="K (recorded states)")
     axes[1].axhline(params.k_max, color="m", ls="--", label=f"new K_max {params.k_max:g} J")
     axes[1].set_ylabel("kinetic energy [J]")
     if len(run.status):
         axes[2].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
                      label="recorded safety power")
-    axes[2].plot(t_new, [r.safety_power for _, r in rows], "--",
+    axes[2].plot(t_new, [r.safety_power for _, r, _ in rows], "--",
                  label=f"re-filtered (gamma {params.gamma:g})")
     axes[2].set(ylabel="power [W]", xlabel="time [s]")
     for ax in axes:

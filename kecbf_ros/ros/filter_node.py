@@ -45,7 +45,12 @@ from kecbf_ros.core.delay_estimate import CommandDelayEstimator
 from kecbf_ros.core.energy_filter import SOLVERS, EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput, InvalidParameter
-from kecbf_ros.ros.input_matching import EXTERNAL_SOURCES, Compute, InputMatcher
+from kecbf_ros.ros.input_matching import (
+    COMMAND_TRIGGERS,
+    EXTERNAL_SOURCES,
+    Compute,
+    InputMatcher,
+)
 from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
@@ -109,6 +114,10 @@ PARAMETERS = (
           "applies it, rate-limited to robot_torque_rate_limit, and counts what a pushing "
           "torque adds while the limit ramps it down (its low-pass is not modelled)",
           live=True),
+    Param("command_trigger", "nominal", "`nominal`: one command per nominal torque, from "
+          "the state it answers (deterministic in lockstep); `state`: one per joint state at "
+          "once, with the newest nominal within nominal_timeout (the controller leaves the "
+          "robot's loop; a nominal acts one cycle later)", choices=COMMAND_TRIGGERS),
     Param("nominal_msg_type", "JointState", "type of kecbf/nominal_torque (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
@@ -155,7 +164,8 @@ class SafetyFilterNode(Node):
         self._delay_estimate, self._delay_estimated_at = None, -1e9
         state_ns, nominal_ns, human_ns = self._timeouts_ns(values)
         self.inputs = InputMatcher(state_ns, nominal_ns, self.filter.params.interaction_aware,
-                                   values["external_input"], human_ns)
+                                   values["external_input"], human_ns,
+                                   command_trigger=values["command_trigger"])
         self._wall_clock = not self.get_parameter("use_sim_time").value
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -374,7 +384,7 @@ class SafetyFilterNode(Node):
         self._fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
         self._publish(state.stamp_ns, result.torque)
         self.status_pub.publish(self._status_writer.fill(
-            status_values(state.stamp_ns * 1e-9, result)))
+            status_values(state.stamp_ns * 1e-9, result, action.nominal_age)))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
         if self._delay_estimator is not None:

@@ -4,13 +4,17 @@ returns, and the rules are unit-tested on made-up stamps (test_input_matching.py
 
 The rules (README, "The safety filter node"):
 
-- One command per new nominal torque, computed from the joint state that nominal answers
-  (same stamp). A nominal that arrives before its state (DDS does not order topics) waits
-  for it.
-- Interaction-aware, the nominal also waits for the external-load estimate of its state
-  while that stream is live (its newest sample is within ``state_timeout`` of the state):
-  lockstep runs must not depend on arrival order. The next joint state ends the wait: the
-  nominal is then filtered with what is there.
+- ``command_trigger`` 'nominal' (the default): one command per new nominal torque,
+  computed from the joint state that nominal answers (same stamp). A nominal that arrives
+  before its state (DDS does not order topics) waits for it.
+- ``command_trigger`` 'state': one command per new joint state, at once, with the newest
+  nominal (nothing waits: the controller is outside the robot's loop, and its torque acts
+  one cycle later); a nominal only replaces the one held. The timeouts below hold the
+  same way; after a nominal that cannot be used, every state brakes until a valid one.
+- Interaction-aware ('nominal' trigger), the nominal also waits for the external-load
+  estimate of its state while that stream is live (its newest sample is within
+  ``state_timeout`` of the state): lockstep runs must not depend on arrival order. The
+  next joint state ends the wait: the nominal is then filtered with what is there.
 - A nominal stamped no later than the newest nominal (a duplicate, or out of order) is
   dropped and counted.
 - While no nominal has come for ``nominal_timeout``, one command per joint state with zero
@@ -32,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 EXTERNAL_SOURCES = ("wrench", "joint_torques")
+COMMAND_TRIGGERS = ("nominal", "state")
 
 
 @dataclass(frozen=True)
@@ -46,11 +51,20 @@ class JointStateSample:
 @dataclass(frozen=True)
 class Compute:
     """Compute and publish one command from ``state``; ``nominal`` [Nm] or None for zero
-    nominal (braking only). ``reason``: 'nominal', 'stale_nominal' or 'rejected_nominal'."""
+    nominal (braking only), stamped ``nominal_stamp_ns``. ``reason``: 'nominal',
+    'stale_nominal' or 'rejected_nominal'."""
 
     state: JointStateSample
     nominal: np.ndarray | None
     reason: str
+    nominal_stamp_ns: int | None = None
+
+    @property
+    def nominal_age(self) -> float:
+        """How much older than the state the nominal is [s]; -1 without one."""
+        if self.nominal is None or self.nominal_stamp_ns is None:
+            return -1.0
+        return (self.state.stamp_ns - self.nominal_stamp_ns) * 1e-9
 
 
 class InputMatcher:
@@ -58,7 +72,12 @@ class InputMatcher:
 
     def __init__(self, state_timeout_ns: int, nominal_timeout_ns: int,
                  interaction_aware: bool = False, external_source: str = "wrench",
-                 human_point_timeout_ns: int = 0):
+                 human_point_timeout_ns: int = 0, command_trigger: str = "nominal"):
+        if command_trigger not in COMMAND_TRIGGERS:
+            raise ValueError(f"command_trigger {command_trigger!r}: one of "
+                             f"{list(COMMAND_TRIGGERS)}")
+        self.command_trigger = command_trigger
+        self._nominal_rejected = False  # trigger 'state': brake until a valid nominal
         self.state: JointStateSample | None = None
         self.nominal: tuple[int, np.ndarray] | None = None  # newest (stamp, u)
         self.pending: tuple[int, np.ndarray] | None = None  # waiting for its state (and load)
@@ -112,6 +131,14 @@ class InputMatcher:
         self.state = JointStateSample(int(stamp_ns), q, dq)
         if self._first_state_ns is None:
             self._first_state_ns = self.state.stamp_ns
+        if self.command_trigger == "state":  # at once, with the newest nominal
+            if self._nominal_rejected:
+                return actions + [Compute(self.state, None, "rejected_nominal")]
+            if self.nominal_is_stale(self.state.stamp_ns):
+                return actions + [Compute(self.state, None, "stale_nominal")]
+            if self.nominal is None:  # none yet, within nominal_timeout: wait, as 'nominal'
+                return actions
+            return actions + [Compute(self.state, self.nominal[1], "nominal", self.nominal[0])]
         actions += self._try_pending()
         if self.pending is None and self.nominal_is_stale(self.state.stamp_ns):
             actions.append(Compute(self.state, None, "stale_nominal"))
@@ -125,11 +152,16 @@ class InputMatcher:
             self.counts["out_of_order_nominal"] += 1
             return []
         self.nominal = (int(stamp_ns), u)
+        self._nominal_rejected = False
+        if self.command_trigger == "state":  # used by the next state
+            return []
         self.pending = self.nominal
         return self._try_pending()
 
     def on_rejected_nominal(self) -> list[Compute]:
-        """A nominal that cannot be used: brake at once from the newest state."""
+        """A nominal that cannot be used: brake at once from the newest state (trigger
+        'state': and from every state after it until a valid nominal comes)."""
+        self._nominal_rejected = self.command_trigger == "state"
         return [Compute(self.state, None, "rejected_nominal")] if self.state else []
 
     def on_external(self, source: str, stamp_ns: int, value: np.ndarray) -> list[Compute]:
@@ -189,4 +221,4 @@ class InputMatcher:
         if not flush and not self._external_ready(self.state.stamp_ns):
             return []
         self.pending = None
-        return [Compute(self.state, u, "nominal")]
+        return [Compute(self.state, u, "nominal", stamp)]

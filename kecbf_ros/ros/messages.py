@@ -178,8 +178,9 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
     return msg
 
 
-def status_values(stamp_s: float, result) -> tuple[float, ...]:
-    """The kecbf/status fields (STATUS_FIELDS) of one FilterResult, by name."""
+def status_values(stamp_s: float, result, nominal_age: float = 0.0) -> tuple[float, ...]:
+    """The kecbf/status fields (STATUS_FIELDS) of one FilterResult, by name; nominal_age
+    [s]: how much older than the state its nominal is, -1 = none (braking only)."""
     predicted = result.predicted_kinetic_energy
     return labelled_row(STATUS_FIELDS, dict(
         stamp_s=stamp_s, kinetic_energy=result.kinetic_energy, k_max=result.k_max,
@@ -188,7 +189,8 @@ def status_values(stamp_s: float, result) -> tuple[float, ...]:
         solve_time_us=result.solve_time_us, gamma=result.gamma,
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
         command_delay=result.command_delay, hold_energy=result.hold_energy,
-        **contact_fields(result), torque_rate_limit=result.torque_rate_limit))
+        **contact_fields(result), torque_rate_limit=result.torque_rate_limit,
+        nominal_age=nominal_age))
 
 
 def contact_fields(result) -> dict:
@@ -209,12 +211,13 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         external_power=0.0, active=0.0, solve_time_us=0.0, gamma=params.gamma,
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
         hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
-        torque_rate_limit=params.torque_rate_limit))
+        torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0))
 
 
-def status_message(stamp_s: float, result) -> Float64MultiArray:
-    """kecbf/status of one FilterResult; fields STATUS_FIELDS."""
-    return labelled_array(STATUS_FIELDS, status_values(stamp_s, result))
+def status_message(stamp_s: float, result, nominal_age: float = 0.0) -> Float64MultiArray:
+    """kecbf/status of one FilterResult; fields STATUS_FIELDS (nominal_age [s]: see
+    status_values)."""
+    return labelled_array(STATUS_FIELDS, status_values(stamp_s, result, nominal_age))
 
 
 def float_array(values) -> Float64MultiArray:
