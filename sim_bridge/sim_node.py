@@ -43,7 +43,9 @@ from kecbf_ros.ros.messages import (
     CONTROL_QOS,
     JointOrder,
     JointStateWriter,
-    LabelledArrayWriter,
+    SerializedJointStateWriter,
+    SerializedLabelledArrayWriter,
+    SerializedWrenchWriter,
     diagnostics,
     inbox_node,
     ns_to_stamp,
@@ -250,12 +252,14 @@ class FrankaSimNode(Node):
         self._command_step = -1  # step index of the state the held command answers
         self._stamp_ns = 0  # stamp of the newest published state
         self._publish_ext_tau = True  # rechecked with the diagnostics: only when subscribed
+        # every 1 kHz publication as CDR bytes (messages.py says why); the fault paths,
+        # which alter messages, keep message objects
+        self._state_bytes = SerializedJointStateWriter(self.sim.joint_names)
         self._state_writer = JointStateWriter(self.sim.joint_names)
         self._old_state_writer = JointStateWriter(self.sim.joint_names)
-        self._ext_tau_writer = JointStateWriter(self.sim.joint_names)
-        self._truth_writer = LabelledArrayWriter(GROUND_TRUTH_FIELDS)
-        self._wrench_msg = WrenchStamped()
-        self._wrench_msg.header.frame_id = BASE_FRAME
+        self._ext_tau_writer = SerializedJointStateWriter(self.sim.joint_names, ["effort"])
+        self._truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
+        self._wrench_writer = SerializedWrenchWriter(BASE_FRAME)
 
         self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, CLOCK, 10)
         # Created when the start's wait ends (wait_for_peers): a sim still waiting for its
@@ -332,35 +336,30 @@ class FrankaSimNode(Node):
     def publish_state(self) -> None:
         """The state first (the controller and the filter wait for it), then the rest."""
         sim = self.sim
-        self._stamp_ns = self._now_ns()
-        stamp = ns_to_stamp(self._stamp_ns)
+        stamp_ns = self._stamp_ns = self._now_ns()
         if self.clock_pub is not None:
-            self.clock_pub.publish(Clock(clock=stamp))
+            self.clock_pub.publish(Clock(clock=ns_to_stamp(stamp_ns)))
         if self._late is None or self.step_index >= self._late[0]:
             if self._late is not None:  # the held-back state, late, with its own stamp
                 self.state_pub.publish(self._old_state_writer.fill(
                     ns_to_stamp(self._late[1]), *self._late[2:]))
                 self._late = None
-            state = self._state_writer.fill(stamp, sim.q, sim.dq, sim.applied_torque)
             if self.state_faults.kinds:
-                self._publish_with_fault(state)
+                self._publish_with_fault(self._state_writer.fill(
+                    ns_to_stamp(stamp_ns), sim.q, sim.dq, sim.applied_torque))
             else:
-                self.state_pub.publish(state)
-                self._published[self._stamp_ns] = (self.step_index, time.time_ns())
+                self.state_pub.publish(self._state_bytes.fill(
+                    stamp_ns, sim.q, sim.dq, sim.applied_torque))
+                self._published[stamp_ns] = (self.step_index, time.time_ns())
         if len(self._published) > 64:  # states nobody answered
             del self._published[next(iter(self._published))]
-        w = sim.wrench_estimate()
-        msg = self._wrench_msg
-        msg.header.stamp = stamp
-        (msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z,
-         msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z) = (float(x) for x in w)
-        self.wrench_pub.publish(msg)
+        self.wrench_pub.publish(self._wrench_writer.fill(stamp_ns, sim.wrench_estimate()))
         if self._publish_ext_tau:
             self.ext_tau_pub.publish(self._ext_tau_writer.fill(
-                stamp, effort=sim.external_joint_torque_estimate()))
+                stamp_ns, sim.external_joint_torque_estimate()))
         external, unmodelled = sim.powers()
         self.truth_pub.publish(self._truth_writer.fill((
-            self._stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
+            stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
             sim.rotor_kinetic_energy(), sim.friction_power())))
 
     def _publish_with_fault(self, state: JointState) -> None:

@@ -75,7 +75,9 @@ class Tap:
         self.publisher, self.messages = publisher, []
 
     def publish(self, msg):
-        self.messages.append(msg)
+        # serialized bytes (the nodes' 1 kHz publications) are read as a subscriber would
+        self.messages.append(deserialize_message(msg, self.publisher.msg_type)
+                             if isinstance(msg, bytes) else msg)
         self.publisher.publish(msg)
 
 

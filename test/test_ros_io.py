@@ -77,6 +77,83 @@ def test_writers_reuse_one_message_and_check_the_field_count():
         status.fill([1.0, 2.0, 3.0])
 
 
+def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros_context):
+    """The CDR-bytes writers: read back as the message the message writers would send, by
+    rclpy and by rosbags, and over DDS into a bag that rosbags reads back."""
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.serialization import deserialize_message
+    from rosbags.typesys import Stores, get_typestore
+    from std_msgs.msg import Float64MultiArray
+
+    from kecbf_ros.ros.messages import (
+        SerializedJointStateWriter,
+        SerializedLabelledArrayWriter,
+        SerializedWrenchWriter,
+        labelled_array,
+    )
+
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    stamp = 1_797_000_000_123_456_789  # a wall-clock stamp [ns]
+    q, dq, tau = np.linspace(-1, 1, 7), np.linspace(2, 3, 7), np.array([87.0, -3, 0, 1, 2, 3, 4])
+    full = SerializedJointStateWriter(PANDA_JOINTS)
+    effort = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])
+    status = SerializedLabelledArrayWriter(("a", "b", "c"))
+    # what rclpy reads from the bytes is what the message writers would have sent (the
+    # bytes themselves differ in CDR padding, which holds no data)
+    for raw, msg in ((full.fill(stamp, q, dq, tau),
+                      JointStateWriter(PANDA_JOINTS).fill(ns_to_stamp(stamp), q, dq, tau)),
+                     (effort.fill(7, tau),
+                      JointStateWriter(PANDA_JOINTS).fill(ns_to_stamp(7), effort=tau)),
+                     (status.fill([1.0, np.nan, -np.inf]),  # published finite
+                      labelled_array(("a", "b", "c"), [1.0, 0.0, -np.finfo(np.float64).max]))):
+        assert deserialize_message(raw, type(msg)) == msg
+        # and rosbags takes them (it refuses a size that does not fit the fields)
+        kind = type(msg)
+        read = typestore.deserialize_cdr(raw, f"{kind.__module__.split('.')[0]}/msg/"
+                                              f"{kind.__name__}")
+        assert list(getattr(read, "effort", getattr(read, "data", None))) == \
+            list(getattr(msg, "effort", getattr(msg, "data", None)))
+    with pytest.raises(ValueError, match="2 values for 3 labelled fields"):
+        status.fill([1.0, 2.0])
+    for fields in (["torque", "effort"], ["position"]):
+        with pytest.raises(ValueError, match="effort and any of position, velocity"):
+            SerializedJointStateWriter(PANDA_JOINTS, fields)
+    with pytest.raises(ValueError):
+        effort.fill(7, tau, tau)  # one array per field
+    wrench = SerializedWrenchWriter("panda_link0")
+
+    sender = Node("sender", context=ros_context)
+    topics = {"ser/js": JointState, "ser/status": Float64MultiArray, "ser/w": WrenchStamped}
+    pubs = {t: sender.create_publisher(kind, t, CONTROL_QOS) for t, kind in topics.items()}
+    recorder = BagRecorder(tmp_path / "s.mcap", {
+        "ser/js": "sensor_msgs/msg/JointState", "ser/status": "std_msgs/msg/Float64MultiArray",
+        "ser/w": "geometry_msgs/msg/WrenchStamped"}, context=ros_context)
+    executor = make_executor(ros_context)
+    executor.add_node(recorder)
+    _wait(lambda: all(p.get_subscription_count() == 1 for p in pubs.values()), executor)
+    for k in range(3):
+        pubs["ser/js"].publish(full.fill(stamp + k, q + k, dq, tau))
+        pubs["ser/status"].publish(status.fill([k, 2.0, 3.0]))
+        pubs["ser/w"].publish(wrench.fill(stamp + k, [k, 2, 3, 4, 5, 6]))
+    _wait(lambda: sum(recorder.counts.get(t, 0) for t in topics) == 9, executor)
+    executor.remove_node(recorder)
+    recorder.close()
+    sender.destroy_node()
+    got = {t: [] for t in topics}
+    with AnyReader([tmp_path / "s.mcap"]) as reader:
+        for connection, _, raw in reader.messages():
+            got[connection.topic].append(reader.deserialize(raw, connection.msgtype))
+    for k, (js, st, w) in enumerate(zip(*got.values(), strict=True)):
+        assert (js.header.stamp.sec, js.header.stamp.nanosec) == divmod(stamp + k, 10**9)
+        assert list(js.name) == list(PANDA_JOINTS)
+        np.testing.assert_array_equal(js.position, q + k)
+        np.testing.assert_array_equal(js.velocity, dq)
+        np.testing.assert_array_equal(js.effort, tau)
+        assert list(st.data) == [k, 2.0, 3.0] and st.layout.dim[0].label == "a,b,c"
+        assert w.header.frame_id == "panda_link0"
+        assert [w.wrench.force.x, w.wrench.torque.z] == [k, 6.0]
+
+
 def test_clock_stamp_from_cdr():
     from rclpy.serialization import serialize_message
     from rosgraph_msgs.msg import Clock

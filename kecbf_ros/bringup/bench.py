@@ -158,7 +158,9 @@ def relay_main() -> None:
 
 def filter_vs_relay(steps: int) -> dict:
     """State -> command latency [ms] of a safety_filter process and of a bare relay, timed
-    by one probe in the same run (the same states, the same schedule)."""
+    by one probe in the same run (the same states, the same schedule). The filter runs as
+    in realtime (``command_trigger`` state: it answers the state, the relay the nominal
+    sent right after it)."""
     import rclpy
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
@@ -179,7 +181,7 @@ def filter_vs_relay(steps: int) -> dict:
         # measures the filtering path, not the stale-state one
         "filter": [sys.executable, "-m", "kecbf_ros.ros.filter_node", "--ros-args", "-r",
                    "__ns:=/bench_filter", "-p", "state_timeout:=1.0",
-                   "-p", "nominal_timeout:=1.0"],
+                   "-p", "nominal_timeout:=1.0", "-p", "command_trigger:=state"],
         "relay": [sys.executable, "-m", "kecbf_ros.bringup.bench", "relay", "--ros-args", "-r",
                   "__ns:=/bench_relay"],
     }

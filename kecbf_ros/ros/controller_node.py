@@ -36,8 +36,9 @@ from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
-    JointStateWriter,
+    SerializedJointStateWriter,
     diagnostics,
+    stamp_to_ns,
     stamp_to_sec,
 )
 from kecbf_ros.ros.parameters import Param, declare
@@ -78,7 +79,7 @@ class ImpedanceControllerNode(Node):
                                values["square_period"], values["square_start"])
         self.setpoint_filter = SetpointFilter(values["setpoint_filter"])
         self.order = JointOrder(PANDA_JOINTS)
-        self._writer = JointStateWriter(PANDA_JOINTS)
+        self._writer = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])  # CDR bytes
         self._t0: float | None = None  # stamp of the first state [s]: the wave's time origin
         self._newest: float | None = None  # stamp of the newest state answered [s]
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
@@ -151,7 +152,7 @@ class ImpedanceControllerNode(Node):
                 self.stats["nonfinite_nominal"] += 1
                 u = np.zeros(self.model.dof)
         self.stats["nominals"] += 1
-        self.pub.publish(self._writer.fill(msg.header.stamp, effort=u))
+        self.pub.publish(self._writer.fill(stamp_to_ns(msg.header.stamp), u))
 
 
 def main(args=None) -> int:

@@ -55,11 +55,10 @@ from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
-    JointStateWriter,
-    LabelledArrayWriter,
+    SerializedJointStateWriter,
+    SerializedLabelledArrayWriter,
     diagnostics,
     float_array,
-    ns_to_stamp,
     stamp_to_ns,
     status_values,
     zero_torque_status,
@@ -180,8 +179,9 @@ class SafetyFilterNode(Node):
         nominal_type = JointState if values["nominal_msg_type"] == "JointState" \
             else Float64MultiArray
         self._command_is_joint_state = values["command_msg_type"] == "JointState"
-        self._command_writer = JointStateWriter(self.joint_names)
-        self._status_writer = LabelledArrayWriter(STATUS_FIELDS)
+        # CDR bytes, not messages: the cheaper publication (messages.py)
+        self._command_writer = SerializedJointStateWriter(self.joint_names, ["effort"])
+        self._status_writer = SerializedLabelledArrayWriter(STATUS_FIELDS)
         self.cmd_pub = self.create_publisher(
             JointState if self._command_is_joint_state else Float64MultiArray,
             TORQUE_COMMAND, CONTROL_QOS)
@@ -390,7 +390,7 @@ class SafetyFilterNode(Node):
         if self._delay_estimator is not None:
             self._delay_estimator.on_command(stamp_ns * 1e-9, torque)
         if self._command_is_joint_state:
-            self.cmd_pub.publish(self._command_writer.fill(ns_to_stamp(stamp_ns), effort=torque))
+            self.cmd_pub.publish(self._command_writer.fill(stamp_ns, torque))
         else:
             self.cmd_pub.publish(float_array(torque))
 

@@ -1,6 +1,7 @@
 """Message <-> numpy conversion shared by the nodes. Thin on purpose: no math here."""
 
 import math
+import struct
 from array import array
 from collections.abc import Sequence
 
@@ -168,6 +169,127 @@ class LabelledArrayWriter:
             raise ValueError(f"{len(data)} values for {self.size} labelled fields")
         self.msg.data = data
         return self.msg
+
+
+# --- serialized publications -------------------------------------------------------------
+# Publisher.publish also takes a message's CDR bytes, and then skips rclpy's conversion of
+# the Python message into a C one (every name string, every array) at each publication. The
+# bytes come from a template that rclpy's serialize_message made once, with marker values
+# that locate the stamp and the float64 runs, which are then overwritten in place. Measured
+# here (a JointState of 7 joints, a thread just woken from 1 ms of sleep): fill + publish
+# 148 us as a message, 45 us as bytes (test_ros_io reads them back with rclpy and rosbags).
+# serialize_message can leave a few junk bytes after the last field (rosbags then refuses
+# the message): each template's message ends with its last float64 run, and is cut there.
+_MARK_SEC, _MARK_NANOSEC = 2023406814, 123456789
+
+
+def _marker(size: int, field: int) -> np.ndarray:
+    """Distinct doubles no real value is likely to be, one run per field."""
+    return 1.0e5 + 1.0e3 * field + np.arange(size) * 0.1234567891
+
+
+def _unique_offset(buffer: bytes, run: bytes, what: str) -> int:
+    at = buffer.find(run)
+    if at < 0 or buffer.find(run, at + 1) >= 0:
+        raise RuntimeError(f"cannot locate {what} in the serialized template")
+    return at
+
+
+class _SerializedTemplate:
+    """CDR bytes of one message type and shape, refilled in place: an optional
+    header.stamp and float64 runs (each of fixed length), the last of which is the
+    message's last field."""
+
+    def __init__(self, msg, runs: dict[str, np.ndarray], stamped: bool):
+        from rclpy.serialization import serialize_message
+
+        if stamped:
+            msg.header.stamp = Time(sec=_MARK_SEC, nanosec=_MARK_NANOSEC)
+        frozen = serialize_message(msg)
+        offsets = {name: _unique_offset(frozen, marker.astype("<f8").tobytes(), name)
+                   for name, marker in runs.items()}
+        end = max(offsets[name] + 8 * len(marker) for name, marker in runs.items())
+        self._buffer = bytearray(frozen[:end])
+        self._stamp_at = _unique_offset(
+            frozen, struct.pack("<iI", _MARK_SEC, _MARK_NANOSEC), "the stamp") \
+            if stamped else None
+        self.runs = {name: np.frombuffer(self._buffer, dtype="<f8", count=len(marker),
+                                         offset=offsets[name])
+                     for name, marker in runs.items()}
+
+    def bytes(self, stamp_ns: int | None = None) -> bytes:
+        if stamp_ns is not None:
+            struct.pack_into("<iI", self._buffer, self._stamp_at,
+                             stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+        return bytes(self._buffer)
+
+
+class SerializedJointStateWriter:
+    """JointStates of fixed names and fields (``fields``: which of position, velocity,
+    effort are filled, the others empty; effort, the last field, always) as CDR bytes for
+    ``Publisher.publish``."""
+
+    FIELDS = ("position", "velocity", "effort")
+
+    def __init__(self, names: Sequence[str], fields: Sequence[str] = FIELDS):
+        unknown = [f for f in fields if f not in self.FIELDS]
+        if unknown or "effort" not in fields:
+            raise ValueError(f"fields {list(fields)}: effort and any of position, velocity")
+        self.fields = tuple(f for f in self.FIELDS if f in fields)
+        msg = JointState()
+        msg.name = list(names)
+        markers = {f: _marker(len(names), i) for i, f in enumerate(self.fields)}
+        for f, marker in markers.items():
+            setattr(msg, f, array("d", marker.tobytes()))
+        self._template = _SerializedTemplate(msg, markers, stamped=True)
+
+    def fill(self, stamp_ns: int, *values) -> bytes:
+        """CDR bytes of the JointState stamped ``stamp_ns`` [ns] with ``values``, one array
+        per field in ``fields`` (position [rad], velocity [rad/s], effort [Nm])."""
+        for run, v in zip(self._template.runs.values(), values, strict=True):
+            run[:] = v
+        return self._template.bytes(stamp_ns)
+
+
+class SerializedLabelledArrayWriter:
+    """LabelledArrayWriter's messages as CDR bytes for ``Publisher.publish`` (the same
+    layout, the same clean-up of non-finite values)."""
+
+    def __init__(self, labels: Sequence[str]):
+        self.size = len(labels)
+        marker = _marker(self.size, 0)
+        self._template = _SerializedTemplate(labelled_array(labels, marker),
+                                             {"data": marker}, stamped=False)
+        self._data = self._template.runs["data"]
+
+    def fill(self, values) -> bytes:
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape != (self.size,):
+            raise ValueError(f"{values.size} values for {self.size} labelled fields")
+        if not np.isfinite(values).all():  # rare: checked first, cleaned only then
+            values = np.nan_to_num(values, nan=0.0, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
+        self._data[:] = values
+        return self._template.bytes()
+
+
+class SerializedWrenchWriter:
+    """WrenchStamped in ``frame_id`` as CDR bytes for ``Publisher.publish``."""
+
+    def __init__(self, frame_id: str):
+        from geometry_msgs.msg import WrenchStamped
+
+        msg = WrenchStamped()
+        msg.header.frame_id = frame_id
+        marker = _marker(6, 0)
+        (msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z,
+         msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z) = marker.tolist()
+        self._template = _SerializedTemplate(msg, {"wrench": marker}, stamped=True)
+        self._wrench = self._template.runs["wrench"]
+
+    def fill(self, stamp_ns: int, wrench) -> bytes:
+        """force [N] then torque [Nm], 6 values."""
+        self._wrench[:] = wrench
+        return self._template.bytes(stamp_ns)
 
 
 def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64MultiArray:
