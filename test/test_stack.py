@@ -91,6 +91,7 @@ def test_lockstep_three_processes(tmp_path):
     series = bag_series(summary["bag"])
     check_summary_against_bag(summary, series, 1.0)
     assert summary["steps"] == 1201 and summary["missed_commands"] == 0
+    assert summary["commands_without_nominal"] == 0  # every command filtered a nominal
     assert summary["max_kinetic_energy"] <= 1.0 + 1e-3  # the filter held K_max
     assert summary["fraction_active"] > 0.1
     assert_no_orphans(out)
@@ -336,6 +337,9 @@ def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_fall
     assert np.all(np.diff(after) <= 1e-9), np.diff(after).max()
     assert summary["steps"] == 1601
     assert "nominal stale or invalid: braking only" in _filter_messages(summary["bag"])
+    # braking on every state from nominal_timeout (10 ms) after the kill to the end
+    expected = (1.6 - fault["applied_at_s"] - 0.010) / 0.001
+    assert abs(summary["commands_without_nominal"] - expected) <= 3, (summary, expected)
 
 
 def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_path):

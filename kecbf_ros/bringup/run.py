@@ -34,7 +34,7 @@ from kecbf_ros.paths import config_dir
 
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
-CONTROLLER_NICENESS = 10  # realtime, outside the robot's loop: see niceness()
+CONTROLLER_NICENESS = 5  # realtime, outside the robot's loop: see niceness()
 
 
 class RunError(KecbfError):

@@ -136,6 +136,19 @@ def _sim_count(run: RunData, key: str) -> int | None:
     return None if value is None else int(value)
 
 
+def commands_without_nominal(run: RunData) -> int | None:
+    """Commands the filter sent with no usable nominal while the sim stepped (its status's
+    nominal_age -1: braking only, a stale nominal or state; the zero torques it sends after
+    the sim stopped are left out), None for a bag without the field."""
+    if not len(run.status) or not len(run.truth):
+        return 0
+    age = run.status_field("nominal_age")
+    if np.isnan(age).all():
+        return None
+    stepping = run.status_field("stamp_s") <= run.truth_field("stamp_s")[-1]
+    return int(np.count_nonzero((age < 0) & stepping))
+
+
 def loop_figures(run: RunData, dt: float = 0.001) -> dict:
     """How well the stack kept the robot's loop: sim seconds per wall second of the
     stepping loop (from the recorder's wall clock at each ground-truth message), the
@@ -232,6 +245,7 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         else 0.0,
         "fraction_active": float(run.status_field("active").mean()) if len(run.status) else 0.0,
         "commands": int(len(run.command_t)),
+        "commands_without_nominal": commands_without_nominal(run),
         **loop_figures(run, dt),
         "plant": run.sim_diagnostics.get("plant"),
         "missed_commands": _sim_count(run, "missed"),
