@@ -16,8 +16,9 @@ kecbf_filter:
     nominal_timeout: 0.01      # [s] > 0
     # read-only: what makes a command. nominal = one per nominal torque, from the state it
     # answers (lockstep runs do not depend on arrival order); state = one per joint state at
-    # once, with the newest nominal within nominal_timeout (the controller leaves the robot's
-    # loop, its torque acts one cycle later; `kecbf run --mode realtime` uses it).
+    # once, with the newest nominal of that state or an earlier one, within nominal_timeout
+    # (the controller leaves the robot's loop, its torque acts one cycle later; `kecbf run
+    # --mode realtime` uses it).
     command_trigger: nominal
     gravity_compensated: true  # read-only: the robot (FCI) compensates gravity
     # read-only [kg m^2]: reflected rotor inertia added to D(q). 0 = the links' energy, the

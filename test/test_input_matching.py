@@ -167,8 +167,16 @@ def test_trigger_state_answers_each_state_at_once_with_the_newest_nominal():
     assert summary(actions) == [(2, 2.0, "nominal")]
     assert actions[0].nominal_age == pytest.approx(1e-3)  # a cycle older than the state
     m.on_nominal(2 * MS, u(3.0))
-    m.on_nominal(3 * MS, u(4.0))  # ahead of its state (a borrowed stamp): the newest anyway
-    assert summary(m.on_state(3 * MS, Q, DQ)) == [(3, 4.0, "nominal")]
+    m.on_nominal(4 * MS, u(4.0))  # of a state the filter has not had yet: waits for it
+    actions = m.on_state(3 * MS, Q, DQ)
+    assert summary(actions) == [(3, 3.0, "nominal")] and actions[0].nominal_age > 0
+    actions = m.on_state(4 * MS, Q, DQ)
+    assert summary(actions) == [(4, 4.0, "nominal")] and actions[0].nominal_age == 0.0
+    fresh = state_matcher()  # only nominals newer than the state: none yet, as at start
+    fresh.on_state(1 * MS, Q, DQ)
+    fresh.on_nominal(3 * MS, u(5.0))
+    assert fresh.on_state(2 * MS, Q, DQ) == []
+    assert summary(fresh.on_state(3 * MS, Q, DQ)) == [(3, 5.0, "nominal")]
 
 
 def test_trigger_state_a_nominal_older_than_the_timeout_brakes_on_each_state():
@@ -198,7 +206,8 @@ def test_trigger_state_a_rejected_nominal_brakes_until_a_valid_one():
     # the held nominal is older than the rejected one: not used again
     assert summary(m.on_state(2 * MS, Q, DQ)) == [(2, None, "rejected_nominal")]
     assert summary(m.on_state(3 * MS, Q, DQ)) == [(3, None, "rejected_nominal")]
-    m.on_nominal(3 * MS, u(6.0))
+    m.on_nominal(4 * MS, u(6.0))
+    assert m.on_state(3 * MS + 1, Q, DQ) == []  # nor for a state before the valid one
     assert summary(m.on_state(4 * MS, Q, DQ)) == [(4, 6.0, "nominal")]
 
 

@@ -115,8 +115,9 @@ PARAMETERS = (
           live=True),
     Param("command_trigger", "nominal", "`nominal`: one command per nominal torque, from "
           "the state it answers (deterministic in lockstep); `state`: one per joint state at "
-          "once, with the newest nominal within nominal_timeout (the controller leaves the "
-          "robot's loop; a nominal acts one cycle later)", choices=COMMAND_TRIGGERS),
+          "once, with the newest nominal of that state or an earlier one, within "
+          "nominal_timeout (the controller leaves the robot's loop; a nominal acts one cycle "
+          "later)", choices=COMMAND_TRIGGERS),
     Param("nominal_msg_type", "JointState", "type of kecbf/nominal_torque (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "

@@ -8,9 +8,11 @@ The rules (README, "The safety filter node"):
   computed from the joint state that nominal answers (same stamp). A nominal that arrives
   before its state (DDS does not order topics) waits for it.
 - ``command_trigger`` 'state': one command per new joint state, at once, with the newest
-  nominal (nothing waits: the controller is outside the robot's loop, and its torque acts
-  one cycle later); a nominal only replaces the one held. The timeouts below hold the
-  same way; after a nominal that cannot be used, every state brakes until a valid one.
+  nominal computed from that state or an earlier one (nothing waits: the controller is
+  outside the robot's loop, and its torque acts one cycle later; a nominal of a state the
+  filter has not had yet waits for that state); a nominal only replaces the one held. The
+  timeouts below hold the same way; after a nominal that cannot be used, every state
+  brakes until a valid one.
 - Interaction-aware ('nominal' trigger), the nominal also waits for the external-load
   estimate of its state while that stream is live (its newest sample is within
   ``state_timeout`` of the state): lockstep runs must not depend on arrival order. The
@@ -31,6 +33,7 @@ The rules (README, "The safety filter node"):
 All stamps and timeouts are integers in nanoseconds.
 """
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +83,8 @@ class InputMatcher:
         self._nominal_rejected = False  # trigger 'state': brake until a valid nominal
         self.state: JointStateSample | None = None
         self.nominal: tuple[int, np.ndarray] | None = None  # newest (stamp, u)
+        # trigger 'state': the newest few, oldest first (a state takes the newest not newer)
+        self._recent_nominals: deque[tuple[int, np.ndarray]] = deque(maxlen=8)
         self.pending: tuple[int, np.ndarray] | None = None  # waiting for its state (and load)
         self.external: dict[str, tuple[int, np.ndarray]] = {}  # source -> newest (stamp, value)
         self.human_point: tuple[int, np.ndarray] | None = None  # newest (stamp, p [m])
@@ -136,9 +141,10 @@ class InputMatcher:
                 return actions + [Compute(self.state, None, "rejected_nominal")]
             if self.nominal_is_stale(self.state.stamp_ns):
                 return actions + [Compute(self.state, None, "stale_nominal")]
-            if self.nominal is None:  # none yet, within nominal_timeout: wait, as 'nominal'
+            usable = self._nominal_not_newer_than(self.state.stamp_ns)
+            if usable is None:  # none yet, within nominal_timeout: wait, as 'nominal'
                 return actions
-            return actions + [Compute(self.state, self.nominal[1], "nominal", self.nominal[0])]
+            return actions + [Compute(self.state, usable[1], "nominal", usable[0])]
         actions += self._try_pending()
         if self.pending is None and self.nominal_is_stale(self.state.stamp_ns):
             actions.append(Compute(self.state, None, "stale_nominal"))
@@ -152,6 +158,7 @@ class InputMatcher:
             self.counts["out_of_order_nominal"] += 1
             return []
         self.nominal = (int(stamp_ns), u)
+        self._recent_nominals.append(self.nominal)
         self._nominal_rejected = False
         if self.command_trigger == "state":  # used by the next state
             return []
@@ -162,6 +169,7 @@ class InputMatcher:
         """A nominal that cannot be used: brake at once from the newest state (trigger
         'state': and from every state after it until a valid nominal comes)."""
         self._nominal_rejected = self.command_trigger == "state"
+        self._recent_nominals.clear()  # none before it is used again either
         return [Compute(self.state, None, "rejected_nominal")] if self.state else []
 
     def on_external(self, source: str, stamp_ns: int, value: np.ndarray) -> list[Compute]:
@@ -182,6 +190,13 @@ class InputMatcher:
                 abs(state.stamp_ns - self.human_point[0]) > self.human_point_timeout_ns:
             return None
         return self.human_point[1]
+
+    def _nominal_not_newer_than(self, state_ns: int) -> tuple[int, np.ndarray] | None:
+        """The newest (stamp, u) of the recent nominals stamped at or before the state."""
+        for stamp, u in reversed(self._recent_nominals):
+            if stamp <= state_ns:
+                return stamp, u
+        return None
 
     def nominal_is_stale(self, state_ns: int) -> bool:
         """No nominal within nominal_timeout of this state (before the first nominal: since
