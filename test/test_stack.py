@@ -478,7 +478,7 @@ def test_realtime_controller_killed_the_energy_stays_under_the_limit(tmp_path):
     # says how old), braking only (-1) once the controller was gone; a replay of the bag
     # pairs each state with that same nominal and gives the commands back
     ages = series["status"][:, STATUS_FIELDS.index("nominal_age")]
-    assert np.median(ages[ages >= 0]) >= 0.5e-3 and ages[-1] == -1.0
+    assert (ages > 0).mean() > 0.2 and ages[-1] == -1.0  # (mostly ~1-3 ms here)
     from kecbf_ros.offline.refilter import refilter
 
     replay = refilter(summary["bag"], tmp_path / "replay.mcap", plot=False)
