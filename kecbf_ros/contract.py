@@ -50,7 +50,8 @@ STATUS_FIELDS = (
     # 0 = not modelled)
     "torque_rate_limit",
     # how much older than the state the nominal it filtered is [s] (command_trigger 'state':
-    # the newest nominal; 'nominal': 0), -1 = none (braking only)
+    # the newest of that state or an earlier one; 'nominal': 0 unless its state was
+    # overtaken), -1 = none (braking only)
     "nominal_age",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",

@@ -16,7 +16,6 @@ from kecbf_ros.contract import PANDA_JOINTS
 from kecbf_ros.ros.messages import (
     CONTROL_QOS,
     JointStateWriter,
-    LabelledArrayWriter,
     inbox_node,
     ns_to_stamp,
     take_all,
@@ -65,16 +64,11 @@ def test_take_all_returns_every_queued_message_with_dds_times(ros_context):
         node.destroy_node()
 
 
-def test_writers_reuse_one_message_and_check_the_field_count():
+def test_the_joint_state_writer_reuses_one_message():
     writer = JointStateWriter(PANDA_JOINTS)
     first = writer.fill(ns_to_stamp(1), position=np.arange(7.0))
     second = writer.fill(ns_to_stamp(2), effort=np.ones(7))
     assert first is second and list(second.position) == [] and list(second.effort) == [1.0] * 7
-    status = LabelledArrayWriter(("a", "b"))
-    assert list(status.fill([1.0, 2.0]).data) == [1.0, 2.0]
-    assert status.msg.layout.dim[0].label == "a,b"
-    with pytest.raises(ValueError, match="3 values for 2 labelled fields"):
-        status.fill([1.0, 2.0, 3.0])
 
 
 def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros_context):

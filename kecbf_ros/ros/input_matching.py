@@ -136,7 +136,7 @@ class InputMatcher:
         self.state = JointStateSample(int(stamp_ns), q, dq)
         if self._first_state_ns is None:
             self._first_state_ns = self.state.stamp_ns
-        if self.command_trigger == "state":  # at once, with the newest nominal
+        if self.command_trigger == "state":  # at once, the newest nominal not newer
             if self._nominal_rejected:
                 return actions + [Compute(self.state, None, "rejected_nominal")]
             if self.nominal_is_stale(self.state.stamp_ns):
@@ -160,7 +160,7 @@ class InputMatcher:
         self.nominal = (int(stamp_ns), u)
         self._recent_nominals.append(self.nominal)
         self._nominal_rejected = False
-        if self.command_trigger == "state":  # used by the next state
+        if self.command_trigger == "state":  # used by the states from its own on
             return []
         self.pending = self.nominal
         return self._try_pending()

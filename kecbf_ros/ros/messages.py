@@ -151,26 +151,6 @@ class JointStateWriter:
         return msg
 
 
-class LabelledArrayWriter:
-    """A Float64MultiArray with a fixed labelled layout, reused for every publication.
-    Values are published finite: an overflowed one (an absurd input state) is clipped to
-    the largest double, a NaN is 0, so no reader gets a non-finite number."""
-
-    def __init__(self, labels: Sequence[str]):
-        self.msg = labelled_array(labels, [0.0] * len(labels))
-        self.size = len(labels)
-
-    def fill(self, values) -> Float64MultiArray:
-        values = np.asarray(values, dtype=np.float64)
-        if not np.isfinite(values).all():  # rare: checked first, cleaned only then
-            values = np.nan_to_num(values, nan=0.0, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
-        data = array("d", values.tobytes())
-        if len(data) != self.size:
-            raise ValueError(f"{len(data)} values for {self.size} labelled fields")
-        self.msg.data = data
-        return self.msg
-
-
 # --- serialized publications -------------------------------------------------------------
 # Publisher.publish also takes a message's CDR bytes, and then skips rclpy's conversion of
 # the Python message into a C one (every name string, every array) at each publication. The
@@ -252,8 +232,10 @@ class SerializedJointStateWriter:
 
 
 class SerializedLabelledArrayWriter:
-    """LabelledArrayWriter's messages as CDR bytes for ``Publisher.publish`` (the same
-    layout, the same clean-up of non-finite values)."""
+    """A Float64MultiArray with a fixed labelled layout (``labelled_array``) as CDR bytes for
+    ``Publisher.publish``. Values are published finite: an overflowed one (an absurd input
+    state) is clipped to the largest double, a NaN is 0, so no reader gets a non-finite
+    number."""
 
     def __init__(self, labels: Sequence[str]):
         self.size = len(labels)
