@@ -269,6 +269,12 @@ def zero_torque_result(dq: np.ndarray, mass: np.ndarray, params: FilterParams,
         command_delay=params.command_delay, torque_rate_limit=params.torque_rate_limit)
 
 
+def clip(x, lower, upper) -> np.ndarray:
+    """np.clip for lower <= upper, without its Python wrappers (called several times a
+    step: a third of the time)."""
+    return np.minimum(np.maximum(x, lower), upper)
+
+
 def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray,
                        lower: np.ndarray | None = None) -> np.ndarray:
     """The torque of the box that extracts the most power: -limit sign(dq) for the box
@@ -278,7 +284,7 @@ def max_braking_torque(dq: np.ndarray, torque_limits: np.ndarray,
     upper = np.asarray(torque_limits, dtype=float)
     if lower is None:
         return -upper * np.sign(dq)
-    return np.where(dq > 0, lower, np.where(dq < 0, upper, np.clip(0.0, lower, upper)))
+    return np.where(dq > 0, lower, np.where(dq < 0, upper, clip(0.0, lower, upper)))
 
 
 class AppliedTorque:
@@ -302,8 +308,8 @@ class AppliedTorque:
         if stamp is not None and self._stamp is not None:
             periods = max(1.0, round((stamp - self._stamp) / period))
         step = rate * period * periods
-        return (np.clip(previous - step, -limits, limits),
-                np.clip(previous + step, -limits, limits))
+        return (clip(previous - step, -limits, limits),
+                clip(previous + step, -limits, limits))
 
     def add(self, stamp: float, command: np.ndarray, rate: float, period: float,
             limits: np.ndarray) -> None:
@@ -311,7 +317,7 @@ class AppliedTorque:
         if self._stamp is not None and stamp < self._stamp:
             self.reset()  # time went backwards (a restart, a replay): start again
         lower, upper = self.box(rate, period, limits, stamp)
-        self.torque = np.clip(command, lower, upper)
+        self.torque = clip(command, lower, upper)
         self._stamp = stamp
 
 
@@ -531,7 +537,7 @@ class VelocityRateLimiter:
             else:
                 step = dt * self.a_max
                 delta = dq - self._last
-                limited = self._last + np.clip(delta, -step, step)
+                limited = self._last + clip(delta, -step, step)
                 out = np.where(self.a_max > 0.0, limited, dq)
         self._last, self._last_stamp = out, stamp
         return out.copy()
@@ -729,7 +735,7 @@ class EnergyFilter:
             return hold * (A @ (v + shift)) + c + dq * (max(0.0, float(dq @ v)) /
                                                         (ramp * period))
 
-        if G_rate(np.clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
+        if G_rate(clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
             return u, status, condition_at_u, hold_energy, condition_at_u
         boxed, status = self.stacked_qp([], G_rate, grad_rate, u_nom, u, upper,
                                         state.mass @ state.dq, lower)
@@ -742,7 +748,7 @@ class EnergyFilter:
             boxed = self._box_qp.solve(P, hold * (A @ shift) + c, lower, upper)
             if boxed is None:
                 boxed = max_braking_torque(state.dq, upper, lower)
-        applied = np.clip(boxed, lower, upper)
+        applied = clip(boxed, lower, upper)
         w = applied + shift
         return boxed, status, G_rate(applied), 0.5 * hold * float(w @ A @ w), G(w)
 
@@ -897,7 +903,7 @@ class EnergyFilter:
         if m:
             qp.set_extra_constraints(np.array([r.r for r in rows]),
                                      np.array([r.b if r.live else np.inf for r in rows]))
-        point = np.clip(start, lower, limits)
+        point = clip(start, lower, limits)
         grad = grad_total(point)
         u = qp.solve(grad, u_nom, float(grad @ point) - G_total(point), limits, lower)
         if u is None:

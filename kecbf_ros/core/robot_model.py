@@ -51,6 +51,11 @@ class ArmModel:
         self._index = np.array(
             [self.model.joints[self.model.getJointId(n)].idx_q for n in self.joint_names]
         )
+        # D in user order from crba's upper triangle: entry (i, j) is crba's (a, b) with
+        # a <= b, the model indices of joints i and j sorted
+        model_i, model_j = np.meshgrid(self._index, self._index, indexing="ij")
+        self._mass_rows = np.minimum(model_i, model_j)
+        self._mass_cols = np.maximum(model_i, model_j)
         if not self.model.existFrame(ee_frame):
             raise InvalidParameter("ee_frame", ee_frame, f"a frame of {self.urdf_path.name}")
         self.ee_frame = ee_frame
@@ -83,9 +88,10 @@ class ArmModel:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """D(q), symmetric, shape (n, n) [kg m^2]."""
         qm = self._to_model(q)
-        M = pin.crba(self.model, self.data, qm)
-        M = np.triu(M) + np.triu(M, 1).T
-        return M[np.ix_(self._index, self._index)]
+        M = pin.crba(self.model, self.data, qm)  # the upper triangle
+        # the lower from the upper by precomputed indices (np.triu twice cost 5x the crba)
+        M = M[self._mass_rows, self._mass_cols]
+        return M
 
     def kinetic_energy(self, q: np.ndarray, dq: np.ndarray) -> float:
         """1/2 dq^T D(q) dq [J]."""

@@ -153,17 +153,23 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
     tol = 1e-9 * max(1.0, abs(g0))
     lo, hi, lam = 0.0, math.inf, 0.0
     kc = c_t + he * n_t
+    # in Python floats: a handful of steps over n numbers, where numpy's per-call overhead
+    # (about 14 calls a step) cost 4x the arithmetic
+    terms = list(zip(he.tolist(), n_t.tolist(), c_t.tolist(), kc.tolist(), strict=True))
     for _ in range(60):
-        d = 1.0 + lam * he
-        w = (n_t - lam * c_t) / d
-        g = 0.5 * float(np.dot(he, w * w)) + float(np.dot(c_t, w)) - offset
+        g, slope, w = -offset, 0.0, []
+        for he_i, n_i, c_i, kc_i in terms:
+            d_i = 1.0 + lam * he_i
+            w_i = (n_i - lam * c_i) / d_i
+            g += 0.5 * he_i * w_i * w_i + c_i * w_i
+            slope -= (he_i * w_i + c_i) * kc_i / (d_i * d_i)
+            w.append(w_i)
         if abs(g) <= tol:  # on the boundary, to rounding
-            return result(V @ w, "active")
+            return result(V @ np.array(w), "active")
         if g > 0.0:
             lo = lam
         else:
             hi = lam
-        slope = -float(np.dot(he * w + c_t, kc / (d * d)))
         step = lam - g / slope if slope < 0.0 else math.inf
         if not lo < step < hi:
             step = 0.5 * (lo + hi) if math.isfinite(hi) else max(2.0 * lo, 1.0)
