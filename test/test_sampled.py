@@ -173,6 +173,85 @@ def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_mode
     assert boxed > 50
 
 
+def test_the_projection_onto_a_quadric_meets_the_optimality_conditions():
+    """project_onto_quadric on random convex quadrics: on the boundary, and the correction
+    x - x_nom points against the constraint's gradient (KKT, lambda >= 0), which for a
+    convex problem is the minimiser."""
+    from kecbf_ros.core.sampled import project_onto_quadric
+
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(300):
+        M = rng.normal(size=(7, 7))
+        P = M @ M.T + 0.1 * np.eye(7)
+        c, x_nom, offset = rng.normal(size=7), rng.normal(size=7) * 5.0, rng.uniform(0, 2)
+
+        def q(x, P=P, c=c, offset=offset):
+            return 0.5 * float(x @ P @ x) + float(c @ x) - offset
+
+        g0 = q(x_nom)
+        if g0 <= 0.0:
+            continue
+        eigenvalues, V = np.linalg.eigh(P)
+        x, status = project_onto_quadric(x_nom, eigenvalues, V, c, offset, g0)
+        assert status == "active"  # P > 0 and offset > 0: x = argmin q meets it
+        assert abs(q(x)) <= 1e-8 * max(1.0, g0)
+        correction, gradient = x - x_nom, P @ x + c
+        cosine = float(correction @ gradient) / (np.linalg.norm(correction)
+                                                 * np.linalg.norm(gradient))
+        assert cosine <= -1.0 + 1e-9
+        checked += 1
+    assert checked > 100
+
+
+def test_the_rate_limit_conditions_closed_form_is_never_further_than_osqps(arm_model):
+    """On a smooth motion (the rate box rarely binds) the rate-limit condition's minimiser
+    in closed form replaces OSQP: each answer meets the condition in the rate box and is no
+    further from the nominal than OSQP's answer to the same problem (OSQP works on tangent
+    planes, to a tolerance)."""
+    import kecbf_ros.core.energy_filter as ef
+
+    params = FilterParams(k_max=1.0, hold_condition=True, torque_rate_limit=1000.0,
+                          velocity_rate_limit=NO_LIMITER)
+    core = EnergyFilter(arm_model, params)
+    compared, original = [], ef.EnergyFilter._rate_closed_form
+
+    def both(*args):
+        answer = original(*args)
+        if answer is not None:
+            compared.append((answer, args))
+        return answer
+
+    def osqp_answer(args):
+        """OSQP's answer to the same problem: what _rate_limited asks stacked_qp."""
+        u_nom, G, G_rate, A, c, shift, dq, hold, ramp, period, _, lower, upper = args
+
+        def grad_rate(v):
+            return hold * (A @ (v + shift)) + c + dq * (max(0.0, float(dq @ v)) /
+                                                        (ramp * period))
+        start = np.clip(u_nom, lower, upper)
+        u, _ = EnergyFilter(arm_model, params).stacked_qp(
+            [], G_rate, grad_rate, u_nom, start, upper, dq, lower)
+        return u
+
+    ef.EnergyFilter._rate_closed_form = staticmethod(both)
+    try:
+        for k in range(1500):
+            q = np.array(PANDA_HOME) + 0.1 * np.sin(k * 1e-3)
+            dq = np.full(7, 0.5) * np.cos(k * 1e-3)
+            core.step(q, dq, 5.0 * dq, k * 1e-3)
+    finally:
+        ef.EnergyFilter._rate_closed_form = staticmethod(original)
+    assert len(compared) > 100
+    for answer, args in compared[::10]:
+        u_nom, G_rate, lower, upper = args[0], args[2], args[11], args[12]
+        assert G_rate(answer) <= 1e-6
+        assert np.all(answer <= upper + 1e-6) and np.all(answer >= lower - 1e-6)
+        other = osqp_answer(args)
+        if other is not None:
+            assert np.sum((answer - u_nom) ** 2) <= np.sum((other - u_nom) ** 2) + 1e-9
+
+
 def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, steps=2500,
               safety_powers: list | None = None):
     """Peak links' energy [J] of the step scenario: sim core + impedance law + filter core,

@@ -50,6 +50,7 @@ from kecbf_ros.core.sampled import (
     SampledState,
     condition,
     predict,
+    project_onto_quadric,
     sampled_state,
     solve_sampled,
     torque_shift,
@@ -75,6 +76,9 @@ CONSTRAINT_TOLERANCE = 1e-6
 # still overshoot at K_max 0.3 J, gamma 50 (1.127 and 1.055 x K_max), 0.1 holds every case
 # of the sweep on both plants, 0.05 starts to slow the arm (0.83 x K_max at gamma 10).
 RATE_RESERVE_FRACTION = 0.1
+# The rate-limit condition's minimiser in closed form where it is the QP's (_rate_closed_form),
+# OSQP elsewhere; False: always OSQP (the tests compare the two)
+RATE_CLOSED_FORM = True
 
 
 @dataclass(frozen=True)
@@ -706,11 +710,12 @@ class EnergyFilter:
         over the ramp). The barrier is h_r = K_max - K - R(a), a the applied torque, and
         its discrete-time condition h_r(k+1) >= (1 - gamma dt) h_r(k) reads
         G(u + shift) + gamma R(a_prev) + (R(u) - R(a_prev)) / dt <= 0, G the hold
-        condition (convex; R is convex), solved on the rate box (OSQP on tangent planes,
-        stacked_qp); where no torque of the box meets it, the box torque making it
-        smallest. (A reserve per joint, sum_i |dq_i| max(0, sign(dq_i) u_i)^2 / (2 r), held
-        every case too but slowed the arm: 0.758 J instead of 0.998 at K_max 1 J,
-        gamma 10; README.) Returns (u, status, the condition imposed at the applied torque,
+        condition (convex; R is convex), solved on the rate box: in closed form where the
+        box does not bind and the power is positive (_rate_closed_form), else by OSQP on
+        tangent planes (stacked_qp); where no torque of the box meets it, the box torque
+        making it smallest. (A reserve per joint, sum_i |dq_i| max(0, sign(dq_i) u_i)^2 /
+        (2 r), held every case too but slowed the arm: 0.758 J instead of 0.998 at K_max
+        1 J, gamma 10; README.) Returns (u, status, the condition imposed at the applied torque,
         hold energy, the plain condition G there: the safety power's). G, A, c, shift: the
         hold condition's terms (sampled.condition) and w - u."""
         period, rate = params.control_period, params.torque_rate_limit
@@ -737,8 +742,14 @@ class EnergyFilter:
 
         if G_rate(clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
             return u, status, condition_at_u, hold_energy, condition_at_u
-        boxed, status = self.stacked_qp([], G_rate, grad_rate, u_nom, u, upper,
-                                        state.mass @ state.dq, lower)
+        boxed = self._rate_closed_form(u_nom, G, G_rate, A, c, shift, dq, hold, ramp, period,
+                                       params.gamma * reserve_now - reserve_now / period,
+                                       lower, upper) if RATE_CLOSED_FORM else None
+        if boxed is not None:
+            status = "active"
+        else:
+            boxed, status = self.stacked_qp([], G_rate, grad_rate, u_nom, u, upper,
+                                            state.mass @ state.dq, lower)
         if boxed is None:  # the box torque that makes the condition smallest
             if self._box_qp is None:
                 self._box_qp = OsqpBoxQP(self.model.dof)
@@ -751,6 +762,34 @@ class EnergyFilter:
         applied = clip(boxed, lower, upper)
         w = applied + shift
         return boxed, status, G_rate(applied), 0.5 * hold * float(w @ A @ w), G(w)
+
+    @staticmethod
+    def _rate_closed_form(u_nom, G, G_rate, A, c, shift, dq, hold, ramp, period, constant,
+                          lower, upper) -> np.ndarray | None:
+        """The rate-limit condition's minimiser in closed form, where it is the QP's: where
+        the torque's power dq.u is positive, G_rate(u) is the convex quadratic
+        1/2 u^T P u + b^T u + e with P = hold D^-1 + dq dq^T / (ramp dt), b = hold D^-1 shift
+        + c, e = G(shift) + gamma R(a_prev) - R(a_prev) / dt; the projection of u_nom onto
+        {that <= 0} (project_onto_quadric) is the minimiser of the rate condition too when
+        its power is positive there (the two functions agree around it and both are convex,
+        so it meets the optimality conditions) and, when it lies in the rate box, of the
+        boxed problem. Else None (OSQP then solves it on the box)."""
+        P = hold * A + np.outer(dq, dq) / (ramp * period)
+        b = hold * (A @ shift) + c
+        e = G(shift) + constant
+        g0 = 0.5 * float(u_nom @ P @ u_nom) + float(b @ u_nom) + e
+        if g0 <= 0.0:
+            return None  # u_nom meets it here: not the case this path is for
+        eigenvalues, V = np.linalg.eigh(P)
+        if eigenvalues[0] <= 0.0:
+            return None
+        v, status = project_onto_quadric(u_nom, eigenvalues, V, b, -e, g0)
+        if status != "active" or float(dq @ v) <= 0.0 or \
+                np.any(v > upper + CONSTRAINT_TOLERANCE) or \
+                np.any(v < lower - CONSTRAINT_TOLERANCE) or \
+                G_rate(v) > CONSTRAINT_TOLERANCE:
+            return None
+        return v
 
     def _sampled_state(self, q, dq, mass, stamp, params, tau_ext) -> SampledState:
         """The state the condition is imposed at, with its model terms: the measured one,

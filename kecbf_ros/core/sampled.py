@@ -142,13 +142,25 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
         if cc < 1e-18:
             return result(w_nom, "zero_velocity")
         return result(w_nom - (g0 / cc) * c, "active")
-    V = state.eigenvectors
-    n_t, c_t = V.T @ w_nom, V.T @ c
-    he = hold * state.inverse_eigenvalues
+    w, status = project_onto_quadric(w_nom, hold * state.inverse_eigenvalues,
+                                     state.eigenvectors, c, offset, g0)
+    return result(w, status)
 
-    if -0.5 * float(c_t @ (c_t / he)) - offset > 0.0:  # even argmin G violates it
-        return result(V @ (-c_t / he), "infeasible")
-    # Newton from lam = 0, where G > 0: on a convex decreasing G(w(lam)) each step lands at
+
+def project_onto_quadric(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.ndarray,
+                         offset: float, g0: float) -> tuple[np.ndarray, str]:
+    """argmin ||x - x_nom||^2 s.t. q(x) = 1/2 x^T P x + c^T x - offset <= 0, P = V diag(p) V^T
+    positive definite, given q(x_nom) = g0 > 0: (x, 'active'), or (argmin q, 'infeasible')
+    when even that violates it.
+
+    The minimiser is ``x(lam) = (I + lam P)^-1 (x_nom - lam c)`` with the multiplier
+    ``lam >= 0`` the root of the decreasing, convex ``q(x(lam))``, found by a safeguarded
+    Newton iteration in the eigenbasis of P (a handful of steps)."""
+    n_t, c_t = V.T @ x_nom, V.T @ c
+    he = p
+    if -0.5 * float(c_t @ (c_t / he)) - offset > 0.0:  # even argmin q violates it
+        return V @ (-c_t / he), "infeasible"
+    # Newton from lam = 0, where q > 0: on a convex decreasing q(x(lam)) each step lands at
     # or before the root, so it converges from one side; a bracket guards the rest
     tol = 1e-9 * max(1.0, abs(g0))
     lo, hi, lam = 0.0, math.inf, 0.0
@@ -165,7 +177,7 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
             slope -= (he_i * w_i + c_i) * kc_i / (d_i * d_i)
             w.append(w_i)
         if abs(g) <= tol:  # on the boundary, to rounding
-            return result(V @ np.array(w), "active")
+            return V @ np.array(w), "active"
         if g > 0.0:
             lo = lam
         else:
@@ -175,8 +187,8 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
             step = 0.5 * (lo + hi) if math.isfinite(hi) else max(2.0 * lo, 1.0)
         lam = step
     if not math.isfinite(hi):  # no feasible multiplier seen: the most braking torque
-        return result(V @ (-c_t / he), "infeasible")
-    return result(V @ ((n_t - hi * c_t) / (1.0 + hi * he)), "active")  # the feasible end
+        return V @ (-c_t / he), "infeasible"
+    return V @ ((n_t - hi * c_t) / (1.0 + hi * he)), "active"  # the feasible end
 
 
 class CommandHistory:
