@@ -354,7 +354,11 @@ def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_pa
     kill, restart = summary["faults"]
     assert (kill["kind"], restart["kind"]) == ("kill", "restart")
     assert restart["applied_at_s"] <= restart["rejoined_at_s"] < 1.8
-    assert summary["missed_commands"] >= 30 and summary["watchdog_violations"] >= 1
+    # no filter from the kill to the restart at least (their sim times: the recorder's
+    # count when it applied them, a few steps after the times asked for)
+    dead_steps = round((restart["applied_at_s"] - kill["applied_at_s"]) / 0.001)
+    assert summary["missed_commands"] >= dead_steps - 1 and dead_steps >= 20, summary
+    assert summary["watchdog_violations"] >= 1
     with AnyReader([Path(summary["bag"])]) as reader:
         connections = [c for c in reader.connections if c.topic == "franka/joint_states"]
         applied = np.array([reader.deserialize(raw, c.msgtype).effort.copy()
