@@ -42,7 +42,6 @@ from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
-    JointStateWriter,
     SerializedJointStateWriter,
     SerializedLabelledArrayWriter,
     SerializedWrenchWriter,
@@ -252,11 +251,10 @@ class FrankaSimNode(Node):
         self._command_step = -1  # step index of the state the held command answers
         self._stamp_ns = 0  # stamp of the newest published state
         self._publish_ext_tau = True  # rechecked with the diagnostics: only when subscribed
-        # every 1 kHz publication as CDR bytes (messages.py says why); the fault paths,
-        # which alter messages, keep message objects
-        self._state_bytes = SerializedJointStateWriter(self.sim.joint_names)
-        self._state_writer = JointStateWriter(self.sim.joint_names)
-        self._old_state_writer = JointStateWriter(self.sim.joint_names)
+        # every 1 kHz publication as CDR bytes (messages.py says why); an old state (a
+        # fault's) has a writer of its own
+        self._state_writer = SerializedJointStateWriter(self.sim.joint_names)
+        self._old_state_writer = SerializedJointStateWriter(self.sim.joint_names)
         self._ext_tau_writer = SerializedJointStateWriter(self.sim.joint_names, ["effort"])
         self._truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
         self._wrench_writer = SerializedWrenchWriter(BASE_FRAME)
@@ -341,15 +339,13 @@ class FrankaSimNode(Node):
             self.clock_pub.publish(Clock(clock=ns_to_stamp(stamp_ns)))
         if self._late is None or self.step_index >= self._late[0]:
             if self._late is not None:  # the held-back state, late, with its own stamp
-                self.state_pub.publish(self._old_state_writer.fill(
-                    ns_to_stamp(self._late[1]), *self._late[2:]))
+                self.state_pub.publish(self._old_state_writer.fill(*self._late[1:]))
                 self._late = None
+            state = self._state_writer.fill(stamp_ns, sim.q, sim.dq, sim.applied_torque)
             if self.state_faults.kinds:
-                self._publish_with_fault(self._state_writer.fill(
-                    ns_to_stamp(stamp_ns), sim.q, sim.dq, sim.applied_torque))
+                self._publish_with_fault(state)
             else:
-                self.state_pub.publish(self._state_bytes.fill(
-                    stamp_ns, sim.q, sim.dq, sim.applied_torque))
+                self.state_pub.publish(state)
                 self._published[stamp_ns] = (self.step_index, time.time_ns())
         if len(self._published) > 64:  # states nobody answered
             del self._published[next(iter(self._published))]
@@ -362,8 +358,8 @@ class FrankaSimNode(Node):
             stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
             sim.rotor_kinetic_energy(), sim.friction_power())))
 
-    def _publish_with_fault(self, state: JointState) -> None:
-        """Publish this state with a seeded fault, or none: held back ('late', sent
+    def _publish_with_fault(self, state: bytes) -> None:
+        """Publish this state (its CDR bytes) with a seeded fault, or none: held back ('late', sent
         LATE_STEPS later with its own stamp, no state meanwhile), sent twice, followed by
         the previous one, or a clock jump from the next step on."""
         kind = self.state_faults.draw()
@@ -379,7 +375,7 @@ class FrankaSimNode(Node):
             self.state_pub.publish(state)
         elif kind == "reorder" and self._previous_state is not None:
             old = self._previous_state
-            self.state_pub.publish(self._old_state_writer.fill(ns_to_stamp(old[0]), *old[1:]))
+            self.state_pub.publish(self._old_state_writer.fill(*old))
         elif kind == "jump":
             self._clock_offset_ns += CLOCK_JUMP_NS
         if kind and (kind != "reorder" or self._previous_state is not None):

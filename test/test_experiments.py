@@ -80,6 +80,8 @@ def test_quick_bench(tmp_path):
     # with two binding contact rows the step is measured, not held to the budget: under
     # the suite's load it passed 1 ms (539 us p50 on a quiet machine, README)
     assert report["filter_step"]["osqp_hold_2_contacts"]["p50_us"] > 0
+    smooth = report["filter_step"]["closed_form_hold_rate_limit_smooth"]
+    assert 0 < smooth["p50_us"] <= smooth["p99_us"] and 0 < smooth["fraction_active"] <= 1
     stacked = report["stacked_qp"]
     assert stacked["statuses"] == {"active": stacked["samples"]}
     for mode in ("processes", "composed"):

@@ -76,6 +76,21 @@ def filter_latency(samples: int) -> dict:
         out[name] = {"fraction_active": active / samples,
                        "p50_us": float(np.percentile(t, 50)),
                        "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
+    # the node's default on a smooth motion, where the rate box seldom binds and the
+    # rate-limit condition's closed form answers (random states take OSQP's path)
+    core = EnergyFilter(model, FilterParams(**FILTER_VARIANTS["closed_form_hold_rate_limit"]))
+    times, active = [], 0
+    for k in range(samples):
+        q = np.array(PANDA_HOME) + 0.1 * np.sin(k * 1e-3)
+        dq = np.full(7, 0.5) * np.cos(k * 1e-3)
+        start = time.perf_counter()
+        result = core.step(q, dq, 5.0 * dq, k * 1e-3)
+        times.append((time.perf_counter() - start) * 1e6)
+        active += int(result.active)
+    t = np.array(times)
+    out["closed_form_hold_rate_limit_smooth"] = {
+        "fraction_active": active / samples, "p50_us": float(np.percentile(t, 50)),
+        "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
     return out
 
 

@@ -76,9 +76,6 @@ CONSTRAINT_TOLERANCE = 1e-6
 # still overshoot at K_max 0.3 J, gamma 50 (1.127 and 1.055 x K_max), 0.1 holds every case
 # of the sweep on both plants, 0.05 starts to slow the arm (0.83 x K_max at gamma 10).
 RATE_RESERVE_FRACTION = 0.1
-# The rate-limit condition's minimiser in closed form where it is the QP's (_rate_closed_form),
-# OSQP elsewhere; False: always OSQP (the tests compare the two)
-RATE_CLOSED_FORM = True
 
 
 @dataclass(frozen=True)
@@ -744,7 +741,7 @@ class EnergyFilter:
             return u, status, condition_at_u, hold_energy, condition_at_u
         boxed = self._rate_closed_form(u_nom, G, G_rate, A, c, shift, dq, hold, ramp, period,
                                        params.gamma * reserve_now - reserve_now / period,
-                                       lower, upper) if RATE_CLOSED_FORM else None
+                                       lower, upper)
         if boxed is not None:
             status = "active"
         else:

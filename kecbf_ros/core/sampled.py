@@ -157,24 +157,23 @@ def project_onto_quadric(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.
     ``lam >= 0`` the root of the decreasing, convex ``q(x(lam))``, found by a safeguarded
     Newton iteration in the eigenbasis of P (a handful of steps)."""
     n_t, c_t = V.T @ x_nom, V.T @ c
-    he = p
-    if -0.5 * float(c_t @ (c_t / he)) - offset > 0.0:  # even argmin q violates it
-        return V @ (-c_t / he), "infeasible"
+    if -0.5 * float(c_t @ (c_t / p)) - offset > 0.0:  # even argmin q violates it
+        return V @ (-c_t / p), "infeasible"
     # Newton from lam = 0, where q > 0: on a convex decreasing q(x(lam)) each step lands at
     # or before the root, so it converges from one side; a bracket guards the rest
     tol = 1e-9 * max(1.0, abs(g0))
     lo, hi, lam = 0.0, math.inf, 0.0
-    kc = c_t + he * n_t
+    kc = c_t + p * n_t
     # in Python floats: a handful of steps over n numbers, where numpy's per-call overhead
     # (about 14 calls a step) cost 4x the arithmetic
-    terms = list(zip(he.tolist(), n_t.tolist(), c_t.tolist(), kc.tolist(), strict=True))
+    terms = list(zip(p.tolist(), n_t.tolist(), c_t.tolist(), kc.tolist(), strict=True))
     for _ in range(60):
         g, slope, w = -offset, 0.0, []
-        for he_i, n_i, c_i, kc_i in terms:
-            d_i = 1.0 + lam * he_i
+        for p_i, n_i, c_i, kc_i in terms:
+            d_i = 1.0 + lam * p_i
             w_i = (n_i - lam * c_i) / d_i
-            g += 0.5 * he_i * w_i * w_i + c_i * w_i
-            slope -= (he_i * w_i + c_i) * kc_i / (d_i * d_i)
+            g += 0.5 * p_i * w_i * w_i + c_i * w_i
+            slope -= (p_i * w_i + c_i) * kc_i / (d_i * d_i)
             w.append(w_i)
         if abs(g) <= tol:  # on the boundary, to rounding
             return V @ np.array(w), "active"
@@ -186,9 +185,9 @@ def project_onto_quadric(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.
         if not lo < step < hi:
             step = 0.5 * (lo + hi) if math.isfinite(hi) else max(2.0 * lo, 1.0)
         lam = step
-    if not math.isfinite(hi):  # no feasible multiplier seen: the most braking torque
-        return V @ (-c_t / he), "infeasible"
-    return V @ ((n_t - hi * c_t) / (1.0 + hi * he)), "active"  # the feasible end
+    if not math.isfinite(hi):  # no feasible multiplier seen: argmin q
+        return V @ (-c_t / p), "infeasible"
+    return V @ ((n_t - hi * c_t) / (1.0 + hi * p)), "active"  # the feasible end
 
 
 class CommandHistory:

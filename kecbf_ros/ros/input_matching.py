@@ -158,9 +158,9 @@ class InputMatcher:
             self.counts["out_of_order_nominal"] += 1
             return []
         self.nominal = (int(stamp_ns), u)
-        self._recent_nominals.append(self.nominal)
         self._nominal_rejected = False
         if self.command_trigger == "state":  # used by the states from its own on
+            self._recent_nominals.append(self.nominal)
             return []
         self.pending = self.nominal
         return self._try_pending()
