@@ -53,6 +53,9 @@ STATUS_FIELDS = (
     # the newest of that state or an earlier one; 'nominal': 0 unless its state was
     # overtaken), -1 = none (braking only)
     "nominal_age",
+    # 1: the zero torque sent for a stale joint state (stamped with the node's clock, not
+    # filtered), 0: a filtered command
+    "stale_state",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")

@@ -434,3 +434,62 @@ def test_refilter_of_a_bag_without_metadata_takes_the_compensation_from_the_stat
     again = refilter(bare, tmp_path / "again.mcap", plot=False)
     assert again["commands"] == 1501
     assert again["max_abs_diff_to_recorded_Nm"] <= 1e-9
+
+
+def test_refilter_reproduces_a_run_with_stale_states(tmp_path):
+    """The filter node's calls on a recording in which some states went stale before the
+    node answered them (a loaded machine): it prepared each state as it came, and for a
+    stale one sent zero torque stamped with its clock (11 ms on) instead of a command. The
+    robot applied that zero, so the rate-limit condition's applied torque moved; the state
+    never answered leaves the velocity limiter as it was. A replay meets every command."""
+    from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+    from kecbf_ros.core.robot_model import ArmModel
+    from kecbf_ros.offline.refilter import refilter
+    from kecbf_ros.contract import STATUS_FIELDS
+    from kecbf_ros.ros.messages import status_message, zero_torque_status
+
+    reader = BagReader(SAMPLE)
+    states, nominals = [], {}
+    for m in reader.messages(["franka/joint_states", "kecbf/nominal_torque"]):
+        msg = m.decode()
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if m.topic == "franka/joint_states":
+            states.append((stamp, np.array(msg.position), np.array(msg.velocity)))
+        else:
+            nominals[stamp] = np.array(msg.effort)
+    node_parameters = {"gamma": 50.0, "k_max": 0.3, "rate_limit_condition": True,
+                       "robot_torque_rate_limit": 1000.0}
+    params = FilterParams.from_node_parameters(node_parameters)
+    model = ArmModel()
+    core = EnergyFilter(model, params)
+    names = [f"panda_joint{i + 1}" for i in range(7)]
+    path = tmp_path / "stale.mcap"
+    stale = 0
+    with BagWriter(path) as writer:
+        writer.add_metadata("kecbf_filter", node_parameters)
+        for k, (stamp, q, dq) in enumerate(states):
+            if k % 40 == 39:  # a spike the limiter would clip, on a state that goes stale
+                dq = dq + 3.0
+            writer.write_message("franka/joint_states",
+                                 joint_state(names, ns_to_stamp(stamp), q, dq), stamp)
+            writer.write_message("kecbf/nominal_torque",
+                                 joint_state(names, ns_to_stamp(stamp), effort=nominals[stamp]),
+                                 stamp)
+            core.prepare(q, dq, stamp * 1e-9)
+            if k % 40 == 39:
+                now = stamp + 11_000_000
+                core.record_command(now * 1e-9, np.zeros(7))
+                torque = np.zeros(7)
+                status = labelled_array(
+                    STATUS_FIELDS, zero_torque_status(now * 1e-9, model.kinetic_energy(q, dq), params))
+                stale += 1
+            else:
+                now = stamp
+                result = core.step(q, dq, nominals[stamp], stamp * 1e-9)
+                torque, status = result.torque, status_message(stamp * 1e-9, result)
+            writer.write_message("franka/torque_command",
+                                 joint_state(names, ns_to_stamp(now), effort=torque), stamp)
+            writer.write_message("kecbf/status", status, stamp)
+    replay = refilter(path, tmp_path / "replay.mcap", plot=False)
+    assert replay["commands"] == len(states) - stale and stale >= 30
+    assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9

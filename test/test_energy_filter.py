@@ -6,6 +6,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kecbf_ros.core.energy_filter import (
+    EnergyFilter,
     FilterParams,
     OsqpEnergyQP,
     VelocityRateLimiter,
@@ -199,6 +200,27 @@ def test_velocity_rate_limiter():
     # a stamp that does not advance restarts from the raw value
     np.testing.assert_allclose(limiter(np.array([1.0, 1.0]), 0.002), [1.0, 1.0])
 
+
+
+def test_a_state_prepared_but_never_answered_leaves_the_velocity_limiter_as_it_was(arm_model):
+    """The node prepares each state as it comes; one that goes stale gets no command, and
+    the next command is the one it would have been without that state (so a replay of the
+    commands meets it)."""
+    q = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+    dq = np.full(7, 0.3)
+    u_nom = np.full(7, 5.0)
+    params = FilterParams(gamma=10.0, k_max=0.05)
+    seen, replay = EnergyFilter(arm_model, params), EnergyFilter(arm_model, params)
+    for core in (seen, replay):
+        core.step(q, dq, u_nom, 0.000)
+    seen.prepare(q, dq - 5.0, 0.001)  # a spike the limiter clips; it goes stale
+    answered = seen.step(q, dq + 0.1, u_nom, 0.002).torque
+    np.testing.assert_array_equal(answered, replay.step(q, dq + 0.1, u_nom, 0.002).torque)
+    # the spike in a state answered does move the limiter (so the check above can fail)
+    moved = EnergyFilter(arm_model, params)
+    moved.step(q, dq, u_nom, 0.000)
+    moved.step(q, dq - 5.0, u_nom, 0.001)
+    assert np.max(np.abs(moved.step(q, dq + 0.1, u_nom, 0.002).torque - answered)) > 1e-6
 
 def test_node_parameters_map_to_filter_params_with_every_compensation_off_when_absent():
     """The one mapping of the filter node and of `kecbf refilter`: the node's names, the

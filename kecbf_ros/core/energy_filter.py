@@ -527,20 +527,26 @@ class VelocityRateLimiter:
     def reset(self) -> None:
         self._last, self._last_stamp = None, None
 
-    def __call__(self, dq: np.ndarray, stamp: float) -> np.ndarray:
-        """dq [rad/s] shape (n,), stamp [s] -> limited dq."""
+    def limited(self, dq: np.ndarray, stamp: float) -> np.ndarray:
+        """dq [rad/s] shape (n,), stamp [s] -> limited dq, from the last committed sample;
+        nothing is remembered (``commit`` does that)."""
         if self._last is None or self._last_stamp is None:
-            out = dq.copy()
-        else:
-            dt = stamp - self._last_stamp
-            if dt <= 0.0 or dt > self.reset_after:
-                out = dq.copy()
-            else:
-                step = dt * self.a_max
-                delta = dq - self._last
-                limited = self._last + clip(delta, -step, step)
-                out = np.where(self.a_max > 0.0, limited, dq)
-        self._last, self._last_stamp = out, stamp
+            return dq.copy()
+        dt = stamp - self._last_stamp
+        if dt <= 0.0 or dt > self.reset_after:
+            return dq.copy()
+        step = dt * self.a_max
+        limited = self._last + clip(dq - self._last, -step, step)
+        return np.where(self.a_max > 0.0, limited, dq)
+
+    def commit(self, dq_limited: np.ndarray, stamp: float) -> None:
+        """The limited velocity [rad/s] at ``stamp`` [s] the next sample is limited from."""
+        self._last, self._last_stamp = dq_limited.copy(), stamp
+
+    def __call__(self, dq: np.ndarray, stamp: float) -> np.ndarray:
+        """``limited`` and ``commit`` at once."""
+        out = self.limited(dq, stamp)
+        self.commit(out, stamp)
         return out.copy()
 
 
@@ -596,7 +602,10 @@ class EnergyFilter:
             if v.shape != (self.model.dof,) or not np.all(np.isfinite(v)):
                 raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
         gravity = None if self.params.gravity_compensated else self.model.gravity(q)
-        dq_limited = self.rate_limiter(dq, stamp)
+        # limited from the last state a command answered: the limiter's memory is that of
+        # the commands (a state the node prepared but never answered, dropped by a stale
+        # check, leaves no trace, so that a replay of the commands meets the same numbers)
+        dq_limited = self.rate_limiter.limited(dq, stamp)
         mass = self.model.mass_matrix(q)
         self._prepared = (stamp, q.copy(), dq.copy(), dq_limited, mass, gravity)
         self._sampled = None
@@ -669,6 +678,7 @@ class EnergyFilter:
                 result = zero_torque_result(dq_limited, mass, params, "solver_failed")
         if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
             result = replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
+        self.rate_limiter.commit(dq_limited, stamp)
         self.record_command(stamp, result.torque, params)
         return result
 

@@ -1,13 +1,15 @@
 """``kecbf refilter``: the filter core re-run offline on a recorded bag, to tune gamma and
 K_max before touching the robot.
 
-Each recorded command answered one joint state (same stamp); the re-filtered command is
-computed from that state, the nominal torque the node filtered (the recorded status's
-``nominal_age`` says which: with ``command_trigger`` 'state' the newest one, usually a
-cycle older; in a bag without the field, the nominal of the same stamp), zero if there was
-none (the node then braked only), and, interaction-aware, the newest wrench estimate not
-newer than the state. With the recording's parameters it reproduces the recorded commands.
-"""
+Each recorded command answered one joint state (same stamp) or was the node's zero torque
+for a stale state (its status's ``stale_state``; stamped with the node's clock). The
+re-filtered command is computed from that state, the nominal torque the node filtered (the
+recorded status's ``nominal_age`` says which: with ``command_trigger`` 'state' the newest
+one, usually a cycle older; in a bag without the field, the nominal of the same stamp),
+zero if there was none (the node then braked only), and, interaction-aware, the newest
+wrench estimate not newer than the state. A stale state's zero torque is kept as it was
+(the robot applied it: the rate-limit condition and the predictor remember it). With the
+recording's parameters the replay reproduces the recorded commands."""
 
 import bisect
 import csv
@@ -72,38 +74,49 @@ def recorded_parameters(reader: BagReader) -> dict:
 MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
 
 
-def _nominals_filtered(reader: BagReader, nominals: dict):
-    """``f(state stamp [ns]) -> (u_nom [Nm] or None, age [s])``: the nominal torque the node
-    filtered for that state and how much older than it it is; (None, -1) for braking only.
-    From the status's nominal_age where the bag has it, else the nominal of the same stamp."""
+def _recorded_statuses(reader: BagReader):
+    """``f(command stamp [ns]) -> (nominal_age [s] or None, stale_state or None)``: what
+    the status the node published with that command says (the first of its stamp not yet
+    taken: a stale state's zero torque is stamped with the node's clock, which a state's
+    stamp may equal); None for a field the bag predates or a command without a status."""
+    i_age, i_stale = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stale_state")
+    rows = sorted(((round(row[0] * 1e9), n), row) for n, row in enumerate(
+        m.decode().data for m in reader.messages([STATUS])))
+    stamps = [stamp for (stamp, _), _ in rows]
+    taken = [False] * len(rows)
 
-    def same_stamp(stamp: int):
+    def status_for(stamp: int):
+        j = bisect.bisect_left(stamps, stamp - MATCH_TOLERANCE_NS)
+        while j < len(rows) and stamps[j] <= stamp + MATCH_TOLERANCE_NS:
+            if not taken[j]:
+                taken[j] = True
+                row = rows[j][1]
+                return (row[i_age] if len(row) > i_age else None,
+                        bool(row[i_stale]) if len(row) > i_stale else None)
+            j += 1
+        return None, None
+
+    return status_for
+
+
+def _nominal_filtered(nominals: dict, nominal_stamps: list, stamp: int, age):
+    """``(u_nom [Nm] or None, age [s])``: the nominal torque the node filtered for the state
+    at ``stamp`` [ns] and how much older than it it is, from the status's nominal_age
+    (None: a bag without the field, the nominal of the same stamp); (None, -1) for braking
+    only."""
+    if age is None:
         u = nominals.get(stamp)
         return (u, 0.0) if u is not None else (None, -1.0)
-
-    i = STATUS_FIELDS.index("nominal_age")
-    ages = sorted((round(row[0] * 1e9), row[i]) for row in
-                  (m.decode().data for m in reader.messages([STATUS])) if len(row) > i)
-    if not ages:
-        return same_stamp
-    age_stamps = [s for s, _ in ages]
-    nominal_stamps = sorted(nominals)
-
-    def nearest(stamps, value):
-        j = bisect.bisect_left(stamps, value)
-        close = [k for k in (j - 1, j) if 0 <= k < len(stamps)
-                 and abs(stamps[k] - value) <= MATCH_TOLERANCE_NS]
-        return min(close, key=lambda k: abs(stamps[k] - value), default=None)
-
-    def nominal_for(stamp: int):
-        j = nearest(age_stamps, stamp)
-        if j is None:  # no status for this command: the rule of older bags
-            return same_stamp(stamp)
-        age = ages[j][1]
-        k = nearest(nominal_stamps, stamp - round(age * 1e9)) if age >= 0.0 else None
-        return (None, -1.0) if k is None else (nominals[nominal_stamps[k]], age)
-
-    return nominal_for
+    if age < 0.0:
+        return None, -1.0
+    wanted = stamp - round(age * 1e9)
+    j = bisect.bisect_left(nominal_stamps, wanted)
+    close = [k for k in (j - 1, j) if 0 <= k < len(nominal_stamps)
+             and abs(nominal_stamps[k] - wanted) <= MATCH_TOLERANCE_NS]
+    if not close:
+        return None, -1.0
+    k = min(close, key=lambda k: abs(nominal_stamps[k] - wanted))
+    return nominals[nominal_stamps[k]], age
 
 
 def contact_metadata(params: FilterParams) -> dict:
@@ -192,7 +205,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         elif msg.topic == EXTERNAL_JOINT_TORQUES and external_input == "joint_torques":
             wrench_stamps.append(stamp)
             wrenches.append(("torque", np.array(m.effort)))
-    nominal_of = _nominals_filtered(reader, nominals)
+    status_for = _recorded_statuses(reader)
+    nominal_stamps = sorted(nominals)
     order = np.argsort(wrench_stamps, kind="stable")
     wrench_stamps = [wrench_stamps[i] for i in order]
     wrenches = [wrenches[i] for i in order]
@@ -204,11 +218,20 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         out = out.with_name(out.name + ".mcap")
     rows, diffs = [], []
     new_commands = []
+    without_state = stale_zeros = 0
     for stamp, recorded_u in commands:
-        if stamp not in states:
-            continue  # zero torque for a stale state: nothing to re-filter
+        recorded_age, stale = status_for(stamp)
+        if stale or (stale is None and stamp not in states):
+            # the node's zero torque for a stale state: nothing to re-filter, but the robot
+            # applied it (the rate-limit condition and the predictor remember it)
+            core.record_command(stamp * 1e-9, recorded_u)
+            stale_zeros += 1
+            continue
+        if stamp not in states:  # its state is not in the bag (the recorder lost it)
+            without_state += 1
+            continue
         q, dq = states[stamp]
-        u_nom, age = nominal_of(stamp)
+        u_nom, age = _nominal_filtered(nominals, nominal_stamps, stamp, recorded_age)
         if u_nom is None:
             u_nom = np.zeros(model.dof)
         tau_ext = None
@@ -263,6 +286,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 **contact_metadata(params)})
     summary = {
         "source": str(bag), "output": str(out), "commands": len(new_commands),
+        "stale_state_zero_torques": stale_zeros,  # kept as they were, not in ``out``
+        "commands_without_state": without_state,  # their states are not in the bag
         "gamma": params.gamma, "k_max": params.k_max, "solver": params.solver,
         "interaction_aware": params.interaction_aware,
         "command_delay": params.command_delay, "hold_condition": params.hold_condition,

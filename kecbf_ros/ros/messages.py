@@ -294,7 +294,7 @@ def status_values(stamp_s: float, result, nominal_age: float = 0.0) -> tuple[flo
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
         command_delay=result.command_delay, hold_energy=result.hold_energy,
         **contact_fields(result), torque_rate_limit=result.torque_rate_limit,
-        nominal_age=nominal_age))
+        nominal_age=nominal_age, stale_state=0.0))
 
 
 def contact_fields(result) -> dict:
@@ -315,7 +315,7 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         external_power=0.0, active=0.0, solve_time_us=0.0, gamma=params.gamma,
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
         hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
-        torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0))
+        torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0, stale_state=1.0))
 
 
 def status_message(stamp_s: float, result, nominal_age: float = 0.0) -> Float64MultiArray:
