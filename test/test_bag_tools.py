@@ -442,10 +442,10 @@ def test_refilter_reproduces_a_run_with_stale_states(tmp_path):
     stale one sent zero torque stamped with its clock (11 ms on) instead of a command. The
     robot applied that zero, so the rate-limit condition's applied torque moved; the state
     never answered leaves the velocity limiter as it was. A replay meets every command."""
+    from kecbf_ros.contract import STATUS_FIELDS
     from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
     from kecbf_ros.core.robot_model import ArmModel
     from kecbf_ros.offline.refilter import refilter
-    from kecbf_ros.contract import STATUS_FIELDS
     from kecbf_ros.ros.messages import status_message, zero_torque_status
 
     reader = BagReader(SAMPLE)
@@ -480,8 +480,9 @@ def test_refilter_reproduces_a_run_with_stale_states(tmp_path):
                 now = stamp + 11_000_000
                 core.record_command(now * 1e-9, np.zeros(7))
                 torque = np.zeros(7)
-                status = labelled_array(
-                    STATUS_FIELDS, zero_torque_status(now * 1e-9, model.kinetic_energy(q, dq), params))
+                energy = model.kinetic_energy(q, dq)
+                status = labelled_array(STATUS_FIELDS,
+                                        zero_torque_status(now * 1e-9, energy, params))
                 stale += 1
             else:
                 now = stamp
