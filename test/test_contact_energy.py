@@ -13,6 +13,7 @@ from kecbf_ros.core.contact_energy import (
     contact_row,
     point_energy,
     project_onto_row,
+    project_onto_rows,
 )
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.errors import InvalidInput, InvalidParameter
@@ -105,6 +106,102 @@ def test_one_row_has_a_closed_form(arm_model):
     change = fixed - u
     assert np.linalg.norm(change - row.r * (change @ row.r) / (row.r @ row.r)) < 1e-9
 
+
+
+def _osqp_projection(u_nom, R, b):
+    """The least change of u_nom meeting R u <= b by OSQP's public interface, polished."""
+    import osqp
+    import scipy.sparse as sp
+
+    solver = osqp.OSQP()
+    solver.setup(P=sp.csc_matrix(np.eye(len(u_nom))), q=-u_nom, A=sp.csc_matrix(R),
+                 l=np.full(len(b), -np.inf), u=b, eps_abs=1e-10, eps_rel=1e-10,
+                 polishing=True, max_iter=100000, verbose=False)
+    result = solver.solve(raise_error=True)
+    assert result.info.status == "solved"
+    return result.x
+
+
+@pytest.mark.parametrize("rows", [1, 2, 3])
+def test_several_rows_have_a_closed_form_where_the_box_does_not_bind(rows):
+    """The least change meeting 1-3 rows, exact: OSQP's answer, and the KKT conditions
+    (every row met, multipliers >= 0 on the rows at equality and the change along them)."""
+    rng = np.random.default_rng(rows)
+    active_sizes = set()
+    for _ in range(300):
+        R = rng.normal(size=(rows, 7))
+        u_nom = rng.normal(size=7) * 5.0
+        b = R @ u_nom - rng.normal(size=rows) * 3.0  # some rows violated, some not
+        u = project_onto_rows(u_nom, R, b)
+        np.testing.assert_allclose(u, _osqp_projection(u_nom, R, b), atol=1e-6)
+        assert np.all(R @ u <= b + 1e-9)
+        at_equality = np.abs(R @ u - b) <= 1e-9
+        active_sizes.add(int(at_equality.sum()))
+        if at_equality.any():
+            lam, *_ = np.linalg.lstsq(R[at_equality].T, u_nom - u, rcond=None)
+            np.testing.assert_allclose(R[at_equality].T @ lam, u_nom - u, atol=1e-9)
+            assert np.all(lam >= -1e-9)
+        else:
+            np.testing.assert_array_equal(u, u_nom)
+    assert active_sizes == set(range(rows + 1))  # every kind of answer was met
+
+
+def test_the_rows_closed_form_with_dependent_or_contradicting_rows():
+    rng = np.random.default_rng(7)
+    r, u_nom = rng.normal(size=7), rng.normal(size=7)
+    twice = np.array([r, 2.0 * r, rng.normal(size=7)])  # the first two are one row
+    b = twice @ u_nom - np.array([1.0, 2.0, -5.0])
+    np.testing.assert_allclose(project_onto_rows(u_nom, twice, b),
+                               _osqp_projection(u_nom, twice, b), atol=1e-6)
+    # r u <= -1 and -r u <= -1 cannot both hold: no answer (the filter then asks OSQP)
+    assert project_onto_rows(u_nom, np.array([r, -r]), np.array([-1.0, -1.0])) is None
+    with pytest.raises(ValueError, match="1-3 rows; got 4"):
+        project_onto_rows(u_nom, np.ones((4, 7)), np.zeros(4))
+
+
+def test_the_stacked_rows_answer_in_closed_form_as_osqp_does(arm_model):
+    """The filter's stacked problem (total condition's tangent + two binding contact rows):
+    the closed form answers where the box does not bind, with OSQP's answer; a box that
+    binds goes to OSQP."""
+    from kecbf_ros.core.sampled import condition, sampled_state, solve_sampled
+
+    base = FilterParams(solver="osqp", hold_condition=True,
+                        contact_points=contact_points([TCP, ELBOW], [1.0, 1.0]))
+    core = EnergyFilter(arm_model, base)
+    limits = np.asarray(base.torque_limits)
+    compared = 0
+    for seed in range(60):
+        q, dq, _ = _state(seed)
+        dq *= 0.5
+        u_nom = 5.0 * dq
+        state = sampled_state(arm_model, q, dq)
+        energies = [r.energy for r in core.contact_rows(q, dq, base, state.inverse_mass)]
+        if min(energies) <= 0.0:
+            continue
+        params = base.with_changes(k_max=0.9 * state.kinetic_energy, contact_points=tuple(
+            ContactPoint(p.frame, 0.8 * e)
+            for p, e in zip(base.contact_points, energies, strict=True)))
+        G, A, c, _ = condition(state, params.gamma, params.k_max, params.control_period)
+        rows = core.contact_rows(q, dq, params, state.inverse_mass)
+
+        def grad(v, A=A, c=c, hold=params.control_period):
+            return hold * (A @ v) + c
+
+        first = solve_sampled(state, u_nom, params.gamma, params.k_max,
+                              params.control_period).torque
+        answers = []
+        for closed_form in (True, False):
+            u, status = core.stacked_qp(rows, G, grad, u_nom, first, limits, state.mass @ dq,
+                                        closed_form=closed_form)
+            answers.append(u)
+            assert status == "active" and G(u) <= 1e-6 and all(r.holds(u) for r in rows)
+            assert core.last_stack_solver == ("closed_form" if closed_form else "osqp")
+        np.testing.assert_allclose(answers[0], answers[1], atol=1e-4)  # OSQP's eps 1e-4
+        compared += 1
+        tight = np.abs(answers[0]) * 0.5 + 1e-3  # a box that cuts the closed form's answer
+        core.stacked_qp(rows, G, grad, u_nom, first, tight, state.mass @ dq)
+        assert core.last_stack_solver == "osqp"
+    assert compared >= 20
 
 @pytest.mark.parametrize("kwargs, message", [
     (dict(frames=[TCP], limits=[0.5], regions=["hand"]), "exactly one of"),

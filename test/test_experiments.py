@@ -84,6 +84,9 @@ def test_quick_bench(tmp_path):
     assert 0 < smooth["p50_us"] <= smooth["p99_us"] and 0 < smooth["fraction_active"] <= 1
     stacked = report["stacked_qp"]
     assert stacked["statuses"] == {"active": stacked["samples"]}
+    assert sum(stacked["solvers"].values()) == stacked["samples"]
+    assert stacked["max_diff_to_osqp_Nm"] <= 1e-3  # the same answers (OSQP's eps 1e-4)
+    assert 0 < stacked["osqp_only"]["p50_us"] <= stacked["osqp_only"]["p99_us"]
     for mode in ("processes", "composed"):
         lockstep = report["stack_lockstep"][mode]
         assert lockstep["steps"] == 501 and lockstep["missed_commands"] == 0

@@ -231,7 +231,7 @@ def test_the_rate_limit_conditions_closed_form_is_never_further_than_osqps(arm_m
                                                         (ramp * period))
         start = np.clip(u_nom, lower, upper)
         u, _ = EnergyFilter(arm_model, params).stacked_qp(
-            [], G_rate, grad_rate, u_nom, start, upper, dq, lower)
+            [], G_rate, grad_rate, u_nom, start, upper, dq, lower, closed_form=False)
         return u
 
     ef.EnergyFilter._rate_closed_form = staticmethod(both)

@@ -97,7 +97,10 @@ def filter_latency(samples: int) -> dict:
 def stacked_qp_latency(samples: int) -> dict:
     """The stacked QP alone [us]: the total condition with the hold (K_max binding), two
     contact rows (TCP, elbow) whose limits are 80 % of their energies now (binding), the
-    box. The model terms (Jacobians, D^-1, the rows) are outside the timing."""
+    box. The model terms (Jacobians, D^-1, the rows) are outside the timing. Each problem
+    is solved as the filter does (the rows' closed form where the box does not bind, else
+    OSQP: ``solvers`` counts which answered) and with OSQP alone (``osqp_only``), in
+    alternating order; ``max_diff_to_osqp_Nm`` is the largest difference of the answers."""
     from kecbf_ros.core.sampled import condition, sampled_state, solve_sampled
 
     model = ArmModel()
@@ -106,8 +109,9 @@ def stacked_qp_latency(samples: int) -> dict:
     core = EnergyFilter(model, base)
     limits = np.asarray(base.torque_limits)
     rng = np.random.default_rng(1)
-    times, statuses = [], []
-    while len(times) < samples:
+    times = {True: [], False: []}
+    statuses, solvers, diffs = [], [], []
+    while len(statuses) < samples:
         q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
         dq = rng.normal(size=7) * 0.5
         u_nom = 5.0 * dq + rng.normal(size=7)
@@ -132,15 +136,29 @@ def stacked_qp_latency(samples: int) -> dict:
         # from the total condition's own answer, as the filter does
         first = solve_sampled(state, u_nom, params.gamma, params.k_max,
                               params.control_period).torque
-        start = time.perf_counter()
-        _, status = core.stacked_qp(rows, g_total, grad, u_nom, first, limits,
-                                    state.mass @ dq)
-        times.append((time.perf_counter() - start) * 1e6)
-        statuses.append(status)
-    t = np.array(times)
-    return {"samples": samples, "p50_us": float(np.percentile(t, 50)),
-            "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max()),
-            "statuses": {s: statuses.count(s) for s in sorted(set(statuses))}}
+        answers = {}
+        for closed_form in (True, False) if len(statuses) % 2 else (False, True):
+            start = time.perf_counter()
+            u, status = core.stacked_qp(rows, g_total, grad, u_nom, first, limits,
+                                        state.mass @ dq, closed_form=closed_form)
+            times[closed_form].append((time.perf_counter() - start) * 1e6)
+            answers[closed_form] = u
+            if closed_form:
+                statuses.append(status)
+                solvers.append(core.last_stack_solver)
+        if answers[True] is not None and answers[False] is not None:
+            diffs.append(float(np.max(np.abs(answers[True] - answers[False]))))
+
+    def figures(t):
+        t = np.array(t)
+        return {"p50_us": float(np.percentile(t, 50)), "p99_us": float(np.percentile(t, 99)),
+                "max_us": float(t.max())}
+
+    return {"samples": samples, **figures(times[True]),
+            "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
+            "solvers": {s: solvers.count(s) for s in sorted(set(solvers))},
+            "osqp_only": figures(times[False]),
+            "max_diff_to_osqp_Nm": max(diffs, default=None)}
 
 
 def relay_main() -> None:

@@ -43,6 +43,7 @@ from kecbf_ros.core.contact_energy import (
     binding,
     contact_row,
     project_onto_row,
+    project_onto_rows,
 )
 from kecbf_ros.core.contact_energy import contact_points as contact_points_of
 from kecbf_ros.core.sampled import (
@@ -564,6 +565,7 @@ class EnergyFilter:
         self.rate_limiter = VelocityRateLimiter(self.params.velocity_rate_limit)
         self._qp: OsqpEnergyQP | None = None
         self._stack_qps: dict[int, OsqpEnergyQP] = {}  # by number of contact rows
+        self.last_stack_solver = ""  # 'closed_form' or 'osqp': see stacked_qp
         self._prepared = None  # (stamp, q, dq, dq rate-limited, D(q), g(q)) of one state
         self._sampled = None  # (key, SampledState) for that state: see _sampled_state
         self.history = CommandHistory()  # what was sent: the predictor's input
@@ -930,28 +932,42 @@ class EnergyFilter:
             contact_energy_limit=rows[k].limit)
 
     def stacked_qp(self, rows, G_total, grad_total, u_nom, start, limits, damping,
-                   lower=None):
-        """OSQP with the contact rows, the box, and the total condition G <= 0 by its tangent
-        plane at ``start`` (the total condition's own answer: exact for the linear,
-        continuous-time G). The hold's curvature can leave G slightly positive at OSQP's
-        answer; then a step along the damping direction ``-damping`` (= -D dq [Nm]),
-        which lowers the total energy and every contact row's energy rate at once, to
-        G = 0 (G is a quadratic along it: the root in closed form). Returns (u, 'active'),
-        or (None, status) when OSQP finds no answer ('infeasible') or the step leaves the
-        box ('solver_failed'). The box is -limits <= u <= limits, or lower <= u <= limits."""
+                   lower=None, closed_form: bool = True):
+        """The contact rows, the box, and the total condition G <= 0 by its tangent plane at
+        ``start`` (the total condition's own answer: exact for the linear, continuous-time
+        G). Where the least change meeting those rows lies in the box it is the answer
+        (``project_onto_rows``, exact: the box then binds nowhere, so it is the QP's
+        optimum too); else OSQP with the box (``closed_form`` False: OSQP always;
+        ``last_stack_solver`` says which answered). The hold's curvature can leave G
+        slightly positive at that answer; then a step along the damping direction
+        ``-damping`` (= -D dq [Nm]), which lowers the total energy and every contact row's
+        energy rate at once, to G = 0 (G is a quadratic along it: the root in closed form).
+        Returns (u, 'active'), or (None, status) when OSQP finds no answer ('infeasible') or
+        the step leaves the box ('solver_failed'). The box is -limits <= u <= limits, or
+        lower <= u <= limits."""
         lower = -limits if lower is None else lower
-        m = len(rows)
-        qp = self._stack_qps.get(m)
-        if qp is None:
-            qp = self._stack_qps[m] = OsqpEnergyQP(self.model.dof, m, eps=STACK_EPS,
-                                                   max_iter=STACK_MAX_ITER,
-                                                   check_termination=STACK_CHECK)
-        if m:
-            qp.set_extra_constraints(np.array([r.r for r in rows]),
-                                     np.array([r.b if r.live else np.inf for r in rows]))
         point = clip(start, lower, limits)
         grad = grad_total(point)
-        u = qp.solve(grad, u_nom, float(grad @ point) - G_total(point), limits, lower)
+        offset = float(grad @ point) - G_total(point)
+        u = None
+        if closed_form:
+            live = [r for r in rows if r.live]
+            u = project_onto_rows(u_nom, np.array([grad, *(r.r for r in live)]),
+                                  np.array([offset, *(r.b for r in live)]))
+            if u is not None and not ((u <= limits).all() and (u >= lower).all()):
+                u = None  # the box binds: OSQP's
+        self.last_stack_solver = "closed_form" if u is not None else "osqp"
+        if u is None:
+            m = len(rows)
+            qp = self._stack_qps.get(m)
+            if qp is None:
+                qp = self._stack_qps[m] = OsqpEnergyQP(self.model.dof, m, eps=STACK_EPS,
+                                                       max_iter=STACK_MAX_ITER,
+                                                       check_termination=STACK_CHECK)
+            if m:
+                qp.set_extra_constraints(np.array([r.r for r in rows]),
+                                         np.array([r.b if r.live else np.inf for r in rows]))
+            u = qp.solve(grad, u_nom, offset, limits, lower)
         if u is None:
             return None, "infeasible"
         excess = G_total(u)
@@ -971,8 +987,9 @@ class EnergyFilter:
         else:
             mu = excess / slope
         u = u - mu * d
-        if np.any(u > limits + CONSTRAINT_TOLERANCE) or \
-                np.any(u < lower - CONSTRAINT_TOLERANCE) or \
+        # ndarray.all, not np.any: the module functions' wrappers cost 3 us each here
+        if not ((u <= limits + CONSTRAINT_TOLERANCE).all() and
+                (u >= lower - CONSTRAINT_TOLERANCE).all()) or \
                 G_total(u) > CONSTRAINT_TOLERANCE or not all(r.holds(u) for r in rows):
             return None, "solver_failed"
         return u, "active"
