@@ -39,7 +39,9 @@ Its first-order coefficient ``alpha`` is non-zero whenever the point moves or ap
 relative degree one in u, as the paper's does. At v = 0 (or receding from the
 person) E = 0 < E_max and the row is void. J' and C come from Pinocchio, not from finite
 differences. One row alone has the closed form ``u = u_nom - r max(0, r^T u_nom - b) /
-|r|^2``; several rows stack with the total-energy row and the torque box in OSQP.
+|r|^2``; several rows stack with the total-energy row (its tangent plane) and the torque
+box: in closed form where the box does not bind (``project_onto_rows``: the KKT point of
+one active set, exact), else in OSQP.
 """
 
 import math
