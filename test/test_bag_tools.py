@@ -436,12 +436,14 @@ def test_refilter_of_a_bag_without_metadata_takes_the_compensation_from_the_stat
     assert again["max_abs_diff_to_recorded_Nm"] <= 1e-9
 
 
-def test_refilter_reproduces_a_run_with_stale_states(tmp_path):
+@pytest.mark.parametrize("clock_offset_ns", [0, 3_000])
+def test_refilter_reproduces_a_run_with_stale_states(tmp_path, clock_offset_ns):
     """The filter node's calls on a recording in which some states went stale before the
     node answered them (a loaded machine): it prepared each state as it came, and for a
-    stale one sent zero torque stamped with its clock (11 ms on) instead of a command. The
-    robot applied that zero, so the rate-limit condition's applied torque moved; the state
-    never answered leaves the velocity limiter as it was. A replay meets every command."""
+    stale one sent zero torque stamped with its clock (11 ms on: the stamp of a later
+    state, or 3 us from it) instead of a command. The robot applied that zero, so the
+    rate-limit condition's applied torque moved; the state never answered leaves the
+    velocity limiter as it was. A replay meets every command."""
     from kecbf_ros.contract import STATUS_FIELDS
     from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
     from kecbf_ros.core.robot_model import ArmModel
@@ -477,7 +479,7 @@ def test_refilter_reproduces_a_run_with_stale_states(tmp_path):
                                  stamp)
             core.prepare(q, dq, stamp * 1e-9)
             if k % 40 == 39:
-                now = stamp + 11_000_000
+                now = stamp + 11_000_000 + clock_offset_ns
                 core.record_command(now * 1e-9, np.zeros(7))
                 torque = np.zeros(7)
                 energy = model.kinetic_energy(q, dq)

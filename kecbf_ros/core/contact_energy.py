@@ -251,7 +251,6 @@ def project_onto_row(u_nom: np.ndarray, row: ContactRow) -> np.ndarray:
     return u_nom - row.r * (excess / norm_sq)
 
 
-
 def _solve_small(g: list[list[float]], rhs: list[float]) -> list[float] | None:
     """x with g x = rhs for a symmetric positive semi-definite g of size 1-3 (a Gram
     matrix), by Cramer's rule in Python floats; None when g is singular (dependent rows)."""
@@ -275,7 +274,6 @@ def _solve_small(g: list[list[float]], rhs: list[float]) -> list[float] | None:
             (a * (e * z - y * i) + b * (y * h - d * z) + x * co[2]) / det]
 
 
-
 @cache
 def _active_sets(m: int, violated: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
     """The order project_onto_rows tries: the violated rows, their subsets (largest
@@ -284,6 +282,7 @@ def _active_sets(m: int, violated: tuple[int, ...]) -> tuple[tuple[int, ...], ..
     outside = [s for size in range(1, m + 1) for s in combinations(range(m), size)
                if not set(s) <= set(violated)]
     return tuple(inside + outside)
+
 
 def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
                       tolerance: float = 1e-9) -> np.ndarray | None:
@@ -325,6 +324,7 @@ def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
                 multipliers[k] = x
             return u_nom - np.array(multipliers) @ R
     return None
+
 
 def energy_ratio(energy: float, limit: float) -> float:
     """E / limit; for a zero limit, 0 at rest and infinite in motion."""

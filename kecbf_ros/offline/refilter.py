@@ -76,9 +76,10 @@ MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps 
 
 def _recorded_statuses(reader: BagReader):
     """``f(command stamp [ns]) -> (nominal_age [s] or None, stale_state or None)``: what
-    the status the node published with that command says (the first of its stamp not yet
-    taken: a stale state's zero torque is stamped with the node's clock, which a state's
-    stamp may equal); None for a field the bag predates or a command without a status."""
+    the status the node published with that command says (the one not yet taken nearest
+    its stamp, the first sent of equal ones: a stale state's zero torque is stamped with the
+    node's clock, which may equal a state's stamp or come within microseconds of it); None
+    for a field the bag predates or a command without a status."""
     i_age, i_stale = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stale_state")
     rows = sorted(((round(row[0] * 1e9), n), row) for n, row in enumerate(
         m.decode().data for m in reader.messages([STATUS])))
@@ -87,14 +88,19 @@ def _recorded_statuses(reader: BagReader):
 
     def status_for(stamp: int):
         j = bisect.bisect_left(stamps, stamp - MATCH_TOLERANCE_NS)
+        close = []
         while j < len(rows) and stamps[j] <= stamp + MATCH_TOLERANCE_NS:
             if not taken[j]:
-                taken[j] = True
-                row = rows[j][1]
-                return (row[i_age] if len(row) > i_age else None,
-                        bool(row[i_stale]) if len(row) > i_stale else None)
+                close.append(j)
             j += 1
-        return None, None
+        if not close:
+            return None, None
+        # the nearest (a float stamp is within ~0.1 us of its own), then the first sent
+        j = min(close, key=lambda k: (abs(stamps[k] - stamp), rows[k][0][1]))
+        taken[j] = True
+        row = rows[j][1]
+        return (row[i_age] if len(row) > i_age else None,
+                bool(row[i_stale]) if len(row) > i_stale else None)
 
     return status_for
 
