@@ -189,6 +189,11 @@ def point_energy(J: np.ndarray, mass_inv: np.ndarray, dq: np.ndarray, direction:
     return 0.5 * s * s / (a + c)
 
 
+def _void_row(point: ContactPoint, n: int) -> ContactRow:
+    """The row of a point that carries no energy: it never binds."""
+    return ContactRow(point.frame, 0.0, point.limit, np.zeros(n), math.inf, False)
+
+
 def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarray,
                 mass_inv: np.ndarray, coriolis: np.ndarray, dq: np.ndarray, gamma: float,
                 drift: np.ndarray, human_point: np.ndarray | None = None,
@@ -202,15 +207,13 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
     v = J @ dq
     JMi = J @ mass_inv
     lam_inv = JMi @ J.T
-    dlam_inv = dJ @ mass_inv @ J.T
+    dlam_inv = dJ @ JMi.T  # D^-1 symmetric: dJ D^-1 J^T
     dlam_inv = dlam_inv + dlam_inv.T - JMi @ (coriolis + coriolis.T) @ JMi.T
     c = 0.0 if point.human_mass is None else 1.0 / point.human_mass
-    n = dq.shape[0]
-    void = ContactRow(point.frame, 0.0, point.limit, np.zeros(n), math.inf, False)
     if human_point is None:
-        speed = float(np.linalg.norm(v))
+        speed = math.sqrt(float(v @ v))
         if speed < ZERO_SPEED:
-            return void
+            return _void_row(point, dq.shape[0])
         u, s = v / speed, speed
         a = float(u @ lam_inv @ u)
         k = a + c
@@ -220,14 +223,14 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
         beta = -0.5 * (s * s / (k * k)) * float(u @ dlam_inv @ u)
     else:
         d = np.asarray(human_point, dtype=float) - p
-        distance = float(np.linalg.norm(d))
+        distance = math.sqrt(float(d @ d))
         if distance < 1e-6:  # at the person: the direction is undefined; brake on motion
             return contact_row(point, J, dJ, p, mass_inv, coriolis, dq, gamma, drift,
                                uncertainty=uncertainty)
         u = d / distance
         s = float(u @ v)
         if s <= ZERO_SPEED:  # receding (or still): no energy towards the person
-            return void
+            return _void_row(point, dq.shape[0])
         du = -(v - u * s) / distance
         a = float(u @ lam_inv @ u)
         k = a + c
@@ -337,4 +340,5 @@ def binding(rows: Sequence[ContactRow]) -> int:
     """Index of the row closest to its limit (highest E / limit); -1 without rows."""
     if not rows:
         return -1
-    return int(np.argmax([energy_ratio(row.energy, row.limit) for row in rows]))
+    ratios = [energy_ratio(row.energy, row.limit) for row in rows]
+    return ratios.index(max(ratios))  # the first of equal ones, as np.argmax

@@ -51,6 +51,7 @@ class ArmModel:
         self._index = np.array(
             [self.model.joints[self.model.getJointId(n)].idx_q for n in self.joint_names]
         )
+        self._in_model_order = bool(np.array_equal(self._index, np.arange(len(self._index))))
         # D in user order from crba's upper triangle: entry (i, j) is crba's (a, b) with
         # a <= b, the model indices of joints i and j sorted
         model_i, model_j = np.meshgrid(self._index, self._index, indexing="ij")
@@ -155,16 +156,18 @@ class ArmModel:
         Coriolis matrix C(q, dq) [kg m^2/s] (n, n) with dD/dt = C + C^T. One forward pass
         of Pinocchio for all frames (analytic: no finite differences)."""
         qm, dqm = self._to_model(q), self._to_model(dq)
+        # the joint Jacobians too (Pinocchio's docstring: "similar to computeJointJacobians")
         pin.computeJointJacobiansTimeVariation(self.model, self.data, qm, dqm)
-        pin.computeJointJacobians(self.model, self.data, qm)
         pin.updateFramePlacements(self.model, self.data)
         frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        index = None if self._in_model_order else self._index  # fancy indexing costs here
         out = []
         for fid in frame_ids:
-            J = pin.getFrameJacobian(self.model, self.data, fid, frame)[:3, self._index]
-            dJ = pin.getFrameJacobianTimeVariation(self.model, self.data, fid,
-                                                   frame)[:3, self._index]
+            J = pin.getFrameJacobian(self.model, self.data, fid, frame)[:3]
+            dJ = pin.getFrameJacobianTimeVariation(self.model, self.data, fid, frame)[:3]
+            if index is not None:
+                J, dJ = J[:, index], dJ[:, index]
             out.append((self.data.oMf[fid].translation.copy(), J, dJ))
         C = pin.computeCoriolisMatrix(self.model, self.data, qm, dqm)
-        return out, C[np.ix_(self._index, self._index)]
+        return out, (C.copy() if index is None else C[np.ix_(index, index)])
 
