@@ -74,15 +74,15 @@ def recorded_parameters(reader: BagReader) -> dict:
 MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
 
 
-def _recorded_statuses(reader: BagReader):
-    """``f(command stamp [ns]) -> (nominal_age [s] or None, stale_state or None)``: what
+def _recorded_statuses(statuses: list):
+    """``f(command stamp [ns]) -> (nominal_age [s] or None, stale_state or None)`` from the
+    recorded kecbf/status rows (``statuses``, in the order sent): what
     the status the node published with that command says (the one not yet taken nearest
     its stamp, the first sent of equal ones: a stale state's zero torque is stamped with the
     node's clock, which may equal a state's stamp or come within microseconds of it); None
     for a field the bag predates or a command without a status."""
     i_age, i_stale = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stale_state")
-    rows = sorted(((round(row[0] * 1e9), n), row) for n, row in enumerate(
-        m.decode().data for m in reader.messages([STATUS])))
+    rows = sorted(((round(row[0] * 1e9), n), row) for n, row in enumerate(statuses))
     stamps = [stamp for (stamp, _), _ in rows]
     taken = [False] * len(rows)
 
@@ -190,10 +190,14 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     states, nominals, commands = {}, {}, []
     wrench_stamps, wrenches = [], []
     human_stamps, humans = [], []
+    statuses = []
     for msg in reader.messages([JOINT_STATES, NOMINAL_TORQUE,
                                 TORQUE_COMMAND, EXTERNAL_WRENCH,
-                                EXTERNAL_JOINT_TORQUES, HUMAN_POINT]):
+                                EXTERNAL_JOINT_TORQUES, HUMAN_POINT, STATUS]):
         m = msg.decode()
+        if msg.topic == STATUS:  # no header: its stamp is its first field
+            statuses.append(m.data)
+            continue
         stamp = stamp_to_ns(m.header.stamp)
         if msg.topic == JOINT_STATES:
             states[stamp] = (np.array(m.position), np.array(m.velocity))
@@ -211,7 +215,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         elif msg.topic == EXTERNAL_JOINT_TORQUES and external_input == "joint_torques":
             wrench_stamps.append(stamp)
             wrenches.append(("torque", np.array(m.effort)))
-    status_for = _recorded_statuses(reader)
+    status_for = _recorded_statuses(statuses)
     nominal_stamps = sorted(nominals)
     order = np.argsort(wrench_stamps, kind="stable")
     wrench_stamps = [wrench_stamps[i] for i in order]
