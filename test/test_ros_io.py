@@ -197,3 +197,20 @@ def test_recorder_keeps_reception_times_and_counts_lost_messages(tmp_path, ros_c
     executor.shutdown()
     recorder.destroy_node()
     sender.destroy_node()
+
+
+def test_the_publication_cost_tool_measures_each_kind():
+    """tools/publish_cost.py (the README's figures), short: a line per kind, p50 <= p99."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "publish_cost.py"
+    proc = subprocess.run([sys.executable, str(tool), "50"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    lines = dict(line.split(None, 1) for line in proc.stdout.splitlines())
+    assert set(lines) == {"message", "bytes", "mass_matrix", "crba+np.triu"}
+    for text in lines.values():  # "p50 88.1, p99 168.5 us"
+        p50, p99 = (float(part.split()[1]) for part in text.split(","))
+        assert 0 < p50 <= p99

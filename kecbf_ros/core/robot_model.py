@@ -90,7 +90,8 @@ class ArmModel:
         """D(q), symmetric, shape (n, n) [kg m^2]."""
         qm = self._to_model(q)
         M = pin.crba(self.model, self.data, qm)  # the upper triangle
-        # the lower from the upper by precomputed indices (np.triu twice cost 5x the crba)
+        # the lower from the upper by precomputed indices (np.triu twice: 12 -> 3 us in all,
+        # tools/publish_cost.py)
         M = M[self._mass_rows, self._mass_cols]
         return M
 

@@ -156,8 +156,9 @@ class JointStateWriter:
 # the Python message into a C one (every name string, every array) at each publication. The
 # bytes come from a template that rclpy's serialize_message made once, with marker values
 # that locate the stamp and the float64 runs, which are then overwritten in place. Measured
-# here (a JointState of 7 joints, a thread just woken from 1 ms of sleep): fill + publish
-# 148 us as a message, 45 us as bytes (test_ros_io reads them back with rclpy and rosbags).
+# here (a JointState of 7 joints, a thread just woken from 1 ms of sleep, a subscriber in
+# another process: tools/publish_cost.py): fill + publish p50 88-128 us as a message, 60-95
+# us as bytes (test_ros_io reads them back with rclpy and rosbags).
 # serialize_message can leave a few junk bytes after the last field (rosbags then refuses
 # the message): each template's message ends with its last float64 run, and is cut there.
 _MARK_SEC, _MARK_NANOSEC = 2023406814, 123456789
