@@ -1,7 +1,8 @@
 """``kecbf bench``: what a step costs, and how well the stack keeps the robot's loop.
 
 - ``filter_step``: the filter core alone (mass matrix + solve) per solver [us].
-- ``stacked_qp``: the OSQP problem with the total condition, two contact rows and the box.
+- ``stacked_qp``: the total condition, two contact rows and the box, as the filter solves
+  them (the rows' closed form where the box does not bind, else OSQP) and by OSQP alone.
 - ``filter_vs_relay``: one probe sends the same state + nominal pairs on a 1 kHz wall-clock
   schedule to a ``safety_filter`` process and to a bare relay process (nominal copied to
   command), in the same run, and times state -> command for each: the ratio is what the
