@@ -56,6 +56,9 @@ STATUS_FIELDS = (
     # 1: the zero torque sent for a stale joint state (stamped with the node's clock, not
     # filtered), 0: a filtered command
     "stale_state",
+    # how much older than the state the external estimate it used is [s] (negative: newer;
+    # within state_timeout), -1 = none (interaction-agnostic)
+    "external_age",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")

@@ -367,6 +367,9 @@ def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
         np.testing.assert_allclose(h.command(-1), ref, atol=1e-9)
         assert h.status[-1].data[STATUS_FIELDS.index("external_power")] == pytest.approx(
             DQ @ tau_ext)
+        # which estimate: the state's own (age 0), and none (-1) while agnostic
+        assert h.status[-1].data[STATUS_FIELDS.index("external_age")] == 0.0
+        assert h.status[0].data[STATUS_FIELDS.index("external_age")] == -1.0
     finally:
         h.close()
 

@@ -105,8 +105,11 @@ def test_the_external_sample_is_used_only_within_the_state_timeout_and_of_its_so
     assert m.external_for(m.state) is None  # the other source
     m.on_external("joint_torques", 1 * MS, np.full(7, 0.5))
     np.testing.assert_array_equal(m.external_for(m.state), np.full(7, 0.5))
+    stamp, _ = m.external_sample_for(m.state)  # with its stamp, for the status
+    assert stamp == 1 * MS
     m.on_state(12 * MS, Q, DQ)
     assert m.external_for(m.state) is None  # 11 ms apart
+    assert m.external_sample_for(m.state) is None
 
 
 def test_state_staleness_by_the_clock():

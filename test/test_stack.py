@@ -490,6 +490,24 @@ def test_realtime_controller_killed_the_energy_stays_under_the_limit(tmp_path):
     assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9
 
 
+
+def test_realtime_aware_run_replays_with_the_estimates_the_filter_used(tmp_path):
+    """Interaction-aware in realtime (the push): the filter answers each state at once, with
+    the newest wrench estimate it holds, often the state before's; the status says which
+    (external_age), so a replay pairs the same estimate and gives the commands back."""
+    summary, _ = kecbf_run(tmp_path / "run", "--scenario", "push", "--mode", "realtime",
+                           "--filter", "aware", "--duration", "1.5")
+    series = bag_series(summary["bag"])
+    ages = series["status"][:, STATUS_FIELDS.index("external_age")]
+    stale = series["status"][:, STATUS_FIELDS.index("stale_state")] == 1.0
+    assert np.all((ages[~stale] >= -0.01) & (ages[~stale] <= 0.01) | (ages[~stale] == -1.0))
+    assert (ages[~stale] >= 0.0).mean() > 0.9  # aware nearly always
+    from kecbf_ros.offline.refilter import refilter
+
+    replay = refilter(summary["bag"], tmp_path / "replay.mcap", plot=False)
+    assert replay["interaction_aware"] and replay["commands"] > 0.5 * summary["steps"]
+    assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9
+
 def test_late_joint_states_in_realtime_give_zero_torque_not_a_computed_one(tmp_path):
     """The realtime sim holds some states back 15 ms (nothing meanwhile) and then sends
     them with their own stamps: the filter, past its state_timeout, sends zero torque and

@@ -6,8 +6,9 @@ for a stale state (its status's ``stale_state``; stamped with the node's clock).
 re-filtered command is computed from that state, the nominal torque the node filtered (the
 recorded status's ``nominal_age`` says which: with ``command_trigger`` 'state' the newest
 one, usually a cycle older; in a bag without the field, the nominal of the same stamp),
-zero if there was none (the node then braked only), and, interaction-aware, the newest
-wrench estimate not newer than the state. A stale state's zero torque is kept as it was
+zero if there was none (the node then braked only), and, interaction-aware, the external
+estimate the node used (the status's ``external_age``; in a bag without it, or one recorded
+agnostic, the newest not newer than the state). A stale state's zero torque is kept as it was
 (the robot applied it: the rate-limit condition and the predictor remember it). With the
 recording's parameters the replay reproduces the recorded commands."""
 
@@ -74,14 +75,24 @@ def recorded_parameters(reader: BagReader) -> dict:
 MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
 
 
+def _nearest(stamps: list, wanted: int) -> int | None:
+    """Index of the stamp [ns] of the sorted ``stamps`` nearest ``wanted``, if within
+    MATCH_TOLERANCE_NS."""
+    j = bisect.bisect_left(stamps, wanted)
+    close = [k for k in (j - 1, j) if 0 <= k < len(stamps)
+             and abs(stamps[k] - wanted) <= MATCH_TOLERANCE_NS]
+    return min(close, key=lambda k: abs(stamps[k] - wanted), default=None)
+
+
 def _recorded_statuses(statuses: list):
-    """``f(command stamp [ns]) -> (nominal_age [s] or None, stale_state or None)`` from the
-    recorded kecbf/status rows (``statuses``, in the order sent): what
+    """``f(command stamp [ns]) -> (nominal_age [s], stale_state, external_age [s])`` from
+    the recorded kecbf/status rows (``statuses``, in the order sent): what
     the status the node published with that command says (the one not yet taken nearest
     its stamp, the first sent of equal ones: a stale state's zero torque is stamped with the
     node's clock, which may equal a state's stamp or come within microseconds of it); None
     for a field the bag predates or a command without a status."""
-    i_age, i_stale = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stale_state")
+    fields = [STATUS_FIELDS.index(name) for name in ("nominal_age", "stale_state",
+                                                     "external_age")]
     rows = sorted(((round(row[0] * 1e9), n), row) for n, row in enumerate(statuses))
     stamps = [stamp for (stamp, _), _ in rows]
     taken = [False] * len(rows)
@@ -94,13 +105,13 @@ def _recorded_statuses(statuses: list):
                 close.append(j)
             j += 1
         if not close:
-            return None, None
+            return None, None, None
         # the nearest (a float stamp is within ~0.1 us of its own), then the first sent
         j = min(close, key=lambda k: (abs(stamps[k] - stamp), rows[k][0][1]))
         taken[j] = True
         row = rows[j][1]
-        return (row[i_age] if len(row) > i_age else None,
-                bool(row[i_stale]) if len(row) > i_stale else None)
+        age, stale, external_age = (row[i] if len(row) > i else None for i in fields)
+        return age, None if stale is None else bool(stale), external_age
 
     return status_for
 
@@ -115,14 +126,8 @@ def _nominal_filtered(nominals: dict, nominal_stamps: list, stamp: int, age):
         return (u, 0.0) if u is not None else (None, -1.0)
     if age < 0.0:
         return None, -1.0
-    wanted = stamp - round(age * 1e9)
-    j = bisect.bisect_left(nominal_stamps, wanted)
-    close = [k for k in (j - 1, j) if 0 <= k < len(nominal_stamps)
-             and abs(nominal_stamps[k] - wanted) <= MATCH_TOLERANCE_NS]
-    if not close:
-        return None, -1.0
-    k = min(close, key=lambda k: abs(nominal_stamps[k] - wanted))
-    return nominals[nominal_stamps[k]], age
+    k = _nearest(nominal_stamps, stamp - round(age * 1e9))
+    return (None, -1.0) if k is None else (nominals[nominal_stamps[k]], age)
 
 
 def contact_metadata(params: FilterParams) -> dict:
@@ -184,6 +189,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                       robot_torque_rate_limit=torque_rate_limit)
     params = FilterParams.from_node_parameters(values).validate()
     external_input = recorded.get("external_input", "wrench")
+    recorded_aware = bool(recorded.get("interaction_aware", False))
     fresh_ns = int(float(recorded.get("state_timeout", 0.01)) * 1e9)  # as the node
     human_timeout_ns = int(float(recorded.get("human_point_timeout", 0.5)) * 1e9)
 
@@ -230,7 +236,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     new_commands = []
     without_state = stale_zeros = 0
     for stamp, recorded_u in commands:
-        recorded_age, stale = status_for(stamp)
+        recorded_age, stale, external_age = status_for(stamp)
         if stale or (stale is None and stamp not in states):
             # the node's zero torque for a stale state: nothing to re-filter, but the robot
             # applied it (the rate-limit condition and the predictor remember it)
@@ -246,8 +252,13 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
             u_nom = np.zeros(model.dof)
         tau_ext = None
         if params.interaction_aware:
-            i = bisect.bisect_right(wrench_stamps, stamp) - 1
-            if i >= 0 and stamp - wrench_stamps[i] <= fresh_ns:
+            if recorded_aware and external_age is not None:  # the estimate the node used
+                i = None if external_age == -1.0 else \
+                    _nearest(wrench_stamps, stamp - round(external_age * 1e9))
+            else:  # an older bag, or aware only in the replay: the newest, if fresh
+                i = bisect.bisect_right(wrench_stamps, stamp) - 1
+                i = i if i >= 0 and stamp - wrench_stamps[i] <= fresh_ns else None
+            if i is not None:
                 kind, value = wrenches[i]
                 tau_ext = core.external_torque_from_wrench(q, value) if kind == "wrench" \
                     else value

@@ -344,11 +344,17 @@ class SafetyFilterNode(Node):
                 self.stats["stale_nominal"] += 1
             self._compute_and_publish(action)
 
-    def _external_torque(self, action: Compute) -> np.ndarray | None:
-        value = self.inputs.external_for(action.state)
-        if value is None or self.inputs.external_source == "joint_torques":
-            return value
-        return self.filter.external_torque_from_wrench(action.state.q, value)
+    def _external_torque(self, action: Compute) -> tuple[np.ndarray | None, float]:
+        """(the external joint torque [Nm] for this state or None, how much older than the
+        state its sample is [s], -1 = none)."""
+        sample = self.inputs.external_sample_for(action.state)
+        if sample is None:
+            return None, -1.0
+        stamp_ns, value = sample
+        age = (action.state.stamp_ns - stamp_ns) * 1e-9
+        if self.inputs.external_source == "joint_torques":
+            return value, age
+        return self.filter.external_torque_from_wrench(action.state.q, value), age
 
     def _compute_and_publish(self, action: Compute) -> None:
         if self.inputs.state_is_stale(self._now_ns()):
@@ -361,9 +367,9 @@ class SafetyFilterNode(Node):
         if u_nom is None:
             u_nom = np.zeros(self.dof)
             faults.append("nominal stale or invalid: braking only")
-        tau_ext = None
+        tau_ext, external_age = None, -1.0
         if params.interaction_aware:
-            tau_ext = self._external_torque(action)
+            tau_ext, external_age = self._external_torque(action)
             if tau_ext is None:
                 self.stats["stale_wrench"] += 1
                 faults.append("external wrench stale: interaction-agnostic")
@@ -385,7 +391,7 @@ class SafetyFilterNode(Node):
         self._fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
         self._publish(state.stamp_ns, result.torque)
         self.status_pub.publish(self._status_writer.fill(
-            status_values(state.stamp_ns * 1e-9, result, action.nominal_age)))
+            status_values(state.stamp_ns * 1e-9, result, action.nominal_age, external_age)))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
         if self._delay_estimator is not None:

@@ -213,9 +213,14 @@ class InputMatcher:
     def external_for(self, state: JointStateSample) -> np.ndarray | None:
         """The external-load sample of the configured source within state_timeout of this
         state, or None (then the filter falls back to interaction-agnostic)."""
+        sample = self.external_sample_for(state)
+        return None if sample is None else sample[1]
+
+    def external_sample_for(self, state: JointStateSample) -> tuple[int, np.ndarray] | None:
+        """``external_for`` with the sample's stamp [ns]: (stamp, value) or None."""
         sample = self.external.get(self.external_source)
         if sample is not None and abs(state.stamp_ns - sample[0]) <= self.state_timeout_ns:
-            return sample[1]
+            return sample
         return None
 
     def _external_ready(self, state_ns: int) -> bool:

@@ -283,9 +283,11 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
     return msg
 
 
-def status_values(stamp_s: float, result, nominal_age: float = 0.0) -> tuple[float, ...]:
+def status_values(stamp_s: float, result, nominal_age: float = 0.0,
+                  external_age: float = -1.0) -> tuple[float, ...]:
     """The kecbf/status fields (STATUS_FIELDS) of one FilterResult, by name; nominal_age
-    [s]: how much older than the state its nominal is, -1 = none (braking only)."""
+    [s]: how much older than the state its nominal is, -1 = none (braking only);
+    external_age [s]: the same of its external estimate, -1 = none (agnostic)."""
     predicted = result.predicted_kinetic_energy
     return labelled_row(STATUS_FIELDS, dict(
         stamp_s=stamp_s, kinetic_energy=result.kinetic_energy, k_max=result.k_max,
@@ -295,7 +297,7 @@ def status_values(stamp_s: float, result, nominal_age: float = 0.0) -> tuple[flo
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
         command_delay=result.command_delay, hold_energy=result.hold_energy,
         **contact_fields(result), torque_rate_limit=result.torque_rate_limit,
-        nominal_age=nominal_age, stale_state=0.0))
+        nominal_age=nominal_age, stale_state=0.0, external_age=external_age))
 
 
 def contact_fields(result) -> dict:
@@ -316,13 +318,16 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         external_power=0.0, active=0.0, solve_time_us=0.0, gamma=params.gamma,
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
         hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
-        torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0, stale_state=1.0))
+        torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0, stale_state=1.0,
+        external_age=-1.0))
 
 
-def status_message(stamp_s: float, result, nominal_age: float = 0.0) -> Float64MultiArray:
-    """kecbf/status of one FilterResult; fields STATUS_FIELDS (nominal_age [s]: see
-    status_values)."""
-    return labelled_array(STATUS_FIELDS, status_values(stamp_s, result, nominal_age))
+def status_message(stamp_s: float, result, nominal_age: float = 0.0,
+                   external_age: float = -1.0) -> Float64MultiArray:
+    """kecbf/status of one FilterResult; fields STATUS_FIELDS (nominal_age, external_age
+    [s]: see status_values)."""
+    return labelled_array(STATUS_FIELDS, status_values(stamp_s, result, nominal_age,
+                                                       external_age))
 
 
 def float_array(values) -> Float64MultiArray:
