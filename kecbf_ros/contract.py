@@ -59,6 +59,9 @@ STATUS_FIELDS = (
     # how much older than the state the external estimate it used is [s] (negative: newer;
     # within state_timeout), -1 = none (interaction-agnostic)
     "external_age",
+    # the same of the kecbf/human_point the contact rows aimed at [s] (negative: newer;
+    # within human_point_timeout), -1 = none (each point's own motion, or no contact rows)
+    "human_point_age",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")

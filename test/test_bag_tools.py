@@ -496,3 +496,65 @@ def test_refilter_reproduces_a_run_with_stale_states(tmp_path, clock_offset_ns):
     replay = refilter(path, tmp_path / "replay.mcap", plot=False)
     assert replay["commands"] == len(states) - stale and stale >= 30
     assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9
+
+
+def test_refilter_aims_at_the_persons_point_the_node_had(tmp_path):
+    """A person tracker whose points come 30 ms after their stamps (a camera): at each state
+    the node aims the contact rows at the newest point it has received, not the newest
+    stamped before the state; the status's human_point_age says which, and a replay aims
+    at that one and gives every command back."""
+    from geometry_msgs.msg import PointStamped
+
+    from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+    from kecbf_ros.core.robot_model import ArmModel
+    from kecbf_ros.offline.refilter import refilter
+    from kecbf_ros.ros.messages import status_message
+
+    node_parameters = {"k_max": 1000.0, "contact_frames": ["panda_hand_tcp"],
+                       "contact_energy_limits": [0.002], "contact_body_regions": []}
+    core = EnergyFilter(ArmModel(), FilterParams.from_node_parameters(node_parameters))
+    names = [f"panda_joint{i + 1}" for i in range(7)]
+    reader = BagReader(SAMPLE)
+    states, nominals = [], {}
+    for m in reader.messages(["franka/joint_states", "kecbf/nominal_torque"]):
+        msg = m.decode()
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if m.topic == "franka/joint_states":
+            states.append((stamp, np.array(msg.position), np.array(msg.velocity)))
+        else:
+            nominals[stamp] = np.array(msg.effort)
+    ms, latency = 1_000_000, 30_000_000
+    path = tmp_path / "person.mcap"
+    held, aimed_older = None, 0
+    with BagWriter(path) as writer:
+        writer.add_metadata("kecbf_filter", node_parameters)
+        for stamp, q, dq in states:
+            if stamp % (10 * ms) == 0:  # a point stamped now, received 30 ms later
+                point = PointStamped()
+                point.header.stamp = ns_to_stamp(stamp)
+                point.header.frame_id = "panda_link0"
+                point.point.x, point.point.y, point.point.z = 0.5, 0.2 + stamp * 1e-9, 0.4
+                writer.write_message("kecbf/human_point", point, stamp + latency)
+            received = stamp - latency  # the newest point the node has now
+            if received >= 0:
+                held = (received - received % (10 * ms),
+                        np.array([0.5, 0.2 + (received - received % (10 * ms)) * 1e-9, 0.4]))
+            writer.write_message("franka/joint_states",
+                                 joint_state(names, ns_to_stamp(stamp), q, dq), stamp)
+            writer.write_message("kecbf/nominal_torque",
+                                 joint_state(names, ns_to_stamp(stamp), effort=nominals[stamp]),
+                                 stamp)
+            result = core.step(q, dq, nominals[stamp], stamp * 1e-9,
+                               human_point=None if held is None else held[1])
+            age = -1.0 if held is None else (stamp - held[0]) * 1e-9
+            aimed_older += int(age >= 0.03)
+            writer.write_message("franka/torque_command",
+                                 joint_state(names, ns_to_stamp(stamp), effort=result.torque),
+                                 stamp)
+            writer.write_message("kecbf/status",
+                                 status_message(stamp * 1e-9, result, human_point_age=age),
+                                 stamp)
+    assert aimed_older > 1000  # the node mostly aimed at a point 30-40 ms old
+    replay = refilter(path, tmp_path / "replay.mcap", plot=False)
+    assert replay["commands"] == len(states)
+    assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9

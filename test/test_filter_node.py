@@ -470,6 +470,8 @@ def test_contact_rows_over_ros_status_diagnostics_and_the_human_point(ros_contex
         h.spin(0.1)
         aimed = _contact_expected(params, human_point=np.array([0.5, 0.5, 0.5]))
         np.testing.assert_allclose(h.step(stamp=stamp), aimed.torque, atol=1e-9)
+        ages = [row.data[STATUS_FIELDS.index("human_point_age")] for row in h.status]
+        assert ages[0] == -1.0 and ages[-1] == 0.0  # none, then the point of the state's stamp
 
         # non-finite: refused and counted, the previous point stays
         person.point.x = float("nan")

@@ -238,3 +238,15 @@ def test_trigger_nominal_reports_the_age_of_its_nominal():
 def test_an_unknown_trigger_is_refused():
     with pytest.raises(ValueError, match="command_trigger 'robot': one of"):
         InputMatcher(10 * MS, 10 * MS, command_trigger="robot")
+
+
+def test_the_persons_point_is_the_newest_received_within_its_timeout_with_its_stamp():
+    m = InputMatcher(10 * MS, 10 * MS, human_point_timeout_ns=500 * MS)
+    m.on_state(1000 * MS, Q, DQ)
+    assert m.human_point_sample_for(m.state) is None  # none yet
+    m.on_human_point(990 * MS, np.array([0.5, 0.0, 0.3]))
+    m.on_human_point(700 * MS, np.array([0.1, 0.0, 0.3]))  # the newest received, older
+    stamp, point = m.human_point_sample_for(m.state)
+    assert stamp == 700 * MS and point[0] == 0.1  # (its age goes into the status)
+    m.on_state(1201 * MS, Q, DQ)
+    assert m.human_point_for(m.state) is None  # 501 ms apart: stale

@@ -8,7 +8,8 @@ recorded status's ``nominal_age`` says which: with ``command_trigger`` 'state' t
 one, usually a cycle older; in a bag without the field, the nominal of the same stamp),
 zero if there was none (the node then braked only), and, interaction-aware, the external
 estimate the node used (the status's ``external_age``; in a bag without it, or one recorded
-agnostic, the newest not newer than the state). A stale state's zero torque is kept as it was
+agnostic, the newest not newer than the state), and with contact rows the person's point the
+node aimed at (``human_point_age``, the same way). A stale state's zero torque is kept as it was
 (the robot applied it: the rate-limit condition and the predictor remember it). With the
 recording's parameters the replay reproduces the recorded commands."""
 
@@ -85,14 +86,15 @@ def _nearest(stamps: list, wanted: int) -> int | None:
 
 
 def _recorded_statuses(statuses: list):
-    """``f(command stamp [ns]) -> (nominal_age [s], stale_state, external_age [s])`` from
+    """``f(command stamp [ns]) -> (nominal_age [s], stale_state, external_age [s],
+    human_point_age [s])`` from
     the recorded kecbf/status rows (``statuses``, in the order sent): what
     the status the node published with that command says (the one not yet taken nearest
     its stamp, the first sent of equal ones: a stale state's zero torque is stamped with the
     node's clock, which may equal a state's stamp or come within microseconds of it); None
     for a field the bag predates or a command without a status."""
     fields = [STATUS_FIELDS.index(name) for name in ("nominal_age", "stale_state",
-                                                     "external_age")]
+                                                     "external_age", "human_point_age")]
     rows = sorted(((round(row[0] * 1e9), n), row) for n, row in enumerate(statuses))
     stamps = [stamp for (stamp, _), _ in rows]
     taken = [False] * len(rows)
@@ -105,13 +107,14 @@ def _recorded_statuses(statuses: list):
                 close.append(j)
             j += 1
         if not close:
-            return None, None, None
+            return None, None, None, None
         # the nearest (a float stamp is within ~0.1 us of its own), then the first sent
         j = min(close, key=lambda k: (abs(stamps[k] - stamp), rows[k][0][1]))
         taken[j] = True
         row = rows[j][1]
-        age, stale, external_age = (row[i] if len(row) > i else None for i in fields)
-        return age, None if stale is None else bool(stale), external_age
+        age, stale, external_age, human_age = (row[i] if len(row) > i else None
+                                               for i in fields)
+        return age, None if stale is None else bool(stale), external_age, human_age
 
     return status_for
 
@@ -190,6 +193,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     params = FilterParams.from_node_parameters(values).validate()
     external_input = recorded.get("external_input", "wrench")
     recorded_aware = bool(recorded.get("interaction_aware", False))
+    recorded_contacts = bool(recorded.get("contact_frames"))
     fresh_ns = int(float(recorded.get("state_timeout", 0.01)) * 1e9)  # as the node
     human_timeout_ns = int(float(recorded.get("human_point_timeout", 0.5)) * 1e9)
 
@@ -226,6 +230,9 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     order = np.argsort(wrench_stamps, kind="stable")
     wrench_stamps = [wrench_stamps[i] for i in order]
     wrenches = [wrenches[i] for i in order]
+    order = np.argsort(human_stamps, kind="stable")  # sorted for bisect, as the wrenches
+    human_stamps = [human_stamps[i] for i in order]
+    humans = [humans[i] for i in order]
 
     model = ArmModel(armature=recorded.get("armature", 0.0))
     core = EnergyFilter(model, params)
@@ -236,7 +243,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     new_commands = []
     without_state = stale_zeros = 0
     for stamp, recorded_u in commands:
-        recorded_age, stale, external_age = status_for(stamp)
+        recorded_age, stale, external_age, human_age = status_for(stamp)
         if stale or (stale is None and stamp not in states):
             # the node's zero torque for a stale state: nothing to re-filter, but the robot
             # applied it (the rate-limit condition and the predictor remember it)
@@ -265,9 +272,14 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         step_params = params if tau_ext is not None or not params.interaction_aware \
             else params.with_changes(interaction_aware=False)
         human_point = None
-        if params.contact_points and human_stamps:  # the newest, if fresh (as the node)
-            i = bisect.bisect_right(human_stamps, stamp) - 1
-            if i >= 0 and stamp - human_stamps[i] <= human_timeout_ns:
+        if params.contact_points and human_stamps:
+            if recorded_contacts and human_age is not None:  # the point the node aimed at
+                i = None if human_age == -1.0 else \
+                    _nearest(human_stamps, stamp - round(human_age * 1e9))
+            else:  # an older bag, or contact rows only in the replay: the newest, if fresh
+                i = bisect.bisect_right(human_stamps, stamp) - 1
+                i = i if i >= 0 and stamp - human_stamps[i] <= human_timeout_ns else None
+            if i is not None:
                 human_point = humans[i]
         result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params,
                            human_point=human_point)

@@ -374,10 +374,13 @@ class SafetyFilterNode(Node):
                 self.stats["stale_wrench"] += 1
                 faults.append("external wrench stale: interaction-agnostic")
                 params = params.with_changes(interaction_aware=False)
-        human_point = None
+        human_point, human_point_age = None, -1.0
         if params.contact_points:
-            human_point = self.inputs.human_point_for(state)
-            if human_point is None and self.inputs.human_point is not None:
+            sample = self.inputs.human_point_sample_for(state)
+            if sample is not None:
+                human_point = sample[1]
+                human_point_age = (state.stamp_ns - sample[0]) * 1e-9
+            elif self.inputs.human_point is not None:
                 self.stats["stale_human_point"] += 1
                 faults.append("human point stale: contact rows along each point's motion")
         result = self.filter.step(state.q, state.dq, u_nom, state.stamp_ns * 1e-9,
@@ -391,7 +394,8 @@ class SafetyFilterNode(Node):
         self._fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
         self._publish(state.stamp_ns, result.torque)
         self.status_pub.publish(self._status_writer.fill(
-            status_values(state.stamp_ns * 1e-9, result, action.nominal_age, external_age)))
+            status_values(state.stamp_ns * 1e-9, result, action.nominal_age, external_age,
+                          human_point_age)))
 
     def _publish(self, stamp_ns: int, torque: np.ndarray) -> None:
         if self._delay_estimator is not None:

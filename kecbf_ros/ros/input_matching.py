@@ -186,10 +186,15 @@ class InputMatcher:
     # --- questions ----------------------------------------------------------------------
     def human_point_for(self, state: JointStateSample) -> np.ndarray | None:
         """The person's point for this state, or None when there is none or it is stale."""
+        sample = self.human_point_sample_for(state)
+        return None if sample is None else sample[1]
+
+    def human_point_sample_for(self, state: JointStateSample) -> tuple[int, np.ndarray] | None:
+        """``human_point_for`` with the point's stamp [ns]: (stamp, point) or None."""
         if self.human_point is None or \
                 abs(state.stamp_ns - self.human_point[0]) > self.human_point_timeout_ns:
             return None
-        return self.human_point[1]
+        return self.human_point
 
     def _nominal_not_newer_than(self, state_ns: int) -> tuple[int, np.ndarray] | None:
         """The newest (stamp, u) of the recent nominals stamped at or before the state."""

@@ -284,10 +284,12 @@ def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64Mul
 
 
 def status_values(stamp_s: float, result, nominal_age: float = 0.0,
-                  external_age: float = -1.0) -> tuple[float, ...]:
+                  external_age: float = -1.0,
+                  human_point_age: float = -1.0) -> tuple[float, ...]:
     """The kecbf/status fields (STATUS_FIELDS) of one FilterResult, by name; nominal_age
     [s]: how much older than the state its nominal is, -1 = none (braking only);
-    external_age [s]: the same of its external estimate, -1 = none (agnostic)."""
+    external_age, human_point_age [s]: the same of its external estimate and of the
+    person's point, -1 = none."""
     predicted = result.predicted_kinetic_energy
     return labelled_row(STATUS_FIELDS, dict(
         stamp_s=stamp_s, kinetic_energy=result.kinetic_energy, k_max=result.k_max,
@@ -297,7 +299,8 @@ def status_values(stamp_s: float, result, nominal_age: float = 0.0,
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
         command_delay=result.command_delay, hold_energy=result.hold_energy,
         **contact_fields(result), torque_rate_limit=result.torque_rate_limit,
-        nominal_age=nominal_age, stale_state=0.0, external_age=external_age))
+        nominal_age=nominal_age, stale_state=0.0, external_age=external_age,
+        human_point_age=human_point_age))
 
 
 def contact_fields(result) -> dict:
@@ -319,15 +322,16 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
         hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
         torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0, stale_state=1.0,
-        external_age=-1.0))
+        external_age=-1.0, human_point_age=-1.0))
 
 
 def status_message(stamp_s: float, result, nominal_age: float = 0.0,
-                   external_age: float = -1.0) -> Float64MultiArray:
-    """kecbf/status of one FilterResult; fields STATUS_FIELDS (nominal_age, external_age
-    [s]: see status_values)."""
+                   external_age: float = -1.0,
+                   human_point_age: float = -1.0) -> Float64MultiArray:
+    """kecbf/status of one FilterResult; fields STATUS_FIELDS (the ages [s]: see
+    status_values)."""
     return labelled_array(STATUS_FIELDS, status_values(stamp_s, result, nominal_age,
-                                                       external_age))
+                                                       external_age, human_point_age))
 
 
 def float_array(values) -> Float64MultiArray:
