@@ -558,3 +558,13 @@ def test_refilter_aims_at_the_persons_point_the_node_had(tmp_path):
     replay = refilter(path, tmp_path / "replay.mcap", plot=False)
     assert replay["commands"] == len(states)
     assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9
+
+    def human_ages(bag):
+        from kecbf_ros.contract import STATUS_FIELDS
+
+        i = STATUS_FIELDS.index("human_point_age")
+        return [m.decode().data[i] for m in BagReader(bag).messages(["kecbf/status"])]
+
+    # the replay's own status says the same (so it can be replayed in turn)
+    np.testing.assert_allclose(human_ages(tmp_path / "replay.mcap"), human_ages(path),
+                               atol=1e-9)

@@ -257,7 +257,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         u_nom, age = _nominal_filtered(nominals, nominal_stamps, stamp, recorded_age)
         if u_nom is None:
             u_nom = np.zeros(model.dof)
-        tau_ext = None
+        tau_ext, used_external_age, used_human_age = None, -1.0, -1.0
         if params.interaction_aware:
             if recorded_aware and external_age is not None:  # the estimate the node used
                 i = None if external_age == -1.0 else \
@@ -269,6 +269,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 kind, value = wrenches[i]
                 tau_ext = core.external_torque_from_wrench(q, value) if kind == "wrench" \
                     else value
+                used_external_age = (stamp - wrench_stamps[i]) * 1e-9
         step_params = params if tau_ext is not None or not params.interaction_aware \
             else params.with_changes(interaction_aware=False)
         human_point = None
@@ -281,24 +282,26 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 i = i if i >= 0 and stamp - human_stamps[i] <= human_timeout_ns else None
             if i is not None:
                 human_point = humans[i]
+                used_human_age = (stamp - human_stamps[i]) * 1e-9
         result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params,
                            human_point=human_point)
-        new_commands.append((stamp, result, age))
+        ages = (age, used_external_age, used_human_age)  # what this replay used, as the node
+        new_commands.append((stamp, result, ages))
         diffs.append(float(np.max(np.abs(result.torque - recorded_u))))
-        rows.append((stamp * 1e-9, result, age))
+        rows.append((stamp * 1e-9, result, ages))
 
     if out.suffix == ".csv":
         with open(out, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow([*STATUS_FIELDS, *[f"u{j + 1}" for j in range(model.dof)]])
-            for t, r, age in rows:
-                w.writerow([*status_values(t, r, age), *r.torque])
+            for t, r, ages in rows:
+                w.writerow([*status_values(t, r, *ages), *r.torque])
     else:
         with BagWriter(out) as writer:
-            for stamp, result, age in new_commands:
+            for stamp, result, ages in new_commands:
                 writer.write_message(TORQUE_COMMAND, joint_state(
                     PANDA_JOINTS, ns_to_stamp(stamp), effort=result.torque), stamp)
-                writer.write_message(STATUS, status_message(stamp * 1e-9, result, age),
+                writer.write_message(STATUS, status_message(stamp * 1e-9, result, *ages),
                                      stamp)
             writer.add_metadata("kecbf_refilter", {
                 "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
