@@ -446,8 +446,11 @@ def test_duplicated_reordered_and_jumping_joint_states_are_dropped_and_counted(t
     # duplicate, so duplicates are bounded by both kinds sent (CI saw 19 for 18 + 13).
     assert 0 < int(filt["duplicate_state"]) <= injected["duplicate"] + injected["reorder"], \
         (injected, filt)
-    assert 0 < int(filt["out_of_order_state"]) <= injected["reorder"], (injected, filt)
-    missed = summary["missed_commands"]
+    # each re-sent old state is counted out of order, or it displaced the newest state
+    # (counted as a duplicate) and that command was missed; under load all of them can
+    # displace (CI once: 13 re-sent, 0 out of order)
+    out_of_order, missed = int(filt["out_of_order_state"]), summary["missed_commands"]
+    assert 0 < out_of_order + missed and out_of_order <= injected["reorder"], (injected, filt)
     assert missed <= injected["reorder"], (missed, injected)
     numbers = (injected, missed, filt)
     assert int(filt["state_gap"]) == 1
