@@ -17,6 +17,7 @@ from rclpy.qos import QoSProfile
 from rosbags.highlevel import AnyReader
 
 from kecbf_ros.bags.bagfile import BagReader, BagWriter, message_definition
+from kecbf_ros.contract import PANDA_JOINTS
 from kecbf_ros.ros.messages import CONTROL_QOS, joint_state, labelled_array, ns_to_stamp
 
 REPO = Path(__file__).resolve().parents[1]
@@ -436,6 +437,19 @@ def test_refilter_of_a_bag_without_metadata_takes_the_compensation_from_the_stat
     assert again["max_abs_diff_to_recorded_Nm"] <= 1e-9
 
 
+
+def _sample_inputs():
+    """The sample bag's joint states [(stamp ns, q, dq)] and nominals {stamp ns: u}."""
+    states, nominals = [], {}
+    for m in BagReader(SAMPLE).messages(["franka/joint_states", "kecbf/nominal_torque"]):
+        msg = m.decode()
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        if m.topic == "franka/joint_states":
+            states.append((stamp, np.array(msg.position), np.array(msg.velocity)))
+        else:
+            nominals[stamp] = np.array(msg.effort)
+    return states, nominals
+
 @pytest.mark.parametrize("clock_offset_ns", [0, 3_000])
 def test_refilter_reproduces_a_run_with_stale_states(tmp_path, clock_offset_ns):
     """The filter node's calls on a recording in which some states went stale before the
@@ -450,21 +464,13 @@ def test_refilter_reproduces_a_run_with_stale_states(tmp_path, clock_offset_ns):
     from kecbf_ros.offline.refilter import refilter
     from kecbf_ros.ros.messages import status_message, zero_torque_status
 
-    reader = BagReader(SAMPLE)
-    states, nominals = [], {}
-    for m in reader.messages(["franka/joint_states", "kecbf/nominal_torque"]):
-        msg = m.decode()
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        if m.topic == "franka/joint_states":
-            states.append((stamp, np.array(msg.position), np.array(msg.velocity)))
-        else:
-            nominals[stamp] = np.array(msg.effort)
+    states, nominals = _sample_inputs()
     node_parameters = {"gamma": 50.0, "k_max": 0.3, "rate_limit_condition": True,
                        "robot_torque_rate_limit": 1000.0}
     params = FilterParams.from_node_parameters(node_parameters)
     model = ArmModel()
     core = EnergyFilter(model, params)
-    names = [f"panda_joint{i + 1}" for i in range(7)]
+    names = PANDA_JOINTS
     path = tmp_path / "stale.mcap"
     stale = 0
     with BagWriter(path) as writer:
@@ -513,16 +519,8 @@ def test_refilter_aims_at_the_persons_point_the_node_had(tmp_path):
     node_parameters = {"k_max": 1000.0, "contact_frames": ["panda_hand_tcp"],
                        "contact_energy_limits": [0.002], "contact_body_regions": []}
     core = EnergyFilter(ArmModel(), FilterParams.from_node_parameters(node_parameters))
-    names = [f"panda_joint{i + 1}" for i in range(7)]
-    reader = BagReader(SAMPLE)
-    states, nominals = [], {}
-    for m in reader.messages(["franka/joint_states", "kecbf/nominal_torque"]):
-        msg = m.decode()
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-        if m.topic == "franka/joint_states":
-            states.append((stamp, np.array(msg.position), np.array(msg.velocity)))
-        else:
-            nominals[stamp] = np.array(msg.effort)
+    names = PANDA_JOINTS
+    states, nominals = _sample_inputs()
     ms, latency = 1_000_000, 30_000_000
     path = tmp_path / "person.mcap"
     held, aimed_older = None, 0

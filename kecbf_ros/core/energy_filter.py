@@ -794,8 +794,8 @@ class EnergyFilter:
             return None
         v, status = project_onto_quadric(u_nom, eigenvalues, V, b, -e, g0)
         if status != "active" or float(dq @ v) <= 0.0 or \
-                np.any(v > upper + CONSTRAINT_TOLERANCE) or \
-                np.any(v < lower - CONSTRAINT_TOLERANCE) or \
+                not ((v <= upper + CONSTRAINT_TOLERANCE).all() and
+                     (v >= lower - CONSTRAINT_TOLERANCE).all()) or \
                 G_rate(v) > CONSTRAINT_TOLERANCE:
             return None
         return v
