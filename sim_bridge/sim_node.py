@@ -42,13 +42,13 @@ from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
+    JointStateReader,
     SerializedJointStateWriter,
     SerializedLabelledArrayWriter,
     SerializedWrenchWriter,
     diagnostics,
     inbox_node,
     ns_to_stamp,
-    stamp_to_ns,
     take_all,
 )
 from kecbf_ros.ros.parameters import Param, declare
@@ -237,6 +237,7 @@ class FrankaSimNode(Node):
             self.sim.add_disturbance(PowerInjection(power=values["power"]))
         self.watchdog = CommandWatchdog(self.sim.dof, values["command_timeout"])
         self.order = JointOrder(PANDA_JOINTS)
+        self._command_reader = JointStateReader()  # commands as CDR bytes (raw)
         self.step_index = 0
         self.stats = dict(steps=0, missed=0, refused=0, refused_wrench=0, stale_commands=0,
                           overruns=0, watchdog_violations=0, saturated=0, rate_limited=0,
@@ -274,11 +275,11 @@ class FrankaSimNode(Node):
         if self.mode == "lockstep":  # wake up for the command: time waits for it
             self._command_inbox = None
             self.create_subscription(JointState, TORQUE_COMMAND, self._on_command,
-                                     CONTROL_INPUT_QOS)
+                                     CONTROL_INPUT_QOS, raw=True)
         else:  # taken at each tick: the robot applies the newest command at its own pace
             self._command_inbox = inbox_node(self, "commands")
             self._command_sub = self._command_inbox.create_subscription(
-                JointState, TORQUE_COMMAND, lambda _: None, CONTROL_INPUT_QOS)
+                JointState, TORQUE_COMMAND, lambda _: None, CONTROL_INPUT_QOS, raw=True)
         self.create_subscription(WrenchStamped, APPLIED_WRENCH, self._on_applied_wrench,
                                  10)
 
@@ -291,16 +292,19 @@ class FrankaSimNode(Node):
         return super().destroy_node()
 
     # --- inputs ---------------------------------------------------------------------
-    def _on_command(self, msg: JointState, received_ns: int | None = None) -> None:
-        """A torque command; ``received_ns``: when DDS received it [ns, wall clock]."""
-        stamp = stamp_to_ns(msg.header.stamp)
+    def _on_command(self, cdr: bytes, received_ns: int | None = None) -> None:
+        """A torque command, a JointState's CDR bytes; ``received_ns``: when DDS received
+        it [ns, wall clock]."""
+        stamp = None  # unknown while the bytes are unread: then it answers no state
         try:
+            msg = self._command_reader.read(cdr)
+            stamp = msg.stamp_ns
             u = self.sim.check_command(self.order.field(msg, "effort"))
         except InvalidInput as err:
             self.stats["refused"] += 1
             self.get_logger().warning(f"refused torque command: {err}",
                                       throttle_duration_sec=1.0)
-            if stamp == self._stamp_ns:
+            if stamp is not None and stamp == self._stamp_ns:
                 self._refused_current = True
             return
         answered = self._published.pop(stamp, None)
@@ -495,7 +499,7 @@ class FrankaSimNode(Node):
                 if -remaining > 0.005:  # more than 5 ms behind: count it, do not catch up
                     self.stats["overruns"] += 1
                     next_tick = time.perf_counter()
-                for msg, info in take_all(self._command_sub, raw=False):
+                for msg, info in take_all(self._command_sub):
                     self._on_command(msg, info["received_timestamp"])
                 command = self.watchdog.command_for(self.sim.time)
                 # fresh: it answers the newest state or the one before

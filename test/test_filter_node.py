@@ -303,7 +303,8 @@ def test_stale_nominal_means_braking_only(harness):
 
 def test_trigger_state_answers_each_state_at_once_with_the_newest_nominal(ros_context):
     """command_trigger 'state': a state alone makes the command, from the nominal held (its
-    age in the status); a nominal alone makes none."""
+    age in the status); a nominal alone makes none, a bad one neither: the next state
+    brakes."""
     h = Harness(ros_context, {"k_max": 0.1, "rate_limit_condition": False,
                               "command_trigger": "state"})
     try:
@@ -321,11 +322,15 @@ def test_trigger_state_answers_each_state_at_once_with_the_newest_nominal(ros_co
         age = (second.sec - first.sec) + (second.nanosec - first.nanosec) * 1e-9
         assert values["nominal_age"] == pytest.approx(age, abs=1e-6) and age > 0.05
         h.nominal_pub.publish(joint_state(PANDA_JOINTS, second, effort=[np.nan] * 7))
-        h.spin_until(lambda: len(h.commands) == 2)  # a bad nominal: braking at once
-        h.send_state()  # and from every state after it until a valid one
-        h.spin_until(lambda: len(h.commands) == 3 and len(h.status) == 3)
-        np.testing.assert_allclose(h.command(2), expected(u_nom=np.zeros(7)), atol=1e-12)
-        assert h.status[2].data[STATUS_FIELDS.index("nominal_age")] == -1.0
+        h.spin(0.05)
+        assert len(h.commands) == 1  # taken with the next state, which brakes
+        for k in (1, 2):  # and every state after it until a valid nominal
+            h.send_state()
+            h.spin_until(lambda k=k: len(h.commands) == k + 1 and len(h.status) == k + 1)
+            np.testing.assert_allclose(h.command(k), expected(u_nom=np.zeros(7)),
+                                       atol=1e-12)
+            assert h.status[k].data[STATUS_FIELDS.index("nominal_age")] == -1.0
+        assert h.filter.stats["rejected_nominal"] == 1
     finally:
         h.close()
 

@@ -54,6 +54,11 @@ def joint_state(draw_names, position, velocity, effort, stamp):
     return wire(msg)
 
 
+def cdr(msg) -> bytes:
+    """The JointState's CDR bytes: what the nodes' raw JointState subscriptions get."""
+    return serialize_message(msg)
+
+
 def future(msg, timeout_s: float = 10.0) -> bool:
     """Stamped beyond the filter's state_timeout (10 s here) after its clock: refused."""
     stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
@@ -124,10 +129,51 @@ def test_filter_joint_states(filter_node, names, position, velocity, stamp):
     if abs(msg.header.stamp.sec - time.time() - 10) < 2:
         return  # too close to the future limit to say which side of it the node saw
     before = filter_node.stats["rejected_state"]
-    filter_node._on_state(msg)
+    filter_node._on_state(cdr(msg))
     valid = valid_field(msg, "position") and valid_field(msg, "velocity") and not future(msg)
     assert filter_node.stats["rejected_state"] == before + (0 if valid else 1)
     _outputs_finite(filter_node)
+
+
+def damaged(good: bytes, data) -> bytes:
+    """``good`` CDR bytes cut short, with bytes overwritten, or random bytes."""
+    kind = data.draw(st.sampled_from(["cut", "overwritten", "random"]))
+    if kind == "cut":
+        return good[:data.draw(st.integers(0, len(good) - 1))]
+    if kind == "random":
+        return data.draw(st.binary(max_size=2 * len(good)))
+    out = bytearray(good)
+    for _ in range(data.draw(st.integers(1, 8))):
+        out[data.draw(st.integers(0, len(out) - 1))] = data.draw(st.integers(0, 255))
+    return bytes(out)
+
+
+GOOD_STATE = cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), [0.1] * 7, [0.0] * 7,
+                             (1, 0)))
+
+
+@FUZZ
+@given(data=st.data())
+def test_damaged_joint_state_bytes_into_every_node(filter_node, controller_node, sim_node,
+                                                    data):
+    """What a raw subscription can get from a broken publisher: each JointState input of
+    each node either reads it or refuses and counts it; nothing crashes or goes
+    non-finite."""
+    bad = damaged(GOOD_STATE, data)
+    before = (filter_node.stats["rejected_state"], filter_node.stats["rejected_nominal"],
+              controller_node.stats["rejected_state"], sim_node.stats["refused"])
+    filter_node._on_state(bad)
+    filter_node._on_nominal(bad)
+    controller_node._on_state(bad)
+    sim_node._on_command(bad)
+    after = (filter_node.stats["rejected_state"], filter_node.stats["rejected_nominal"],
+             controller_node.stats["rejected_state"], sim_node.stats["refused"])
+    if len(bad) < 24:  # not even the names' count: refused by every one
+        assert all(a == b + 1 for a, b in zip(after, before, strict=True))
+    _outputs_finite(filter_node)
+    assert all_finite(controller_node.pub.messages, "effort")
+    controller_node.pub.messages.clear()
+    assert sim_node._pending is None or np.all(np.isfinite(sim_node._pending))
 
 
 @FUZZ
@@ -135,13 +181,13 @@ def test_filter_joint_states(filter_node, names, position, velocity, stamp):
                                                                    min_size=7, max_size=7))
 def test_filter_nominal_torques(filter_node, names, effort, stamp, velocity):
     # a valid state with the same stamp first: the nominal is then filtered at once
-    filter_node._on_state(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), velocity, [],
-                                      stamp))
+    filter_node._on_state(cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), velocity, [],
+                                          stamp)))
     msg = joint_state(names, [], [], effort, stamp)
     if abs(msg.header.stamp.sec - time.time() - 10) < 2:
         return  # too close to the future limit to say which side of it the node saw
     before = filter_node.stats["rejected_nominal"]
-    filter_node._on_nominal(msg)
+    filter_node._on_nominal(cdr(msg))
     assert filter_node.stats["rejected_nominal"] == before + (
         0 if valid_field(msg, "effort") and not future(msg) else 1)
     _outputs_finite(filter_node)
@@ -194,9 +240,9 @@ def test_filter_human_points(filter_node, values, stamp, frame):
     valid = all(math.isfinite(v) for v in values) and frame.lstrip("/") in ("", "panda_link0")
     assert filter_node.stats["rejected_human_point"] == before + (0 if valid else 1)
     # and a command computed with it stays finite
-    filter_node._on_state(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), [0.3] * 7, [],
-                                      stamp))
-    filter_node._on_nominal(joint_state(list(PANDA_JOINTS), [], [], [1.0] * 7, stamp))
+    filter_node._on_state(cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), [0.3] * 7,
+                                          [], stamp)))
+    filter_node._on_nominal(cdr(joint_state(list(PANDA_JOINTS), [], [], [1.0] * 7, stamp)))
     _outputs_finite(filter_node)
 
 
@@ -250,7 +296,7 @@ def controller_node(context):
 def test_controller_joint_states(controller_node, names, position, velocity, stamp):
     msg = joint_state(names, position, velocity, [], stamp)
     before = controller_node.stats["rejected_state"]
-    controller_node._on_state(msg)
+    controller_node._on_state(cdr(msg))
     valid = valid_field(msg, "position") and valid_field(msg, "velocity")
     assert controller_node.stats["rejected_state"] == before + (0 if valid else 1)
     assert all_finite(controller_node.pub.messages, "effort")
@@ -274,8 +320,8 @@ def test_controller_equilibrium_poses(controller_node, values, stamp):
             bool(np.all(np.abs(arr[:3]) <= 10.0))
     assert controller_node.stats["rejected_pose"] == before + (0 if valid else 1)
     # a nominal from the newest pose stays finite (a far pose gives a large, finite force)
-    controller_node._on_state(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), [0.0] * 7,
-                                          [], (0, 0)))
+    controller_node._on_state(cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME),
+                                              [0.0] * 7, [], (0, 0))))
     assert all_finite(controller_node.pub.messages, "effort")
     controller_node.pub.messages.clear()
     controller_node._pose = None
@@ -295,7 +341,7 @@ def sim_node(context):
 def test_sim_torque_commands(sim_node, names, effort, stamp):
     msg = joint_state(names, [], [], effort, stamp)
     before = sim_node.stats["refused"]
-    sim_node._on_command(msg)
+    sim_node._on_command(cdr(msg))
     assert sim_node.stats["refused"] == before + (0 if valid_field(msg, "effort") else 1)
     assert sim_node._pending is None or np.all(np.isfinite(sim_node._pending))
 

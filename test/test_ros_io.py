@@ -214,3 +214,85 @@ def test_the_publication_cost_tool_measures_each_kind():
     for text in lines.values():  # "p50 88.1, p99 168.5 us"
         p50, p99 = (float(part.split()[1]) for part in text.split(","))
         assert 0 < p50 <= p99
+
+
+def _be_joint_state(msg) -> bytes:
+    """Big-endian CDR of a JointState, written by hand (rclpy writes little-endian)."""
+    import struct
+
+    out = bytearray(b"\x00\x00\x00\x00")
+
+    def align(n):
+        out.extend(b"\x00" * (-(len(out) - 4) % n))
+
+    out += struct.pack(">iI", msg.header.stamp.sec, msg.header.stamp.nanosec)
+    for text in [msg.header.frame_id, None, *msg.name]:
+        if text is None:
+            align(4)
+            out += struct.pack(">I", len(msg.name))
+            continue
+        align(4)
+        data = text.encode() + b"\x00"
+        out += struct.pack(">I", len(data)) + data
+    for values in (msg.position, msg.velocity, msg.effort):
+        align(4)
+        out += struct.pack(">I", len(values))
+        if len(values):
+            align(8)
+            out += struct.pack(f">{len(values)}d", *values)
+    return bytes(out)
+
+
+def test_the_joint_state_reader_reads_what_rclpy_deserializes():
+    """JointStateReader against rclpy's deserialize_message: generated JointStates (names
+    of every length, empty arrays, odd frame ids) in rclpy's little-endian CDR, and
+    big-endian ones through the fallback; damaged bytes are InvalidInput, never a crash."""
+    import random
+
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from kecbf_ros.errors import InvalidInput
+    from kecbf_ros.ros.messages import JointStateReader, stamp_to_ns
+
+    reader, rng = JointStateReader(), random.Random(7)
+    repeated = list(PANDA_JOINTS)
+    for k in range(600):
+        msg = JointState()
+        msg.header.stamp.sec = rng.randrange(-2**31, 2**31)
+        msg.header.stamp.nanosec = rng.randrange(10**9)
+        msg.header.frame_id = "f" * rng.randrange(6)
+        count = rng.randrange(9)
+        msg.name = repeated if k % 3 == 0 else \
+            [rng.choice(["", "a", "ab", "abc", "é", "panda_joint1"]) for _ in range(count)]
+        for field in ("position", "velocity", "effort"):
+            size = rng.choice([0, len(msg.name), rng.randrange(9)])
+            setattr(msg, field, [rng.uniform(-1e6, 1e6) for _ in range(size)])
+        for cdr in (serialize_message(msg), _be_joint_state(msg)):
+            want = deserialize_message(cdr, JointState)
+            got = reader.read(cdr)
+            assert got.stamp_ns == stamp_to_ns(want.header.stamp)
+            assert got.name == tuple(want.name)
+            for field in ("position", "velocity", "effort"):
+                np.testing.assert_array_equal(getattr(got, field), getattr(want, field))
+    good = serialize_message(JointStateWriter(PANDA_JOINTS).fill(
+        ns_to_stamp(1), np.zeros(7), np.zeros(7), np.ones(7)))
+    assert list(reader.read(good).effort) == [1.0] * 7
+    for damaged in (b"", good[:3], good[:20], good[:-8], b"\x00\x01" + b"\xff" * 40):
+        with pytest.raises(InvalidInput, match="malformed JointState"):
+            reader.read(damaged)
+
+
+def test_the_receive_cost_tool_measures_each_kind():
+    """tools/receive_cost.py (the README's reception figure), short: a line per kind."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "receive_cost.py"
+    proc = subprocess.run([sys.executable, str(tool), "300", "1"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    lines = dict(line.split(None, 1) for line in proc.stdout.splitlines())
+    assert set(lines) == {"message", "bytes"}
+    for text in lines.values():  # "233.6 us CPU per message"
+        assert text.endswith(" us CPU per message") and float(text.split()[0]) > 0

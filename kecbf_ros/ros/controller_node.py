@@ -36,10 +36,9 @@ from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
+    JointStateReader,
     SerializedJointStateWriter,
     diagnostics,
-    stamp_to_ns,
-    stamp_to_sec,
 )
 from kecbf_ros.ros.parameters import Param, declare
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
@@ -84,8 +83,9 @@ class ImpedanceControllerNode(Node):
         self._newest: float | None = None  # stamp of the newest state answered [s]
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
         self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)
+        self._state_reader = JointStateReader()  # states as CDR bytes (raw)
         self.create_subscription(JointState, JOINT_STATES, self._on_state,
-                                 CONTROL_INPUT_QOS)
+                                 CONTROL_INPUT_QOS, raw=True)
         self.create_subscription(PoseStamped, EQUILIBRIUM_POSE, self._on_pose, 10)
         self.stats = dict(nominals=0, rejected_state=0, rejected_pose=0, nonfinite_nominal=0,
                           out_of_order_state=0)
@@ -125,15 +125,17 @@ class ImpedanceControllerNode(Node):
         c = self.controller
         return c.home_position + self.wave.offset(t), c.home_rotation
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, cdr: bytes) -> None:
+        """A JointState's CDR bytes."""
         try:
+            msg = self._state_reader.read(cdr)
             q, dq = self.order.position_velocity(msg)
         except InvalidInput as err:
             self.stats["rejected_state"] += 1
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
             return
         # time since the first state: the robot's stamps may be sim time or its wall clock
-        stamp = stamp_to_sec(msg.header.stamp)
+        stamp = msg.stamp_ns * 1e-9
         if self._newest is not None and stamp <= self._newest:  # duplicate, out of order
             self.stats["out_of_order_state"] += 1
             return
@@ -152,7 +154,7 @@ class ImpedanceControllerNode(Node):
                 self.stats["nonfinite_nominal"] += 1
                 u = np.zeros(self.model.dof)
         self.stats["nominals"] += 1
-        self.pub.publish(self._writer.fill(stamp_to_ns(msg.header.stamp), u))
+        self.pub.publish(self._writer.fill(msg.stamp_ns, u))
 
 
 def main(args=None) -> int:

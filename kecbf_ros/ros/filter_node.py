@@ -55,12 +55,15 @@ from kecbf_ros.ros.messages import (
     CONTROL_INPUT_QOS,
     CONTROL_QOS,
     JointOrder,
+    JointStateReader,
     SerializedJointStateWriter,
     SerializedLabelledArrayWriter,
     diagnostics,
     float_array,
+    inbox_node,
     stamp_to_ns,
     status_values,
+    take_all,
     zero_torque_status,
 )
 from kecbf_ros.ros.parameters import Param, declare, validate_changes
@@ -188,10 +191,17 @@ class SafetyFilterNode(Node):
             TORQUE_COMMAND, CONTROL_QOS)
         self.status_pub = self.create_publisher(Float64MultiArray, STATUS, CONTROL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        # JointStates arrive as CDR bytes (raw), read without building messages
+        self._state_reader, self._nominal_reader = JointStateReader(), JointStateReader()
         self._state_sub = self.create_subscription(JointState, JOINT_STATES, self._on_state,
-                                                   CONTROL_INPUT_QOS)
-        self._nominal_sub = self.create_subscription(nominal_type, NOMINAL_TORQUE,
-                                                     self._on_nominal, CONTROL_INPUT_QOS)
+                                                   CONTROL_INPUT_QOS, raw=True)
+        # With the state trigger a nominal is only used when a state comes: it is taken
+        # then, from a subscription nobody spins (no thread wake-up a nominal).
+        self._nominal_inbox = inbox_node(self, "nominals") \
+            if values["command_trigger"] == "state" else None
+        self._nominal_sub = (self._nominal_inbox or self).create_subscription(
+            nominal_type, NOMINAL_TORQUE, self._on_nominal, CONTROL_INPUT_QOS,
+            raw=nominal_type is JointState)
         # The external-load topics cost CPU at 1 kHz: subscribed once aware mode needs them.
         self._external_subscriptions = {}
         self._subscribe_external()
@@ -201,6 +211,11 @@ class SafetyFilterNode(Node):
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
         self.create_timer(0.01, self._check_state_timeout, clock=steady)
 
+    def destroy_node(self):
+        if self._nominal_inbox is not None:
+            self._nominal_inbox.destroy_node()
+        return super().destroy_node()
+
     def _subscribe_external(self) -> None:
         source = self.inputs.external_source
         if not self.filter.params.interaction_aware or source in self._external_subscriptions:
@@ -209,8 +224,10 @@ class SafetyFilterNode(Node):
             self._external_subscriptions[source] = self.create_subscription(
                 WrenchStamped, EXTERNAL_WRENCH, self._on_wrench, CONTROL_INPUT_QOS)
         else:
+            self._ext_torque_reader = JointStateReader()
             self._external_subscriptions[source] = self.create_subscription(
-                JointState, EXTERNAL_JOINT_TORQUES, self._on_ext_torque, CONTROL_INPUT_QOS)
+                JointState, EXTERNAL_JOINT_TORQUES, self._on_ext_torque, CONTROL_INPUT_QOS,
+                raw=True)
 
     # --- parameters -----------------------------------------------------------------
     def _params_from(self, v: dict) -> FilterParams:
@@ -252,15 +269,20 @@ class SafetyFilterNode(Node):
             self._last_log[key] = now
             self.get_logger().warning(text)
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, cdr: bytes) -> None:
+        """A JointState's CDR bytes."""
+        if self._nominal_inbox is not None:  # the nominals that came before this state
+            for nominal, _ in take_all(self._nominal_sub, raw=self._nominal_sub.raw):
+                self._on_nominal(nominal, with_state=True)
         try:
+            msg = self._state_reader.read(cdr)
             q, dq = self.order.position_velocity(msg)
         except InvalidInput as err:
             self.stats["rejected_state"] += 1
             self._fault = ("ERROR", f"rejected joint state: {err}")
             self._warn("state", f"rejected joint state: {err}")
             return
-        stamp = stamp_to_ns(msg.header.stamp)
+        stamp = msg.stamp_ns
         if self._from_the_future(stamp):
             self.stats["rejected_state"] += 1
             self._warn("state", "rejected joint state stamped in the future")
@@ -276,11 +298,16 @@ class SafetyFilterNode(Node):
         self.filter.prepare(q, dq, stamp * 1e-9)  # now, while the nominal is on its way
         self._run(self.inputs.on_state(stamp, q, dq))
 
-    def _on_nominal(self, msg) -> None:
+    def _on_nominal(self, msg: bytes | Float64MultiArray, with_state: bool = False) -> None:
+        """A JointState's CDR bytes, or a Float64MultiArray (``nominal_msg_type``).
+        ``with_state``: taken when a state came, whose command brakes if this one is
+        rejected (no command for the state before)."""
+        ordered = not isinstance(msg, Float64MultiArray)
         try:
-            if isinstance(msg, JointState):
+            if ordered:
+                msg = self._nominal_reader.read(msg)
                 u = self.order.field(msg, "effort")
-                stamp = stamp_to_ns(msg.header.stamp)
+                stamp = msg.stamp_ns
             else:
                 u = self.order.from_array(msg)
                 state = self.inputs.state
@@ -288,13 +315,15 @@ class SafetyFilterNode(Node):
         except InvalidInput as err:
             self.stats["rejected_nominal"] += 1
             self._warn("nominal", f"rejected nominal torque (treated as zero): {err}")
-            self._run(self.inputs.on_rejected_nominal())
+            braking = self.inputs.on_rejected_nominal()
+            if not with_state:
+                self._run(braking)
             return
         if self._from_the_future(stamp):
             self.stats["rejected_nominal"] += 1
             self._warn("nominal", "rejected nominal torque stamped in the future")
             return
-        self._run(self.inputs.on_nominal(stamp, u, ordered=isinstance(msg, JointState)))
+        self._run(self.inputs.on_nominal(stamp, u, ordered=ordered))
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
         f, t = msg.wrench.force, msg.wrench.torque
@@ -315,14 +344,16 @@ class SafetyFilterNode(Node):
             return
         self.inputs.on_human_point(stamp_to_ns(msg.header.stamp), p)
 
-    def _on_ext_torque(self, msg: JointState) -> None:
+    def _on_ext_torque(self, cdr: bytes) -> None:
+        """A JointState's CDR bytes."""
         try:
+            msg = self._ext_torque_reader.read(cdr)
             tau = self.order.field(msg, "effort")
         except InvalidInput as err:
             self.stats["rejected_wrench"] += 1
             self._warn("ext_torque", f"rejected external joint torques: {err}")
             return
-        self._run(self.inputs.on_external("joint_torques", stamp_to_ns(msg.header.stamp), tau))
+        self._run(self.inputs.on_external("joint_torques", msg.stamp_ns, tau))
 
     # --- the step -------------------------------------------------------------------
     def _now_ns(self) -> int:

@@ -60,6 +60,104 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
+# --- JointStates read from their CDR bytes ---------------------------------------------
+# A subscription with raw=True hands over the CDR bytes; rclpy would otherwise build a
+# Python JointState (a Header, seven name strings, three arrays) for every message at 1 kHz.
+# Measured here (tools/receive_cost.py: a process receiving one JointState a millisecond):
+# the bytes read by JointStateReader cost 40-80 us of CPU less per message. Little-endian
+# plain CDR (XCDR1, what Fast DDS writes here) is read directly; any other encapsulation
+# goes through rclpy's deserialize_message.
+_CDR_LE = b"\x00\x01"
+
+
+class JointStateData:
+    """A JointState as JointStateReader reads it: ``stamp_ns`` [ns], ``name`` (tuple of
+    str), ``position`` [rad], ``velocity`` [rad/s], ``effort`` [Nm] (float64 arrays, read
+    only). JointOrder takes it as it takes a JointState."""
+
+    __slots__ = ("stamp_ns", "name", "position", "velocity", "effort")
+
+    def __init__(self, stamp_ns: int, name: tuple, position, velocity, effort):
+        self.stamp_ns, self.name = stamp_ns, name
+        self.position, self.velocity, self.effort = position, velocity, effort
+
+
+class JointStateReader:
+    """JointStateData from a JointState's CDR bytes, or InvalidInput saying what is wrong
+    with them. The names of the last message are kept: a stream repeats them."""
+
+    def __init__(self):
+        self._names_bytes, self._names = b"", ()
+
+    def read(self, cdr: bytes) -> JointStateData:
+        try:
+            if cdr[:2] != _CDR_LE:  # big-endian, XCDR2, or not CDR at all (rclpy says so)
+                return self._deserialized(cdr)
+            return self._read_le(cdr)
+        except (struct.error, ValueError, UnicodeDecodeError, RuntimeError) as err:
+            raise InvalidInput(f"malformed JointState ({len(cdr)} bytes of CDR): {err}") \
+                from None
+
+    def _read_le(self, cdr: bytes) -> JointStateData:
+        unpack = struct.unpack_from
+        sec, nanosec, frame_len = unpack("<iII", cdr, 4)
+        at = _aligned(16 + _checked(cdr, 16, frame_len, 1), 4)
+        known = self._names_bytes
+        if known and cdr[at:at + len(known)] == known:  # the same names as before
+            at += len(known)
+        else:
+            at = self._read_names(cdr, at)
+        arrays = []
+        for _ in range(3):
+            at = _aligned(at, 4)
+            (count,) = unpack("<I", cdr, at)
+            at += 4
+            if count:  # an empty sequence is not padded to its items' alignment
+                at = _aligned(at, 8)
+            _checked(cdr, at, count, 8)
+            arrays.append(np.frombuffer(cdr, dtype="<f8", count=count, offset=at))
+            at += 8 * count
+        return JointStateData(sec * 1_000_000_000 + nanosec, self._names, *arrays)
+
+    def _read_names(self, cdr: bytes, at: int) -> int:
+        """Decode the names (a count, then NUL-terminated strings) at ``at``; returns the
+        offset after them."""
+        start = at
+        (count,) = struct.unpack_from("<I", cdr, at)
+        at += 4
+        names = []
+        for _ in range(_checked(cdr, at, count, 5)):
+            (length,) = struct.unpack_from("<I", cdr, at)
+            end = at + 4 + _checked(cdr, at + 4, length, 1)
+            if length == 0 or cdr[end - 1] != 0:
+                raise ValueError("a joint name is not NUL-terminated")
+            names.append(bytes(cdr[at + 4:end - 1]).decode("utf-8"))
+            at = _aligned(end, 4)
+        self._names_bytes, self._names = bytes(cdr[start:at]), tuple(names)
+        return at
+
+    @staticmethod
+    def _deserialized(cdr: bytes) -> JointStateData:
+        from rclpy.serialization import deserialize_message
+
+        msg = deserialize_message(bytes(cdr), JointState)
+        return JointStateData(stamp_to_ns(msg.header.stamp), tuple(msg.name),
+                              *(np.asarray(getattr(msg, f), dtype=np.float64)
+                                for f in ("position", "velocity", "effort")))
+
+
+def _aligned(offset: int, alignment: int) -> int:
+    """``offset`` rounded up to ``alignment``, counted from the CDR payload (byte 4)."""
+    return offset + (-(offset - 4) % alignment)
+
+
+def _checked(cdr: bytes, at: int, count: int, item_size: int) -> int:
+    """``count``, if ``count`` items of ``item_size`` bytes fit after ``at``."""
+    if at + count * item_size > len(cdr):
+        raise ValueError(f"a sequence of {count} items runs past the end")
+    return count
+
+
 class JointOrder:
     """Maps JointState messages onto a fixed joint order, by name."""
 
@@ -69,9 +167,9 @@ class JointOrder:
 
     def _permutation(self, names: Sequence[str]) -> np.ndarray | None:
         """Index of each expected joint in the message; None when the order already fits."""
-        names = list(names)
         if not names or tuple(names) == self.names:
             return None
+        names = list(names)
         unknown = [n for n in names if n not in self._index]
         missing = [n for n in self.names if n not in names]
         if unknown or missing or len(names) != len(set(names)):
@@ -81,8 +179,9 @@ class JointOrder:
             )
         return np.array([names.index(n) for n in self.names])
 
-    def field(self, msg: JointState, field_name: str) -> np.ndarray:
-        """One field of a JointState in our order, finite, or InvalidInput saying why."""
+    def field(self, msg: JointState | JointStateData, field_name: str) -> np.ndarray:
+        """One field of a JointState (or the JointStateData of its bytes) in our order,
+        finite, or InvalidInput saying why."""
         values = np.asarray(getattr(msg, field_name), dtype=float)
         n = len(self.names)
         if msg.name and len(msg.name) != values.size:
@@ -94,11 +193,11 @@ class JointOrder:
         perm = self._permutation(msg.name)
         if perm is not None:
             values = values[perm]
-        if not np.all(np.isfinite(values)):
+        if not np.isfinite(values).all():
             raise InvalidInput(f"{field_name} has non-finite values: {values.tolist()}")
         return values
 
-    def position_velocity(self, msg: JointState) -> tuple[np.ndarray, np.ndarray]:
+    def position_velocity(self, msg: JointState | JointStateData) -> tuple[np.ndarray, np.ndarray]:
         """q [rad] and dq [rad/s] of a JointState in our order, or InvalidInput."""
         return self.field(msg, "position"), self.field(msg, "velocity")
 
