@@ -18,7 +18,7 @@ def _sigterm_as_interrupt(*_):
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from kecbf_ros.bringup.run import FILTERS, MODES, SCENARIOS
+    from kecbf_ros.bringup.run import FILTERS, MODES, REALTIME_PRIORITY, SCENARIOS
 
     p.add_argument("--scenario", choices=list(SCENARIOS), default="step")
     p.add_argument("--filter", choices=list(FILTERS), default="agnostic")
@@ -37,6 +37,11 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NODE.NAME=VALUE",
                    help="override one parameter of one node (NODE: sim, controller, filter; "
                         "VALUE in YAML), e.g. --set sim.plant=ideal; repeatable")
+    p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                   help="realtime: run the robot's loop, the sim and the filter, with "
+                        f"SCHED_FIFO priority N (1-99, e.g. {REALTIME_PRIORITY}; default 0: "
+                        "normal scheduling; needs root or CAP_SYS_NICE, else said and run "
+                        "at normal); on a loaded machine the controller then waits")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:ARG@T",
                    help="inject a fault at sim time T [s]: kill:controller@1.2, "
                         "restart:filter@1.5, k_max:0.3@1.0 (publish a lower limit); "
@@ -50,7 +55,8 @@ def cmd_run(a) -> int:
         scenario=a.scenario, filter=a.filter, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
         power=a.power, duration=a.duration, mode=a.mode, compose=a.compose,
         out=a.out or f"runs/{a.scenario}", plots=not a.no_plots,
-        overrides=parse_set(a.set), faults=tuple(parse_fault(f) for f in a.fault)))
+        overrides=parse_set(a.set), faults=tuple(parse_fault(f) for f in a.fault),
+        realtime_priority=a.realtime_priority))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
     return 0

@@ -92,10 +92,20 @@ def test_quick_bench(tmp_path):
         assert lockstep["steps"] == 501 and lockstep["missed_commands"] == 0
         assert lockstep["fresh_command_fraction"] == 1.0  # lockstep answers every state
         assert lockstep["recorder_lost_messages"] == 0
-    realtime = report["stack_realtime"]
-    assert realtime["steps"] == 1001 and realtime["recorder_lost_messages"] == 0
-    assert 0 < realtime["realtime_factor"] and 0 <= realtime["fresh_command_fraction"] <= 1
-    assert realtime["command_latency_ms_p50"] <= realtime["command_latency_ms_p99"]
+    fifo = report["stack_realtime_fifo"]  # the loop with SCHED_FIFO, where permitted
+    from kecbf_ros.bringup.run import REALTIME_PRIORITY, realtime_priority_refusal
+
+    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
+    assert fifo == {"refused": refusal} if refusal else "refused" not in fifo
+    normal = report["stack_realtime"]
+    assert normal["steps"] == 1001 and normal["recorder_lost_messages"] == 0
+    for realtime in [normal] + ([] if refusal else [fifo]):
+        # (with the loop first a saturated machine can starve the recorder: its losses,
+        # the steps it missed among them, are counted)
+        assert 0 < realtime["steps"] <= 1001 and realtime["recorder_lost_messages"] >= 0
+        assert 0 < realtime["realtime_factor"] and 0 <= realtime["fresh_command_fraction"] <= 1
+        assert realtime["command_latency_ms_p50"] <= realtime["command_latency_ms_p99"]
+        assert 0 <= realtime["commands_without_nominal"] <= realtime["steps"]
     probe = report["filter_vs_relay"]
     for target in ("filter", "relay"):
         assert probe[target]["answered"] > 0.3

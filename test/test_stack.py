@@ -126,6 +126,7 @@ def test_realtime_three_processes(tmp_path):
     assert 0 < summary["command_latency_ms_p50"] <= summary["command_latency_ms_p99"] < 1000
     assert 0 <= summary["fresh_command_fraction"] <= 1
     assert summary["commands"] > 0.3 * summary["steps"]  # most states answered
+    assert summary["realtime_priority"] == 0  # normal scheduling unless asked
     assert_no_orphans(out)
 
 
@@ -543,18 +544,24 @@ def test_late_joint_states_in_realtime_give_zero_torque_not_a_computed_one(tmp_p
 
 
 def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it(tmp_path):
-    """Realtime: the filter answers each state (command_trigger 'state') and the controller,
-    outside that loop, runs at a lower priority (niceness, inherited by all its threads,
-    kept on a restart); lockstep, or a user's trigger 'nominal': as the config says."""
+    """Realtime: the filter answers each state (command_trigger 'state'); the nodes of that
+    loop run with SCHED_FIFO and the controller, outside it, at a lower priority (niceness);
+    both inherited by every thread and kept on a restart. Lockstep, or a user's trigger
+    'nominal': as the config says, normal scheduling (the controller then in the loop)."""
     from kecbf_ros.bringup.run import (
         CONTROLLER_NICENESS,
+        REALTIME_PRIORITY,
         ProcessGroup,
+        RunError,
         RunOptions,
         filter_parameters,
         niceness,
+        realtime_priority,
+        realtime_priority_refusal,
     )
 
-    realtime, lockstep = RunOptions(mode="realtime"), RunOptions()
+    realtime, lockstep = RunOptions(mode="realtime", realtime_priority=REALTIME_PRIORITY), \
+        RunOptions()
     assert filter_parameters(realtime)["command_trigger"] == "state"
     assert filter_parameters(lockstep)["command_trigger"] == "nominal"
     assert niceness(realtime, "impedance_controller") == CONTROLLER_NICENESS > 0
@@ -565,6 +572,22 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
                                    overrides={"filter": {"command_trigger": "nominal"}}),
                         "impedance_controller")):
         assert niceness(opts, node) == 0, (opts, node)
+    nominal_trigger = RunOptions(mode="realtime", realtime_priority=REALTIME_PRIORITY,
+                                 overrides={"filter": {"command_trigger": "nominal"}})
+    for opts, nodes in ((realtime, ("franka_sim", "safety_filter")),
+                        (RunOptions(mode="realtime", filter="none",
+                                    realtime_priority=REALTIME_PRIORITY),
+                         ("franka_sim", "impedance_controller")),
+                        (nominal_trigger, ("franka_sim", "impedance_controller",
+                                           "safety_filter"))):
+        for node in ("franka_sim", "impedance_controller", "safety_filter"):
+            assert realtime_priority(opts, node) == (REALTIME_PRIORITY if node in nodes
+                                                     else 0), (opts, node)
+    for opts in (lockstep, RunOptions(mode="realtime")):  # off unless asked
+        assert {realtime_priority(opts, n) for n in ("franka_sim", "safety_filter")} == {0}
+    for bad in (-1, 100, 1.5):
+        with pytest.raises(RunError, match="--realtime-priority"):
+            RunOptions(mode="realtime", realtime_priority=bad).validate()
     group = ProcessGroup(tmp_path / "logs")
     script = ("import os, threading; t = threading.Thread(target=lambda: print("
               "'thread', os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "
@@ -580,3 +603,82 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
     log = (tmp_path / "logs" / "child.log").read_text().split()
     expected = str(min(base + 5, 19))  # the kernel caps niceness at 19
     assert log == ["main", expected, "thread", expected] * 2
+    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
+    if refusal is not None:  # no root or CAP_SYS_NICE here: the refusal is what is said
+        assert isinstance(refusal, str) and refusal
+        return
+    script = ("import os, threading; t = threading.Thread(target=lambda: print('thread', "
+              "os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)); "
+              "print('main', os.sched_getscheduler(0), os.sched_getparam(0).sched_priority);"
+              " t.start(); t.join()")
+    try:
+        group.start("fifo", [sys.executable, "-c", script], priority=REALTIME_PRIORITY)
+        group.procs["fifo"].wait(timeout=30)
+        group.restart("fifo")
+        group.procs["fifo"].wait(timeout=30)
+    finally:
+        group.stop_all()
+    log = (tmp_path / "logs" / "fifo.log").read_text().split()
+    fifo = [str(os.SCHED_FIFO), str(REALTIME_PRIORITY)]
+    assert log == ["main", *fifo, "thread", *fifo] * 2
+
+
+def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
+    """kecbf run --realtime-priority 50: every thread of the sim and of the filter runs with
+    SCHED_FIFO 50 while the sim steps, the controller with normal scheduling; the summary
+    says so (or, where the machine refuses it, says 0)."""
+    import time
+
+    from kecbf_ros.bringup.run import realtime_priority_refusal
+
+    out = tmp_path / "fifo"
+    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
+                             "step", "--mode", "realtime", "--duration", "2.0",
+                             "--realtime-priority", "50"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    policies = {}
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline and len(policies) < 3:
+        pids = out / "logs" / "pids.json"
+        try:
+            for name, pid in json.loads(pids.read_text()).items():
+                threads = os.listdir(f"/proc/{pid}/task")
+                if len(threads) > 5:  # rclpy and DDS are up
+                    policies[name] = {(os.sched_getscheduler(int(t)),
+                                       os.sched_getparam(int(t)).sched_priority)
+                                      for t in threads}
+        except (OSError, ValueError):  # not written yet, or a thread just ended
+            pass
+        time.sleep(0.2)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stdout + stderr
+    summary = json.loads((out / "summary.json").read_text())
+    if realtime_priority_refusal(50) is not None:
+        assert summary["realtime_priority"] == 0 and "refused" in stderr
+        return
+    assert summary["realtime_priority"] == 50
+    assert policies["franka_sim"] == policies["safety_filter"] == {(os.SCHED_FIFO, 50)}
+    assert policies["impedance_controller"] == {(os.SCHED_OTHER, 0)}
+
+
+def test_a_refused_realtime_priority_is_said_and_the_run_keeps_normal_scheduling():
+    """Without the right to SCHED_FIFO (here: CAP_SYS_NICE dropped from a child's bounding
+    set, and an rtprio limit of 0) kecbf run says so on stderr and runs at normal
+    priority; the probe leaves the calling process as it was."""
+    import ctypes
+    import resource
+
+    def drop_the_right() -> None:
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(24, 23, 0, 0, 0)  # CAPBSET_DROP SYS_NICE
+
+    script = ("import os; from kecbf_ros.bringup.run import RunOptions, "
+              "_with_permitted_priority as w; "
+              "o = w(RunOptions(mode='realtime', realtime_priority=50)); "
+              "print(o.realtime_priority, os.sched_getscheduler(0))")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60, preexec_fn=drop_the_right)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["0", str(os.SCHED_OTHER)]
+    assert "SCHED_FIFO priority 50 refused" in proc.stderr
+    assert "normal priority" in proc.stderr

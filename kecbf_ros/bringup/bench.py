@@ -27,7 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from kecbf_ros.bringup.run import RunOptions, run_scenario
+from kecbf_ros.bringup.run import (
+    REALTIME_PRIORITY,
+    RunOptions,
+    realtime_priority_refusal,
+    run_scenario,
+)
 from kecbf_ros.contract import (
     GROUND_TRUTH,
     JOINT_STATES,
@@ -294,7 +299,7 @@ def filter_vs_relay(steps: int) -> dict:
 
 LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50",
              "command_latency_ms_p99", "fresh_command_fraction", "missed_commands",
-             "recorder_lost_messages", "max_kinetic_energy")
+             "recorder_lost_messages", "max_kinetic_energy", "commands_without_nominal")
 
 
 def stack_throughput(out: Path, duration: float) -> dict:
@@ -309,10 +314,15 @@ def stack_throughput(out: Path, duration: float) -> dict:
     return result
 
 
-def stack_realtime(out: Path, duration: float) -> dict:
-    """The realtime step scenario, three processes + recorder."""
+def stack_realtime(out: Path, duration: float, priority: int = 0) -> dict:
+    """The realtime step scenario, three processes + recorder; ``priority``: the robot's
+    loop with SCHED_FIFO at that priority (``{"refused": why}`` where it cannot be had)."""
+    if priority and (refusal := realtime_priority_refusal(priority)) is not None:
+        return {"refused": refusal}
+    name = f"realtime_fifo{priority}" if priority else "realtime"
     s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
-                                out=str(out / "realtime"), progress=False, plots=False))
+                                out=str(out / name), progress=False, plots=False,
+                                realtime_priority=priority))
     return {k: s[k] for k in LOOP_KEYS}
 
 
@@ -394,6 +404,8 @@ def bench(out: Path, quick: bool = False) -> dict:
         "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
         "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),
+        "stack_realtime_fifo": stack_realtime(out, 1.0 if quick else 10.0,
+                                              REALTIME_PRIORITY),
     }
     (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
     return report

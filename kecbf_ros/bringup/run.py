@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from kecbf_ros.contract import (
@@ -35,6 +35,7 @@ from kecbf_ros.paths import config_dir
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
 CONTROLLER_NICENESS = 5  # realtime, outside the robot's loop: see niceness()
+REALTIME_PRIORITY = 50  # --realtime-priority's suggestion (off by default): realtime_priority()
 
 
 class RunError(KecbfError):
@@ -207,6 +208,8 @@ class RunOptions:
     # per short node name (SET_NODES), parameters that override every other source
     overrides: dict = field(default_factory=dict)
     faults: tuple[Fault, ...] = ()  # injected during the run (--fault)
+    # realtime: SCHED_FIFO priority of the robot's loop (1-99; 0: normal scheduling)
+    realtime_priority: int = 0
 
     def validate(self) -> "RunOptions":
         if self.scenario not in SCENARIOS:
@@ -230,6 +233,9 @@ class RunOptions:
                 "controller, the filter and the recorder at 1 kHz on this machine (measured "
                 "2026-12-14: 0.47-0.53 x real time, and the recorder's queues overflowed); "
                 "run them as processes (drop --compose), or compose in lockstep")
+        if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
+            raise RunError(f"--realtime-priority {self.realtime_priority}: an integer from 1 "
+                           "(lowest) to 99, or 0 for normal scheduling")
         if self.filter == "none" and self.overrides.get("filter"):
             raise RunError("--set filter.*: this run has no filter (--filter none)")
         for fault in self.faults:
@@ -328,9 +334,50 @@ def niceness(opts: RunOptions, node: str) -> int:
     answering every joint state (command_trigger 'state'), the controller is outside the
     loop sim -> filter -> sim: it yields the CPU to it (measured: see README, "Benchmarks").
     Everything else, and everything in lockstep, runs at the normal priority."""
-    if opts.mode != "realtime" or opts.filter == "none" or node != "impedance_controller":
+    if node != "impedance_controller" or opts.mode != "realtime" \
+            or in_the_robots_loop(opts, node):
         return 0
-    return CONTROLLER_NICENESS if filter_parameters(opts)["command_trigger"] == "state" else 0
+    return CONTROLLER_NICENESS
+
+
+def in_the_robots_loop(opts: RunOptions, node: str) -> bool:
+    """Whether the robot's cycle waits for ``node``: the sim, the filter, and the controller
+    unless the filter answers each state on its own (command_trigger 'state')."""
+    if node == "safety_filter":
+        return opts.filter != "none"
+    if node != "impedance_controller":
+        return True
+    return opts.filter == "none" or filter_parameters(opts)["command_trigger"] != "state"
+
+
+def realtime_priority(opts: RunOptions, node: str) -> int:
+    """SCHED_FIFO priority of ``node`` (0: normal scheduling). In realtime the nodes of the
+    robot's loop take ``opts.realtime_priority``, as a robot's control loop does (libfranka
+    asks for the highest): they then run the moment their message comes instead of waiting
+    for the controller or the recorder to yield the CPU. Off by default: on a machine the
+    loop nearly fills (this one in its slow minutes) everything else then waits, the
+    controller's nominals go stale and the filter brakes (measured: README, "Benchmarks").
+    Lockstep waits for every node anyway: normal scheduling."""
+    if opts.mode != "realtime" or not in_the_robots_loop(opts, node):
+        return 0
+    return opts.realtime_priority
+
+
+def realtime_priority_refusal(priority: int) -> str | None:
+    """Why SCHED_FIFO ``priority`` cannot be had here (no root, CAP_SYS_NICE or rtprio
+    limit), or None: tried on a thread of this process that then ends."""
+    refusal = []
+
+    def probe() -> None:
+        try:  # pid 0: this thread only (Linux schedules threads)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as err:
+            refusal.append(err.strerror or str(err))
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return refusal[0] if refusal else None
 
 
 def filter_parameters(opts: RunOptions) -> dict:
@@ -442,13 +489,15 @@ def _die_with_parent() -> None:
         pass
 
 
-def _child_setup(niceness: int):
-    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority
-    (every thread the node creates inherits it)."""
+def _child_setup(niceness: int, priority: int = 0):
+    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority, or
+    with SCHED_FIFO ``priority`` (every thread the node creates inherits either)."""
     def setup() -> None:
         _die_with_parent()
         if niceness:
             os.nice(niceness)
+        if priority:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     return setup
 
 
@@ -461,11 +510,13 @@ class ProcessGroup:
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
         self.niceness: dict[str, int] = {}
+        self.priority: dict[str, int] = {}
         self.killed: set[str] = set()  # killed on purpose (a fault): not a failure
         self._logs = {}
 
-    def start(self, name: str, argv: list[str], niceness: int = 0) -> None:
-        """Start ``name``; ``niceness`` > 0: lower priority (a restart keeps it)."""
+    def start(self, name: str, argv: list[str], niceness: int = 0, priority: int = 0) -> None:
+        """Start ``name``; ``niceness`` > 0: lower priority; ``priority`` > 0: SCHED_FIFO
+        at that priority (a restart keeps both)."""
         mode = "a" if name in self._logs else "w"  # a restart appends to its log
         if name in self._logs:
             self._logs[name].close()
@@ -473,13 +524,14 @@ class ProcessGroup:
         self._logs[name] = log
         self.argv[name] = argv
         self.niceness[name] = niceness
+        self.priority[name] = priority
         self.killed.discard(name)
         env = dict(os.environ)
         set_defaults(env)  # also when called from Python, not kecbf
         env["PYTHONUNBUFFERED"] = "1"
         self.procs[name] = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env,
-            preexec_fn=_child_setup(niceness))
+            preexec_fn=_child_setup(niceness, priority))
         # for the user (and the tests): which processes this run owns
         (self.log_dir / "pids.json").write_text(json.dumps(
             {n: p.pid for n, p in self.procs.items()}) + "\n")
@@ -494,7 +546,7 @@ class ProcessGroup:
         self.procs[name].wait(timeout=10)
 
     def restart(self, name: str) -> None:
-        self.start(name, self.argv[name], self.niceness[name])
+        self.start(name, self.argv[name], self.niceness[name], self.priority[name])
 
     def log_tail(self, name: str, lines: int = 15) -> str:
         path = self.log_dir / f"{name}.log"
@@ -526,6 +578,19 @@ def _print(opts: RunOptions, text: str) -> None:
         print(text, flush=True)
 
 
+def _with_permitted_priority(opts: RunOptions) -> RunOptions:
+    """``opts``, or without the realtime priority when this machine refuses it (said)."""
+    if opts.mode != "realtime" or opts.compose or not opts.realtime_priority:
+        return opts
+    refusal = realtime_priority_refusal(opts.realtime_priority)
+    if refusal is None:
+        return opts
+    print(f"kecbf run: SCHED_FIFO priority {opts.realtime_priority} refused ({refusal}; it "
+          "needs root, CAP_SYS_NICE or an rtprio limit): the robot's loop runs at normal "
+          "priority", file=sys.stderr, flush=True)
+    return replace(opts, realtime_priority=0)
+
+
 def run_scenario(opts: RunOptions, monitor=None) -> dict:
     """Run one scenario of the whole stack; returns the summary (also in summary.json).
     ``monitor(sim_time_s, pids)``, if given, is called about once a second while the sim
@@ -537,6 +602,7 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     from kecbf_ros.ros.spinning import make_executor
 
     opts.validate()
+    opts = _with_permitted_priority(opts)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     bag_path = out / f"{opts.scenario}.mcap"
@@ -608,6 +674,9 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
                     steady_window=min(1.0, opts.length / 3)
                     if opts.scenario == "power_injection" else None),
         "wall_time_s": round(wall, 2),
+        # SCHED_FIFO priority of the robot's loop (0: normal scheduling)
+        "realtime_priority": opts.realtime_priority
+        if opts.mode == "realtime" and not opts.compose else 0,
         # messages published while the recorder listened that are not in the bag
         "recorder_lost_messages": sum(recorder.lost.values()),
         **({"faults": faults} if opts.faults else {}),
@@ -640,7 +709,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     for name in ("impedance_controller", "safety_filter", "franka_sim"):
         if name in args:
             group.start(name, [sys.executable, "-m", MODULES[name], *args[name]],
-                        niceness(opts, name))
+                        niceness(opts, name), realtime_priority(opts, name))
     _wait_for_publishers(recorder, executor, opts, group)
     _open_the_gate(recorder)
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
