@@ -38,10 +38,11 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="override one parameter of one node (NODE: sim, controller, filter; "
                         "VALUE in YAML), e.g. --set sim.plant=ideal; repeatable")
     p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
-                   help="realtime: run the robot's loop, the sim and the filter, with "
-                        f"SCHED_FIFO priority N (1-99, e.g. {REALTIME_PRIORITY}; default 0: "
-                        "normal scheduling; needs root or CAP_SYS_NICE, else said and run "
-                        "at normal); on a loaded machine the controller then waits")
+                   help="run the robot's loop (realtime: the sim and the filter; lockstep: "
+                        f"every node) with SCHED_FIFO priority N (1-99, e.g. "
+                        f"{REALTIME_PRIORITY}; default 0: normal scheduling; needs root or "
+                        "CAP_SYS_NICE, else said and run at normal); in realtime on a loaded "
+                        "machine the controller then waits")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:ARG@T",
                    help="inject a fault at sim time T [s]: kill:controller@1.2, "
                         "restart:filter@1.5, k_max:0.3@1.0 (publish a lower limit); "

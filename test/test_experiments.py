@@ -87,15 +87,20 @@ def test_quick_bench(tmp_path):
     assert sum(stacked["solvers"].values()) == stacked["samples"]
     assert stacked["max_diff_to_osqp_Nm"] <= 1e-3  # the same answers (OSQP's eps 1e-4)
     assert 0 < stacked["osqp_only"]["p50_us"] <= stacked["osqp_only"]["p99_us"]
-    for mode in ("processes", "composed"):
+    from kecbf_ros.bringup.run import REALTIME_PRIORITY, realtime_priority_refusal
+
+    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
+    modes = ["processes", "composed"]
+    if refusal:
+        assert report["stack_lockstep"]["processes_fifo"] == {"refused": refusal}
+    else:
+        modes.append("processes_fifo")
+    for mode in modes:
         lockstep = report["stack_lockstep"][mode]
         assert lockstep["steps"] == 501 and lockstep["missed_commands"] == 0
         assert lockstep["fresh_command_fraction"] == 1.0  # lockstep answers every state
         assert lockstep["recorder_lost_messages"] == 0
     fifo = report["stack_realtime_fifo"]  # the loop with SCHED_FIFO, where permitted
-    from kecbf_ros.bringup.run import REALTIME_PRIORITY, realtime_priority_refusal
-
-    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
     assert fifo == {"refused": refusal} if refusal else "refused" not in fifo
     normal = report["stack_realtime"]
     assert normal["steps"] == 1001 and normal["recorder_lost_messages"] == 0

@@ -583,11 +583,16 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
         for node in ("franka_sim", "impedance_controller", "safety_filter"):
             assert realtime_priority(opts, node) == (REALTIME_PRIORITY if node in nodes
                                                      else 0), (opts, node)
+    every_node = ("franka_sim", "impedance_controller", "safety_filter")
     for opts in (lockstep, RunOptions(mode="realtime")):  # off unless asked
-        assert {realtime_priority(opts, n) for n in ("franka_sim", "safety_filter")} == {0}
+        assert {realtime_priority(opts, n) for n in every_node} == {0}
+    # lockstep waits for every node: all in the loop
+    assert {realtime_priority(RunOptions(realtime_priority=50), n) for n in every_node} == {50}
     for bad in (-1, 100, 1.5):
         with pytest.raises(RunError, match="--realtime-priority"):
             RunOptions(mode="realtime", realtime_priority=bad).validate()
+    with pytest.raises(RunError, match="--realtime-priority with --compose"):
+        RunOptions(compose=True, realtime_priority=50).validate()
     group = ProcessGroup(tmp_path / "logs")
     script = ("import os, threading; t = threading.Thread(target=lambda: print("
               "'thread', os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "

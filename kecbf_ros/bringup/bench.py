@@ -303,13 +303,19 @@ LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50"
 
 
 def stack_throughput(out: Path, duration: float) -> dict:
-    """The lockstep step scenario with the filter on, processes and composed: the
+    """The lockstep step scenario with the filter on, processes and composed, and the
+    processes with SCHED_FIFO (``{"refused": why}`` where it cannot be had): the
     summary's loop figures (LOOP_KEYS)."""
     result = {}
-    for compose in (False, True):
-        name = "composed" if compose else "processes"
+    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
+    for name, compose, priority in (("processes", False, 0), ("composed", True, 0),
+                                    ("processes_fifo", False, REALTIME_PRIORITY)):
+        if priority and refusal is not None:
+            result[name] = {"refused": refusal}
+            continue
         s = run_scenario(RunOptions(scenario="step", duration=duration, compose=compose,
-                                    out=str(out / name), progress=False, plots=False))
+                                    out=str(out / name), progress=False, plots=False,
+                                    realtime_priority=priority))
         result[name] = {k: s[k] for k in LOOP_KEYS}
     return result
 

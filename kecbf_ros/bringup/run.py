@@ -208,7 +208,7 @@ class RunOptions:
     # per short node name (SET_NODES), parameters that override every other source
     overrides: dict = field(default_factory=dict)
     faults: tuple[Fault, ...] = ()  # injected during the run (--fault)
-    # realtime: SCHED_FIFO priority of the robot's loop (1-99; 0: normal scheduling)
+    # SCHED_FIFO priority of the robot's loop (1-99; 0: normal scheduling)
     realtime_priority: int = 0
 
     def validate(self) -> "RunOptions":
@@ -236,6 +236,9 @@ class RunOptions:
         if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
             raise RunError(f"--realtime-priority {self.realtime_priority}: an integer from 1 "
                            "(lowest) to 99, or 0 for normal scheduling")
+        if self.realtime_priority and self.compose:
+            raise RunError("--realtime-priority with --compose: the nodes share this process, "
+                           "which records the bag too; run them as processes (drop --compose)")
         if self.filter == "none" and self.overrides.get("filter"):
             raise RunError("--set filter.*: this run has no filter (--filter none)")
         for fault in self.faults:
@@ -351,16 +354,14 @@ def in_the_robots_loop(opts: RunOptions, node: str) -> bool:
 
 
 def realtime_priority(opts: RunOptions, node: str) -> int:
-    """SCHED_FIFO priority of ``node`` (0: normal scheduling). In realtime the nodes of the
-    robot's loop take ``opts.realtime_priority``, as a robot's control loop does (libfranka
-    asks for the highest): they then run the moment their message comes instead of waiting
-    for the controller or the recorder to yield the CPU. Off by default: on a machine the
-    loop nearly fills (this one in its slow minutes) everything else then waits, the
-    controller's nominals go stale and the filter brakes (measured: README, "Benchmarks").
-    Lockstep waits for every node anyway: normal scheduling."""
-    if opts.mode != "realtime" or not in_the_robots_loop(opts, node):
-        return 0
-    return opts.realtime_priority
+    """SCHED_FIFO priority of ``node`` (0: normal scheduling). The nodes of the robot's loop
+    take ``opts.realtime_priority``, as a robot's control loop does (libfranka asks for the
+    highest): they then run the moment their message comes instead of waiting for another
+    process to yield the CPU (in lockstep every node is in the loop). Off by default: in
+    realtime, on a machine the loop nearly fills (this one in its slow minutes), everything
+    else then waits, the controller's nominals go stale and the filter brakes (measured:
+    README, "Benchmarks")."""
+    return opts.realtime_priority if in_the_robots_loop(opts, node) else 0
 
 
 def realtime_priority_refusal(priority: int) -> str | None:
@@ -580,7 +581,7 @@ def _print(opts: RunOptions, text: str) -> None:
 
 def _with_permitted_priority(opts: RunOptions) -> RunOptions:
     """``opts``, or without the realtime priority when this machine refuses it (said)."""
-    if opts.mode != "realtime" or opts.compose or not opts.realtime_priority:
+    if not opts.realtime_priority:
         return opts
     refusal = realtime_priority_refusal(opts.realtime_priority)
     if refusal is None:
@@ -675,8 +676,7 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
                     if opts.scenario == "power_injection" else None),
         "wall_time_s": round(wall, 2),
         # SCHED_FIFO priority of the robot's loop (0: normal scheduling)
-        "realtime_priority": opts.realtime_priority
-        if opts.mode == "realtime" and not opts.compose else 0,
+        "realtime_priority": opts.realtime_priority,
         # messages published while the recorder listened that are not in the bag
         "recorder_lost_messages": sum(recorder.lost.values()),
         **({"faults": faults} if opts.faults else {}),
