@@ -239,8 +239,14 @@ class PandaSim:
         self.disturbances: list[Disturbance] = []
         self._rng = np.random.default_rng(cfg.seed)
         self._wrench_filtered = np.zeros(6)
+        # the estimate's constants, once (each step uses them)
+        self._wrench_bias = np.asarray(cfg.wrench_bias)
+        self._wrench_noise_std = np.asarray(cfg.wrench_noise_std)
+        self._wrench_alpha = 1.0 - np.exp(-2 * np.pi * cfg.wrench_cutoff_hz * cfg.timestep) \
+            if cfg.wrench_cutoff_hz > 0 else None
         self._renderer = None
         self._jacobian = None
+        self._mulM_out = np.zeros(self.model.nv)  # ground_truth's M qvel
         self.reset()
 
     def _decorate(self, spec: "mujoco.MjSpec") -> None:
@@ -325,6 +331,25 @@ class PandaSim:
         """Power of joint friction now [W], never positive."""
         return float(self.dq @ self.friction_torque()) if self._has_friction else 0.0
 
+    def ground_truth(self) -> tuple[float, float, float, float, float]:
+        """(kinetic_energy [J], external and unmodelled power [W] (``powers``),
+        rotor_kinetic_energy [J], friction_power [W]) now: the same numbers as those
+        methods, from one read of the state (every step publishes them)."""
+        dq = self.dq
+        rotor = 0.5 * float(self.armature @ (dq * dq))
+        qvel = self.data.qvel.copy()
+        mujoco.mj_mulM(self.model, self.data, self._mulM_out, qvel)
+        links = 0.5 * float(qvel @ self._mulM_out) - rotor
+        through = dq @ self._ee_jacobian().T
+        loads = self.loads
+        external = float(through @ loads.total())
+        unmodelled = float(through @ loads.unmodelled)
+        friction = 0.0
+        if self._has_friction:
+            friction = float(dq @ (-self._damping * dq - self._coulomb * np.tanh(
+                dq / self.config.friction_velocity)))
+        return links, external, unmodelled, rotor, friction
+
     def ee_position(self) -> np.ndarray:
         """End-effector reference point in base [m]."""
         return self.data.xpos[self._ee_body].copy()
@@ -332,12 +357,17 @@ class PandaSim:
     def ee_jacobian(self) -> np.ndarray:
         """(6, n) Jacobian at the end-effector point, base axes (rows v then w); computed once
         per state (every step needs it three times)."""
+        return self._ee_jacobian().copy()
+
+    def _ee_jacobian(self) -> np.ndarray:
+        """``ee_jacobian()`` itself, not a copy: read only."""
         if self._jacobian is None:
             jacp = np.zeros((3, self.model.nv))
             jacr = np.zeros((3, self.model.nv))
             mujoco.mj_jac(self.model, self.data, jacp, jacr, self.ee_position(), self._ee_body)
-            self._jacobian = np.vstack((jacp, jacr))[:, self._vadr]
-        return self._jacobian.copy()
+            # C order, as a copy of it is: the same products, to the last bit
+            self._jacobian = np.ascontiguousarray(np.vstack((jacp, jacr))[:, self._vadr])
+        return self._jacobian
 
     def ee_velocity(self) -> np.ndarray:
         """End-effector linear velocity [m/s] in base."""
@@ -367,11 +397,10 @@ class PandaSim:
         return self.ee_jacobian().T @ self._wrench_filtered
 
     def _update_estimate(self) -> None:
-        cfg = self.config
-        raw = (self.loads.total() + np.asarray(cfg.wrench_bias)
-               + self._rng.normal(0.0, 1.0, 6) * np.asarray(cfg.wrench_noise_std))
-        if cfg.wrench_cutoff_hz > 0:
-            alpha = 1.0 - np.exp(-2 * np.pi * cfg.wrench_cutoff_hz * cfg.timestep)
+        raw = (self.loads.total() + self._wrench_bias
+               + self._rng.normal(0.0, 1.0, 6) * self._wrench_noise_std)
+        alpha = self._wrench_alpha
+        if alpha is not None:
             self._wrench_filtered = self._wrench_filtered + alpha * (raw - self._wrench_filtered)
         else:
             self._wrench_filtered = raw
@@ -382,7 +411,7 @@ class PandaSim:
         u = np.asarray(torque, dtype=float)
         if u.shape != (self.dof,):
             raise InvalidInput(f"torque command must have {self.dof} values; got {u.size}")
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise InvalidInput(f"torque command has non-finite values: {u.tolist()}")
         return u
 
@@ -395,19 +424,21 @@ class PandaSim:
         u = np.zeros(self.dof) if command is None else self.check_command(command)
         if self._lowpass_gain < 1.0:
             u = self._lowpass_gain * u + (1.0 - self._lowpass_gain) * self.applied_torque
-        saturated_u = np.clip(u, -self.torque_limits, self.torque_limits)
-        saturated = bool(np.any(saturated_u != u))
+        # np.minimum / np.maximum: np.clip's values, without its Python wrapper (finite u)
+        limits = self.torque_limits
+        saturated_u = np.minimum(np.maximum(u, -limits), limits)
+        saturated = bool((saturated_u != u).any())
         limited = saturated_u
         rate_limited = False
         if cfg.torque_rate_limit > 0:
             max_delta = cfg.torque_rate_limit * cfg.timestep
-            limited = self.applied_torque + np.clip(
-                saturated_u - self.applied_torque, -max_delta, max_delta)
-            rate_limited = bool(np.any(np.abs(limited - saturated_u) > 1e-12))
+            limited = self.applied_torque + np.minimum(np.maximum(
+                saturated_u - self.applied_torque, -max_delta), max_delta)
+            rate_limited = bool((np.abs(limited - saturated_u) > 1e-12).any())
         self.applied_torque = limited
 
         self.data.qfrc_applied[:] = 0.0
-        self.data.qfrc_applied[self._vadr] = limited + self.ee_jacobian().T @ self.loads.total()
+        self.data.qfrc_applied[self._vadr] = limited + self._ee_jacobian().T @ self.loads.total()
         if self._has_friction:
             self.data.qfrc_applied[self._vadr] += self.friction_torque()
         info = StepInfo(applied_torque=limited.copy(), saturated=saturated,
@@ -431,7 +462,7 @@ class PandaSim:
 
     def powers(self) -> tuple[float, float]:
         """(external, unmodelled) power [W] the world's loads put into the arm now."""
-        jac_t = self.ee_jacobian().T
+        jac_t = self._ee_jacobian().T
         dq = self.dq
         return float(dq @ jac_t @ self.loads.total()), float(dq @ jac_t @ self.loads.unmodelled)
 

@@ -206,6 +206,8 @@ class FrankaSimNode(Node):
             raise InvalidParameter("clock", "wall", "'sim' in lockstep (wall stamps need a "
                                                     "sim that keeps the wall clock's pace)")
         self.wall_clock = values["clock"] == "wall"
+        # the node's clock is the system clock then: read without building a Time object
+        self._system_clock = self.wall_clock and not self.get_parameter("use_sim_time").value
         if (values["command_delay_steps"] or values["command_delay_jitter_steps"]) and \
                 values["mode"] != "lockstep":
             raise InvalidParameter("command_delay_steps", values["command_delay_steps"],
@@ -331,6 +333,8 @@ class FrankaSimNode(Node):
     # --- outputs --------------------------------------------------------------------
     def _now_ns(self) -> int:
         """The stamp of the state now: sim time, or (clock 'wall') this node's clock."""
+        if self._system_clock:
+            return time.time_ns()
         if self.wall_clock:
             return self.get_clock().now().nanoseconds
         return int(round(self.sim.time * 1e9)) + self._clock_offset_ns
@@ -357,10 +361,7 @@ class FrankaSimNode(Node):
         if self._publish_ext_tau:
             self.ext_tau_pub.publish(self._ext_tau_writer.fill(
                 stamp_ns, sim.external_joint_torque_estimate()))
-        external, unmodelled = sim.powers()
-        self.truth_pub.publish(self._truth_writer.fill((
-            stamp_ns * 1e-9, sim.kinetic_energy(), external, unmodelled,
-            sim.rotor_kinetic_energy(), sim.friction_power())))
+        self.truth_pub.publish(self._truth_writer.fill((stamp_ns * 1e-9, *sim.ground_truth())))
 
     def _publish_with_fault(self, state: bytes) -> None:
         """Publish this state (its CDR bytes) with a seeded fault, or none: held back ('late', sent

@@ -196,6 +196,24 @@ def test_friction_power_is_never_positive_and_brakes_free_motion():
     assert PandaSim(ideal()).friction_power() == 0.0
 
 
+@pytest.mark.parametrize("plant", sorted(PLANTS))
+def test_ground_truth_is_the_separate_methods_to_the_last_bit(plant):
+    """The one-read ground truth the node publishes every step: the numbers of
+    kinetic_energy, powers, rotor_kinetic_energy and friction_power, exactly, along a motion
+    with a held wrench and an injected power (friction on the panda plant)."""
+    sim = PandaSim(SimConfig(plant=plant))
+    sim.set_applied_wrench([3.0, -2.0, 1.0, 0.1, 0.2, -0.1])
+    sim.add_disturbance(PowerInjection(0.5, push_duration=0.05))
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        sim.step(rng.normal(size=7) * 3.0)
+        external, unmodelled = sim.powers()
+        want = (sim.kinetic_energy(), external, unmodelled, sim.rotor_kinetic_energy(),
+                sim.friction_power())
+        assert sim.ground_truth() == want
+    assert want[1] != 0.0 and want[2] != 0.0 and (want[4] < 0.0) == (plant == "panda")
+
+
 def test_command_lowpass_has_the_configured_time_constant():
     """libfranka's first-order low-pass: the step response of y = a x + (1 - a) y_last,
     a = dt / (dt + tau), tau = 1 / (2 pi f)."""
