@@ -181,7 +181,7 @@ class JointOrder:
 
     def field(self, msg: JointState | JointStateData, field_name: str) -> np.ndarray:
         """One field of a JointState (or the JointStateData of its bytes) in our order,
-        finite, or InvalidInput saying why."""
+        finite, or InvalidInput saying why (from bytes in our order: a read-only view)."""
         values = np.asarray(getattr(msg, field_name), dtype=float)
         n = len(self.names)
         if msg.name and len(msg.name) != values.size:
