@@ -594,20 +594,25 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
     with pytest.raises(RunError, match="--realtime-priority with --compose"):
         RunOptions(compose=True, realtime_priority=50).validate()
     group = ProcessGroup(tmp_path / "logs")
+
+    def started_and_restarted(name: str, script: str, **scheduling) -> list[str]:
+        """What a child prints, started with ``scheduling`` and then restarted."""
+        try:
+            group.start(name, [sys.executable, "-c", script], **scheduling)
+            group.procs[name].wait(timeout=30)
+            group.restart(name)
+            group.procs[name].wait(timeout=30)
+        finally:
+            group.stop_all()
+        return (tmp_path / "logs" / f"{name}.log").read_text().split()
+
     script = ("import os, threading; t = threading.Thread(target=lambda: print("
               "'thread', os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))); "
               "print('main', os.nice(0)); t.start(); t.join()")
     base = os.nice(0)
-    try:
-        group.start("child", [sys.executable, "-c", script], niceness=5)
-        group.procs["child"].wait(timeout=30)
-        group.restart("child")
-        group.procs["child"].wait(timeout=30)
-    finally:
-        group.stop_all()
-    log = (tmp_path / "logs" / "child.log").read_text().split()
     expected = str(min(base + 5, 19))  # the kernel caps niceness at 19
-    assert log == ["main", expected, "thread", expected] * 2
+    assert started_and_restarted("child", script, niceness=5) == \
+        ["main", expected, "thread", expected] * 2
     refusal = realtime_priority_refusal(REALTIME_PRIORITY)
     if refusal is not None:  # no root or CAP_SYS_NICE here: the refusal is what is said
         assert isinstance(refusal, str) and refusal
@@ -616,16 +621,9 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
               "os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)); "
               "print('main', os.sched_getscheduler(0), os.sched_getparam(0).sched_priority);"
               " t.start(); t.join()")
-    try:
-        group.start("fifo", [sys.executable, "-c", script], priority=REALTIME_PRIORITY)
-        group.procs["fifo"].wait(timeout=30)
-        group.restart("fifo")
-        group.procs["fifo"].wait(timeout=30)
-    finally:
-        group.stop_all()
-    log = (tmp_path / "logs" / "fifo.log").read_text().split()
     fifo = [str(os.SCHED_FIFO), str(REALTIME_PRIORITY)]
-    assert log == ["main", *fifo, "thread", *fifo] * 2
+    assert started_and_restarted("fifo", script, priority=REALTIME_PRIORITY) == \
+        ["main", *fifo, "thread", *fifo] * 2
 
 
 def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
