@@ -310,45 +310,53 @@ class PandaSim:
 
     def rotor_kinetic_energy(self) -> float:
         """Energy in the reflected rotor inertia, 1/2 sum a_i dq_i^2 [J]."""
-        dq = self.dq
-        return 0.5 * float(self.armature @ (dq * dq))
+        return self._rotor_energy(self.dq)
 
     def kinetic_energy(self) -> float:
         """The links' kinetic energy 1/2 dq^T D(q) dq [J] (the paper's K; rotors excluded)."""
-        dq = self.data.qvel.copy()
-        out = np.zeros(self.model.nv)
-        mujoco.mj_mulM(self.model, self.data, out, dq)
-        return 0.5 * float(dq @ out) - self.rotor_kinetic_energy()
+        return self._links_energy(self._rotor_energy(self.dq))
 
     def friction_torque(self) -> np.ndarray:
         """Joint friction at the current velocity [Nm]: -d dq - fc tanh(dq / v_s)."""
         if not self._has_friction:
             return np.zeros(self.dof)
-        dq = self.dq
-        return -self._damping * dq - self._coulomb * np.tanh(dq / self.config.friction_velocity)
+        return self._friction(self.dq)
 
     def friction_power(self) -> float:
         """Power of joint friction now [W], never positive."""
-        return float(self.dq @ self.friction_torque()) if self._has_friction else 0.0
+        return self._friction_power(self.dq)
+
+    def powers(self) -> tuple[float, float]:
+        """(external, unmodelled) power [W] the world's loads put into the arm now."""
+        return self._powers(self.dq)
 
     def ground_truth(self) -> tuple[float, float, float, float, float]:
         """(kinetic_energy [J], external and unmodelled power [W] (``powers``),
-        rotor_kinetic_energy [J], friction_power [W]) now: the same numbers as those
-        methods, from one read of the state (every step publishes them)."""
+        rotor_kinetic_energy [J], friction_power [W]) now: those methods' numbers from one
+        read of the state (every step publishes them)."""
         dq = self.dq
-        rotor = 0.5 * float(self.armature @ (dq * dq))
+        rotor = self._rotor_energy(dq)
+        return (self._links_energy(rotor), *self._powers(dq), rotor, self._friction_power(dq))
+
+    # the terms above, of a velocity dq [rad/s] read once
+    def _rotor_energy(self, dq: np.ndarray) -> float:
+        return 0.5 * float(self.armature @ (dq * dq))
+
+    def _links_energy(self, rotor_energy: float) -> float:
+        """1/2 qvel^T M qvel less the rotors' energy [J] (M holds the armature)."""
         qvel = self.data.qvel.copy()
         mujoco.mj_mulM(self.model, self.data, self._mulM_out, qvel)
-        links = 0.5 * float(qvel @ self._mulM_out) - rotor
+        return 0.5 * float(qvel @ self._mulM_out) - rotor_energy
+
+    def _friction(self, dq: np.ndarray) -> np.ndarray:
+        return -self._damping * dq - self._coulomb * np.tanh(dq / self.config.friction_velocity)
+
+    def _friction_power(self, dq: np.ndarray) -> float:
+        return float(dq @ self._friction(dq)) if self._has_friction else 0.0
+
+    def _powers(self, dq: np.ndarray) -> tuple[float, float]:
         through = dq @ self._ee_jacobian().T
-        loads = self.loads
-        external = float(through @ loads.total())
-        unmodelled = float(through @ loads.unmodelled)
-        friction = 0.0
-        if self._has_friction:
-            friction = float(dq @ (-self._damping * dq - self._coulomb * np.tanh(
-                dq / self.config.friction_velocity)))
-        return links, external, unmodelled, rotor, friction
+        return float(through @ self.loads.total()), float(through @ self.loads.unmodelled)
 
     def ee_position(self) -> np.ndarray:
         """End-effector reference point in base [m]."""
@@ -459,12 +467,6 @@ class PandaSim:
         disturbance.reset(self)
         self.disturbances.append(disturbance)
         self.refresh_loads()
-
-    def powers(self) -> tuple[float, float]:
-        """(external, unmodelled) power [W] the world's loads put into the arm now."""
-        jac_t = self._ee_jacobian().T
-        dq = self.dq
-        return float(dq @ jac_t @ self.loads.total()), float(dq @ jac_t @ self.loads.unmodelled)
 
     # --- pictures -------------------------------------------------------------------
     def render(self, width: int = 480, height: int = 360, camera: str = "side") -> np.ndarray:

@@ -192,7 +192,8 @@ class SafetyFilterNode(Node):
         self.status_pub = self.create_publisher(Float64MultiArray, STATUS, CONTROL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         # JointStates arrive as CDR bytes (raw), read without building messages
-        self._state_reader, self._nominal_reader = JointStateReader(), JointStateReader()
+        self._state_reader, self._nominal_reader, self._ext_torque_reader = \
+            JointStateReader(), JointStateReader(), JointStateReader()
         self._state_sub = self.create_subscription(JointState, JOINT_STATES, self._on_state,
                                                    CONTROL_INPUT_QOS, raw=True)
         # With the state trigger a nominal is only used when a state comes: it is taken
@@ -224,7 +225,6 @@ class SafetyFilterNode(Node):
             self._external_subscriptions[source] = self.create_subscription(
                 WrenchStamped, EXTERNAL_WRENCH, self._on_wrench, CONTROL_INPUT_QOS)
         else:
-            self._ext_torque_reader = JointStateReader()
             self._external_subscriptions[source] = self.create_subscription(
                 JointState, EXTERNAL_JOINT_TORQUES, self._on_ext_torque, CONTROL_INPUT_QOS,
                 raw=True)
