@@ -131,6 +131,32 @@ def test_the_applied_torque_estimate_is_what_the_rate_limited_robot_applies():
     assert np.allclose(estimate.torque, 1.0)
 
 
+
+def test_the_box_asked_twice_a_step_is_computed_once_and_never_stale():
+    """The condition and then add() ask for the box of one stamp: the second answer is the
+    first (read-only arrays), and any other stamp, rate, limit or a new command gives the
+    box a fresh estimate computes."""
+    from kecbf_ros.core.energy_filter import AppliedTorque
+
+    limits = FilterParams().torque_limit_array
+    assert not limits.flags.writeable and limits.tolist() == list(FilterParams().torque_limits)
+    estimate, rng = AppliedTorque(), np.random.default_rng(9)
+    for k in range(50):
+        stamp = k * 1e-3 + (2e-3 if k % 7 == 0 else 0.0)  # now and then a missed cycle
+        box = estimate.box(1000.0, 1e-3, limits, stamp)
+        assert estimate.box(1000.0, 1e-3, limits, stamp) is box
+        assert not box[0].flags.writeable and not box[1].flags.writeable
+        fresh = AppliedTorque()
+        fresh.torque, fresh._stamp = estimate.torque, estimate._stamp
+        for asked in ((1000.0, 1e-3, limits, stamp), (500.0, 1e-3, limits, stamp),
+                      (1000.0, 1e-3, limits, stamp + 1e-3), (1000.0, 1e-3, limits / 2, stamp)):
+            expected = AppliedTorque.box(fresh, *asked)
+            fresh._box = None
+            got = estimate.box(*asked)
+            assert got[0].tobytes() == expected[0].tobytes(), (k, asked[:2])
+            assert got[1].tobytes() == expected[1].tobytes(), (k, asked[:2])
+        estimate.add(stamp, rng.normal(size=7) * 30.0, 1000.0, 1e-3, limits)
+
 def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
     """The sweep's one case over K_max + 3 %: the ideal plant, a true setpoint step, K_max
     0.3 J, gamma 50; the FCI's rate limit delays the braking torque (8 % over). With

@@ -25,6 +25,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import osqp
@@ -46,6 +47,7 @@ from kecbf_ros.core.contact_energy import (
     project_onto_rows,
 )
 from kecbf_ros.core.contact_energy import contact_points as contact_points_of
+from kecbf_ros.core.linalg import eigh
 from kecbf_ros.core.sampled import (
     CommandHistory,
     SampledState,
@@ -110,6 +112,14 @@ class FilterParams:
     # rate from the one before, AppliedTorque) with the energy a pushing torque adds while
     # the limit ramps it down (EnergyFilter._rate_limited)
     torque_rate_limit: float = 0.0
+
+    @cached_property
+    def torque_limit_array(self) -> np.ndarray:
+        """``torque_limits`` as a read-only float array [Nm], made once per snapshot (a
+        tuple turned into an array costs more than the arithmetic done with it)."""
+        limits = np.array(self.torque_limits, dtype=float)
+        limits.setflags(write=False)
+        return limits
 
     @property
     def sampled(self) -> bool:
@@ -298,20 +308,29 @@ class AppliedTorque:
     def __init__(self) -> None:
         self.torque: np.ndarray | None = None
         self._stamp: float | None = None
+        # the last box and what it was asked for: the filter's condition and then add()
+        # ask for the same one every step
+        self._box = None
 
     def reset(self) -> None:
-        self.torque, self._stamp = None, None
+        self.torque, self._stamp, self._box = None, None, None
 
     def box(self, rate: float, period: float, limits: np.ndarray, stamp: float | None = None):
         """(lower, upper) [Nm]: what the robot can apply next (one ``period`` [s] on, or
         until ``stamp`` [s] when given), within the torque box ``limits``."""
+        memo = self._box
+        if memo is not None and memo[0] == (rate, period, stamp) and memo[1] is limits:
+            return memo[2]
         previous = np.zeros(len(limits)) if self.torque is None else self.torque
         periods = 1.0
         if stamp is not None and self._stamp is not None:
             periods = max(1.0, round((stamp - self._stamp) / period))
         step = rate * period * periods
-        return (clip(previous - step, -limits, limits),
-                clip(previous + step, -limits, limits))
+        box = (clip(previous - step, -limits, limits), clip(previous + step, -limits, limits))
+        for bound in box:  # handed out again: nobody may change them in place
+            bound.setflags(write=False)
+        self._box = ((rate, period, stamp), limits, box)
+        return box
 
     def add(self, stamp: float, command: np.ndarray, rate: float, period: float,
             limits: np.ndarray) -> None:
@@ -320,7 +339,7 @@ class AppliedTorque:
             self.reset()  # time went backwards (a restart, a replay): start again
         lower, upper = self.box(rate, period, limits, stamp)
         self.torque = clip(command, lower, upper)
-        self._stamp = stamp
+        self._stamp, self._box = stamp, None
 
 
 def solve_energy_cbf(
@@ -342,7 +361,7 @@ def solve_energy_cbf(
     """
     start = time.perf_counter()
     n = dq.shape[0]
-    limits = np.asarray(params.torque_limits, dtype=float)
+    limits = params.torque_limit_array
     energy = kinetic_energy(dq, mass_matrix)
     h = params.k_max - energy
     tau_ext = (
@@ -601,7 +620,7 @@ class EnergyFilter:
         the state arrives: the nominal answering it comes later, and then only the solve is
         left. ``step`` with the same state reuses it. q [rad], dq [rad/s], stamp [s]."""
         for name, v in (("q", q), ("dq", dq)):
-            if v.shape != (self.model.dof,) or not np.all(np.isfinite(v)):
+            if v.shape != (self.model.dof,) or not np.isfinite(v).all():
                 raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
         gravity = None if self.params.gravity_compensated else self.model.gravity(q)
         # limited from the last state a command answered: the limiter's memory is that of
@@ -619,8 +638,8 @@ class EnergyFilter:
 
     def _prepared_for(self, q: np.ndarray, dq: np.ndarray, stamp: float):
         p = self._prepared
-        if p is None or p[0] != stamp or not np.array_equal(p[1], q) or \
-                not np.array_equal(p[2], dq):
+        if p is None or p[0] != stamp or p[1].shape != q.shape or p[2].shape != dq.shape \
+                or not (p[1] == q).all() or not (p[2] == dq).all():
             self.prepare(q, dq, stamp)
         return self._prepared[3:]
 
@@ -639,12 +658,12 @@ class EnergyFilter:
         direction of motion)."""
         params = params or self.params
         if human_point is not None and (np.shape(human_point) != (3,) or
-                                        not np.all(np.isfinite(human_point))):
+                                        not np.isfinite(human_point).all()):
             raise InvalidInput(f"human_point must be 3 finite numbers [m]; got {human_point!r}")
-        if u_nom.shape != (self.model.dof,) or not np.all(np.isfinite(u_nom)):
+        if u_nom.shape != (self.model.dof,) or not np.isfinite(u_nom).all():
             raise InvalidInput(f"u_nom must be {self.model.dof} finite numbers; got {u_nom!r}")
         if tau_ext_hat is not None and (
-            tau_ext_hat.shape != (self.model.dof,) or not np.all(np.isfinite(tau_ext_hat))
+            tau_ext_hat.shape != (self.model.dof,) or not np.isfinite(tau_ext_hat).all()
         ):
             raise InvalidInput(f"tau_ext_hat must be {self.model.dof} finite numbers")
         dq_limited, mass, gravity = self._prepared_for(q, dq, stamp)
@@ -678,7 +697,7 @@ class EnergyFilter:
                                                  gravity, human_point)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError):
                 result = zero_torque_result(dq_limited, mass, params, "solver_failed")
-        if not np.all(np.isfinite(result.torque)):  # never publish a non-finite torque
+        if not np.isfinite(result.torque).all():  # never publish a non-finite torque
             result = replace(result, torque=np.zeros(self.model.dof), status="solver_failed")
         self.rate_limiter.commit(dq_limited, stamp)
         self.record_command(stamp, result.torque, params)
@@ -693,7 +712,7 @@ class EnergyFilter:
         params = params or self.params
         if params.torque_rate_limit > 0.0:
             self.applied.add(stamp, torque, params.torque_rate_limit, params.control_period,
-                             np.asarray(params.torque_limits, dtype=float))
+                             params.torque_limit_array)
 
     def _sampled_box(self, G, A, c, shift, u_nom, u, hold, limits, dq, damping):
         """OSQP with the torque box on the hold condition G(u + shift) <= 0 (its tangent
@@ -789,7 +808,7 @@ class EnergyFilter:
         g0 = 0.5 * float(u_nom @ P @ u_nom) + float(b @ u_nom) + e
         if g0 <= 0.0:
             return None  # u_nom meets it here: not the case this path is for
-        eigenvalues, V = np.linalg.eigh(P)
+        eigenvalues, V = eigh(P)
         if eigenvalues[0] <= 0.0:
             return None
         v, status = project_onto_quadric(u_nom, eigenvalues, V, b, -e, g0)
@@ -810,7 +829,7 @@ class EnergyFilter:
         if self._sampled is not None and self._sampled[0] == key:
             return self._sampled[1]
         if params.command_delay > 0.0:
-            limits = np.asarray(params.torque_limits, dtype=float)
+            limits = params.torque_limit_array
             q_at, dq_at = predict(self.model, q, dq, stamp, params.command_delay, self.history,
                                   params.command_delay, params.control_period, limits, tau_ext)
             state = sampled_state(self.model, q_at, dq_at, params.command_delay)
@@ -822,21 +841,22 @@ class EnergyFilter:
     def _solve_sampled(self, q, dq, mass, u_nom, stamp, params, tau_ext_hat, gravity):
         """The hold-interval condition and/or the delay predictor (sampled.py)."""
         start = time.perf_counter()
-        limits = np.asarray(params.torque_limits, dtype=float)
+        limits = params.torque_limit_array
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         energy = kinetic_energy(dq, mass)
         state = self._sampled_state(q, dq, mass, stamp, params, tau_ext)
         hold = params.control_period if params.hold_condition else 0.0
-        sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity)
+        # the condition's terms, once, for the solve and whichever of the three below
+        terms = condition(state, params.gamma, params.k_max, hold)
+        shift = torque_shift(u_nom, tau_ext, gravity)
+        sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity,
+                            terms=terms, shift=shift)
         u, status = sol.torque, sol.status
         condition_at_u, hold_energy = sol.condition, sol.hold_energy
         # the plain condition at u (the safety power's), and the one imposed (psi's)
         plain_at_u = condition_at_u
         boxed = status == "active" and params.solver == "osqp" and np.any(np.abs(u) > limits)
-        if params.torque_rate_limit > 0.0 or boxed or params.contact_points:
-            # the condition's terms, once, for whichever of the three below needs them
-            G, A, c, _ = condition(state, params.gamma, params.k_max, hold)
-            shift = torque_shift(u_nom, tau_ext, gravity)
+        G, A, c, _ = terms
         if params.torque_rate_limit > 0.0:
             u, status, condition_at_u, hold_energy, plain_at_u = self._rate_limited(
                 state, u, status, condition_at_u, hold_energy, u_nom, params, hold, limits,
@@ -904,7 +924,7 @@ class EnergyFilter:
         if mass_inv is None:
             mass_inv = np.linalg.inv(mass)
         rows = self.contact_rows(q_c, dq_c, params, mass_inv, tau_ext, gravity, human_point)
-        limits = np.asarray(params.torque_limits, dtype=float)
+        limits = params.torque_limit_array
         boxed = params.solver == "osqp"
         u, status = result.torque, result.status
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from kecbf_ros.core.linalg import solve
 from kecbf_ros.errors import InvalidParameter
 
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -121,7 +122,7 @@ class CartesianImpedance:
         # a 6x6 solve instead of an SVD of J^T (the same matrix away from singularities)
         tau_ns = g.nullspace_stiffness * (self.q_home - q) - g.nullspace_damping * dq
         try:
-            tau_null = tau_ns - J.T @ np.linalg.solve(J @ J.T, J @ tau_ns)
+            tau_null = tau_ns - J.T @ solve(J @ J.T, J @ tau_ns)
         except np.linalg.LinAlgError:
             tau_null = tau_ns - J.T @ (np.linalg.pinv(J.T) @ tau_ns)
         return tau_task + tau_null

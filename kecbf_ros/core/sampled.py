@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kecbf_ros.core.linalg import eigh
+
 
 @dataclass(frozen=True)
 class SampledState:
@@ -66,7 +68,7 @@ def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
                   mass: np.ndarray | None = None) -> SampledState:
     """The terms at (q, dq): D(q) (or the one given), its inverse and eigenbasis, C dq."""
     mass = model.mass_matrix(q) if mass is None else mass
-    evals, V = np.linalg.eigh(mass)
+    evals, V = eigh(mass)
     inverse_evals = 1.0 / evals
     return SampledState(q=q, dq=dq, mass=mass, inverse_mass=(V * inverse_evals) @ V.T,
                         coriolis=model.coriolis(q, dq),
@@ -116,7 +118,8 @@ def condition(state: SampledState, gamma: float, k_max: float, hold: float):
 
 def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: float,
                   hold: float, tau_ext: np.ndarray | None = None,
-                  gravity: np.ndarray | None = None) -> SampledSolution:
+                  gravity: np.ndarray | None = None, terms=None,
+                  shift: np.ndarray | None = None) -> SampledSolution:
     """min ||u - u_nom||^2 s.t. G(u + tau_ext - g) <= 0 at ``state``; ``hold`` [s] the
     control period (0 = the continuous-time condition: the paper's closed form there);
     gamma [1/s]; k_max [J]; tau_ext, gravity [Nm] (None = 0).
@@ -124,9 +127,10 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
     G is convex (D^-1 is positive definite), so the minimiser is the projection of w_nom
     onto {G <= 0}: ``w(lam) = (I + lam dt D^-1)^-1 (w_nom - lam c)`` with the multiplier
     ``lam >= 0`` the root of the decreasing ``G(w(lam))``, found by a safeguarded Newton
-    iteration in the eigenbasis of D^-1 (a handful of steps)."""
-    shift = torque_shift(u_nom, tau_ext, gravity)
-    G, A, c, offset = condition(state, gamma, k_max, hold)
+    iteration in the eigenbasis of D^-1 (a handful of steps). ``terms`` (``condition``'s)
+    and ``shift`` (``torque_shift``'s) when the caller has them already."""
+    shift = torque_shift(u_nom, tau_ext, gravity) if shift is None else shift
+    G, A, c, offset = condition(state, gamma, k_max, hold) if terms is None else terms
 
     def result(w, status):
         g = G(w)
