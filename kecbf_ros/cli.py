@@ -18,7 +18,7 @@ def _sigterm_as_interrupt(*_):
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from kecbf_ros.bringup.run import FILTERS, MODES, REALTIME_PRIORITY, SCENARIOS
+    from kecbf_ros.bringup.run import FILTERS, MODES, REALTIME_PRIORITY, SCENARIOS, SCHEDULING
 
     p.add_argument("--scenario", choices=list(SCENARIOS), default="step")
     p.add_argument("--filter", choices=list(FILTERS), default="agnostic")
@@ -43,6 +43,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                         f"{REALTIME_PRIORITY}; default 0: normal scheduling; needs root or "
                         "CAP_SYS_NICE, else said and run at normal); in realtime on a loaded "
                         "machine the controller then waits")
+    p.add_argument("--scheduling", choices=list(SCHEDULING), default="batch",
+                   help="the Linux policy of the run's processes outside SCHED_FIFO: batch "
+                        "(default: SCHED_BATCH, a thread a message wakes does not preempt "
+                        "the one running) or normal (SCHED_OTHER)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:ARG@T",
                    help="inject a fault at sim time T [s]: kill:controller@1.2, "
                         "restart:filter@1.5, k_max:0.3@1.0 (publish a lower limit); "
@@ -57,7 +61,7 @@ def cmd_run(a) -> int:
         power=a.power, duration=a.duration, mode=a.mode, compose=a.compose,
         out=a.out or f"runs/{a.scenario}", plots=not a.no_plots,
         overrides=parse_set(a.set), faults=tuple(parse_fault(f) for f in a.fault),
-        realtime_priority=a.realtime_priority))
+        realtime_priority=a.realtime_priority, scheduling=a.scheduling))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
     return 0

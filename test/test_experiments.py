@@ -104,7 +104,9 @@ def test_quick_bench(tmp_path):
     assert fifo == {"refused": refusal} if refusal else "refused" not in fifo
     normal = report["stack_realtime"]
     assert normal["steps"] == 1001 and normal["recorder_lost_messages"] == 0
-    for realtime in [normal] + ([] if refusal else [fifo]):
+    other = report["stack_realtime_normal_scheduling"]  # --scheduling normal
+    assert other["steps"] == 1001 and other["recorder_lost_messages"] == 0
+    for realtime in [normal, other] + ([] if refusal else [fifo]):
         # (with the loop first a saturated machine can starve the recorder: its losses,
         # the steps it missed among them, are counted)
         assert 0 < realtime["steps"] <= 1001 and realtime["recorder_lost_messages"] >= 0

@@ -626,26 +626,63 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
         ["main", *fifo, "thread", *fifo] * 2
 
 
-def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
-    """kecbf run --realtime-priority 50: every thread of the sim and of the filter runs with
-    SCHED_FIFO 50 while the sim steps, the controller with normal scheduling; the summary
-    says so (or, where the machine refuses it, says 0)."""
+def test_batch_scheduling_is_entered_left_and_inherited(tmp_path):
+    """batch_scheduling: this thread and the threads it starts run SCHED_BATCH inside, the
+    policy is back on the way out, disabled nothing changes; a batch ProcessGroup's
+    processes and their threads run SCHED_BATCH, also after a restart."""
+    import threading
+
+    from kecbf_ros.bringup.run import ProcessGroup, batch_scheduling
+
+    before = os.sched_getscheduler(0)
+    assert before == os.SCHED_OTHER
+    with batch_scheduling(False):
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    seen = []
+    with batch_scheduling():
+        assert os.sched_getscheduler(0) == os.SCHED_BATCH
+        thread = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+        thread.start()
+        thread.join()
+    assert seen == [os.SCHED_BATCH]
+    assert os.sched_getscheduler(0) == before
+    # from a SCHED_OTHER parent: the group's own doing
+    group = ProcessGroup(tmp_path / "logs", batch=True)
+    script = ("import os, threading; t = threading.Thread(target=lambda: print('thread', "
+              "os.sched_getscheduler(0))); print('main', os.sched_getscheduler(0)); "
+              "t.start(); t.join()")
+    try:
+        group.start("child", [sys.executable, "-c", script])
+        group.procs["child"].wait(timeout=30)
+        group.restart("child")
+        group.procs["child"].wait(timeout=30)
+    finally:
+        group.stop_all()
+    batch = str(os.SCHED_BATCH)
+    assert (tmp_path / "logs" / "child.log").read_text().split() == \
+        ["main", batch, "thread", batch] * 2
+
+
+def _run_sampling_policies(out: Path, *args: str) -> tuple[dict, dict, str]:
+    """``kecbf run`` with ``args``: (the summary, the set of (policy, priority) of every
+    thread of each node and of the recorder (the run's own process: its main thread and
+    DDS's; numpy's BLAS threads there predate the run), sampled from /proc while the nodes
+    are up, stderr)."""
     import time
 
-    from kecbf_ros.bringup.run import realtime_priority_refusal
-
-    out = tmp_path / "fifo"
     proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
-                             "step", "--mode", "realtime", "--duration", "2.0",
-                             "--realtime-priority", "50"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                             "step", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     policies = {}
     deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline and len(policies) < 3:
+    while proc.poll() is None and time.monotonic() < deadline and len(policies) < 4:
         pids = out / "logs" / "pids.json"
         try:
-            for name, pid in json.loads(pids.read_text()).items():
+            for name, pid in [*json.loads(pids.read_text()).items(), ("run", proc.pid)]:
                 threads = os.listdir(f"/proc/{pid}/task")
+                if name == "run":
+                    threads = [t for t in threads if int(t) == pid or Path(
+                        f"/proc/{pid}/task/{t}/comm").read_text().startswith("dds.")]
                 if len(threads) > 5:  # rclpy and DDS are up
                     policies[name] = {(os.sched_getscheduler(int(t)),
                                        os.sched_getparam(int(t)).sched_priority)
@@ -655,13 +692,41 @@ def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
         time.sleep(0.2)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stdout + stderr
-    summary = json.loads((out / "summary.json").read_text())
+    return json.loads((out / "summary.json").read_text()), policies, stderr
+
+
+def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
+    """kecbf run --realtime-priority 50: every thread of the sim and of the filter runs with
+    SCHED_FIFO 50 while the sim steps, the controller and the recorder SCHED_BATCH (the
+    default --scheduling); the summary says so (or, where the machine refuses it, says 0)."""
+    from kecbf_ros.bringup.run import realtime_priority_refusal
+
+    summary, policies, stderr = _run_sampling_policies(
+        tmp_path / "fifo", "--mode", "realtime", "--duration", "2.0",
+        "--realtime-priority", "50")
+    assert summary["scheduling"] == "batch"
+    assert policies["impedance_controller"] == policies["run"] == {(os.SCHED_BATCH, 0)}
     if realtime_priority_refusal(50) is not None:
         assert summary["realtime_priority"] == 0 and "refused" in stderr
         return
     assert summary["realtime_priority"] == 50
     assert policies["franka_sim"] == policies["safety_filter"] == {(os.SCHED_FIFO, 50)}
-    assert policies["impedance_controller"] == {(os.SCHED_OTHER, 0)}
+
+
+def test_every_process_of_a_run_is_sched_batch_unless_scheduling_normal(tmp_path):
+    """The default --scheduling batch: every thread of every node and of the recorder (the
+    run's own process) is SCHED_BATCH; --scheduling normal: SCHED_OTHER everywhere. Both in the summary; a
+    policy not known is refused by name."""
+    from kecbf_ros.bringup.run import RunError, RunOptions
+
+    for scheduling, policy in (("batch", os.SCHED_BATCH), ("normal", os.SCHED_OTHER)):
+        summary, policies, _ = _run_sampling_policies(
+            tmp_path / scheduling, "--duration", "0.5", "--scheduling", scheduling)
+        assert summary["scheduling"] == scheduling
+        assert set(policies) == {"franka_sim", "impedance_controller", "safety_filter", "run"}
+        assert all(p == {(policy, 0)} for p in policies.values()), (scheduling, policies)
+    with pytest.raises(RunError, match=r"--scheduling 'fifo': use one of \['batch', 'normal'\]"):
+        RunOptions(scheduling="fifo").validate()
 
 
 def test_a_refused_realtime_priority_is_said_and_the_run_keeps_normal_scheduling():

@@ -320,15 +320,18 @@ def stack_throughput(out: Path, duration: float) -> dict:
     return result
 
 
-def stack_realtime(out: Path, duration: float, priority: int = 0) -> dict:
+def stack_realtime(out: Path, duration: float, priority: int = 0,
+                   scheduling: str = "batch") -> dict:
     """The realtime step scenario, three processes + recorder; ``priority``: the robot's
-    loop with SCHED_FIFO at that priority (``{"refused": why}`` where it cannot be had)."""
+    loop with SCHED_FIFO at that priority (``{"refused": why}`` where it cannot be had);
+    ``scheduling``: the policy of the rest (RunOptions.scheduling)."""
     if priority and (refusal := realtime_priority_refusal(priority)) is not None:
         return {"refused": refusal}
-    name = f"realtime_fifo{priority}" if priority else "realtime"
+    name = (f"realtime_fifo{priority}" if priority else "realtime") + \
+        ("" if scheduling == "batch" else f"_{scheduling}")
     s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
                                 out=str(out / name), progress=False, plots=False,
-                                realtime_priority=priority))
+                                realtime_priority=priority, scheduling=scheduling))
     return {k: s[k] for k in LOOP_KEYS}
 
 
@@ -410,6 +413,9 @@ def bench(out: Path, quick: bool = False) -> dict:
         "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
         "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),
+        # the same with SCHED_OTHER everywhere: what the default SCHED_BATCH changes
+        "stack_realtime_normal_scheduling": stack_realtime(out, 1.0 if quick else 10.0,
+                                                           scheduling="normal"),
         "stack_realtime_fifo": stack_realtime(out, 1.0 if quick else 10.0,
                                               REALTIME_PRIORITY),
     }

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from kecbf_ros.paths import config_dir
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
 CONTROLLER_NICENESS = 5  # realtime, outside the robot's loop: see niceness()
+SCHEDULING = ("batch", "normal")  # --scheduling: see batch_scheduling()
 REALTIME_PRIORITY = 50  # --realtime-priority's suggestion (off by default): realtime_priority()
 
 
@@ -210,6 +212,9 @@ class RunOptions:
     faults: tuple[Fault, ...] = ()  # injected during the run (--fault)
     # SCHED_FIFO priority of the robot's loop (1-99; 0: normal scheduling)
     realtime_priority: int = 0
+    # the Linux policy of every process of the run outside SCHED_FIFO: 'batch' (SCHED_BATCH,
+    # no preemption on wake-up) or 'normal' (SCHED_OTHER); see batch_scheduling()
+    scheduling: str = "batch"
 
     def validate(self) -> "RunOptions":
         if self.scenario not in SCENARIOS:
@@ -236,6 +241,8 @@ class RunOptions:
         if not (isinstance(self.realtime_priority, int) and 0 <= self.realtime_priority <= 99):
             raise RunError(f"--realtime-priority {self.realtime_priority}: an integer from 1 "
                            "(lowest) to 99, or 0 for normal scheduling")
+        if self.scheduling not in SCHEDULING:
+            raise RunError(f"--scheduling {self.scheduling!r}: use one of {list(SCHEDULING)}")
         if self.realtime_priority and self.compose:
             raise RunError("--realtime-priority with --compose: the nodes share this process, "
                            "which records the bag too; run them as processes (drop --compose)")
@@ -490,23 +497,51 @@ def _die_with_parent() -> None:
         pass
 
 
-def _child_setup(niceness: int, priority: int = 0):
-    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority, or
-    with SCHED_FIFO ``priority`` (every thread the node creates inherits either)."""
+@contextmanager
+def batch_scheduling(enabled: bool = True):
+    """This thread under SCHED_BATCH while inside (when ``enabled`` and it runs SCHED_OTHER),
+    and so every thread and process it starts meanwhile: DDS's, the nodes'.
+
+    A SCHED_BATCH thread that wakes up does not preempt the one running (Linux's fair class
+    preempts on wake-up only between SCHED_OTHER threads); it runs on a free core or at the
+    next tick, and keeps its full share of the CPU. At 1 kHz every message wakes a thread
+    in each reader, 20 a cycle here: with preemption on wake-up, on two cores, the sim and
+    the filter were taken off the CPU in the middle of publishing and of the step (py-spy:
+    40 % of the filter's time in Publisher.publish), and every process paid for the switches.
+    Measured (README, "Benchmarks"): realtime fresh commands 0.53-0.73 -> 0.88, the sim's
+    CPU 66-71 -> 50-52 %. Restored on the way out."""
+    policy = os.sched_getscheduler(0) if enabled and hasattr(os, "SCHED_BATCH") else None
+    if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is
+        yield
+        return
+    os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, os.sched_param(0))
+
+
+def _child_setup(niceness: int, priority: int = 0, batch: bool = False):
+    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority, and
+    with SCHED_FIFO ``priority`` or else SCHED_BATCH when ``batch`` (every thread the node
+    creates inherits these)."""
     def setup() -> None:
         _die_with_parent()
         if niceness:
             os.nice(niceness)
         if priority:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        elif batch:
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     return setup
 
 
 class ProcessGroup:
     """Child processes that are always stopped: SIGINT, then SIGTERM, then SIGKILL."""
 
-    def __init__(self, log_dir: Path):
+    def __init__(self, log_dir: Path, batch: bool = False):
         self.log_dir = log_dir
+        self.batch = batch  # SCHED_BATCH where not SCHED_FIFO: see batch_scheduling
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
@@ -532,7 +567,7 @@ class ProcessGroup:
         env["PYTHONUNBUFFERED"] = "1"
         self.procs[name] = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env,
-            preexec_fn=_child_setup(niceness, priority))
+            preexec_fn=_child_setup(niceness, priority, self.batch))
         # for the user (and the tests): which processes this run owns
         (self.log_dir / "pids.json").write_text(json.dumps(
             {n: p.pid for n, p in self.procs.items()}) + "\n")
@@ -596,11 +631,8 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     """Run one scenario of the whole stack; returns the summary (also in summary.json).
     ``monitor(sim_time_s, pids)``, if given, is called about once a second while the sim
     steps, with the process id of each node (``kecbf bench --soak`` samples memory)."""
-    import rclpy
 
-    from kecbf_ros.bags.recorder import BagRecorder
     from kecbf_ros.offline.analysis import load_run, summarize
-    from kecbf_ros.ros.spinning import make_executor
 
     opts.validate()
     opts = _with_permitted_priority(opts)
@@ -609,6 +641,59 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     bag_path = out / f"{opts.scenario}.mcap"
     args = node_arguments(opts)
     check_overrides(opts, args)
+    with batch_scheduling(opts.scheduling == "batch"):
+        wall, lost, faults = _record(opts, bag_path, args, monitor)
+    run = load_run(bag_path)
+    expected_steps = int(round(opts.length / opts.timestep)) + 1  # one ground truth a step
+    if len(run.truth) > expected_steps:
+        raise RunError(
+            f"another stack published on ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')} "
+            f"during this run: {bag_path} holds {len(run.truth)} ground-truth messages for "
+            f"{expected_steps} steps (two robots mixed); run each stack with its own "
+            "ROS_DOMAIN_ID")
+    summary = {
+        "scenario": opts.scenario, "filter": opts.filter, "gamma": opts.gamma,
+        "k_max": opts.limit, "solver": opts.solver, "mode": opts.mode,
+        "composed": opts.compose, "duration_s": opts.length,
+        **summarize(run, opts.limit, dt=opts.timestep,
+                    steady_window=min(1.0, opts.length / 3)
+                    if opts.scenario == "power_injection" else None),
+        "wall_time_s": round(wall, 2),
+        # SCHED_FIFO priority of the robot's loop (0: normal scheduling)
+        "realtime_priority": opts.realtime_priority,
+        # the policy of everything else: 'batch' or 'normal' (batch_scheduling)
+        "scheduling": opts.scheduling,
+        # messages published while the recorder listened that are not in the bag
+        "recorder_lost_messages": lost,
+        **({"faults": faults} if opts.faults else {}),
+        "bag": str(bag_path),
+    }
+    if opts.scenario == "power_injection":
+        summary["power"] = opts.power
+    if opts.filter != "none":
+        summary.update(contact_summary(run, filter_parameters(opts)))
+    if opts.plots:
+        from kecbf_ros.offline.plots import plot_run
+
+        title = f"{opts.scenario}, filter {opts.filter}" + (
+            f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
+        summary["plots"] = [str(p) for p in plot_run(run, opts.limit, out, title)]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _print(opts, f"kecbf run: {summary['steps']} steps in {wall:.1f} s wall; max K "
+                 f"{summary['max_kinetic_energy']:.3f} J (K_max {opts.limit:g} J), "
+                 f"{summary['missed_commands']} missed commands")
+    return summary
+
+
+def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple:
+    """Start the nodes, step the scenario, record the bag and stop everything: (wall time
+    of the run [s], messages the recorder lost, the faults applied)."""
+    import rclpy
+
+    from kecbf_ros.bags.recorder import BagRecorder
+    from kecbf_ros.ros.spinning import make_executor
+
+    out = bag_path.parent
     context = rclpy.Context()
     # Ctrl-C and SIGTERM only set a flag that this script's own loops check: raised as
     # KeyboardInterrupt it would land inside an executor callback (the recorder's poll
@@ -626,7 +711,7 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
                                       if t != JOINT_STATES},
                            context=context, sim_time=uses_sim_time(opts, "recorder"))
     executor.add_node(recorder)
-    group = ProcessGroup(out / "logs")
+    group = ProcessGroup(out / "logs", batch=opts.scheduling == "batch")
     wall_start = time.monotonic()
     _print(opts, f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}"
                  f", gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim,"
@@ -659,45 +744,7 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
         recorder.destroy_node()
         rclpy.try_shutdown(context=context)
     wall = time.monotonic() - wall_start
-    run = load_run(bag_path)
-    expected_steps = int(round(opts.length / opts.timestep)) + 1  # one ground truth a step
-    if len(run.truth) > expected_steps:
-        raise RunError(
-            f"another stack published on ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')} "
-            f"during this run: {bag_path} holds {len(run.truth)} ground-truth messages for "
-            f"{expected_steps} steps (two robots mixed); run each stack with its own "
-            "ROS_DOMAIN_ID")
-    summary = {
-        "scenario": opts.scenario, "filter": opts.filter, "gamma": opts.gamma,
-        "k_max": opts.limit, "solver": opts.solver, "mode": opts.mode,
-        "composed": opts.compose, "duration_s": opts.length,
-        **summarize(run, opts.limit, dt=opts.timestep,
-                    steady_window=min(1.0, opts.length / 3)
-                    if opts.scenario == "power_injection" else None),
-        "wall_time_s": round(wall, 2),
-        # SCHED_FIFO priority of the robot's loop (0: normal scheduling)
-        "realtime_priority": opts.realtime_priority,
-        # messages published while the recorder listened that are not in the bag
-        "recorder_lost_messages": sum(recorder.lost.values()),
-        **({"faults": faults} if opts.faults else {}),
-        "bag": str(bag_path),
-    }
-    if opts.scenario == "power_injection":
-        summary["power"] = opts.power
-    if opts.filter != "none":
-        summary.update(contact_summary(run, filter_parameters(opts)))
-    if opts.plots:
-        from kecbf_ros.offline.plots import plot_run
-
-        title = f"{opts.scenario}, filter {opts.filter}" + (
-            f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
-        summary["plots"] = [str(p) for p in plot_run(run, opts.limit, out, title)]
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _print(opts, f"kecbf run: {summary['steps']} steps in {wall:.1f} s wall; max K "
-                 f"{summary['max_kinetic_energy']:.3f} J (K_max {opts.limit:g} J), "
-                 f"{summary['missed_commands']} missed commands")
-    return summary
-
+    return wall, sum(recorder.lost.values()), faults
 
 def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions,
                    monitor=None) -> list[dict]:
