@@ -663,6 +663,29 @@ def test_batch_scheduling_is_entered_left_and_inherited(tmp_path):
         ["main", batch, "thread", batch] * 2
 
 
+def test_a_refused_sched_batch_is_said_and_the_run_keeps_the_normal_policy(monkeypatch,
+                                                                          capsys):
+    """Where the system refuses SCHED_BATCH (Linux grants it to anyone; a seccomp filter or
+    another OS may not: here the refusal is made by replacing os.sched_setscheduler) the
+    run says so and goes on with --scheduling normal; nothing else changes."""
+    import errno
+
+    from kecbf_ros.bringup import run
+
+    def refuse(*_):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(run.os, "sched_setscheduler", refuse)
+    assert run.scheduling_refusal() == "Operation not permitted"
+    opts = run._with_permitted_scheduling(run.RunOptions())
+    assert opts.scheduling == "normal" and opts == run.RunOptions(scheduling="normal")
+    assert "SCHED_BATCH refused (Operation not permitted)" in capsys.readouterr().err
+    asked_normal = run.RunOptions(scheduling="normal")
+    assert run._with_permitted_scheduling(asked_normal) is asked_normal  # nothing tried
+    monkeypatch.undo()
+    assert run.scheduling_refusal() is None  # this machine grants it
+
+
 def _run_sampling_policies(out: Path, *args: str) -> tuple[dict, dict, str]:
     """``kecbf run`` with ``args``: (the summary, the set of (policy, priority) of every
     thread of each node and of the recorder (the run's own process: its main thread and
@@ -715,8 +738,8 @@ def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
 
 def test_every_process_of_a_run_is_sched_batch_unless_scheduling_normal(tmp_path):
     """The default --scheduling batch: every thread of every node and of the recorder (the
-    run's own process) is SCHED_BATCH; --scheduling normal: SCHED_OTHER everywhere. Both in the summary; a
-    policy not known is refused by name."""
+    run's own process) is SCHED_BATCH; --scheduling normal: SCHED_OTHER everywhere. Both
+    in the summary; a policy not known is refused by name."""
     from kecbf_ros.bringup.run import RunError, RunOptions
 
     for scheduling, policy in (("batch", os.SCHED_BATCH), ("normal", os.SCHED_OTHER)):

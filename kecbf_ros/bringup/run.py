@@ -509,7 +509,8 @@ def batch_scheduling(enabled: bool = True):
     the filter were taken off the CPU in the middle of publishing and of the step (py-spy:
     40 % of the filter's time in Publisher.publish), and every process paid for the switches.
     Measured (README, "Benchmarks"): realtime fresh commands 0.53-0.73 -> 0.88, the sim's
-    CPU 66-71 -> 50-52 %. Restored on the way out."""
+    CPU 66-71 -> 50-52 %. Restored on the way out. (Where the system refuses it, see
+    scheduling_refusal: the run is then told ``scheduling='normal'`` before.)"""
     policy = os.sched_getscheduler(0) if enabled and hasattr(os, "SCHED_BATCH") else None
     if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is
         yield
@@ -519,6 +520,25 @@ def batch_scheduling(enabled: bool = True):
         yield
     finally:
         os.sched_setscheduler(0, policy, os.sched_param(0))
+
+
+def scheduling_refusal() -> str | None:
+    """Why SCHED_BATCH cannot be had here (not Linux, a seccomp filter), or None: tried on
+    a thread of this process that then ends. Any user may ask for it on Linux."""
+    if not hasattr(os, "SCHED_BATCH"):
+        return "this system has no SCHED_BATCH"
+    refusal = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        except OSError as err:
+            refusal.append(err.strerror or str(err))
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return refusal[0] if refusal else None
 
 
 def _child_setup(niceness: int, priority: int = 0, batch: bool = False):
@@ -614,6 +634,16 @@ def _print(opts: RunOptions, text: str) -> None:
         print(text, flush=True)
 
 
+def _with_permitted_scheduling(opts: RunOptions) -> RunOptions:
+    """``opts``, or with ``scheduling='normal'`` when this system refuses SCHED_BATCH
+    (said)."""
+    if opts.scheduling != "batch" or (refusal := scheduling_refusal()) is None:
+        return opts
+    print(f"kecbf run: SCHED_BATCH refused ({refusal}): the run's processes keep the normal "
+          "policy", file=sys.stderr, flush=True)
+    return replace(opts, scheduling="normal")
+
+
 def _with_permitted_priority(opts: RunOptions) -> RunOptions:
     """``opts``, or without the realtime priority when this machine refuses it (said)."""
     if not opts.realtime_priority:
@@ -635,7 +665,7 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     from kecbf_ros.offline.analysis import load_run, summarize
 
     opts.validate()
-    opts = _with_permitted_priority(opts)
+    opts = _with_permitted_scheduling(_with_permitted_priority(opts))
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     bag_path = out / f"{opts.scenario}.mcap"
