@@ -152,7 +152,10 @@ def test_offscreen_render(sim):
 # --- the plants ---------------------------------------------------------------------------
 def test_ideal_plant_gives_the_trajectories_of_the_armature_free_sim():
     """Bit for bit what the sim gave before plants existed (reference recorded from that
-    code: 600 steps of a sine command, a push and a noisy estimate)."""
+    code: 600 steps of a sine command, a push and a noisy estimate). The kinetic energy,
+    the last column, to its last bits: it is a numpy dot product, whose OpenBLAS kernel is
+    chosen by the CPU (on this AMD EPYC 163 of the 600 differ from the recording machine's
+    by at most 3e-16 relative, the trajectory itself not at all)."""
     reference = np.load(DATA / "ideal_plant_reference.npy")
     s = PandaSim(ideal(wrench_noise_std=[0.5] * 6, seed=7))
     s.add_disturbance(PushProfile(0.05, 0.3, [0.0, 10.0, 0.0]))
@@ -161,7 +164,10 @@ def test_ideal_plant_gives_the_trajectories_of_the_armature_free_sim():
         s.step(3.0 * np.sin(np.arange(7) + k * 0.02))
         rows.append(np.concatenate((s.q, s.dq, s.applied_torque, s.wrench_estimate(),
                                     [s.kinetic_energy()])))
-    np.testing.assert_array_equal(np.array(rows), reference)
+    rows = np.array(rows)
+    np.testing.assert_array_equal(rows[:, :-1], reference[:, :-1])
+    np.testing.assert_allclose(rows[:, -1], reference[:, -1], rtol=4 * np.finfo(float).eps,
+                               atol=0.0)
 
 
 def test_panda_plant_mass_matrix_is_pinocchio_plus_rotor_inertia(arm_model):
