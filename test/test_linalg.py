@@ -55,3 +55,24 @@ def test_without_the_kernels_the_public_calls_answer(monkeypatch):
     evals, V = linalg.eigh(a)
     assert evals.tobytes() == expected[0][0].tobytes() and V.tobytes() == expected[0][1].tobytes()
     assert linalg.solve(a, b).tobytes() == expected[1].tobytes()
+
+
+def test_the_step_cost_tool_times_the_filter_and_the_controller(tmp_path):
+    """tools/step_cost.py (the README's step figure), short: a line per kind from this
+    checkout; a --source without kecbf_ros is refused by name."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "step_cost.py"
+    proc = subprocess.run([sys.executable, str(tool), "--steps", "40", "--rounds", "2"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert [line.split(":")[0] for line in lines] == ["filter", "controller"]
+    for line in lines:  # "filter: min 190.2 us, median 230.1 us per step (...)"
+        words = line.split()
+        assert words[1] == "min" and 0 < float(words[2]) <= float(words[5]), line
+    proc = subprocess.run([sys.executable, str(tool), "--source", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and f"--source {tmp_path}: kecbf_ros came from" in proc.stderr
