@@ -566,3 +566,28 @@ def test_refilter_aims_at_the_persons_point_the_node_had(tmp_path):
     # the replay's own status says the same (so it can be replayed in turn)
     np.testing.assert_allclose(human_ages(tmp_path / "replay.mcap"), human_ages(path),
                                atol=1e-9)
+
+
+def test_commands_without_nominal_counts_the_filtered_ones_only():
+    """summary.json's commands_without_nominal: the commands filtered with no usable nominal
+    (nominal_age -1) while the sim stepped; a stale state's zero torques (stale_state 1)
+    are not filtered and not counted, nor what comes after the last step; an older bag
+    without stale_state counts every nominal_age -1; a bag without nominal_age: None."""
+    from kecbf_ros.contract import GROUND_TRUTH_FIELDS, STATUS_FIELDS, labelled_row
+    from kecbf_ros.offline.analysis import RunData, commands_without_nominal
+
+    def status(stamp, nominal_age, stale_state):
+        return labelled_row(STATUS_FIELDS, {**dict.fromkeys(STATUS_FIELDS, 0.0),
+                                            "stamp_s": stamp, "nominal_age": nominal_age,
+                                            "stale_state": stale_state})
+
+    truth = np.zeros((3, len(GROUND_TRUTH_FIELDS)))
+    truth[:, GROUND_TRUTH_FIELDS.index("stamp_s")] = [0.0, 0.001, 0.002]
+    rows = [status(0.0, 0.0005, 0.0), status(0.001, -1.0, 0.0), status(0.001, -1.0, 1.0),
+            status(0.002, -1.0, 0.0), status(0.003, -1.0, 0.0)]  # the last: the sim stopped
+    run = RunData(status=np.array(rows, dtype=float), truth=truth)
+    assert commands_without_nominal(run) == 2
+    run.status[:, STATUS_FIELDS.index("stale_state")] = np.nan  # a bag before the field
+    assert commands_without_nominal(run) == 3
+    run.status[:, STATUS_FIELDS.index("nominal_age")] = np.nan
+    assert commands_without_nominal(run) is None

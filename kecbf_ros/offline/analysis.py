@@ -137,16 +137,18 @@ def _sim_count(run: RunData, key: str) -> int | None:
 
 
 def commands_without_nominal(run: RunData) -> int | None:
-    """Commands the filter sent with no usable nominal while the sim stepped (its status's
-    nominal_age -1: braking only, a stale nominal or state; the zero torques it sends after
-    the sim stopped are left out), None for a bag without the field."""
+    """Commands the filter filtered with no usable nominal while the sim stepped (its
+    status's nominal_age -1: braking only). Not counted: the zero torques of a stale state
+    (stale_state 1: nothing was filtered; a bag from before that field counts them) and
+    those sent after the sim stopped. None for a bag without nominal_age."""
     if not len(run.status) or not len(run.truth):
         return 0
     age = run.status_field("nominal_age")
     if np.isnan(age).all():
         return None
     stepping = run.status_field("stamp_s") <= run.truth_field("stamp_s")[-1]
-    return int(np.count_nonzero((age < 0) & stepping))
+    filtered = run.status_field("stale_state") != 1.0
+    return int(np.count_nonzero((age < 0) & stepping & filtered))
 
 
 def loop_figures(run: RunData, dt: float = 0.001) -> dict:
