@@ -213,7 +213,8 @@ class RunOptions:
     # SCHED_FIFO priority of the robot's loop (1-99; 0: normal scheduling)
     realtime_priority: int = 0
     # the Linux policy of every process of the run outside SCHED_FIFO: 'batch' (SCHED_BATCH,
-    # no preemption on wake-up) or 'normal' (SCHED_OTHER); see batch_scheduling()
+    # no preemption on wake-up) or 'normal' (the caller's, SCHED_OTHER as a rule); see
+    # batch_scheduling()
     scheduling: str = "batch"
 
     def validate(self) -> "RunOptions":
@@ -508,9 +509,10 @@ def batch_scheduling(enabled: bool = True):
     in each reader, 20 a cycle here: with preemption on wake-up, on two cores, the sim and
     the filter were taken off the CPU in the middle of publishing and of the step (py-spy:
     40 % of the filter's time in Publisher.publish), and every process paid for the switches.
-    Measured (README, "Benchmarks"): realtime fresh commands 0.53-0.73 -> 0.88, the sim's
-    CPU 66-71 -> 50-52 %. Restored on the way out. (Where the system refuses it, see
-    scheduling_refusal: the run is then told ``scheduling='normal'`` before.)"""
+    Measured (README, "Benchmarks", three alternating 10 s realtime runs): fresh commands
+    0.64-0.79 -> 0.78-0.89, latency p99 2.5-3.0 -> 2.0-2.4 ms. Restored on the way out.
+    (Where the system refuses it, see scheduling_refusal: the run is then told
+    ``scheduling='normal'`` before.)"""
     policy = os.sched_getscheduler(0) if enabled and hasattr(os, "SCHED_BATCH") else None
     if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is
         yield
@@ -661,7 +663,6 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     """Run one scenario of the whole stack; returns the summary (also in summary.json).
     ``monitor(sim_time_s, pids)``, if given, is called about once a second while the sim
     steps, with the process id of each node (``kecbf bench --soak`` samples memory)."""
-
     from kecbf_ros.offline.analysis import load_run, summarize
 
     opts.validate()
