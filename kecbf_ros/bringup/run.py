@@ -372,14 +372,14 @@ def realtime_priority(opts: RunOptions, node: str) -> int:
     return opts.realtime_priority if in_the_robots_loop(opts, node) else 0
 
 
-def realtime_priority_refusal(priority: int) -> str | None:
-    """Why SCHED_FIFO ``priority`` cannot be had here (no root, CAP_SYS_NICE or rtprio
-    limit), or None: tried on a thread of this process that then ends."""
+def _policy_refusal(policy: int, priority: int = 0) -> str | None:
+    """Why this system refuses the scheduling ``policy`` at ``priority``, or None: tried on
+    a thread of this process that then ends."""
     refusal = []
 
     def probe() -> None:
         try:  # pid 0: this thread only (Linux schedules threads)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(0, policy, os.sched_param(priority))
         except OSError as err:
             refusal.append(err.strerror or str(err))
 
@@ -387,6 +387,12 @@ def realtime_priority_refusal(priority: int) -> str | None:
     thread.start()
     thread.join()
     return refusal[0] if refusal else None
+
+
+def realtime_priority_refusal(priority: int) -> str | None:
+    """Why SCHED_FIFO ``priority`` cannot be had here (no root, CAP_SYS_NICE or rtprio
+    limit), or None."""
+    return _policy_refusal(os.SCHED_FIFO, priority)
 
 
 def filter_parameters(opts: RunOptions) -> dict:
@@ -525,22 +531,11 @@ def batch_scheduling(enabled: bool = True):
 
 
 def scheduling_refusal() -> str | None:
-    """Why SCHED_BATCH cannot be had here (not Linux, a seccomp filter), or None: tried on
-    a thread of this process that then ends. Any user may ask for it on Linux."""
+    """Why SCHED_BATCH cannot be had here (not Linux, a seccomp filter), or None. Any user
+    may ask for it on Linux."""
     if not hasattr(os, "SCHED_BATCH"):
         return "this system has no SCHED_BATCH"
-    refusal = []
-
-    def probe() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
-        except OSError as err:
-            refusal.append(err.strerror or str(err))
-
-    thread = threading.Thread(target=probe)
-    thread.start()
-    thread.join()
-    return refusal[0] if refusal else None
+    return _policy_refusal(os.SCHED_BATCH)
 
 
 def _child_setup(niceness: int, priority: int = 0, batch: bool = False):
