@@ -291,6 +291,27 @@ def controller_node(context):
     node.destroy_node()
 
 
+def test_the_controllers_enabled_is_live(controller_node):
+    """`enabled` set at runtime (the parameter service's path): false publishes a zero
+    nominal for the next state, true the impedance torque again."""
+    from rclpy.parameter import Parameter
+
+    def nominal_for(stamp):
+        controller_node._on_state(cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME),
+                                                  [0.0, 0.3, 0.0, -0.2, 0.0, 0.1, 0.0], [],
+                                                  (stamp, 0))))
+        return np.array(controller_node.pub.messages.pop().effort)
+
+    controller_node._newest = None
+    assert np.abs(nominal_for(100)).max() > 0.1  # damping against the motion
+    for enabled, moving in ((False, False), (True, True)):
+        result = controller_node.set_parameters([Parameter("enabled", value=enabled)])[0]
+        assert result.successful
+        assert (np.abs(nominal_for(101 + enabled)).max() > 0.1) == moving
+    controller_node.pub.messages.clear()
+    controller_node._newest = None
+
+
 @FUZZ
 @given(names=names, position=arrays, velocity=arrays, stamp=stamps)
 def test_controller_joint_states(controller_node, names, position, velocity, stamp):

@@ -82,6 +82,9 @@ class ImpedanceControllerNode(Node):
         self._t0: float | None = None  # stamp of the first state [s]: the wave's time origin
         self._newest: float | None = None  # stamp of the newest state answered [s]
         self._pose = None  # (position, rotation) from impedance/equilibrium_pose
+        # the live `enabled`, kept here by a callback: not a parameter read every state
+        self._enabled = bool(values["enabled"])
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)
         self._state_reader = JointStateReader()  # states as CDR bytes (raw)
         self.create_subscription(JointState, JOINT_STATES, self._on_state,
@@ -92,6 +95,11 @@ class ImpedanceControllerNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         self.create_timer(0.1, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _on_parameters_set(self, parameters) -> None:
+        for parameter in parameters:
+            if parameter.name == "enabled":
+                self._enabled = bool(parameter.value)
 
     def _publish_diagnostics(self) -> None:
         rejected = self.stats["rejected_state"] + self.stats["rejected_pose"]
@@ -147,7 +155,7 @@ class ImpedanceControllerNode(Node):
             self.setpoint_filter.reset(t, *self.model.ee_pose(q))
         position, rotation = self.setpoint_filter.update(t, *self.target(t))
         u = np.zeros(self.model.dof)
-        if self.get_parameter("enabled").value:
+        if self._enabled:
             with np.errstate(all="ignore"):
                 u = self.controller.torque(q, dq, position, rotation)
             if not np.all(np.isfinite(u)):  # an absurd state: no torque rather than inf
