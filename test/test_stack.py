@@ -686,16 +686,16 @@ def test_a_refused_sched_batch_is_said_and_the_run_keeps_the_normal_policy(monke
     assert run.scheduling_refusal() is None  # this machine grants it
 
 
-def _run_sampling_policies(out: Path, *args: str) -> tuple[dict, dict, str]:
+def _run_sampling_policies(out: Path, *args: str, prefix=()) -> tuple[dict, dict, str]:
     """``kecbf run`` with ``args``: (the summary, the set of (policy, priority) of every
     thread of each node and of the recorder (the run's own process: its main thread and
     DDS's; numpy's BLAS threads there predate the run), sampled from /proc while the nodes
     are up, stderr)."""
     import time
 
-    proc = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
-                             "step", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen([*prefix, *KECBF, "run", "--out", str(out), "--no-plots",
+                             "--scenario", "step", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     policies = {}
     deadline = time.monotonic() + 120
     while proc.poll() is None and time.monotonic() < deadline and len(policies) < 4:
@@ -750,6 +750,19 @@ def test_every_process_of_a_run_is_sched_batch_unless_scheduling_normal(tmp_path
         assert all(p == {(policy, 0)} for p in policies.values()), (scheduling, policies)
     with pytest.raises(RunError, match=r"--scheduling 'fifo': use one of \['batch', 'normal'\]"):
         RunOptions(scheduling="fifo").validate()
+
+
+def test_a_caller_under_sched_fifo_keeps_it_for_every_node(tmp_path):
+    """kecbf run started under SCHED_FIFO (chrt -f 10): batch scheduling leaves the caller's
+    policy as it is, and every node inherits it instead of being made SCHED_BATCH."""
+    from kecbf_ros.bringup.run import realtime_priority_refusal
+
+    if realtime_priority_refusal(10) is not None:
+        pytest.skip("this machine refuses SCHED_FIFO")
+    _, policies, _ = _run_sampling_policies(tmp_path / "fifo_caller", "--duration", "0.5",
+                                            prefix=("chrt", "-f", "10"))
+    assert set(policies) == {"franka_sim", "impedance_controller", "safety_filter", "run"}
+    assert all(p == {(os.SCHED_FIFO, 10)} for p in policies.values()), policies
 
 
 def test_a_refused_realtime_priority_is_said_and_the_run_keeps_normal_scheduling():

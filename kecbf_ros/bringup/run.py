@@ -520,7 +520,8 @@ def batch_scheduling(enabled: bool = True):
     (Where the system refuses it, see scheduling_refusal: the run is then told
     ``scheduling='normal'`` before.)"""
     policy = os.sched_getscheduler(0) if enabled and hasattr(os, "SCHED_BATCH") else None
-    if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is
+    if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is,
+        # and its nodes inherit its policy (_record starts them SCHED_BATCH only under this)
         yield
         return
     os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
@@ -737,7 +738,10 @@ def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple
                                       if t != JOINT_STATES},
                            context=context, sim_time=uses_sim_time(opts, "recorder"))
     executor.add_node(recorder)
-    group = ProcessGroup(out / "logs", batch=opts.scheduling == "batch")
+    # SCHED_BATCH children where this thread is (batch_scheduling: not under a caller's
+    # FIFO, which they then inherit as it is)
+    group = ProcessGroup(out / "logs", batch=opts.scheduling == "batch" and
+                         os.sched_getscheduler(0) == getattr(os, "SCHED_BATCH", None))
     wall_start = time.monotonic()
     _print(opts, f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}"
                  f", gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim,"
