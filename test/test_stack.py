@@ -627,9 +627,9 @@ def test_realtime_puts_the_filter_in_the_robots_loop_and_the_controller_below_it
 
 
 def test_batch_scheduling_is_entered_left_and_inherited(tmp_path):
-    """batch_scheduling: this thread and the threads it starts run SCHED_BATCH inside, the
-    policy is back on the way out, disabled nothing changes; a batch ProcessGroup's
-    processes and their threads run SCHED_BATCH, also after a restart."""
+    """batch_scheduling: this thread and the threads and processes it starts run
+    SCHED_BATCH inside (a ProcessGroup's, and their threads, also after a restart), the
+    policy is back on the way out, disabled nothing changes."""
     import threading
 
     from kecbf_ros.bringup.run import ProcessGroup, batch_scheduling
@@ -639,25 +639,24 @@ def test_batch_scheduling_is_entered_left_and_inherited(tmp_path):
     with batch_scheduling(False):
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
     seen = []
+    group = ProcessGroup(tmp_path / "logs")
+    script = ("import os, threading; t = threading.Thread(target=lambda: print('thread', "
+              "os.sched_getscheduler(0))); print('main', os.sched_getscheduler(0)); "
+              "t.start(); t.join()")
     with batch_scheduling():
         assert os.sched_getscheduler(0) == os.SCHED_BATCH
         thread = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
         thread.start()
         thread.join()
+        try:
+            group.start("child", [sys.executable, "-c", script])
+            group.procs["child"].wait(timeout=30)
+            group.restart("child")
+            group.procs["child"].wait(timeout=30)
+        finally:
+            group.stop_all()
     assert seen == [os.SCHED_BATCH]
     assert os.sched_getscheduler(0) == before
-    # from a SCHED_OTHER parent: the group's own doing
-    group = ProcessGroup(tmp_path / "logs", batch=True)
-    script = ("import os, threading; t = threading.Thread(target=lambda: print('thread', "
-              "os.sched_getscheduler(0))); print('main', os.sched_getscheduler(0)); "
-              "t.start(); t.join()")
-    try:
-        group.start("child", [sys.executable, "-c", script])
-        group.procs["child"].wait(timeout=30)
-        group.restart("child")
-        group.procs["child"].wait(timeout=30)
-    finally:
-        group.stop_all()
     batch = str(os.SCHED_BATCH)
     assert (tmp_path / "logs" / "child.log").read_text().split() == \
         ["main", batch, "thread", batch] * 2

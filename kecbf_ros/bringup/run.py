@@ -520,8 +520,8 @@ def batch_scheduling(enabled: bool = True):
     (Where the system refuses it, see scheduling_refusal: the run is then told
     ``scheduling='normal'`` before.)"""
     policy = os.sched_getscheduler(0) if enabled and hasattr(os, "SCHED_BATCH") else None
-    if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is,
-        # and its nodes inherit its policy (_record starts them SCHED_BATCH only under this)
+    if policy != getattr(os, "SCHED_OTHER", None):  # a FIFO caller, say: left as it is
+        # (and the nodes it starts inherit its policy)
         yield
         return
     os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
@@ -539,27 +539,24 @@ def scheduling_refusal() -> str | None:
     return _policy_refusal(os.SCHED_BATCH)
 
 
-def _child_setup(niceness: int, priority: int = 0, batch: bool = False):
-    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority, and
-    with SCHED_FIFO ``priority`` or else SCHED_BATCH when ``batch`` (every thread the node
-    creates inherits these)."""
+def _child_setup(niceness: int, priority: int = 0):
+    """Child side of Popen: die with the parent, and run ``niceness`` lower in priority, or
+    with SCHED_FIFO ``priority`` (every thread the node creates inherits either; otherwise
+    the policy is the starting thread's: see batch_scheduling)."""
     def setup() -> None:
         _die_with_parent()
         if niceness:
             os.nice(niceness)
         if priority:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        elif batch:
-            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     return setup
 
 
 class ProcessGroup:
     """Child processes that are always stopped: SIGINT, then SIGTERM, then SIGKILL."""
 
-    def __init__(self, log_dir: Path, batch: bool = False):
+    def __init__(self, log_dir: Path):
         self.log_dir = log_dir
-        self.batch = batch  # SCHED_BATCH where not SCHED_FIFO: see batch_scheduling
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
         self.argv: dict[str, list[str]] = {}
@@ -585,7 +582,7 @@ class ProcessGroup:
         env["PYTHONUNBUFFERED"] = "1"
         self.procs[name] = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env,
-            preexec_fn=_child_setup(niceness, priority, self.batch))
+            preexec_fn=_child_setup(niceness, priority))
         # for the user (and the tests): which processes this run owns
         (self.log_dir / "pids.json").write_text(json.dumps(
             {n: p.pid for n, p in self.procs.items()}) + "\n")
@@ -738,10 +735,7 @@ def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple
                                       if t != JOINT_STATES},
                            context=context, sim_time=uses_sim_time(opts, "recorder"))
     executor.add_node(recorder)
-    # SCHED_BATCH children where this thread is (batch_scheduling: not under a caller's
-    # FIFO, which they then inherit as it is)
-    group = ProcessGroup(out / "logs", batch=opts.scheduling == "batch" and
-                         os.sched_getscheduler(0) == getattr(os, "SCHED_BATCH", None))
+    group = ProcessGroup(out / "logs")  # its processes take this thread's policy
     wall_start = time.monotonic()
     _print(opts, f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}"
                  f", gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim,"
