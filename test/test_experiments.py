@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -113,6 +114,21 @@ def test_quick_bench(tmp_path):
         assert 0 < realtime["realtime_factor"] and 0 <= realtime["fresh_command_fraction"] <= 1
         assert realtime["command_latency_ms_p50"] <= realtime["command_latency_ms_p99"]
         assert 0 <= realtime["commands_without_nominal"] <= realtime["steps"]
+    for when in ("before", "after"):  # the bare loop, timed in the same bench
+        floor = report["relay_floor"][when]
+        assert floor["lockstep"]["missed_commands"] == 0
+        assert floor["lockstep"]["realtime_factor"] > 0
+        assert 0 < floor["realtime"]["answered"] <= 1
+        assert 0 <= floor["realtime"]["fresh_command_fraction"] <= 1
+        assert 0 < floor["realtime"]["command_latency_ms_p50"] \
+            <= floor["realtime"]["command_latency_ms_p99"]
+    ratios = report["versus_floor"]
+    floor_x = np.mean([f["lockstep"]["realtime_factor"]
+                       for f in report["relay_floor"].values()])
+    for mode in modes:
+        assert ratios[f"lockstep_{mode}"] == pytest.approx(
+            report["stack_lockstep"][mode]["realtime_factor"] / floor_x, abs=1e-3)
+    assert ratios["realtime_fresh_command_fraction"] >= 0
     probe = report["filter_vs_relay"]
     for target in ("filter", "relay"):
         # a timing figure: the share answered falls with the machine's load (0.2 seen under
@@ -121,6 +137,32 @@ def test_quick_bench(tmp_path):
         assert 0 < probe[target]["p50_ms"] <= probe[target]["p99_ms"]
     assert probe["p50_ratio_filter_to_relay"] == pytest.approx(
         probe["filter"]["p50_ms"] / probe["relay"]["p50_ms"], abs=1e-3)
+
+
+def test_floor_fresh_fraction_counts_as_the_sim_does():
+    """A state is fresh when, as the next one goes out, the newest command answers one of
+    the two states before it."""
+    from kecbf_ros.bringup.bench import floor_fresh_fraction
+
+    sent = {k: k * 1e-3 for k in range(1, 11)}
+    for delay, fresh in ((0.5e-3, 1.0), (1.5e-3, 1.0), (2.5e-3, 0.0)):
+        got = {k: t + delay for k, t in sent.items()}
+        assert floor_fresh_fraction(sent, got) == fresh, delay
+    late = {k: t + (2.5e-3 if k == 4 else 0.5e-3) for k, t in sent.items()}
+    # state 4's command comes after state 6 goes out, 5's before: every state is fresh
+    assert floor_fresh_fraction(sent, late) == pytest.approx(1.0)
+    late[5] = late[4]  # now neither 4's nor 5's is there when 6 goes out: 6 is stale
+    assert floor_fresh_fraction(sent, late) == pytest.approx(7 / 8)
+    unanswered = {k: t + 0.5e-3 for k, t in sent.items() if k != 5}
+    assert floor_fresh_fraction(sent, unanswered) == pytest.approx(1.0)  # at 6: 4's
+    assert floor_fresh_fraction(sent, {}) == 0.0
+
+
+def test_floor_role_refuses_an_unknown_role():
+    proc = subprocess.run([sys.executable, "-m", "kecbf_ros.bringup.bench", "floor", "sim"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "role 'sim', expected one of ['controller', 'filter', 'recorder']" in proc.stderr
 
 
 def test_quick_soak(tmp_path):

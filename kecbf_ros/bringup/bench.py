@@ -7,6 +7,10 @@
   schedule to a ``safety_filter`` process and to a bare relay process (nominal copied to
   command), in the same run, and times state -> command for each: the ratio is what the
   filter node costs beyond DDS itself.
+- ``relay_floor``: the loop with no work in it, right before and right after the stack's
+  runs: bare rclpy relays in three processes (controller, filter, recorder) and a sim that
+  only publishes, lockstep and on the 1 kHz schedule; ``versus_floor``: the stack's loop
+  figures over the floor's, measured in the same bench.
 - ``stack_lockstep``: lockstep throughput of the step scenario, processes and composed.
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
   summary's realtime_factor, command latency and fresh_command_fraction.
@@ -297,6 +301,168 @@ def filter_vs_relay(steps: int) -> dict:
     return out
 
 
+# --- the relay floor: the stack's loop with no work in it -----------------------------
+FLOOR_NS = "/bench_floor"
+FLOOR_ROLES = ("controller", "filter", "recorder")
+
+
+def floor_role_main(role: str) -> None:
+    """``python -m kecbf_ros.bringup.bench floor ROLE``: one process of ``relay_floor``.
+    The controller answers each state with a nominal, the filter (subscribed to the state
+    too, as the filter is) each nominal with a command, the recorder takes all three as
+    CDR bytes (rosbag2's way); the stack's QoS, rclpy messages, no math."""
+    if role not in FLOOR_ROLES:
+        raise SystemExit(f"bench floor: role '{role}', expected one of {list(FLOOR_ROLES)}")
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from kecbf_ros.ros.messages import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter
+    from kecbf_ros.ros.spinning import spin
+
+    set_defaults()
+    rclpy.init()
+    node = Node(f"floor_{role}", namespace=FLOOR_NS)
+    writer = JointStateWriter(PANDA_JOINTS)
+    if role == "controller":
+        pub = node.create_publisher(JointState, "nominal", CONTROL_QOS)
+        node.create_subscription(JointState, "state", lambda m: pub.publish(
+            writer.fill(m.header.stamp, effort=m.position)), CONTROL_INPUT_QOS)
+    elif role == "filter":
+        pub = node.create_publisher(JointState, "command", CONTROL_QOS)
+        node.create_subscription(JointState, "state", lambda m: None, CONTROL_INPUT_QOS)
+        node.create_subscription(JointState, "nominal", lambda m: pub.publish(
+            writer.fill(m.header.stamp, effort=m.effort)), CONTROL_INPUT_QOS)
+    else:
+        for topic in ("state", "nominal", "command"):
+            node.create_subscription(JointState, topic, lambda m: None, CONTROL_QOS,
+                                     raw=True)
+    try:
+        spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        rclpy.try_shutdown()
+
+
+def floor_fresh_fraction(sent: dict[int, float], got: dict[int, float]) -> float:
+    """The sim's fresh_command_fraction for a stand-in that publishes state k at
+    ``sent[k]`` and takes the commands just before it publishes the next one: the share of
+    states k >= 2 at whose publication the newest command received answers state k - 1
+    or k - 2 (the two newest then) [0-1]. ``got[k]``: when the command answering state k
+    came [s]."""
+    stamps = sorted(sent)
+    arrivals = sorted((t, k) for k, t in got.items())
+    fresh, newest, i = 0, -1, 0
+    for k in stamps[2:]:
+        while i < len(arrivals) and arrivals[i][0] <= sent[k]:
+            newest = max(newest, arrivals[i][1])
+            i += 1
+        fresh += newest >= k - 2
+    return fresh / max(len(stamps) - 2, 1)
+
+
+def relay_floor(steps: int) -> dict:
+    """What the stack's loop costs with no work in it, on this machine, now: three
+    processes of bare rclpy relays (controller, filter, recorder: ``floor_role_main``) and
+    this process as the sim, which publishes a JointState per step and (lockstep) waits
+    for its command, or (realtime) keeps a 1 kHz wall-clock schedule without waiting.
+    As ``../shared/bench/relay_floor.py`` with the stack's QoS. Lockstep: x real time at
+    1 kHz and the commands missed (0.5 s each); realtime: the schedule kept (x wall
+    time), the share of states answered, state -> command latency p50 / p99 [ms] and the
+    fresh share as the sim counts it (``floor_fresh_fraction``)."""
+    import rclpy
+    from rclpy.node import Node
+    from sensor_msgs.msg import JointState
+
+    from kecbf_ros.ros.messages import (
+        CONTROL_INPUT_QOS,
+        CONTROL_QOS,
+        JointStateWriter,
+        ns_to_stamp,
+    )
+    from kecbf_ros.ros.spinning import make_executor
+
+    env = dict(os.environ)
+    set_defaults(env)
+    procs = [subprocess.Popen([sys.executable, "-m", "kecbf_ros.bringup.bench", "floor", role],
+                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for role in FLOOR_ROLES]
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node("floor_sim", namespace=FLOOR_NS, context=context)
+    executor = make_executor(context)
+    executor.add_node(node)
+    got: dict[int, float] = {}
+    pub = node.create_publisher(JointState, "state", CONTROL_QOS)
+    node.create_subscription(JointState, "command", lambda m: got.setdefault(
+        m.header.stamp.nanosec, time.perf_counter()), CONTROL_INPUT_QOS)
+    writer = JointStateWriter(PANDA_JOINTS)
+    q, dq, zero = np.array(PANDA_HOME), np.zeros(7), np.zeros(7)
+
+    def publish(k: int) -> float:
+        start = time.perf_counter()
+        pub.publish(writer.fill(ns_to_stamp(k), q, dq, zero))
+        return start
+
+    try:
+        deadline = time.monotonic() + 60.0
+        while pub.get_subscription_count() < len(FLOOR_ROLES) \
+                or node.count_publishers(f"{FLOOR_NS}/command") < 1:
+            if time.monotonic() > deadline:
+                raise RuntimeError("bench: the relay floor's processes did not come up "
+                                   "in 60 s")
+            executor.spin_once(timeout_sec=0.05)
+        settle = time.monotonic() + 1.0
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
+        missed, start = 0, time.perf_counter()
+        for k in range(1, steps + 1):
+            publish(k)
+            wait = time.perf_counter() + 0.5
+            while k not in got and time.perf_counter() < wait:
+                executor.spin_once(timeout_sec=0.01)
+            missed += k not in got
+        lockstep_x = steps * 1e-3 / (time.perf_counter() - start)
+        got.clear()
+        sent, offset = {}, steps + 1  # realtime stamps after the lockstep ones
+        tick = time.perf_counter()
+        for k in range(offset, offset + steps):
+            sent[k] = publish(k)
+            tick += 1e-3
+            while (left := tick - time.perf_counter()) > 0:
+                executor.spin_once(timeout_sec=left)
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    answered = {k: t for k, t in got.items() if k in sent}
+    lat = np.array([t - sent[k] for k, t in answered.items()]) * 1e3
+    return {
+        "lockstep": {"realtime_factor": round(lockstep_x, 4), "missed_commands": missed},
+        "realtime": {
+            "realtime_factor": round((steps - 1) * 1e-3 / (sent[offset + steps - 1]
+                                                          - sent[offset]), 4),
+            "answered": round(len(lat) / steps, 4),
+            "command_latency_ms_p50": round(float(np.percentile(lat, 50)), 3)
+            if len(lat) else None,
+            "command_latency_ms_p99": round(float(np.percentile(lat, 99)), 3)
+            if len(lat) else None,
+            "fresh_command_fraction": round(floor_fresh_fraction(sent, answered), 4)},
+    }
+
+
 LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50",
              "command_latency_ms_p99", "fresh_command_fraction", "missed_commands",
              "recorder_lost_messages", "max_kinetic_energy", "commands_without_nominal")
@@ -402,8 +568,28 @@ def soak(out: Path, seconds: float) -> dict:
     return report
 
 
+def versus_floor(report: dict) -> dict:
+    """The stack's loop figures over the relay floor's of the same bench (the mean of the
+    floor's runs before and after the stack's): how close to the bare loop it comes."""
+    floors = report["relay_floor"].values()
+
+    def floor(mode: str, key: str) -> float:
+        return float(np.mean([f[mode][key] for f in floors]))
+
+    out = {}
+    for name, loop in report["stack_lockstep"].items():
+        if "refused" not in loop:
+            out[f"lockstep_{name}"] = round(
+                loop["realtime_factor"] / floor("lockstep", "realtime_factor"), 3)
+    loop = report["stack_realtime"]
+    for key in ("command_latency_ms_p50", "command_latency_ms_p99", "fresh_command_fraction"):
+        out[f"realtime_{key}"] = round(loop[key] / floor("realtime", key), 3)
+    return out
+
+
 def bench(out: Path, quick: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
+    floor_steps = 300 if quick else 3000
     report = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": f"{platform.node()} {platform.machine()}, "
@@ -411,6 +597,8 @@ def bench(out: Path, quick: bool = False) -> dict:
         "filter_step": filter_latency(200 if quick else 5000),
         "stacked_qp": stacked_qp_latency(200 if quick else 5000),
         "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
+        # the bare loop, right before and right after the stack's runs
+        "relay_floor": {"before": relay_floor(floor_steps)},
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
         "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),
         # the same with SCHED_OTHER everywhere: what the default SCHED_BATCH changes
@@ -419,9 +607,13 @@ def bench(out: Path, quick: bool = False) -> dict:
         "stack_realtime_fifo": stack_realtime(out, 1.0 if quick else 10.0,
                                               REALTIME_PRIORITY),
     }
+    report["relay_floor"]["after"] = relay_floor(floor_steps)
+    report["versus_floor"] = versus_floor(report)
     (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["relay"]:
     relay_main()
+elif __name__ == "__main__" and sys.argv[1:2] == ["floor"]:
+    floor_role_main(sys.argv[2] if len(sys.argv) > 2 else "")
