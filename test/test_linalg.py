@@ -57,7 +57,7 @@ def test_without_the_kernels_the_public_calls_answer(monkeypatch):
     assert linalg.solve(a, b).tobytes() == expected[1].tobytes()
 
 
-def test_the_step_cost_tool_times_the_filter_and_the_controller(tmp_path):
+def test_the_step_cost_tool_times_the_filter_the_controller_and_the_sim(tmp_path):
     """tools/step_cost.py (the README's step figure), short: a line per kind from this
     checkout; a --source without kecbf_ros is refused by name."""
     import subprocess
@@ -69,8 +69,13 @@ def test_the_step_cost_tool_times_the_filter_and_the_controller(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert [line.split(":")[0] for line in lines] == ["filter", "controller"]
-    for line in lines:  # "filter: min 190.2 us, median 230.1 us per step (...)"
+    assert [line.split(":")[0] for line in lines] == \
+        ["filter", "filter_step", "controller", "sim", "cycle"]
+    minima = {line.split(":")[0]: float(line.split()[2]) for line in lines[:-1]}
+    cycle = float(lines[-1].split()[1])  # "cycle: 412.3 us of math on ..."
+    assert cycle == pytest.approx(minima["sim"] + minima["filter_step"] + max(
+        minima["controller"], minima["filter"] - minima["filter_step"]), abs=0.3)
+    for line in lines[:-1]:  # "filter: min 190.2 us, median 230.1 us per step (...)"
         words = line.split()
         assert words[1] == "min" and 0 < float(words[2]) <= float(words[5]), line
     proc = subprocess.run([sys.executable, str(tool), "--source", str(tmp_path)],

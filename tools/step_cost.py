@@ -1,14 +1,18 @@
 """The README's figure of what one 1 kHz step of the math costs: the filter core with the
-node's default parameters (``prepare`` when the state comes, ``step`` with its nominal) and
-the controller's torque, timed over the states of a closed loop run first without ROS (the
-Panda plant, a 10 cm setpoint step, the filter holding K_max 1 J).
+node's default parameters (``prepare`` when the state comes, ``step`` with its nominal),
+``step`` alone (what is left once the nominal comes: in the loop, ``prepare`` runs while the
+controller computes), the controller's torque and the sim's step with what the sim node
+publishes of it (the ground truth, the wrench estimate), timed over the states of a closed
+loop run first without ROS (the Panda plant, a 10 cm setpoint step, the filter holding
+K_max 1 J). A lockstep cycle's math is sim + the longer of controller and prepare + step.
 
     .venv/bin/python tools/step_cost.py [--source TREE] [--steps N] [--rounds R]
 
 Prints per kind the minimum and the median over R rounds (default 10) of the mean time per
-step [us] over N steps (default 1500). ``--source`` measures another checkout of kecbf_ros
-(``git worktree add /tmp/rev REV``), so two revisions can be compared in alternation on
-the same states. About 20 s with the defaults.
+step [us] over N steps (default 1500), then the math on a lockstep cycle's path.
+``--source`` measures another checkout of kecbf_ros (``git worktree add /tmp/rev REV``), so
+two revisions can be compared in alternation on the same states. About 40 s with the
+defaults.
 """
 
 import argparse
@@ -18,7 +22,8 @@ from pathlib import Path
 
 
 def closed_loop(steps: int):
-    """(q, dq, u_nom) of each step of a closed loop: sim -> controller -> filter -> sim."""
+    """(q, dq, u_nom, command) of each step of a closed loop: sim -> controller -> filter
+    -> sim."""
     import numpy as np
 
     from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS
@@ -36,9 +41,10 @@ def closed_loop(steps: int):
     for k in range(steps):
         q, dq, t = sim.q, sim.dq, k * 1e-3
         u_nom = controller.torque(q, dq, target, controller.home_rotation)
-        states.append((q, dq, u_nom))
         core.prepare(q, dq, t)
-        sim.step(core.step(q, dq, u_nom, t).torque)
+        command = core.step(q, dq, u_nom, t).torque
+        states.append((q, dq, u_nom, command))
+        sim.step(command)
     return states
 
 
@@ -60,16 +66,46 @@ def time_filter(states, steps: int) -> float:
 
     core = EnergyFilter(ArmModel(joint_names=PANDA_JOINTS), default_params())
     start = time.perf_counter()
-    for k, (q, dq, u_nom) in enumerate(states[:steps]):
+    for k, (q, dq, u_nom, _) in enumerate(states[:steps]):
         core.prepare(q, dq, k * 1e-3)
         core.step(q, dq, u_nom, k * 1e-3)
+    return (time.perf_counter() - start) / steps * 1e6
+
+
+def time_filter_step(states, steps: int) -> float:
+    """Mean time per step [us] of ``step`` alone, each after its untimed ``prepare``."""
+    from kecbf_ros.contract import PANDA_JOINTS
+    from kecbf_ros.core.energy_filter import EnergyFilter
+    from kecbf_ros.core.robot_model import ArmModel
+
+    core = EnergyFilter(ArmModel(joint_names=PANDA_JOINTS), default_params())
+    total = 0.0
+    for k, (q, dq, u_nom, _) in enumerate(states[:steps]):
+        core.prepare(q, dq, k * 1e-3)
+        start = time.perf_counter()
+        core.step(q, dq, u_nom, k * 1e-3)
+        total += time.perf_counter() - start
+    return total / steps * 1e6
+
+
+def time_sim(states, steps: int) -> float:
+    """Mean time per step [us] of the Panda plant's step with the loop's commands, its
+    ground truth and wrench estimate (what the sim node publishes each step)."""
+    from sim_bridge.panda_sim import PandaSim, SimConfig
+
+    sim = PandaSim(SimConfig())
+    start = time.perf_counter()
+    for *_, command in states[:steps]:
+        sim.step(command)
+        sim.ground_truth()
+        sim.wrench_estimate()
     return (time.perf_counter() - start) / steps * 1e6
 
 
 def time_controller(states, steps: int, controller, target) -> float:
     """Mean time per step [us] of the controller's torque over the first ``steps`` states."""
     start = time.perf_counter()
-    for q, dq, _ in states[:steps]:
+    for q, dq, *_ in states[:steps]:
         controller.torque(q, dq, target, controller.home_rotation)
     return (time.perf_counter() - start) / steps * 1e6
 
@@ -100,12 +136,22 @@ def main(argv=None) -> int:
     controller = CartesianImpedance(ArmModel(joint_names=PANDA_JOINTS), ImpedanceGains(),
                                     np.array(PANDA_HOME))
     target = controller.home_position + np.array([0.0, 0.1, 0.0])
+    minima = {}
     for kind, measure in (("filter", lambda: time_filter(states, a.steps)),
+                          ("filter_step", lambda: time_filter_step(states, a.steps)),
                           ("controller",
-                           lambda: time_controller(states, a.steps, controller, target))):
+                           lambda: time_controller(states, a.steps, controller, target)),
+                          ("sim", lambda: time_sim(states, a.steps))):
         times = sorted(measure() for _ in range(a.rounds))
+        minima[kind] = times[0]
         print(f"{kind}: min {times[0]:.1f} us, median {times[len(times) // 2]:.1f} us per "
               f"step ({a.steps} steps, {a.rounds} rounds; {source})")
+    # lockstep: the sim steps, then the controller and the filter's prepare run at once
+    # (two processes, two cores), then the filter's step once the nominal comes
+    prepare = minima["filter"] - minima["filter_step"]
+    cycle = minima["sim"] + max(minima["controller"], prepare) + minima["filter_step"]
+    print(f"cycle: {cycle:.1f} us of math on a lockstep cycle's path (sim + the longer of "
+          f"controller and prepare + step, from the minima)")
     return 0
 
 
