@@ -591,3 +591,23 @@ def test_commands_without_nominal_counts_the_filtered_ones_only():
     assert commands_without_nominal(run) == 3
     run.status[:, STATUS_FIELDS.index("nominal_age")] = np.nan
     assert commands_without_nominal(run) is None
+
+
+def test_realtime_factor_counts_the_steps_the_recorder_lost():
+    """The loop's realtime_factor is sim seconds per wall second between the first and the
+    last ground truth in the bag: the steps the recorder lost between them (its
+    kecbf_recorder metadata) count, so a starved recorder does not make a loop that kept
+    its schedule look slow; a bag without that record counts what it holds."""
+    import json
+
+    from kecbf_ros.contract import GROUND_TRUTH, GROUND_TRUTH_FIELDS
+    from kecbf_ros.offline.analysis import RunData, loop_figures
+
+    wall = np.arange(1001) * 1e-3  # a loop that kept its 1 kHz schedule
+    kept = np.r_[0:300, 700:1001]  # the recorder lost 400 ground truths in between
+    truth = np.zeros((len(kept), len(GROUND_TRUTH_FIELDS)))
+    run = RunData(truth=truth, truth_wall_t=wall[kept], metadata={
+        "kecbf_recorder": {"lost_messages": json.dumps({GROUND_TRUTH: 400, "other": 7})}})
+    assert loop_figures(run)["realtime_factor"] == pytest.approx(1.0)
+    run.metadata = {}  # an older bag: only what it holds
+    assert loop_figures(run)["realtime_factor"] == pytest.approx(0.6)

@@ -1,10 +1,12 @@
 """The ROS-side helpers over real DDS: batched takes (and the rclpy call they rest on),
 reused messages, and the recorder's reception times and loss count."""
 
+import json
 import time
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -188,6 +190,9 @@ def test_recorder_keeps_reception_times_and_counts_lost_messages(tmp_path, ros_c
     assert recorder.poll() == 1000
     assert recorder.lost["rec/x"] == 90
     recorder.close()
+    with open(tmp_path / "r.mcap", "rb") as f:  # the losses are in the bag too
+        records = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    assert json.loads(records["kecbf_recorder"]["lost_messages"]) == {"rec/x": 90}
     with AnyReader([tmp_path / "r.mcap"]) as reader:
         rows = [(t, reader.deserialize(raw, c.msgtype).header.stamp.nanosec)
                 for c, t, raw in reader.messages()]

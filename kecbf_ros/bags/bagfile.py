@@ -22,6 +22,8 @@ from mcap.writer import CompressionType, Writer
 from kecbf_ros.errors import BagError
 
 SEPARATOR = "=" * 80
+# the metadata record in which a BagRecorder leaves what it saw ("lost_messages": per topic)
+RECORDER_METADATA = "kecbf_recorder"
 PRIMITIVES = {
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
     "int32", "uint32", "int64", "uint64", "string", "wstring",

@@ -25,6 +25,7 @@ from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from kecbf_ros.bags.bagfile import (
+    RECORDER_METADATA,
     BagReader,
     BagWriter,
     message_class,
@@ -166,9 +167,12 @@ class BagRecorder(Node):
             self.lost[topic] += sequence - last - 1
 
     def close(self) -> None:
-        """Write what is still queued (when the context still runs) and close the file."""
+        """Write what is still queued (when the context still runs), the messages lost per
+        topic (metadata record ``kecbf_recorder``, key ``lost_messages``) and close the
+        file."""
         if self.context.ok():
             self.poll()
+        self.writer.add_metadata(RECORDER_METADATA, {"lost_messages": dict(self.lost)})
         self.writer.close()
 
     def destroy_node(self):

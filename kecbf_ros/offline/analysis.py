@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kecbf_ros.bags.bagfile import BagReader
+from kecbf_ros.bags.bagfile import RECORDER_METADATA, BagReader
 from kecbf_ros.contract import (
     DIAGNOSTICS,
     EXTERNAL_WRENCH,
@@ -153,11 +153,14 @@ def commands_without_nominal(run: RunData) -> int | None:
 
 def loop_figures(run: RunData, dt: float = 0.001) -> dict:
     """How well the stack kept the robot's loop: sim seconds per wall second of the
-    stepping loop (from the recorder's wall clock at each ground-truth message), the
+    stepping loop (from the sim's source time of the first and the last ground-truth
+    message in the bag, one a step, counting those the recorder lost between them), the
     wall time from a state's publication to the arrival of its command at the sim
     (measured by the sim), and the share of steps whose applied command answers one of
     the two newest states."""
-    steps = len(run.truth)
+    # a bag from before the recorder wrote its losses counts what it holds
+    lost = run.metadata_value(RECORDER_METADATA, "lost_messages", {}).get(GROUND_TRUTH, 0)
+    steps = len(run.truth) + int(lost)
     wall = run.truth_wall_t
     span = float(wall[-1] - wall[0]) if len(wall) > 1 else 0.0
     fresh = _sim_count(run, "fresh_commands")
