@@ -70,11 +70,11 @@ def test_the_step_cost_tool_times_the_filter_the_controller_and_the_sim(tmp_path
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert [line.split(":")[0] for line in lines] == \
-        ["filter", "filter_step", "controller", "sim", "cycle"]
+        ["filter", "filter_prepare", "filter_step", "controller", "sim", "cycle"]
     minima = {line.split(":")[0]: float(line.split()[2]) for line in lines[:-1]}
     cycle = float(lines[-1].split()[1])  # "cycle: 412.3 us of math on ..."
     assert cycle == pytest.approx(minima["sim"] + minima["filter_step"] + max(
-        minima["controller"], minima["filter"] - minima["filter_step"]), abs=0.3)
+        minima["controller"], minima["filter_prepare"]), abs=0.2)
     for line in lines[:-1]:  # "filter: min 190.2 us, median 230.1 us per step (...)"
         words = line.split()
         assert words[1] == "min" and 0 < float(words[2]) <= float(words[5]), line

@@ -1,7 +1,7 @@
 """The README's figure of what one 1 kHz step of the math costs: the filter core with the
 node's default parameters (``prepare`` when the state comes, ``step`` with its nominal),
-``step`` alone (what is left once the nominal comes: in the loop, ``prepare`` runs while the
-controller computes), the controller's torque and the sim's step with what the sim node
+each of the two alone (in the loop ``prepare`` runs while the controller computes, ``step``
+once the nominal comes), the controller's torque and the sim's step with what the sim node
 publishes of it (the ground truth, the wrench estimate), timed over the states of a closed
 loop run first without ROS (the Panda plant, a 10 cm setpoint step, the filter holding
 K_max 1 J). A lockstep cycle's math is sim + the longer of controller and prepare + step.
@@ -72,19 +72,21 @@ def time_filter(states, steps: int) -> float:
     return (time.perf_counter() - start) / steps * 1e6
 
 
-def time_filter_step(states, steps: int) -> float:
-    """Mean time per step [us] of ``step`` alone, each after its untimed ``prepare``."""
+def time_filter_part(states, steps: int, part: str) -> float:
+    """Mean time per step [us] of the filter's ``prepare`` or its ``step`` alone (``part``),
+    both called each step, the other untimed."""
     from kecbf_ros.contract import PANDA_JOINTS
     from kecbf_ros.core.energy_filter import EnergyFilter
     from kecbf_ros.core.robot_model import ArmModel
 
     core = EnergyFilter(ArmModel(joint_names=PANDA_JOINTS), default_params())
-    total = 0.0
+    total, clock = 0.0, time.perf_counter
     for k, (q, dq, u_nom, _) in enumerate(states[:steps]):
+        start = clock()
         core.prepare(q, dq, k * 1e-3)
-        start = time.perf_counter()
+        middle = clock()
         core.step(q, dq, u_nom, k * 1e-3)
-        total += time.perf_counter() - start
+        total += (middle - start) if part == "prepare" else (clock() - middle)
     return total / steps * 1e6
 
 
@@ -138,7 +140,9 @@ def main(argv=None) -> int:
     target = controller.home_position + np.array([0.0, 0.1, 0.0])
     minima = {}
     for kind, measure in (("filter", lambda: time_filter(states, a.steps)),
-                          ("filter_step", lambda: time_filter_step(states, a.steps)),
+                          ("filter_prepare",
+                           lambda: time_filter_part(states, a.steps, "prepare")),
+                          ("filter_step", lambda: time_filter_part(states, a.steps, "step")),
                           ("controller",
                            lambda: time_controller(states, a.steps, controller, target)),
                           ("sim", lambda: time_sim(states, a.steps))):
@@ -148,8 +152,8 @@ def main(argv=None) -> int:
               f"step ({a.steps} steps, {a.rounds} rounds; {source})")
     # lockstep: the sim steps, then the controller and the filter's prepare run at once
     # (two processes, two cores), then the filter's step once the nominal comes
-    prepare = minima["filter"] - minima["filter_step"]
-    cycle = minima["sim"] + max(minima["controller"], prepare) + minima["filter_step"]
+    cycle = minima["sim"] + max(minima["controller"], minima["filter_prepare"]) \
+        + minima["filter_step"]
     print(f"cycle: {cycle:.1f} us of math on a lockstep cycle's path (sim + the longer of "
           f"controller and prepare + step, from the minima)")
     return 0
