@@ -371,7 +371,10 @@ def relay_floor(steps: int) -> dict:
     As ``../shared/bench/relay_floor.py`` with the stack's QoS. Lockstep: x real time at
     1 kHz and the commands missed (0.5 s each); realtime: the schedule kept (x wall
     time), the share of states answered, state -> command latency p50 / p99 [ms] and the
-    fresh share as the sim counts it (``floor_fresh_fraction``)."""
+    fresh share as the sim counts it (``floor_fresh_fraction``). The latency runs from
+    before the state's publication to the command's callback (as the shared script's);
+    the sim's runs from after it to the command's reception by DDS, so the floor's holds
+    a publication and a callback more."""
     import rclpy
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
