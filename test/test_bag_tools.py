@@ -611,3 +611,30 @@ def test_realtime_factor_counts_the_steps_the_recorder_lost():
     assert loop_figures(run)["realtime_factor"] == pytest.approx(1.0)
     run.metadata = {}  # an older bag: only what it holds
     assert loop_figures(run)["realtime_factor"] == pytest.approx(0.6)
+
+
+def test_the_cycle_breakdown_tool_splits_each_cycle_into_its_hops():
+    """tools/cycle_breakdown.py on the sample bag (lockstep): per stamp, state -> command is
+    state -> nominal + nominal -> command, and the cycle is state -> command + command ->
+    next state, all from the publishers' own times; a missing bag is one line, exit 2."""
+    import importlib.util
+
+    tool = REPO / "tools" / "cycle_breakdown.py"
+    spec = importlib.util.spec_from_file_location("cycle_breakdown", tool)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    hops = {k: np.array(v) for k, v in module.breakdown(SAMPLE).items()}
+    assert len(hops["state -> nominal"]) == len(hops["state -> command"]) == 1501
+    assert len(hops["cycle"]) == len(hops["command -> next state"]) == 1500
+    assert (hops["state -> nominal"] > 0).all() and (hops["nominal -> command"] > 0).all()
+    np.testing.assert_allclose(hops["state -> nominal"] + hops["nominal -> command"],
+                               hops["state -> command"], atol=1e-6)
+    np.testing.assert_allclose(hops["state -> command"][:-1] + hops["command -> next state"],
+                               hops["cycle"], atol=1e-6)
+    proc = subprocess.run([sys.executable, str(tool), str(SAMPLE)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert [line.split(":")[0] for line in proc.stdout.splitlines()] == list(module.HOPS)
+    proc = subprocess.run([sys.executable, str(tool), "/nonexistent/run.mcap"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "does not exist" in proc.stderr
