@@ -171,32 +171,41 @@ def stacked_qp_latency(samples: int) -> dict:
             "max_diff_to_osqp_Nm": max(diffs, default=None)}
 
 
+def _spin_for(executor, seconds: float) -> None:
+    """Spin ``executor`` for ``seconds`` [s] of wall time."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+
+
+def _spin_until(executor, tick: float) -> None:
+    """Spin ``executor`` until ``time.perf_counter()`` reaches ``tick`` [s]."""
+    while (left := tick - time.perf_counter()) > 0:
+        executor.spin_once(timeout_sec=left)
+
+
+def _stop_probe(executor, node, context, procs) -> None:
+    """A probe's end: its node and context shut down, its peer processes terminated (killed
+    if one is still there after 10 s)."""
+    import rclpy
+
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=context)
+    procs = list(procs)
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def relay_main() -> None:
     """``python -m kecbf_ros.bringup.bench relay``: the bare relay of ``filter_vs_relay``; it
     subscribes like the filter (joint states and nominal) and copies nominal to command."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
-    from sensor_msgs.msg import JointState
-
-    from kecbf_ros.ros.messages import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter
-    from kecbf_ros.ros.spinning import spin
-
-    set_defaults()
-    rclpy.init()
-    node = Node("bare_relay")
-    writer = JointStateWriter(PANDA_JOINTS)
-    pub = node.create_publisher(JointState, TORQUE_COMMAND, CONTROL_QOS)
-    node.create_subscription(JointState, JOINT_STATES, lambda m: None,
-                             CONTROL_INPUT_QOS)
-    node.create_subscription(JointState, NOMINAL_TORQUE, lambda m: pub.publish(
-        writer.fill(m.header.stamp, effort=m.effort)), CONTROL_INPUT_QOS)
-    try:
-        spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        rclpy.try_shutdown()
+    relay_process("filter", "bare_relay")
 
 
 def filter_vs_relay(steps: int) -> dict:
@@ -259,9 +268,7 @@ def filter_vs_relay(steps: int) -> dict:
             if time.monotonic() > deadline:
                 raise RuntimeError("bench: the filter or the relay did not come up in 60 s")
             executor.spin_once(timeout_sec=0.05)
-        settle = time.monotonic() + 1.0
-        while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.05)
+        _spin_for(executor, 1.0)
         q, dq = np.array(PANDA_HOME), np.full(7, 0.01)
         tick = time.perf_counter()
         start_ns = time.time_ns()
@@ -273,22 +280,10 @@ def filter_vs_relay(steps: int) -> dict:
                 state_pub.publish(writer.fill(stamp, q, dq, np.zeros(7)))
                 nominal_pub.publish(writer.fill(stamp, effort=np.zeros(7)))
             tick += 1e-3
-            while (left := tick - time.perf_counter()) > 0:
-                executor.spin_once(timeout_sec=left)
-        end = time.monotonic() + 0.5
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+            _spin_until(executor, tick)
+        _spin_for(executor, 0.5)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop_probe(executor, node, context, procs.values())
     out = {}
     for name in targets:
         lat = np.array([got[name][s] - sent[s] for s in sent if s in got[name]]) * 1e3
@@ -307,12 +302,18 @@ FLOOR_ROLES = ("controller", "filter", "recorder")
 
 
 def floor_role_main(role: str) -> None:
-    """``python -m kecbf_ros.bringup.bench floor ROLE``: one process of ``relay_floor``.
-    The controller answers each state with a nominal, the filter (subscribed to the state
-    too, as the filter is) each nominal with a command, the recorder takes all three as
-    CDR bytes (rosbag2's way); the stack's QoS, rclpy messages, no math."""
+    """``python -m kecbf_ros.bringup.bench floor ROLE``: one process of ``relay_floor``."""
     if role not in FLOOR_ROLES:
         raise SystemExit(f"bench floor: role '{role}', expected one of {list(FLOOR_ROLES)}")
+    relay_process(role, f"floor_{role}", FLOOR_NS)
+
+
+def relay_process(role: str, name: str, namespace: str | None = None) -> None:
+    """A process of bare rclpy relays on the stack's topics and QoS, rclpy messages, no
+    math, until shutdown: the controller answers each joint state with a nominal, the
+    filter (subscribed to the state too, as the filter is) each nominal with a command,
+    the recorder takes all three as CDR bytes (rosbag2's way). ``namespace`` None: the
+    command line's (``--ros-args -r __ns:=...``)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
@@ -323,19 +324,22 @@ def floor_role_main(role: str) -> None:
 
     set_defaults()
     rclpy.init()
-    node = Node(f"floor_{role}", namespace=FLOOR_NS)
+    node = Node(name, **({} if namespace is None else {"namespace": namespace}))
     writer = JointStateWriter(PANDA_JOINTS)
+
+    def relay(source: str, target: str, field: str) -> None:
+        pub = node.create_publisher(JointState, target, CONTROL_QOS)
+        node.create_subscription(JointState, source, lambda m: pub.publish(
+            writer.fill(m.header.stamp, effort=getattr(m, field))), CONTROL_INPUT_QOS)
+
     if role == "controller":
-        pub = node.create_publisher(JointState, "nominal", CONTROL_QOS)
-        node.create_subscription(JointState, "state", lambda m: pub.publish(
-            writer.fill(m.header.stamp, effort=m.position)), CONTROL_INPUT_QOS)
+        relay(JOINT_STATES, NOMINAL_TORQUE, "position")
     elif role == "filter":
-        pub = node.create_publisher(JointState, "command", CONTROL_QOS)
-        node.create_subscription(JointState, "state", lambda m: None, CONTROL_INPUT_QOS)
-        node.create_subscription(JointState, "nominal", lambda m: pub.publish(
-            writer.fill(m.header.stamp, effort=m.effort)), CONTROL_INPUT_QOS)
+        node.create_subscription(JointState, JOINT_STATES, lambda m: None,
+                                 CONTROL_INPUT_QOS)
+        relay(NOMINAL_TORQUE, TORQUE_COMMAND, "effort")
     else:
-        for topic in ("state", "nominal", "command"):
+        for topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND):
             node.create_subscription(JointState, topic, lambda m: None, CONTROL_QOS,
                                      raw=True)
     try:
@@ -398,8 +402,8 @@ def relay_floor(steps: int) -> dict:
     executor = make_executor(context)
     executor.add_node(node)
     got: dict[int, float] = {}
-    pub = node.create_publisher(JointState, "state", CONTROL_QOS)
-    node.create_subscription(JointState, "command", lambda m: got.setdefault(
+    pub = node.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
+    node.create_subscription(JointState, TORQUE_COMMAND, lambda m: got.setdefault(
         m.header.stamp.nanosec, time.perf_counter()), CONTROL_INPUT_QOS)
     writer = JointStateWriter(PANDA_JOINTS)
     q, dq, zero = np.array(PANDA_HOME), np.zeros(7), np.zeros(7)
@@ -412,14 +416,12 @@ def relay_floor(steps: int) -> dict:
     try:
         deadline = time.monotonic() + 60.0
         while pub.get_subscription_count() < len(FLOOR_ROLES) \
-                or node.count_publishers(f"{FLOOR_NS}/command") < 1:
+                or node.count_publishers(f"{FLOOR_NS}/{TORQUE_COMMAND}") < 1:
             if time.monotonic() > deadline:
                 raise RuntimeError("bench: the relay floor's processes did not come up "
                                    "in 60 s")
             executor.spin_once(timeout_sec=0.05)
-        settle = time.monotonic() + 1.0
-        while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.05)
+        _spin_for(executor, 1.0)
         missed, start = 0, time.perf_counter()
         for k in range(1, steps + 1):
             publish(k)
@@ -434,22 +436,10 @@ def relay_floor(steps: int) -> dict:
         for k in range(offset, offset + steps):
             sent[k] = publish(k)
             tick += 1e-3
-            while (left := tick - time.perf_counter()) > 0:
-                executor.spin_once(timeout_sec=left)
-        end = time.monotonic() + 0.3
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+            _spin_until(executor, tick)
+        _spin_for(executor, 0.3)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop_probe(executor, node, context, procs)
     answered = {k: t for k, t in got.items() if k in sent}
     lat = np.array([t - sent[k] for k, t in answered.items()]) * 1e3
     return {
