@@ -171,6 +171,11 @@ def stacked_qp_latency(samples: int) -> dict:
             "max_diff_to_osqp_Nm": max(diffs, default=None)}
 
 
+def _percentile_ms(latencies_ms: np.ndarray, q: float) -> float | None:
+    """The ``q``-th percentile of latencies [ms], to the microsecond; None without any."""
+    return round(float(np.percentile(latencies_ms, q)), 3) if len(latencies_ms) else None
+
+
 def _spin_for(executor, seconds: float) -> None:
     """Spin ``executor`` for ``seconds`` [s] of wall time."""
     end = time.monotonic() + seconds
@@ -288,8 +293,7 @@ def filter_vs_relay(steps: int) -> dict:
     for name in targets:
         lat = np.array([got[name][s] - sent[s] for s in sent if s in got[name]]) * 1e3
         out[name] = {"answered": round(len(lat) / steps, 4),
-                     "p50_ms": round(float(np.percentile(lat, 50)), 3) if len(lat) else None,
-                     "p99_ms": round(float(np.percentile(lat, 99)), 3) if len(lat) else None}
+                     "p50_ms": _percentile_ms(lat, 50), "p99_ms": _percentile_ms(lat, 99)}
     if out["filter"]["p50_ms"] and out["relay"]["p50_ms"]:
         out["p50_ratio_filter_to_relay"] = round(out["filter"]["p50_ms"]
                                                  / out["relay"]["p50_ms"], 3)
@@ -448,10 +452,8 @@ def relay_floor(steps: int) -> dict:
             "realtime_factor": round((steps - 1) * 1e-3 / (sent[offset + steps - 1]
                                                           - sent[offset]), 4),
             "answered": round(len(lat) / steps, 4),
-            "command_latency_ms_p50": round(float(np.percentile(lat, 50)), 3)
-            if len(lat) else None,
-            "command_latency_ms_p99": round(float(np.percentile(lat, 99)), 3)
-            if len(lat) else None,
+            "command_latency_ms_p50": _percentile_ms(lat, 50),
+            "command_latency_ms_p99": _percentile_ms(lat, 99),
             "fresh_command_fraction": round(floor_fresh_fraction(sent, answered), 4)},
     }
 
@@ -566,17 +568,21 @@ def versus_floor(report: dict) -> dict:
     floor's runs before and after the stack's): how close to the bare loop it comes."""
     floors = report["relay_floor"].values()
 
-    def floor(mode: str, key: str) -> float:
-        return float(np.mean([f[mode][key] for f in floors]))
+    def ratio(value, mode: str, key: str) -> float | None:
+        """value over the floor's mean; None where either has no figure (nothing answered)."""
+        values = [f[mode][key] for f in floors]
+        if value is None or None in values or not np.mean(values):
+            return None
+        return round(value / float(np.mean(values)), 3)
 
     out = {}
     for name, loop in report["stack_lockstep"].items():
         if "refused" not in loop:
-            out[f"lockstep_{name}"] = round(
-                loop["realtime_factor"] / floor("lockstep", "realtime_factor"), 3)
+            out[f"lockstep_{name}"] = ratio(loop["realtime_factor"], "lockstep",
+                                            "realtime_factor")
     loop = report["stack_realtime"]
     for key in ("command_latency_ms_p50", "command_latency_ms_p99", "fresh_command_fraction"):
-        out[f"realtime_{key}"] = round(loop[key] / floor("realtime", key), 3)
+        out[f"realtime_{key}"] = ratio(loop[key], "realtime", key)
     return out
 
 

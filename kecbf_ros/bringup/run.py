@@ -770,6 +770,7 @@ def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple
     wall = time.monotonic() - wall_start
     return wall, sum(recorder.lost.values()), faults
 
+
 def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptions,
                    monitor=None) -> list[dict]:
     # All three start at once: a new process's DDS discovery takes 0 to 3 s here, and the

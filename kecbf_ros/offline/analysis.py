@@ -30,7 +30,8 @@ class RunData:
     nominal_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     nominal: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     command_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    truth_wall_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # recorder's wall clock
+    # the ground truths' publish times: the sim's wall clock when it sent each [s]
+    truth_wall_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     command: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     status: np.ndarray = field(default_factory=lambda: np.zeros((0, len(STATUS_FIELDS))))
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(GROUND_TRUTH_FIELDS))))
