@@ -424,8 +424,9 @@ def test_runtime_tuning_from_the_command_line():
         assert cleared.returncode == 0, cleared.stderr
         assert "contact_frames = []" in run("contact_frames").stdout
     finally:
-        node.terminate()
-        node.wait(timeout=10)
+        from kecbf_ros.bringup.run import stop_processes
+
+        stop_processes([node])
 
 
 def _contact_expected(params, human_point=None):
@@ -569,8 +570,9 @@ def test_when_the_sim_stops_the_filter_sends_zero_torque_says_error_and_idles(ro
         assert cpu_share < 0.3, f"the waiting filter used {cpu_share:.0%} of a core"
     finally:
         peer.destroy_node()
-        proc.terminate()
-        proc.wait(timeout=10)
+        from kecbf_ros.bringup.run import stop_processes
+
+        stop_processes([proc])
 
 
 def test_a_state_from_the_future_is_refused_and_does_not_block_the_real_ones(harness):

@@ -28,6 +28,7 @@ import pinocchio as pin  # noqa: E402
 import rclpy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
+from kecbf_ros.bringup.run import stop_processes  # noqa: E402
 from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS  # noqa: E402
 from kecbf_ros.core.robot_model import ArmModel  # noqa: E402
 from kecbf_ros.ros.messages import (  # noqa: E402
@@ -49,7 +50,7 @@ node.create_subscription(JointState, "publish_cost/joint_states", lambda _: None
 print("ready", flush=True)
 try:
     rclpy.spin(node)
-except Exception:
+except (KeyboardInterrupt, Exception):
     pass
 """
 
@@ -89,8 +90,7 @@ def publish_cost(samples: int) -> dict:
         return times
     finally:
         rclpy.try_shutdown()
-        child.terminate()
-        child.wait(timeout=10)
+        stop_processes([child])
 
 
 def mass_matrix_cost(samples: int) -> dict:

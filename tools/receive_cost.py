@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("ROS_DOMAIN_ID", "232")
 
+from kecbf_ros.bringup.run import stop_processes  # noqa: E402
 from kecbf_ros.environment import set_defaults  # noqa: E402
 
 set_defaults()
@@ -113,7 +114,10 @@ def main() -> None:
                                       str(count)], capture_output=True, text=True,
                                      timeout=60 + count * 0.005, check=True).stdout
             finally:
-                publisher.wait(timeout=60 + count * 0.005)
+                try:
+                    publisher.wait(timeout=60 + count * 0.005)
+                finally:  # one stuck in its DDS teardown would hold our pipes open
+                    stop_processes([publisher])
             figures[kind].append(float(out.split()[-1]))
     for kind, values in figures.items():
         print(f"{kind:8s} " + ", ".join(f"{v:.1f}" for v in values) + " us CPU per message")

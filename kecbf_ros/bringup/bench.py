@@ -36,6 +36,7 @@ from kecbf_ros.bringup.run import (
     RunOptions,
     realtime_priority_refusal,
     run_scenario,
+    stop_processes,
 )
 from kecbf_ros.contract import (
     GROUND_TRUTH,
@@ -190,21 +191,14 @@ def _spin_until(executor, tick: float) -> None:
 
 
 def _stop_probe(executor, node, context, procs) -> None:
-    """A probe's end: its node and context shut down, its peer processes terminated (killed
-    if one is still there after 10 s)."""
+    """A probe's end: its node and context shut down, its peer processes stopped (killed if
+    one is still there after a few seconds)."""
     import rclpy
 
     executor.shutdown()
     node.destroy_node()
     rclpy.try_shutdown(context=context)
-    procs = list(procs)
-    for p in procs:
-        p.terminate()
-    for p in procs:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
+    stop_processes(procs)
 
 
 def relay_main() -> None:

@@ -604,24 +604,31 @@ class ProcessGroup:
         return "\n".join(path.read_text().splitlines()[-lines:]) if path.exists() else ""
 
     def stop_all(self) -> None:
-        alive = [p for p in self.procs.values() if p.poll() is None]
-        for sig, wait in ((signal.SIGINT, 5.0), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
-            for p in alive:
-                try:
-                    p.send_signal(sig)
-                except ProcessLookupError:
-                    pass
-            deadline = time.monotonic() + wait
-            for p in alive:
-                try:
-                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-            alive = [p for p in alive if p.poll() is None]
-            if not alive:
-                break
+        stop_processes(self.procs.values())
         for log in self._logs.values():
             log.close()
+
+
+def stop_processes(procs, grace_s: float = 5.0) -> None:
+    """Stop child processes for sure: SIGINT (a node's clean shutdown), then SIGTERM after
+    ``grace_s`` [s], then SIGKILL 2 s later. A child stuck in its DDS teardown must not
+    outlive its parent: it would hold the parent's pipes open (and a test's run with them)."""
+    alive = [p for p in procs if p.poll() is None]
+    for sig, wait in ((signal.SIGINT, grace_s), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+        for p in alive:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + wait
+        for p in alive:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        alive = [p for p in alive if p.poll() is None]
+        if not alive:
+            return
 
 
 def _print(opts: RunOptions, text: str) -> None:
