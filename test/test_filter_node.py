@@ -12,6 +12,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
+from kecbf_ros.bringup.run import stop_processes
 from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS, STATUS_FIELDS
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.ros.filter_node import SafetyFilterNode
@@ -424,8 +425,6 @@ def test_runtime_tuning_from_the_command_line():
         assert cleared.returncode == 0, cleared.stderr
         assert "contact_frames = []" in run("contact_frames").stdout
     finally:
-        from kecbf_ros.bringup.run import stop_processes
-
         stop_processes([node])
 
 
@@ -570,8 +569,6 @@ def test_when_the_sim_stops_the_filter_sends_zero_torque_says_error_and_idles(ro
         assert cpu_share < 0.3, f"the waiting filter used {cpu_share:.0%} of a core"
     finally:
         peer.destroy_node()
-        from kecbf_ros.bringup.run import stop_processes
-
         stop_processes([proc])
 
 
