@@ -58,36 +58,24 @@ def default_params():
     return FilterParams.from_node_parameters(values).validate()
 
 
-def time_filter(states, steps: int) -> float:
-    """Mean time per step [us] of prepare + step over the first ``steps`` states."""
+def time_filter(states, steps: int, part: str = "both") -> float:
+    """Mean time per step [us] over the first ``steps`` states of the filter's prepare +
+    step (``part`` "both"), or of its ``prepare`` or its ``step`` alone, both called each
+    step, the other untimed."""
     from kecbf_ros.contract import PANDA_JOINTS
     from kecbf_ros.core.energy_filter import EnergyFilter
     from kecbf_ros.core.robot_model import ArmModel
 
     core = EnergyFilter(ArmModel(joint_names=PANDA_JOINTS), default_params())
-    start = time.perf_counter()
-    for k, (q, dq, u_nom, _) in enumerate(states[:steps]):
-        core.prepare(q, dq, k * 1e-3)
-        core.step(q, dq, u_nom, k * 1e-3)
-    return (time.perf_counter() - start) / steps * 1e6
-
-
-def time_filter_part(states, steps: int, part: str) -> float:
-    """Mean time per step [us] of the filter's ``prepare`` or its ``step`` alone (``part``),
-    both called each step, the other untimed."""
-    from kecbf_ros.contract import PANDA_JOINTS
-    from kecbf_ros.core.energy_filter import EnergyFilter
-    from kecbf_ros.core.robot_model import ArmModel
-
-    core = EnergyFilter(ArmModel(joint_names=PANDA_JOINTS), default_params())
-    total, clock = 0.0, time.perf_counter
+    total, clock = {"prepare": 0.0, "step": 0.0}, time.perf_counter
     for k, (q, dq, u_nom, _) in enumerate(states[:steps]):
         start = clock()
         core.prepare(q, dq, k * 1e-3)
         middle = clock()
         core.step(q, dq, u_nom, k * 1e-3)
-        total += (middle - start) if part == "prepare" else (clock() - middle)
-    return total / steps * 1e6
+        total["prepare"] += middle - start
+        total["step"] += clock() - middle
+    return (sum(total.values()) if part == "both" else total[part]) / steps * 1e6
 
 
 def time_sim(states, steps: int) -> float:
@@ -141,8 +129,8 @@ def main(argv=None) -> int:
     minima = {}
     for kind, measure in (("filter", lambda: time_filter(states, a.steps)),
                           ("filter_prepare",
-                           lambda: time_filter_part(states, a.steps, "prepare")),
-                          ("filter_step", lambda: time_filter_part(states, a.steps, "step")),
+                           lambda: time_filter(states, a.steps, "prepare")),
+                          ("filter_step", lambda: time_filter(states, a.steps, "step")),
                           ("controller",
                            lambda: time_controller(states, a.steps, controller, target)),
                           ("sim", lambda: time_sim(states, a.steps))):

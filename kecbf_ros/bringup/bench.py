@@ -386,6 +386,7 @@ def relay_floor(steps: int) -> dict:
         CONTROL_QOS,
         JointStateWriter,
         ns_to_stamp,
+        stamp_to_ns,
     )
     from kecbf_ros.ros.spinning import make_executor
 
@@ -402,7 +403,7 @@ def relay_floor(steps: int) -> dict:
     got: dict[int, float] = {}
     pub = node.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
     node.create_subscription(JointState, TORQUE_COMMAND, lambda m: got.setdefault(
-        m.header.stamp.nanosec, time.perf_counter()), CONTROL_INPUT_QOS)
+        stamp_to_ns(m.header.stamp), time.perf_counter()), CONTROL_INPUT_QOS)
     writer = JointStateWriter(PANDA_JOINTS)
     q, dq, zero = np.array(PANDA_HOME), np.zeros(7), np.zeros(7)
 
