@@ -84,6 +84,7 @@ def cmd_record(a) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from kecbf_ros.bags.recorder import BagRecorder
+    from kecbf_ros.ros.spinning import shut_down
 
     if not a.topics and not a.all:
         raise KecbfError("kecbf record: name topics or give --all")
@@ -103,8 +104,7 @@ def cmd_record(a) -> int:
         recorder.close()
         print(f"kecbf record: closed {a.output}: {recorder.writer.message_count} messages "
               f"{json.dumps(recorder.counts)}", flush=True)
-        recorder.destroy_node()
-        rclpy.try_shutdown()
+        shut_down(executor, [recorder])
     return 0
 
 
@@ -113,6 +113,7 @@ def cmd_play(a) -> int:
     from rclpy.executors import SingleThreadedExecutor
 
     from kecbf_ros.bags.recorder import BagPlayer
+    from kecbf_ros.ros.spinning import shut_down
 
     remaps = {}
     for item in a.remap or []:
@@ -148,8 +149,7 @@ def cmd_play(a) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        player.destroy_node()
-        rclpy.try_shutdown()
+        shut_down(executor, [player])
     return 0
 
 

@@ -529,6 +529,7 @@ def test_when_the_sim_stops_the_filter_sends_zero_torque_says_error_and_idles(ro
     proc = subprocess.Popen([sys.executable, "-m", "kecbf_ros.ros.filter_node"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     peer = Node("robot", context=ros_context)
+    executor = make_executor(ros_context)
     try:
         state_pub = peer.create_publisher(JointState, "franka/joint_states", CONTROL_QOS)
         nominal_pub = peer.create_publisher(JointState, "kecbf/nominal_torque", CONTROL_QOS)
@@ -536,7 +537,6 @@ def test_when_the_sim_stops_the_filter_sends_zero_torque_says_error_and_idles(ro
         peer.create_subscription(JointState, "franka/torque_command",
                                  lambda m: commands.append((time.monotonic(), m)), CONTROL_QOS)
         peer.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
-        executor = make_executor(ros_context)
         executor.add_node(peer)
         deadline = time.monotonic() + 30
         while state_pub.get_subscription_count() < 1 or nominal_pub.get_subscription_count() < 1:
@@ -568,6 +568,7 @@ def test_when_the_sim_stops_the_filter_sends_zero_torque_says_error_and_idles(ro
         assert "stale joint state" in status[-1].message
         assert cpu_share < 0.3, f"the waiting filter used {cpu_share:.0%} of a core"
     finally:
+        executor.shutdown()
         peer.destroy_node()
         stop_processes([proc])
 

@@ -22,7 +22,7 @@ from kecbf_ros.ros.messages import (
     ns_to_stamp,
     take_all,
 )
-from kecbf_ros.ros.spinning import make_executor
+from kecbf_ros.ros.spinning import make_executor, shut_down
 
 
 def _wait(predicate, executor=None, timeout=10.0):
@@ -64,6 +64,38 @@ def test_take_all_returns_every_queued_message_with_dds_times(ros_context):
     assert list(msg.effort) == [1.0] * 7 and list(msg.name) == list(PANDA_JOINTS)
     for node in (inbox, owner, sender):
         node.destroy_node()
+
+
+def test_shut_down_lets_the_executor_go_of_the_entities_before_destroying_them(ros_context):
+    """The EventsExecutor holds each publisher's QoS event handlers in use until its own
+    shutdown. Destroying the node first left that release to the executor's collection,
+    after the publisher was gone (the likely cause of a sim's SIGSEGV at exit on the CI):
+    shut_down releases, then destroys."""
+    from rclpy.event_handler import EventHandler
+
+    events = []
+
+    class Traced(EventHandler):  # the real handler, its release and destruction logged
+        def __exit__(self, *exc):
+            events.append("released")
+            return super().__exit__(*exc)
+
+        def destroy(self):
+            events.append("destroyed")
+            super().destroy()
+
+    node = Node("shut_down_probe", context=ros_context)
+    pub = node.create_publisher(JointState, "shut_down_probe/x", CONTROL_QOS)
+    assert pub.event_handlers
+    for handler in pub.event_handlers:
+        handler.__class__ = Traced
+    executor = make_executor(ros_context)
+    executor.add_node(node)
+    for _ in range(3):  # the executor takes up the node's entities as it spins
+        executor.spin_once(timeout_sec=0.01)
+    shut_down(executor, [node], ros_context)
+    n = len(pub.event_handlers)
+    assert events == ["released"] * n + ["destroyed"] * n
 
 
 def test_the_joint_state_writer_reuses_one_message():
@@ -132,8 +164,9 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
         pubs["ser/status"].publish(status.fill([k, 2.0, 3.0]))
         pubs["ser/w"].publish(wrench.fill(stamp + k, [k, 2, 3, 4, 5, 6]))
     _wait(lambda: sum(recorder.counts.get(t, 0) for t in topics) == 9, executor)
-    executor.remove_node(recorder)
+    executor.shutdown()
     recorder.close()
+    recorder.destroy_node()
     sender.destroy_node()
     got = {t: [] for t in topics}
     with AnyReader([tmp_path / "s.mcap"]) as reader:

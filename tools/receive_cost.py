@@ -65,6 +65,7 @@ def receive(kind: str, count: int) -> float:
 
     from kecbf_ros.contract import PANDA_JOINTS
     from kecbf_ros.ros.messages import CONTROL_INPUT_QOS, JointOrder, JointStateReader
+    from kecbf_ros.ros.spinning import shut_down
 
     rclpy.init()
     node = rclpy.create_node("receive_cost_subscriber")
@@ -86,7 +87,7 @@ def receive(kind: str, count: int) -> float:
     while seen[0] < count and time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.1)
     usage = resource.getrusage(resource.RUSAGE_SELF)
-    rclpy.try_shutdown()
+    shut_down(executor, [node])
     if seen[0] < count:
         raise SystemExit(f"receive_cost: {seen[0]} of {count} messages in time")
     return (usage.ru_utime + usage.ru_stime - start[0]) / (count - WARM_UP) * 1e6

@@ -193,11 +193,9 @@ def _spin_until(executor, tick: float) -> None:
 def _stop_probe(executor, node, context, procs) -> None:
     """A probe's end: its node and context shut down, its peer processes stopped (killed if
     one is still there after a few seconds)."""
-    import rclpy
+    from kecbf_ros.ros.spinning import shut_down
 
-    executor.shutdown()
-    node.destroy_node()
-    rclpy.try_shutdown(context=context)
+    shut_down(executor, [node], context)
     stop_processes(procs)
 
 

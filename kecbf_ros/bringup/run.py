@@ -722,7 +722,7 @@ def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple
     import rclpy
 
     from kecbf_ros.bags.recorder import BagRecorder
-    from kecbf_ros.ros.spinning import make_executor
+    from kecbf_ros.ros.spinning import make_executor, shut_down
 
     out = bag_path.parent
     context = rclpy.Context()
@@ -760,8 +760,6 @@ def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
         group.stop_all()
-        for node in composed:
-            node.destroy_node()
         recorder.writer.add_metadata("kecbf_run", {
             **{k: v for k, v in asdict(opts).items() if v is not None},
             "k_max": opts.limit, "duration": opts.length,
@@ -771,9 +769,7 @@ def _record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple
         if faults:
             recorder.writer.add_metadata("kecbf_faults", {"faults": faults})
         recorder.close()
-        executor.shutdown()
-        recorder.destroy_node()
-        rclpy.try_shutdown(context=context)
+        shut_down(executor, [*composed, recorder], context)
     wall = time.monotonic() - wall_start
     return wall, sum(recorder.lost.values()), faults
 

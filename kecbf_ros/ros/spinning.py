@@ -20,14 +20,32 @@ def make_executor(context=None):
 
 
 def spin(node, executor=None) -> None:
-    """Spin ``node`` until shutdown with a spin_once loop."""
+    """Spin ``node`` until shutdown with a spin_once loop (on ``executor``, or on one of
+    its own that it shuts down at the end)."""
+    own = executor is None
     executor = executor or make_executor(node.context)
     executor.add_node(node)
     try:
         while rclpy.ok(context=node.context):
             executor.spin_once(timeout_sec=0.1)
     finally:
-        executor.remove_node(node)
+        if own:
+            executor.shutdown()
+        else:
+            executor.remove_node(node)
+
+
+def shut_down(executor, nodes=(), context=None) -> None:
+    """The end of a process's (or a probe's) ROS side, in the one safe order: the executor
+    first, then the nodes, then the context. The EventsExecutor holds every entity of its
+    nodes "in use" and lets go of them (``__exit__``) only in its own shutdown: run after
+    ``destroy_node``, when its object is collected, that finalises publisher events whose
+    publisher is already gone: the likely cause of a sim's SIGSEGV at exit on the CI."""
+    if executor is not None:
+        executor.shutdown()
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown(context=context)
 
 
 def print_help_if_asked(argv, executable: str, node_name: str, doc: str, config: str) -> bool:
@@ -57,13 +75,13 @@ def run_node(make_node, executable: str, args=None, run=None) -> int:
 
     set_defaults()  # before rclpy.init: DDS discovery stays on loopback by default
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     try:
         node = make_node()
+        executor = make_executor(node.context)
         if run is None:
-            spin(node)
+            spin(node, executor)
         else:
-            executor = make_executor(node.context)
             executor.add_node(node)
             run(node, executor)
     except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
@@ -73,7 +91,5 @@ def run_node(make_node, executable: str, args=None, run=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        shut_down(executor, [node] if node is not None else [])
     return 0
