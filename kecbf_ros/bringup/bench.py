@@ -190,6 +190,27 @@ def _spin_until(executor, tick: float) -> None:
         executor.spin_once(timeout_sec=left)
 
 
+def _start_probe(argvs, node_name: str, namespace: str = ""):
+    """A probe's start: its peer processes (``argvs``, on loopback by default, output
+    dropped), a context of its own and its node on an executor: (processes, context,
+    node, executor)."""
+    import rclpy
+    from rclpy.node import Node
+
+    from kecbf_ros.ros.spinning import make_executor
+
+    env = dict(os.environ)
+    set_defaults(env)  # also when called from Python, not kecbf
+    procs = [subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL) for argv in argvs]
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node(node_name, namespace=namespace, context=context)
+    executor = make_executor(context)
+    executor.add_node(node)
+    return procs, context, node, executor
+
+
 def _stop_probe(executor, node, context, procs) -> None:
     """A probe's end: its node and context shut down, its peer processes stopped (killed if
     one is still there after a few seconds)."""
@@ -210,8 +231,6 @@ def filter_vs_relay(steps: int) -> dict:
     by one probe in the same run (the same states, the same schedule). The filter runs as
     in realtime (``command_trigger`` state: it answers the state, the relay the nominal
     sent right after it)."""
-    import rclpy
-    from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.ros.messages import (
@@ -221,10 +240,7 @@ def filter_vs_relay(steps: int) -> dict:
         ns_to_stamp,
         stamp_to_ns,
     )
-    from kecbf_ros.ros.spinning import make_executor
 
-    env = dict(os.environ)
-    set_defaults(env)  # also when called from Python, not kecbf
     targets = {
         # a state timeout of 1 s: the probe's schedule slips on a loaded machine, and this
         # measures the filtering path, not the stale-state one
@@ -234,14 +250,7 @@ def filter_vs_relay(steps: int) -> dict:
         "relay": [sys.executable, "-m", "kecbf_ros.bringup.bench", "relay", "--ros-args", "-r",
                   "__ns:=/bench_relay"],
     }
-    procs = {name: subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.DEVNULL)
-             for name, argv in targets.items()}
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = Node("bench_probe", context=context)
-    executor = make_executor(context)
-    executor.add_node(node)
+    procs, context, node, executor = _start_probe(targets.values(), "bench_probe")
     sent: dict[int, float] = {}
     got = {name: {} for name in targets}
     pubs = {}
@@ -280,7 +289,7 @@ def filter_vs_relay(steps: int) -> dict:
             _spin_until(executor, tick)
         _spin_for(executor, 0.5)
     finally:
-        _stop_probe(executor, node, context, procs.values())
+        _stop_probe(executor, node, context, procs)
     out = {}
     for name in targets:
         lat = np.array([got[name][s] - sent[s] for s in sent if s in got[name]]) * 1e3
@@ -310,40 +319,34 @@ def relay_process(role: str, name: str, namespace: str | None = None) -> None:
     filter (subscribed to the state too, as the filter is) each nominal with a command,
     the recorder takes all three as CDR bytes (rosbag2's way). ``namespace`` None: the
     command line's (``--ros-args -r __ns:=...``)."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.ros.messages import CONTROL_INPUT_QOS, CONTROL_QOS, JointStateWriter
-    from kecbf_ros.ros.spinning import spin
+    from kecbf_ros.ros.spinning import run_node
 
-    set_defaults()
-    rclpy.init()
-    node = Node(name, **({} if namespace is None else {"namespace": namespace}))
-    writer = JointStateWriter(PANDA_JOINTS)
+    def make_node():
+        node = Node(name, **({} if namespace is None else {"namespace": namespace}))
+        writer = JointStateWriter(PANDA_JOINTS)
 
-    def relay(source: str, target: str, field: str) -> None:
-        pub = node.create_publisher(JointState, target, CONTROL_QOS)
-        node.create_subscription(JointState, source, lambda m: pub.publish(
-            writer.fill(m.header.stamp, effort=getattr(m, field))), CONTROL_INPUT_QOS)
+        def relay(source: str, target: str, field: str) -> None:
+            pub = node.create_publisher(JointState, target, CONTROL_QOS)
+            node.create_subscription(JointState, source, lambda m: pub.publish(
+                writer.fill(m.header.stamp, effort=getattr(m, field))), CONTROL_INPUT_QOS)
 
-    if role == "controller":
-        relay(JOINT_STATES, NOMINAL_TORQUE, "position")
-    elif role == "filter":
-        node.create_subscription(JointState, JOINT_STATES, lambda m: None,
-                                 CONTROL_INPUT_QOS)
-        relay(NOMINAL_TORQUE, TORQUE_COMMAND, "effort")
-    else:
-        for topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND):
-            node.create_subscription(JointState, topic, lambda m: None, CONTROL_QOS,
-                                     raw=True)
-    try:
-        spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        rclpy.try_shutdown()
+        if role == "controller":
+            relay(JOINT_STATES, NOMINAL_TORQUE, "position")
+        elif role == "filter":
+            node.create_subscription(JointState, JOINT_STATES, lambda m: None,
+                                     CONTROL_INPUT_QOS)
+            relay(NOMINAL_TORQUE, TORQUE_COMMAND, "effort")
+        else:
+            for topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND):
+                node.create_subscription(JointState, topic, lambda m: None, CONTROL_QOS,
+                                         raw=True)
+        return node
+
+    run_node(make_node, name)
 
 
 def floor_fresh_fraction(sent: dict[int, float], got: dict[int, float]) -> float:
@@ -375,8 +378,6 @@ def relay_floor(steps: int) -> dict:
     before the state's publication to the command's callback (as the shared script's);
     the sim's runs from after it to the command's reception by DDS, so the floor's holds
     a publication and a callback more."""
-    import rclpy
-    from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.ros.messages import (
@@ -386,18 +387,10 @@ def relay_floor(steps: int) -> dict:
         ns_to_stamp,
         stamp_to_ns,
     )
-    from kecbf_ros.ros.spinning import make_executor
 
-    env = dict(os.environ)
-    set_defaults(env)
-    procs = [subprocess.Popen([sys.executable, "-m", "kecbf_ros.bringup.bench", "floor", role],
-                              env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-             for role in FLOOR_ROLES]
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = Node("floor_sim", namespace=FLOOR_NS, context=context)
-    executor = make_executor(context)
-    executor.add_node(node)
+    procs, context, node, executor = _start_probe(
+        [[sys.executable, "-m", "kecbf_ros.bringup.bench", "floor", role]
+         for role in FLOOR_ROLES], "floor_sim", FLOOR_NS)
     got: dict[int, float] = {}
     pub = node.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
     node.create_subscription(JointState, TORQUE_COMMAND, lambda m: got.setdefault(

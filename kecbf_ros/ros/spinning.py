@@ -19,20 +19,11 @@ def make_executor(context=None):
     return EventsExecutor(context=context)
 
 
-def spin(node, executor=None) -> None:
-    """Spin ``node`` until shutdown with a spin_once loop (on ``executor``, or on one of
-    its own that it shuts down at the end)."""
-    own = executor is None
-    executor = executor or make_executor(node.context)
+def spin(node, executor) -> None:
+    """Spin ``node`` on ``executor`` until shutdown with a spin_once loop."""
     executor.add_node(node)
-    try:
-        while rclpy.ok(context=node.context):
-            executor.spin_once(timeout_sec=0.1)
-    finally:
-        if own:
-            executor.shutdown()
-        else:
-            executor.remove_node(node)
+    while rclpy.ok(context=node.context):
+        executor.spin_once(timeout_sec=0.1)
 
 
 def shut_down(executor, nodes=(), context=None) -> None:
