@@ -66,6 +66,48 @@ STATUS_FIELDS = (
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")
 
+# What each field means, with its unit: the docs' tables (docs/nodes.md) come from these.
+STATUS_FIELD_DOCS = {
+    "stamp_s": ("s", "stamp of the joint state the command answers (a stale state's zero "
+                     "torque: the node's clock)"),
+    "kinetic_energy": ("J", "the measured state's K = 1/2 dq^T D dq (the filter's model)"),
+    "k_max": ("J", "the limit this command was computed with"),
+    "h": ("J", "the barrier K_max - K"),
+    "psi_nominal": ("W", "the condition imposed, at the nominal torque (>= 0: it holds)"),
+    "safety_power": ("W", "what the correction changes of the energy per second, "
+                          "dq . (u - u_nom) for the paper's filter; never positive"),
+    "external_power": ("W", "dq . tau_ext of the external estimate used, 0 when agnostic"),
+    "active": ("0/1", "the condition shaped the torque"),
+    "solve_time_us": ("us", "the filter step's time"),
+    "gamma": ("1/s", "the gain this command was computed with"),
+    "predicted_kinetic_energy": ("J", "K at the state the condition was imposed at (the "
+                                      "measured one, or predicted command_delay ahead)"),
+    "command_delay": ("s", "the delay assumed"),
+    "hold_energy": ("W", "dt/2 w^T D^-1 w: what one held torque adds within a period "
+                         "beyond first order (0 with the hold condition off)"),
+    "contact_energy": ("J", "the energy of the contact point closest to its limit"),
+    "contact_energy_limit": ("J", "that point's limit"),
+    "contact_point": ("", "that point's index in contact_frames, -1 none"),
+    "torque_rate_limit": ("Nm/s", "the robot's torque-rate limit the condition held for, "
+                                  "0 = not modelled"),
+    "nominal_age": ("s", "how much older than the state the nominal filtered is; -1 "
+                         "braking only"),
+    "stale_state": ("0/1", "1: the zero torque sent for a stale joint state, not filtered"),
+    "external_age": ("s", "how much older than the state the external estimate used is "
+                          "(negative: newer); -1 none"),
+    "human_point_age": ("s", "the same of the kecbf/human_point the contact rows aimed at; "
+                             "-1 none"),
+}
+GROUND_TRUTH_FIELD_DOCS = {
+    "stamp_s": ("s", "stamp of the state"),
+    "kinetic_energy": ("J", "the links' true energy 1/2 dq^T D(q) dq (the paper's K)"),
+    "external_power": ("W", "the power of every external load (applied wrenches, the "
+                            "scenario's)"),
+    "disturbance_power": ("W", "the power of the scenario's unmodelled input"),
+    "rotor_kinetic_energy": ("J", "the reflected rotor inertia's energy 1/2 sum a_i dq_i^2"),
+    "friction_power": ("W", "the power of joint friction, never positive"),
+}
+
 
 def labelled_row(fields: tuple[str, ...], values: Mapping[str, float]) -> tuple[float, ...]:
     """The values of a labelled array in its field order, by name: every field given, no

@@ -18,8 +18,6 @@ reported apart.
 """
 
 import math
-import os
-import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -28,63 +26,23 @@ import numpy as np
 
 from kecbf_ros.contract import (
     CONTROL_PERIOD,
-    PANDA_ARMATURE,
-    PANDA_COMMAND_CUTOFF,
     PANDA_EE_FRAME,
     PANDA_HOME,
-    PANDA_JOINT_DAMPING,
-    PANDA_JOINT_FRICTION,
     PANDA_JOINTS,
     PANDA_TORQUE_LIMITS,
     PANDA_TORQUE_RATE_LIMIT,
 )
 from kecbf_ros.errors import InvalidInput, InvalidParameter
-from kecbf_ros.paths import cmeel_share_dir, resolve_urdf
+from kecbf_ros.paths import resolve_urdf
 
+from .command_path import CommandPath
 from .disturbances import Disturbance
-
-INTEGRATORS = {
-    "euler": mujoco.mjtIntegrator.mjINT_EULER,
-    "rk4": mujoco.mjtIntegrator.mjINT_RK4,
-    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
-    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
-}
-
-
-@dataclass(frozen=True)
-class Plant:
-    """Joint-side dynamics and command path of one plant; per joint, units in brackets."""
-
-    armature: tuple[float, ...]  # [kg m^2] reflected rotor inertia
-    joint_damping: tuple[float, ...]  # [Nm s/rad] viscous friction
-    joint_friction: tuple[float, ...]  # [Nm] Coulomb friction
-    command_cutoff_hz: float  # [Hz] low-pass of the commanded torque, 0 = off
-    source: str
-
+from .mjcf import INTEGRATORS, build_mjcf_from_urdf, decorate
+from .plants import PLANTS
 
 # An applied wrench beyond these is refused: the arm's own joints bear far less, and an
 # absurd value would only make the integration blow up.
 MAX_APPLIED_FORCE, MAX_APPLIED_TORQUE = 1e4, 1e3  # [N], [Nm]
-
-PLANTS = {
-    # MuJoCo Menagerie franka_fr3/fr3.xml (google-deepmind/mujoco_menagerie): armature,
-    # damping and frictionloss "identified in torque control", i.e. what is left of the
-    # joint dynamics under the FCI's joint torque controller. Chosen over Menagerie's
-    # franka_emika_panda/panda.xml (armature 0.1, hand-set, no friction) because these were
-    # identified, and over Gaz et al. 2019 (RA-L, "Dynamic Identification of the Franka
-    # Emika Panda Robot With Retrieval of Feasible Parameters Using Penalty-Based
-    # Optimization"), whose friction is fitted to the sensed joint torques of a robot that
-    # was not under torque control and has no rotor inertia (its model folds them into the
-    # links). FR3 and Panda share the drive units (87 Nm / 12 Nm joints). The 100 Hz
-    # cutoff is libfranka's kDefaultCutoffFrequency (franka_ros2 cutoff_frequency).
-    "panda": Plant(armature=PANDA_ARMATURE, joint_damping=PANDA_JOINT_DAMPING,
-                   joint_friction=PANDA_JOINT_FRICTION,
-                   command_cutoff_hz=PANDA_COMMAND_CUTOFF,
-                   source="MuJoCo Menagerie franka_fr3 (identified in torque control); "
-                          "libfranka's 100 Hz torque low-pass"),
-    "ideal": Plant(armature=(0.0,) * 7, joint_damping=(0.0,) * 7, joint_friction=(0.0,) * 7,
-                   command_cutoff_hz=0.0, source="the URDF's links alone"),
-}
 
 
 @dataclass
@@ -153,30 +111,6 @@ class SimConfig:
         return self
 
 
-def build_mjcf_from_urdf(urdf_path: str, joint_names: Sequence[str]) -> str:
-    """URDF text MuJoCo can compile: visuals dropped (.dae meshes), ``package://`` resolved,
-    joints not in ``joint_names`` fixed at 0."""
-    share = str(cmeel_share_dir())
-    root = ET.parse(urdf_path).getroot()
-    for link in root.findall("link"):
-        for visual in link.findall("visual"):
-            link.remove(visual)
-    for joint in root.findall("joint"):
-        if joint.get("type") != "fixed" and joint.get("name") not in joint_names:
-            joint.set("type", "fixed")
-            for tag in ("limit", "mimic", "dynamics"):
-                for element in joint.findall(tag):
-                    joint.remove(element)
-    for mesh in root.iter("mesh"):
-        mesh.set("filename", mesh.get("filename").replace("package://", share + os.sep))
-    extension = ET.SubElement(root, "mujoco")
-    compiler = ET.SubElement(extension, "compiler")
-    compiler.set("discardvisual", "false")
-    compiler.set("fusestatic", "false")
-    compiler.set("strippath", "false")
-    return ET.tostring(root, encoding="unicode")
-
-
 @dataclass
 class StepInfo:
     """What one step did: the torque actually applied [Nm] after the FCI's limits."""
@@ -208,7 +142,7 @@ class PandaSim:
         self.dof = len(self.joint_names)
         urdf = resolve_urdf(cfg.urdf_path)
         spec = mujoco.MjSpec.from_string(build_mjcf_from_urdf(str(urdf), self.joint_names))
-        self._decorate(spec)
+        decorate(spec, self.config.gravity_compensation)
         self.model = spec.compile()
         self.model.opt.timestep = cfg.timestep
         self.model.opt.integrator = INTEGRATORS[cfg.integrator]
@@ -227,14 +161,9 @@ class PandaSim:
         self._damping = np.asarray(cfg.joint_damping)
         self._coulomb = np.asarray(cfg.joint_friction)
         self._has_friction = bool(np.any(self._damping > 0) or np.any(self._coulomb > 0))
-        if cfg.command_cutoff_hz > 0:
-            # libfranka's lowpassFilter: y = a x + (1 - a) y_last, a = dt / (dt + 1/(2 pi f))
-            tau = 1.0 / (2.0 * math.pi * cfg.command_cutoff_hz)
-            self._lowpass_gain = cfg.timestep / (cfg.timestep + tau)
-        else:
-            self._lowpass_gain = 1.0
         self._ee_body = self.model.body(cfg.ee_frame).id
-        self.torque_limits = np.asarray(cfg.torque_limits, dtype=float)
+        self.command_path = CommandPath(cfg.torque_limits, cfg.torque_rate_limit,
+                                        cfg.timestep, cfg.command_cutoff_hz)
         self.loads = ExternalLoads()
         self.disturbances: list[Disturbance] = []
         self._rng = np.random.default_rng(cfg.seed)
@@ -248,30 +177,6 @@ class PandaSim:
         self._jacobian = None
         self._mulM_out = np.zeros(self.model.nv)  # ground_truth's M qvel
         self.reset()
-
-    def _decorate(self, spec: "mujoco.MjSpec") -> None:
-        """Actuators are not used (torque goes to qfrc_applied); gravity compensation, no
-        contacts, and a floor, light and camera for offscreen snapshots."""
-        for body in spec.bodies:
-            if body.name != "world":
-                body.gravcomp = 1.0 if self.config.gravity_compensation else 0.0
-        for geom in spec.geoms:
-            geom.contype, geom.conaffinity = 0, 0
-            geom.rgba = [0.85, 0.85, 0.9, 1.0]
-        world = spec.worldbody
-        floor = world.add_geom()
-        floor.type = mujoco.mjtGeom.mjGEOM_PLANE
-        floor.size = [2, 2, 0.01]
-        floor.rgba = [0.3, 0.35, 0.4, 1]
-        floor.contype, floor.conaffinity = 0, 0
-        light = world.add_light()
-        light.pos = [0, 0, 3]
-        light.dir = [0, 0, -1]
-        camera = world.add_camera()
-        camera.name = "side"
-        camera.pos = [1.8, 1.2, 1.0]
-        camera.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
-        camera.targetbody = "panda_link4"
 
     # --- state ----------------------------------------------------------------------
     def reset(self, q: Sequence[float] | None = None, dq: Sequence[float] | None = None) -> None:
@@ -428,29 +333,16 @@ class PandaSim:
         low-pass (libfranka's, against the last applied torque), saturation at
         torque_limits, then the torque-rate limit, plus gravity compensation. Friction is
         evaluated at the step's start and held over it."""
-        cfg = self.config
         u = np.zeros(self.dof) if command is None else self.check_command(command)
-        if self._lowpass_gain < 1.0:
-            u = self._lowpass_gain * u + (1.0 - self._lowpass_gain) * self.applied_torque
-        # np.minimum / np.maximum: np.clip's values, without its Python wrapper (finite u)
-        limits = self.torque_limits
-        saturated_u = np.minimum(np.maximum(u, -limits), limits)
-        saturated = bool((saturated_u != u).any())
-        limited = saturated_u
-        rate_limited = False
-        if cfg.torque_rate_limit > 0:
-            max_delta = cfg.torque_rate_limit * cfg.timestep
-            limited = self.applied_torque + np.minimum(np.maximum(
-                saturated_u - self.applied_torque, -max_delta), max_delta)
-            rate_limited = bool((np.abs(limited - saturated_u) > 1e-12).any())
-        self.applied_torque = limited
+        applied = self.command_path.apply(u, self.applied_torque)
+        limited = self.applied_torque = applied.torque
 
         self.data.qfrc_applied[:] = 0.0
         self.data.qfrc_applied[self._vadr] = limited + self._ee_jacobian().T @ self.loads.total()
         if self._has_friction:
             self.data.qfrc_applied[self._vadr] += self.friction_torque()
-        info = StepInfo(applied_torque=limited.copy(), saturated=saturated,
-                        rate_limited=rate_limited)
+        info = StepInfo(applied_torque=limited.copy(), saturated=applied.saturated,
+                        rate_limited=applied.rate_limited)
         mujoco.mj_step(self.model, self.data)
         self._jacobian = None
         self.refresh_loads()
@@ -485,31 +377,3 @@ class PandaSim:
 def _per_joint(value, dof: int) -> np.ndarray:
     arr = np.broadcast_to(np.asarray(value, dtype=float), (dof,))
     return arr.copy()
-
-
-class CommandWatchdog:
-    """libfranka's communication watchdog: a command older than ``timeout`` [s] of sim
-    time is not used; zero torque is applied and the violation is flagged until valid
-    commands return."""
-
-    def __init__(self, dof: int, timeout: float = 0.02):
-        if not timeout > 0:
-            raise InvalidParameter("command_timeout", timeout, "> 0 [s]")
-        self.dof, self.timeout = dof, timeout
-        self._command: np.ndarray | None = None
-        self._stamp = -np.inf
-        self.violated = False
-        self.violations = 0
-
-    def accept(self, command: np.ndarray, now: float) -> None:
-        self._command, self._stamp = command, now
-
-    def command_for(self, now: float) -> np.ndarray | None:
-        """The command to hold at ``now`` [s], or None (zero torque) after the timeout."""
-        if self._command is None or now - self._stamp > self.timeout + 1e-12:
-            if not self.violated and self._command is not None:
-                self.violations += 1
-            self.violated = self._command is not None
-            return None
-        self.violated = False
-        return self._command

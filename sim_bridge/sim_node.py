@@ -24,167 +24,37 @@ from kecbf_ros.contract import (
     APPLIED_WRENCH,
     BASE_FRAME,
     CLOCK,
-    CONTROL_PERIOD,
     DIAGNOSTICS,
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
-    PANDA_HOME,
     PANDA_JOINTS,
-    PANDA_TORQUE_LIMITS,
-    PANDA_TORQUE_RATE_LIMIT,
     TORQUE_COMMAND,
 )
 from kecbf_ros.errors import InvalidInput, InvalidParameter
-from kecbf_ros.ros.messages import (
-    CONTROL_INPUT_QOS,
-    CONTROL_QOS,
-    JointOrder,
+from kecbf_ros.ros.cdr import (
     JointStateReader,
     SerializedJointStateWriter,
     SerializedLabelledArrayWriter,
     SerializedWrenchWriter,
-    diagnostics,
-    inbox_node,
-    ns_to_stamp,
-    take_all,
 )
-from kecbf_ros.ros.parameters import Param, declare
+from kecbf_ros.ros.diagnostics import diagnostics
+from kecbf_ros.ros.inbox import inbox_node, take_all
+from kecbf_ros.ros.joint_order import JointOrder
+from kecbf_ros.ros.messages import ns_to_stamp
+from kecbf_ros.ros.parameters import declare, ros_descriptor
+from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
+from .command_path import CommandDelay, CommandWatchdog
 from .disturbances import PowerInjection, PushProfile, StringHold
-from .panda_sim import INTEGRATORS, PLANTS, CommandWatchdog, PandaSim, SimConfig
-
-SCENARIOS = ("none", "contact_loss", "push", "power_injection")
-STATE_FAULTS = ("duplicate", "reorder", "jump", "late")
-REALTIME_STATE_FAULTS = ("late",)  # the others need the lockstep clock; 'late' the wall's
-CLOCK_JUMP_NS = 500_000_000  # the 'jump' state fault [ns]
-LATE_STEPS = 15  # the 'late' state fault: held back 15 steps (state_timeout < 15 ms < 20 ms)
-
-
-class StateFaults:
-    """Seeded faults on the published joint states (lockstep): at each step, with the
-    given probability, one of the kinds; a clock jump happens at most once."""
-
-    def __init__(self, kinds, probability: float, seed: int):
-        self.kinds = [k for k in kinds if k in STATE_FAULTS]
-        self.probability = float(probability)
-        self._rng = np.random.default_rng(seed + 104729)
-        self.jumped = False
-
-    def draw(self) -> str | None:
-        if not self.kinds or self._rng.random() >= self.probability:
-            return None
-        kind = self.kinds[int(self._rng.integers(len(self.kinds)))]
-        if kind == "jump":
-            if self.jumped:
-                return None
-            self.jumped = True
-        return kind
-
-PANDA_PLANT = PLANTS["panda"]
-PLANT_PARAMETER = Param(
-    "plant", "panda", "`panda` = rotor inertia, friction and the FCI's low-pass; `ideal` = "
-    "the URDF's links alone; sets the defaults of armature, joint_damping, joint_friction "
-    "and command_cutoff_hz", choices=tuple(PLANTS))
-_PLANTS_NOTE = "plant `panda`; `ideal`: 0"
-PARAMETERS = (
-    Param("mode", "lockstep", "`lockstep`: each step waits for its command; `realtime`: "
-          "1 kHz of wall time, the newest command held", choices=("lockstep", "realtime")),
-    Param("clock", "sim", "`sim`: stamps are sim time and /clock is published (nodes use "
-          "use_sim_time); `wall` (realtime only): each state stamped with this node's clock "
-          "at its step, as a robot does, no /clock", choices=("sim", "wall")),
-    Param("timestep", CONTROL_PERIOD, "sim step [s]", low=0.0, high=0.01, above_low=True),
-    Param("integrator", "rk4", "MuJoCo integrator", choices=INTEGRATORS),
-    Param("home", list(PANDA_HOME), "initial joint angles [rad]", size=7),
-    Param("torque_limits", list(PANDA_TORQUE_LIMITS), "saturation of the command [Nm]",
-          low=0.0, above_low=True, size=7),
-    Param("torque_rate_limit", PANDA_TORQUE_RATE_LIMIT, "rate limit of the command, 0 = off "
-          "[Nm/s]", low=0.0),
-    Param("command_timeout", 0.02, "watchdog: no valid command for this long (sim time) = "
-          "zero torque [s]", low=0.0, above_low=True),
-    Param("lockstep_timeout", 0.5, "wall time to wait for the command of a step before "
-          "counting it missed [s]", low=0.0, above_low=True),
-    PLANT_PARAMETER,
-    Param("armature", list(PANDA_PLANT.armature), "reflected rotor inertia [kg m^2]",
-          low=0.0, size=7, default_note=_PLANTS_NOTE),
-    Param("joint_damping", list(PANDA_PLANT.joint_damping), "viscous friction [Nm s/rad]",
-          low=0.0, size=7, default_note=_PLANTS_NOTE),
-    Param("joint_friction", list(PANDA_PLANT.joint_friction), "Coulomb friction [Nm]",
-          low=0.0, size=7, default_note=_PLANTS_NOTE),
-    Param("friction_velocity", 0.02, "Coulomb friction smoothing, fc tanh(dq / v) [rad/s]",
-          low=0.0, above_low=True),
-    Param("command_cutoff_hz", PANDA_PLANT.command_cutoff_hz, "first-order low-pass of the "
-          "commanded torque, 0 = off [Hz]", low=0.0, default_note=_PLANTS_NOTE),
-    Param("wrench_noise_std", [0.0] * 6, "external wrench estimate noise [N, Nm]", low=0.0,
-          size=6),
-    Param("wrench_bias", [0.0] * 6, "external wrench estimate bias [N, Nm]", size=6),
-    Param("wrench_cutoff_hz", 0.0, "estimate low-pass, 0 = off [Hz]", low=0.0),
-    Param("seed", 0, "noise and jitter seed"),
-    Param("scenario", "none", "built-in disturbance", choices=SCENARIOS),
-    Param("release_time", 2.0, "contact_loss: the string is cut at [s]", low=0.0),
-    Param("push_start", 0.5, "push: start [s]", low=0.0),
-    Param("push_duration", 0.6, "push: half-sine length [s]", low=0.0, above_low=True),
-    Param("push_peak", [0.0, 12.0, 0.0], "push: peak force, base frame [N]", size=3),
-    Param("power", 0.5, "power_injection: P_ext [W]"),
-    Param("duration", 0.0, "stop after this much sim time, 0 = never [s]", low=0.0),
-    Param("wait_for_subscribers", 0, "lockstep: joint_states subscribers to wait for before "
-          "the first step", low=0, high=100),
-    Param("wait_for_nodes", [], "lockstep: nodes (names) whose joint_states subscriptions "
-          "it waits for too before the first step", element="string"),
-    Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
-    Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
-          "is applied from step k + d", low=0, high=1000),
-    Param("state_faults", [], "faults injected on the published joint states, seeded by "
-          "seed; lockstep: `duplicate` (a state sent twice), `reorder` (the previous state "
-          "sent again after the new one), `jump` (from then on every stamp 0.5 s later, "
-          "once); realtime: `late` (a state held back 15 ms, no state meanwhile, then sent "
-          "with its own stamp)", element="string",
-          check=lambda v: all(k in STATE_FAULTS for k in v),
-          rule=f"each one of {list(STATE_FAULTS)}"),
-    Param("state_fault_probability", 0.0, "the chance of a state fault at each step",
-          low=0.0, high=1.0),
-    Param("command_delay_jitter_steps", 0, "lockstep: each command's delay is "
-          "command_delay_steps plus a uniform 0..this many steps (seeded by seed)", low=0,
-          high=1000),
-)
-
-# the parameters that are SimConfig fields of the same name
-SIM_CONFIG_PARAMETERS = (
-    "timestep", "integrator", "home", "armature", "joint_damping", "joint_friction",
-    "friction_velocity", "command_cutoff_hz", "torque_limits", "torque_rate_limit",
-    "wrench_noise_std", "wrench_bias", "wrench_cutoff_hz", "seed")
-
-
-class CommandDelay:
-    """Lockstep command delay: the command answering the state of step k acts from step
-    k + d (+ a seeded uniform jitter of 0..jitter steps); until the first one acts, zero
-    torque. Each step applies the newest command that is due."""
-
-    def __init__(self, steps: int, jitter: int = 0, seed: int = 0):
-        if steps < 0 or jitter < 0:
-            raise InvalidParameter("command_delay_steps", (steps, jitter), ">= 0 steps")
-        self.steps, self.jitter = steps, jitter
-        self._rng = np.random.default_rng(seed + 7919)
-        self._waiting: list[tuple[int, int, np.ndarray]] = []  # (due step, answered step, u)
-        self._acting: tuple[int, np.ndarray | None] = (-1, None)
-
-    def apply(self, step: int, command: np.ndarray) -> tuple[np.ndarray | None, int]:
-        """The torque to apply at ``step`` given the command answering it; returns it (None
-        = zero torque) and the step whose state it answers (-1: none yet)."""
-        if self.steps == 0 and self.jitter == 0:
-            return command, step
-        delay = self.steps + (int(self._rng.integers(0, self.jitter + 1)) if self.jitter else 0)
-        self._waiting.append((step + delay, step, command))
-        due = [w for w in self._waiting if w[0] <= step]
-        if due:
-            newest = max(due, key=lambda w: w[1])
-            if newest[1] > self._acting[0]:
-                self._acting = (newest[1], newest[2])
-            self._waiting = [w for w in self._waiting if w[0] > step]
-        return self._acting[1], self._acting[0]
+from .faults import CLOCK_JUMP_NS, LATE_STEPS, REALTIME_STATE_FAULTS, StateFaults
+from .panda_sim import PandaSim, SimConfig
+from .parameters import PARAMETERS, PLANT_PARAMETER, SIM_CONFIG_PARAMETERS
+from .plants import PLANTS
+from .robot import SimulatedRobot
 
 
 class FrankaSimNode(Node):
@@ -193,7 +63,7 @@ class FrankaSimNode(Node):
     def __init__(self, **kwargs):
         super().__init__("franka_sim", **kwargs)
         plant = self.declare_parameter("plant", PLANT_PARAMETER.default,
-                                       PLANT_PARAMETER.descriptor()).value
+                                       ros_descriptor(PLANT_PARAMETER)).value
         PLANT_PARAMETER.validate(plant)
         preset = PLANTS[plant]
         # the plant sets these defaults; a given value overrides it
@@ -224,8 +94,8 @@ class FrankaSimNode(Node):
         self._clock_offset_ns = 0
         self._previous_state = None  # (stamp, q, dq, tau) for the 'reorder' fault
         self._late = None  # (release step, stamp, q, dq, tau) of a state held back
-        self.delay = CommandDelay(values["command_delay_steps"],
-                                  values["command_delay_jitter_steps"], values["seed"])
+        delay = CommandDelay(values["command_delay_steps"],
+                             values["command_delay_jitter_steps"], values["seed"])
         self.mode = values["mode"]
         self.sim = PandaSim(SimConfig(plant=plant, **{name: values[name]
                                                       for name in SIM_CONFIG_PARAMETERS}))
@@ -237,24 +107,20 @@ class FrankaSimNode(Node):
                                                  values["push_peak"]))
         elif scenario == "power_injection":
             self.sim.add_disturbance(PowerInjection(power=values["power"]))
-        self.watchdog = CommandWatchdog(self.sim.dof, values["command_timeout"])
+        self.robot = SimulatedRobot(
+            self.sim, CommandWatchdog(self.sim.dof, values["command_timeout"]), delay)
+        self.watchdog, self.stats = self.robot.watchdog, self.robot.stats
         self.order = JointOrder(PANDA_JOINTS)
         self._command_reader = JointStateReader()  # commands as CDR bytes (raw)
-        self.step_index = 0
-        self.stats = dict(steps=0, missed=0, refused=0, refused_wrench=0, stale_commands=0,
-                          overruns=0, watchdog_violations=0, saturated=0, rate_limited=0,
-                          fresh_commands=0, injected_duplicate=0, injected_reorder=0,
-                          injected_jump=0, injected_late=0)
         self._pending = None  # lockstep: the command for the current step
         self._refused_current = False
         self._diag_due = 0.0
         # state stamp [ns] -> (step index, wall clock at publication [ns]), newest states
         self._published: dict[int, tuple[int, float]] = {}
         self._latencies = array("d")  # [s] state publication -> its command's arrival
-        self._command_step = -1  # step index of the state the held command answers
         self._stamp_ns = 0  # stamp of the newest published state
         self._publish_ext_tau = True  # rechecked with the diagnostics: only when subscribed
-        # every 1 kHz publication as CDR bytes (messages.py says why); an old state (a
+        # every 1 kHz publication as CDR bytes (cdr.py says why); an old state (a
         # fault's) has a writer of its own
         self._state_writer = SerializedJointStateWriter(self.sim.joint_names)
         self._old_state_writer = SerializedJointStateWriter(self.sim.joint_names)
@@ -319,8 +185,7 @@ class FrankaSimNode(Node):
             else:
                 self.stats["stale_commands"] += 1
         else:
-            self.watchdog.accept(u, self.sim.time)
-            self._command_step = answered[0] if answered is not None else -1
+            self.robot.hold(u, answered[0] if answered is not None else -1)
 
     def _on_applied_wrench(self, msg: WrenchStamped) -> None:
         f, t = msg.wrench.force, msg.wrench.torque
@@ -361,7 +226,7 @@ class FrankaSimNode(Node):
         if self._publish_ext_tau:
             self.ext_tau_pub.publish(self._ext_tau_writer.fill(
                 stamp_ns, sim.external_joint_torque_estimate()))
-        self.truth_pub.publish(self._truth_writer.fill((stamp_ns * 1e-9, *sim.ground_truth())))
+        self.truth_pub.publish(self._truth_writer.fill(self.robot.ground_truth(stamp_ns)))
 
     def _publish_with_fault(self, state: bytes) -> None:
         """Publish this state (its CDR bytes) with a seeded fault, or none: held back ('late', sent
@@ -413,13 +278,10 @@ class FrankaSimNode(Node):
         self._publish_ext_tau = self.ext_tau_pub.get_subscription_count() > 0
 
     # --- the loop -------------------------------------------------------------------
-    def _step(self, command) -> None:
-        info = self.sim.step(command)
-        self.step_index += 1
-        self.stats["steps"] = self.step_index
-        self.stats["saturated"] += int(info.saturated)
-        self.stats["rate_limited"] += int(info.rate_limited)
-        self.stats["watchdog_violations"] = self.watchdog.violations
+    @property
+    def step_index(self) -> int:
+        """The steps taken so far (the newest state's index)."""
+        return self.robot.step_index
 
     def _missing_peers(self, wanted: int, nodes: set[str]) -> str:
         """What the start still waits for ('' when nothing)."""
@@ -484,16 +346,7 @@ class FrankaSimNode(Node):
                     if remaining <= 0:
                         break
                     executor.spin_once(timeout_sec=min(remaining, 0.05))
-                command = self._pending
-                if command is None:
-                    self.stats["missed"] += 1
-                    self.watchdog.command_for(self.sim.time)  # keeps the violation count
-                else:
-                    self.watchdog.accept(command, self.sim.time)
-                    self.watchdog.command_for(self.sim.time)
-                    command, answered = self.delay.apply(self.step_index, command)
-                    if answered >= self.step_index - 1:
-                        self.stats["fresh_commands"] += 1
+                self.robot.lockstep(self._pending)
             else:
                 next_tick += dt
                 remaining = self._wait_for_tick(executor, next_tick, shared_executor)
@@ -502,11 +355,7 @@ class FrankaSimNode(Node):
                     next_tick = time.perf_counter()
                 for msg, info in take_all(self._command_sub):
                     self._on_command(msg, info["received_timestamp"])
-                command = self.watchdog.command_for(self.sim.time)
-                # fresh: it answers the newest state or the one before
-                if command is not None and self._command_step >= self.step_index - 1:
-                    self.stats["fresh_commands"] += 1
-            self._step(command)
+                self.robot.realtime()
             if time.monotonic() >= self._diag_due:
                 self._diag_due = time.monotonic() + 0.1
                 self.publish_diagnostics()

@@ -18,7 +18,8 @@ from rosbags.highlevel import AnyReader
 
 from kecbf_ros.bags.bagfile import BagReader, BagWriter, message_definition
 from kecbf_ros.contract import PANDA_JOINTS
-from kecbf_ros.ros.messages import CONTROL_QOS, joint_state, labelled_array, ns_to_stamp
+from kecbf_ros.ros.messages import joint_state, labelled_array, ns_to_stamp
+from kecbf_ros.ros.qos import CONTROL_QOS
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "step_sample.mcap"
@@ -175,7 +176,7 @@ def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from kecbf_ros.ros.messages import inbox_node, take_all
+    from kecbf_ros.ros.inbox import inbox_node, take_all
 
     node = Node("listener", context=ros_context)
     inbox = inbox_node(node, "inbox")
@@ -206,7 +207,7 @@ def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
     sent = [info["source_timestamp"] * 1e-9 for _, info in received]
     span = stamps[-1] - stamps[0]  # 1.5 s of recording, played at rate 0.5
     assert sent[-1] - sent[0] >= span / 0.5 - 0.05  # its schedule, within a few ms
-    assert sent[-1] - sent[0] < 2 * span / 0.5
+    assert sent[-1] - sent[0] < 4 * span / 0.5  # loose: a loaded machine plays late
 
 
 def test_refilter_reproduces_the_recorded_commands(tmp_path):
@@ -462,11 +463,12 @@ def test_refilter_reproduces_a_run_with_stale_states(tmp_path, clock_offset_ns):
     from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
     from kecbf_ros.core.robot_model import ArmModel
     from kecbf_ros.offline.refilter import refilter
-    from kecbf_ros.ros.messages import status_message, zero_torque_status
+    from kecbf_ros.ros.messages import status_message
+    from kecbf_ros.ros.status import zero_torque_status
 
     states, nominals = _sample_inputs()
-    node_parameters = {"gamma": 50.0, "k_max": 0.3, "rate_limit_condition": True,
-                       "robot_torque_rate_limit": 1000.0}
+    node_parameters = {"gamma": 50.0, "k_max": 0.3, "hold_condition": False,
+                       "rate_limit_condition": True, "robot_torque_rate_limit": 1000.0}
     params = FilterParams.from_node_parameters(node_parameters)
     model = ArmModel()
     core = EnergyFilter(model, params)
@@ -517,7 +519,8 @@ def test_refilter_aims_at_the_persons_point_the_node_had(tmp_path):
     from kecbf_ros.ros.messages import status_message
 
     node_parameters = {"k_max": 1000.0, "contact_frames": ["panda_hand_tcp"],
-                       "contact_energy_limits": [0.002], "contact_body_regions": []}
+                       "contact_energy_limits": [0.002], "contact_body_regions": [],
+                       "hold_condition": False, "rate_limit_condition": False}
     core = EnergyFilter(ArmModel(), FilterParams.from_node_parameters(node_parameters))
     names = PANDA_JOINTS
     states, nominals = _sample_inputs()

@@ -36,9 +36,9 @@ def test_energy_stays_under_the_limit_under_a_pushing_nominal(arm_model, gamma):
     push = lambda k, q, dq: 5.0 * direction  # noqa: E731
     dq0 = direction * 0.2
     assert arm_model.kinetic_energy(np.array(PANDA_HOME), dq0) < k_max
-    unfiltered = rollout(arm_model, FilterParams(enabled=False), 800, push, dq0=dq0)
+    unfiltered = rollout(arm_model, FilterParams.paper(enabled=False), 800, push, dq0=dq0)
     assert unfiltered.max() > 4 * k_max
-    energies = rollout(arm_model, FilterParams(gamma=gamma, k_max=k_max,
+    energies = rollout(arm_model, FilterParams.paper(gamma=gamma, k_max=k_max,
                                                velocity_rate_limit=(0.0,) * 7), 800, push,
                        dq0=dq0)
     # discretisation tolerance: one step of the largest power the nominal can inject
@@ -53,7 +53,7 @@ def test_steady_error_is_power_over_gamma(arm_model, gamma, power):
     def inject(q, dq):  # exactly P watts along the motion
         return power * dq / (dq @ dq)
 
-    energies = rollout(arm_model, FilterParams(gamma=gamma, k_max=k_max,
+    energies = rollout(arm_model, FilterParams.paper(gamma=gamma, k_max=k_max,
                                                velocity_rate_limit=(0.0,) * 7),
                        2000, lambda k, q, dq: np.zeros(7), disturbance=inject,
                        dq0=np.full(7, 0.05))
@@ -79,7 +79,8 @@ def test_rotor_inertia_in_the_model_matches_the_plant_and_tolerates_a_cycle_of_d
     def peak(plant_armature, delay_steps):
         sim = PandaSim(SimConfig(plant="ideal", armature=plant_armature))
         core = EnergyFilter(ArmModel(armature=plant_armature),
-                            FilterParams(gamma=10.0, k_max=1.0, velocity_rate_limit=(0.0,) * 7))
+                            FilterParams.paper(gamma=10.0, k_max=1.0,
+                                               velocity_rate_limit=(0.0,) * 7))
         pipe = deque([np.zeros(7)] * delay_steps)
         energies = []
         for _ in range(1200):

@@ -13,9 +13,9 @@ from kecbf_ros.core.contact_energy import (
     contact_row,
     point_energy,
     project_onto_row,
-    project_onto_rows,
 )
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.core.qp import project_onto_rows
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 
 TCP = "panda_hand_tcp"
@@ -163,11 +163,14 @@ def test_the_stacked_rows_answer_in_closed_form_as_osqp_does(arm_model):
     """The filter's stacked problem (total condition's tangent + two binding contact rows):
     the closed form answers where the box does not bind, with OSQP's answer; a box that
     binds goes to OSQP."""
-    from kecbf_ros.core.sampled import condition, sampled_state, solve_sampled
+    from kecbf_ros.core.qp import QpSolver
+    from kecbf_ros.core.sampled import ShiftedCondition, condition, sampled_state, solve_sampled
+    from kecbf_ros.core.stacking import solve_on_tangent_planes
 
-    base = FilterParams(solver="osqp", hold_condition=True,
-                        contact_points=contact_points([TCP, ELBOW], [1.0, 1.0]))
+    base = FilterParams.paper(solver="osqp", hold_condition=True,
+                              contact_points=contact_points([TCP, ELBOW], [1.0, 1.0]))
     core = EnergyFilter(arm_model, base)
+    qp = QpSolver(7)
     limits = np.asarray(base.torque_limits)
     compared = 0
     for seed in range(60):
@@ -181,27 +184,27 @@ def test_the_stacked_rows_answer_in_closed_form_as_osqp_does(arm_model):
         params = base.with_changes(k_max=0.9 * state.kinetic_energy, contact_points=tuple(
             ContactPoint(p.frame, 0.8 * e)
             for p, e in zip(base.contact_points, energies, strict=True)))
-        G, A, c, _ = condition(state, params.gamma, params.k_max, params.control_period)
+        total = ShiftedCondition(condition(state, params.gamma, params.k_max,
+                                           params.control_period), np.zeros(7))
         rows = core.contact_rows(q, dq, params, state.inverse_mass)
-
-        def grad(v, A=A, c=c, hold=params.control_period):
-            return hold * (A @ v) + c
-
         first = solve_sampled(state, u_nom, params.gamma, params.k_max,
                               params.control_period).torque
         answers = []
         for closed_form in (True, False):
-            u, status = core.stacked_qp(rows, G, grad, u_nom, first, limits, state.mass @ dq,
-                                        closed_form=closed_form)
+            u, status, solver = solve_on_tangent_planes(rows, total, u_nom, first, limits,
+                                                        state.mass @ dq, qp,
+                                                        closed_form=closed_form)
             answers.append(u)
-            assert status == "active" and G(u) <= 1e-6 and all(r.holds(u) for r in rows)
-            assert core.last_stack_solver == ("closed_form" if closed_form else "osqp")
+            assert status == "active" and total.value(u) <= 1e-6
+            assert all(r.holds(u) for r in rows)
+            assert solver == ("closed_form" if closed_form else "osqp")
         np.testing.assert_allclose(answers[0], answers[1], atol=1e-4)  # OSQP's eps 1e-4
         compared += 1
         tight = np.abs(answers[0]) * 0.5 + 1e-3  # a box that cuts the closed form's answer
-        core.stacked_qp(rows, G, grad, u_nom, first, tight, state.mass @ dq)
-        assert core.last_stack_solver == "osqp"
+        answer = solve_on_tangent_planes(rows, total, u_nom, first, tight, state.mass @ dq, qp)
+        assert answer.solver == "osqp"
     assert compared >= 20
+
 
 @pytest.mark.parametrize("kwargs, message", [
     (dict(frames=[TCP], limits=[0.5], regions=["hand"]), "exactly one of"),
@@ -228,16 +231,16 @@ def test_regions_give_their_limits_and_human_masses():
 
 
 def test_an_unknown_frame_is_refused_and_the_running_configuration_stays(arm_model):
-    core = EnergyFilter(arm_model, FilterParams(contact_points=contact_points([TCP], [0.5])))
+    core = EnergyFilter(arm_model, FilterParams.paper(contact_points=contact_points([TCP], [0.5])))
     with pytest.raises(InvalidParameter, match="contact_frames.*known:"):
-        core.set_params(FilterParams(contact_points=contact_points(["panda_nose"], [0.5])))
+        core.set_params(FilterParams.paper(contact_points=contact_points(["panda_nose"], [0.5])))
     assert core.params.contact_points[0].frame == TCP
     with pytest.raises(InvalidParameter, match="contact_frames"):
-        EnergyFilter(arm_model, FilterParams(contact_points=contact_points(["x"], [0.5])))
+        EnergyFilter(arm_model, FilterParams.paper(contact_points=contact_points(["x"], [0.5])))
 
 
 def test_a_non_finite_human_point_is_refused(arm_model):
-    core = EnergyFilter(arm_model, FilterParams(contact_points=contact_points([TCP], [0.5])))
+    core = EnergyFilter(arm_model, FilterParams.paper(contact_points=contact_points([TCP], [0.5])))
     q, dq, u = _state(1)
     with pytest.raises(InvalidInput, match="human_point"):
         core.step(q, dq, u, 0.0, human_point=np.array([0.0, np.nan, 1.0]))
@@ -248,7 +251,7 @@ def test_a_non_finite_human_point_is_refused(arm_model):
 def test_every_row_holds_at_the_filtered_torque(arm_model, solver, hold):
     """Total + two contact rows (+ the box with OSQP): the torque meets every row, or it is
     the most braking box torque, flagged."""
-    params = FilterParams(k_max=0.6, solver=solver, hold_condition=hold,
+    params = FilterParams.paper(k_max=0.6, solver=solver, hold_condition=hold,
                           velocity_rate_limit=(0.0,) * 7,
                           contact_points=contact_points([TCP, ELBOW], [0.05, 0.02]))
     core = EnergyFilter(arm_model, params)
@@ -328,12 +331,12 @@ def test_the_step_under_a_contact_limit_keeps_it_and_arrives_sooner(arm_model, p
     with none."""
     E = ISO_TS_15066_REGIONS["hand"].energy
     extra = {} if uncertainty is None else {"contact_torque_uncertainty": uncertainty}
-    off = FilterParams(velocity_rate_limit=(0.0,) * 7, enabled=False)
+    off = FilterParams.paper(velocity_rate_limit=(0.0,) * 7, enabled=False)
     unfiltered, _, _ = _step_run(off, plant=plant)
     assert unfiltered > E * 1.05  # the step breaks the limit without the filter
-    total, _, t_total = _step_run(FilterParams(k_max=E, velocity_rate_limit=(0.0,) * 7),
+    total, _, t_total = _step_run(FilterParams.paper(k_max=E, velocity_rate_limit=(0.0,) * 7),
                                   plant=plant)
-    contact, _, t_contact = _step_run(FilterParams(
+    contact, _, t_contact = _step_run(FilterParams.paper(
         k_max=1000.0, velocity_rate_limit=(0.0,) * 7,
         contact_points=contact_points([TCP], regions=["hand"]), **extra), plant=plant)
     assert total <= E * 1.02 and contact <= E * 1.02
@@ -343,7 +346,7 @@ def test_the_step_under_a_contact_limit_keeps_it_and_arrives_sooner(arm_model, p
 def test_without_the_friction_bound_friction_breaks_the_contact_limit(arm_model):
     """Why the bound exists: friction only takes energy from K, but it turns the motion,
     and the contact rows' model (D^-1) does not see it: 10 % over on the panda plant."""
-    contact, _, _ = _step_run(FilterParams(
+    contact, _, _ = _step_run(FilterParams.paper(
         k_max=1000.0, velocity_rate_limit=(0.0,) * 7, contact_torque_uncertainty=FRICTIONLESS,
         contact_points=contact_points([TCP], regions=["hand"])), plant="panda")
     assert contact > ISO_TS_15066_REGIONS["hand"].energy * 1.05
@@ -356,10 +359,10 @@ def test_the_rows_aim_at_a_person_when_given_one(arm_model, person):
     total limit the arm runs into its joint limits (13 J in this step), whose impacts no
     filter without a contact sensor sees."""
     E, person = 0.2, np.array(person)
-    off = FilterParams(enabled=False, velocity_rate_limit=(0.0,) * 7)
+    off = FilterParams.paper(enabled=False, velocity_rate_limit=(0.0,) * 7)
     _, unfiltered, _ = _step_run(off, human_point=person)
     assert unfiltered > 1.5 * E
-    params = FilterParams(k_max=2.0, velocity_rate_limit=(0.0,) * 7,
+    params = FilterParams.paper(k_max=2.0, velocity_rate_limit=(0.0,) * 7,
                           contact_torque_uncertainty=FRICTIONLESS,
                           contact_points=contact_points([TCP], [E]))
     _, towards, _ = _step_run(params, human_point=person)

@@ -22,3 +22,10 @@ def test_labelled_row_orders_by_name_and_names_what_is_wrong():
         labelled_row(("a", "b"), {"a": 1})
     with pytest.raises(ValueError, match=r"unknown fields \['c'\]"):
         labelled_row(("a", "b"), {"a": 1, "b": 2, "c": 3})
+
+
+def test_every_field_is_documented_with_its_unit():
+    from kecbf_ros.contract import GROUND_TRUTH_FIELD_DOCS, STATUS_FIELD_DOCS
+
+    assert tuple(STATUS_FIELD_DOCS) == STATUS_FIELDS
+    assert tuple(GROUND_TRUTH_FIELD_DOCS) == GROUND_TRUTH_FIELDS

@@ -21,7 +21,7 @@ def closed_loop(arm_model, plant: str, delay_steps: int, steps: int = 900, jitte
     sim = PandaSim(SimConfig(plant=plant))
     controller = CartesianImpedance(arm_model, ImpedanceGains(), np.array(PANDA_HOME))
     wave, setpoint = SquareWave("y", 0.4, 6.0, 0.5), SetpointFilter(0.005)
-    core = EnergyFilter(arm_model, FilterParams(hold_condition=True,
+    core = EnergyFilter(arm_model, FilterParams.paper(hold_condition=True,
                                                 velocity_rate_limit=(0.0,) * 7))
     rng = np.random.default_rng(2)
     waiting, acting, log = [], None, []

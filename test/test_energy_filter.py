@@ -31,7 +31,7 @@ def problems(draw, limits=NO_LIMITS):
     mass = random_spd(rng)
     u_nom = rng.normal(size=7) * draw(st.sampled_from([0.1, 5.0, 50.0]))
     tau_ext = rng.normal(size=7) * 3.0
-    params = FilterParams(
+    params = FilterParams.paper(
         gamma=draw(st.floats(0.1, 100.0)), k_max=draw(st.floats(0.0, 5.0)),
         interaction_aware=draw(st.booleans()), torque_limits=limits,
         velocity_rate_limit=(0.0,) * 7)
@@ -102,7 +102,7 @@ def test_osqp_with_limits_is_the_box_projection(problem):
 def test_infeasible_gives_the_most_braking_box_torque():
     dq = np.array([1.0, -2.0, 0.5, 0.0, 1.0, -1.0, 2.0])
     mass = np.eye(7) * 10.0  # K = 55 J
-    params = FilterParams(gamma=100.0, k_max=0.0, torque_limits=(1.0,) * 7)
+    params = FilterParams.paper(gamma=100.0, k_max=0.0, torque_limits=(1.0,) * 7)
     for solver in ("closed_form", "osqp"):
         r = solve_energy_cbf(dq, mass, np.zeros(7), params.with_changes(solver=solver))
         assert r.status == "infeasible" and r.infeasible
@@ -110,7 +110,7 @@ def test_infeasible_gives_the_most_braking_box_torque():
 
 
 def test_zero_velocity_passes_the_nominal_without_dividing_by_zero():
-    params = FilterParams(k_max=0.0)
+    params = FilterParams.paper(k_max=0.0)
     u_nom = np.full(7, 30.0)
     r = solve_energy_cbf(np.zeros(7), np.eye(7), u_nom, params)
     assert r.status == "zero_velocity"
@@ -119,7 +119,7 @@ def test_zero_velocity_passes_the_nominal_without_dividing_by_zero():
 
 def test_disabled_is_pass_through_with_status():
     dq = np.ones(7)
-    r = solve_energy_cbf(dq, np.eye(7) * 10, np.ones(7) * 5, FilterParams(enabled=False))
+    r = solve_energy_cbf(dq, np.eye(7) * 10, np.ones(7) * 5, FilterParams.paper(enabled=False))
     assert r.status == "disabled"
     np.testing.assert_array_equal(r.torque, np.ones(7) * 5)
     assert r.psi_nominal < 0  # it would have acted
@@ -128,7 +128,7 @@ def test_disabled_is_pass_through_with_status():
 def test_gravity_enters_when_not_compensated():
     dq = np.array([0.5, 0, 0, 0, 0, 0, 0])
     g = np.array([10.0, 0, 0, 0, 0, 0, 0])
-    params = FilterParams(gamma=1.0, k_max=0.0, gravity_compensated=False)
+    params = FilterParams.paper(gamma=1.0, k_max=0.0, gravity_compensated=False)
     r = solve_energy_cbf(dq, np.eye(7), np.zeros(7), params, gravity=g)
     # Psi(0) = dq.g + gamma h = 5 - 0.125 > 0: gravity does the braking here
     assert r.status == "inactive"
@@ -187,7 +187,7 @@ def test_the_direct_osqp_calls_give_the_public_wrappers_answer():
 ])
 def test_invalid_parameters_say_what_and_why(changes, text):
     with pytest.raises(InvalidParameter) as err:
-        FilterParams(**changes).validate()
+        FilterParams.paper(**changes).validate()
     assert str(err.value).startswith(text)
 
 
@@ -209,7 +209,7 @@ def test_a_state_prepared_but_never_answered_leaves_the_velocity_limiter_as_it_w
     q = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
     dq = np.full(7, 0.3)
     u_nom = np.full(7, 5.0)
-    params = FilterParams(gamma=10.0, k_max=0.05)
+    params = FilterParams.paper(gamma=10.0, k_max=0.05)
     seen, replay = EnergyFilter(arm_model, params), EnergyFilter(arm_model, params)
     for core in (seen, replay):
         core.step(q, dq, u_nom, 0.000)
@@ -222,12 +222,17 @@ def test_a_state_prepared_but_never_answered_leaves_the_velocity_limiter_as_it_w
     moved.step(q, dq - 5.0, u_nom, 0.001)
     assert np.max(np.abs(moved.step(q, dq + 0.1, u_nom, 0.002).torque - answered)) > 1e-6
 
-def test_node_parameters_map_to_filter_params_with_every_compensation_off_when_absent():
+def test_node_parameters_map_to_filter_params_and_an_absent_name_is_the_nodes_default():
     """The one mapping of the filter node and of `kecbf refilter`: the node's names, the
-    rate limit only with rate_limit_condition, and an old bag's absent names as off."""
-    old_bag = FilterParams.from_node_parameters({"gamma": 5, "k_max": 0.5})
-    assert old_bag == FilterParams(gamma=5.0, k_max=0.5)
-    assert not old_bag.sampled  # the paper's filter
+    rate limit only with rate_limit_condition; a name absent takes the node's default, and
+    the core's own defaults are the node's (one source: the table)."""
+    from kecbf_ros.core.params import FILTER_PARAMETERS
+    from kecbf_ros.param_table import defaults
+
+    node_defaults = FilterParams.from_node_parameters(defaults(FILTER_PARAMETERS))
+    assert FilterParams() == node_defaults == FilterParams.from_node_parameters({})
+    assert FilterParams().hold_condition and FilterParams().torque_rate_limit == 1000.0
+    assert not FilterParams.paper().sampled  # the paper's filter: every compensation off
     node = FilterParams.from_node_parameters({
         "hold_condition": True, "command_delay": 0.002, "rate_limit_condition": True,
         "robot_torque_rate_limit": 800, "contact_frames": ["panda_hand_tcp"],

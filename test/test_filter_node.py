@@ -12,11 +12,13 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from kecbf_ros.bringup.run import stop_processes
+from kecbf_ros.bringup.processes import stop_processes
 from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS, STATUS_FIELDS
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.ros.filter_node import SafetyFilterNode
-from kecbf_ros.ros.messages import CONTROL_QOS, joint_state
+from kecbf_ros.ros.messages import joint_state
+from kecbf_ros.ros.qos import CONTROL_QOS
 from kecbf_ros.ros.spinning import make_executor
 
 Q = np.array(PANDA_HOME)
@@ -124,7 +126,7 @@ def expected_result(u_nom=U_NOM, **params):
 
     base = dict(k_max=0.1, hold_condition=True)
     base.update(params)
-    return EnergyFilter(ArmModel(), FilterParams(**base)).step(Q, DQ, u_nom, 0.0)
+    return EnergyFilter(ArmModel(), FilterParams.paper(**base)).step(Q, DQ, u_nom, 0.0)
 
 
 def expected(u_nom=U_NOM, **params):
@@ -237,9 +239,10 @@ def test_k_max_topic_goes_through_the_same_validation(harness):
 
 @pytest.mark.parametrize("state, why", [
     (dict(dq=np.array([np.nan] * 7)), "non-finite"),
-    (dict(q=np.zeros(6), dq=np.zeros(6), names=PANDA_JOINTS[:6]), "6 values; expected 7"),
+    (dict(q=np.zeros(6), dq=np.zeros(6), names=()), "6 values; expected 7"),
+    (dict(q=np.zeros(6), dq=np.zeros(6), names=PANDA_JOINTS[:6]), "missing: ['panda_joint7']"),
     (dict(names=PANDA_JOINTS[:6] + ("panda_joint1",)), "missing: ['panda_joint7']"),
-    (dict(names=("a",) * 7), "unknown"),
+    (dict(names=("a",) * 7), "duplicated: ['a']"),
 ])
 def test_bad_joint_states_are_rejected_without_a_command(harness, state, why):
     harness.send_state(**state)
@@ -367,7 +370,7 @@ def test_aware_mode_uses_the_wrench_and_falls_back_when_stale(ros_context):
 
         model = ArmModel()
         tau_ext = model.ee_jacobian(Q).T @ np.array([0, 20.0, 0, 0, 0, 0])
-        ref = EnergyFilter(model, FilterParams(k_max=0.1, interaction_aware=True,
+        ref = EnergyFilter(model, FilterParams.paper(k_max=0.1, interaction_aware=True,
                                                hold_condition=True)).step(
             Q, DQ, U_NOM, 0.0, tau_ext_hat=tau_ext).torque
         np.testing.assert_allclose(h.command(-1), ref, atol=1e-9)
@@ -397,33 +400,58 @@ def rclpy_duration(seconds):
     return Duration(seconds=seconds)
 
 
-def test_runtime_tuning_from_the_command_line():
-    """The README's tuning walkthrough: a running filter process, `kecbf param` as the
-    user types it (what `ros2 param set` does in a full ROS install)."""
+def test_runtime_tuning_from_the_command_line(tmp_path):
+    """The README's tuning walkthrough: a running filter process, `kecbf param get|set|list|
+    dump` as the user types it (what `ros2 param` does in a full ROS install), and a dump
+    that --params-file loads back."""
     import subprocess
     import sys
 
+    import yaml
+
     node = subprocess.Popen([sys.executable, "-m", "kecbf_ros.ros.filter_node"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    kecbf = [sys.executable, "-m", "kecbf_ros.cli", "param", "/kecbf_filter", "--timeout", "20"]
+    kecbf = [sys.executable, "-m", "kecbf_ros.cli", "param"]
+
+    def run(verb, *a):
+        return subprocess.run([*kecbf, verb, "/kecbf_filter", *a, "--timeout", "20"],
+                              capture_output=True, text=True)
+
     try:
-        run = lambda *a: subprocess.run([*kecbf, *a], capture_output=True, text=True)  # noqa: E731
-        assert "gamma = 10.0" in run("gamma").stdout
-        assert run("gamma", "25").returncode == 0
-        assert "gamma = 25.0" in run("gamma").stdout
-        refused = run("k_max", "-1")
+        assert "gamma = 10.0" in run("get", "gamma").stdout
+        assert run("set", "gamma", "25").returncode == 0
+        assert "gamma = 25.0" in run("get", "gamma").stdout
+        refused = run("set", "k_max", "-1")
         assert refused.returncode == 2 and "Parameter k_max out of range" in refused.stderr
-        assert "k_max = 1.0" in run("k_max").stdout
+        assert "k_max = 1.0" in run("get", "k_max").stdout
+        missing = run("get", "no_such_parameter")
+        assert missing.returncode == 2 and "no parameter 'no_such_parameter'" in missing.stderr
         # contact limits: frames and regions in one atomic change; one alone is refused
-        alone = run("contact_frames", "[panda_hand_tcp]")
+        alone = run("set", "contact_frames", "[panda_hand_tcp]")
         assert alone.returncode == 2 and "exactly one of" in alone.stderr
-        both = run("contact_frames", "[panda_hand_tcp]", "--and", "contact_body_regions",
-                   "[hand]")
+        both = run("set", "contact_frames", "[panda_hand_tcp]", "--and",
+                   "contact_body_regions", "[hand]")
         assert both.returncode == 0, both.stderr
-        assert "['panda_hand_tcp']" in run("contact_frames").stdout
-        cleared = run("contact_frames", "[]", "--and", "contact_body_regions", "[]")
+        assert "['panda_hand_tcp']" in run("get", "contact_frames").stdout
+        cleared = run("set", "contact_frames", "[]", "--and", "contact_body_regions", "[]")
         assert cleared.returncode == 0, cleared.stderr
-        assert "contact_frames = []" in run("contact_frames").stdout
+        assert "contact_frames = []" in run("get", "contact_frames").stdout
+        names = run("list").stdout.split()
+        assert {"gamma", "k_max", "hold_condition", "use_sim_time"} <= set(names)
+        dump = run("dump")
+        assert dump.returncode == 0, dump.stderr
+        dumped = yaml.safe_load(dump.stdout)["/kecbf_filter"]["ros__parameters"]
+        assert dumped["gamma"] == 25.0 and sorted(dumped) == sorted(names)
+    finally:
+        stop_processes([node])
+    # the dump is a parameters file: a filter started from it runs with those values
+    params_file = tmp_path / "filter_dump.yaml"
+    params_file.write_text(dump.stdout)
+    node = subprocess.Popen([sys.executable, "-m", "kecbf_ros.ros.filter_node", "--ros-args",
+                             "--params-file", str(params_file)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "gamma = 25.0" in run("get", "gamma").stdout
     finally:
         stop_processes([node])
 
@@ -450,7 +478,7 @@ def test_contact_rows_over_ros_status_diagnostics_and_the_human_point(ros_contex
             Parameter("contact_energy_limits", Parameter.Type.DOUBLE_ARRAY, [0.02, 0.01])])
         assert result.successful, result.reason
         points = contact_points(["panda_hand_tcp", "panda_link4"], [0.02, 0.01])
-        params = FilterParams(k_max=1000.0, hold_condition=True, contact_points=points)
+        params = FilterParams.paper(k_max=1000.0, hold_condition=True, contact_points=points)
         want = _contact_expected(params)
         assert want.status == "active"
         np.testing.assert_allclose(h.step(), want.torque, atol=1e-9)
@@ -587,3 +615,60 @@ def test_a_state_from_the_future_is_refused_and_does_not_block_the_real_ones(har
     harness.spin(0.05)
     harness.send_state(stamp=stamp)
     harness.spin_until(lambda: harness.filter.inputs.counts["duplicate_state"] == 1)
+
+
+def test_the_drop_in_recipe_for_a_ros2_control_effort_controller(ros_context):
+    """The README's recipe, as the user types it: a safety_filter process with
+    Float64MultiArray in and out, remapped onto the topics of a joint_state_broadcaster
+    (/joint_states, with the gripper's joints beside the arm's, in its own order), of a
+    user's controller and of an effort controller's commands. Stand-ins play those three;
+    every state is answered with the filter's torque for it, in joint_names order."""
+    import subprocess
+    import sys
+
+    recipe = ["-p", "nominal_msg_type:=Float64MultiArray",
+              "-p", "command_msg_type:=Float64MultiArray",
+              "-r", "franka/joint_states:=/joint_states",
+              "-r", "kecbf/nominal_torque:=/my_controller/torque",
+              "-r", "franka/torque_command:=/effort_controller/commands",
+              "-p", "k_max:=0.1", "-p", "state_timeout:=5.0", "-p", "nominal_timeout:=5.0"]
+    proc = subprocess.Popen([sys.executable, "-m", "kecbf_ros.ros.filter_node", "--ros-args",
+                             *recipe], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    peer = Node("stand_ins", context=ros_context)
+    executor = make_executor(ros_context)
+    try:
+        states = peer.create_publisher(JointState, "/joint_states", CONTROL_QOS)
+        nominals = peer.create_publisher(Float64MultiArray, "/my_controller/torque",
+                                         CONTROL_QOS)
+        commands = []
+        peer.create_subscription(Float64MultiArray, "/effort_controller/commands",
+                                 commands.append, CONTROL_QOS)
+        executor.add_node(peer)
+        deadline = time.monotonic() + 60
+        while states.get_subscription_count() < 1 or nominals.get_subscription_count() < 1 \
+                or peer.count_publishers("/effort_controller/commands") < 1:
+            assert time.monotonic() < deadline, "the filter never came up on the remaps"
+            executor.spin_once(timeout_sec=0.05)
+        names = ["panda_finger_joint1", *reversed(PANDA_JOINTS), "panda_finger_joint2"]
+        reorder = [names.index(j) for j in PANDA_JOINTS]
+        q_msg, dq_msg = np.zeros(9), np.zeros(9)
+        q_msg[reorder], dq_msg[reorder] = Q, DQ
+        for k in range(5):
+            n = len(commands)
+            states.publish(joint_state(names, peer.get_clock().now().to_msg(), q_msg, dq_msg,
+                                       np.zeros(9)))
+            executor.spin_once(timeout_sec=0.02)
+            nominals.publish(Float64MultiArray(data=[float(x) for x in U_NOM]))
+            deadline = time.monotonic() + 10
+            while len(commands) == n:
+                assert time.monotonic() < deadline, f"no command for state {k}"
+                executor.spin_once(timeout_sec=0.05)
+        reference = EnergyFilter(ArmModel(), FilterParams(k_max=0.1)).step(Q, DQ, U_NOM, 0.0)
+        assert reference.active  # the recipe's filter acts on these states
+        np.testing.assert_allclose(commands[0].data, reference.torque, atol=1e-9)
+        assert all(len(c.data) == 7 and np.all(np.isfinite(c.data)) for c in commands)
+    finally:
+        executor.shutdown()
+        peer.destroy_node()
+        stop_processes([proc])

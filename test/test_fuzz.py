@@ -66,11 +66,16 @@ def future(msg, timeout_s: float = 10.0) -> bool:
 
 
 def valid_field(msg, field: str) -> bool:
-    """The contract: 7 finite values, names empty or a permutation of the Panda's."""
+    """The contract: names empty and 7 values, or names each once, holding the Panda's, and a
+    value per name (other joints are left out); the Panda's 7 values finite."""
     values = list(getattr(msg, field))
-    if msg.name and (sorted(msg.name) != sorted(PANDA_JOINTS)):
+    if not msg.name:
+        return len(values) == 7 and all(math.isfinite(v) for v in values)
+    names = list(msg.name)
+    if len(names) != len(set(names)) or not set(PANDA_JOINTS) <= set(names) or \
+            len(values) != len(names):
         return False
-    return len(values) == 7 and all(math.isfinite(v) for v in values)
+    return all(math.isfinite(values[names.index(j)]) for j in PANDA_JOINTS)
 
 
 class Tap:
@@ -302,14 +307,14 @@ def test_the_controllers_enabled_is_live(controller_node):
                                                   (stamp, 0))))
         return np.array(controller_node.pub.messages.pop().effort)
 
-    controller_node._newest = None
+    controller_node.loop.newest = None
     assert np.abs(nominal_for(100)).max() > 0.1  # damping against the motion
     for enabled, moving in ((False, False), (True, True)):
         result = controller_node.set_parameters([Parameter("enabled", value=enabled)])[0]
         assert result.successful
         assert (np.abs(nominal_for(101 + enabled)).max() > 0.1) == moving
     controller_node.pub.messages.clear()
-    controller_node._newest = None
+    controller_node.loop.newest = None
 
 
 @FUZZ
@@ -345,7 +350,7 @@ def test_controller_equilibrium_poses(controller_node, values, stamp):
                                               [0.0] * 7, [], (0, 0))))
     assert all_finite(controller_node.pub.messages, "effort")
     controller_node.pub.messages.clear()
-    controller_node._pose = None
+    controller_node.loop.pose = None
 
 
 @pytest.fixture(scope="module")
@@ -393,8 +398,8 @@ def test_hostile_messages_over_dds_leave_the_filter_answering(context):
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.ros.filter_node import SafetyFilterNode
-    from kecbf_ros.ros.messages import CONTROL_QOS
     from kecbf_ros.ros.messages import joint_state as make_state
+    from kecbf_ros.ros.qos import CONTROL_QOS
     from kecbf_ros.ros.spinning import make_executor
 
     node = SafetyFilterNode(context=context, namespace="fuzz_dds", parameter_overrides=[

@@ -1,5 +1,7 @@
-"""The layout's rule, read off the tree: a module imports only from layers below it (or
-from its own folder); the math and the plant import no ROS; importing changes nothing."""
+"""The layout's rules, read off the tree: a module imports only from layers below it (or
+from its own folder), and no module imports itself through others; the math and the
+plant import no ROS; importing changes nothing; one job a module (at most 450 lines), no
+function of the core over 80 lines; no date in the code's text (figures live in docs/)."""
 
 import ast
 import os
@@ -13,19 +15,23 @@ ROOT = Path(__file__).resolve().parents[1]
 # lowest first; a module may import from its own layer's folder and from lower layers
 LAYERS = [
     ("kecbf_ros", "kecbf_ros.errors", "kecbf_ros.contract", "kecbf_ros.paths"),
-    ("kecbf_ros.environment",),  # it names config/fastdds.xml, from paths
+    # the environment names config/fastdds.xml (paths); a table's rules raise errors'
+    ("kecbf_ros.environment", "kecbf_ros.param_table"),
     ("kecbf_ros.core",),
     ("kecbf_ros.ros", "sim_bridge"),
     ("kecbf_ros.bags",),
     ("kecbf_ros.offline",),
     ("kecbf_ros.bringup",),
-    ("kecbf_ros.cli",),
+    ("kecbf_ros.cli", "kecbf_ros.docs"),
 ]
 ROS_MODULES = ("rclpy", "rcl_interfaces", "builtin_interfaces", "rosgraph_msgs",
                "sensor_msgs", "std_msgs", "geometry_msgs", "diagnostic_msgs")
-NO_ROS = ("kecbf_ros.contract", "kecbf_ros.errors", "kecbf_ros.paths",
+NO_ROS = ("kecbf_ros.contract", "kecbf_ros.errors", "kecbf_ros.paths", "kecbf_ros.param_table",
           "kecbf_ros.environment", "kecbf_ros.core", "kecbf_ros.ros.input_matching",
-          "sim_bridge.panda_sim", "sim_bridge.disturbances")
+          "kecbf_ros.ros.filter_cycle", "kecbf_ros.ros.status", "sim_bridge.panda_sim",
+          "sim_bridge.disturbances", "sim_bridge.plants", "sim_bridge.mjcf",
+          "sim_bridge.command_path", "sim_bridge.faults", "sim_bridge.robot",
+          "sim_bridge.parameters")
 
 
 def _module_name(path: Path) -> str:
@@ -103,11 +109,88 @@ def test_importing_the_filter_math_changes_no_environment():
     assert out == "[]", f"importing changed the environment: {out}"
 
 
-def test_the_readme_layout_names_every_module():
-    readme = (ROOT / "README.md").read_text()
-    layout = readme.split("## Layout", 1)[1].split("```", 2)[1]
+def test_the_layout_doc_names_every_module():
+    layout = (ROOT / "docs" / "layout.md").read_text().split("```", 2)[1]
     missing = [str(p.relative_to(ROOT)) for p in SOURCES
                if p.name != "__init__.py" and p.name not in layout]
-    assert not missing, f"README's layout does not name {missing}"
+    assert not missing, f"docs/layout.md does not name {missing}"
     folders = {p.parent.relative_to(ROOT).as_posix() + "/" for p in SOURCES}
     assert all(f.split("/")[-2] + "/" in layout for f in folders), folders
+
+
+def _modules() -> set[str]:
+    return {_module_name(p) for p in SOURCES}
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Each module's imports of the package's own modules (at the top or in functions):
+    ``from a.b import c`` is ``a.b.c`` when that is a module, else ``a.b``."""
+    modules = _modules()
+    graph = {}
+    for path in SOURCES:
+        edges = set()
+        for imported in _imports(path):
+            if imported in modules:
+                edges.add(imported)
+        tree = ast.parse(path.read_text())
+        module = _module_name(path)
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    parent = package.rsplit(".", node.level - 1)[0] if node.level > 1 \
+                        else package
+                    base = f"{parent}.{base}" if base else parent
+                for alias in node.names:
+                    if f"{base}.{alias.name}" in modules:
+                        edges.add(f"{base}.{alias.name}")
+        edges.discard(module)
+        graph[module] = edges
+    return graph
+
+
+def test_no_module_imports_itself_through_others():
+    graph = _import_graph()
+    state: dict[str, int] = {}  # 1: on the path, 2: done
+
+    def visit(module, path):
+        state[module] = 1
+        for other in sorted(graph.get(module, ())):
+            if state.get(other) == 1:
+                cycle = path[path.index(other):] + [other]
+                raise AssertionError(f"import circle: {' -> '.join(cycle)}")
+            if other not in state:
+                visit(other, path + [other])
+        state[module] = 2
+
+    for module in sorted(graph):
+        if module not in state:
+            visit(module, [module])
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_a_module_has_one_job_of_at_most_450_lines(path):
+    lines = len(path.read_text().splitlines())
+    assert lines <= 450, f"{path.relative_to(ROOT)} has {lines} lines"
+
+
+def test_no_function_of_the_core_is_over_80_lines():
+    long = []
+    for path in (ROOT / "kecbf_ros" / "core").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                length = node.end_lineno - node.lineno + 1
+                if length > 80:
+                    long.append(f"{path.name}:{node.name} ({length} lines)")
+    assert not long, long
+
+
+def test_no_date_in_the_codes_text():
+    """Comments and docstrings say why, never when: measurements go stale there."""
+    import re
+
+    dated = [f"{p.relative_to(ROOT)}:{n}" for p in SOURCES
+             for n, line in enumerate(p.read_text().splitlines(), 1)
+             if re.search(r"20\d\d-\d\d-\d\d", line)]
+    assert not dated, dated

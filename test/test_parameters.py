@@ -1,5 +1,5 @@
-"""Parameter tables: one per node, the README's tables are rendered from them, and the
-rules hold at start-up as they do for live changes."""
+"""Parameter tables: one per node; the docs' tables and config files are checked against them,
+and the rules hold at start-up as they do for live changes."""
 
 import subprocess
 import sys
@@ -8,22 +8,72 @@ from pathlib import Path
 import pytest
 
 from kecbf_ros.errors import InvalidParameter
+from kecbf_ros.param_table import Param
 from kecbf_ros.ros import controller_node, filter_node
-from kecbf_ros.ros.parameters import Param, markdown_table
 from sim_bridge import sim_node
 
-README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 TABLES = {"kecbf_filter": filter_node.PARAMETERS, "franka_sim": sim_node.PARAMETERS,
           "impedance_controller": controller_node.PARAMETERS}
 
 
+def test_the_docs_tables_are_the_code_tables():
+    """docs/nodes.md's parameter tables and field tables are rendered from the code's."""
+    from kecbf_ros.docs import NODES_DOC, part_names, updated
+
+    text = NODES_DOC.read_text()
+    assert set(part_names(text)) == {*TABLES, "status_fields", "ground_truth_fields"}
+    assert updated(text) == text, "docs/nodes.md differs from the code's tables: run " \
+                                  "tools/update_docs.py"
+
+
 @pytest.mark.parametrize("node", list(TABLES))
-def test_the_readme_table_is_the_code_table(node):
-    expected = markdown_table(TABLES[node])
-    assert expected in README, (
-        f"README's parameter table of {node} differs from the code's (run tools/"
-        f"update_readme_tables.py); the code's is:\n"
-        f"{expected}")
+def test_a_config_file_sets_only_what_it_changes_and_says_why(node):
+    """config/*.yaml: every value a parameter of its node, each one different from the
+    node's default (a copy of a default could only drift) and with a comment above it."""
+    import yaml
+
+    from kecbf_ros.param_table import defaults
+
+    name = {"kecbf_filter": "filter", "franka_sim": "sim",
+            "impedance_controller": "controller"}[node]
+    path = Path(__file__).resolve().parents[1] / "config" / f"{name}.yaml"
+    text = path.read_text()
+    values = yaml.safe_load(text)[node]["ros__parameters"] or {}
+    table = defaults(TABLES[node])
+    lines = text.splitlines()
+    for key, value in values.items():
+        assert key in table, f"{path.name}: {key} is no parameter of {node}"
+        assert value != table[key], f"{path.name}: {key} = {value!r} is the default"
+        at = next(i for i, line in enumerate(lines) if line.strip().startswith(f"{key}:"))
+        assert "#" in lines[at] or lines[at - 1].strip().startswith("#"), \
+            f"{path.name}: {key} overrides the default without saying why"
+
+
+def test_the_cores_defaults_are_the_nodes():
+    """One source of defaults: the core's dataclasses take theirs from the node tables, or
+    the tables from them."""
+    from kecbf_ros.core.impedance import ImpedanceGains, SquareWave
+    from kecbf_ros.core.params import FilterParams
+    from kecbf_ros.param_table import defaults
+    from sim_bridge.panda_sim import SimConfig
+    from sim_bridge.plants import PLANTS
+
+    filter_defaults = defaults(filter_node.PARAMETERS)
+    assert FilterParams() == FilterParams.from_node_parameters(filter_defaults)
+    controller = defaults(controller_node.PARAMETERS)
+    assert all(controller[k] == v for k, v in vars(ImpedanceGains()).items())
+    wave = SquareWave()
+    assert (wave.axis, wave.step, wave.period, wave.start) == tuple(
+        controller[f"square_{k}"] for k in ("axis", "step", "period", "start"))
+    sim, config = defaults(sim_node.PARAMETERS), SimConfig()
+    for key in ("timestep", "integrator", "friction_velocity", "torque_rate_limit",
+                "wrench_cutoff_hz", "seed", "plant"):
+        assert sim[key] == getattr(config, key), key
+    for key in ("home", "torque_limits", "wrench_noise_std", "wrench_bias"):
+        assert sim[key] == list(getattr(config, key)), key
+    plant = PLANTS[sim["plant"]]
+    assert sim["armature"] == list(plant.armature)
+    assert sim["command_cutoff_hz"] == plant.command_cutoff_hz
 
 
 @pytest.mark.parametrize("node", list(TABLES))
@@ -48,8 +98,10 @@ def test_rules_of_a_row():
     choice = Param("mode", "a", "what", choices=("a", "b"))
     with pytest.raises(InvalidParameter, match=r"one of \['a', 'b'\]"):
         choice.validate("c")
-    assert Param("n", 3, "count", low=0, high=9).descriptor().integer_range[0].to_value == 9
-    assert Param("x", 1.0, "x [m]", low=0.0, high=2.0).descriptor().floating_point_range
+    from kecbf_ros.ros.parameters import ros_descriptor
+
+    assert ros_descriptor(Param("n", 3, "count", low=0, high=9)).integer_range[0].to_value == 9
+    assert ros_descriptor(Param("x", 1.0, "x [m]", low=0.0, high=2.0)).floating_point_range
 
 
 @pytest.mark.parametrize("module, args, message", [

@@ -15,13 +15,9 @@ from sensor_msgs.msg import JointState
 
 from kecbf_ros.bags.recorder import BagRecorder, clock_stamp_ns
 from kecbf_ros.contract import PANDA_JOINTS
-from kecbf_ros.ros.messages import (
-    CONTROL_QOS,
-    JointStateWriter,
-    inbox_node,
-    ns_to_stamp,
-    take_all,
-)
+from kecbf_ros.ros.inbox import inbox_node, take_all
+from kecbf_ros.ros.messages import JointStateWriter, ns_to_stamp
+from kecbf_ros.ros.qos import CONTROL_QOS
 from kecbf_ros.ros.spinning import make_executor, shut_down
 
 
@@ -113,12 +109,12 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
     from rosbags.typesys import Stores, get_typestore
     from std_msgs.msg import Float64MultiArray
 
-    from kecbf_ros.ros.messages import (
+    from kecbf_ros.ros.cdr import (
         SerializedJointStateWriter,
         SerializedLabelledArrayWriter,
         SerializedWrenchWriter,
-        labelled_array,
     )
+    from kecbf_ros.ros.messages import labelled_array
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     stamp = 1_797_000_000_123_456_789  # a wall-clock stamp [ns]
@@ -290,7 +286,8 @@ def test_the_joint_state_reader_reads_what_rclpy_deserializes():
     from rclpy.serialization import deserialize_message, serialize_message
 
     from kecbf_ros.errors import InvalidInput
-    from kecbf_ros.ros.messages import JointStateReader, stamp_to_ns
+    from kecbf_ros.ros.cdr import JointStateReader
+    from kecbf_ros.ros.messages import stamp_to_ns
 
     reader, rng = JointStateReader(), random.Random(7)
     repeated = list(PANDA_JOINTS)

@@ -43,7 +43,7 @@ def test_hold_energy_is_the_second_order_energy_change(arm_model):
 
 def test_without_hold_and_delay_the_solution_is_the_papers(arm_model):
     rng = np.random.default_rng(4)
-    params = FilterParams(gamma=10.0, k_max=0.2, velocity_rate_limit=NO_LIMITER)
+    params = FilterParams.paper(gamma=10.0, k_max=0.2, velocity_rate_limit=NO_LIMITER)
     for _ in range(50):
         q, dq = random_state(rng)
         u_nom = 5.0 * dq + rng.normal(size=7)
@@ -54,7 +54,7 @@ def test_without_hold_and_delay_the_solution_is_the_papers(arm_model):
 
 def test_the_filter_with_every_compensation_off_is_the_papers_bit_for_bit(arm_model):
     rng = np.random.default_rng(5)
-    params = FilterParams(gamma=10.0, k_max=0.2, velocity_rate_limit=NO_LIMITER,
+    params = FilterParams.paper(gamma=10.0, k_max=0.2, velocity_rate_limit=NO_LIMITER,
                           hold_condition=False, command_delay=0.0)
     core = EnergyFilter(arm_model, params)
     for k in range(50):
@@ -82,7 +82,7 @@ def test_sampled_solution_is_the_least_correction_that_meets_the_condition(arm_m
         if sol.status != "active":
             continue
         assert abs(sol.condition) <= 1e-6 * max(1.0, abs(sol.condition_nominal))
-        G, *_ = condition(st, 10.0, k_max, hold)
+        G = condition(st, 10.0, k_max, hold)
         distance = np.linalg.norm(sol.torque - u_nom)
         for _ in range(20):
             other = sol.torque + rng.normal(size=7) * 0.3 * distance
@@ -103,11 +103,11 @@ def test_command_history_gives_what_acts_after_the_delay():
 
 def test_bad_compensation_parameters_are_refused():
     with pytest.raises(InvalidParameter, match="command_delay.*in \\[0, 1\\]"):
-        FilterParams(command_delay=-0.001).validate()
+        FilterParams.paper(command_delay=-0.001).validate()
     with pytest.raises(InvalidParameter, match="control_period"):
-        FilterParams(control_period=0.0).validate()
+        FilterParams.paper(control_period=0.0).validate()
     with pytest.raises(InvalidParameter, match="torque_rate_limit.*>= 0 \\[Nm/s\\]"):
-        FilterParams(torque_rate_limit=-1.0).validate()
+        FilterParams.paper(torque_rate_limit=-1.0).validate()
 
 
 def test_the_applied_torque_estimate_is_what_the_rate_limited_robot_applies():
@@ -160,10 +160,10 @@ def test_the_box_asked_twice_a_step_is_computed_once_and_never_stale():
 def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
     """The sweep's one case over K_max + 3 %: the ideal plant, a true setpoint step, K_max
     0.3 J, gamma 50; the FCI's rate limit delays the braking torque (8 % over). With
-    torque_rate_limit = the robot's, the braking starts early enough (README)."""
+    torque_rate_limit = the robot's, the braking starts early enough (docs/method.md)."""
     base = dict(gamma=50.0, k_max=0.3, velocity_rate_limit=NO_LIMITER, hold_condition=True)
-    assert step_peak("ideal", 0, FilterParams(**base), alpha=1.0, steps=3500) > 0.3 * 1.05
-    modelled = FilterParams(**base, torque_rate_limit=1000.0)
+    assert step_peak("ideal", 0, FilterParams.paper(**base), alpha=1.0, steps=3500) > 0.3 * 1.05
+    modelled = FilterParams.paper(**base, torque_rate_limit=1000.0)
     assert step_peak("ideal", 0, modelled, alpha=1.0, steps=3500) <= 0.3 * 1.001
 
 
@@ -171,8 +171,9 @@ def test_the_rate_limit_condition_costs_no_speed_where_nothing_needs_it():
     """Ideal plant, the default setpoint filter, K_max 1 J, gamma 10: the reserve never
     binds, the peak is the plain hold condition's (a reserve per joint held it at 0.76 J)."""
     base = dict(gamma=10.0, k_max=1.0, velocity_rate_limit=NO_LIMITER, hold_condition=True)
-    plain = step_peak("ideal", 0, FilterParams(**base), steps=1500)
-    limited = step_peak("ideal", 0, FilterParams(**base, torque_rate_limit=1000.0), steps=1500)
+    plain = step_peak("ideal", 0, FilterParams.paper(**base), steps=1500)
+    limited = step_peak("ideal", 0, FilterParams.paper(**base, torque_rate_limit=1000.0),
+                        steps=1500)
     assert plain > 0.99
     assert limited == pytest.approx(plain, rel=1e-3)
 
@@ -183,8 +184,9 @@ def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_mode
     answer left it, and never non-finite."""
     rng = np.random.default_rng(8)
     limits = np.asarray(FilterParams().torque_limits)
-    params = FilterParams(gamma=50.0, k_max=0.2, hold_condition=True, torque_rate_limit=1000.0,
-                          velocity_rate_limit=NO_LIMITER)
+    params = FilterParams.paper(gamma=50.0, k_max=0.2, hold_condition=True,
+                                torque_rate_limit=1000.0,
+                                velocity_rate_limit=NO_LIMITER)
     boxed = 0
     for _ in range(100):
         q, dq = random_state(rng)
@@ -203,7 +205,7 @@ def test_the_projection_onto_a_quadric_meets_the_optimality_conditions():
     """project_onto_quadric on random convex quadrics: on the boundary, and the correction
     x - x_nom points against the constraint's gradient (KKT, lambda >= 0), which for a
     convex problem is the minimiser."""
-    from kecbf_ros.core.sampled import project_onto_quadric
+    from kecbf_ros.core.qp import project_onto_quadric
 
     rng = np.random.default_rng(11)
     checked = 0
@@ -219,8 +221,8 @@ def test_the_projection_onto_a_quadric_meets_the_optimality_conditions():
         if g0 <= 0.0:
             continue
         eigenvalues, V = np.linalg.eigh(P)
-        x, status = project_onto_quadric(x_nom, eigenvalues, V, c, offset, g0)
-        assert status == "active"  # P > 0 and offset > 0: x = argmin q meets it
+        x, met = project_onto_quadric(x_nom, eigenvalues, V, c, offset, g0)
+        assert met  # P > 0 and offset > 0: x = argmin q meets it
         assert abs(q(x)) <= 1e-8 * max(1.0, g0)
         correction, gradient = x - x_nom, P @ x + c
         cosine = float(correction @ gradient) / (np.linalg.norm(correction)
@@ -235,12 +237,14 @@ def test_the_rate_limit_conditions_closed_form_is_never_further_than_osqps(arm_m
     in closed form replaces OSQP: each answer meets the condition in the rate box and is no
     further from the nominal than OSQP's answer to the same problem (OSQP works on tangent
     planes, to a tolerance)."""
-    import kecbf_ros.core.energy_filter as ef
+    import kecbf_ros.core.rate_limit as rl
+    from kecbf_ros.core.qp import QpSolver
+    from kecbf_ros.core.stacking import solve_on_tangent_planes
 
-    params = FilterParams(k_max=1.0, hold_condition=True, torque_rate_limit=1000.0,
-                          velocity_rate_limit=NO_LIMITER)
+    params = FilterParams.paper(k_max=1.0, hold_condition=True, torque_rate_limit=1000.0,
+                                velocity_rate_limit=NO_LIMITER)
     core = EnergyFilter(arm_model, params)
-    compared, original = [], ef.EnergyFilter._rate_closed_form
+    compared, original = [], rl._rate_closed_form
 
     def both(*args):
         answer = original(*args)
@@ -249,29 +253,25 @@ def test_the_rate_limit_conditions_closed_form_is_never_further_than_osqps(arm_m
         return answer
 
     def osqp_answer(args):
-        """OSQP's answer to the same problem: what _rate_limited asks stacked_qp."""
-        u_nom, G, G_rate, A, c, shift, dq, hold, ramp, period, _, lower, upper = args
-
-        def grad_rate(v):
-            return hold * (A @ (v + shift)) + c + dq * (max(0.0, float(dq @ v)) /
-                                                        (ramp * period))
+        """OSQP's answer to the same problem: what solve_rate_limited asks the tangent
+        planes."""
+        rc, u_nom, lower, upper = args
         start = np.clip(u_nom, lower, upper)
-        u, _ = EnergyFilter(arm_model, params).stacked_qp(
-            [], G_rate, grad_rate, u_nom, start, upper, dq, lower, closed_form=False)
-        return u
+        return solve_on_tangent_planes([], rc, u_nom, start, upper, rc.dq, QpSolver(7),
+                                       lower, closed_form=False).torque
 
-    ef.EnergyFilter._rate_closed_form = staticmethod(both)
+    rl._rate_closed_form = both
     try:
         for k in range(1500):
             q = np.array(PANDA_HOME) + 0.1 * np.sin(k * 1e-3)
             dq = np.full(7, 0.5) * np.cos(k * 1e-3)
             core.step(q, dq, 5.0 * dq, k * 1e-3)
     finally:
-        ef.EnergyFilter._rate_closed_form = staticmethod(original)
+        rl._rate_closed_form = original
     assert len(compared) > 100
     for answer, args in compared[::10]:
-        u_nom, G_rate, lower, upper = args[0], args[2], args[11], args[12]
-        assert G_rate(answer) <= 1e-6
+        rc, u_nom, lower, upper = args
+        assert rc.value(answer) <= 1e-6
         assert np.all(answer <= upper + 1e-6) and np.all(answer >= lower - 1e-6)
         other = osqp_answer(args)
         if other is not None:
@@ -313,23 +313,24 @@ def step_peak(plant: str, delay_steps: int, params: FilterParams, alpha=0.005, s
 def test_a_compensated_delay_keeps_k_max_on_the_ideal_plant(delay_steps):
     """Without compensation 1 ms of delay already breaks the limit on the rotor-free arm;
     with command_delay = the delay the predictor keeps it, with the rate-limit condition
-    (the node's default) too (README has the table)."""
+    (the node's default) too (docs/method.md has the table)."""
     base = dict(gamma=10.0, k_max=1.0, velocity_rate_limit=NO_LIMITER)
-    compensated = FilterParams(**base, command_delay=delay_steps * 1e-3, hold_condition=True)
+    compensated = FilterParams.paper(**base, command_delay=delay_steps * 1e-3, hold_condition=True)
     assert step_peak("ideal", delay_steps, compensated) <= 1.05
     defaults, powers = compensated.with_changes(torque_rate_limit=1000.0), []
     assert step_peak("ideal", delay_steps, defaults, safety_powers=powers) <= 1.05
     assert max(powers) <= 1e-9  # it only brakes
     if delay_steps == 2:
-        assert step_peak("ideal", delay_steps, FilterParams(**base)) > 1.5
+        assert step_peak("ideal", delay_steps, FilterParams.paper(**base)) > 1.5
 
 
 def test_the_hold_condition_holds_where_the_papers_overshoots():
     """Ideal plant, a true setpoint step, K_max 0.3 J, gamma 5: the continuous-time
     condition overshoots by more than 10 %, the hold-interval one stays within 3 %."""
     base = dict(gamma=5.0, k_max=0.3, velocity_rate_limit=NO_LIMITER)
-    assert step_peak("ideal", 0, FilterParams(**base), alpha=1.0) > 0.33
-    assert step_peak("ideal", 0, FilterParams(**base, hold_condition=True), alpha=1.0) <= 0.309
+    assert step_peak("ideal", 0, FilterParams.paper(**base), alpha=1.0) > 0.33
+    held = FilterParams.paper(**base, hold_condition=True)
+    assert step_peak("ideal", 0, held, alpha=1.0) <= 0.309
 
 
 @pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning",
@@ -337,8 +338,8 @@ def test_the_hold_condition_holds_where_the_papers_overshoots():
 def test_an_absurd_state_gives_a_finite_zero_torque_not_an_exception(arm_model):
     """Finite but absurd velocities overflow the Coriolis terms and the prediction (a
     non-finite D(q) at the predicted state): zero torque, flagged, never an exception."""
-    for params in (FilterParams(hold_condition=True),
-                   FilterParams(hold_condition=True, command_delay=0.002)):
+    for params in (FilterParams.paper(hold_condition=True),
+                   FilterParams.paper(hold_condition=True, command_delay=0.002)):
         core = EnergyFilter(arm_model, params)
         result = core.step(np.array(PANDA_HOME), np.full(7, 1e200), np.ones(7), 0.0)
         assert np.all(np.isfinite(result.torque))

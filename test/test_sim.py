@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from kecbf_ros.errors import InvalidInput, InvalidParameter
+from sim_bridge.command_path import CommandWatchdog
 from sim_bridge.disturbances import PowerInjection, PushProfile, StringHold
-from sim_bridge.panda_sim import PLANTS, CommandWatchdog, PandaSim, SimConfig
+from sim_bridge.panda_sim import PandaSim, SimConfig
+from sim_bridge.plants import PLANTS
 
 DATA = Path(__file__).parent / "data"
 
@@ -247,7 +249,7 @@ def test_bad_plant_settings_are_refused_with_the_rule(field, value, rule):
 
 
 def test_command_delay_applies_each_command_d_steps_later():
-    from sim_bridge.sim_node import CommandDelay
+    from sim_bridge.command_path import CommandDelay
 
     delay = CommandDelay(2)
     applied = [delay.apply(k, np.full(7, float(k))) for k in range(6)]

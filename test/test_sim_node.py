@@ -10,7 +10,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from kecbf_ros.contract import PANDA_JOINTS
-from kecbf_ros.ros.messages import CONTROL_QOS, joint_state
+from kecbf_ros.ros.messages import joint_state
+from kecbf_ros.ros.qos import CONTROL_QOS
 from kecbf_ros.ros.spinning import make_executor
 from sim_bridge.sim_node import FrankaSimNode
 

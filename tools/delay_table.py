@@ -1,4 +1,4 @@
-"""The README's delay table: peak links' energy [J] of the step scenario (gamma 10, K_max
+"""docs/method.md's delay table: peak links' energy [J] of the step scenario (gamma 10, K_max
 1 J, 2.5 s) in a closed loop without ROS (test_sampled.step_peak), the command answering
 the state of step k applied from step k + d, for d = 0, 1, 2, 5 ms on both plants: the
 paper's filter, then the hold condition with ``command_delay`` 0, d/2, d, 2d, d + 2 ms.
@@ -25,10 +25,10 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for plant in ("ideal", "panda"):
         for d in (0, 1, 2, 5):
-            cells = [step_peak(plant, d, FilterParams(**base))]
+            cells = [step_peak(plant, d, FilterParams.paper(**base))]
             settings = (0.0, d / 2, d, 2 * d, d + 2) if d else (0.0, None, 0.0, None, 2.0)
             for ms in settings:
-                cells.append(None if ms is None else step_peak(plant, d, FilterParams(
+                cells.append(None if ms is None else step_peak(plant, d, FilterParams.paper(
                     **base, hold_condition=True, command_delay=ms * 1e-3,
                     torque_rate_limit=rate)))
             text = " | ".join("" if c is None else f"{c:.3f}" for c in cells)

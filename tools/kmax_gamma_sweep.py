@@ -1,4 +1,4 @@
-"""The README's K_max x gamma sweep: the step scenario's peak links' energy / K_max in a
+"""docs/method.md's K_max x gamma sweep: the step scenario's peak links' energy / K_max in a
 closed loop without ROS (sim core + impedance law + filter core, test_sampled.step_peak),
 K_max in {0.3, 0.5, 1, 2} J x gamma in {5, 10, 25, 50}, 3.5 s each.
 
@@ -24,7 +24,7 @@ def main() -> None:
     ratios = []
     for k_max in (0.3, 0.5, 1.0, 2.0):
         for gamma in (5.0, 10.0, 25.0, 50.0):
-            params = FilterParams(gamma=gamma, k_max=k_max, velocity_rate_limit=NO_LIMITER,
+            params = FilterParams.paper(gamma=gamma, k_max=k_max, velocity_rate_limit=NO_LIMITER,
                                   hold_condition=True, torque_rate_limit=rate)
             ratio = step_peak(plant, 0, params, alpha=alpha, steps=3500) / k_max
             ratios.append((ratio, k_max, gamma))

@@ -1,4 +1,4 @@
-"""The README's micro figures of a 1 kHz publication and of D(q): fill + publish of a
+"""docs/benchmarks.md's micro figures of a 1 kHz publication and of D(q): fill + publish of a
 7-joint JointState by a thread just woken from 1 ms of sleep, as a message object
 (``JointStateWriter``) and as CDR bytes (``SerializedJointStateWriter``), alternating, with
 a subscriber in another process so that DDS delivers each; and ``ArmModel.mass_matrix``
@@ -28,21 +28,18 @@ import pinocchio as pin  # noqa: E402
 import rclpy  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 
-from kecbf_ros.bringup.run import stop_processes  # noqa: E402
+from kecbf_ros.bringup.processes import stop_processes  # noqa: E402
 from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS  # noqa: E402
 from kecbf_ros.core.robot_model import ArmModel  # noqa: E402
-from kecbf_ros.ros.messages import (  # noqa: E402
-    CONTROL_QOS,
-    JointStateWriter,
-    SerializedJointStateWriter,
-    ns_to_stamp,
-)
+from kecbf_ros.ros.cdr import SerializedJointStateWriter  # noqa: E402
+from kecbf_ros.ros.messages import JointStateWriter, ns_to_stamp  # noqa: E402
+from kecbf_ros.ros.qos import CONTROL_QOS  # noqa: E402
 
 SUBSCRIBER = """
 import rclpy, sys
 from sensor_msgs.msg import JointState
 from kecbf_ros.environment import set_defaults
-from kecbf_ros.ros.messages import CONTROL_QOS
+from kecbf_ros.ros.qos import CONTROL_QOS
 set_defaults()
 rclpy.init()
 node = rclpy.create_node("publish_cost_subscriber")

@@ -1,4 +1,4 @@
-"""The README's figure of what receiving a 1 kHz JointState costs a node: a process that
+"""docs/benchmarks.md's figure of what receiving a 1 kHz JointState costs a node: a process that
 receives one 7-joint JointState a millisecond (published by another process) and reads q
 and dq from it in our joint order, as the nodes did (an rclpy message, ``JointOrder``) and
 as they do (its CDR bytes, ``JointStateReader``). The figure is the receiving process's
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("ROS_DOMAIN_ID", "232")
 
-from kecbf_ros.bringup.run import stop_processes  # noqa: E402
+from kecbf_ros.bringup.processes import stop_processes  # noqa: E402
 from kecbf_ros.environment import set_defaults  # noqa: E402
 
 set_defaults()
@@ -39,7 +39,8 @@ def publish(count: int) -> None:
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS
-    from kecbf_ros.ros.messages import CONTROL_QOS, SerializedJointStateWriter
+    from kecbf_ros.ros.cdr import SerializedJointStateWriter
+    from kecbf_ros.ros.qos import CONTROL_QOS
 
     rclpy.init()
     node = rclpy.create_node("receive_cost_publisher")
@@ -64,7 +65,9 @@ def receive(kind: str, count: int) -> float:
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.contract import PANDA_JOINTS
-    from kecbf_ros.ros.messages import CONTROL_INPUT_QOS, JointOrder, JointStateReader
+    from kecbf_ros.ros.cdr import JointStateReader
+    from kecbf_ros.ros.joint_order import JointOrder
+    from kecbf_ros.ros.qos import CONTROL_INPUT_QOS
     from kecbf_ros.ros.spinning import shut_down
 
     rclpy.init()

@@ -1,4 +1,4 @@
-"""The README's figure of what one 1 kHz step of the math costs: the filter core with the
+"""docs/benchmarks.md's figure of what one 1 kHz step of the math costs: the filter core with the
 node's default parameters (``prepare`` when the state comes, ``step`` with its nominal),
 each of the two alone (in the loop ``prepare`` runs while the controller computes, ``step``
 once the nominal comes), the controller's torque and the sim's step with what the sim node
@@ -51,7 +51,7 @@ def closed_loop(steps: int):
 def default_params():
     """The filter node's default parameters as the core's FilterParams, K_max 1 J."""
     from kecbf_ros.core.energy_filter import FilterParams
-    from kecbf_ros.ros.filter_node import PARAMETERS
+    from kecbf_ros.core.params import FILTER_PARAMETERS as PARAMETERS
 
     values = {p.name: p.default for p in PARAMETERS}
     values.update(k_max=1.0)

@@ -33,7 +33,9 @@ from kecbf_ros.bags.bagfile import (
     offered_qos_yaml,
 )
 from kecbf_ros.contract import CLOCK, DIAGNOSTICS
-from kecbf_ros.ros.messages import CONTROL_QOS, inbox_node, ns_to_stamp, take_all
+from kecbf_ros.ros.inbox import inbox_node, take_all
+from kecbf_ros.ros.messages import ns_to_stamp
+from kecbf_ros.ros.qos import CONTROL_QOS
 
 # Reliable like the stack's publishers (CONTROL_QOS), with a deep queue: a poll period's
 # messages, and a burst, wait in it rather than being dropped.

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from kecbf_ros.bringup.run import SCENARIOS, RunOptions, run_scenario
+from kecbf_ros.bringup.options import RunOptions
+from kecbf_ros.bringup.run import run_scenario
+from kecbf_ros.bringup.scenarios import SCENARIOS
 from kecbf_ros.offline.analysis import ENERGY_TOLERANCE, load_run
 from kecbf_ros.offline.plots import plt
 
@@ -85,13 +87,14 @@ def _finish(fig, axes, title: str, path: Path) -> None:
 
 def experiment_1(out: Path, cfg: dict, compose: bool) -> list[dict]:
     """Step response: 40 cm setpoint step in y, K_max 1 J."""
-    from kecbf_ros.offline.plots import ee_positions, plot_torques
+    from kecbf_ros.core.robot_model import ArmModel
+    from kecbf_ros.offline.plots import plot_torques
 
     runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], compose)
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     for s in runs:
         run = load_run(s["bag"])
-        axes[0].plot(run.joint_t, ee_positions(run.q)[:, 1], label=_label(s))
+        axes[0].plot(run.joint_t, ArmModel().ee_positions(run.q)[:, 1], label=_label(s))
     axes[0].set_ylabel("end-effector y [m]")
     _plot_energy_and_safety_power(axes[1], axes[2], runs, SCENARIOS["step"].k_max)
     _finish(fig, axes, "Experiment 1: step response (K_max = 1 J)",

@@ -40,15 +40,13 @@ relative degree one in u, as the paper's does. At v = 0 (or receding from the
 person) E = 0 < E_max and the row is void. J' and C come from Pinocchio, not from finite
 differences. One row alone has the closed form ``u = u_nom - r max(0, r^T u_nom - b) /
 |r|^2``; several rows stack with the total-energy row (its tangent plane) and the torque
-box: in closed form where the box does not bind (``project_onto_rows``: the KKT point of
+box (stacking.py): in closed form where the box does not bind (the KKT point of
 one active set, exact), else in OSQP.
 """
 
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import cache
-from itertools import combinations
 
 import numpy as np
 
@@ -252,81 +250,6 @@ def project_onto_row(u_nom: np.ndarray, row: ContactRow) -> np.ndarray:
     if not row.live or excess <= 0.0 or norm_sq == 0.0:
         return u_nom.copy()
     return u_nom - row.r * (excess / norm_sq)
-
-
-def _solve_small(g: list[list[float]], rhs: list[float]) -> list[float] | None:
-    """x with g x = rhs for a symmetric positive semi-definite g of size 1-3 (a Gram
-    matrix), by Cramer's rule in Python floats; None when g is singular (dependent rows)."""
-    k = len(rhs)
-    if k == 1:
-        return [rhs[0] / g[0][0]] if g[0][0] > 0.0 else None
-    if k == 2:
-        (a, b), (c, d) = g
-        det = a * d - b * c
-        if det <= 1e-12 * a * d:
-            return None
-        return [(d * rhs[0] - b * rhs[1]) / det, (a * rhs[1] - c * rhs[0]) / det]
-    (a, b, c), (d, e, f), (h, i, j) = g
-    co = (e * j - f * i, f * h - d * j, d * i - e * h)  # cofactors of the first row
-    det = a * co[0] + b * co[1] + c * co[2]
-    if det <= 1e-12 * a * e * j:
-        return None
-    x, y, z = rhs
-    return [(x * co[0] + b * (f * z - y * j) + c * (y * i - e * z)) / det,
-            (a * (y * j - f * z) + x * co[1] + c * (d * z - y * h)) / det,
-            (a * (e * z - y * i) + b * (y * h - d * z) + x * co[2]) / det]
-
-
-@cache
-def _active_sets(m: int, violated: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
-    """The order project_onto_rows tries: the violated rows, their subsets (largest
-    first), then every other set of the m rows."""
-    inside = [s for size in range(len(violated), 0, -1) for s in combinations(violated, size)]
-    outside = [s for size in range(1, m + 1) for s in combinations(range(m), size)
-               if not set(s) <= set(violated)]
-    return tuple(inside + outside)
-
-
-def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
-                      tolerance: float = 1e-9) -> np.ndarray | None:
-    """The least-norm change of u_nom [Nm] that meets every row ``R u <= b`` (R (m, n),
-    b (m,), m of 1-3: the total condition's tangent and the contact rows), exactly, without
-    a torque box: ``u = u_nom - R_S^T lam`` for the active set S whose multipliers
-    ``lam = (R_S R_S^T)^-1 (R_S u_nom - b_S)`` are >= 0 and whose u meets the other rows.
-    Those are the KKT conditions of a strictly convex problem, so that u is its one
-    minimiser (with dependent rows, some independent active set has it too: every set is
-    tried, the rows u_nom violates and their subsets first). All from the m x m Gram
-    matrix, in Python floats; None when no set qualifies (rows that contradict each
-    other). ``tolerance`` [W], relative to 1 + |b|, on the other rows."""
-    m = len(b)
-    if not 1 <= m <= 3:
-        raise ValueError(f"project_onto_rows takes 1-3 rows; got {m}")
-    gram = (R @ R.T).tolist()
-    excess = (R @ u_nom - b).tolist()
-    slack = [tolerance * (1.0 + abs(x)) for x in b.tolist()]
-    violated = tuple(i for i in range(m) if excess[i] > 0.0)
-    if not violated:
-        return u_nom.copy()
-    for active in _active_sets(m, violated):
-        lam = _solve_small([[gram[i][k] for k in active] for i in active],
-                           [excess[i] for i in active])
-        if lam is None or min(lam) < 0.0:
-            continue
-        meets = True
-        for i in range(m):
-            if i not in active:
-                rest = excess[i]
-                for k, x in zip(active, lam, strict=True):
-                    rest -= gram[i][k] * x
-                if rest > slack[i]:
-                    meets = False
-                    break
-        if meets:
-            multipliers = [0.0] * m
-            for k, x in zip(active, lam, strict=True):
-                multipliers[k] = x
-            return u_nom - np.array(multipliers) @ R
-    return None
 
 
 def energy_ratio(energy: float, limit: float) -> float:

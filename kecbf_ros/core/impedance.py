@@ -126,3 +126,49 @@ class CartesianImpedance:
         except np.linalg.LinAlgError:
             tau_null = tau_ns - J.T @ (np.linalg.pinv(J.T) @ tau_ns)
         return tau_task + tau_null
+
+
+class ImpedanceLoop:
+    """The controller's work per joint state, without rclpy: the equilibrium starts at the
+    robot's pose and follows the target (the newest pose set, else the home pose plus the
+    square wave) through the setpoint filter; time is counted from the first state's stamp
+    (a robot's stamps may be sim time or its wall clock). ``enabled`` False: zero torque."""
+
+    def __init__(self, controller: CartesianImpedance, wave: SquareWave,
+                 setpoint_filter: SetpointFilter):
+        self.controller, self.wave, self.setpoint_filter = controller, wave, setpoint_filter
+        self.enabled = True
+        self.pose: tuple[np.ndarray, np.ndarray] | None = None  # (position [m], rotation)
+        self._t0: float | None = None  # stamp of the first state [s]
+        self.newest: float | None = None  # stamp of the newest state answered [s]
+
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where the equilibrium is heading at ``t`` [s]: the newest pose, else the wave."""
+        if self.pose is not None:
+            return self.pose
+        c = self.controller
+        return c.home_position + self.wave.offset(t), c.home_rotation
+
+    def accepts(self, stamp: float) -> bool:
+        """False for a state not newer than the newest answered (a duplicate, or one out of
+        order): nothing is computed from it."""
+        return self.newest is None or stamp > self.newest
+
+    def torque(self, stamp: float, q: np.ndarray, dq: np.ndarray) -> tuple[np.ndarray, bool]:
+        """(u_nom [Nm], finite) for the state at ``stamp`` [s] (the caller asked
+        ``accepts``): zero torque rather than a non-finite one (an absurd state)."""
+        self.newest = stamp
+        if self._t0 is None:
+            self._t0 = stamp
+        t = stamp - self._t0
+        if not self.setpoint_filter.started:  # the equilibrium starts where the robot is
+            self.setpoint_filter.reset(t, *self.controller.model.ee_pose(q))
+        position, rotation = self.setpoint_filter.update(t, *self.target(t))
+        dof = self.controller.model.dof
+        if not self.enabled:
+            return np.zeros(dof), True
+        with np.errstate(all="ignore"):
+            u = self.controller.torque(q, dq, position, rotation)
+        if not np.all(np.isfinite(u)):
+            return np.zeros(dof), False
+        return u, True

@@ -1,8 +1,8 @@
 """np.linalg.eigh and np.linalg.solve for the 1 kHz path, the same numbers to the last bit.
 
 The public calls check their inputs and set up an error state around one LAPACK call; on
-the 6 x 6 and 7 x 7 float64 matrices of every step that wrapper costs 2.6-4 x LAPACK's own
-work (measured here: eigh 26 vs 7 us, solve 15 vs 3.7 us). These call the kernels behind
+the 6 x 6 and 7 x 7 float64 matrices of every step that wrapper costs several times
+LAPACK's own work. These call the kernels behind
 them, numpy's ``_umath_linalg`` gufuncs (numpy is pinned, constraints.txt; test_linalg
 checks both against the public calls), and hand anything that does not come out finite to
 the public call: its answer and its LinAlgError are then the caller's, as before. (A

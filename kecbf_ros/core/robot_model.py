@@ -90,8 +90,7 @@ class ArmModel:
         """D(q), symmetric, shape (n, n) [kg m^2]."""
         qm = self._to_model(q)
         M = pin.crba(self.model, self.data, qm)  # the upper triangle
-        # the lower from the upper by precomputed indices (np.triu twice: 12 -> 3 us in all,
-        # tools/publish_cost.py)
+        # the lower from the upper by precomputed indices (a quarter of np.triu's time)
         M = M[self._mass_rows, self._mass_cols]
         return M
 
@@ -133,6 +132,10 @@ class ArmModel:
         pin.framesForwardKinematics(self.model, self.data, self._to_model(q))
         placement = self.data.oMf[self._ee_id]
         return placement.translation.copy(), placement.rotation.copy()
+
+    def ee_positions(self, q: np.ndarray) -> np.ndarray:
+        """End-effector positions [m], shape (N, 3), of joint angles [rad], shape (N, n)."""
+        return np.array([self.ee_pose(row)[0] for row in q]) if len(q) else np.zeros((0, 3))
 
     def forward_dynamics(
         self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, gravity: bool = True

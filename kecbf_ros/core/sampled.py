@@ -37,13 +37,15 @@ delayed brake along the stale velocity pushes the wrong way once a light joint r
 within the delay (measured: worse than no compensation at all).
 """
 
-import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from kecbf_ros.core.linalg import eigh
+from kecbf_ros.core.qp import project_onto_quadric
+from kecbf_ros.core.result import FilterStatus
 
 
 @dataclass(frozen=True)
@@ -78,15 +80,15 @@ def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
 
 @dataclass(frozen=True)
 class SampledSolution:
-    """torque [Nm]; status 'inactive', 'active', 'infeasible' (no torque meets the
-    condition: the one that makes G smallest) or 'zero_velocity' (continuous-time at
-    dq = 0: no torque adds energy, the nominal passes); condition G at the returned torque
-    and condition_nominal at the nominal [W] (<= 0 when it holds); hold_energy: dt/2 w^T
-    D^-1 w at the returned torque [W]; safety_power: G(w) - G(w_nom) [W], the energy per
-    second the correction removes over the hold (dq^T (u - u_nom) when hold = 0)."""
+    """torque [Nm]; status INACTIVE, ACTIVE, INFEASIBLE (no torque meets the condition:
+    the one that makes G smallest) or ZERO_VELOCITY (continuous-time at dq = 0: no torque
+    adds energy, the nominal passes); condition G at the returned torque and
+    condition_nominal at the nominal [W] (<= 0 when it holds); hold_energy: dt/2 w^T D^-1 w
+    at the returned torque [W]; safety_power: G(w) - G(w_nom) [W], the energy per second
+    the correction removes over the hold (dq^T (u - u_nom) when hold = 0)."""
 
     torque: np.ndarray
-    status: str
+    status: FilterStatus
     condition: float
     condition_nominal: float
     hold_energy: float
@@ -104,94 +106,83 @@ def torque_shift(u_nom: np.ndarray, tau_ext: np.ndarray | None,
     return shift
 
 
-def condition(state: SampledState, gamma: float, k_max: float, hold: float):
-    """(G, A, c, offset): G(w) = hold/2 w^T A w + c^T w - offset [W], A = D^-1."""
+class HoldCondition(NamedTuple):
+    """The condition on the joint torque w = u + tau_ext - g [Nm] at a state (module
+    docstring): ``G(w) = hold/2 w^T A w + c^T w - offset <= 0`` [W] with A = D^-1,
+    c = dq - hold/2 D^-1 C dq and offset = gamma (K_max - K); hold [s] the control period,
+    0 = the paper's continuous-time condition."""
+
+    A: np.ndarray
+    c: np.ndarray
+    offset: float
+    hold: float
+
+    def __call__(self, w: np.ndarray) -> float:
+        return 0.5 * self.hold * float(w @ self.A @ w) + float(self.c @ w) - self.offset
+
+    def gradient(self, w: np.ndarray) -> np.ndarray:
+        return self.hold * (self.A @ w) + self.c
+
+    def hold_energy(self, w: np.ndarray) -> float:
+        """What one held torque adds within a period beyond first order, per second [W]."""
+        return 0.5 * self.hold * float(w @ self.A @ w)
+
+
+class ShiftedCondition(NamedTuple):
+    """The hold condition on the command u [Nm]: ``value(u) = G(u + shift)`` with
+    ``shift = tau_ext - g`` [Nm] (``torque_shift``)."""
+
+    hold: HoldCondition
+    shift: np.ndarray
+
+    def value(self, u: np.ndarray) -> float:
+        return self.hold(u + self.shift)
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        return self.hold.gradient(u + self.shift)
+
+    def hold_energy(self, u: np.ndarray) -> float:
+        return self.hold.hold_energy(u + self.shift)
+
+
+def condition(state: SampledState, gamma: float, k_max: float, hold: float) -> HoldCondition:
+    """The condition at ``state``: gamma [1/s], k_max [J], hold [s]."""
     A = state.inverse_mass
     c = state.dq - 0.5 * hold * (A @ state.coriolis) if hold > 0 else state.dq
-    offset = gamma * (k_max - state.kinetic_energy)
-
-    def G(w):
-        return 0.5 * hold * float(w @ A @ w) + float(c @ w) - offset
-
-    return G, A, c, offset
+    return HoldCondition(A, c, gamma * (k_max - state.kinetic_energy), hold)
 
 
 def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: float,
                   hold: float, tau_ext: np.ndarray | None = None,
-                  gravity: np.ndarray | None = None, terms=None,
+                  gravity: np.ndarray | None = None, terms: HoldCondition | None = None,
                   shift: np.ndarray | None = None) -> SampledSolution:
     """min ||u - u_nom||^2 s.t. G(u + tau_ext - g) <= 0 at ``state``; ``hold`` [s] the
     control period (0 = the continuous-time condition: the paper's closed form there);
     gamma [1/s]; k_max [J]; tau_ext, gravity [Nm] (None = 0).
 
     G is convex (D^-1 is positive definite), so the minimiser is the projection of w_nom
-    onto {G <= 0}: ``w(lam) = (I + lam dt D^-1)^-1 (w_nom - lam c)`` with the multiplier
-    ``lam >= 0`` the root of the decreasing ``G(w(lam))``, found by a safeguarded Newton
-    iteration in the eigenbasis of D^-1 (a handful of steps). ``terms`` (``condition``'s)
-    and ``shift`` (``torque_shift``'s) when the caller has them already."""
+    onto {G <= 0} (``project_onto_quadric``). ``terms`` (``condition``'s) and ``shift``
+    (``torque_shift``'s) when the caller has them already."""
     shift = torque_shift(u_nom, tau_ext, gravity) if shift is None else shift
-    G, A, c, offset = condition(state, gamma, k_max, hold) if terms is None else terms
+    G = condition(state, gamma, k_max, hold) if terms is None else terms
 
     def result(w, status):
         g = G(w)
-        return SampledSolution(w - shift, status, g, g0, 0.5 * hold * float(w @ A @ w),
-                               g - g0 if status != "inactive" else 0.0)
+        return SampledSolution(w - shift, status, g, g0, G.hold_energy(w),
+                               g - g0 if status != FilterStatus.INACTIVE else 0.0)
 
     w_nom = u_nom + shift
     g0 = G(w_nom)
     if g0 <= 0.0:
-        return result(w_nom, "inactive")
+        return result(w_nom, FilterStatus.INACTIVE)
     if hold <= 0.0:  # linear: the paper's closed form along c
-        cc = float(c @ c)
+        cc = float(G.c @ G.c)
         if cc < 1e-18:
-            return result(w_nom, "zero_velocity")
-        return result(w_nom - (g0 / cc) * c, "active")
-    w, status = project_onto_quadric(w_nom, hold * state.inverse_eigenvalues,
-                                     state.eigenvectors, c, offset, g0)
-    return result(w, status)
-
-
-def project_onto_quadric(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.ndarray,
-                         offset: float, g0: float) -> tuple[np.ndarray, str]:
-    """argmin ||x - x_nom||^2 s.t. q(x) = 1/2 x^T P x + c^T x - offset <= 0, P = V diag(p) V^T
-    positive definite, given q(x_nom) = g0 > 0: (x, 'active'), or (argmin q, 'infeasible')
-    when even that violates it.
-
-    The minimiser is ``x(lam) = (I + lam P)^-1 (x_nom - lam c)`` with the multiplier
-    ``lam >= 0`` the root of the decreasing, convex ``q(x(lam))``, found by a safeguarded
-    Newton iteration in the eigenbasis of P (a handful of steps)."""
-    n_t, c_t = V.T @ x_nom, V.T @ c
-    if -0.5 * float(c_t @ (c_t / p)) - offset > 0.0:  # even argmin q violates it
-        return V @ (-c_t / p), "infeasible"
-    # Newton from lam = 0, where q > 0: on a convex decreasing q(x(lam)) each step lands at
-    # or before the root, so it converges from one side; a bracket guards the rest
-    tol = 1e-9 * max(1.0, abs(g0))
-    lo, hi, lam = 0.0, math.inf, 0.0
-    kc = c_t + p * n_t
-    # in Python floats: a handful of steps over n numbers, where numpy's per-call overhead
-    # (about 14 calls a step) cost 4x the arithmetic
-    terms = list(zip(p.tolist(), n_t.tolist(), c_t.tolist(), kc.tolist(), strict=True))
-    for _ in range(60):
-        g, slope, w = -offset, 0.0, []
-        for p_i, n_i, c_i, kc_i in terms:
-            d_i = 1.0 + lam * p_i
-            w_i = (n_i - lam * c_i) / d_i
-            g += 0.5 * p_i * w_i * w_i + c_i * w_i
-            slope -= (p_i * w_i + c_i) * kc_i / (d_i * d_i)
-            w.append(w_i)
-        if abs(g) <= tol:  # on the boundary, to rounding
-            return V @ np.array(w), "active"
-        if g > 0.0:
-            lo = lam
-        else:
-            hi = lam
-        step = lam - g / slope if slope < 0.0 else math.inf
-        if not lo < step < hi:
-            step = 0.5 * (lo + hi) if math.isfinite(hi) else max(2.0 * lo, 1.0)
-        lam = step
-    if not math.isfinite(hi):  # no feasible multiplier seen: argmin q
-        return V @ (-c_t / p), "infeasible"
-    return V @ ((n_t - hi * c_t) / (1.0 + hi * p)), "active"  # the feasible end
+            return result(w_nom, FilterStatus.ZERO_VELOCITY)
+        return result(w_nom - (g0 / cc) * G.c, FilterStatus.ACTIVE)
+    w, met = project_onto_quadric(w_nom, hold * state.inverse_eigenvalues,
+                                  state.eigenvectors, G.c, G.offset, g0)
+    return result(w, FilterStatus.ACTIVE if met else FilterStatus.INFEASIBLE)
 
 
 class CommandHistory:

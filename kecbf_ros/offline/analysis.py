@@ -205,12 +205,12 @@ def travel_time(run: RunData, axis: int, start: float, distance: float,
     """Time [s] from ``start`` [s] until the end effector has moved ``fraction`` of
     ``distance`` [m] along base ``axis`` (0 x, 1 y, 2 z) from where it was at ``start``;
     NaN if it never does."""
-    from kecbf_ros.offline.plots import ee_positions
+    from kecbf_ros.core.robot_model import ArmModel
 
     after = run.joint_t >= start
     if not np.any(after):
         return float("nan")
-    position = ee_positions(run.q[after])[:, axis]
+    position = ArmModel().ee_positions(run.q[after])[:, axis]
     moved = (position - position[0]) * np.sign(distance)
     reached = np.flatnonzero(moved >= fraction * abs(distance))
     return float(run.joint_t[after][reached[0]] - start) if len(reached) else float("nan")

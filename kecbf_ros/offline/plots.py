@@ -8,15 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from kecbf_ros.core.robot_model import ArmModel  # noqa: E402
 from kecbf_ros.offline.analysis import RunData  # noqa: E402
-
-
-def ee_positions(q: np.ndarray) -> np.ndarray:
-    """End-effector positions [m], shape (N, 3), from joint angles (N, 7)."""
-    from kecbf_ros.core.robot_model import ArmModel
-
-    model = ArmModel()
-    return np.array([model.ee_pose(row)[0] for row in q]) if len(q) else np.zeros((0, 3))
 
 
 def _save(fig, path: Path) -> Path:
@@ -76,7 +69,7 @@ def plot_torques(run: RunData, path: Path, title: str = "") -> Path:
 
 def plot_ee(run: RunData, path: Path, title: str = "") -> Path:
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    p = ee_positions(run.q)
+    p = ArmModel().ee_positions(run.q)
     for i, axis in enumerate("xyz"):
         if len(p):
             ax.plot(run.joint_t, p[:, i], label=axis)

@@ -36,13 +36,8 @@ from kecbf_ros.core.contact_energy import energy_ratio
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import BagError
-from kecbf_ros.ros.messages import (
-    joint_state,
-    ns_to_stamp,
-    stamp_to_ns,
-    status_message,
-    status_values,
-)
+from kecbf_ros.ros.messages import joint_state, ns_to_stamp, stamp_to_ns, status_message
+from kecbf_ros.ros.status import status_values
 
 
 def recorded_parameters(reader: BagReader) -> dict:
@@ -72,6 +67,10 @@ def recorded_parameters(reader: BagReader) -> dict:
         found.update(rate_limit_condition=rate > 0.0, robot_torque_rate_limit=rate)
     return found
 
+
+# What a recording ran with where it does not say: every compensation off (a bag recorded
+# before one existed ran without it).
+UNSTATED = {"command_delay": 0.0, "hold_condition": False, "rate_limit_condition": False}
 
 MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
 
@@ -149,11 +148,13 @@ def contact_metadata(params: FilterParams) -> dict:
 def _as_node_parameters(recorded: dict, frames, limits, regions, reduced_mass) -> dict:
     """The recording's filter parameters under the node's names (a refiltered bag's
     ``torque_rate_limit`` [Nm/s] read back as rate_limit_condition with
-    robot_torque_rate_limit); contact parameters given replace all of the recording's."""
+    robot_torque_rate_limit; a compensation it does not name: off); contact parameters
+    given replace all of the recording's."""
     values = dict(recorded)
     if "torque_rate_limit" in values and "rate_limit_condition" not in values:
         rate = float(values.pop("torque_rate_limit"))
         values.update(rate_limit_condition=rate > 0.0, robot_torque_rate_limit=rate)
+    values = {**UNSTATED, **values}
     given = dict(zip(("contact_frames", "contact_energy_limits", "contact_body_regions",
                       "contact_reduced_mass"), (frames, limits, regions, reduced_mass),
                      strict=True))

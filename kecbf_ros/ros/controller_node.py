@@ -27,20 +27,18 @@ from kecbf_ros.core.impedance import (
     AXES,
     CartesianImpedance,
     ImpedanceGains,
+    ImpedanceLoop,
     SetpointFilter,
     SquareWave,
 )
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput
-from kecbf_ros.ros.messages import (
-    CONTROL_INPUT_QOS,
-    CONTROL_QOS,
-    JointOrder,
-    JointStateReader,
-    SerializedJointStateWriter,
-    diagnostics,
-)
-from kecbf_ros.ros.parameters import Param, declare
+from kecbf_ros.param_table import Param
+from kecbf_ros.ros.cdr import JointStateReader, SerializedJointStateWriter
+from kecbf_ros.ros.diagnostics import diagnostics
+from kecbf_ros.ros.joint_order import JointOrder
+from kecbf_ros.ros.parameters import declare
+from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 # A setpoint farther than this from the base [m] is refused: far outside any arm's reach.
@@ -50,16 +48,17 @@ GAIN_UNITS = {"translational_stiffness": "N/m", "translational_damping": "N s/m"
               "rotational_stiffness": "Nm/rad", "rotational_damping": "Nm s/rad",
               "nullspace_stiffness": "Nm/rad", "nullspace_damping": "Nm s/rad"}
 
+_WAVE = SquareWave()  # its defaults are the parameters'
 PARAMETERS = (
     *(Param(name, value, f"{name.replace('_', ' ')} [{GAIN_UNITS[name]}]", low=0.0)
       for name, value in vars(ImpedanceGains()).items()),
     Param("enabled", True, "false = publish zero nominal torque", live=True),
     Param("home", list(PANDA_HOME), "null-space target and setpoint pose [rad]", size=7),
-    Param("square_axis", "y", "square wave axis (base frame)", choices=AXES),
-    Param("square_step", 0.0, "square wave step, 0 = hold the home pose [m]", low=-1.0,
-          high=1.0),
-    Param("square_period", 0.0, "square wave period, 0 = one step [s]", low=0.0),
-    Param("square_start", 0.5, "time of the first step [s]", low=0.0),
+    Param("square_axis", _WAVE.axis, "square wave axis (base frame)", choices=AXES),
+    Param("square_step", _WAVE.step, "square wave step, 0 = hold the home pose [m]",
+          low=-1.0, high=1.0),
+    Param("square_period", _WAVE.period, "square wave period, 0 = one step [s]", low=0.0),
+    Param("square_start", _WAVE.start, "time of the first step [s]", low=0.0),
     Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
     Param("setpoint_filter", 0.005, "each 1 ms cycle the equilibrium moves this fraction of "
           "the way to its target; 0.005 = franka_ros' example controllers, 1 = a step",
@@ -68,22 +67,22 @@ PARAMETERS = (
 
 
 class ImpedanceControllerNode(Node):
+    """ROS wrapper of :class:`ImpedanceLoop`: one nominal torque per joint state."""
+
     def __init__(self, **kwargs):
         super().__init__("impedance_controller", **kwargs)
         values = declare(self, PARAMETERS)
         self.model = ArmModel(values["urdf_path"], PANDA_JOINTS)
         gains = ImpedanceGains(**{name: float(values[name]) for name in GAIN_UNITS})
-        self.controller = CartesianImpedance(self.model, gains, np.array(values["home"]))
-        self.wave = SquareWave(values["square_axis"], values["square_step"],
-                               values["square_period"], values["square_start"])
-        self.setpoint_filter = SetpointFilter(values["setpoint_filter"])
+        self.loop = ImpedanceLoop(
+            CartesianImpedance(self.model, gains, np.array(values["home"])),
+            SquareWave(values["square_axis"], values["square_step"],
+                       values["square_period"], values["square_start"]),
+            SetpointFilter(values["setpoint_filter"]))
         self.order = JointOrder(PANDA_JOINTS)
         self._writer = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])  # CDR bytes
-        self._t0: float | None = None  # stamp of the first state [s]: the wave's time origin
-        self._newest: float | None = None  # stamp of the newest state answered [s]
-        self._pose = None  # (position, rotation) from impedance/equilibrium_pose
-        # the live `enabled`, kept here by a callback: not a parameter read every state
-        self._enabled = bool(values["enabled"])
+        # the live `enabled`, kept by a callback: not a parameter read every state
+        self.loop.enabled = bool(values["enabled"])
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)
         self._state_reader = JointStateReader()  # states as CDR bytes (raw)
@@ -99,7 +98,7 @@ class ImpedanceControllerNode(Node):
     def _on_parameters_set(self, parameters) -> None:
         for parameter in parameters:
             if parameter.name == "enabled":
-                self._enabled = bool(parameter.value)
+                self.loop.enabled = bool(parameter.value)
 
     def _publish_diagnostics(self) -> None:
         rejected = self.stats["rejected_state"] + self.stats["rejected_pose"]
@@ -124,14 +123,7 @@ class ImpedanceControllerNode(Node):
             return
         quat = pin.Quaternion(values[6], values[3], values[4], values[5])
         quat.normalize()
-        self._pose = (values[:3], quat.toRotationMatrix())
-
-    def target(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Where the equilibrium is heading at ``t`` [s]: the newest pose, else the wave."""
-        if self._pose is not None:
-            return self._pose
-        c = self.controller
-        return c.home_position + self.wave.offset(t), c.home_rotation
+        self.loop.pose = (values[:3], quat.toRotationMatrix())
 
     def _on_state(self, cdr: bytes) -> None:
         """A JointState's CDR bytes."""
@@ -142,25 +134,12 @@ class ImpedanceControllerNode(Node):
             self.stats["rejected_state"] += 1
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
             return
-        # time since the first state: the robot's stamps may be sim time or its wall clock
         stamp = msg.stamp_ns * 1e-9
-        if self._newest is not None and stamp <= self._newest:  # duplicate, out of order
+        if not self.loop.accepts(stamp):  # duplicate, out of order
             self.stats["out_of_order_state"] += 1
             return
-        self._newest = stamp
-        if self._t0 is None:
-            self._t0 = stamp
-        t = stamp - self._t0
-        if not self.setpoint_filter.started:  # the equilibrium starts where the robot is
-            self.setpoint_filter.reset(t, *self.model.ee_pose(q))
-        position, rotation = self.setpoint_filter.update(t, *self.target(t))
-        u = np.zeros(self.model.dof)
-        if self._enabled:
-            with np.errstate(all="ignore"):
-                u = self.controller.torque(q, dq, position, rotation)
-            if not np.all(np.isfinite(u)):  # an absurd state: no torque rather than inf
-                self.stats["nonfinite_nominal"] += 1
-                u = np.zeros(self.model.dof)
+        u, finite = self.loop.torque(stamp, q, dq)
+        self.stats["nonfinite_nominal"] += int(not finite)
         self.stats["nominals"] += 1
         self.pub.publish(self._writer.fill(msg.stamp_ns, u))
 

@@ -2,7 +2,7 @@
 stamp. Plain Python, no rclpy: the node feeds it stamps and values and runs what it
 returns, and the rules are unit-tested on made-up stamps (test_input_matching.py).
 
-The rules (README, "The safety filter node"):
+The rules (docs/nodes.md, "The safety filter"):
 
 - ``command_trigger`` 'nominal' (the default): one command per new nominal torque,
   computed from the joint state that nominal answers (same stamp). A nominal that arrives
@@ -38,8 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-EXTERNAL_SOURCES = ("wrench", "joint_torques")
-COMMAND_TRIGGERS = ("nominal", "state")
+from kecbf_ros.core.params import COMMAND_TRIGGERS, EXTERNAL_SOURCES
 
 
 @dataclass(frozen=True)

@@ -1,125 +1,27 @@
-"""Node parameters declared from one table each: name, default (its type is the ROS type),
-unit and meaning, the rule, and whether it is live or read only at start.
+"""A node's parameter table (kecbf_ros.param_table) on a ROS node: declared with
+descriptors (so ROS tools show each rule and refuse read-only changes), the start-up
+values validated, every live change checked against its row."""
 
-The same table declares the parameters (with descriptors, so `kecbf param` and ROS tools
-show the rule and refuse read-only changes), validates the values a node starts with and
-every change, and renders the README's parameter tables (a test compares them).
-"""
-
-import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-from kecbf_ros.errors import InvalidParameter
+from kecbf_ros.param_table import Param
 
 
-@dataclass(frozen=True)
-class Param:
-    """One parameter. ``low``/``high``: inclusive bounds of a number, or of each element of a
-    number list; ``above_low``: ``low`` itself is refused; ``choices``: the allowed strings;
-    ``size``: the length of a list; ``check``: a further rule, with its text in ``rule``."""
-
-    name: str
-    default: object
-    description: str
-    live: bool = False
-    low: float | None = None
-    high: float | None = None
-    above_low: bool = False
-    choices: tuple[str, ...] | None = None
-    size: int | None = None
-    check: Callable[[object], bool] | None = None
-    rule: str = ""
-    default_note: str = ""  # shown after the default in the README (e.g. "the plant's")
-    element: str = ""  # 'string' or 'double': the type of a list whose default is empty
-
-    @property
-    def ros_type(self) -> str:
-        d = self.default
-        if isinstance(d, bool):
-            return "bool"
-        if isinstance(d, int):
-            return "integer"
-        if isinstance(d, float):
-            return "double"
-        if isinstance(d, str):
-            return "string"
-        if len(d):
-            kind = "string" if isinstance(d[0], str) else "double"
+def ros_descriptor(p: Param) -> ParameterDescriptor:
+    """The ParameterDescriptor of a row: description, read-only, the rule as text, and the
+    range of a number (rclpy enforces it itself)."""
+    d = ParameterDescriptor(description=p.description, read_only=not p.live,
+                            additional_constraints=p.rule_text)
+    if p.ros_type in ("double", "integer") and p.low is not None and p.high is not None:
+        if p.ros_type == "double":
+            d.floating_point_range = [FloatingPointRange(
+                from_value=float(p.low), to_value=float(p.high), step=0.0)]
         else:
-            kind = self.element or "double"
-        return f"{kind}[{self.size}]" if self.size else f"{kind}[]"
-
-    @property
-    def rule_text(self) -> str:
-        """What a value must be, with its unit, for error messages."""
-        rule = self.bare_rule
-        return f"{rule} {self.unit}" if rule and self.unit else rule or "any value of its type"
-
-    @property
-    def bare_rule(self) -> str:
-        """The rule without the unit ('' = any value of its type)."""
-        parts = []
-        if self.choices:
-            parts.append(f"one of {list(self.choices)}")
-        low, high = self.low, self.high
-        if low is not None and high is not None:
-            parts.append(f"in {'(' if self.above_low else '['}{_num(low)}, {_num(high)}]")
-        elif low is not None:
-            parts.append(f"{'>' if self.above_low else '>='} {_num(low)}")
-        elif high is not None:
-            parts.append(f"<= {_num(high)}")
-        if parts and self.ros_type.startswith("double[") and not self.choices:
-            parts[-1] += " each"
-        if self.size:
-            parts.append(f"{self.size} values")
-        if self.rule:
-            parts.append(self.rule)
-        return ", ".join(parts)
-
-    @property
-    def unit(self) -> str:
-        """The unit, from the description's trailing ``[...]`` ('' if none)."""
-        text = self.description.rstrip()
-        return text[text.rindex("["):] if text.endswith("]") and "[" in text else ""
-
-    def descriptor(self) -> ParameterDescriptor:
-        d = ParameterDescriptor(description=self.description, read_only=not self.live,
-                                additional_constraints=self.rule_text)
-        if self.ros_type in ("double", "integer") and self.low is not None and \
-                self.high is not None:
-            if self.ros_type == "double":
-                d.floating_point_range = [FloatingPointRange(
-                    from_value=float(self.low), to_value=float(self.high), step=0.0)]
-            else:
-                d.integer_range = [IntegerRange(from_value=int(self.low),
-                                                to_value=int(self.high), step=1)]
-        return d
-
-    def validate(self, value) -> None:
-        """InvalidParameter naming the parameter, the value and the rule, if it breaks it."""
-        if not self._ok(value):
-            raise InvalidParameter(self.name, _plain(value), self.rule_text)
-
-    def _ok(self, value) -> bool:
-        if self.choices is not None and value not in self.choices:
-            return False
-        is_list = self.ros_type.endswith("]")
-        if self.size is not None and (not is_list or len(value) != self.size):
-            return False
-        if self.low is not None or self.high is not None:
-            numbers = list(value) if is_list else [value]
-            for x in numbers:
-                if not isinstance(x, int | float) or isinstance(x, bool) or \
-                        not math.isfinite(x):
-                    return False
-                if self.low is not None and (x < self.low or (self.above_low and x == self.low)):
-                    return False
-                if self.high is not None and x > self.high:
-                    return False
-        return self.check is None or bool(self.check(value))
+            d.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high),
+                                            step=1)]
+    return d
 
 
 def declare(node, table: Sequence[Param], defaults: dict | None = None) -> dict:
@@ -135,7 +37,7 @@ def declare(node, table: Sequence[Param], defaults: dict | None = None) -> dict:
             # empty value (unless the start-up overrides gave one)
             kind = Parameter.Type.STRING_ARRAY if p.element == "string" else \
                 Parameter.Type.DOUBLE_ARRAY
-            descriptor = p.descriptor()
+            descriptor = ros_descriptor(p)
             writable = ParameterDescriptor(description=descriptor.description,
                                            additional_constraints=descriptor.additional_constraints)
             declared = node.declare_parameter(p.name, kind, writable)
@@ -144,7 +46,7 @@ def declare(node, table: Sequence[Param], defaults: dict | None = None) -> dict:
             descriptor.type = kind.value
             node.set_descriptor(p.name, descriptor)  # read-only from here if it is
         else:
-            node.declare_parameter(p.name, default, p.descriptor())
+            node.declare_parameter(p.name, default, ros_descriptor(p))
         values[p.name] = node.get_parameter(p.name).value
         p.validate(values[p.name])
     return values
@@ -161,35 +63,3 @@ def validate_changes(table: Sequence[Param], parameters) -> dict:
             row.validate(parameter.value)
         changed[parameter.name] = parameter.value
     return changed
-
-
-def markdown_table(table: Sequence[Param]) -> str:
-    """The README's table of these parameters."""
-    rows = ["| name | type | default | meaning [unit]; rule | live |", "|---|---|---|---|---|"]
-    for p in table:
-        default = format_value(p.default) + (f" ({p.default_note})" if p.default_note else "")
-        meaning = f"{p.description}; {p.bare_rule}" if p.bare_rule else p.description
-        rows.append(f"| `{p.name}` | {p.ros_type} | {default} | {meaning} | "
-                    f"{'yes' if p.live else 'read-only'} |")
-    return "\n".join(rows)
-
-
-def format_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return f"`{value}`" if value else '""'
-    if isinstance(value, int | float):
-        return _num(value)
-    return "[" + ", ".join(format_value(v) for v in value) + "]"
-
-
-def _num(x) -> str:
-    return f"{x:g}" if isinstance(x, float) else str(x)
-
-
-def _plain(value):
-    """A parameter value as Python data (rclpy gives array('d') for double arrays)."""
-    if isinstance(value, str | bool | int | float):
-        return value
-    return list(value)

@@ -49,7 +49,7 @@ def print_help_if_asked(argv, executable: str, node_name: str, doc: str, config:
         return False
     print(f"usage: {executable} [--ros-args -p NAME:=VALUE --params-file FILE -r FROM:=TO ...]"
           f"\n\nnode '{node_name}'. {doc.strip()}\n\nParameters (defaults, units, rules): "
-          f"config/{config} of kecbf_ros and its README.")
+          f"config/{config} of kecbf_ros and its docs/nodes.md.")
     return True
 
 

@@ -1,0 +1,141 @@
+"""The whole stack's loop figures (lockstep throughput, realtime schedule and latency), a
+long soak, and the figures over the relay floor's of the same bench."""
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kecbf_ros.bringup.options import RunOptions
+from kecbf_ros.bringup.run import run_scenario
+from kecbf_ros.bringup.scheduling import REALTIME_PRIORITY, realtime_priority_refusal
+from kecbf_ros.contract import GROUND_TRUTH
+
+LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50",
+             "command_latency_ms_p99", "fresh_command_fraction", "missed_commands",
+             "recorder_lost_messages", "max_kinetic_energy", "commands_without_nominal")
+
+
+def stack_throughput(out: Path, duration: float) -> dict:
+    """The lockstep step scenario with the filter on, processes and composed, and the
+    processes with SCHED_FIFO (``{"refused": why}`` where it cannot be had): the
+    summary's loop figures (LOOP_KEYS)."""
+    result = {}
+    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
+    for name, compose, priority in (("processes", False, 0), ("composed", True, 0),
+                                    ("processes_fifo", False, REALTIME_PRIORITY)):
+        if priority and refusal is not None:
+            result[name] = {"refused": refusal}
+            continue
+        s = run_scenario(RunOptions(scenario="step", duration=duration, compose=compose,
+                                    out=str(out / name), progress=False, plots=False,
+                                    realtime_priority=priority))
+        result[name] = {k: s[k] for k in LOOP_KEYS}
+    return result
+
+
+def stack_realtime(out: Path, duration: float, priority: int = 0,
+                   scheduling: str = "batch") -> dict:
+    """The realtime step scenario, three processes + recorder; ``priority``: the robot's
+    loop with SCHED_FIFO at that priority (``{"refused": why}`` where it cannot be had);
+    ``scheduling``: the policy of the rest (RunOptions.scheduling)."""
+    if priority and (refusal := realtime_priority_refusal(priority)) is not None:
+        return {"refused": refusal}
+    name = (f"realtime_fifo{priority}" if priority else "realtime") + \
+        ("" if scheduling == "batch" else f"_{scheduling}")
+    s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
+                                out=str(out / name), progress=False, plots=False,
+                                realtime_priority=priority, scheduling=scheduling))
+    return {k: s[k] for k in LOOP_KEYS}
+
+
+def _rss_mb(pid: int) -> float | None:
+    """Resident memory of a process [MB] (Linux /proc), None once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return None
+
+
+def soak(out: Path, seconds: float) -> dict:
+    """The whole stack in realtime for ``seconds`` of the step scenario (a 40 cm step every
+    3 s): each process's memory over time, the loop's figures, energy against K_max, and
+    the bag's size and integrity at the end (read back by rosbags, an independent reader,
+    message for message against the recorder's counts)."""
+    from rosbags.highlevel import AnyReader
+
+    samples: list[dict] = []
+
+    def monitor(sim_time: float, pids: dict) -> None:
+        sample = {"wall_s": time.monotonic(), "sim_s": round(sim_time, 3),
+                  "bringup": _rss_mb(os.getpid())}
+        sample.update({name: _rss_mb(pid) for name, pid in pids.items()})
+        samples.append(sample)
+
+    summary = run_scenario(RunOptions(scenario="step", mode="realtime", duration=seconds,
+                                      out=str(out / "soak"), plots=False), monitor=monitor)
+    start = samples[0]["wall_s"] if samples else 0.0
+    for s in samples:
+        s["wall_s"] = round(s["wall_s"] - start, 2)
+    bag = Path(summary["bag"])
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for connection, _, raw in reader.messages():
+            reader.deserialize(raw, connection.msgtype)  # every message decodes
+            counts[connection.topic] = counts.get(connection.topic, 0) + 1
+    names = [k for k in samples[-1] if k not in ("wall_s", "sim_s")] if samples else []
+    memory = {}
+    for name in names:
+        series = [(s["wall_s"], s[name]) for s in samples if s.get(name) is not None]
+        if len(series) >= 2:
+            (_, m0), (t1, m1) = series[0], series[-1]
+            # growth over the second half: start-up allocations are done by then
+            half = [x for x in series if x[0] >= t1 / 2]
+            slope = (half[-1][1] - half[0][1]) / max(half[-1][0] - half[0][0], 1e-9) * 60
+            memory[name] = {"first_mb": round(m0, 1), "last_mb": round(m1, 1),
+                            "max_mb": round(max(m for _, m in series), 1),
+                            "second_half_growth_mb_per_min": round(slope, 3)}
+    report = {
+        "seconds": seconds, "memory": memory, "samples": samples,
+        "steps": summary["steps"], "realtime_factor": summary["realtime_factor"],
+        "command_latency_ms_p50": summary["command_latency_ms_p50"],
+        "command_latency_ms_p99": summary["command_latency_ms_p99"],
+        "fresh_command_fraction": summary["fresh_command_fraction"],
+        "watchdog_violations": summary["watchdog_violations"],
+        "max_kinetic_energy": summary["max_kinetic_energy"],
+        "max_energy_excess": summary["max_energy_excess"],
+        "time_above_limit_s": summary["time_above_limit_s"],
+        "recorder_lost_messages": summary["recorder_lost_messages"],
+        "bag_bytes": bag.stat().st_size, "bag_messages": counts,
+        "bag_intact": counts.get(GROUND_TRUTH, 0) == summary["steps"],
+    }
+    (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def versus_floor(report: dict) -> dict:
+    """The stack's loop figures over the relay floor's of the same bench (the mean of the
+    floor's runs before and after the stack's): how close to the bare loop it comes."""
+    floors = report["relay_floor"].values()
+
+    def ratio(value, mode: str, key: str) -> float | None:
+        """value over the floor's mean; None where either has no figure (nothing answered)."""
+        values = [f[mode][key] for f in floors]
+        if value is None or None in values or not np.mean(values):
+            return None
+        return round(value / float(np.mean(values)), 3)
+
+    out = {}
+    for name, loop in report["stack_lockstep"].items():
+        if "refused" not in loop:
+            out[f"lockstep_{name}"] = ratio(loop["realtime_factor"], "lockstep",
+                                            "realtime_factor")
+    loop = report["stack_realtime"]
+    for key in ("command_latency_ms_p50", "command_latency_ms_p99", "fresh_command_fraction"):
+        out[f"realtime_{key}"] = ratio(loop[key], "realtime", key)
+    return out

@@ -1,0 +1,57 @@
+"""``bench.md``: the figures of one ``kecbf bench`` report as the table docs/benchmarks.md
+carries, so that the docs' numbers are a command's output."""
+
+
+def _us(figures: dict) -> str:
+    return f"{figures['p50_us']:.0f} / {figures['p99_us']:.0f}"
+
+
+def _x(value) -> str:
+    return "-" if value is None else f"{value:.3g}"
+
+
+def _loop(run: dict) -> str:
+    """A realtime run's loop figures in one cell."""
+    if "refused" in run:
+        return f"refused ({run['refused']})"
+    return (f"{_x(run['realtime_factor'])} x, p50 / p99 {_x(run['command_latency_ms_p50'])} / "
+            f"{_x(run['command_latency_ms_p99'])} ms, fresh {_x(run['fresh_command_fraction'])}"
+            f", {run['commands_without_nominal']} without a nominal, "
+            f"{run['recorder_lost_messages']} lost")
+
+
+def markdown(report: dict) -> str:
+    """The report's table (markdown)."""
+    floors = report["relay_floor"]
+    versus = report["versus_floor"]
+    rows = [f"`kecbf bench`, {report['date']}, {report['machine']}.", "",
+            "| what | figure |", "|---|---|"]
+    for name, figures in report["filter_step"].items():
+        rows.append(f"| filter step `{name}`, p50 / p99 [us] | {_us(figures)} |")
+    stacked = report["stacked_qp"]
+    rows.append(f"| stacked QP (total + two contact rows + box), p50 / p99 [us]: as the "
+                f"filter solves it; by OSQP alone | {_us(stacked)}; {_us(stacked['osqp_only'])} |")
+    relay = report["filter_vs_relay"]
+    rows.append(f"| state -> command, a filter process / a bare relay, p50 [ms] | "
+                f"{_x(relay['filter']['p50_ms'])} / {_x(relay['relay']['p50_ms'])} "
+                f"({_x(relay.get('p50_ratio_filter_to_relay'))} x) |")
+    for when in ("before", "after"):
+        floor = floors[when]
+        rows.append(f"| relay floor {when} the stack's runs: lockstep; realtime | "
+                    f"{_x(floor['lockstep']['realtime_factor'])} x; "
+                    f"{_loop_floor(floor['realtime'])} |")
+    for name, run in report["stack_lockstep"].items():
+        figure = run.get("refused") and f"refused ({run['refused']})" or \
+            f"{_x(run['realtime_factor'])} x ({_x(versus.get(f'lockstep_{name}'))} of the floor)"
+        rows.append(f"| lockstep step scenario, {name.replace('_', ' ')} | {figure} |")
+    for key, label in (("stack_realtime", "realtime, `--scheduling batch` (default)"),
+                       ("stack_realtime_normal_scheduling", "realtime, `--scheduling normal`"),
+                       ("stack_realtime_fifo", "realtime, `--realtime-priority 50`")):
+        rows.append(f"| {label} | {_loop(report[key])} |")
+    return "\n".join(rows) + "\n"
+
+
+def _loop_floor(run: dict) -> str:
+    return (f"{_x(run['realtime_factor'])} x, answered {_x(run['answered'])}, p50 / p99 "
+            f"{_x(run['command_latency_ms_p50'])} / {_x(run['command_latency_ms_p99'])} ms, "
+            f"fresh {_x(run['fresh_command_fraction'])}")

@@ -1,0 +1,186 @@
+"""Which node of a run gets which arguments: the ``--ros-args`` of each process (config
+files, the scenario, the run's options, ``--set``), its clock, its priority, and the
+check that the nodes named by ``--set`` accept what they are given."""
+
+from kecbf_ros.bringup.options import SET_NODES, RunError, RunOptions
+from kecbf_ros.contract import NOMINAL_TORQUE, TORQUE_COMMAND
+from kecbf_ros.paths import config_dir
+
+CONTROLLER_NICENESS = 5  # realtime, outside the robot's loop: see niceness()
+# [s] wall time the sim waits for its subscribers: the publishers' (60 s) and the other
+# stack's (25 s) waits and the announcement period, with room
+START_TIMEOUT = 120.0
+
+
+def _ros_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_ros_value(v) for v in value) + "]"
+    if isinstance(value, str):
+        return f"'{value}'"  # -p values are YAML: a bare y would be true
+    return str(value)
+
+
+def uses_sim_time(opts: RunOptions, node: str) -> bool:
+    """Which clock each node of the run keeps. Lockstep: the sim's time (/clock), for the
+    filter's staleness checks and the recorder's log times; the controller only needs the
+    stamps. Realtime: the wall clock, as on a robot: the sim stamps its states with it and
+    publishes no /clock, so no node spends a callback per step on it."""
+    return opts.mode == "lockstep" and node in ("safety_filter", "recorder")
+
+
+def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
+    """The ``--ros-args`` of each node of the run."""
+    from kecbf_ros.bags.recorder import readers_node
+
+    cfg = config_dir()
+
+    def ros_args(params_file: str, params: dict, remaps: dict | None = None) -> list[str]:
+        args = ["--ros-args", "--params-file", str(cfg / params_file)]
+        for k, v in params.items():
+            args += ["-p", f"{k}:={_ros_value(v)}"]
+        for a, b in (remaps or {}).items():
+            args += ["-r", f"{a}:={b}"]
+        return args
+
+    spec = opts.spec
+    subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
+    # the sim starts with the others and waits for the gate: the start checks' time too
+    sim_params = dict(spec.sim, mode=opts.mode, duration=opts.length,
+                      wait_for_subscribers=subscribers, start_timeout=START_TIMEOUT,
+                      wait_for_nodes=[readers_node()],
+                      clock="sim" if opts.mode == "lockstep" else "wall")
+    sim_params.setdefault("scenario", "none")
+    if opts.scenario == "power_injection":
+        sim_params["power"] = float(opts.power)
+    sim_params.update(opts.overrides.get("sim", {}))
+    sim_params["use_sim_time"] = False  # the sim owns the clock
+    controller = {**spec.controller, "use_sim_time": uses_sim_time(opts, "impedance_controller"),
+                  **opts.overrides.get("controller", {})}
+    args = {
+        "franka_sim": ros_args("sim.yaml", sim_params),
+        "impedance_controller": ros_args(
+            "controller.yaml", controller,
+            {NOMINAL_TORQUE: TORQUE_COMMAND} if opts.filter == "none" else None),
+    }
+    if opts.filter != "none":
+        args["safety_filter"] = ros_args("filter.yaml", {
+            "use_sim_time": uses_sim_time(opts, "safety_filter"), **filter_parameters(opts)})
+    return args
+
+
+def niceness(opts: RunOptions, node: str) -> int:
+    """How much lower than the robot's loop a node runs. In realtime with the filter
+    answering every joint state (command_trigger 'state'), the controller is outside the
+    loop sim -> filter -> sim: it yields the CPU to it (docs/benchmarks.md).
+    Everything else, and everything in lockstep, runs at the normal priority."""
+    if node != "impedance_controller" or opts.mode != "realtime" \
+            or in_the_robots_loop(opts, node):
+        return 0
+    return CONTROLLER_NICENESS
+
+
+def in_the_robots_loop(opts: RunOptions, node: str) -> bool:
+    """Whether the robot's cycle waits for ``node``: the sim, the filter, and the controller
+    unless the filter answers each state on its own (command_trigger 'state')."""
+    if node == "safety_filter":
+        return opts.filter != "none"
+    if node != "impedance_controller":
+        return True
+    return opts.filter == "none" or filter_parameters(opts)["command_trigger"] != "state"
+
+
+def realtime_priority(opts: RunOptions, node: str) -> int:
+    """SCHED_FIFO priority of ``node`` (0: normal scheduling). The nodes of the robot's loop
+    take ``opts.realtime_priority``, as a robot's control loop does (libfranka asks for the
+    highest): they then run the moment their message comes instead of waiting for another
+    process to yield the CPU (in lockstep every node is in the loop). Off by default: in
+    realtime, on a machine the loop nearly fills (this one in its slow minutes), everything
+    else then waits, the controller's nominals go stale and the filter brakes
+    (docs/benchmarks.md)."""
+    return opts.realtime_priority if in_the_robots_loop(opts, node) else 0
+
+
+def filter_parameters(opts: RunOptions) -> dict:
+    """Every parameter the filter runs with: the node's defaults, config/filter.yaml, the
+    scenario's, the run's options (also stored in the bag, so ``kecbf refilter`` can
+    reproduce the run)."""
+    import yaml
+
+    from kecbf_ros.core.params import FILTER_PARAMETERS
+    from kecbf_ros.param_table import defaults
+
+    configured = yaml.safe_load((config_dir() / "filter.yaml").read_text())
+    params = defaults(FILTER_PARAMETERS)
+    params.update(configured["kecbf_filter"]["ros__parameters"] or {})
+    params.update(opts.spec.filter)
+    params.update(gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
+                  interaction_aware=opts.filter == "aware")
+    if opts.mode == "realtime":  # in the robot's loop: a command per state, at once
+        params["command_trigger"] = "state"
+    params.update(opts.overrides.get("filter", {}))
+    return params
+
+
+def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:
+    """Build each node named by ``--set`` with the run's arguments, in a private context,
+    before anything starts: an unknown parameter or a refused value is a RunError with the
+    node's own reason."""
+    if not opts.overrides:
+        return
+    import rclpy
+    from rclpy.exceptions import (
+        InvalidParameterTypeException,
+        InvalidParameterValueException,
+        ParameterException,
+    )
+
+    from kecbf_ros.errors import InvalidParameter
+
+    classes = node_classes()
+    context = rclpy.Context()
+    rclpy.init(context=context, args=[])
+    try:
+        for short, params in opts.overrides.items():
+            executable = SET_NODES[short]
+            try:
+                node = classes[executable](context=context, cli_args=args[executable],
+                                           use_global_arguments=False)
+            except (InvalidParameter, InvalidParameterTypeException,
+                    InvalidParameterValueException, ParameterException, FileNotFoundError) as err:
+                raise RunError(f"--set {short}.*: {executable} refuses it: {err}") from None
+            try:
+                unknown = [n for n in params if not node.has_parameter(n)]
+                if unknown:
+                    known = sorted(n for n in node.list_parameters([], 0).names
+                                   if n != "use_sim_time")
+                    raise RunError(f"--set {short}.{unknown[0]}: {executable} has no parameter "
+                                   f"{unknown[0]!r} (it has {known})")
+            finally:
+                _close_node(node)
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+def _close_node(node) -> None:
+    sim = getattr(node, "sim", None)
+    if sim is not None:
+        sim.close()
+    node.destroy_node()
+
+
+def node_classes() -> dict:
+    from kecbf_ros.ros.controller_node import ImpedanceControllerNode
+    from kecbf_ros.ros.filter_node import SafetyFilterNode
+    from sim_bridge.sim_node import FrankaSimNode
+
+    return {"impedance_controller": ImpedanceControllerNode,
+            "safety_filter": SafetyFilterNode, "franka_sim": FrankaSimNode}
+
+
+MODULES = {
+    "franka_sim": "sim_bridge.sim_node",
+    "impedance_controller": "kecbf_ros.ros.controller_node",
+    "safety_filter": "kecbf_ros.ros.filter_node",
+}

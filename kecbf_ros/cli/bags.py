@@ -1,0 +1,117 @@
+"""``kecbf record``, ``play``, ``refilter``, ``report``, ``recover``: the bag commands."""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from kecbf_ros.errors import KecbfError
+
+
+def cmd_record(a) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from kecbf_ros.bags.recorder import BagRecorder
+    from kecbf_ros.ros.spinning import shut_down
+
+    if not a.topics and not a.all:
+        raise KecbfError("kecbf record: name topics or give --all")
+    rclpy.init()
+    recorder = BagRecorder(a.output, a.topics, all_topics=a.all, compression=a.compression,
+                           sim_time=a.use_sim_time)
+    executor = SingleThreadedExecutor()
+    executor.add_node(recorder)
+    print(f"kecbf record: writing {a.output} ({'all topics' if a.all else ', '.join(a.topics)})"
+          "; Ctrl-C to stop", flush=True)
+    try:
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C, SIGINT via rclpy
+        pass
+    finally:
+        recorder.close()
+        print(f"kecbf record: closed {a.output}: {recorder.writer.message_count} messages "
+              f"{json.dumps(recorder.counts)}", flush=True)
+        shut_down(executor, [recorder])
+    return 0
+
+
+def cmd_play(a) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from kecbf_ros.bags.recorder import BagPlayer
+    from kecbf_ros.ros.spinning import shut_down
+
+    remaps = {}
+    for item in a.remap or []:
+        if ":=" not in item:
+            raise KecbfError(f"--remap {item!r}: use from:=to")
+        src, dst = item.split(":=", 1)
+        remaps[src] = dst
+    rclpy.init()
+    try:
+        player = BagPlayer(a.bag, rate=a.rate, topics=a.topics, remaps=remaps,
+                           start_offset=a.start_offset, publish_clock=a.clock)
+    except ValueError as err:
+        rclpy.try_shutdown()
+        raise KecbfError(str(err)) from None
+    executor = SingleThreadedExecutor()
+    executor.add_node(player)
+    try:
+        # let subscribers match before the first message: until every played topic has a
+        # matched subscriber, at most --wait seconds (a recorder started with --all needs
+        # more than a second to see, subscribe and be matched)
+        deadline = time.monotonic() + a.wait
+        while time.monotonic() < deadline and not player.all_matched():
+            executor.spin_once(timeout_sec=0.05)
+        if not player.all_matched():
+            print(f"kecbf play: no subscriber matched on {player.unmatched()} within "
+                  f"--wait {a.wait:g} s; publishing anyway (what is sent before a match is "
+                  "lost)", file=sys.stderr, flush=True)
+        while True:
+            n = player.play_once(executor)
+            print(f"kecbf play: published {n} messages from {a.bag}", flush=True)
+            if not a.loop or not rclpy.ok():
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        shut_down(executor, [player])
+    return 0
+
+
+def cmd_refilter(a) -> int:
+    from kecbf_ros.offline.refilter import refilter
+
+    result = refilter(a.bag, a.output, gamma=a.gamma, k_max=a.k_max, solver=a.solver,
+                      interaction_aware=True if a.interaction_aware else None,
+                      command_delay=a.command_delay, hold_condition=a.hold_condition,
+                      torque_rate_limit=a.torque_rate_limit, contact_frames=a.contact_frames,
+                      contact_energy_limits=a.contact_limits,
+                      contact_body_regions=a.contact_regions,
+                      contact_reduced_mass=a.contact_reduced_mass)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_report(a) -> int:
+    from kecbf_ros.offline.report import report
+
+    paths = report(a.bag, Path(a.out) if a.out else None, csv=a.csv)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_recover(a) -> int:
+    from kecbf_ros.bags.bagfile import recover
+
+    result = recover(a.bag, a.output)
+    print(f"kecbf recover: {result.messages} messages on {result.topics} topics saved into "
+          f"{a.output}")
+    if result.damage:
+        print(f"kecbf recover: {a.bag} is readable up to about byte {result.intact_bytes} of "
+              f"{result.input_bytes}; there: {result.damage}")
+    return 0

@@ -1,0 +1,123 @@
+"""The paper's filter: the kinetic-energy CBF in continuous time, on its own.
+
+Califano, Logmans, Roozing, "Limiting Kinetic Energy through Control Barrier Functions:
+Analysis and Experimental Validation". For a torque-controlled arm
+
+    D(q) ddq + C(q, dq) dq + g(q) = u + tau_ext
+
+the kinetic energy is ``K = 1/2 dq^T D(q) dq`` and, by the skew symmetry of ``dD - 2C``,
+``dK/dt = dq^T (u + tau_ext - g)``. The barrier ``h = K_max - K`` with ``alpha(h) = gamma h``
+asks ``dh/dt + gamma h >= 0``, a condition linear in the torque:
+
+    Psi(u) = dq^T g - dq^T u - dq^T tau_ext_hat + gamma h >= 0
+
+(``tau_ext_hat = 0`` interaction-agnostic, ``J^T F_ext_hat`` interaction-aware; ``g = 0``
+when the robot compensates gravity, as the FCI does). The filter is the least change:
+
+    u = argmin ||u - u_nom||^2  s.t.  Psi(u) >= 0        [and |u_i| <= limit_i with OSQP]
+
+In closed form ``u = u_nom + dq Psi(u_nom) / ||dq||^2`` when ``Psi(u_nom) < 0``, else
+``u = u_nom`` (minimally invasive). The correction only removes power,
+``P_safe = dq^T (u - u_nom) <= 0`` (Theorem 1: damping only), and a constant unmodelled
+inflow ``P_ext`` leaves a steady error ``K - K_max = P_ext / gamma`` (Theorem 2).
+
+What a digital robot adds to this (a torque held for a period, applied late, rate-limited)
+is in ``sampled.py`` and ``rate_limit.py``; with those off the filter is exactly this.
+"""
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from kecbf_ros.core.params import FilterParams
+from kecbf_ros.core.qp import OsqpEnergyQP, max_braking_torque
+from kecbf_ros.core.result import FilterResult, FilterStatus
+
+# Below this joint speed [rad/s] the condition no longer depends on u (dq ~ 0), so the
+# nominal passes: at zero velocity no torque can add energy.
+ZERO_VELOCITY = 1e-9
+
+
+def kinetic_energy(dq: np.ndarray, mass_matrix: np.ndarray) -> float:
+    """K = 1/2 dq^T D dq [J]."""
+    return 0.5 * float(dq @ mass_matrix @ dq)
+
+
+def solve_energy_cbf(
+    dq: np.ndarray,
+    mass_matrix: np.ndarray,
+    u_nom: np.ndarray,
+    params: FilterParams,
+    tau_ext_hat: np.ndarray | None = None,
+    gravity: np.ndarray | None = None,
+    qp: OsqpEnergyQP | None = None,
+) -> FilterResult:
+    """One step of the paper's filter.
+
+    dq: joint velocities [rad/s], shape (n,); mass_matrix: D(q) [kg m^2], shape (n, n);
+    u_nom: nominal torque [Nm], shape (n,), gravity excluded when the robot compensates it;
+    tau_ext_hat: external joint torque estimate [Nm], shape (n,), used when
+    ``params.interaction_aware``; gravity: g(q) [Nm], used when not ``gravity_compensated``;
+    qp: the OSQP problem to reuse with ``solver`` 'osqp' (built on first use otherwise).
+    """
+    start = time.perf_counter()
+    n = dq.shape[0]
+    limits = params.torque_limit_array
+    energy = kinetic_energy(dq, mass_matrix)
+    h = params.k_max - energy
+    tau_ext = (
+        np.asarray(tau_ext_hat, dtype=float)
+        if params.interaction_aware and tau_ext_hat is not None
+        else np.zeros(n)
+    )
+    external_power = float(dq @ tau_ext)
+    g = np.zeros(n) if params.gravity_compensated or gravity is None else np.asarray(gravity)
+    # Psi(u) = offset - dq^T u
+    offset = float(dq @ g) - external_power + params.gamma * h
+    psi_nominal = offset - float(dq @ u_nom)
+
+    def result(u, status: FilterStatus) -> FilterResult:
+        u = np.asarray(u, dtype=float)
+        return FilterResult(
+            torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
+            psi_nominal=psi_nominal, safety_power=float(dq @ (u - u_nom)),
+            external_power=external_power, active=status.acts, status=status,
+            solve_time_us=(time.perf_counter() - start) * 1e6,
+            gamma=params.gamma, psi=offset - float(dq @ u),
+        )
+
+    if not params.enabled:
+        return result(u_nom.copy(), FilterStatus.DISABLED)
+    speed_sq = float(dq @ dq)
+    if speed_sq < ZERO_VELOCITY**2:
+        return result(u_nom.copy(), FilterStatus.ZERO_VELOCITY)
+    if psi_nominal >= 0.0:
+        return result(u_nom.copy(), FilterStatus.INACTIVE)
+    # The largest Psi reachable inside the box: offset + sum(limit |dq|).
+    if offset + float(limits @ np.abs(dq)) < 0.0:
+        return result(max_braking_torque(dq, limits), FilterStatus.INFEASIBLE)
+    if params.solver == "closed_form":
+        return result(u_nom + dq * (psi_nominal / speed_sq), FilterStatus.ACTIVE)
+    u = (qp or OsqpEnergyQP(n)).solve(dq, u_nom, offset, limits)
+    if u is None:
+        return result(max_braking_torque(dq, limits), FilterStatus.SOLVER_FAILED)
+    return result(u, FilterStatus.ACTIVE)
+
+
+class LinearCondition(NamedTuple):
+    """The paper's condition on the torque, ``value(u) = c . u - offset <= 0`` [W] (that
+    is -Psi(u)): c = dq [rad/s], offset [W] what Psi holds besides -dq . u."""
+
+    c: np.ndarray
+    offset: float
+
+    def value(self, u: np.ndarray) -> float:
+        return float(self.c @ u) - self.offset
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        return self.c
+
+    def hold_energy(self, u: np.ndarray) -> None:
+        """None: continuous time has no hold."""
+        return None

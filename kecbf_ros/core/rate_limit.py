@@ -1,0 +1,243 @@
+"""What a rate-limited robot applies, and the energy condition for it; the paper's velocity
+rate limiter.
+
+**The applied torque.** The FCI limits the rate of the torque to 1000 Nm/s, 1 Nm a cycle,
+after its torque box: a command acts as the robot applies it, within ``r dt`` of the torque
+applied before. ``AppliedTorque`` rebuilds that from the commands sent (it matches the
+sim's ideal plant exactly).
+
+**The condition.** A torque that pushes cannot be turned into a braking one at once: while
+the limit ramps a torque whose power ``P = dq . u`` is positive down, it keeps adding
+energy. At the fastest ramp (each joint's torque against its velocity at r) P falls at
+``r ||dq||_1``, and ``P^2 / (2 r ||dq||_1)`` is added; the reserve counts on a fraction
+beta of that ramp,
+
+    R(u) = max(0, dq . u)^2 / (2 beta r ||dq||_1)   [J]
+
+(``RATE_RESERVE_FRACTION``; dq held over the ramp). The barrier is ``h_r = K_max - K - R(a)``
+with a the applied torque, and its discrete-time condition
+``h_r(k+1) >= (1 - gamma dt) h_r(k)`` reads
+
+    G_rate(u) = G(u + shift) + gamma R(a_prev) + (R(u) - R(a_prev)) / dt <= 0,
+
+G the hold condition (sampled.py), convex since R is. It is solved on the rate box: in
+closed form where the power is positive and the answer lies in the box (a convex quadric
+there, ``project_onto_quadric``), else by OSQP on tangent planes (stacking.py); where no
+torque of the box meets it, the box torque that makes it smallest. beta is measured, not
+derived (docs/method.md, "A rate-limited robot").
+"""
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from kecbf_ros.core.continuous import ZERO_VELOCITY
+from kecbf_ros.core.linalg import eigh
+from kecbf_ros.core.qp import (
+    CONSTRAINT_TOLERANCE,
+    QpSolver,
+    clip,
+    max_braking_torque,
+    project_onto_quadric,
+)
+from kecbf_ros.core.result import FilterStatus
+from kecbf_ros.core.sampled import HoldCondition, SampledState
+from kecbf_ros.core.stacking import solve_on_tangent_planes
+
+# The fraction of the fastest power ramp the reserve counts on: the filter's corrections
+# are least ones, not full braking ramps, the velocities change meanwhile, and the nominal
+# may keep pushing. 0.1 holds every case of the K_max x gamma sweep on both plants; larger
+# overshoots, smaller slows the arm (docs/method.md).
+RATE_RESERVE_FRACTION = 0.1
+
+
+class AppliedTorque:
+    """The torque [Nm] the robot applies, rebuilt from the commands sent: each limited to
+    ``rate`` [Nm/s] from the one before (the FCI's torque-rate limit, in the robot, after the
+    torque box), over the periods between their stamps (a missed cycle lets it move on).
+    Starts from zero, as the robot does."""
+
+    def __init__(self) -> None:
+        self.torque: np.ndarray | None = None
+        self._stamp: float | None = None
+        # the last box and what it was asked for: the filter's condition and then add()
+        # ask for the same one every step
+        self._box = None
+
+    def reset(self) -> None:
+        self.torque, self._stamp, self._box = None, None, None
+
+    def box(self, rate: float, period: float, limits: np.ndarray, stamp: float | None = None):
+        """(lower, upper) [Nm]: what the robot can apply next (one ``period`` [s] on, or
+        until ``stamp`` [s] when given), within the torque box ``limits``."""
+        memo = self._box
+        if memo is not None and memo[0] == (rate, period, stamp) and memo[1] is limits:
+            return memo[2]
+        previous = np.zeros(len(limits)) if self.torque is None else self.torque
+        periods = 1.0
+        if stamp is not None and self._stamp is not None:
+            periods = max(1.0, round((stamp - self._stamp) / period))
+        step = rate * period * periods
+        box = (clip(previous - step, -limits, limits), clip(previous + step, -limits, limits))
+        for bound in box:  # handed out again: nobody may change them in place
+            bound.setflags(write=False)
+        self._box = ((rate, period, stamp), limits, box)
+        return box
+
+    def add(self, stamp: float, command: np.ndarray, rate: float, period: float,
+            limits: np.ndarray) -> None:
+        """One command [Nm] sent for the state at ``stamp`` [s]."""
+        if self._stamp is not None and stamp < self._stamp:
+            self.reset()  # time went backwards (a restart, a replay): start again
+        lower, upper = self.box(rate, period, limits, stamp)
+        self.torque = clip(command, lower, upper)
+        self._stamp, self._box = stamp, None
+
+
+class RateCondition(NamedTuple):
+    """G_rate(u) <= 0 [W] (module docstring): ``hold`` the hold condition on w = u +
+    ``shift`` [Nm]; ``dq`` [rad/s] where it is imposed; ``ramp`` [W/s] the power ramp
+    counted on; ``period`` [s]; ``gamma`` [1/s]; ``reserve_now`` [J] R of the torque
+    applied now."""
+
+    hold: HoldCondition
+    shift: np.ndarray
+    dq: np.ndarray
+    ramp: float
+    period: float
+    gamma: float
+    reserve_now: float
+
+    def reserve(self, u: np.ndarray) -> float:
+        """R(u) [J]."""
+        power = max(0.0, float(self.dq @ u))
+        return power * power / (2.0 * self.ramp)
+
+    def value(self, u: np.ndarray) -> float:
+        return self.hold(u + self.shift) + self.gamma * self.reserve_now + \
+            (self.reserve(u) - self.reserve_now) / self.period
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        return self.hold.gradient(u + self.shift) + \
+            self.dq * (max(0.0, float(self.dq @ u)) / (self.ramp * self.period))
+
+    def quadratic(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(P, b, e) of G_rate where the power is positive: 1/2 u^T P u + b^T u + e."""
+        G = self.hold
+        P = G.hold * G.A + np.outer(self.dq, self.dq) / (self.ramp * self.period)
+        b = G.hold * (G.A @ self.shift) + G.c
+        e = G(self.shift) + (self.gamma * self.reserve_now - self.reserve_now / self.period)
+        return P, b, e
+
+
+class RateLimited(NamedTuple):
+    """The rate-limit condition's answer: the command [Nm], its status, the condition
+    imposed at the torque the robot applies of it, the hold energy [W] there, and the plain
+    hold condition G there (the safety power's) [W]."""
+
+    torque: np.ndarray
+    status: FilterStatus
+    condition: float
+    hold_energy: float
+    plain_condition: float
+
+
+def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
+                       u: np.ndarray, status: FilterStatus, condition_at_u: float,
+                       hold_energy: float, u_nom: np.ndarray, gamma: float, rate: float,
+                       period: float, limits: np.ndarray, stamp: float,
+                       applied: AppliedTorque, qp: QpSolver) -> RateLimited:
+    """The least correction of u_nom [Nm] under G_rate on the rate box, given the hold
+    condition's own answer ``u`` (``status``, ``condition_at_u``, ``hold_energy``): kept
+    where the torque the robot applies of it meets G_rate. rate [Nm/s], period [s],
+    limits [Nm] the torque box, stamp [s] of the state."""
+    lower, upper = applied.box(rate, period, limits, stamp)
+    dq = state.dq
+    # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
+    ramp = RATE_RESERVE_FRACTION * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
+    previous = applied.torque if applied.torque is not None else np.zeros_like(u)
+    rc = RateCondition(G, shift, dq, ramp, period, gamma, 0.0)
+    rc = rc._replace(reserve_now=rc.reserve(previous))
+    if rc.value(clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
+        return RateLimited(u, status, condition_at_u, hold_energy, condition_at_u)
+    boxed = _rate_closed_form(rc, u_nom, lower, upper)
+    if boxed is not None:
+        status = FilterStatus.ACTIVE
+    else:
+        boxed, status, _ = solve_on_tangent_planes([], rc, u_nom, u, upper,
+                                                   state.mass @ state.dq, qp, lower)
+    if boxed is None:  # the box torque that makes the condition smallest
+        # the reserve's quadratic, where the power of the torque applied now is positive
+        P = G.hold * G.A + (np.outer(dq, dq) / (ramp * period)
+                            if float(dq @ previous) > 0.0 else 0.0)
+        boxed = qp.minimize_on_box(P, G.hold * (G.A @ shift) + G.c, lower, upper).x
+        if boxed is None:
+            boxed = max_braking_torque(state.dq, upper, lower)
+    at = clip(boxed, lower, upper)
+    w = at + shift
+    return RateLimited(boxed, status, rc.value(at), G.hold_energy(w), G(w))
+
+
+def _rate_closed_form(rc: RateCondition, u_nom: np.ndarray, lower: np.ndarray,
+                      upper: np.ndarray) -> np.ndarray | None:
+    """G_rate's minimiser in closed form, where it is the QP's: where the torque's power is
+    positive, G_rate is the convex quadratic of ``rc.quadratic()``; the projection of u_nom
+    onto {that <= 0} is the minimiser of G_rate's problem too when its power is positive
+    there (the two functions agree around it and both are convex, so it meets the
+    optimality conditions) and, when it lies in the rate box, of the boxed problem. Else
+    None (OSQP then solves it on the box)."""
+    P, b, e = rc.quadratic()
+    g0 = 0.5 * float(u_nom @ P @ u_nom) + float(b @ u_nom) + e
+    if g0 <= 0.0:
+        return None  # u_nom meets it here: not the case this path is for
+    eigenvalues, V = eigh(P)
+    if eigenvalues[0] <= 0.0:
+        return None
+    v, met = project_onto_quadric(u_nom, eigenvalues, V, b, -e, g0)
+    if not met or float(rc.dq @ v) <= 0.0 or \
+            not ((v <= upper + CONSTRAINT_TOLERANCE).all() and
+                 (v >= lower - CONSTRAINT_TOLERANCE).all()) or \
+            rc.value(v) > CONSTRAINT_TOLERANCE:
+        return None
+    return v
+
+
+class VelocityRateLimiter:
+    """The paper's velocity rate limiter against measurement noise:
+
+    ``dq_k = dq_{k-1} + clip(dq_k - dq_{k-1}, -dt a_max, dt a_max)``, a_max [rad/s^2] per
+    joint (0 = off), dt [s] from the measurement stamps. The first sample, a stamp that
+    does not advance, or a gap over ``reset_after`` [s] starts again from the raw value.
+    """
+
+    def __init__(self, a_max: Sequence[float], reset_after: float = 0.1):
+        self.a_max = np.asarray(a_max, dtype=float)
+        self.reset_after = reset_after
+        self._last: np.ndarray | None = None
+        self._last_stamp: float | None = None
+
+    def reset(self) -> None:
+        self._last, self._last_stamp = None, None
+
+    def limited(self, dq: np.ndarray, stamp: float) -> np.ndarray:
+        """dq [rad/s] shape (n,), stamp [s] -> limited dq, from the last committed sample;
+        nothing is remembered (``commit`` does that)."""
+        if self._last is None or self._last_stamp is None:
+            return dq.copy()
+        dt = stamp - self._last_stamp
+        if dt <= 0.0 or dt > self.reset_after:
+            return dq.copy()
+        step = dt * self.a_max
+        limited = self._last + clip(dq - self._last, -step, step)
+        return np.where(self.a_max > 0.0, limited, dq)
+
+    def commit(self, dq_limited: np.ndarray, stamp: float) -> None:
+        """The limited velocity [rad/s] at ``stamp`` [s] the next sample is limited from."""
+        self._last, self._last_stamp = dq_limited.copy(), stamp
+
+    def __call__(self, dq: np.ndarray, stamp: float) -> np.ndarray:
+        """``limited`` and ``commit`` at once."""
+        out = self.limited(dq, stamp)
+        self.commit(out, stamp)
+        return out.copy()

@@ -1,0 +1,164 @@
+"""Several conditions at once: the contact rows (contact_energy.py) stacked on the
+total-energy condition, and a convex condition within a torque box, both solved on the
+condition's tangent plane.
+
+A condition here is any object with ``value(u)`` [W] (<= 0 holds) and ``gradient(u)``
+[W/Nm] of the torque u [Nm]: ``LinearCondition`` (the paper's), ``ShiftedCondition``
+(the hold condition, sampled.py), ``RateCondition`` (rate_limit.py).
+
+The stack stays damping-only: the correction may not add energy either, so the total
+condition becomes ``G(u) <= min(0, G(u_nom))`` (``Bounded``). The answer is the filter's
+own if it meets every row; else one violated row's closed form if that meets the rest;
+else the QP of the rows, the box and the total condition's tangent plane
+(``solve_on_tangent_planes``: exact in closed form where the box binds nowhere, else
+OSQP). The hold's curvature can leave G slightly positive at that answer: a step along the
+damping direction ``-D dq``, which lowers the total energy and every contact row's energy
+rate at once, brings G to 0 (a quadratic along it: the root in closed form). If no torque
+meets them all, the most braking torque of the box, flagged.
+"""
+
+import math
+from dataclasses import replace
+from typing import NamedTuple
+
+import numpy as np
+
+from kecbf_ros.core.contact_energy import ContactRow, binding, contact_row, project_onto_row
+from kecbf_ros.core.qp import (
+    CONSTRAINT_TOLERANCE,
+    Projection,
+    QpSolver,
+    clip,
+    max_braking_torque,
+)
+from kecbf_ros.core.result import FilterResult, FilterStatus
+
+
+class Bounded(NamedTuple):
+    """``condition.value(u) - bound <= 0``: a condition held to a bound [W]."""
+
+    condition: object
+    bound: float
+
+    def value(self, u: np.ndarray) -> float:
+        return self.condition.value(u) - self.bound
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        return self.condition.gradient(u)
+
+
+class StackAnswer(NamedTuple):
+    """A stacked solve: the torque [Nm] (None: none meets every condition), its status
+    (ACTIVE, INFEASIBLE: the QP found none, SOLVER_FAILED: the closing step left the box),
+    and the solver that answered ('closed_form' or 'osqp')."""
+
+    torque: np.ndarray | None
+    status: FilterStatus
+    solver: str
+
+
+def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarray,
+                            upper: np.ndarray, damping: np.ndarray, qp: QpSolver,
+                            lower: np.ndarray | None = None,
+                            closed_form: bool = True) -> StackAnswer:
+    """The contact ``rows``, the box ``lower <= u <= upper`` (lower None: -upper) and
+    ``condition`` <= 0 by its tangent plane at ``start`` [Nm] (the condition's own answer:
+    exact for the linear, continuous-time one), then the closing step along ``-damping``
+    (= -D dq [Nm]) where the curvature left it positive. ``closed_form`` False: OSQP
+    always (the bench's comparison)."""
+    lower = -upper if lower is None else lower
+    point = clip(start, lower, upper)
+    grad = condition.gradient(point)
+    offset = float(grad @ point) - condition.value(point)
+    problem = Projection(u_nom, np.array([grad, *(r.r for r in rows)]),
+                         np.array([offset, *(r.b if r.live else np.inf for r in rows)]),
+                         upper, lower)
+    solution = qp.project(problem, closed_form=closed_form)
+    if not solution.found:
+        return StackAnswer(None, FilterStatus.INFEASIBLE, solution.solver)
+    u = _closing_step(rows, condition, solution.x, upper, lower, damping)
+    status = FilterStatus.ACTIVE if u is not None else FilterStatus.SOLVER_FAILED
+    return StackAnswer(u, status, solution.solver)
+
+
+def _closing_step(rows, condition, u: np.ndarray, upper, lower,
+                  damping) -> np.ndarray | None:
+    """u moved along -damping until the condition holds (G(u - mu d) is a quadratic in
+    mu: excess - mu slope + mu^2 curvature, slope = grad G(u) . d > 0); None where that
+    leaves the box or a row."""
+    excess = condition.value(u)
+    if excess <= CONSTRAINT_TOLERANCE:
+        return u
+    d = np.asarray(damping, dtype=float)
+    slope = float(condition.gradient(u) @ d)
+    curvature = condition.value(u - d) - excess + slope
+    if slope <= 0.0:
+        return None
+    if curvature > 1e-12 * slope:
+        disc = slope * slope - 4.0 * curvature * excess
+        if disc < 0.0:
+            return None
+        mu = (slope - math.sqrt(disc)) / (2.0 * curvature)
+    else:
+        mu = excess / slope
+    u = u - mu * d
+    # ndarray.all, not np.any: the module functions' wrappers cost 3 us each here
+    if not ((u <= upper + CONSTRAINT_TOLERANCE).all() and
+            (u >= lower - CONSTRAINT_TOLERANCE).all()) or \
+            condition.value(u) > CONSTRAINT_TOLERANCE or not all(r.holds(u) for r in rows):
+        return None
+    return u
+
+
+def rows_at(model, frame_ids, q: np.ndarray, dq: np.ndarray, params,
+            mass_inv: np.ndarray, tau_ext: np.ndarray | None = None,
+            gravity: np.ndarray | None = None,
+            human_point: np.ndarray | None = None) -> list[ContactRow]:
+    """The barrier row of each of ``params.contact_points`` (at the model's frames
+    ``frame_ids``) at (q [rad], dq [rad/s]); mass_inv D^-1; tau_ext, gravity [Nm] or None;
+    human_point [m] (None: each point's own motion)."""
+    kinematics, C = model.point_kinematics(q, dq, frame_ids)
+    drift = -(C @ dq)
+    if tau_ext is not None:
+        drift = drift + tau_ext
+    if gravity is not None:
+        drift = drift - gravity
+    uncertainty = np.asarray(params.contact_torque_uncertainty, dtype=float)
+    return [contact_row(point, J, dJ, p, mass_inv, C, dq, params.gamma, drift,
+                        human_point, uncertainty)
+            for point, (p, J, dJ) in zip(params.contact_points, kinematics, strict=True)]
+
+
+def with_contact_rows(result: FilterResult, total, at, rows: list[ContactRow],
+                      u_nom: np.ndarray, params, qp: QpSolver) -> FilterResult:
+    """``result`` with the contact ``rows`` stacked on the total condition ``total``
+    imposed at ``at`` (with its ``dq`` [rad/s] and ``mass`` D [kg m^2]), damping only
+    (module docstring)."""
+    # G(u) <= G(u_nom) is the safety power <= 0
+    bounded = Bounded(total, min(0.0, total.value(u_nom)))
+    limits = params.torque_limit_array
+    boxed = params.solver == "osqp"
+    u, status = result.torque, result.status
+
+    def meets_all(v) -> bool:
+        return bounded.value(v) <= CONSTRAINT_TOLERANCE and all(r.holds(v) for r in rows) \
+            and (not boxed or bool(np.all(np.abs(v) <= limits + CONSTRAINT_TOLERANCE)))
+
+    violated = [r for r in rows if not r.holds(u)]
+    if violated:
+        candidate = project_onto_row(u_nom, violated[0]) if len(violated) == 1 else None
+        if candidate is not None and meets_all(candidate):
+            u, status = candidate, FilterStatus.ACTIVE
+        else:
+            u, status, _ = solve_on_tangent_planes(rows, bounded, u_nom, u, limits,
+                                                   at.mass @ at.dq, qp)
+            if u is None:  # no torque found that meets them all: brake
+                u = max_braking_torque(at.dq, limits)
+    k = binding(rows)
+    hold_energy = total.hold_energy(u)
+    return replace(
+        result, torque=u, status=status, active=status.acts,
+        safety_power=total.value(u) - total.value(u_nom), psi=-total.value(u),
+        hold_energy=result.hold_energy if hold_energy is None else hold_energy,
+        contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
+        contact_energy_limit=rows[k].limit)

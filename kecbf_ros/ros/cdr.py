@@ -1,0 +1,236 @@
+"""Messages as CDR bytes, without building Python messages at 1 kHz: JointStates read from
+their bytes, and the 1 kHz publications written as bytes from a template.
+
+rclpy builds a Python JointState (a Header, seven name strings, three arrays) for every
+message a subscription takes, and converts a Python message into a C one at every
+publication; a raw subscription hands over the bytes, and ``Publisher.publish`` takes
+bytes too. The cost saved per message is in docs/benchmarks.md.
+"""
+
+import struct
+from array import array
+from collections.abc import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from sensor_msgs.msg import JointState
+
+from kecbf_ros.errors import InvalidInput
+from kecbf_ros.ros.messages import labelled_array, stamp_to_ns
+
+FLOAT_MAX = float(np.finfo(np.float64).max)
+
+# --- JointStates read from their CDR bytes ---------------------------------------------
+# Little-endian plain CDR (XCDR1, what Fast DDS writes) is read directly; any other
+# encapsulation goes through rclpy's deserialize_message.
+_CDR_LE = b"\x00\x01"
+
+
+class JointStateData:
+    """A JointState as JointStateReader reads it: ``stamp_ns`` [ns], ``name`` (tuple of
+    str), ``position`` [rad], ``velocity`` [rad/s], ``effort`` [Nm] (float64 arrays, read
+    only). JointOrder takes it as it takes a JointState."""
+
+    __slots__ = ("stamp_ns", "name", "position", "velocity", "effort")
+
+    def __init__(self, stamp_ns: int, name: tuple, position, velocity, effort):
+        self.stamp_ns, self.name = stamp_ns, name
+        self.position, self.velocity, self.effort = position, velocity, effort
+
+
+class JointStateReader:
+    """JointStateData from a JointState's CDR bytes, or InvalidInput saying what is wrong
+    with them. The names of the last message are kept: a stream repeats them."""
+
+    def __init__(self):
+        self._names_bytes, self._names = b"", ()
+
+    def read(self, cdr: bytes) -> JointStateData:
+        try:
+            if cdr[:2] != _CDR_LE:  # big-endian, XCDR2, or not CDR at all (rclpy says so)
+                return self._deserialized(cdr)
+            return self._read_le(cdr)
+        except (struct.error, ValueError, UnicodeDecodeError, RuntimeError) as err:
+            raise InvalidInput(f"malformed JointState ({len(cdr)} bytes of CDR): {err}") \
+                from None
+
+    def _read_le(self, cdr: bytes) -> JointStateData:
+        unpack = struct.unpack_from
+        sec, nanosec, frame_len = unpack("<iII", cdr, 4)
+        at = _aligned(16 + _checked(cdr, 16, frame_len, 1), 4)
+        known = self._names_bytes
+        if known and cdr[at:at + len(known)] == known:  # the same names as before
+            at += len(known)
+        else:
+            at = self._read_names(cdr, at)
+        arrays = []
+        for _ in range(3):
+            at = _aligned(at, 4)
+            (count,) = unpack("<I", cdr, at)
+            at += 4
+            if count:  # an empty sequence is not padded to its items' alignment
+                at = _aligned(at, 8)
+            _checked(cdr, at, count, 8)
+            arrays.append(np.frombuffer(cdr, dtype="<f8", count=count, offset=at))
+            at += 8 * count
+        return JointStateData(sec * 1_000_000_000 + nanosec, self._names, *arrays)
+
+    def _read_names(self, cdr: bytes, at: int) -> int:
+        """Decode the names (a count, then NUL-terminated strings) at ``at``; returns the
+        offset after them."""
+        start = at
+        (count,) = struct.unpack_from("<I", cdr, at)
+        at += 4
+        names = []
+        for _ in range(_checked(cdr, at, count, 5)):
+            (length,) = struct.unpack_from("<I", cdr, at)
+            end = at + 4 + _checked(cdr, at + 4, length, 1)
+            if length == 0 or cdr[end - 1] != 0:
+                raise ValueError("a joint name is not NUL-terminated")
+            names.append(bytes(cdr[at + 4:end - 1]).decode("utf-8"))
+            at = _aligned(end, 4)
+        self._names_bytes, self._names = bytes(cdr[start:at]), tuple(names)
+        return at
+
+    @staticmethod
+    def _deserialized(cdr: bytes) -> JointStateData:
+        from rclpy.serialization import deserialize_message
+
+        msg = deserialize_message(bytes(cdr), JointState)
+        return JointStateData(stamp_to_ns(msg.header.stamp), tuple(msg.name),
+                              *(np.asarray(getattr(msg, f), dtype=np.float64)
+                                for f in ("position", "velocity", "effort")))
+
+
+def _aligned(offset: int, alignment: int) -> int:
+    """``offset`` rounded up to ``alignment``, counted from the CDR payload (byte 4)."""
+    return offset + (-(offset - 4) % alignment)
+
+
+def _checked(cdr: bytes, at: int, count: int, item_size: int) -> int:
+    """``count``, if ``count`` items of ``item_size`` bytes fit after ``at``."""
+    if at + count * item_size > len(cdr):
+        raise ValueError(f"a sequence of {count} items runs past the end")
+    return count
+
+
+# --- serialized publications -------------------------------------------------------------
+# Publisher.publish also takes a message's CDR bytes, and then skips rclpy's conversion of
+# the Python message into a C one (every name string, every array) at each publication. The
+# bytes come from a template that rclpy's serialize_message made once, with marker values
+# that locate the stamp and the float64 runs, which are then overwritten in place
+# (test_ros_io reads them back with rclpy and rosbags).
+# serialize_message can leave a few junk bytes after the last field (rosbags then refuses
+# the message): each template's message ends with its last float64 run, and is cut there.
+_MARK_SEC, _MARK_NANOSEC = 2023406814, 123456789
+
+
+def _marker(size: int, field: int) -> np.ndarray:
+    """Distinct doubles no real value is likely to be, one run per field."""
+    return 1.0e5 + 1.0e3 * field + np.arange(size) * 0.1234567891
+
+
+def _unique_offset(buffer: bytes, run: bytes, what: str) -> int:
+    at = buffer.find(run)
+    if at < 0 or buffer.find(run, at + 1) >= 0:
+        raise RuntimeError(f"cannot locate {what} in the serialized template")
+    return at
+
+
+class _SerializedTemplate:
+    """CDR bytes of one message type and shape, refilled in place: an optional
+    header.stamp and float64 runs (each of fixed length), the last of which is the
+    message's last field."""
+
+    def __init__(self, msg, runs: dict[str, np.ndarray], stamped: bool):
+        from rclpy.serialization import serialize_message
+
+        if stamped:
+            msg.header.stamp = Time(sec=_MARK_SEC, nanosec=_MARK_NANOSEC)
+        frozen = serialize_message(msg)
+        offsets = {name: _unique_offset(frozen, marker.astype("<f8").tobytes(), name)
+                   for name, marker in runs.items()}
+        end = max(offsets[name] + 8 * len(marker) for name, marker in runs.items())
+        self._buffer = bytearray(frozen[:end])
+        self._stamp_at = _unique_offset(
+            frozen, struct.pack("<iI", _MARK_SEC, _MARK_NANOSEC), "the stamp") \
+            if stamped else None
+        self.runs = {name: np.frombuffer(self._buffer, dtype="<f8", count=len(marker),
+                                         offset=offsets[name])
+                     for name, marker in runs.items()}
+
+    def bytes(self, stamp_ns: int | None = None) -> bytes:
+        if stamp_ns is not None:
+            struct.pack_into("<iI", self._buffer, self._stamp_at,
+                             stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000)
+        return bytes(self._buffer)
+
+
+class SerializedJointStateWriter:
+    """JointStates of fixed names and fields (``fields``: which of position, velocity,
+    effort are filled, the others empty; effort, the last field, always) as CDR bytes for
+    ``Publisher.publish``."""
+
+    FIELDS = ("position", "velocity", "effort")
+
+    def __init__(self, names: Sequence[str], fields: Sequence[str] = FIELDS):
+        unknown = [f for f in fields if f not in self.FIELDS]
+        if unknown or "effort" not in fields:
+            raise ValueError(f"fields {list(fields)}: effort and any of position, velocity")
+        self.fields = tuple(f for f in self.FIELDS if f in fields)
+        msg = JointState()
+        msg.name = list(names)
+        markers = {f: _marker(len(names), i) for i, f in enumerate(self.fields)}
+        for f, marker in markers.items():
+            setattr(msg, f, array("d", marker.tobytes()))
+        self._template = _SerializedTemplate(msg, markers, stamped=True)
+
+    def fill(self, stamp_ns: int, *values) -> bytes:
+        """CDR bytes of the JointState stamped ``stamp_ns`` [ns] with ``values``, one array
+        per field in ``fields`` (position [rad], velocity [rad/s], effort [Nm])."""
+        for run, v in zip(self._template.runs.values(), values, strict=True):
+            run[:] = v
+        return self._template.bytes(stamp_ns)
+
+
+class SerializedLabelledArrayWriter:
+    """A Float64MultiArray with a fixed labelled layout (``labelled_array``) as CDR bytes for
+    ``Publisher.publish``. Values are published finite: an overflowed one (an absurd input
+    state) is clipped to the largest double, a NaN is 0, so no reader gets a non-finite
+    number."""
+
+    def __init__(self, labels: Sequence[str]):
+        self.size = len(labels)
+        marker = _marker(self.size, 0)
+        self._template = _SerializedTemplate(labelled_array(labels, marker),
+                                             {"data": marker}, stamped=False)
+        self._data = self._template.runs["data"]
+
+    def fill(self, values) -> bytes:
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape != (self.size,):
+            raise ValueError(f"{values.size} values for {self.size} labelled fields")
+        if not np.isfinite(values).all():  # rare: checked first, cleaned only then
+            values = np.nan_to_num(values, nan=0.0, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
+        self._data[:] = values
+        return self._template.bytes()
+
+
+class SerializedWrenchWriter:
+    """WrenchStamped in ``frame_id`` as CDR bytes for ``Publisher.publish``."""
+
+    def __init__(self, frame_id: str):
+        from geometry_msgs.msg import WrenchStamped
+
+        msg = WrenchStamped()
+        msg.header.frame_id = frame_id
+        marker = _marker(6, 0)
+        (msg.wrench.force.x, msg.wrench.force.y, msg.wrench.force.z,
+         msg.wrench.torque.x, msg.wrench.torque.y, msg.wrench.torque.z) = marker.tolist()
+        self._template = _SerializedTemplate(msg, {"wrench": marker}, stamped=True)
+        self._wrench = self._template.runs["wrench"]
+
+    def fill(self, stamp_ns: int, wrench) -> bytes:
+        """force [N] then torque [Nm], 6 values."""
+        self._wrench[:] = wrench
+        return self._template.bytes(stamp_ns)

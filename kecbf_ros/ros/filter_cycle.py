@@ -1,0 +1,255 @@
+"""What the filter node does with each input, without rclpy: the input matcher's actions
+(input_matching.py) run through the filter core, with the counts, the faults and the
+``kecbf/status`` row of every command. The node converts messages to arrays and publishes
+what comes out; ``kecbf run --transport inprocess`` drives the same object directly.
+
+Every output is a command: stamped with the state it answers, or, for a stale state (no
+state within ``state_timeout`` on the node's clock), the node's clock with zero torque
+(the robot's gravity compensation holds the arm; nothing is filtered).
+"""
+
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from kecbf_ros.core.delay_estimate import CommandDelayEstimator
+from kecbf_ros.core.energy_filter import EnergyFilter
+from kecbf_ros.core.params import TIMEOUT_PARAMETERS, FilterParams
+from kecbf_ros.errors import InvalidInput
+from kecbf_ros.ros.input_matching import Compute, InputMatcher
+from kecbf_ros.ros.status import status_values, zero_torque_status
+
+COUNTS = ("commands", "active", "infeasible", "rejected_state", "rejected_nominal",
+          "rejected_wrench", "rejected_k_max", "rejected_human_point", "stale_state",
+          "stale_nominal", "stale_wrench", "stale_human_point")
+
+
+class Command(NamedTuple):
+    """One command to publish: stamp [ns], torque [Nm], and its kecbf/status row."""
+
+    stamp_ns: int
+    torque: np.ndarray
+    status: tuple[float, ...]
+
+
+def timeouts_ns(values: dict) -> tuple[int, int, int]:
+    """state_timeout, nominal_timeout, human_point_timeout [s] as [ns]."""
+    return tuple(int(float(values[name]) * 1e9) for name in TIMEOUT_PARAMETERS)
+
+
+class FilterCycle:
+    """The filter node's inputs to commands. ``model``: the arm (ArmModel); ``values``: the
+    node's parameters by name; ``clock()``: the node's clock [ns] (staleness);
+    ``warn(kind, text)``: where rejections and fallbacks are told (the node throttles)."""
+
+    def __init__(self, model, values: dict, clock: Callable[[], int],
+                 warn: Callable[[str, str], None] = lambda kind, text: None):
+        self.model, self.dof, self.clock, self.warn = model, model.dof, clock, warn
+        self.gravity_compensated = bool(values["gravity_compensated"])
+        self.filter = EnergyFilter(model, self.params_from(values))
+        state_ns, nominal_ns, human_ns = timeouts_ns(values)
+        self.inputs = InputMatcher(state_ns, nominal_ns, self.filter.params.interaction_aware,
+                                   values["external_input"], human_ns,
+                                   command_trigger=values["command_trigger"])
+        # how late the commands act, from the torque the robot reports (diagnostics only)
+        self.delay_estimator = CommandDelayEstimator(
+            self.filter.params.control_period, self.filter.params.torque_limits,
+            cutoff_hz=values["robot_command_cutoff"],
+            rate_limit=values["robot_torque_rate_limit"]) \
+            if values["estimate_command_delay"] else None
+        self.stats = dict.fromkeys(COUNTS, 0)
+        self.fault = ("OK", "waiting for joint states")
+        self.binding = ""  # the contact point closest to its limit at the last command
+
+    def params_from(self, values: dict) -> FilterParams:
+        """The node's parameters as the core's snapshot (gravity compensation is the
+        model's, fixed at start)."""
+        return FilterParams.from_node_parameters(
+            {**values, "gravity_compensated": self.gravity_compensated}).validate(self.dof)
+
+    def configure(self, values: dict) -> None:
+        """A live change, all or nothing: InvalidParameter leaves everything as it was."""
+        self.filter.set_params(self.params_from(values))
+        state_ns, nominal_ns, human_ns = timeouts_ns(values)
+        self.inputs.configure(state_ns, nominal_ns, self.filter.params.interaction_aware,
+                              values["external_input"], human_ns)
+
+    # --- inputs ---------------------------------------------------------------------
+    def reject(self, kind: str, text: str, fault: bool = False) -> None:
+        """An input that broke the contract: counted (``rejected_<kind>``) and told;
+        ``fault``: /diagnostics says so too (ERROR) until the next command."""
+        self.stats[f"rejected_{kind}"] += 1
+        if fault:
+            self.fault = ("ERROR", text)
+        self.warn(kind, text)
+
+    def from_the_future(self, stamp_ns: int) -> bool:
+        """Stamped later than state_timeout beyond the node's clock: one such message
+        would make every real one after it look out of order. (A clock at 0 has not
+        started: nothing is refused.)"""
+        now = self.clock()
+        return now > 0 and stamp_ns - now > self.inputs.state_timeout_ns
+
+    def on_state(self, stamp_ns: int, q: np.ndarray, dq: np.ndarray,
+                 effort: np.ndarray | None = None) -> list[Command]:
+        """A joint state: q [rad], dq [rad/s], the torque the robot reports [Nm] or None."""
+        if self.from_the_future(stamp_ns):
+            self.reject("state", "rejected joint state stamped in the future")
+            return []
+        if not self.inputs.accepts_state(stamp_ns):  # a duplicate or out of order: counted
+            return []
+        out = self.run(self.inputs.flush())  # the old state's nominal, before the new state
+        if self.delay_estimator is not None and effort is not None:
+            self.delay_estimator.on_reported(stamp_ns * 1e-9, effort)
+        self.filter.prepare(q, dq, stamp_ns * 1e-9)  # now, while the nominal is on its way
+        return out + self.run(self.inputs.on_state(stamp_ns, q, dq))
+
+    def on_nominal(self, stamp_ns: int, u: np.ndarray, ordered: bool = True) -> list[Command]:
+        """A nominal torque [Nm]; ``ordered``: stamped by its own header (a JointState)."""
+        if self.from_the_future(stamp_ns):
+            self.reject("nominal", "rejected nominal torque stamped in the future")
+            return []
+        return self.run(self.inputs.on_nominal(stamp_ns, u, ordered=ordered))
+
+    def on_rejected_nominal(self, text: str, with_state: bool = False) -> list[Command]:
+        """A nominal that cannot be used: zero nominal at once (braking), unless it was
+        taken when a state came (``with_state``: that state's command brakes instead)."""
+        self.reject("nominal", f"rejected nominal torque (treated as zero): {text}")
+        braking = self.inputs.on_rejected_nominal()
+        return [] if with_state else self.run(braking)
+
+    def on_external(self, source: str, stamp_ns: int, value: np.ndarray) -> list[Command]:
+        """An external-load sample: a wrench (6,) [N, Nm] or joint torques (n,) [Nm]."""
+        return self.run(self.inputs.on_external(source, stamp_ns, value))
+
+    def check_stale(self) -> list[Command]:
+        """Joint states stopped while the clock runs: a zero torque per call."""
+        return [self.stale_state()] if self.inputs.state_is_stale(self.clock()) else []
+
+    # --- the step -------------------------------------------------------------------
+    def run(self, actions: list[Compute]) -> list[Command]:
+        out = []
+        for action in actions:
+            if action.reason == "stale_nominal":
+                self.stats["stale_nominal"] += 1
+            out.append(self.compute(action))
+        return out
+
+    def external_torque(self, action: Compute) -> tuple[np.ndarray | None, float]:
+        """(the external joint torque [Nm] for this state or None, how much older than the
+        state its sample is [s], -1 = none)."""
+        sample = self.inputs.external_sample_for(action.state)
+        if sample is None:
+            return None, -1.0
+        stamp_ns, value = sample
+        age = (action.state.stamp_ns - stamp_ns) * 1e-9
+        if self.inputs.external_source == "joint_torques":
+            return value, age
+        return self.filter.external_torque_from_wrench(action.state.q, value), age
+
+    def compute(self, action: Compute) -> Command:
+        """The command of one action: filtered, or zero torque for a stale state."""
+        if self.inputs.state_is_stale(self.clock()):
+            return self.stale_state()
+        state, params, faults = action.state, self.filter.params, []
+        u_nom = action.nominal
+        if u_nom is None:
+            u_nom = np.zeros(self.dof)
+            faults.append("nominal stale or invalid: braking only")
+        tau_ext, external_age = None, -1.0
+        if params.interaction_aware:
+            tau_ext, external_age = self.external_torque(action)
+            if tau_ext is None:
+                self.stats["stale_wrench"] += 1
+                faults.append("external wrench stale: interaction-agnostic")
+                params = params.with_changes(interaction_aware=False)
+        human_point, human_point_age = None, -1.0
+        if params.contact_points:
+            sample = self.inputs.human_point_sample_for(state)
+            if sample is not None:
+                human_point = sample[1]
+                human_point_age = (state.stamp_ns - sample[0]) * 1e-9
+            elif self.inputs.human_point is not None:
+                self.stats["stale_human_point"] += 1
+                faults.append("human point stale: contact rows along each point's motion")
+        result = self.filter.step(state.q, state.dq, u_nom, state.stamp_ns * 1e-9,
+                                  tau_ext_hat=tau_ext, params=params, human_point=human_point)
+        self.binding = result.contact_frame
+        self.stats["commands"] += 1
+        self.stats["active"] += int(result.active)
+        if result.infeasible:
+            self.stats["infeasible"] += 1
+            faults.append(f"{result.status}: most braking torque in the box")
+        self.fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
+        return self._sent(Command(state.stamp_ns, result.torque, status_values(
+            state.stamp_ns * 1e-9, result, action.nominal_age, external_age,
+            human_point_age)))
+
+    def stale_state(self) -> Command:
+        """The newest joint state is older than state_timeout: zero torque, ERROR, and a
+        status whose energy is that of the stale state; nothing is filtered."""
+        self.stats["stale_state"] += 1
+        self.fault = ("ERROR", "stale joint state: publishing zero torque")
+        stamp_ns = self.clock()
+        zero = np.zeros(self.dof)
+        self.filter.record_command(stamp_ns * 1e-9, zero)  # it acts too
+        state = self.inputs.state
+        energy = self.model.kinetic_energy(state.q, state.dq)
+        return self._sent(Command(stamp_ns, zero, zero_torque_status(
+            stamp_ns * 1e-9, energy, self.filter.params)))
+
+    def _sent(self, command: Command) -> Command:
+        if self.delay_estimator is not None:
+            self.delay_estimator.on_command(command.stamp_ns * 1e-9, command.torque)
+        return command
+
+    # --- reports --------------------------------------------------------------------
+    def diagnostic_values(self) -> dict:
+        """The counts and the running configuration, for /diagnostics."""
+        values = dict(self.stats)
+        values.update(self.inputs.counts)
+        commands = self.stats["commands"]
+        values["fraction_active"] = self.stats["active"] / commands if commands else 0.0
+        params = self.filter.params
+        values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,
+                      solver=params.solver, interaction_aware=params.interaction_aware)
+        if params.contact_points:
+            values.update(contact_points=",".join(p.frame for p in params.contact_points),
+                          contact_limits_J=",".join(f"{p.limit:g}"
+                                                    for p in params.contact_points),
+                          binding_contact_point=self.binding or "none")
+        return values
+
+
+class DelayReport:
+    """The delay estimate's diagnostics, recomputed at most every ``period`` [s] (about 1 ms
+    of work over a 200-step window)."""
+
+    def __init__(self, estimator: CommandDelayEstimator, period: float = 0.5):
+        self.estimator, self.period = estimator, period
+        self._estimate, self._at = None, -1e9
+
+    def values(self) -> dict:
+        now = time.monotonic()
+        if now - self._at >= self.period:
+            self._at = now
+            self._estimate = self.estimator.estimate() or self._estimate
+        e = self._estimate
+        if e is None:
+            return {"estimated_command_delay_s": "none yet (needs half the states of 200 "
+                                                 "steps, with effort, and commands)"}
+        return {"estimated_command_delay_s": e.delay, "command_delay_fit_rms_Nm": e.rms,
+                "command_delay_fit_margin": e.margin}
+
+
+def effort_or_none(order, msg) -> np.ndarray | None:
+    """The reported torque of a joint state [Nm], or None (absent or unusable: a bad
+    effort only costs the delay estimate this sample, never the state)."""
+    if not len(msg.effort):
+        return None
+    try:
+        return order.field(msg, "effort")
+    except InvalidInput:
+        return None

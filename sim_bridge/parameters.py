@@ -1,0 +1,89 @@
+"""The parameters of node ``franka_sim``: its one table (docs/nodes.md is rendered from it,
+config/sim.yaml is checked against it). Every sim parameter is read at start-up, so all
+are read-only. Defaults that are SimConfig's come from SimConfig; the plant's from PLANTS.
+"""
+
+from kecbf_ros.param_table import Param
+
+from .faults import STATE_FAULTS
+from .mjcf import INTEGRATORS
+from .panda_sim import SimConfig
+from .plants import PLANTS
+
+SCENARIOS = ("none", "contact_loss", "push", "power_injection")
+
+_CONFIG = SimConfig()  # its defaults are the parameters'
+PANDA_PLANT = PLANTS[_CONFIG.plant]
+PLANT_PARAMETER = Param(
+    "plant", _CONFIG.plant, "`panda` = rotor inertia, friction and the FCI's low-pass; "
+    "`ideal` = the URDF's links alone; sets the defaults of armature, joint_damping, "
+    "joint_friction and command_cutoff_hz", choices=tuple(PLANTS))
+_PLANTS_NOTE = "plant `panda`; `ideal`: 0"
+PARAMETERS = (
+    Param("mode", "lockstep", "`lockstep`: each step waits for its command; `realtime`: "
+          "1 kHz of wall time, the newest command held", choices=("lockstep", "realtime")),
+    Param("clock", "sim", "`sim`: stamps are sim time and /clock is published (nodes use "
+          "use_sim_time); `wall` (realtime only): each state stamped with this node's clock "
+          "at its step, as a robot does, no /clock", choices=("sim", "wall")),
+    Param("timestep", _CONFIG.timestep, "sim step [s]", low=0.0, high=0.01, above_low=True),
+    Param("integrator", _CONFIG.integrator, "MuJoCo integrator", choices=INTEGRATORS),
+    Param("home", list(_CONFIG.home), "initial joint angles [rad]", size=7),
+    Param("torque_limits", list(_CONFIG.torque_limits), "saturation of the command [Nm]",
+          low=0.0, above_low=True, size=7),
+    Param("torque_rate_limit", _CONFIG.torque_rate_limit, "rate limit of the command, 0 = off "
+          "[Nm/s]", low=0.0),
+    Param("command_timeout", 0.02, "watchdog: no valid command for this long (sim time) = "
+          "zero torque [s]", low=0.0, above_low=True),
+    Param("lockstep_timeout", 0.5, "wall time to wait for the command of a step before "
+          "counting it missed [s]", low=0.0, above_low=True),
+    PLANT_PARAMETER,
+    Param("armature", list(PANDA_PLANT.armature), "reflected rotor inertia [kg m^2]",
+          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("joint_damping", list(PANDA_PLANT.joint_damping), "viscous friction [Nm s/rad]",
+          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("joint_friction", list(PANDA_PLANT.joint_friction), "Coulomb friction [Nm]",
+          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("friction_velocity", _CONFIG.friction_velocity, "Coulomb friction smoothing, "
+          "fc tanh(dq / v) [rad/s]", low=0.0, above_low=True),
+    Param("command_cutoff_hz", PANDA_PLANT.command_cutoff_hz, "first-order low-pass of the "
+          "commanded torque, 0 = off [Hz]", low=0.0, default_note=_PLANTS_NOTE),
+    Param("wrench_noise_std", list(_CONFIG.wrench_noise_std), "external wrench estimate "
+          "noise [N, Nm]", low=0.0, size=6),
+    Param("wrench_bias", list(_CONFIG.wrench_bias), "external wrench estimate bias [N, Nm]",
+          size=6),
+    Param("wrench_cutoff_hz", _CONFIG.wrench_cutoff_hz, "estimate low-pass, 0 = off [Hz]",
+          low=0.0),
+    Param("seed", _CONFIG.seed, "noise and jitter seed"),
+    Param("scenario", "none", "built-in disturbance", choices=SCENARIOS),
+    Param("release_time", 2.0, "contact_loss: the string is cut at [s]", low=0.0),
+    Param("push_start", 0.5, "push: start [s]", low=0.0),
+    Param("push_duration", 0.6, "push: half-sine length [s]", low=0.0, above_low=True),
+    Param("push_peak", [0.0, 12.0, 0.0], "push: peak force, base frame [N]", size=3),
+    Param("power", 0.5, "power_injection: P_ext [W]"),
+    Param("duration", 0.0, "stop after this much sim time, 0 = never [s]", low=0.0),
+    Param("wait_for_subscribers", 0, "lockstep: joint_states subscribers to wait for before "
+          "the first step", low=0, high=100),
+    Param("wait_for_nodes", [], "lockstep: nodes (names) whose joint_states subscriptions "
+          "it waits for too before the first step", element="string"),
+    Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
+    Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
+          "is applied from step k + d", low=0, high=1000),
+    Param("state_faults", [], "faults injected on the published joint states, seeded by "
+          "seed; lockstep: `duplicate` (a state sent twice), `reorder` (the previous state "
+          "sent again after the new one), `jump` (from then on every stamp 0.5 s later, "
+          "once); realtime: `late` (a state held back 15 ms, no state meanwhile, then sent "
+          "with its own stamp)", element="string",
+          check=lambda v: all(k in STATE_FAULTS for k in v),
+          rule=f"each one of {list(STATE_FAULTS)}"),
+    Param("state_fault_probability", 0.0, "the chance of a state fault at each step",
+          low=0.0, high=1.0),
+    Param("command_delay_jitter_steps", 0, "lockstep: each command's delay is "
+          "command_delay_steps plus a uniform 0..this many steps (seeded by seed)", low=0,
+          high=1000),
+)
+
+# the parameters that are SimConfig fields of the same name
+SIM_CONFIG_PARAMETERS = (
+    "timestep", "integrator", "home", "armature", "joint_damping", "joint_friction",
+    "friction_velocity", "command_cutoff_hz", "torque_limits", "torque_rate_limit",
+    "wrench_noise_std", "wrench_bias", "wrench_cutoff_hz", "seed")

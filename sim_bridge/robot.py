@@ -1,0 +1,63 @@
+"""The simulated robot's cycle, without rclpy: which command each step applies (lockstep:
+the one answering its state, through the command delay; realtime: the newest, held),
+the FCI's watchdog, and the counts. The sim node publishes and waits around it; ``kecbf
+run --transport inprocess`` drives the same object directly."""
+
+import numpy as np
+
+from .command_path import CommandDelay, CommandWatchdog
+from .panda_sim import PandaSim
+
+COUNTS = ("steps", "missed", "refused", "refused_wrench", "stale_commands", "overruns",
+          "watchdog_violations", "saturated", "rate_limited", "fresh_commands",
+          "injected_duplicate", "injected_reorder", "injected_jump", "injected_late")
+
+
+class SimulatedRobot:
+    """``sim`` stepped one timestep per cycle; ``watchdog`` and ``delay`` the FCI's."""
+
+    def __init__(self, sim: PandaSim, watchdog: CommandWatchdog, delay: CommandDelay):
+        self.sim, self.watchdog, self.delay = sim, watchdog, delay
+        self.step_index = 0
+        self.stats = dict.fromkeys(COUNTS, 0)
+        self.command_step = -1  # realtime: the step whose state the held command answers
+
+    def ground_truth(self, stamp_ns: int) -> tuple[float, ...]:
+        """The sim/ground_truth row of the state now, stamped ``stamp_ns`` [ns]."""
+        return (stamp_ns * 1e-9, *self.sim.ground_truth())
+
+    def lockstep(self, command: np.ndarray | None) -> None:
+        """One lockstep cycle: ``command`` [Nm] answers this step's state (None: missed,
+        zero torque), applied through the delay."""
+        if command is None:
+            self.stats["missed"] += 1
+            self.watchdog.command_for(self.sim.time)  # keeps the violation count
+        else:
+            self.watchdog.accept(command, self.sim.time)
+            self.watchdog.command_for(self.sim.time)
+            command, answered = self.delay.apply(self.step_index, command)
+            if answered >= self.step_index - 1:
+                self.stats["fresh_commands"] += 1
+        self.step(command)
+
+    def hold(self, command: np.ndarray, answered_step: int) -> None:
+        """Realtime: a command [Nm] arrived, answering the state of ``answered_step`` (-1:
+        none of ours); it is held from now on."""
+        self.watchdog.accept(command, self.sim.time)
+        self.command_step = answered_step
+
+    def realtime(self) -> None:
+        """One realtime cycle: the newest command held (zero after the watchdog's timeout);
+        fresh when it answers the newest state or the one before."""
+        command = self.watchdog.command_for(self.sim.time)
+        if command is not None and self.command_step >= self.step_index - 1:
+            self.stats["fresh_commands"] += 1
+        self.step(command)
+
+    def step(self, command: np.ndarray | None) -> None:
+        info = self.sim.step(command)
+        self.step_index += 1
+        self.stats["steps"] = self.step_index
+        self.stats["saturated"] += int(info.saturated)
+        self.stats["rate_limited"] += int(info.rate_limited)
+        self.stats["watchdog_violations"] = self.watchdog.violations
