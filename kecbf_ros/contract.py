@@ -22,6 +22,13 @@ APPLIED_WRENCH = "sim/applied_wrench"
 EQUILIBRIUM_POSE = "impedance/equilibrium_pose"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
+PARAMETER_EVENTS = "/parameter_events"
+
+# The /diagnostics status the filter sends for each live parameter change (summary.json's
+# parameter_changes are read back from these).
+PARAMETER_CHANGE = "kecbf_filter: parameter change"
+# The simulated robot's exit code, and kecbf run's, after a robot fault (a second commander).
+ROBOT_FAULT_EXIT = 3
 
 # What `kecbf run` records, with the rosbag2 type names.
 RECORDED_TOPICS = {
@@ -33,6 +40,7 @@ RECORDED_TOPICS = {
     GROUND_TRUTH: "std_msgs/msg/Float64MultiArray",
     DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
     HUMAN_POINT: "geometry_msgs/msg/PointStamped",
+    PARAMETER_EVENTS: "rcl_interfaces/msg/ParameterEvent",
 }
 
 # --- labelled arrays -------------------------------------------------------------------

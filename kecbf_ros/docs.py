@@ -32,10 +32,12 @@ def generated() -> dict[str, str]:
     """Each generated part by name."""
     from kecbf_ros.core.params import FILTER_PARAMETERS
     from kecbf_ros.ros.controller_node import PARAMETERS as CONTROLLER_PARAMETERS
+    from kecbf_ros.ros.live_tuning import bounded_rule
     from sim_bridge.parameters import PARAMETERS as SIM_PARAMETERS
 
     return {
-        "kecbf_filter": markdown_table(FILTER_PARAMETERS),
+        "kecbf_filter": markdown_table(FILTER_PARAMETERS, (
+            "`bounded` allows", lambda p: bounded_rule(p.name, p.live))),
         "franka_sim": markdown_table(SIM_PARAMETERS),
         "impedance_controller": markdown_table(CONTROLLER_PARAMETERS),
         "status_fields": _fields(STATUS_FIELDS, STATUS_FIELD_DOCS),

@@ -119,14 +119,19 @@ def row(table: Sequence[Param], name: str) -> Param:
     raise KeyError(f"no parameter {name!r}; the table has {[p.name for p in table]}")
 
 
-def markdown_table(table: Sequence[Param]) -> str:
-    """The docs' table of these parameters."""
-    rows = ["| name | type | default | meaning [unit]; rule | live |", "|---|---|---|---|---|"]
+def markdown_table(table: Sequence[Param],
+                   column: tuple[str, Callable[[Param], str]] | None = None) -> str:
+    """The docs' table of these parameters; ``column``: (title, text of a row) of one more."""
+    head, rule = "| name | type | default | meaning [unit]; rule | live |", "|---|---|---|---|---|"
+    if column:
+        head, rule = f"{head} {column[0]} |", rule + "---|"
+    rows = [head, rule]
     for p in table:
         default = format_value(p.default) + (f" ({p.default_note})" if p.default_note else "")
         meaning = f"{p.description}; {p.bare_rule}" if p.bare_rule else p.description
-        rows.append(f"| `{p.name}` | {p.ros_type} | {default} | {meaning} | "
-                    f"{'yes' if p.live else 'read-only'} |")
+        line = f"| `{p.name}` | {p.ros_type} | {default} | {meaning} | " \
+               f"{'yes' if p.live else 'read-only'} |"
+        rows.append(f"{line} {column[1](p)} |" if column else line)
     return "\n".join(rows)
 
 
@@ -146,6 +151,6 @@ def _num(x) -> str:
 
 def plain(value):
     """A parameter value as Python data (rclpy gives array('d') for double arrays)."""
-    if isinstance(value, str | bool | int | float):
+    if value is None or isinstance(value, str | bool | int | float):
         return value
     return list(value)

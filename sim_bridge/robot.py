@@ -61,3 +61,35 @@ class SimulatedRobot:
         self.stats["saturated"] += int(info.saturated)
         self.stats["rate_limited"] += int(info.rate_limited)
         self.stats["watchdog_violations"] = self.watchdog.violations
+
+
+class OneCommander:
+    """The robot takes commands from one publisher, as the FCI takes one control connection:
+    the session's commander is the node publishing the commands when it starts (or the first
+    to appear); another node publishing beside it is a fault. The same node's name again (a
+    restart, whose killed process lingers in discovery a while) is the same commander."""
+
+    def __init__(self) -> None:
+        self.commander: str | None = None
+        self.fault: str | None = None
+
+    def start(self, publishers: set[str]) -> str | None:
+        """The publishers at the session's start: the fault (two already) or None."""
+        if len(publishers) > 1:
+            self.fault = f"second_commander: {', '.join(sorted(publishers))}"
+        elif publishers:
+            self.commander = next(iter(publishers))
+        return self.fault
+
+    def observe(self, publishers: set[str]) -> str | None:
+        """The publishers now (fully qualified node names): the fault, once there is one."""
+        if self.fault is None:
+            if self.commander is None or self.commander not in publishers:
+                if len(publishers) > 1:
+                    self.fault = f"second_commander: {', '.join(sorted(publishers))}"
+                elif publishers:  # the first, or a new one after the commander left
+                    self.commander = next(iter(publishers))
+            elif len(publishers) > 1:
+                others = sorted(publishers - {self.commander})
+                self.fault = f"second_commander: {', '.join(others)}"
+        return self.fault

@@ -31,6 +31,7 @@ from kecbf_ros.contract import (
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
     PANDA_JOINTS,
+    ROBOT_FAULT_EXIT,
     TORQUE_COMMAND,
 )
 from kecbf_ros.errors import InvalidInput, InvalidParameter
@@ -54,7 +55,7 @@ from .faults import CLOCK_JUMP_NS, LATE_STEPS, REALTIME_STATE_FAULTS, StateFault
 from .panda_sim import PandaSim, SimConfig
 from .parameters import PARAMETERS, PLANT_PARAMETER, SIM_CONFIG_PARAMETERS
 from .plants import PLANTS
-from .robot import SimulatedRobot
+from .robot import OneCommander, SimulatedRobot
 
 
 class FrankaSimNode(Node):
@@ -110,6 +111,9 @@ class FrankaSimNode(Node):
         self.robot = SimulatedRobot(
             self.sim, CommandWatchdog(self.sim.dof, values["command_timeout"]), delay)
         self.watchdog, self.stats = self.robot.watchdog, self.robot.stats
+        self.commanders = OneCommander()
+        self._commanded = False  # a valid command came: the control session runs
+        self._nameless: dict[bytes, float] = {}  # endpoints not yet named: when first seen
         self.order = JointOrder(PANDA_JOINTS)
         self._command_reader = JointStateReader()  # commands as CDR bytes (raw)
         self._pending = None  # lockstep: the command for the current step
@@ -175,6 +179,7 @@ class FrankaSimNode(Node):
             if stamp is not None and stamp == self._stamp_ns:
                 self._refused_current = True
             return
+        self._commanded = True
         answered = self._published.pop(stamp, None)
         if answered is not None:  # the first command answering one of our states
             received_ns = time.time_ns() if received_ns is None else received_ns
@@ -256,7 +261,11 @@ class FrankaSimNode(Node):
     def publish_diagnostics(self, final: bool = False) -> None:
         """~10 Hz; the latency percentiles of the last 1000 commands (a cheap window for the
         1 kHz loop), and of the whole run in the ``final`` one."""
-        if self.watchdog.violated:
+        fault = self.commanders.fault
+        if fault:
+            level, text = "ERROR", f"{fault}: the robot takes commands from one publisher; " \
+                                   "control stopped (zero torque)"
+        elif self.watchdog.violated:
             level, text = "ERROR", "communication constraints violation: no valid command " \
                                    f"for {self.watchdog.timeout * 1e3:.0f} ms, zero torque"
         elif self.stats["missed"] or self.stats["refused"]:
@@ -272,10 +281,31 @@ class FrankaSimNode(Node):
                       command_latency_ms_p50=float(np.percentile(latency, 50))
                       if len(latency) else float("nan"),
                       command_latency_ms_p99=float(np.percentile(latency, 99))
-                      if len(latency) else float("nan"))
+                      if len(latency) else float("nan"), robot_fault=fault or "none")
         self.diag_pub.publish(diagnostics("franka_sim: MuJoCo Panda (FCI)",
                                           ns_to_stamp(self._now_ns()), level, text, values))
         self._publish_ext_tau = self.ext_tau_pub.get_subscription_count() > 0
+
+    def command_publishers(self) -> set[str]:
+        """The nodes publishing franka/torque_command now (fully qualified names). A new
+        endpoint's node name comes with its participant's discovery, a little after the
+        endpoint: one still nameless counts once it has been seen for half a second."""
+        names, now = set(), time.monotonic()
+        for info in self.get_publishers_info_by_topic(TORQUE_COMMAND):
+            name = f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+            if "_UNKNOWN_" not in name:
+                names.add(name)
+            elif now - self._nameless.setdefault(bytes(info.endpoint_gid), now) > 0.5:
+                names.add(f"(an unnamed publisher) {name}")
+        return names
+
+    def _say_the_fault(self) -> None:
+        """The robot fault in the log: before any command was applied, the control session
+        is refused; after, it is stopped (zero torque from here on)."""
+        what = "control stopped (zero torque)" if self._commanded else \
+            "refusing to start the control session"
+        self.get_logger().error(f"{self.commanders.fault}: the robot takes commands from one "
+                                f"publisher; {what}")
 
     # --- the loop -------------------------------------------------------------------
     @property
@@ -309,6 +339,8 @@ class FrankaSimNode(Node):
             settle = time.monotonic() + 0.5
             while time.monotonic() < settle:
                 executor.spin_once(timeout_sec=0.05)
+        if self.commanders.start(self.command_publishers()):
+            self._say_the_fault()
 
     def _wait_for_tick(self, executor, tick: float, shared_executor: bool) -> float:
         """Realtime: wait until ``tick`` (perf_counter [s]); returns the time left then [s]
@@ -328,15 +360,16 @@ class FrankaSimNode(Node):
         return remaining
 
     def run(self, executor, stop=lambda: False) -> None:
-        """Step until ``duration`` (sim time), shutdown or ``stop()`` (composed runs)."""
+        """Step until ``duration`` (sim time), shutdown, ``stop()`` (composed runs) or a
+        robot fault (a second commander: the session ends, zero torque)."""
         duration = self._value("duration")
         dt = self.sim.config.timestep
         lockstep_timeout = self._value("lockstep_timeout")
         shared_executor = len(executor.get_nodes()) > 1  # composed with other nodes
         self.wait_for_peers(executor)
         next_tick = time.perf_counter()
-        while rclpy.ok(context=self.context) and not stop() and (
-                duration <= 0 or self.sim.time < duration - 0.5 * dt):
+        while rclpy.ok(context=self.context) and not stop() and not self.commanders.fault \
+                and (duration <= 0 or self.sim.time < duration - 0.5 * dt):
             self._pending, self._refused_current = None, False
             self.publish_state()
             if self.mode == "lockstep":
@@ -358,19 +391,25 @@ class FrankaSimNode(Node):
                 self.robot.realtime()
             if time.monotonic() >= self._diag_due:
                 self._diag_due = time.monotonic() + 0.1
+                if self.commanders.observe(self.command_publishers()):
+                    self._say_the_fault()
                 self.publish_diagnostics()
         self.publish_state()  # the final state, so recorders see t = duration
         self.publish_diagnostics(final=True)
 
 
-def _run_sim(node: "FrankaSimNode", executor) -> None:
+def _run_sim(node: "FrankaSimNode", executor) -> int:
     try:
         node.run(executor)
         # give the last messages a moment to leave before the process goes
         end = time.monotonic() + 0.2
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
+        if node.commanders.fault:
+            print(f"franka_sim: robot fault: {node.commanders.fault}", flush=True)
+            return ROBOT_FAULT_EXIT
         print(f"franka_sim: done, {node.stats}", flush=True)
+        return 0
     finally:
         node.sim.close()
 

@@ -147,7 +147,7 @@ def test_filters_and_reports_status(harness):
 
 def test_with_every_compensation_off_the_node_is_the_papers_filter(ros_context):
     h = Harness(ros_context, {"k_max": 0.1, "hold_condition": False,
-                              "rate_limit_condition": False})
+                              "rate_limit_condition": False, "live_tuning": "open"})
     try:
         u = h.step()
         np.testing.assert_allclose(u, expected(hold_condition=False), atol=1e-12)
@@ -230,11 +230,15 @@ def test_invalid_parameters_are_refused_with_a_reason(harness, name, value, reas
 
 
 def test_k_max_topic_goes_through_the_same_validation(harness):
+    """kecbf/k_max: a lower limit is taken; one above the start's (the ceiling, in the
+    default live_tuning 'bounded') and an invalid one are refused and counted."""
+    harness.k_max_pub.publish(Float64(data=0.05))
+    harness.spin_until(lambda: harness.filter.get_parameter("k_max").value == 0.05)
     harness.k_max_pub.publish(Float64(data=0.5))
-    harness.spin_until(lambda: harness.filter.get_parameter("k_max").value == 0.5)
-    harness.k_max_pub.publish(Float64(data=-2.0))
     harness.spin_until(lambda: harness.filter.stats["rejected_k_max"] == 1)
-    assert harness.filter.get_parameter("k_max").value == 0.5
+    harness.k_max_pub.publish(Float64(data=-2.0))
+    harness.spin_until(lambda: harness.filter.stats["rejected_k_max"] == 2)
+    assert harness.filter.get_parameter("k_max").value == 0.05
 
 
 @pytest.mark.parametrize("state, why", [
@@ -433,9 +437,12 @@ def test_runtime_tuning_from_the_command_line(tmp_path):
                    "contact_body_regions", "[hand]")
         assert both.returncode == 0, both.stderr
         assert "['panda_hand_tcp']" in run("get", "contact_frames").stdout
+        # back to the start's (none): within live_tuning 'bounded' (the default)
         cleared = run("set", "contact_frames", "[]", "--and", "contact_body_regions", "[]")
         assert cleared.returncode == 0, cleared.stderr
         assert "contact_frames = []" in run("get", "contact_frames").stdout
+        above = run("set", "k_max", "5")  # above the start's: the default ceiling
+        assert above.returncode == 2 and "k_max_ceiling" in above.stderr
         names = run("list").stdout.split()
         assert {"gamma", "k_max", "hold_condition", "use_sim_time"} <= set(names)
         dump = run("dump")

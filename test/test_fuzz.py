@@ -110,7 +110,10 @@ def context():
 def filter_node(context):
     from kecbf_ros.ros.filter_node import SafetyFilterNode
 
+    # live_tuning 'open': this fuzzes the rules of each value; what 'bounded' refuses of
+    # valid ones is test_live_tuning's and test_protection's
     node = SafetyFilterNode(context=context, namespace="fuzz", parameter_overrides=[
+        Parameter("live_tuning", value="open"),
         Parameter("k_max", value=0.05), Parameter("interaction_aware", value=True),
         Parameter("state_timeout", value=10.0), Parameter("nominal_timeout", value=10.0),
         Parameter("contact_frames", Parameter.Type.STRING_ARRAY, ["panda_hand_tcp"]),

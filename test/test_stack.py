@@ -798,3 +798,113 @@ def test_a_refused_realtime_priority_is_said_and_the_run_keeps_normal_scheduling
     assert proc.stdout.split() == ["0", str(os.SCHED_OTHER)]
     assert "SCHED_FIFO priority 50 refused" in proc.stderr
     assert "normal priority" in proc.stderr
+
+
+ROGUE = """
+import sys, time, rclpy
+from kecbf_ros.environment import set_defaults
+set_defaults()
+from sensor_msgs.msg import JointState
+from kecbf_ros.ros.qos import CONTROL_QOS
+rclpy.init()
+node = rclpy.create_node(sys.argv[1])
+pub = node.create_publisher(JointState, "franka/torque_command", CONTROL_QOS)
+print("rogue up", flush=True)
+while rclpy.ok():
+    rclpy.spin_once(node, timeout_sec=0.1)
+"""
+
+
+def test_a_second_commander_stops_the_robot_with_the_fault_and_exit_3(tmp_path):
+    """The robot takes commands from one publisher, as the FCI one control connection: a
+    rogue node that starts publishing on franka/torque_command during a run stops the
+    control session (zero torque) within 1 s, /diagnostics says ERROR, the run ends with
+    exit code 3 and summary.json's robot_fault names the rogue."""
+    import time
+
+    out = tmp_path / "run"
+    run = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
+                            "step", "--duration", "20"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    wait_for_progress(run, 0.3)
+    rogue = subprocess.Popen([sys.executable, "-c", ROGUE, "rogue_node"],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert rogue.stdout.readline().strip() == "rogue up"
+        up = time.time()  # [s] wall clock: the rogue's publisher exists from here on
+        _, stderr = run.communicate(timeout=120)
+    finally:
+        rogue.kill()
+        rogue.wait()
+    assert run.returncode == 3, stderr
+    assert "robot fault: second_commander: /rogue_node" in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["robot_fault"] == "second_commander: /rogue_node"
+    # the session stopped within 1 s of the rogue's publisher: the sim's last step (its
+    # ground truth's source time) came before; the bag's last sim diagnostics say so
+    from kecbf_ros.bags.bagfile import BagReader
+
+    last = max(m.publish_time_ns for m in BagReader(summary["bag"]).messages(
+        ["sim/ground_truth"])) * 1e-9
+    assert summary["steps"] < 20001 and last - up < 1.0, last - up
+    diagnostics = _last_diagnostics(summary["bag"])["franka_sim"]
+    assert diagnostics["robot_fault"] == "second_commander: /rogue_node"
+    assert_no_orphans(out)
+
+
+def test_a_sim_that_starts_beside_two_commanders_refuses_its_session(tmp_path):
+    """Two publishers on franka/torque_command already when the sim starts: it says why
+    and ends with exit code 3, without a step."""
+    rogues = [subprocess.Popen([sys.executable, "-c", ROGUE, name], stdout=subprocess.PIPE,
+                               text=True) for name in ("commander_a", "commander_b")]
+    try:
+        for rogue in rogues:
+            assert rogue.stdout.readline().strip() == "rogue up"
+        sim = subprocess.run([sys.executable, "-m", "sim_bridge.sim_node", "--ros-args", "-p",
+                              "wait_for_subscribers:=0", "-p", "duration:=1.0"],
+                             capture_output=True, text=True, timeout=120)
+    finally:
+        for rogue in rogues:
+            rogue.kill()
+            rogue.wait()
+    assert sim.returncode == 3, sim.stdout + sim.stderr
+    text = sim.stdout + sim.stderr
+    assert "second_commander: /commander_a, /commander_b" in text
+    assert "refusing to start the control session" in text
+
+
+def test_parameter_changes_during_a_run_are_in_the_summary_and_the_bag(tmp_path):
+    """`kecbf param set` during a run: summary.json's parameter_changes lists each change,
+    accepted or refused (t in sim seconds), and the bag holds /parameter_events."""
+    out = tmp_path / "run"
+    run = subprocess.Popen([*KECBF, "run", "--out", str(out), "--no-plots", "--scenario",
+                            "step", "--duration", "4"], stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_progress(run, 0.5)
+        param = [*KECBF, "param", "set", "/kecbf_filter"]
+        accepted = subprocess.run([*param, "gamma", "20", "--timeout", "20"],
+                                  capture_output=True, text=True, timeout=60)
+        refused = subprocess.run([*param, "k_max", "5", "--timeout", "20"],
+                                 capture_output=True, text=True, timeout=60)
+        run.communicate(timeout=240)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0
+    assert accepted.returncode == 0, accepted.stderr
+    assert refused.returncode == 2 and "k_max_ceiling" in refused.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    changes = {(c["name"], c["value"]): c for c in summary["parameter_changes"]}
+    gamma, k_max = changes[("gamma", 20.0)], changes[("k_max", 5.0)]
+    assert gamma["accepted"] and gamma["node"] == "/kecbf_filter" and gamma["reason"] == ""
+    assert not k_max["accepted"] and "k_max_ceiling" in k_max["reason"]
+    assert 0.5 <= gamma["t"] <= 4.0 and gamma["t"] <= k_max["t"]  # sim seconds
+    with AnyReader([Path(summary["bag"])]) as reader:
+        connections = [c for c in reader.connections if c.topic == "/parameter_events"]
+        assert connections and connections[0].msgtype == "rcl_interfaces/msg/ParameterEvent"
+        events = [reader.deserialize(raw, c.msgtype)
+                  for c, _, raw in reader.messages(connections=connections)]
+    changed = [(e.node, p.name, p.value.double_value) for e in events
+               for p in e.changed_parameters]
+    assert ("/kecbf_filter", "gamma", 20.0) in changed

@@ -31,6 +31,7 @@ from kecbf_ros.contract import (
     K_MAX_TOPIC,
     NOMINAL_TORQUE,
     RECORDED_TOPICS,
+    ROBOT_FAULT_EXIT,
     STATUS,
     TORQUE_COMMAND,
 )
@@ -164,7 +165,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
                              f"at {now:.3f} s sim")
         exited = group.exited()
         if "franka_sim" in exited:
-            if exited["franka_sim"] != 0:
+            if exited["franka_sim"] not in (0, ROBOT_FAULT_EXIT):  # a fault ends it too
                 raise RunError(f"franka_sim exited with {exited['franka_sim']}:\n"
                                f"{group.log_tail('franka_sim')}")
             return applied

@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from kecbf_ros.errors import KecbfError
@@ -57,6 +58,11 @@ def cmd_run(a) -> int:
         realtime_priority=a.realtime_priority, scheduling=a.scheduling))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
+    if summary["robot_fault"]:
+        from kecbf_ros.contract import ROBOT_FAULT_EXIT
+
+        print(f"kecbf run: robot fault: {summary['robot_fault']}", file=sys.stderr)
+        return ROBOT_FAULT_EXIT
     return 0
 
 

@@ -33,6 +33,7 @@ SOLVERS = ("closed_form", "osqp")
 EXTERNAL_SOURCES = ("wrench", "joint_torques")  # interaction-aware: where tau_ext comes from
 COMMAND_TRIGGERS = ("nominal", "state")  # what makes a command (ros/input_matching.py)
 MSG_TYPES = ("JointState", "Float64MultiArray")
+LIVE_TUNING = ("bounded", "locked", "open")  # what a live change may do (ros/live_tuning.py)
 
 FILTER_PARAMETERS = (
     Param("gamma", 10.0, "CBF gain, alpha(h) = gamma h [1/s]", live=True, low=0.0,
@@ -104,6 +105,15 @@ FILTER_PARAMETERS = (
     Param("human_point_timeout", 0.5, "kecbf/human_point older than this (from the state's "
           "stamp) is stale: the rows use each point's motion [s]", live=True, low=0.0,
           high=60.0, above_low=True),
+    Param("live_tuning", "bounded", "what a live change may do: `bounded` only within the "
+          "start-up envelope (k_max up to k_max_ceiling, gamma within gamma_range, nothing "
+          "that weakens the guarantee); `locked` no live change; `open` any valid value "
+          "(development)", choices=LIVE_TUNING),
+    Param("k_max_ceiling", 0.0, "bounded: the highest k_max a live change (parameter or "
+          "kecbf/k_max) may set, 0 = the k_max given at start [J]", low=0.0, high=1e3),
+    Param("gamma_range", [0.5, 200.0], "bounded: the gammas a live change may set [1/s]",
+          low=0.0, above_low=True, size=2),
+    Param("allow_disable", False, "bounded: `enabled` may be set false live"),
 )
 TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout", "human_point_timeout")
 

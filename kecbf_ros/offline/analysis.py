@@ -13,6 +13,7 @@ from kecbf_ros.contract import (
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
     NOMINAL_TORQUE,
+    PARAMETER_CHANGE,
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
@@ -38,6 +39,9 @@ class RunData:
     wrench_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
     sim_diagnostics: dict = field(default_factory=dict)
+    # every live parameter change the filter reported, accepted or refused (its
+    # /diagnostics): {t [s] like the other times, node, name, value, accepted, reason}
+    parameter_changes: list = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
 
     def metadata_value(self, record: str, key: str, default=None):
@@ -96,6 +100,8 @@ def load_run(bag_path: str | Path) -> RunData:
             for s in m.status:
                 if s.name.startswith("franka_sim"):
                     run.sim_diagnostics = {kv.key: kv.value for kv in s.values}
+                elif s.name == PARAMETER_CHANGE:
+                    run.parameter_changes.append(_parameter_change(s))
     j = _stack(joints, 15)
     run.joint_t, run.q, run.dq = j[:, 0], j[:, 1:8], j[:, 8:15]
     n = _stack(nominal, 8)
@@ -115,7 +121,27 @@ def load_run(bag_path: str | Path) -> RunData:
         run.truth[:, 0] -= origin
         if len(run.status):
             run.status[:, 0] -= origin
+        for change in run.parameter_changes:
+            change["t"] -= origin
     return run
+
+
+def _parameter_change(status) -> dict:
+    """One live change from its /diagnostics status (its values are text: the value's
+    repr, read back as a Python literal)."""
+    import ast
+
+    values = {kv.key: kv.value for kv in status.values}
+
+    def literal(text):
+        try:
+            return ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            return text
+
+    return {"t": float(values.get("stamp_s", "nan")), "node": values.get("node", ""),
+            "name": values.get("name", ""), "value": literal(values.get("value", "")),
+            "accepted": values.get("accepted") == "True", "reason": values.get("reason", "")}
 
 
 # Energy above K_max by more than this [J] counts as "above the limit": one millijoule
@@ -258,6 +284,10 @@ def summarize(run: RunData, k_max: float, dt: float = 0.001,
         "saturated_steps": _sim_count(run, "saturated"),
         "rate_limited_steps": _sim_count(run, "rate_limited"),
         "watchdog_violations": _sim_count(run, "watchdog_violations"),
+        # a fault of the robot's (e.g. a second commander), None without
+        "robot_fault": None if run.sim_diagnostics.get("robot_fault", "none") == "none"
+        else run.sim_diagnostics["robot_fault"],
+        "parameter_changes": run.parameter_changes,
     }
     if steady_window:
         t = run.truth_field("stamp_s")

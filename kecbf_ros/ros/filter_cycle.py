@@ -23,7 +23,8 @@ from kecbf_ros.ros.status import status_values, zero_torque_status
 
 COUNTS = ("commands", "active", "infeasible", "rejected_state", "rejected_nominal",
           "rejected_wrench", "rejected_k_max", "rejected_human_point", "stale_state",
-          "stale_nominal", "stale_wrench", "stale_human_point")
+          "stale_nominal", "stale_wrench", "stale_human_point", "parameter_changes",
+          "refused_changes")
 
 
 class Command(NamedTuple):

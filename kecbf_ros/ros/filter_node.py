@@ -30,6 +30,7 @@ from kecbf_ros.contract import (
     JOINT_STATES,
     K_MAX_TOPIC,
     NOMINAL_TORQUE,
+    PARAMETER_CHANGE,
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
@@ -37,6 +38,7 @@ from kecbf_ros.contract import (
 from kecbf_ros.core.params import FILTER_PARAMETERS
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput, InvalidParameter
+from kecbf_ros.param_table import plain
 from kecbf_ros.ros.cdr import (
     JointStateReader,
     SerializedJointStateWriter,
@@ -46,6 +48,7 @@ from kecbf_ros.ros.diagnostics import diagnostics
 from kecbf_ros.ros.filter_cycle import Command, DelayReport, FilterCycle, effort_or_none
 from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.joint_order import JointOrder
+from kecbf_ros.ros.live_tuning import LiveTuning
 from kecbf_ros.ros.messages import float_array, stamp_to_ns
 from kecbf_ros.ros.parameters import declare, validate_changes
 from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS
@@ -72,6 +75,10 @@ class SafetyFilterNode(Node):
             self.cycle.filter, self.cycle.inputs, self.cycle.stats
         self._delay_report = DelayReport(self.cycle.delay_estimator) \
             if self.cycle.delay_estimator is not None else None
+        self.tuning = LiveTuning(values)
+        if self.tuning.mode == "open":
+            self.get_logger().warning("live_tuning 'open': any participant of this ROS domain "
+                                      "can change the safety configuration to any valid value")
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         nominal_type = JointState if values["nominal_msg_type"] == "JointState" \
@@ -105,6 +112,7 @@ class SafetyFilterNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
         self.create_timer(0.01, lambda: self._publish(self.cycle.check_stale()), clock=steady)
+        self._auditing = True  # from here on every set is a live change: audited
 
     def destroy_node(self):
         if self._nominal_inbox is not None:
@@ -128,7 +136,11 @@ class SafetyFilterNode(Node):
         # every parameter's value (the read-only ones too: the snapshot is built from all)
         values = {p.name: self.get_parameter(p.name).value for p in PARAMETERS}
         try:
-            values.update(validate_changes(PARAMETERS, parameters))
+            changed = {name: value for name, value in validate_changes(
+                PARAMETERS, parameters).items() if name in values}
+            values.update(changed)
+            self.cycle.params_from(values)  # what the math needs, before the envelope's rules
+            self.tuning.check(changed, values)  # within what live_tuning allows
             # All-or-nothing: the next step sees either the old or the whole new snapshot
             # (set_params checks the contact frames against the model before it swaps).
             self.cycle.configure(values)
@@ -136,6 +148,38 @@ class SafetyFilterNode(Node):
             return SetParametersResult(successful=False, reason=str(err))
         self._subscribe_external()
         return SetParametersResult(successful=True)
+
+    _auditing = False
+
+    def _set_parameters_atomically(self, parameter_list):
+        """Every set (the parameter services', ``set_parameters``, kecbf/k_max) goes through
+        here in rclpy (pinned): each change, accepted or refused (by ROS's own checks too:
+        read-only, type, range), is told on /diagnostics and in the log."""
+        if not self._auditing:  # the start's own sets (declare's empty lists)
+            return super()._set_parameters_atomically(parameter_list)
+        before = {p.name: self.get_parameter(p.name).value if self.has_parameter(p.name)
+                  else None for p in parameter_list}
+        result = super()._set_parameters_atomically(parameter_list)
+        for p in parameter_list:
+            self._audit(p.name, before[p.name], p.value, result)
+        return result
+
+    def _audit(self, name: str, old, new, result: SetParametersResult) -> None:
+        """One live change on /diagnostics now (OK accepted, WARN refused) and in the log."""
+        old, new = plain(old), plain(new)
+        self.stats["parameter_changes" if result.successful else "refused_changes"] += 1
+        text = f"{name}: {old!r} -> {new!r} " + (
+            "accepted" if result.successful else f"refused: {result.reason}")
+        if result.successful:  # (rclpy: one severity per call site)
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warning(text)
+        stamp = self.get_clock().now()
+        self.diag_pub.publish(diagnostics(
+            PARAMETER_CHANGE, stamp.to_msg(), "OK" if result.successful else "WARN", text,
+            dict(node=self.get_fully_qualified_name(), name=name, old=repr(old),
+                 value=repr(new), accepted=bool(result.successful),
+                 reason=result.reason or "", stamp_s=stamp.nanoseconds * 1e-9)))
 
     def _on_k_max(self, msg: Float64) -> None:
         result = self.set_parameters([Parameter("k_max", Parameter.Type.DOUBLE, msg.data)])[0]

@@ -54,8 +54,9 @@ def print_help_if_asked(argv, executable: str, node_name: str, doc: str, config:
 
 
 def run_node(make_node, executable: str, args=None, run=None) -> int:
-    """The body of a node's ``main``: init, build, spin (or ``run(node, executor)``), and
-    always shut down. A bad parameter or model path is one clear line and exit code 2."""
+    """The body of a node's ``main``: init, build, spin (or ``run(node, executor)``, whose
+    integer result is the exit code), and always shut down. A bad parameter or model path
+    is one clear line and exit code 2."""
     import sys
 
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -74,7 +75,9 @@ def run_node(make_node, executable: str, args=None, run=None) -> int:
             spin(node, executor)
         else:
             executor.add_node(node)
-            run(node, executor)
+            code = run(node, executor)  # its exit code, if it says one
+            if code:
+                return code
     except (InvalidParameter, InvalidParameterTypeException, InvalidParameterValueException,
             FileNotFoundError) as err:
         print(f"{executable}: {err}", file=sys.stderr)
