@@ -661,12 +661,24 @@ def test_the_drop_in_recipe_for_a_ros2_control_effort_controller(ros_context):
         reorder = [names.index(j) for j in PANDA_JOINTS]
         q_msg, dq_msg = np.zeros(9), np.zeros(9)
         q_msg[reorder], dq_msg[reorder] = Q, DQ
-        for k in range(5):
-            n = len(commands)
+
+        def send_pair():
             states.publish(joint_state(names, peer.get_clock().now().to_msg(), q_msg, dq_msg,
                                        np.zeros(9)))
             executor.spin_once(timeout_sec=0.02)
             nominals.publish(Float64MultiArray(data=[float(x) for x in U_NOM]))
+
+        # our writers see the filter's readers before its readers see them (discovery runs
+        # both ways): a parameter service answering means the filter knows this process
+        from rclpy.parameter_client import AsyncParameterClient
+
+        assert AsyncParameterClient(peer, "kecbf_filter").wait_for_services(timeout_sec=30)
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        for k in range(5):
+            n = len(commands)
+            send_pair()
             deadline = time.monotonic() + 10
             while len(commands) == n:
                 assert time.monotonic() < deadline, f"no command for state {k}"

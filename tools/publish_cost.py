@@ -34,14 +34,14 @@ from kecbf_ros.core.robot_model import ArmModel  # noqa: E402
 from kecbf_ros.ros.cdr import SerializedJointStateWriter  # noqa: E402
 from kecbf_ros.ros.messages import JointStateWriter, ns_to_stamp  # noqa: E402
 from kecbf_ros.ros.qos import CONTROL_QOS  # noqa: E402
+from kecbf_ros.ros.spinning import init  # noqa: E402
 
 SUBSCRIBER = """
 import rclpy, sys
 from sensor_msgs.msg import JointState
-from kecbf_ros.environment import set_defaults
 from kecbf_ros.ros.qos import CONTROL_QOS
-set_defaults()
-rclpy.init()
+from kecbf_ros.ros.spinning import init
+init()
 node = rclpy.create_node("publish_cost_subscriber")
 node.create_subscription(JointState, "publish_cost/joint_states", lambda _: None, CONTROL_QOS)
 print("ready", flush=True)
@@ -60,7 +60,7 @@ def figures(times_us) -> str:
 def publish_cost(samples: int) -> dict:
     child = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], stdout=subprocess.PIPE,
                              text=True)
-    rclpy.init()
+    init()
     try:
         child.stdout.readline()
         node = rclpy.create_node("publish_cost")

@@ -24,6 +24,7 @@ os.environ.setdefault("ROS_DOMAIN_ID", "232")
 
 from kecbf_ros.bringup.processes import stop_processes  # noqa: E402
 from kecbf_ros.environment import set_defaults  # noqa: E402
+from kecbf_ros.ros.spinning import init  # noqa: E402
 
 set_defaults()
 
@@ -42,7 +43,7 @@ def publish(count: int) -> None:
     from kecbf_ros.ros.cdr import SerializedJointStateWriter
     from kecbf_ros.ros.qos import CONTROL_QOS
 
-    rclpy.init()
+    init()
     node = rclpy.create_node("receive_cost_publisher")
     pub = node.create_publisher(JointState, TOPIC, CONTROL_QOS)
     deadline = time.monotonic() + 10.0
@@ -70,7 +71,7 @@ def receive(kind: str, count: int) -> float:
     from kecbf_ros.ros.qos import CONTROL_INPUT_QOS
     from kecbf_ros.ros.spinning import shut_down
 
-    rclpy.init()
+    init()
     node = rclpy.create_node("receive_cost_subscriber")
     order, reader = JointOrder(PANDA_JOINTS), JointStateReader()
     seen, start = [0], []

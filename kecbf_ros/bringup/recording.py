@@ -74,13 +74,13 @@ def record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple:
     import rclpy
 
     from kecbf_ros.bags.recorder import BagRecorder
-    from kecbf_ros.ros.spinning import make_executor, shut_down
+    from kecbf_ros.ros.spinning import init, make_executor, shut_down
 
     out = bag_path.parent
     context = rclpy.Context()
     from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    init(context=context, signal_handler_options=SignalHandlerOptions.NO)
     stop = Stop()
     executor = make_executor(context)
     # The recorder's joint-state reader comes last, after the start checks: the sim waits

@@ -137,10 +137,11 @@ def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:
     )
 
     from kecbf_ros.errors import InvalidParameter
+    from kecbf_ros.ros.spinning import init
 
     classes = node_classes()
     context = rclpy.Context()
-    rclpy.init(context=context, args=[])
+    init(context=context, args=[])
     try:
         for short, params in opts.overrides.items():
             executable = SET_NODES[short]

@@ -13,11 +13,11 @@ def cmd_record(a) -> int:
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from kecbf_ros.bags.recorder import BagRecorder
-    from kecbf_ros.ros.spinning import shut_down
+    from kecbf_ros.ros.spinning import init, shut_down
 
     if not a.topics and not a.all:
         raise KecbfError("kecbf record: name topics or give --all")
-    rclpy.init()
+    init()
     recorder = BagRecorder(a.output, a.topics, all_topics=a.all, compression=a.compression,
                            sim_time=a.use_sim_time)
     executor = SingleThreadedExecutor()
@@ -42,7 +42,7 @@ def cmd_play(a) -> int:
     from rclpy.executors import SingleThreadedExecutor
 
     from kecbf_ros.bags.recorder import BagPlayer
-    from kecbf_ros.ros.spinning import shut_down
+    from kecbf_ros.ros.spinning import init, shut_down
 
     remaps = {}
     for item in a.remap or []:
@@ -50,7 +50,7 @@ def cmd_play(a) -> int:
             raise KecbfError(f"--remap {item!r}: use from:=to")
         src, dst = item.split(":=", 1)
         remaps[src] = dst
-    rclpy.init()
+    init()
     try:
         player = BagPlayer(a.bag, rate=a.rate, topics=a.topics, remaps=remaps,
                            start_offset=a.start_offset, publish_clock=a.clock)

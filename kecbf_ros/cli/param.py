@@ -65,9 +65,11 @@ class _Session:
         from rclpy.node import Node
         from rclpy.parameter_client import AsyncParameterClient
 
+        from kecbf_ros.ros.spinning import init
+
         self.target, self.timeout = node, timeout
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        init(context=self.context)
         self.node = Node("kecbf_param_client", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

@@ -8,6 +8,17 @@ import os
 import rclpy
 
 
+def init(context=None, args=None, **options) -> None:
+    """``rclpy.init`` as every kecbf process does it: the environment's defaults filled in
+    first (DDS on loopback, the package's profile), and the discovery range rcl reads as
+    ``environment.rcl_init_environment`` says (no shared memory with the loopback profile)."""
+    from kecbf_ros.environment import rcl_init_environment, set_defaults
+
+    set_defaults()
+    with rcl_init_environment():
+        rclpy.init(args=args, context=context, **options)
+
+
 def make_executor(context=None):
     """EventsExecutor unless KECBF_EXECUTOR=single (the SingleThreadedExecutor)."""
     if os.environ.get("KECBF_EXECUTOR", "events") == "single":
@@ -62,11 +73,9 @@ def run_node(make_node, executable: str, args=None, run=None) -> int:
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.executors import ExternalShutdownException
 
-    from kecbf_ros.environment import set_defaults
     from kecbf_ros.errors import InvalidParameter
 
-    set_defaults()  # before rclpy.init: DDS discovery stays on loopback by default
-    rclpy.init(args=args)
+    init(args=args)
     node = executor = None
     try:
         node = make_node()

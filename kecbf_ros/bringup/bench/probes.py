@@ -44,14 +44,14 @@ def _start_probe(argvs, node_name: str, namespace: str = ""):
     import rclpy
     from rclpy.node import Node
 
-    from kecbf_ros.ros.spinning import make_executor
+    from kecbf_ros.ros.spinning import init, make_executor
 
     env = dict(os.environ)
     set_defaults(env)  # also when called from Python, not kecbf
     procs = [subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL) for argv in argvs]
     context = rclpy.Context()
-    rclpy.init(context=context)
+    init(context=context)
     node = Node(node_name, namespace=namespace, context=context)
     executor = make_executor(context)
     executor.add_node(node)

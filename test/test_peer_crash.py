@@ -1,0 +1,321 @@
+"""A peer's crash never stalls the robot's loop: the three executables standalone in
+realtime (as a user drops them in), peers SIGKILLed beside them, the streams watched by a
+best-effort probe. Before the stack's DDS profile left shared memory out, a writer pushing
+into a dead reader's shared-memory port blocked about 1 s, once or twice, in about 1 kill
+of 10 (docs/robustness.md); 29 kills here would miss a 1-in-10 stall with 5 % chance."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from kecbf_ros.contract import (
+    DIAGNOSTICS,
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    STATUS,
+    STATUS_FIELDS,
+    TORQUE_COMMAND,
+)
+
+PY = sys.executable
+WATCHDOG_S = 0.020  # the FCI's (sim_bridge's command_timeout)
+# The robot's watchdog plus the loop's own jitter on this 2-core machine with peers
+# starting beside it (8-12 ms measured; a stall is whole seconds).
+MAX_GAP_S = WATCHDOG_S + 0.030
+NOMINAL_TIMEOUT_S = 0.010  # the filter's nominal_timeout: braking only after it
+
+# A user's tool on ROS's default transports (shared memory + UDP): reliable subscriptions
+# of the robot's streams, "ready" once both deliver.
+SUBSCRIBER = """
+import sys, rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+rclpy.init(); node = rclpy.create_node('peer')
+qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+seen = set()
+for topic in ('franka/torque_command', 'franka/joint_states'):
+    node.create_subscription(JointState, topic, lambda _, t=topic: seen.add(t), qos)
+while len(seen) < 2:
+    rclpy.spin_once(node, timeout_sec=0.05)
+print('ready', flush=True)
+rclpy.spin(node)
+"""
+
+
+def _user_environment():
+    """A user's process: discovery on loopback, Fast DDS's own transports (no profile)."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    for name in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        env.pop(name, None)
+    return env
+
+
+_started: list[subprocess.Popen] = []  # every process a test started: none outlives it
+
+
+def _start(argv, env=None, nice=0, stdout=subprocess.DEVNULL):
+    # the peers start niced: this test measures crash stalls, not the CPU its own
+    # start-ups take from the loop on two cores
+    proc = subprocess.Popen(["nice", "-n", str(nice), *argv] if nice else argv,
+                            env=env or dict(os.environ), stdout=stdout,
+                            stderr=subprocess.DEVNULL, text=True)
+    _started.append(proc)
+    return proc
+
+
+def _sim():
+    return _start([PY, "-m", "sim_bridge.sim_node", "--ros-args", "-p", "mode:=realtime",
+                   "-p", "clock:=wall"])
+
+
+def _controller():
+    return _start([PY, "-m", "kecbf_ros.ros.controller_node"])
+
+
+def _filter():
+    return _start([PY, "-m", "kecbf_ros.ros.filter_node", "--ros-args",
+                   "-p", "command_trigger:=state"])
+
+
+class Probe:
+    """Best-effort subscriptions nobody spins, drained every few ms: each stream's messages
+    with their publishers' source timestamps [s, wall clock]."""
+
+    def __init__(self, context):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.node import Node
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray
+
+        from kecbf_ros.ros.inbox import inbox_node
+
+        self.node = Node("peer_crash_probe", context=context)
+        self.inbox = inbox_node(self.node, "inbox")
+        qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.BEST_EFFORT,
+                         history=HistoryPolicy.KEEP_LAST)
+        types = {JOINT_STATES: JointState, TORQUE_COMMAND: JointState, NOMINAL_TORQUE: JointState,
+                 STATUS: Float64MultiArray, DIAGNOSTICS: DiagnosticArray}
+        self.subs = {t: self.inbox.create_subscription(k, t, lambda _: None, qos, raw=True)
+                     for t, k in types.items()}
+        self.raw = {t: [] for t in types}  # (source time [s], CDR bytes)
+
+    def watch(self, seconds: float) -> None:
+        """Take what arrived, for ``seconds`` [s]; kept as bytes: deserialising 4 streams
+        at 1 kHz in Python would take the loop's CPU."""
+        from kecbf_ros.ros.inbox import take_all
+
+        end = time.monotonic() + seconds
+        while True:
+            for topic, sub in self.subs.items():
+                self.raw[topic] += [(info["source_timestamp"] * 1e-9, raw)
+                                    for raw, info in take_all(sub)]
+            if time.monotonic() >= end:
+                return
+            time.sleep(0.005)
+
+    def messages(self, topic: str, since: float = 0.0, until: float = float("inf")):
+        """(source time [s], message) of ``topic`` published from ``since`` to ``until``."""
+        from rclpy.serialization import deserialize_message
+
+        kind = self.subs[topic].msg_type
+        return [(t, deserialize_message(raw, kind)) for t, raw in self.raw[topic]
+                if since <= t <= until]
+
+    def times(self, topic: str, since: float) -> np.ndarray:
+        return np.array(sorted(t for t, _ in self.raw[topic] if t >= since))
+
+    def longest_gap(self, topic: str, since: float, until: float) -> tuple[float, float]:
+        """(the longest gap [s], where it began [s]) between ``since`` and ``until``."""
+        t = self.times(topic, since)
+        t = t[t <= until]
+        assert len(t) > 100, f"{topic}: {len(t)} messages between the kills"
+        gaps = np.diff(t)
+        return float(gaps.max()), float(t[gaps.argmax()])
+
+    def close(self) -> None:
+        self.inbox.destroy_node()
+        self.node.destroy_node()
+
+
+@pytest.fixture
+def probe_context():
+    """The probe's context on the stack's own DDS profile: a probe on shared memory would
+    itself stall on the killed peers' ports, and lose what it watches while it does."""
+    import rclpy
+
+    from kecbf_ros.ros.spinning import init
+
+    context = rclpy.Context()
+    init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture
+def stack(probe_context):
+    procs = {"sim": _sim(), "controller": _controller(), "filter": _filter()}
+    probe = Probe(probe_context)
+    try:
+        deadline = time.monotonic() + 60
+        while len(probe.raw[TORQUE_COMMAND]) < 3500:  # every process up and answering
+            assert time.monotonic() < deadline, "the stack never commanded"
+            assert all(p.poll() is None for p in procs.values()), procs
+            probe.watch(0.1)
+        yield procs, probe
+    finally:
+        from kecbf_ros.bringup.processes import stop_processes
+
+        stop_processes(list(procs.values()))
+        for proc in _started:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
+        _started.clear()
+        probe.close()
+
+
+def _wait_for_line(proc, prefix: str, probe, timeout: float = 60.0) -> None:
+    """Until ``proc`` prints a line starting with ``prefix``, watching the streams."""
+    import selectors
+
+    with selectors.DefaultSelector() as selector:
+        selector.register(proc.stdout, selectors.EVENT_READ)
+        deadline = time.monotonic() + timeout
+        while True:
+            assert proc.poll() is None, f"{proc.args} died on its own"
+            assert time.monotonic() < deadline, f"{proc.args} never said {prefix!r}"
+            if selector.select(timeout=0.05) and proc.stdout.readline().startswith(prefix):
+                return
+            probe.watch(0.0)
+
+
+def _kill(proc) -> float:
+    """SIGKILL and reap; the wall time of the kill [s]."""
+    at = time.time()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    return at
+
+
+def _kill_subscribers(probe, batches: int, size: int) -> list[float]:
+    kills = []
+    for _ in range(batches):
+        peers = [_start([PY, "-c", SUBSCRIBER], env=_user_environment(), nice=10,
+                        stdout=subprocess.PIPE) for _ in range(size)]
+        for peer in peers:
+            _wait_for_line(peer, "ready", probe)
+        for peer in peers:
+            kills.append(_kill(peer))
+            probe.watch(0.15)
+        probe.watch(0.3)
+    return kills
+
+
+def _kill_recorders(probe, tmp_path, batches: int, size: int) -> list[float]:
+    kills = []
+    for b in range(batches):
+        recorders = [_start([PY, "-m", "kecbf_ros.cli", "record", JOINT_STATES,
+                             TORQUE_COMMAND, "-o", str(tmp_path / f"rec_{b}_{i}.mcap")],
+                            nice=10, stdout=subprocess.PIPE) for i in range(size)]
+        for recorder in recorders:  # it says so once its subscriptions exist
+            _wait_for_line(recorder, "kecbf record: writing", probe)
+        probe.watch(1.0)  # matched (announcements every 200 ms) and recording
+        for recorder in recorders:
+            kills.append(_kill(recorder))
+            probe.watch(0.15)
+        probe.watch(0.3)
+    return kills
+
+
+def _kill_controllers(procs, probe, times: int) -> list[tuple[float, float]]:
+    """(kill, restart) wall times [s] of each controller death; each controller killed
+    once it has been commanding for a while, as a running one would be."""
+    deaths = []
+    for _ in range(times):
+        probe.watch(0.3)
+        killed = _kill(procs["controller"])
+        probe.watch(0.4)
+        restarted = time.time()
+        procs["controller"] = _controller()
+        deadline = time.monotonic() + 60
+        while not probe.times(NOMINAL_TORQUE, restarted).size:
+            assert time.monotonic() < deadline, "the restarted controller never commanded"
+            probe.watch(0.05)
+        deaths.append((killed, restarted))
+    return deaths
+
+
+def _answered(probe, since: float, until: float) -> tuple[int, float]:
+    """The states published from ``since`` to ``until`` [s] and the share of them that a
+    command answers (the same stamp)."""
+    states = {(m.header.stamp.sec, m.header.stamp.nanosec)
+              for _, m in probe.messages(JOINT_STATES, since, until)}
+    commands = {(m.header.stamp.sec, m.header.stamp.nanosec)
+                for _, m in probe.messages(TORQUE_COMMAND, since)}
+    return len(states), len(states & commands) / max(len(states), 1)
+
+
+def _nominal_ages(probe, since: float, until: float) -> set[float]:
+    age = STATUS_FIELDS.index("nominal_age")
+    return {m.data[age] for _, m in probe.messages(STATUS, since, until)}
+
+
+@pytest.mark.timeout(300)
+def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, tmp_path):
+    procs, probe = stack
+    start = time.time()
+    kills = _kill_subscribers(probe, batches=4, size=4)
+    kills += _kill_recorders(probe, tmp_path, batches=2, size=3)
+    deaths = _kill_controllers(procs, probe, times=7)
+    kills += [killed for killed, _ in deaths]
+    end = time.time()
+    assert len(kills) >= 29
+    for topic in (JOINT_STATES, TORQUE_COMMAND):
+        gap, at = probe.longest_gap(topic, start, end)
+        kill_times = [round(k - start, 2) for k in kills]
+        assert gap <= MAX_GAP_S, \
+            f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s (kills: {kill_times})"
+    # the filter keeps braking for every state after the controller dies, as well as it
+    # answered them with the controller alive (the 1 kHz loop skips a state in about a
+    # hundred: a filter still busy with one when the next arrives takes the newest)
+    _, usual = _answered(probe, start - 3.0, start)
+    for killed, restarted in deaths:
+        braking = (killed + NOMINAL_TIMEOUT_S + 0.005, restarted)
+        states, share = _answered(probe, *braking)
+        assert states > 200 and share >= min(usual, 0.98) - 0.02, (states, share, usual)
+        assert _nominal_ages(probe, *braking) == {-1.0}  # braking only, every command
+    assert all(p.poll() is None for p in procs.values())
+
+
+@pytest.mark.timeout(300)
+def test_the_filter_killed_and_restarted_the_sim_keeps_its_loop_and_resumes(stack):
+    """The filter SIGKILLed: the sim's states never stop, its watchdog fires (zero torque,
+    /diagnostics says why); the filter started again answers again and the robot takes its
+    commands."""
+    procs, probe = stack
+    killed = _kill(procs["filter"])
+    probe.watch(0.5)
+    procs["filter"] = _filter()
+    deadline = time.monotonic() + 60
+    while not probe.times(TORQUE_COMMAND, killed + 0.1).size:
+        assert time.monotonic() < deadline, "the restarted filter never commanded"
+        probe.watch(0.1)
+    resumed = probe.times(TORQUE_COMMAND, killed + 0.1)[0]
+    probe.watch(1.0)
+    gap, at = probe.longest_gap(JOINT_STATES, killed - 1.0, time.time())
+    assert gap <= MAX_GAP_S, f"the sim's states stopped for {gap * 1e3:.0f} ms"
+    said = [(t, s.message) for t, m in probe.messages(DIAGNOSTICS, killed) for s in m.status
+            if s.name.startswith("franka_sim")]
+    violation = "communication constraints violation"
+    assert any(violation in text for t, text in said if t < resumed), said
+    # the robot takes the new filter's commands: its watchdog is satisfied again, and the
+    # commands flow without a gap from their return on
+    assert said[-1][0] > resumed + 0.5 and violation not in said[-1][1], said[-1]
+    gap, _ = probe.longest_gap(TORQUE_COMMAND, resumed + 0.1, time.time())
+    assert gap <= MAX_GAP_S
