@@ -9,7 +9,10 @@ DEMO_OUT ?= runs/demo
 
 .PHONY: setup demo test lint experiments bench clean
 
-setup: $(VENV)/.installed
+# Foxglove's own message decoders (npm), for the test that decodes our bags with them
+JS_DECODE := test/foxglove_decode
+
+setup: $(VENV)/.installed $(JS_DECODE)/node_modules/.installed
 
 $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml
 	@set -e; \
@@ -22,6 +25,11 @@ $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.
 	$(BIN)/python -m pip install --quiet -c constraints.txt -r requirements.txt; \
 	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .; \
 	touch $@
+
+$(JS_DECODE)/node_modules/.installed: $(JS_DECODE)/package.json $(JS_DECODE)/package-lock.json
+	@if command -v npm >/dev/null; then \
+		npm ci --prefix $(JS_DECODE) --no-audit --no-fund --loglevel=error && touch $@; \
+	else echo "make setup: no npm here; the Foxglove-decoder test will be skipped"; fi
 
 demo: setup
 	$(BIN)/kecbf demo --out $(DEMO_OUT)
@@ -40,4 +48,4 @@ bench: setup
 	$(BIN)/kecbf bench --out runs/bench
 
 clean:
-	rm -rf $(VENV) build install log runs *.egg-info
+	rm -rf $(VENV) build install log runs *.egg-info $(JS_DECODE)/node_modules

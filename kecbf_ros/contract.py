@@ -23,6 +23,10 @@ EQUILIBRIUM_POSE = "impedance/equilibrium_pose"
 DIAGNOSTICS = "/diagnostics"
 CLOCK = "/clock"
 PARAMETER_EVENTS = "/parameter_events"
+# The robot view (bags, kecbf view): the URDF, and the links' transforms.
+ROBOT_DESCRIPTION = "/robot_description"
+TF = "/tf"
+TF_STATIC = "/tf_static"
 
 # The /diagnostics status the filter sends for each live parameter change (summary.json's
 # parameter_changes are read back from these).

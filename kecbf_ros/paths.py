@@ -47,3 +47,26 @@ def resolve_urdf(urdf_path: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"urdf_path '{urdf_path}' is not a file")
     return path
+
+
+def resolve_mesh_uri(uri: str) -> Path | None:
+    """The file a URDF's ``package://PKG/PATH`` (or ``file://``) URI names: PKG under the
+    share folders (example-robot-data's, then the sourced workspaces'); None if none has
+    it. What a browser cannot resolve, so ``kecbf view`` serves it."""
+    if uri.startswith("file://"):
+        path = Path(uri[len("file://"):])
+        return path if path.is_file() else None
+    if not uri.startswith("package://"):
+        return None
+    relative = uri[len("package://"):]
+    roots = [Path(p) / "share" for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
+             if p]
+    try:
+        roots.insert(0, cmeel_share_dir())
+    except FileNotFoundError:
+        pass
+    for root in roots:
+        path = (root / relative).resolve()
+        if root.resolve() in path.parents and path.is_file():  # never outside the share
+            return path
+    return None

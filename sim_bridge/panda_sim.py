@@ -141,6 +141,7 @@ class PandaSim:
         self.joint_names = tuple(cfg.joint_names)
         self.dof = len(self.joint_names)
         urdf = resolve_urdf(cfg.urdf_path)
+        self.urdf_path = urdf  # the robot it simulates (its robot_description)
         spec = mujoco.MjSpec.from_string(build_mjcf_from_urdf(str(urdf), self.joint_names))
         decorate(spec, self.config.gravity_compensation)
         self.model = spec.compile()

@@ -18,7 +18,7 @@ from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 
 from kecbf_ros.contract import (
     APPLIED_WRENCH,
@@ -31,6 +31,7 @@ from kecbf_ros.contract import (
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
     PANDA_JOINTS,
+    ROBOT_DESCRIPTION,
     ROBOT_FAULT_EXIT,
     TORQUE_COMMAND,
 )
@@ -46,7 +47,7 @@ from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.joint_order import JointOrder
 from kecbf_ros.ros.messages import ns_to_stamp
 from kecbf_ros.ros.parameters import declare, ros_descriptor
-from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS
+from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS, LATCHED_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 from .command_path import CommandDelay, CommandWatchdog
@@ -144,6 +145,10 @@ class FrankaSimNode(Node):
         self.truth_pub = self.create_publisher(Float64MultiArray, GROUND_TRUTH,
                                                CONTROL_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        # the robot it simulates, as robot_state_publisher offers it: viewers and recorders
+        # draw the arm from it
+        self.description_pub = self.create_publisher(String, ROBOT_DESCRIPTION, LATCHED_QOS)
+        self.description_pub.publish(String(data=self.sim.urdf_path.read_text()))
         if self.mode == "lockstep":  # wake up for the command: time waits for it
             self._command_inbox = None
             self.create_subscription(JointState, TORQUE_COMMAND, self._on_command,

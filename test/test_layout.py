@@ -21,6 +21,7 @@ LAYERS = [
     ("kecbf_ros.ros", "sim_bridge"),
     ("kecbf_ros.bags",),
     ("kecbf_ros.offline",),
+    ("kecbf_ros.viz",),
     ("kecbf_ros.bringup",),
     ("kecbf_ros.cli", "kecbf_ros.docs"),
 ]

@@ -319,3 +319,52 @@ def test_the_filter_killed_and_restarted_the_sim_keeps_its_loop_and_resumes(stac
     assert said[-1][0] > resumed + 0.5 and violation not in said[-1][1], said[-1]
     gap, _ = probe.longest_gap(TORQUE_COMMAND, resumed + 0.1, time.time())
     assert gap <= MAX_GAP_S
+
+
+# A Foxglove client of kecbf view: subscribes to every channel, reads until killed.
+VIEW_CLIENT = """
+import json, sys
+from websockets.sync.client import connect
+ws = connect(sys.argv[1], subprotocols=["foxglove.sdk.v1"], max_size=None)
+channels = []
+while len(channels) < 9:
+    message = ws.recv(timeout=30)
+    if isinstance(message, str) and json.loads(message)["op"] == "advertise":
+        channels += json.loads(message)["channels"]
+ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+    {"id": i, "channelId": c["id"]} for i, c in enumerate(channels, 1)]}))
+for _ in range(50):
+    ws.recv(timeout=30)
+print("ready", flush=True)
+while True:
+    ws.recv(timeout=30)
+"""
+
+
+@pytest.mark.timeout(300)
+def test_a_view_client_that_vanishes_stalls_neither_the_stack_nor_the_view(stack):
+    """kecbf view beside the realtime stack; its WebSocket clients SIGKILLed mid-stream
+    (no close frame): the robot's streams never stop, and the view serves the next one."""
+    import socket
+
+    procs, probe = stack
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    view = _start([PY, "-m", "kecbf_ros.cli", "view", "--port", str(port)],
+                  stdout=subprocess.PIPE)
+    _wait_for_line(view, "kecbf view: Foxglove WebSocket", probe)
+    start = time.time()
+    for _ in range(4):
+        client = _start([PY, "-c", VIEW_CLIENT, f"ws://127.0.0.1:{port}"], nice=10,
+                        stdout=subprocess.PIPE)
+        _wait_for_line(client, "ready", probe)
+        _kill(client)
+        probe.watch(0.3)
+    end = time.time()
+    for topic in (JOINT_STATES, TORQUE_COMMAND):
+        gap, at = probe.longest_gap(topic, start, end)
+        assert gap <= MAX_GAP_S, f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s"
+    assert view.poll() is None  # the view lives on and serves a new client
+    client = _start([PY, "-c", VIEW_CLIENT, f"ws://127.0.0.1:{port}"], stdout=subprocess.PIPE)
+    _wait_for_line(client, "ready", probe)

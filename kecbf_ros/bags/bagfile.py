@@ -161,7 +161,10 @@ def message_definition(type_name: str) -> str:
     writes it (``MSG: pkg/Type`` sections)."""
     root = normalize_type(type_name)
     pkg, _, name = root.split("/")
-    main = _msg_file(pkg, name).read_text()
+    try:
+        main = _msg_file(pkg, name).read_text()
+    except BagError:
+        return _typestore_definition(root, err=sys.exc_info()[1])
     sections, seen, queue = [], {root}, _dependencies(pkg, main)
     while queue:
         dep = queue.pop(0)
@@ -173,6 +176,17 @@ def message_definition(type_name: str) -> str:
         sections.append(f"{SEPARATOR}\nMSG: {dpkg}/{dname}\n{text}")
         queue.extend(_dependencies(dpkg, text))
     return "\n".join([main.rstrip("\n"), *[s.rstrip("\n") for s in sections]]) + "\n"
+
+
+def _typestore_definition(type_name: str, err: BagError) -> str:
+    """A type without an installed ``.msg`` (tf2_msgs here: no wheel): rosbags' Jazzy
+    typestore's schema text, or the error about the missing definition."""
+    from kecbf_ros.bags.typestore import typestore_definition
+
+    try:
+        return typestore_definition(type_name)
+    except Exception:  # noqa: BLE001 - rosbags raises its own kinds for unknown types
+        raise err from None
 
 
 class BagWriter:
@@ -276,9 +290,16 @@ class BagMessage:
         from rclpy.serialization import deserialize_message
 
         try:
-            return deserialize_message(self.data, message_class(self.type_name))
-        except BagError:
-            raise
+            kind = message_class(self.type_name)
+        except BagError as missing:  # no rclpy type (tf2_msgs): rosbags' typestore decodes it
+            from kecbf_ros.bags.typestore import typestore_deserialize
+
+            try:
+                return typestore_deserialize(self.data, self.type_name)
+            except Exception:  # noqa: BLE001 - unknown to rosbags too, or bad CDR
+                raise missing from None
+        try:
+            return deserialize_message(self.data, kind)
         except Exception as err:  # noqa: BLE001 - rclpy raises several kinds on bad CDR
             raise BagError(f"a {self.type_name} message on {self.topic} (log time "
                            f"{self.log_time_ns} ns) is not valid CDR: {err}") from err

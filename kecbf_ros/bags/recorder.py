@@ -11,6 +11,12 @@ a recorder on the sim clock stamps it (taken raw like the rest: the node itself 
 wall clock, so no callback runs per clock tick). A chunk is closed at least every
 ``flush_period`` seconds, so a SIGKILL loses at most that much (``kecbf recover`` saves
 the rest).
+
+Recording joint states (a topic named ``joint_states``), it also writes the robot view
+(bags/robot_view.py): the ``robot_description`` it is given, else the one published on
+``/robot_description`` (transient local), else, 2 s after the first state without one, the
+package's Panda if the states' joints are its; and ``/tf_static`` and ``/tf`` from the
+recorded states.
 """
 
 import os
@@ -26,22 +32,33 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from kecbf_ros.bags.bagfile import (
     RECORDER_METADATA,
+    BagError,
     BagReader,
     BagWriter,
     message_class,
     normalize_type,
     offered_qos_yaml,
 )
-from kecbf_ros.contract import CLOCK, DIAGNOSTICS
+from kecbf_ros.bags.robot_view import (
+    STRING_TYPE,
+    VIEW_TOPICS,
+    RobotViewWriter,
+    moving_joints,
+)
+from kecbf_ros.contract import CLOCK, DIAGNOSTICS, ROBOT_DESCRIPTION
+from kecbf_ros.errors import InvalidInput
+from kecbf_ros.ros.cdr import JointStateReader
 from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.messages import ns_to_stamp
-from kecbf_ros.ros.qos import CONTROL_QOS
+from kecbf_ros.ros.qos import CONTROL_QOS, LATCHED_QOS
 
 # Reliable like the stack's publishers (CONTROL_QOS), with a deep queue: a poll period's
 # messages, and a burst, wait in it rather than being dropped.
 RECORD_QOS = QoSProfile(depth=1000, reliability=CONTROL_QOS.reliability)
 
-GLOBAL_TOPICS = (CLOCK, DIAGNOSTICS, "/rosout", "/parameter_events", "/tf", "/tf_static")
+GLOBAL_TOPICS = (CLOCK, DIAGNOSTICS, "/rosout", "/parameter_events", "/tf", "/tf_static",
+                 ROBOT_DESCRIPTION)
+DESCRIPTION_WAIT_NS = 2_000_000_000  # after the first joint state, then the package's Panda
 
 
 def bag_topic_name(name: str) -> str:
@@ -79,13 +96,21 @@ class BagRecorder(Node):
     def __init__(self, path, topics: dict[str, str] | Iterable[str] = (),
                  all_topics: bool = False, compression: str = "zstd",
                  flush_period: float = 1.0, poll_period: float = 0.01,
-                 sim_time: bool = False, node_name: str = RECORDER_NODE, **kwargs):
+                 sim_time: bool = False, node_name: str = RECORDER_NODE,
+                 robot_view: bool = True, robot_description: str | None = None, **kwargs):
+        topics = dict(topics) if isinstance(topics, dict) else list(topics)
+        named = set(topics)  # the topics of a dict, or the names given
+        if robot_view and (clash := sorted({bag_topic_name(t) for t in named}
+                                           & set(VIEW_TOPICS))):
+            raise InvalidInput(f"{clash} are written from the joint states here; to record "
+                               "them as published, turn the robot view off (--no-robot-view)")
         super().__init__(node_name, **kwargs)
         self.created_at = time.monotonic()  # [s] since when it takes part in discovery
         self.writer = BagWriter(path, compression=compression)
         self.all_topics = all_topics
         self._typed = dict(topics) if isinstance(topics, dict) else {}
         self._wanted = set(self._typed) | (set() if isinstance(topics, dict) else set(topics))
+        self.robot_view = robot_view
         self._recorded = {}
         self.counts: dict[str, int] = {}
         # messages a publisher sent that never reached the bag (gaps in its sequence
@@ -102,6 +127,17 @@ class BagRecorder(Node):
                 ClockMsg, CLOCK, lambda _: None, RECORD_QOS, raw=True)
         for topic, type_name in self._typed.items():
             self._subscribe(topic, type_name)
+        self._view: RobotViewWriter | None = None
+        self._description = robot_description
+        self.description_source = "given" if robot_description else None
+        self._description_sub = None
+        self._states = JointStateReader()
+        self.view_errors = 0
+        self._first_state_ns: int | None = None
+        if robot_view and not robot_description:
+            self._description_sub = self._inbox.create_subscription(
+                message_class(STRING_TYPE), ROBOT_DESCRIPTION, lambda _: None, LATCHED_QOS,
+                raw=True)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(poll_period, self.poll, clock=steady)
         self.create_timer(flush_period, self.writer.flush_chunk, clock=steady)
@@ -114,9 +150,15 @@ class BagRecorder(Node):
             record_name = bag_topic_name(name)
             if record_name in self._recorded:
                 continue
-            if (self.all_topics and name not in ("/rosout", "/parameter_events")) or \
-                    record_name in self._wanted or name in self._wanted:
-                self._subscribe(record_name, types[0])
+            if self.all_topics and (name in ("/rosout", "/parameter_events")
+                                    or (self.robot_view and record_name in VIEW_TOPICS)):
+                continue
+            if self.all_topics or record_name in self._wanted or name in self._wanted:
+                try:
+                    self._subscribe(record_name, types[0])
+                except BagError as err:  # a type this Python cannot subscribe to
+                    self._recorded[record_name] = None
+                    self.get_logger().warning(f"not recording {record_name}: {err}")
 
     def record(self, topic: str, type_name: str) -> None:
         """Record one more topic from now on (nothing if it is recorded already)."""
@@ -137,8 +179,9 @@ class BagRecorder(Node):
         number of messages written."""
         arrivals = []
         for topic, sub in self._recorded.items():
-            arrivals += [(info["received_timestamp"], topic, data, info)
-                         for data, info in take_all(sub)]
+            if sub is not None:
+                arrivals += [(info["received_timestamp"], topic, data, info)
+                             for data, info in take_all(sub)]
         if self._clock_sub is not None:
             arrivals += [(info["received_timestamp"], None, data, info)
                          for data, info in take_all(self._clock_sub)]
@@ -153,7 +196,51 @@ class BagRecorder(Node):
             self.counts[topic] += 1
             self._count_gap(topic, info)
             written += 1
+            if self.robot_view and topic.endswith("joint_states"):
+                self._view_joint_state(data, self._sim_now_ns if self.sim_time else received)
         return written
+
+    def _view_joint_state(self, cdr: bytes, log_time_ns: int) -> None:
+        """The robot view of one recorded joint state (a /tf when one is due)."""
+        stamp_ns = clock_stamp_ns(cdr)  # a header's stamp sits where a Clock's does
+        if self._first_state_ns is None:
+            self._first_state_ns = log_time_ns
+        try:
+            if self._view is None and not self._describe(cdr, log_time_ns):
+                return
+            if self._view.due(stamp_ns):
+                state = self._states.read(cdr)
+                self._view.on_joint_state(stamp_ns, state.name, state.position, log_time_ns)
+        except InvalidInput as err:  # bad states stay in the bag; they get no /tf
+            self.view_errors += 1
+            self.get_logger().warning(f"no /tf for a joint state: {err}",
+                                      throttle_duration_sec=5.0)
+
+    def _describe(self, cdr: bytes, log_time_ns: int) -> bool:
+        """Start the robot view once a description is known; False while waiting."""
+        if self._description is None and self._description_sub is not None:
+            from rclpy.serialization import deserialize_message
+
+            for data, _ in take_all(self._description_sub):
+                self._description = deserialize_message(data, message_class(STRING_TYPE)).data
+                self.description_source = ROBOT_DESCRIPTION
+        if self._description is None:
+            if log_time_ns - self._first_state_ns < DESCRIPTION_WAIT_NS:
+                return False
+            from kecbf_ros.paths import panda_urdf_path
+
+            panda = panda_urdf_path().read_text()
+            names = self._states.read(cdr).name
+            if not moving_joints(panda, names):
+                self.robot_view = False
+                self.get_logger().warning(f"no {ROBOT_DESCRIPTION} published and joints "
+                                          f"{list(names)} are not the Panda's: no /tf")
+                return False
+            self._description, self.description_source = panda, "package Panda"
+            self.get_logger().info(f"no {ROBOT_DESCRIPTION} published: /tf from the "
+                                   "package's Panda URDF")
+        self._view = RobotViewWriter(self.writer, self._description)
+        return True
 
     def _count_gap(self, topic: str, info: dict) -> None:
         """A gap in a publisher's sequence numbers is messages that never reached the bag.
@@ -174,12 +261,22 @@ class BagRecorder(Node):
         file."""
         if self.context.ok():
             self.poll()
-        self.writer.add_metadata(RECORDER_METADATA, {"lost_messages": dict(self.lost)})
+        self.writer.add_metadata(RECORDER_METADATA, {
+            "lost_messages": dict(self.lost), "robot_description": self.description_source,
+            "tf_messages": self._view.count if self._view else 0})
         self.writer.close()
 
     def destroy_node(self):
         self._inbox.destroy_node()
         return super().destroy_node()
+
+
+def _installed(type_name: str) -> bool:
+    try:
+        message_class(type_name)
+        return True
+    except BagError:
+        return False
 
 
 class BagPlayer(Node):
@@ -195,7 +292,12 @@ class BagPlayer(Node):
         self.rate, self.start_offset = rate, start_offset
         self.remaps = remaps or {}
         available = self.reader.topics()
-        self.topics = list(topics) if topics else list(available)
+        # a type this Python has no message class for (tf2_msgs: no wheel) is not played
+        # unless asked for by name (then the error says why)
+        self.skipped = [] if topics else [t for t in available
+                                          if not _installed(available[t])]
+        self.topics = list(topics) if topics else [t for t in available
+                                                   if t not in self.skipped]
         unknown = [t for t in self.topics if t not in available]
         if unknown:
             raise ValueError(f"topics {unknown} are not in the bag (it has {sorted(available)})")

@@ -74,6 +74,7 @@ def record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple:
     import rclpy
 
     from kecbf_ros.bags.recorder import BagRecorder
+    from kecbf_ros.paths import panda_urdf_path
     from kecbf_ros.ros.spinning import init, make_executor, shut_down
 
     out = bag_path.parent
@@ -87,7 +88,8 @@ def record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple:
     # for it before its first step (_open_the_gate).
     recorder = BagRecorder(bag_path, {t: v for t, v in RECORDED_TOPICS.items()
                                       if t != JOINT_STATES},
-                           context=context, sim_time=uses_sim_time(opts, "recorder"))
+                           context=context, sim_time=uses_sim_time(opts, "recorder"),
+                           robot_description=panda_urdf_path().read_text())
     executor.add_node(recorder)
     group = ProcessGroup(out / "logs")  # its processes take this thread's policy
     wall_start = time.monotonic()

@@ -1,12 +1,12 @@
 """kecbf: bringup and tools of kecbf_ros (run, demo, experiments, record, play, refilter,
-report, recover, param, bench). ``kecbf SUBCOMMAND --help`` for each."""
+report, recover, view, render, param, bench). ``kecbf SUBCOMMAND --help`` for each."""
 
 import argparse
 import signal
 import sys
 
 from kecbf_ros import __version__
-from kecbf_ros.cli import param
+from kecbf_ros.cli import param, viz
 from kecbf_ros.cli.bags import cmd_play, cmd_record, cmd_recover, cmd_refilter, cmd_report
 from kecbf_ros.cli.stack import (
     add_run_arguments,
@@ -53,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all", action="store_true", help="every topic that appears")
     p.add_argument("--compression", choices=["zstd", "lz4", "none"], default="zstd")
     p.add_argument("--use-sim-time", action="store_true", help="log times from /clock")
+    p.add_argument("--urdf", metavar="PATH",
+                   help="the robot_description written with /tf (default: the one published "
+                        "on /robot_description, else the package's Panda)")
+    p.add_argument("--no-robot-view", dest="robot_view", action="store_false",
+                   help="no /robot_description, /tf, /tf_static from the joint states (to "
+                        "record those topics as they are published)")
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("play", help="publish a bag with its recorded timing")
@@ -102,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True)
     p.set_defaults(func=cmd_recover)
 
+    viz.add_parsers(sub)
     param.add_parser(sub)
 
     p = sub.add_parser("bench", help="filter latency and stack throughput")

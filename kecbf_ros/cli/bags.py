@@ -17,9 +17,20 @@ def cmd_record(a) -> int:
 
     if not a.topics and not a.all:
         raise KecbfError("kecbf record: name topics or give --all")
+    description = None
+    if a.urdf:
+        try:
+            description = Path(a.urdf).read_text()
+        except OSError as err:
+            raise KecbfError(f"--urdf {a.urdf}: {err.strerror}") from None
     init()
-    recorder = BagRecorder(a.output, a.topics, all_topics=a.all, compression=a.compression,
-                           sim_time=a.use_sim_time)
+    try:
+        recorder = BagRecorder(a.output, a.topics, all_topics=a.all, compression=a.compression,
+                               sim_time=a.use_sim_time, robot_view=a.robot_view,
+                               robot_description=description)
+    except KecbfError:
+        rclpy.try_shutdown()
+        raise
     executor = SingleThreadedExecutor()
     executor.add_node(recorder)
     print(f"kecbf record: writing {a.output} ({'all topics' if a.all else ', '.join(a.topics)})"
@@ -54,9 +65,12 @@ def cmd_play(a) -> int:
     try:
         player = BagPlayer(a.bag, rate=a.rate, topics=a.topics, remaps=remaps,
                            start_offset=a.start_offset, publish_clock=a.clock)
-    except ValueError as err:
+    except (ValueError, KecbfError) as err:
         rclpy.try_shutdown()
         raise KecbfError(str(err)) from None
+    if player.skipped:
+        print(f"kecbf play: not playing {player.skipped}: their message types are not "
+              "installed in this Python (tf2_msgs has no wheel)", file=sys.stderr, flush=True)
     executor = SingleThreadedExecutor()
     executor.add_node(player)
     try:

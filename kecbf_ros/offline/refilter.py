@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from kecbf_ros.bags.bagfile import BagReader, BagWriter
+from kecbf_ros.bags.robot_view import RobotViewWriter
 from kecbf_ros.contract import (
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
@@ -28,6 +29,7 @@ from kecbf_ros.contract import (
     NOMINAL_TORQUE,
     PANDA_JOINTS,
     PANDA_TORQUE_RATE_LIMIT,
+    ROBOT_DESCRIPTION,
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
@@ -35,7 +37,8 @@ from kecbf_ros.contract import (
 from kecbf_ros.core.contact_energy import energy_ratio
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
-from kecbf_ros.errors import BagError
+from kecbf_ros.errors import BagError, InvalidInput
+from kecbf_ros.paths import panda_urdf_path
 from kecbf_ros.ros.messages import joint_state, ns_to_stamp, stamp_to_ns, status_message
 from kecbf_ros.ros.status import status_values
 
@@ -73,6 +76,14 @@ def recorded_parameters(reader: BagReader) -> dict:
 UNSTATED = {"command_delay": 0.0, "hold_condition": False, "rate_limit_condition": False}
 
 MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
+
+
+def _robot_description(reader: BagReader) -> str:
+    """The URDF a recording holds on /robot_description, else the package's Panda's."""
+    if ROBOT_DESCRIPTION in reader.topics():
+        for msg in reader.messages([ROBOT_DESCRIPTION]):
+            return msg.decode().data
+    return panda_urdf_path().read_text()
 
 
 def _nearest(stamps: list, wanted: int) -> int | None:
@@ -199,6 +210,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     human_timeout_ns = int(float(recorded.get("human_point_timeout", 0.5)) * 1e9)
 
     states, nominals, commands = {}, {}, []
+    state_names = ()
     wrench_stamps, wrenches = [], []
     human_stamps, humans = [], []
     statuses = []
@@ -212,6 +224,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         stamp = stamp_to_ns(m.header.stamp)
         if msg.topic == JOINT_STATES:
             states[stamp] = (np.array(m.position), np.array(m.velocity))
+            state_names = state_names or tuple(m.name)
         elif msg.topic == NOMINAL_TORQUE:
             nominals.setdefault(stamp, np.array(m.effort))
         elif msg.topic == TORQUE_COMMAND:
@@ -242,6 +255,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         out = out.with_name(out.name + ".mcap")
     rows, diffs = [], []
     new_commands = []
+    view_error = None
     without_state = stale_zeros = 0
     for stamp, recorded_u in commands:
         recorded_age, stale, external_age, human_age = status_for(stamp)
@@ -299,7 +313,19 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 w.writerow([*status_values(t, r, *ages), *r.torque])
     else:
         with BagWriter(out) as writer:
-            for stamp, result, ages in new_commands:
+            # the arm, for viewers: the recording's description (else the Panda's) and
+            # /tf from the recorded states, in time order with the commands
+            view = RobotViewWriter(writer, _robot_description(reader))
+            view_states = sorted(states)
+            for stamp, result, ages in [*new_commands, (None, None, None)]:
+                while view_states and (stamp is None or view_states[0] <= stamp):
+                    at = view_states.pop(0)
+                    try:
+                        view.on_joint_state(at, state_names, states[at][0], at)
+                    except InvalidInput as err:  # not this URDF's joints: no /tf
+                        view_error, view_states = str(err), []
+                if stamp is None:
+                    break
                 writer.write_message(TORQUE_COMMAND, joint_state(
                     PANDA_JOINTS, ns_to_stamp(stamp), effort=result.torque), stamp)
                 writer.write_message(STATUS, status_message(stamp * 1e-9, result, *ages),
@@ -330,6 +356,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         "command_delay": params.command_delay, "hold_condition": params.hold_condition,
         "torque_rate_limit": params.torque_rate_limit,
         "max_abs_diff_to_recorded_Nm": max(diffs) if diffs else None,
+        "robot_view": view_error or "ok",
         "max_kinetic_energy_J": max((r.kinetic_energy for _, r, _ in rows), default=None),
         "max_safety_power_W": max((r.safety_power for _, r, _ in rows), default=None),
         "fraction_active": float(np.mean([r.active for _, r, _ in rows])) if rows else None,

@@ -1,6 +1,7 @@
 """``kecbf report``: the standard figures of a run from its bag alone, and CSV tables."""
 
 import csv
+import dataclasses
 from pathlib import Path
 
 from kecbf_ros.bags.bagfile import BagReader
@@ -8,19 +9,28 @@ from kecbf_ros.offline.analysis import load_run
 from kecbf_ros.offline.plots import plot_run
 
 
+def _fields(msg) -> list[str] | None:
+    """The field names of an rclpy message or of a rosbags one (a dataclass); None else."""
+    if hasattr(msg, "get_fields_and_field_types"):
+        return list(msg.get_fields_and_field_types())
+    if dataclasses.is_dataclass(msg):
+        return [f.name for f in dataclasses.fields(msg) if not f.name.startswith("__")]
+    return None
+
+
 def _flatten(msg, prefix: str = "") -> dict:
     """Message fields as columns: nested fields joined by '.', arrays as '.0', '.1', ..."""
     out = {}
-    for name in msg.get_fields_and_field_types():
+    for name in _fields(msg):
         value = getattr(msg, name)
         key = f"{prefix}{name}"
-        if hasattr(value, "get_fields_and_field_types"):
+        if _fields(value) is not None:
             out.update(_flatten(value, key + "."))
         elif isinstance(value, str | bytes | int | float | bool):
             out[key] = value
         else:
             items = list(value)
-            if items and hasattr(items[0], "get_fields_and_field_types"):
+            if items and _fields(items[0]) is not None:
                 for i, item in enumerate(items):
                     out.update(_flatten(item, f"{key}.{i}."))
             else:
