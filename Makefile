@@ -7,7 +7,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export MUJOCO_GL ?= egl
 DEMO_OUT ?= runs/demo
 
-.PHONY: setup demo test lint experiments bench clean
+.PHONY: setup demo test lint experiments tables bench clean
 
 # Foxglove's own message decoders (npm), for the test that decodes our bags with them
 JS_DECODE := test/foxglove_decode
@@ -43,6 +43,10 @@ test: setup lint
 experiments: setup
 	$(BIN)/kecbf experiments --out runs/experiments
 	$(BIN)/kecbf experiments --plant ideal --out runs/experiments_ideal
+
+tables: setup
+	$(BIN)/kecbf sweep config/sweeps/kmax_gamma.yaml --out runs/sweeps/kmax_gamma
+	$(BIN)/kecbf sweep config/sweeps/delay.yaml --out runs/sweeps/delay
 
 bench: setup
 	$(BIN)/kecbf bench --out runs/bench

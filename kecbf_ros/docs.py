@@ -30,8 +30,8 @@ def _fields(fields, docs) -> str:
 
 def generated() -> dict[str, str]:
     """Each generated part by name."""
+    from kecbf_ros.core.impedance import CONTROLLER_PARAMETERS
     from kecbf_ros.core.params import FILTER_PARAMETERS
-    from kecbf_ros.ros.controller_node import PARAMETERS as CONTROLLER_PARAMETERS
     from kecbf_ros.ros.live_tuning import bounded_rule
     from sim_bridge.parameters import PARAMETERS as SIM_PARAMETERS
 

@@ -87,3 +87,27 @@ SIM_CONFIG_PARAMETERS = (
     "timestep", "integrator", "home", "armature", "joint_damping", "joint_friction",
     "friction_velocity", "command_cutoff_hz", "torque_limits", "torque_rate_limit",
     "wrench_noise_std", "wrench_bias", "wrench_cutoff_hz", "seed")
+
+
+def resolved(given: dict) -> dict:
+    """Every parameter's value as the node starts with ``given`` (its --params-file and
+    -p values): the table's defaults, the plant's presets over them, ``given`` over both;
+    each checked against its rule (InvalidParameter). What ``kecbf run --transport
+    inprocess`` builds the robot from."""
+    from kecbf_ros.param_table import defaults
+
+    plant = given.get("plant", PLANT_PARAMETER.default)
+    PLANT_PARAMETER.validate(plant)
+    values = defaults(PARAMETERS)
+    values.update(preset_defaults(plant), **given)
+    for p in PARAMETERS:
+        p.validate(values[p.name])
+    return values
+
+
+def preset_defaults(plant: str) -> dict:
+    """The defaults a plant sets (a given value overrides them)."""
+    preset = PLANTS[plant]
+    return dict(armature=list(preset.armature), joint_damping=list(preset.joint_damping),
+                joint_friction=list(preset.joint_friction),
+                command_cutoff_hz=preset.command_cutoff_hz)

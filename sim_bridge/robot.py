@@ -54,6 +54,32 @@ class SimulatedRobot:
             self.stats["fresh_commands"] += 1
         self.step(command)
 
+    def diagnostic(self, mode: str, clock: str, latencies_s: np.ndarray,
+                   fault: str | None = None, final: bool = False) -> tuple[str, str, dict]:
+        """The sim's /diagnostics status: (level, message, values). ``latencies_s`` [s]:
+        state publication to its command's arrival; the last 1000 (a cheap window for the
+        1 kHz loop), all of them in the ``final`` one."""
+        if fault:
+            level, text = "ERROR", f"{fault}: the robot takes commands from one publisher; " \
+                                   "control stopped (zero torque)"
+        elif self.watchdog.violated:
+            level, text = "ERROR", "communication constraints violation: no valid command " \
+                                   f"for {self.watchdog.timeout * 1e3:.0f} ms, zero torque"
+        elif self.stats["missed"] or self.stats["refused"]:
+            level, text = "WARN", f"{self.stats['missed']} missed, {self.stats['refused']} " \
+                                  "refused commands"
+        else:
+            level, text = "OK", f"{mode} at t = {self.sim.time:.3f} s"
+        latency = (latencies_s if final else latencies_s[-1000:]) * 1e3
+        values = dict(self.stats, sim_time=self.sim.time, mode=mode,
+                      plant=self.sim.config.plant, clock=clock,
+                      kinetic_energy=self.sim.kinetic_energy(),
+                      command_latency_ms_p50=float(np.percentile(latency, 50))
+                      if len(latency) else float("nan"),
+                      command_latency_ms_p99=float(np.percentile(latency, 99))
+                      if len(latency) else float("nan"), robot_fault=fault or "none")
+        return level, text, values
+
     def step(self, command: np.ndarray | None) -> None:
         info = self.sim.step(command)
         self.step_index += 1
@@ -93,3 +119,27 @@ class OneCommander:
                 others = sorted(publishers - {self.commander})
                 self.fault = f"second_commander: {', '.join(others)}"
         return self.fault
+
+
+def build_robot(values: dict) -> SimulatedRobot:
+    """The simulated robot of the sim node's parameter ``values`` (every one, as the node
+    resolves them: parameters.resolved): the plant with the scenario's disturbance, the
+    FCI's watchdog and the command delay. The node and the in-process runner both build it
+    here."""
+    from .disturbances import PowerInjection, PushProfile, StringHold
+    from .panda_sim import SimConfig
+    from .parameters import SIM_CONFIG_PARAMETERS
+
+    delay = CommandDelay(values["command_delay_steps"], values["command_delay_jitter_steps"],
+                         values["seed"])
+    sim = PandaSim(SimConfig(plant=values["plant"],
+                             **{name: values[name] for name in SIM_CONFIG_PARAMETERS}))
+    scenario = values["scenario"]
+    if scenario == "contact_loss":
+        sim.add_disturbance(StringHold(release_time=values["release_time"]))
+    elif scenario == "push":
+        sim.add_disturbance(PushProfile(values["push_start"], values["push_duration"],
+                                        values["push_peak"]))
+    elif scenario == "power_injection":
+        sim.add_disturbance(PowerInjection(power=values["power"]))
+    return SimulatedRobot(sim, CommandWatchdog(sim.dof, values["command_timeout"]), delay)

@@ -50,13 +50,9 @@ from kecbf_ros.ros.parameters import declare, ros_descriptor
 from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS, LATCHED_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
-from .command_path import CommandDelay, CommandWatchdog
-from .disturbances import PowerInjection, PushProfile, StringHold
 from .faults import CLOCK_JUMP_NS, LATE_STEPS, REALTIME_STATE_FAULTS, StateFaults
-from .panda_sim import PandaSim, SimConfig
-from .parameters import PARAMETERS, PLANT_PARAMETER, SIM_CONFIG_PARAMETERS
-from .plants import PLANTS
-from .robot import OneCommander, SimulatedRobot
+from .parameters import PARAMETERS, PLANT_PARAMETER, preset_defaults
+from .robot import OneCommander, build_robot
 
 
 class FrankaSimNode(Node):
@@ -67,13 +63,9 @@ class FrankaSimNode(Node):
         plant = self.declare_parameter("plant", PLANT_PARAMETER.default,
                                        ros_descriptor(PLANT_PARAMETER)).value
         PLANT_PARAMETER.validate(plant)
-        preset = PLANTS[plant]
         # the plant sets these defaults; a given value overrides it
         rest = [p for p in PARAMETERS if p is not PLANT_PARAMETER]
-        values = declare(self, rest, defaults=dict(
-            armature=list(preset.armature), joint_damping=list(preset.joint_damping),
-            joint_friction=list(preset.joint_friction),
-            command_cutoff_hz=preset.command_cutoff_hz))
+        values = dict(declare(self, rest, defaults=preset_defaults(plant)), plant=plant)
         if values["clock"] == "wall" and values["mode"] != "realtime":
             raise InvalidParameter("clock", "wall", "'sim' in lockstep (wall stamps need a "
                                                     "sim that keeps the wall clock's pace)")
@@ -96,22 +88,10 @@ class FrankaSimNode(Node):
         self._clock_offset_ns = 0
         self._previous_state = None  # (stamp, q, dq, tau) for the 'reorder' fault
         self._late = None  # (release step, stamp, q, dq, tau) of a state held back
-        delay = CommandDelay(values["command_delay_steps"],
-                             values["command_delay_jitter_steps"], values["seed"])
         self.mode = values["mode"]
-        self.sim = PandaSim(SimConfig(plant=plant, **{name: values[name]
-                                                      for name in SIM_CONFIG_PARAMETERS}))
-        scenario = values["scenario"]
-        if scenario == "contact_loss":
-            self.sim.add_disturbance(StringHold(release_time=values["release_time"]))
-        elif scenario == "push":
-            self.sim.add_disturbance(PushProfile(values["push_start"], values["push_duration"],
-                                                 values["push_peak"]))
-        elif scenario == "power_injection":
-            self.sim.add_disturbance(PowerInjection(power=values["power"]))
-        self.robot = SimulatedRobot(
-            self.sim, CommandWatchdog(self.sim.dof, values["command_timeout"]), delay)
-        self.watchdog, self.stats = self.robot.watchdog, self.robot.stats
+        self.robot = build_robot(values)
+        self.sim, self.watchdog, self.stats = self.robot.sim, self.robot.watchdog, \
+            self.robot.stats
         self.commanders = OneCommander()
         self._commanded = False  # a valid command came: the control session runs
         self._nameless: dict[bytes, float] = {}  # endpoints not yet named: when first seen
@@ -266,27 +246,9 @@ class FrankaSimNode(Node):
     def publish_diagnostics(self, final: bool = False) -> None:
         """~10 Hz; the latency percentiles of the last 1000 commands (a cheap window for the
         1 kHz loop), and of the whole run in the ``final`` one."""
-        fault = self.commanders.fault
-        if fault:
-            level, text = "ERROR", f"{fault}: the robot takes commands from one publisher; " \
-                                   "control stopped (zero torque)"
-        elif self.watchdog.violated:
-            level, text = "ERROR", "communication constraints violation: no valid command " \
-                                   f"for {self.watchdog.timeout * 1e3:.0f} ms, zero torque"
-        elif self.stats["missed"] or self.stats["refused"]:
-            level, text = "WARN", f"{self.stats['missed']} missed, {self.stats['refused']} " \
-                                  "refused commands"
-        else:
-            level, text = "OK", f"{self.mode} at t = {self.sim.time:.3f} s"
-        latency = np.frombuffer(self._latencies, dtype=np.float64)
-        latency = (latency if final else latency[-1000:]) * 1e3
-        values = dict(self.stats, sim_time=self.sim.time, mode=self.mode,
-                      plant=self.sim.config.plant, clock="wall" if self.wall_clock else "sim",
-                      kinetic_energy=self.sim.kinetic_energy(),
-                      command_latency_ms_p50=float(np.percentile(latency, 50))
-                      if len(latency) else float("nan"),
-                      command_latency_ms_p99=float(np.percentile(latency, 99))
-                      if len(latency) else float("nan"), robot_fault=fault or "none")
+        level, text, values = self.robot.diagnostic(
+            self.mode, "wall" if self.wall_clock else "sim",
+            np.frombuffer(self._latencies, dtype=np.float64), self.commanders.fault, final)
         self.diag_pub.publish(diagnostics("franka_sim: MuJoCo Panda (FCI)",
                                           ns_to_stamp(self._now_ns()), level, text, values))
         self._publish_ext_tau = self.ext_tau_pub.get_subscription_count() > 0

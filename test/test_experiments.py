@@ -10,8 +10,8 @@ import pytest
 
 
 def test_quick_experiments(tmp_path):
-    # Two halves at once, each on its own ROS domain (lockstep: the results do not depend
-    # on the load), to halve the suite's longest test.
+    # Two halves at once (in process, the default: lockstep, the results do not depend on
+    # the load), to halve the suite's longest test.
     domain = int(os.environ["ROS_DOMAIN_ID"])
     halves = {"a": ([1, 2, 3], domain), "b": ([4, 5], domain % 100 + 101)}
     procs = {}
@@ -21,7 +21,7 @@ def test_quick_experiments(tmp_path):
             with open(tmp_path / f"{half}.log", "w") as log:
                 procs[half] = subprocess.Popen(
                     [sys.executable, "-m", "kecbf_ros.cli", "experiments", "--quick",
-                     "--compose", *only, "--out", str(tmp_path / half)],
+                     *only, "--out", str(tmp_path / half)],
                     stdout=log, stderr=subprocess.STDOUT,
                     env={**os.environ, "ROS_DOMAIN_ID": str(half_domain)})
         for half, proc in procs.items():

@@ -32,13 +32,13 @@ QUICK = dict(
 )
 
 
-def _run(out: Path, name: str, compose: bool, plant: str = "panda",
+def _run(out: Path, name: str, how: dict, plant: str = "panda",
          filter_overrides: dict | None = None, **kwargs) -> dict:
     overrides = {"sim": {"plant": plant}}
     if filter_overrides:
         overrides["filter"] = filter_overrides
-    opts = RunOptions(out=str(out / name), compose=compose, progress=False,
-                      overrides=overrides, **kwargs)
+    opts = RunOptions(out=str(out / name), progress=False, overrides=overrides, **how,
+                      **kwargs)
     start = time.monotonic()
     summary = run_scenario(opts)
     print(f"  {name:<28} max K {summary['max_kinetic_energy']:7.3f} J  above limit "
@@ -48,6 +48,12 @@ def _run(out: Path, name: str, compose: bool, plant: str = "panda",
     return summary
 
 
+def _how_text(how: dict) -> str:
+    if how.get("transport") == "inprocess":
+        return "in process (--transport inprocess: the nodes' objects, no DDS)"
+    return "composed over DDS" if how.get("compose") else "one process per node over DDS"
+
+
 def _label(summary: dict) -> str:
     if summary["filter"] == "none":
         return "no filter"
@@ -55,11 +61,11 @@ def _label(summary: dict) -> str:
 
 
 def _gamma_sweep(out: Path, prefix: str, scenario: str, cfg: dict, duration,
-                 compose: bool) -> list[dict]:
+                 how: dict) -> list[dict]:
     """The scenario without the filter, then with it at each of the sweep's gammas."""
-    runs = [_run(out, f"{prefix}_none", compose, cfg["plant"], scenario=scenario,
+    runs = [_run(out, f"{prefix}_none", how, cfg["plant"], scenario=scenario,
                  filter="none", duration=duration)]
-    runs += [_run(out, f"{prefix}_gamma{g:g}", compose, cfg["plant"], scenario=scenario,
+    runs += [_run(out, f"{prefix}_gamma{g:g}", how, cfg["plant"], scenario=scenario,
                   gamma=g, duration=duration) for g in cfg["gammas"]]
     return runs
 
@@ -85,12 +91,12 @@ def _finish(fig, axes, title: str, path: Path) -> None:
     _save(fig, path)
 
 
-def experiment_1(out: Path, cfg: dict, compose: bool) -> list[dict]:
+def experiment_1(out: Path, cfg: dict, how: dict) -> list[dict]:
     """Step response: 40 cm setpoint step in y, K_max 1 J."""
     from kecbf_ros.core.robot_model import ArmModel
     from kecbf_ros.offline.plots import plot_torques
 
-    runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], compose)
+    runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], how)
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     for s in runs:
         run = load_run(s["bag"])
@@ -104,11 +110,11 @@ def experiment_1(out: Path, cfg: dict, compose: bool) -> list[dict]:
     return runs
 
 
-def experiment_2(out: Path, cfg: dict, compose: bool) -> list[dict]:
+def experiment_2(out: Path, cfg: dict, how: dict) -> list[dict]:
     """Contact loss: a string holds the end effector against a 25 cm lifted setpoint."""
     spec = SCENARIOS["contact_loss"]
     release = spec.sim["release_time"]
-    runs = _gamma_sweep(out, "exp2", "contact_loss", cfg, cfg["durations"][2], compose)
+    runs = _gamma_sweep(out, "exp2", "contact_loss", cfg, cfg["durations"][2], how)
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     _plot_energy_and_safety_power(axes[0], axes[1], runs, spec.k_max)
     _finish(fig, axes, f"Experiment 2: contact loss (string cut at {release:g} s)",
@@ -136,10 +142,10 @@ def _snapshots(out: Path, runs: list[dict], release: float) -> None:
     _save(fig, out / "exp2_snapshots.png")
 
 
-def experiment_3(out: Path, cfg: dict, compose: bool) -> list[dict]:
+def experiment_3(out: Path, cfg: dict, how: dict) -> list[dict]:
     """External interaction: controller off, a push; no filter, agnostic, aware."""
     d = cfg["durations"][3]
-    runs = [_run(out, f"exp3_{f}", compose, cfg["plant"], scenario="push", filter=f,
+    runs = [_run(out, f"exp3_{f}", how, cfg["plant"], scenario="push", filter=f,
                  gamma=50.0, duration=d) for f in ("none", "agnostic", "aware")]
     fig, axes = plt.subplots(len(runs), 2, figsize=(12, 3 * len(runs)), sharex=True)
     for r, s in enumerate(runs):
@@ -172,11 +178,11 @@ def experiment_3(out: Path, cfg: dict, compose: bool) -> list[dict]:
     return runs
 
 
-def experiment_4(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[dict]]:
+def experiment_4(out: Path, cfg: dict, how: dict) -> tuple[list[dict], list[dict]]:
     """Kinetic energy error: K_max 0, constant unmodelled power; slope of K_ss vs P."""
     runs, fits = [], []
     for g in cfg["exp4_gammas"]:
-        per_gamma = [_run(out, f"exp4_gamma{g:g}_P{p:g}", compose, cfg["plant"],
+        per_gamma = [_run(out, f"exp4_gamma{g:g}_P{p:g}", how, cfg["plant"],
                           scenario="power_injection", gamma=g, power=p,
                           duration=cfg["durations"][4])
                      for p in cfg["exp4_powers"]]
@@ -218,7 +224,7 @@ CONTACT_RUNS = {  # name: (total K_max [J], contact points {frame: ISO/TS 15066 
 REFERENCE_REGIONS = {TCP: "hand", ELBOW: "lower_legs"}  # the ratios of the table
 
 
-def experiment_5(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[dict]]:
+def experiment_5(out: Path, cfg: dict, how: dict) -> tuple[list[dict], list[dict]]:
     """Contact energy (beyond the paper): the 40 cm step with the total limit K_max = E
     against the contact limit E at the TCP (ISO/TS 15066 hand, E = 0.49 J), and with two
     points (TCP: hand, elbow: lower legs, 0.52 J). Energies recomputed from the bags; the
@@ -239,7 +245,7 @@ def experiment_5(out: Path, cfg: dict, compose: bool) -> tuple[list[dict], list[
             kwargs["k_max"] = hand if k_max == "hand" else k_max
         overrides = dict(contact_frames=list(points), contact_body_regions=list(points.values()),
                          **uncertainty) if points else None
-        summary = _run(out, name, compose, cfg["plant"], filter_overrides=overrides, **kwargs)
+        summary = _run(out, name, how, cfg["plant"], filter_overrides=overrides, **kwargs)
         run = load_run(summary["bag"])
         energies = contact_energies(run, [TCP, ELBOW])
         row = dict(run=name, k_max=summary["k_max"], points=points,
@@ -292,7 +298,10 @@ def _table(runs: list[dict]) -> list[str]:
 
 
 def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
-            compose: bool = False, plant: str = "panda") -> int:
+            how: dict | None = None, plant: str = "panda") -> int:
+    """The experiments; ``how``: the RunOptions of every run's transport (default: in
+    process; ``{"compose": True}``, ``{}`` (processes) over DDS)."""
+    how = {"transport": "inprocess"} if how is None else how
     cfg = dict(QUICK if quick else FULL, plant=plant)
     out.mkdir(parents=True, exist_ok=True)
     wanted = set(only or [1, 2, 3, 4, 5])
@@ -302,16 +311,16 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
              f"Run on {date.today().isoformat()} on {platform.node()} "
              f"({platform.machine()}, {platform.python_implementation()} "
              f"{platform.python_version()}); plant {plant}, mode lockstep, "
-             f"{'composed' if compose else 'one process per node'}.", ""]
+             f"{_how_text(how)}.", ""]
     for n, title, fn in ((1, "Step response", experiment_1), (2, "Contact loss", experiment_2),
                          (3, "External interaction", experiment_3)):
         if n in wanted:
             print(f"experiment {n}: {title}", flush=True)
-            results[n] = fn(out, cfg, compose)
+            results[n] = fn(out, cfg, how)
             lines += [f"## {n}. {title}", "", *_table(results[n]), ""]
     if 4 in wanted:
         print("experiment 4: kinetic energy error", flush=True)
-        runs, fits = experiment_4(out, cfg, compose)
+        runs, fits = experiment_4(out, cfg, how)
         results[4] = runs
         lines += ["## 4. Kinetic energy error (K_max = 0)", "",
                   "Slope of the steady K against the net unmodelled power (injected minus "
@@ -327,7 +336,7 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
         (out / "exp4_fits.json").write_text(json.dumps(fits, indent=2) + "\n")
     if 5 in wanted:
         print("experiment 5: contact energy", flush=True)
-        runs, rows = experiment_5(out, cfg, compose)
+        runs, rows = experiment_5(out, cfg, how)
         results[5] = runs
         by_name = {r["run"]: r for r in rows}
         ratio = by_name["exp5_total"]["time_to_90_percent_s"] / \
@@ -364,8 +373,8 @@ def demo(out: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print("kecbf demo: experiment 1 (40 cm step in y, K_max 1 J), three processes + recorder, "
           "lockstep", flush=True)
-    runs = [_run(out, "filter_off", False, scenario="step", filter="none"),
-            _run(out, "filter_on", False, scenario="step", filter="agnostic", gamma=10.0)]
+    runs = [_run(out, "filter_off", {}, scenario="step", filter="none"),
+            _run(out, "filter_on", {}, scenario="step", filter="agnostic", gamma=10.0)]
     fig, ax = plt.subplots(figsize=(9, 4))
     for s in runs:
         run = load_run(s["bag"])

@@ -12,6 +12,7 @@ from kecbf_ros.paths import config_dir
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
 SCHEDULING = ("batch", "normal")  # --scheduling: see scheduling.batch_scheduling
+TRANSPORTS = ("dds", "inprocess")  # --transport: inprocess.py
 
 
 class RunError(KecbfError):
@@ -132,6 +133,9 @@ class RunOptions:
     # no preemption on wake-up) or 'normal' (the caller's, SCHED_OTHER as a rule); see
     # batch_scheduling()
     scheduling: str = "batch"
+    # 'dds': the nodes as processes (or composed) over DDS; 'inprocess': their objects
+    # stepped in this process without DDS (lockstep only)
+    transport: str = "dds"
 
     def validate(self) -> "RunOptions":
         if self.scenario not in SCENARIOS:
@@ -160,6 +164,10 @@ class RunOptions:
                            "(lowest) to 99, or 0 for normal scheduling")
         if self.scheduling not in SCHEDULING:
             raise RunError(f"--scheduling {self.scheduling!r}: use one of {list(SCHEDULING)}")
+        if self.transport not in TRANSPORTS:
+            raise RunError(f"--transport {self.transport!r}: use one of {list(TRANSPORTS)}")
+        if self.transport == "inprocess" and (reason := inprocess_refusal(self)):
+            raise RunError(reason)
         if self.realtime_priority and self.compose:
             raise RunError("--realtime-priority with --compose: the nodes share this process, "
                            "which records the bag too; run them as processes (drop --compose)")
@@ -205,3 +213,19 @@ class RunOptions:
         params = yaml.safe_load((config_dir() / "sim.yaml").read_text())
         configured = params["franka_sim"]["ros__parameters"] or {}
         return float(configured.get("timestep", row(PARAMETERS, "timestep").default))
+
+
+def inprocess_refusal(opts: "RunOptions") -> str | None:
+    """Why ``--transport inprocess`` (bringup/inprocess.py) cannot mean what ``opts`` asks
+    (None: it can)."""
+    if opts.mode != "lockstep":
+        return "--transport inprocess steps in lockstep only (realtime is the transport's " \
+               "timing: run it over DDS)"
+    if opts.compose:
+        return "--compose is a DDS transport of its own; --transport inprocess has none"
+    if opts.faults:
+        return "--fault kills and restarts processes or publishes on DDS; run faults over DDS"
+    if opts.realtime_priority:
+        return "--realtime-priority is for processes in realtime; --transport inprocess is " \
+               "one process in lockstep"
+    return None

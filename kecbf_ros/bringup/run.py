@@ -1,7 +1,8 @@
 """``kecbf run``: the whole stack for one scenario, wired by this script instead of launch.
 
 Starts the sim, the controller and the filter (each its own process, as launch would, or
-composed in this process with ``compose=True``), records the bag here, stops everything
+composed in this process with ``compose=True``; or, ``transport='inprocess'``, their objects
+stepped here without DDS: ``inprocess``), records the bag here, stops everything
 at the end, on Ctrl-C or when a node dies (children also get SIGTERM if this process is
 killed), and writes the bag, ``summary.json`` and plots into the output folder. The pieces:
 ``options`` (what is asked), ``scenarios``, ``wiring`` (each node's arguments),
@@ -21,10 +22,12 @@ from kecbf_ros.bringup.summary import summary_of
 from kecbf_ros.bringup.wiring import check_overrides, node_arguments
 
 
-def run_scenario(opts: RunOptions, monitor=None) -> dict:
+def run_scenario(opts: RunOptions, monitor=None, analyse=None) -> dict:
     """Run one scenario of the whole stack; returns the summary (also in summary.json).
     ``monitor(sim_time_s, pids)``, if given, is called about once a second while the sim
-    steps, with the process id of each node (``kecbf bench --soak`` samples memory)."""
+    steps, with the process id of each node (``kecbf bench --soak`` samples memory);
+    ``analyse(run)``, if given, adds its figures (a dict) from the run's data to the
+    summary (``kecbf sweep``: the step's travel time)."""
     from kecbf_ros.offline.analysis import load_run
 
     opts.validate()
@@ -33,11 +36,18 @@ def run_scenario(opts: RunOptions, monitor=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     bag_path = out / f"{opts.scenario}.mcap"
     args = node_arguments(opts)
-    check_overrides(opts, args)
-    with batch_scheduling(opts.scheduling == "batch"):
-        wall, lost, faults = record(opts, bag_path, args, monitor)
+    if opts.transport == "inprocess":  # no processes: node_values checks the overrides
+        from kecbf_ros.bringup.inprocess import run_inprocess
+
+        wall, lost, faults = run_inprocess(opts, bag_path, args)
+    else:
+        check_overrides(opts, args)
+        with batch_scheduling(opts.scheduling == "batch"):
+            wall, lost, faults = record(opts, bag_path, args, monitor)
     run = load_run(bag_path)
     summary = summary_of(opts, run, bag_path, wall, lost, faults)
+    if analyse is not None:
+        summary.update(analyse(run))
     if opts.plots:
         from kecbf_ros.offline.plots import plot_run
 

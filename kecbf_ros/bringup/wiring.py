@@ -30,19 +30,22 @@ def uses_sim_time(opts: RunOptions, node: str) -> bool:
     return opts.mode == "lockstep" and node in ("safety_filter", "recorder")
 
 
-def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
-    """The ``--ros-args`` of each node of the run."""
+CONFIG_FILES = {"franka_sim": ("sim.yaml", "franka_sim"),
+                "impedance_controller": ("controller.yaml", "impedance_controller"),
+                "safety_filter": ("filter.yaml", "kecbf_filter")}
+
+
+def configured(executable: str) -> dict:
+    """What a node's config/*.yaml sets (its ros__parameters)."""
+    import yaml
+
+    file, node = CONFIG_FILES[executable]
+    return yaml.safe_load((config_dir() / file).read_text())[node]["ros__parameters"] or {}
+
+
+def node_parameters(opts: RunOptions) -> dict[str, dict]:
+    """Each node's parameters this run sets beyond its config file (its ``-p`` values)."""
     from kecbf_ros.bags.recorder import readers_node
-
-    cfg = config_dir()
-
-    def ros_args(params_file: str, params: dict, remaps: dict | None = None) -> list[str]:
-        args = ["--ros-args", "--params-file", str(cfg / params_file)]
-        for k, v in params.items():
-            args += ["-p", f"{k}:={_ros_value(v)}"]
-        for a, b in (remaps or {}).items():
-            args += ["-r", f"{a}:={b}"]
-        return args
 
     spec = opts.spec
     subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
@@ -58,16 +61,61 @@ def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
     sim_params["use_sim_time"] = False  # the sim owns the clock
     controller = {**spec.controller, "use_sim_time": uses_sim_time(opts, "impedance_controller"),
                   **opts.overrides.get("controller", {})}
-    args = {
-        "franka_sim": ros_args("sim.yaml", sim_params),
-        "impedance_controller": ros_args(
-            "controller.yaml", controller,
-            {NOMINAL_TORQUE: TORQUE_COMMAND} if opts.filter == "none" else None),
-    }
+    params = {"franka_sim": sim_params, "impedance_controller": controller}
     if opts.filter != "none":
-        args["safety_filter"] = ros_args("filter.yaml", {
-            "use_sim_time": uses_sim_time(opts, "safety_filter"), **filter_parameters(opts)})
+        params["safety_filter"] = {"use_sim_time": uses_sim_time(opts, "safety_filter"),
+                                   **filter_parameters(opts)}
+    return params
+
+
+def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
+    """The ``--ros-args`` of each node of the run."""
+    cfg = config_dir()
+    args = {}
+    for executable, params in node_parameters(opts).items():
+        args[executable] = ["--ros-args", "--params-file",
+                            str(cfg / CONFIG_FILES[executable][0])]
+        for k, v in params.items():
+            args[executable] += ["-p", f"{k}:={_ros_value(v)}"]
+    if opts.filter == "none":  # the controller commands the robot itself
+        args["impedance_controller"] += ["-r", f"{NOMINAL_TORQUE}:={TORQUE_COMMAND}"]
     return args
+
+
+def node_values(opts: RunOptions) -> dict[str, dict]:
+    """Every parameter's value of each node as it starts in this run: its table's defaults
+    (the sim's with its plant's), its config file, the run's ``-p`` values; each checked
+    against its rule (a RunError names the node, the parameter and the rule, as the node
+    would refuse it). What ``--transport inprocess`` builds the nodes' objects from."""
+    from kecbf_ros.core.impedance import CONTROLLER_PARAMETERS
+    from kecbf_ros.core.params import FILTER_PARAMETERS
+    from kecbf_ros.errors import InvalidParameter
+    from kecbf_ros.param_table import defaults
+    from sim_bridge.parameters import PARAMETERS as SIM_PARAMETERS
+    from sim_bridge.parameters import resolved
+
+    tables = {"franka_sim": SIM_PARAMETERS, "impedance_controller": CONTROLLER_PARAMETERS,
+              "safety_filter": FILTER_PARAMETERS}
+    values = {}
+    for executable, params in node_parameters(opts).items():
+        given = {k: v for k, v in {**configured(executable), **params}.items()
+                 if k != "use_sim_time"}
+        table = tables[executable]
+        known = [p.name for p in table]
+        unknown = sorted(set(given) - set(known))
+        if unknown:
+            raise RunError(f"{executable}: no parameter {unknown[0]!r} (its parameters: "
+                           f"{known})")
+        try:
+            if executable == "franka_sim":
+                values[executable] = resolved(given)
+            else:
+                values[executable] = {**defaults(table), **given}
+                for p in table:
+                    p.validate(values[executable][p.name])
+        except InvalidParameter as err:
+            raise RunError(f"{executable}: {err}") from None
+    return values
 
 
 def niceness(opts: RunOptions, node: str) -> int:

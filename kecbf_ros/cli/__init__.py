@@ -1,4 +1,4 @@
-"""kecbf: bringup and tools of kecbf_ros (run, demo, experiments, record, play, refilter,
+"""kecbf: bringup and tools of kecbf_ros (run, demo, experiments, sweep, record, play, refilter,
 report, recover, view, render, param, bench). ``kecbf SUBCOMMAND --help`` for each."""
 
 import argparse
@@ -14,6 +14,7 @@ from kecbf_ros.cli.stack import (
     cmd_demo,
     cmd_experiments,
     cmd_run,
+    cmd_sweep,
 )
 from kecbf_ros.environment import set_defaults
 from kecbf_ros.errors import KecbfError
@@ -41,11 +42,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="short runs, fewer gammas (tests)")
     p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4, 5],
                    help="run only these experiments (repeatable)")
+    p.add_argument("--transport", choices=["inprocess", "dds"], default="inprocess",
+                   help="inprocess (default): each run's nodes' objects stepped without DDS "
+                        "(the same states bit for bit); dds: the nodes over DDS")
     p.add_argument("--compose", action="store_true",
-                   help="the nodes of each run in one process (faster; same results)")
+                   help="with --transport dds: the nodes of each run in one process")
     p.add_argument("--plant", choices=["panda", "ideal"], default="panda",
                    help="the sim's plant for every run (default panda)")
     p.set_defaults(func=cmd_experiments)
+
+    p = sub.add_parser("sweep", help="a campaign of runs from a SPEC.yaml: results.csv, figures")
+    p.add_argument("spec", metavar="SPEC.yaml")
+    p.add_argument("--out", required=True, help="folder of results.csv, the figures, table.md")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel worker processes (default: the machine's cores)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run the cases on this Dask distributed cluster instead")
+    p.add_argument("--keep-bags", action="store_true", help="keep each case's bag and summary")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("record", help="record topics into an MCAP bag")
     p.add_argument("-o", "--output", required=True)

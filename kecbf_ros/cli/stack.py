@@ -9,7 +9,7 @@ from kecbf_ros.errors import KecbfError
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    from kecbf_ros.bringup.options import FILTERS, MODES, SCHEDULING
+    from kecbf_ros.bringup.options import FILTERS, MODES, SCHEDULING, TRANSPORTS
     from kecbf_ros.bringup.scenarios import SCENARIOS
     from kecbf_ros.bringup.scheduling import REALTIME_PRIORITY
 
@@ -40,6 +40,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="the Linux policy of the run's processes outside SCHED_FIFO: batch "
                         "(default: SCHED_BATCH, a thread a message wakes does not preempt "
                         "the one running) or normal (SCHED_OTHER)")
+    p.add_argument("--transport", choices=list(TRANSPORTS), default="dds",
+                   help="dds (default): the nodes over DDS; inprocess: their objects stepped "
+                        "in this process without DDS, lockstep only (bit-identical states)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:ARG@T",
                    help="inject a fault at sim time T [s]: kill:controller@1.2, "
                         "restart:filter@1.5, k_max:0.3@1.0 (publish a lower limit); "
@@ -55,7 +58,8 @@ def cmd_run(a) -> int:
         power=a.power, duration=a.duration, mode=a.mode, compose=a.compose,
         out=a.out or f"runs/{a.scenario}", plots=not a.no_plots,
         overrides=parse_set(a.set), faults=tuple(parse_fault(f) for f in a.fault),
-        realtime_priority=a.realtime_priority, scheduling=a.scheduling))
+        realtime_priority=a.realtime_priority, scheduling=a.scheduling,
+        transport=a.transport))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
     if summary["robot_fault"]:
@@ -75,7 +79,28 @@ def cmd_demo(a) -> int:
 def cmd_experiments(a) -> int:
     from kecbf_ros.bringup.experiments import run_all
 
-    return run_all(Path(a.out), quick=a.quick, only=a.only, compose=a.compose, plant=a.plant)
+    if a.compose and a.transport == "inprocess":
+        raise KecbfError("--compose is a DDS transport: give --transport dds with it")
+    how = {"transport": "inprocess"} if a.transport == "inprocess" else {"compose": a.compose}
+    return run_all(Path(a.out), quick=a.quick, only=a.only, how=how, plant=a.plant)
+
+
+def cmd_sweep(a) -> int:
+    from kecbf_ros.bringup.options import RunError
+    from kecbf_ros.bringup.sweep import run_sweep
+
+    if a.workers is not None and a.workers < 1:
+        raise KecbfError(f"--workers {a.workers}: at least 1")
+    try:
+        report = run_sweep(a.spec, a.out, workers=a.workers, scheduler=a.scheduler,
+                           keep_bags=a.keep_bags)
+    except RunError as err:
+        raise KecbfError(str(err)) from None
+    print(f"kecbf sweep: {report['cases']} cases ({report['ran']} run, {report['skipped']} "
+          f"already in results.csv, {report['failed']} failed): {report['results']}"
+          + "".join(f", {p}" for p in report["figures"])
+          + (f", {report['table']}" if "table" in report else ""))
+    return 1 if report["failed"] else 0
 
 
 def cmd_bench(a) -> int:

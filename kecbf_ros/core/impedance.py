@@ -11,8 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from kecbf_ros.contract import PANDA_HOME
 from kecbf_ros.core.linalg import solve
 from kecbf_ros.errors import InvalidParameter
+from kecbf_ros.param_table import Param
 
 AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -141,6 +143,20 @@ class ImpedanceLoop:
         self.pose: tuple[np.ndarray, np.ndarray] | None = None  # (position [m], rotation)
         self._t0: float | None = None  # stamp of the first state [s]
         self.newest: float | None = None  # stamp of the newest state answered [s]
+        self.stats = dict(nominals=0, rejected_state=0, rejected_pose=0, nonfinite_nominal=0,
+                          out_of_order_state=0)
+
+    @classmethod
+    def from_parameters(cls, values: dict, model) -> "ImpedanceLoop":
+        """The loop of the controller node's parameter ``values`` (CONTROLLER_PARAMETERS)
+        on the arm ``model``: the node and the in-process runner both build it here."""
+        gains = ImpedanceGains(**{name: float(values[name]) for name in GAIN_UNITS})
+        loop = cls(CartesianImpedance(model, gains, np.array(values["home"])),
+                   SquareWave(values["square_axis"], values["square_step"],
+                              values["square_period"], values["square_start"]),
+                   SetpointFilter(values["setpoint_filter"]))
+        loop.enabled = bool(values["enabled"])
+        return loop
 
     def target(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Where the equilibrium is heading at ``t`` [s]: the newest pose, else the wave."""
@@ -148,6 +164,24 @@ class ImpedanceLoop:
             return self.pose
         c = self.controller
         return c.home_position + self.wave.offset(t), c.home_rotation
+
+    def answer(self, stamp: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray | None:
+        """The nominal [Nm] for the state at ``stamp`` [s], counted; None for a state not
+        newer than the newest answered (a duplicate, or out of order)."""
+        if not self.accepts(stamp):
+            self.stats["out_of_order_state"] += 1
+            return None
+        u, finite = self.torque(stamp, q, dq)
+        self.stats["nonfinite_nominal"] += int(not finite)
+        self.stats["nominals"] += 1
+        return u
+
+    def diagnostic(self) -> tuple[str, str, dict]:
+        """The controller's /diagnostics status: (level, message, the counts)."""
+        rejected = self.stats["rejected_state"] + self.stats["rejected_pose"]
+        level, message = ("WARN", f"{rejected} inputs rejected") if rejected else \
+            ("OK", "waiting for joint states" if not self.stats["nominals"] else "running")
+        return level, message, dict(self.stats)
 
     def accepts(self, stamp: float) -> bool:
         """False for a state not newer than the newest answered (a duplicate, or one out of
@@ -172,3 +206,26 @@ class ImpedanceLoop:
         if not np.all(np.isfinite(u)):
             return np.zeros(dof), False
         return u, True
+
+
+# --- the controller node's parameters (its one table; docs/nodes.md is rendered from it)
+GAIN_UNITS = {"translational_stiffness": "N/m", "translational_damping": "N s/m",
+              "rotational_stiffness": "Nm/rad", "rotational_damping": "Nm s/rad",
+              "nullspace_stiffness": "Nm/rad", "nullspace_damping": "Nm s/rad"}
+
+_WAVE = SquareWave()  # its defaults are the parameters'
+CONTROLLER_PARAMETERS = (
+    *(Param(name, value, f"{name.replace('_', ' ')} [{GAIN_UNITS[name]}]", low=0.0)
+      for name, value in vars(ImpedanceGains()).items()),
+    Param("enabled", True, "false = publish zero nominal torque", live=True),
+    Param("home", list(PANDA_HOME), "null-space target and setpoint pose [rad]", size=7),
+    Param("square_axis", _WAVE.axis, "square wave axis (base frame)", choices=AXES),
+    Param("square_step", _WAVE.step, "square wave step, 0 = hold the home pose [m]",
+          low=-1.0, high=1.0),
+    Param("square_period", _WAVE.period, "square wave period, 0 = one step [s]", low=0.0),
+    Param("square_start", _WAVE.start, "time of the first step [s]", low=0.0),
+    Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
+    Param("setpoint_filter", 0.005, "each 1 ms cycle the equilibrium moves this fraction of "
+          "the way to its target; 0.005 = franka_ros' example controllers, 1 = a step",
+          low=0.0, high=1.0, above_low=True),
+)

@@ -130,6 +130,43 @@ def _marker(size: int, field: int) -> np.ndarray:
     return 1.0e5 + 1.0e3 * field + np.arange(size) * 0.1234567891
 
 
+_SIZES = {"boolean": 1, "octet": 1, "char": 1, "int8": 1, "uint8": 1, "int16": 2,
+          "uint16": 2, "int32": 4, "uint32": 4, "float": 4, "int64": 8, "uint64": 8,
+          "double": 8}
+
+
+def _zero_padding(msg, data: bytearray) -> bytes:
+    """``data`` (rclpy's CDR of ``msg``) with every alignment gap zeroed: rclpy leaves
+    whatever its buffer held there, so two processes' bytes of the same message would
+    differ. Plain XCDR1, alignment counted from the end of the 4-byte encapsulation."""
+
+    def align(pos: int, size: int) -> int:
+        end = pos + (-pos) % size
+        data[4 + pos:4 + end] = bytes(end - pos)
+        return end
+
+    def field(kind: str, value, pos: int) -> int:
+        if kind.startswith("sequence<"):
+            inner = kind[len("sequence<"):-1].split(",")[0].strip()
+            pos = align(pos, 4) + 4
+            for item in value:
+                pos = field(inner, item, pos)
+            return pos
+        if kind.startswith("string"):
+            return align(pos, 4) + 4 + len(value.encode()) + 1
+        if kind in _SIZES:
+            return align(pos, _SIZES[kind]) + _SIZES[kind]
+        return message(value, pos)
+
+    def message(m, pos: int) -> int:
+        for name, kind in m.get_fields_and_field_types().items():
+            pos = field(kind, getattr(m, name), pos)
+        return pos
+
+    message(msg, 0)
+    return bytes(data)
+
+
 def _unique_offset(buffer: bytes, run: bytes, what: str) -> int:
     at = buffer.find(run)
     if at < 0 or buffer.find(run, at + 1) >= 0:
@@ -147,7 +184,7 @@ class _SerializedTemplate:
 
         if stamped:
             msg.header.stamp = Time(sec=_MARK_SEC, nanosec=_MARK_NANOSEC)
-        frozen = serialize_message(msg)
+        frozen = _zero_padding(msg, bytearray(serialize_message(msg)))
         offsets = {name: _unique_offset(frozen, marker.astype("<f8").tobytes(), name)
                    for name, marker in runs.items()}
         end = max(offsets[name] + 8 * len(marker) for name, marker in runs.items())

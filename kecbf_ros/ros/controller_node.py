@@ -20,20 +20,12 @@ from kecbf_ros.contract import (
     EQUILIBRIUM_POSE,
     JOINT_STATES,
     NOMINAL_TORQUE,
-    PANDA_HOME,
     PANDA_JOINTS,
 )
-from kecbf_ros.core.impedance import (
-    AXES,
-    CartesianImpedance,
-    ImpedanceGains,
-    ImpedanceLoop,
-    SetpointFilter,
-    SquareWave,
-)
+from kecbf_ros.core.impedance import CONTROLLER_PARAMETERS as PARAMETERS
+from kecbf_ros.core.impedance import ImpedanceLoop
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput
-from kecbf_ros.param_table import Param
 from kecbf_ros.ros.cdr import JointStateReader, SerializedJointStateWriter
 from kecbf_ros.ros.diagnostics import diagnostics
 from kecbf_ros.ros.joint_order import JointOrder
@@ -44,28 +36,6 @@ from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 # A setpoint farther than this from the base [m] is refused: far outside any arm's reach.
 MAX_SETPOINT_DISTANCE = 10.0
 
-GAIN_UNITS = {"translational_stiffness": "N/m", "translational_damping": "N s/m",
-              "rotational_stiffness": "Nm/rad", "rotational_damping": "Nm s/rad",
-              "nullspace_stiffness": "Nm/rad", "nullspace_damping": "Nm s/rad"}
-
-_WAVE = SquareWave()  # its defaults are the parameters'
-PARAMETERS = (
-    *(Param(name, value, f"{name.replace('_', ' ')} [{GAIN_UNITS[name]}]", low=0.0)
-      for name, value in vars(ImpedanceGains()).items()),
-    Param("enabled", True, "false = publish zero nominal torque", live=True),
-    Param("home", list(PANDA_HOME), "null-space target and setpoint pose [rad]", size=7),
-    Param("square_axis", _WAVE.axis, "square wave axis (base frame)", choices=AXES),
-    Param("square_step", _WAVE.step, "square wave step, 0 = hold the home pose [m]",
-          low=-1.0, high=1.0),
-    Param("square_period", _WAVE.period, "square wave period, 0 = one step [s]", low=0.0),
-    Param("square_start", _WAVE.start, "time of the first step [s]", low=0.0),
-    Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
-    Param("setpoint_filter", 0.005, "each 1 ms cycle the equilibrium moves this fraction of "
-          "the way to its target; 0.005 = franka_ros' example controllers, 1 = a step",
-          low=0.0, high=1.0, above_low=True),
-)
-
-
 class ImpedanceControllerNode(Node):
     """ROS wrapper of :class:`ImpedanceLoop`: one nominal torque per joint state."""
 
@@ -73,24 +43,17 @@ class ImpedanceControllerNode(Node):
         super().__init__("impedance_controller", **kwargs)
         values = declare(self, PARAMETERS)
         self.model = ArmModel(values["urdf_path"], PANDA_JOINTS)
-        gains = ImpedanceGains(**{name: float(values[name]) for name in GAIN_UNITS})
-        self.loop = ImpedanceLoop(
-            CartesianImpedance(self.model, gains, np.array(values["home"])),
-            SquareWave(values["square_axis"], values["square_step"],
-                       values["square_period"], values["square_start"]),
-            SetpointFilter(values["setpoint_filter"]))
+        self.loop = ImpedanceLoop.from_parameters(values, self.model)
         self.order = JointOrder(PANDA_JOINTS)
         self._writer = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])  # CDR bytes
         # the live `enabled`, kept by a callback: not a parameter read every state
-        self.loop.enabled = bool(values["enabled"])
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)
         self._state_reader = JointStateReader()  # states as CDR bytes (raw)
         self.create_subscription(JointState, JOINT_STATES, self._on_state,
                                  CONTROL_INPUT_QOS, raw=True)
         self.create_subscription(PoseStamped, EQUILIBRIUM_POSE, self._on_pose, 10)
-        self.stats = dict(nominals=0, rejected_state=0, rejected_pose=0, nonfinite_nominal=0,
-                          out_of_order_state=0)
+        self.stats = self.loop.stats
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         self.create_timer(0.1, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -101,12 +64,10 @@ class ImpedanceControllerNode(Node):
                 self.loop.enabled = bool(parameter.value)
 
     def _publish_diagnostics(self) -> None:
-        rejected = self.stats["rejected_state"] + self.stats["rejected_pose"]
-        level, message = ("WARN", f"{rejected} inputs rejected") if rejected else \
-            ("OK", "waiting for joint states" if not self.stats["nominals"] else "running")
+        level, message, values = self.loop.diagnostic()
         self.diag_pub.publish(diagnostics("impedance_controller: Cartesian impedance",
                                           self.get_clock().now().to_msg(), level, message,
-                                          dict(self.stats)))
+                                          values))
 
     def _on_pose(self, msg: PoseStamped) -> None:
         p, o = msg.pose.position, msg.pose.orientation
@@ -134,14 +95,9 @@ class ImpedanceControllerNode(Node):
             self.stats["rejected_state"] += 1
             self.get_logger().warning(f"rejected joint state: {err}", throttle_duration_sec=1.0)
             return
-        stamp = msg.stamp_ns * 1e-9
-        if not self.loop.accepts(stamp):  # duplicate, out of order
-            self.stats["out_of_order_state"] += 1
-            return
-        u, finite = self.loop.torque(stamp, q, dq)
-        self.stats["nonfinite_nominal"] += int(not finite)
-        self.stats["nominals"] += 1
-        self.pub.publish(self._writer.fill(msg.stamp_ns, u))
+        u = self.loop.answer(msg.stamp_ns * 1e-9, q, dq)
+        if u is not None:  # None: a duplicate, or out of order
+            self.pub.publish(self._writer.fill(msg.stamp_ns, u))
 
 
 def main(args=None) -> int:

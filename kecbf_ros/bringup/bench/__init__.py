@@ -11,7 +11,9 @@
   runs: bare rclpy relays in three processes (controller, filter, recorder) and a sim that
   only publishes, lockstep and on the 1 kHz schedule; ``versus_floor``: the stack's loop
   figures over the floor's, measured in the same bench.
-- ``stack_lockstep``: lockstep throughput of the step scenario, processes and composed.
+- ``stack_lockstep``: lockstep throughput of the step scenario: processes, composed, with
+  SCHED_FIFO, and in process (``--transport inprocess``), with the whole command's time.
+- ``sweep``: the same ``kecbf sweep`` on one worker and on two.
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
   summary's realtime_factor, command latency and fresh_command_fraction.
 - ``--soak SECONDS`` (alone): the realtime stack for that long; memory of each process over
@@ -28,13 +30,19 @@ from pathlib import Path
 
 from kecbf_ros.bringup.bench.core import filter_latency, stacked_qp_latency
 from kecbf_ros.bringup.bench.probes import filter_vs_relay, floor_fresh_fraction, relay_floor
-from kecbf_ros.bringup.bench.stack import soak, stack_realtime, stack_throughput, versus_floor
+from kecbf_ros.bringup.bench.stack import (
+    soak,
+    stack_realtime,
+    stack_throughput,
+    sweep_scaling,
+    versus_floor,
+)
 from kecbf_ros.bringup.bench.table import markdown
 from kecbf_ros.bringup.scheduling import REALTIME_PRIORITY
 
 __all__ = ["bench", "filter_latency", "filter_vs_relay", "floor_fresh_fraction",
            "relay_floor", "soak", "stack_realtime", "stack_throughput", "stacked_qp_latency",
-           "versus_floor"]
+           "sweep_scaling", "versus_floor"]
 
 
 def bench(out: Path, quick: bool = False) -> dict:
@@ -50,6 +58,7 @@ def bench(out: Path, quick: bool = False) -> dict:
         # the bare loop, right before and right after the stack's runs
         "relay_floor": {"before": relay_floor(floor_steps)},
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
+        "sweep": sweep_scaling(out, 4 if quick else 16, 0.3 if quick else 1.5),
         "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),
         # the same with SCHED_OTHER everywhere: what the default SCHED_BATCH changes
         "stack_realtime_normal_scheduling": stack_realtime(out, 1.0 if quick else 10.0,

@@ -24,15 +24,44 @@ def stack_throughput(out: Path, duration: float) -> dict:
     summary's loop figures (LOOP_KEYS)."""
     result = {}
     refusal = realtime_priority_refusal(REALTIME_PRIORITY)
-    for name, compose, priority in (("processes", False, 0), ("composed", True, 0),
-                                    ("processes_fifo", False, REALTIME_PRIORITY)):
-        if priority and refusal is not None:
+    for name, how in (("processes", {}), ("composed", {"compose": True}),
+                      ("processes_fifo", {"realtime_priority": REALTIME_PRIORITY}),
+                      ("inprocess", {"transport": "inprocess"})):
+        if how.get("realtime_priority") and refusal is not None:
             result[name] = {"refused": refusal}
             continue
-        s = run_scenario(RunOptions(scenario="step", duration=duration, compose=compose,
-                                    out=str(out / name), progress=False, plots=False,
-                                    realtime_priority=priority))
-        result[name] = {k: s[k] for k in LOOP_KEYS}
+        start = time.monotonic()
+        s = run_scenario(RunOptions(scenario="step", duration=duration, out=str(out / name),
+                                    progress=False, plots=False, **how))
+        # the whole command: start-up, the run, the bag read back for the summary
+        result[name] = {**{k: s[k] for k in LOOP_KEYS},
+                        "command_wall_s": round(time.monotonic() - start, 3)}
+    inprocess, processes = result["inprocess"], result["processes"]
+    inprocess["versus_processes"] = round(inprocess["realtime_factor"] /
+                                          processes["realtime_factor"], 2)
+    inprocess["versus_processes_whole_command"] = round(processes["command_wall_s"] /
+                                                        inprocess["command_wall_s"], 2)
+    return result
+
+
+def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
+    """The same sweep (the step, ``cases`` K_max x gamma cases of ``duration`` [s]) on one
+    worker process and on two: the wall time of each [s] and their ratio."""
+    from kecbf_ros.bringup.sweep import run_sweep
+
+    side = int(round(cases ** 0.5))
+    k_max = [round(0.3 + 0.5 * i, 2) for i in range(side)]
+    gamma = [5.0 * (i + 1) for i in range(side)]
+    spec = out / "sweep_spec.yaml"
+    spec.write_text(f"base: {{scenario: step, duration: {duration}}}\n"
+                    f"grid: {{k_max: {k_max}, gamma: {gamma}}}\n")
+    result = {"cases": side * side, "duration_s": duration}
+    for workers in (1, 2):
+        start = time.monotonic()
+        report = run_sweep(spec, out / f"sweep_{workers}", workers=workers, progress=False)
+        result[f"wall_s_{workers}_workers"] = round(time.monotonic() - start, 2)
+        result[f"failed_{workers}_workers"] = report["failed"]
+    result["speedup"] = round(result["wall_s_1_workers"] / result["wall_s_2_workers"], 2)
     return result
 
 

@@ -43,7 +43,15 @@ def markdown(report: dict) -> str:
     for name, run in report["stack_lockstep"].items():
         figure = run.get("refused") and f"refused ({run['refused']})" or \
             f"{_x(run['realtime_factor'])} x ({_x(versus.get(f'lockstep_{name}'))} of the floor)"
+        if name == "inprocess" and not run.get("refused"):
+            figure += (f"; {_x(run['versus_processes'])} x the processes' speed, "
+                       f"{_x(run['versus_processes_whole_command'])} x as whole commands")
         rows.append(f"| lockstep step scenario, {name.replace('_', ' ')} | {figure} |")
+    sweep = report.get("sweep")
+    if sweep:
+        rows.append(f"| `kecbf sweep`, {sweep['cases']} cases of {sweep['duration_s']:g} s: 1 "
+                    f"worker / 2 workers [s] | {sweep['wall_s_1_workers']:g} / "
+                    f"{sweep['wall_s_2_workers']:g} ({sweep['speedup']:g} x) |")
     for key, label in (("stack_realtime", "realtime, `--scheduling batch` (default)"),
                        ("stack_realtime_normal_scheduling", "realtime, `--scheduling normal`"),
                        ("stack_realtime_fifo", "realtime, `--realtime-priority 50`")):

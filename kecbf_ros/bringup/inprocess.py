@@ -1,0 +1,220 @@
+"""``kecbf run --transport inprocess``: the sim, the controller and the filter stepped in
+this process in lockstep, without DDS. The objects are the ones the nodes run
+(``SimulatedRobot``, ``ImpedanceLoop``, ``FilterCycle``, built from the same parameter
+values the nodes start with) and the messages the same CDR bytes (the nodes' writers);
+only the transport is gone. Each step goes as the lockstep stack's: the state (and the
+wrench estimate, the ground truth), the controller's nominal for it, the filter's command
+for that pair, the step; the bag gets the topics a DDS run records, log times = stamps.
+For the same scenario the joint states are bit-identical to ``--mode lockstep`` over DDS
+(test_inprocess.py)."""
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kecbf_ros.bringup.options import RunError, RunOptions, inprocess_refusal
+from kecbf_ros.contract import (
+    BASE_FRAME,
+    DIAGNOSTICS,
+    EXTERNAL_WRENCH,
+    GROUND_TRUTH,
+    GROUND_TRUTH_FIELDS,
+    JOINT_STATES,
+    NOMINAL_TORQUE,
+    PANDA_JOINTS,
+    PARAMETER_EVENTS,
+    RECORDED_TOPICS,
+    STATUS,
+    STATUS_FIELDS,
+    TORQUE_COMMAND,
+)
+
+DIAGNOSTICS_PERIOD_STEPS = 100  # 10 Hz of sim time, as the nodes' 0.1 s timers
+NODE_NAMES = {"franka_sim": "franka_sim", "impedance_controller": "impedance_controller",
+              "safety_filter": "kecbf_filter"}
+
+
+class Stack:
+    """The three objects of a run and their CDR writers."""
+
+    def __init__(self, opts: RunOptions, values: dict):
+        from kecbf_ros.core.impedance import ImpedanceLoop
+        from kecbf_ros.core.robot_model import ArmModel
+        from kecbf_ros.ros.cdr import (
+            SerializedJointStateWriter,
+            SerializedLabelledArrayWriter,
+            SerializedWrenchWriter,
+        )
+        from kecbf_ros.ros.filter_cycle import DelayReport, FilterCycle
+        from sim_bridge.robot import build_robot
+
+        sim_values = values["franka_sim"]
+        if sim_values["state_faults"]:
+            raise RunError("sim.state_faults are faults of the publication (duplicated, "
+                           "reordered, late states): run them over DDS")
+        self.robot = build_robot(sim_values)
+        self.sim = self.robot.sim
+        self.now_ns = 0
+        controller = values["impedance_controller"]
+        self.loop = ImpedanceLoop.from_parameters(
+            controller, ArmModel(controller["urdf_path"], PANDA_JOINTS))
+        self.cycle = self.delay_report = None
+        if "safety_filter" in values:
+            f = values["safety_filter"]
+            model = ArmModel(f["urdf_path"], tuple(f["joint_names"]), armature=f["armature"])
+            self.cycle = FilterCycle(model, f, lambda: self.now_ns)
+            self.aware_source = self.cycle.inputs.external_source \
+                if self.cycle.filter.params.interaction_aware else None
+            if self.cycle.delay_estimator is not None:
+                self.delay_report = DelayReport(self.cycle.delay_estimator)
+            self.command_writer = SerializedJointStateWriter(tuple(f["joint_names"]),
+                                                             ["effort"])
+        self.state_writer = SerializedJointStateWriter(self.sim.joint_names)
+        self.nominal_writer = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])
+        self.truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
+        self.status_writer = SerializedLabelledArrayWriter(STATUS_FIELDS)
+        self.wrench_writer = SerializedWrenchWriter(BASE_FRAME)
+
+
+def _step(stack: Stack, out: list) -> np.ndarray | None:
+    """One state through the controller and the filter: the messages of this step into
+    ``out`` as (topic, CDR), and the command [Nm] answering the state (None: none)."""
+    sim = stack.sim
+    stamp = stack.now_ns = int(round(sim.time * 1e9))
+    q, dq, applied = sim.q, sim.dq, sim.applied_torque
+    out.append((JOINT_STATES, stack.state_writer.fill(stamp, q, dq, applied)))
+    wrench = sim.wrench_estimate()
+    out.append((EXTERNAL_WRENCH, stack.wrench_writer.fill(stamp, wrench)))
+    out.append((GROUND_TRUTH, stack.truth_writer.fill(stack.robot.ground_truth(stamp))))
+    nominal = stack.loop.answer(stamp * 1e-9, q, dq)
+    if stack.cycle is None:  # the controller commands the robot itself
+        if nominal is None:
+            return None
+        out.append((TORQUE_COMMAND, stack.nominal_writer.fill(stamp, nominal)))
+        return nominal
+    cycle, commands = stack.cycle, []
+    effort = applied if cycle.delay_estimator is not None else None
+    commands += cycle.on_state(stamp, q, dq, effort)
+    if stack.aware_source == "wrench":
+        commands += cycle.on_external("wrench", stamp, wrench)
+    elif stack.aware_source == "joint_torques":  # published, not recorded, by the sim
+        commands += cycle.on_external("joint_torques", stamp,
+                                      sim.external_joint_torque_estimate())
+    if nominal is not None:
+        out.append((NOMINAL_TORQUE, stack.nominal_writer.fill(stamp, nominal)))
+        commands += cycle.on_nominal(stamp, nominal)
+    answer = None
+    for command in commands:
+        out.append((TORQUE_COMMAND, stack.command_writer.fill(command.stamp_ns,
+                                                              command.torque)))
+        out.append((STATUS, stack.status_writer.fill(command.status)))
+        if command.stamp_ns == stamp:  # the sim takes the one answering its state
+            answer = command.torque
+    return answer
+
+
+def _diagnostics(stack: Stack, latencies: list, final: bool = False) -> list[bytes]:
+    """Each node's /diagnostics message now, as CDR."""
+    from kecbf_ros.bags.bagfile import serialize
+    from kecbf_ros.ros.diagnostics import diagnostics
+    from kecbf_ros.ros.messages import ns_to_stamp
+
+    stamp = ns_to_stamp(stack.now_ns)
+    level, text, values = stack.robot.diagnostic("lockstep", "sim",
+                                                 np.array(latencies), None, final)
+    out = [diagnostics("franka_sim: MuJoCo Panda (FCI)", stamp, level, text, values)]
+    out.append(diagnostics("impedance_controller: Cartesian impedance", stamp,
+                           *stack.loop.diagnostic()))
+    if stack.cycle is not None:
+        values = dict(stack.cycle.diagnostic_values(), state_publishers=1,
+                      nominal_publishers=1)
+        if stack.delay_report is not None:
+            values.update(stack.delay_report.values())
+        out.append(diagnostics("kecbf_filter: kinetic-energy safety filter", stamp,
+                               *stack.cycle.fault, values))
+    return [serialize(m) for m in out]
+
+
+def _parameter_events(values: dict) -> list[bytes]:
+    """The parameters each node starts with, as the /parameter_events rclpy sends when a
+    node declares them (one event a node here)."""
+    from rcl_interfaces.msg import ParameterEvent
+    from rclpy.parameter import Parameter
+
+    from kecbf_ros.bags.bagfile import serialize
+
+    events = []
+    for executable, params in values.items():
+        new = []
+        for name, v in params.items():
+            try:
+                new.append(Parameter(name, value=list(v) if isinstance(v, tuple) else v)
+                           .to_parameter_msg())
+            except (TypeError, ValueError):  # an empty or mixed list: no ROS type of its own
+                continue
+        events.append(serialize(ParameterEvent(node=f"/{NODE_NAMES[executable]}",
+                                               new_parameters=new)))
+    return events
+
+
+def run_inprocess(opts: RunOptions, bag_path: Path, args: dict) -> tuple:
+    """The run in this process: (wall time [s], messages lost (0), faults applied ([]))."""
+    from dataclasses import asdict
+
+    from kecbf_ros.bags.bagfile import BagWriter
+    from kecbf_ros.bags.robot_view import RobotViewWriter
+    from kecbf_ros.bringup.wiring import filter_parameters, node_values
+    from kecbf_ros.errors import KecbfError
+    from kecbf_ros.ros.cdr import JointStateReader
+
+    reason = inprocess_refusal(opts)
+    if reason:
+        raise RunError(reason)
+    try:
+        values = node_values(opts)
+        stack = Stack(opts, values)
+    except KecbfError as err:
+        raise RunError(str(err)) from None
+    opts.say(f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}, "
+             f"gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim, "
+             "lockstep, in process")
+    wall_start = time.monotonic()
+    dt, states, latencies = stack.sim.config.timestep, JointStateReader(), []
+    with BagWriter(bag_path) as writer:
+        for topic, type_name in RECORDED_TOPICS.items():
+            writer.add_topic(topic, type_name)
+        view = RobotViewWriter(writer, Path(stack.sim.urdf_path).read_text())
+        for event in _parameter_events(values):
+            writer.write(PARAMETER_EVENTS, event, 0)
+        next_report = time.monotonic() + 2.0
+        while True:
+            out, start = [], time.perf_counter()
+            final = not stack.sim.time < opts.length - 0.5 * dt
+            command = _step(stack, out)
+            if command is not None:
+                latencies.append(time.perf_counter() - start)
+            if final or stack.robot.step_index % DIAGNOSTICS_PERIOD_STEPS == 0:
+                out += [(DIAGNOSTICS, m) for m in _diagnostics(stack, latencies, final)]
+            sent_ns = time.time_ns()  # publish time: the wall clock, as DDS stamps it
+            for topic, data in out:
+                writer.write(topic, data, stack.now_ns, sent_ns)
+                if topic == JOINT_STATES:
+                    state = states.read(data)
+                    view.on_joint_state(state.stamp_ns, state.name, state.position,
+                                        stack.now_ns)
+            if final:  # the last state is published, not stepped (as the sim node does)
+                break
+            stack.robot.lockstep(command)
+            if opts.progress and time.monotonic() > next_report:
+                next_report = time.monotonic() + 2.0
+                opts.say(f"  ... t = {stack.sim.time:5.2f} / {opts.length:g} s sim")
+        writer.add_metadata("kecbf_run", {
+            **{k: v for k, v in asdict(opts).items() if v is not None},
+            "k_max": opts.limit, "duration": opts.length, "node_arguments": args})
+        if opts.filter != "none":
+            writer.add_metadata("kecbf_filter", filter_parameters(opts))
+        writer.add_metadata("kecbf_recorder", {"lost_messages": {}, "robot_description":
+                                               "given", "tf_messages": view.count})
+    stack.sim.close()
+    return time.monotonic() - wall_start, 0, []
