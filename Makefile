@@ -43,6 +43,7 @@ test: setup lint
 experiments: setup
 	$(BIN)/kecbf experiments --out runs/experiments
 	$(BIN)/kecbf experiments --plant ideal --out runs/experiments_ideal
+	$(BIN)/kecbf experiments --robots --out runs/experiments_robots
 
 tables: setup
 	$(BIN)/kecbf sweep config/sweeps/kmax_gamma.yaml --out runs/sweeps/kmax_gamma

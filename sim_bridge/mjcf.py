@@ -40,7 +40,18 @@ def build_mjcf_from_urdf(urdf_path: str, joint_names: Sequence[str]) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def decorate(spec: "mujoco.MjSpec", gravity_compensation: bool = True) -> None:
+def middle_link(urdf_path: str, joint_names: Sequence[str]) -> str:
+    """The link the middle joint of ``joint_names`` moves: what the snapshot camera looks
+    at (the Panda's panda_link4)."""
+    middle = joint_names[len(joint_names) // 2]
+    for joint in ET.parse(urdf_path).getroot().findall("joint"):
+        if joint.get("name") == middle:
+            return joint.find("child").get("link")
+    raise ValueError(f"joint {middle!r} is not in {urdf_path}")
+
+
+def decorate(spec: "mujoco.MjSpec", gravity_compensation: bool = True,
+             camera_target: str = "panda_link4") -> None:
     """Actuators are not used (torque goes to qfrc_applied); gravity compensation, no
     contacts, and a floor, light and camera for offscreen snapshots."""
     for body in spec.bodies:
@@ -62,4 +73,4 @@ def decorate(spec: "mujoco.MjSpec", gravity_compensation: bool = True) -> None:
     camera.name = "side"
     camera.pos = [1.8, 1.2, 1.0]
     camera.mode = mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY
-    camera.targetbody = "panda_link4"
+    camera.targetbody = camera_target

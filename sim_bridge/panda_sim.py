@@ -37,7 +37,7 @@ from kecbf_ros.paths import resolve_urdf
 
 from .command_path import CommandPath
 from .disturbances import Disturbance
-from .mjcf import INTEGRATORS, build_mjcf_from_urdf, decorate
+from .mjcf import INTEGRATORS, build_mjcf_from_urdf, decorate, middle_link
 from .plants import PLANTS
 
 # An applied wrench beyond these is refused: the arm's own joints bear far less, and an
@@ -143,7 +143,8 @@ class PandaSim:
         urdf = resolve_urdf(cfg.urdf_path)
         self.urdf_path = urdf  # the robot it simulates (its robot_description)
         spec = mujoco.MjSpec.from_string(build_mjcf_from_urdf(str(urdf), self.joint_names))
-        decorate(spec, self.config.gravity_compensation)
+        decorate(spec, self.config.gravity_compensation,
+                 middle_link(str(urdf), self.joint_names))
         self.model = spec.compile()
         self.model.opt.timestep = cfg.timestep
         self.model.opt.integrator = INTEGRATORS[cfg.integrator]

@@ -3,6 +3,7 @@ config/sim.yaml is checked against it). Every sim parameter is read at start-up,
 are read-only. Defaults that are SimConfig's come from SimConfig; the plant's from PLANTS.
 """
 
+from kecbf_ros.contract import BASE_FRAME
 from kecbf_ros.param_table import Param
 
 from .faults import STATE_FAULTS
@@ -27,9 +28,15 @@ PARAMETERS = (
           "at its step, as a robot does, no /clock", choices=("sim", "wall")),
     Param("timestep", _CONFIG.timestep, "sim step [s]", low=0.0, high=0.01, above_low=True),
     Param("integrator", _CONFIG.integrator, "MuJoCo integrator", choices=INTEGRATORS),
-    Param("home", list(_CONFIG.home), "initial joint angles [rad]", size=7),
-    Param("torque_limits", list(_CONFIG.torque_limits), "saturation of the command [Nm]",
-          low=0.0, above_low=True, size=7),
+    Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
+    Param("joint_names", list(_CONFIG.joint_names), "the arm's moving joints, in the order "
+          "of states and commands (the URDF's others are fixed at 0)", element="string"),
+    Param("ee_frame", _CONFIG.ee_frame, "the body the external wrench acts at and is "
+          "estimated at"),
+    Param("base_frame", BASE_FRAME, "the frame of the wrench estimate (the arm's base link)"),
+    Param("home", list(_CONFIG.home), "initial joint angles, one per joint [rad]"),
+    Param("torque_limits", list(_CONFIG.torque_limits), "saturation of the command, one per "
+          "joint [Nm]", low=0.0, above_low=True),
     Param("torque_rate_limit", _CONFIG.torque_rate_limit, "rate limit of the command, 0 = off "
           "[Nm/s]", low=0.0),
     Param("command_timeout", 0.02, "watchdog: no valid command for this long (sim time) = "
@@ -37,12 +44,12 @@ PARAMETERS = (
     Param("lockstep_timeout", 0.5, "wall time to wait for the command of a step before "
           "counting it missed [s]", low=0.0, above_low=True),
     PLANT_PARAMETER,
-    Param("armature", list(PANDA_PLANT.armature), "reflected rotor inertia [kg m^2]",
-          low=0.0, size=7, default_note=_PLANTS_NOTE),
-    Param("joint_damping", list(PANDA_PLANT.joint_damping), "viscous friction [Nm s/rad]",
-          low=0.0, size=7, default_note=_PLANTS_NOTE),
-    Param("joint_friction", list(PANDA_PLANT.joint_friction), "Coulomb friction [Nm]",
-          low=0.0, size=7, default_note=_PLANTS_NOTE),
+    Param("armature", list(PANDA_PLANT.armature), "reflected rotor inertia, one per joint "
+          "[kg m^2]", low=0.0, default_note=_PLANTS_NOTE),
+    Param("joint_damping", list(PANDA_PLANT.joint_damping), "viscous friction, one per joint "
+          "[Nm s/rad]", low=0.0, default_note=_PLANTS_NOTE),
+    Param("joint_friction", list(PANDA_PLANT.joint_friction), "Coulomb friction, one per "
+          "joint [Nm]", low=0.0, default_note=_PLANTS_NOTE),
     Param("friction_velocity", _CONFIG.friction_velocity, "Coulomb friction smoothing, "
           "fc tanh(dq / v) [rad/s]", low=0.0, above_low=True),
     Param("command_cutoff_hz", PANDA_PLANT.command_cutoff_hz, "first-order low-pass of the "
@@ -84,7 +91,8 @@ PARAMETERS = (
 
 # the parameters that are SimConfig fields of the same name
 SIM_CONFIG_PARAMETERS = (
-    "timestep", "integrator", "home", "armature", "joint_damping", "joint_friction",
+    "urdf_path", "joint_names", "ee_frame", "timestep", "integrator", "home", "armature",
+    "joint_damping", "joint_friction",
     "friction_velocity", "command_cutoff_hz", "torque_limits", "torque_rate_limit",
     "wrench_noise_std", "wrench_bias", "wrench_cutoff_hz", "seed")
 

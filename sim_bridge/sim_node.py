@@ -22,7 +22,6 @@ from std_msgs.msg import Float64MultiArray, String
 
 from kecbf_ros.contract import (
     APPLIED_WRENCH,
-    BASE_FRAME,
     CLOCK,
     DIAGNOSTICS,
     EXTERNAL_JOINT_TORQUES,
@@ -30,7 +29,6 @@ from kecbf_ros.contract import (
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
-    PANDA_JOINTS,
     ROBOT_DESCRIPTION,
     ROBOT_FAULT_EXIT,
     TORQUE_COMMAND,
@@ -95,7 +93,7 @@ class FrankaSimNode(Node):
         self.commanders = OneCommander()
         self._commanded = False  # a valid command came: the control session runs
         self._nameless: dict[bytes, float] = {}  # endpoints not yet named: when first seen
-        self.order = JointOrder(PANDA_JOINTS)
+        self.order = JointOrder(self.sim.joint_names)
         self._command_reader = JointStateReader()  # commands as CDR bytes (raw)
         self._pending = None  # lockstep: the command for the current step
         self._refused_current = False
@@ -111,7 +109,7 @@ class FrankaSimNode(Node):
         self._old_state_writer = SerializedJointStateWriter(self.sim.joint_names)
         self._ext_tau_writer = SerializedJointStateWriter(self.sim.joint_names, ["effort"])
         self._truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
-        self._wrench_writer = SerializedWrenchWriter(BASE_FRAME)
+        self._wrench_writer = SerializedWrenchWriter(values["base_frame"])
 
         self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, CLOCK, 10)
         # Created when the start's wait ends (wait_for_peers): a sim still waiting for its

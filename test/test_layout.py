@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYERS = [
     ("kecbf_ros", "kecbf_ros.errors", "kecbf_ros.contract", "kecbf_ros.paths"),
     # the environment names config/fastdds.xml (paths); a table's rules raise errors'
-    ("kecbf_ros.environment", "kecbf_ros.param_table"),
+    ("kecbf_ros.environment", "kecbf_ros.param_table", "kecbf_ros.robots"),
     ("kecbf_ros.core",),
     ("kecbf_ros.ros", "sim_bridge"),
     ("kecbf_ros.bags",),
@@ -28,6 +28,7 @@ LAYERS = [
 ROS_MODULES = ("rclpy", "rcl_interfaces", "builtin_interfaces", "rosgraph_msgs",
                "sensor_msgs", "std_msgs", "geometry_msgs", "diagnostic_msgs")
 NO_ROS = ("kecbf_ros.contract", "kecbf_ros.errors", "kecbf_ros.paths", "kecbf_ros.param_table",
+          "kecbf_ros.robots",
           "kecbf_ros.environment", "kecbf_ros.core", "kecbf_ros.ros.input_matching",
           "kecbf_ros.ros.filter_cycle", "kecbf_ros.ros.status", "sim_bridge.panda_sim",
           "sim_bridge.disturbances", "sim_bridge.plants", "sim_bridge.mjcf",

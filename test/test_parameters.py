@@ -69,8 +69,9 @@ def test_the_cores_defaults_are_the_nodes():
     for key in ("timestep", "integrator", "friction_velocity", "torque_rate_limit",
                 "wrench_cutoff_hz", "seed", "plant"):
         assert sim[key] == getattr(config, key), key
-    for key in ("home", "torque_limits", "wrench_noise_std", "wrench_bias"):
+    for key in ("home", "torque_limits", "wrench_noise_std", "wrench_bias", "joint_names"):
         assert sim[key] == list(getattr(config, key)), key
+    assert (sim["urdf_path"], sim["ee_frame"]) == (config.urdf_path, config.ee_frame)
     plant = PLANTS[sim["plant"]]
     assert sim["armature"] == list(plant.armature)
     assert sim["command_cutoff_hz"] == plant.command_cutoff_hz
@@ -110,7 +111,7 @@ def test_rules_of_a_row():
     ("kecbf_ros.ros.filter_node", ["-p", "state_timeout:=0.0"],
      "parameter 'state_timeout' = 0.0 rejected: must be in (0, 10] [s]"),
     ("sim_bridge.sim_node", ["-p", "torque_limits:=[1.0]"],
-     "parameter 'torque_limits' = [1.0] rejected: must be > 0 each, 7 values [Nm]"),
+     "parameter 'torque_limits' = [1.0] rejected: must be 7 numbers > 0 [Nm]"),
     ("kecbf_ros.ros.controller_node", ["-p", "setpoint_filter:=0.0"],
      "parameter 'setpoint_filter' = 0.0 rejected: must be in (0, 1]"),
 ])

@@ -93,14 +93,13 @@ def _finish(fig, axes, title: str, path: Path) -> None:
 
 def experiment_1(out: Path, cfg: dict, how: dict) -> list[dict]:
     """Step response: 40 cm setpoint step in y, K_max 1 J."""
-    from kecbf_ros.core.robot_model import ArmModel
     from kecbf_ros.offline.plots import plot_torques
 
     runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], how)
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     for s in runs:
         run = load_run(s["bag"])
-        axes[0].plot(run.joint_t, ArmModel().ee_positions(run.q)[:, 1], label=_label(s))
+        axes[0].plot(run.joint_t, run.arm_model().ee_positions(run.q)[:, 1], label=_label(s))
     axes[0].set_ylabel("end-effector y [m]")
     _plot_energy_and_safety_power(axes[1], axes[2], runs, SCENARIOS["step"].k_max)
     _finish(fig, axes, "Experiment 1: step response (K_max = 1 J)",
@@ -298,13 +297,21 @@ def _table(runs: list[dict]) -> list[str]:
 
 
 def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
-            how: dict | None = None, plant: str = "panda") -> int:
+            how: dict | None = None, plant: str = "panda", robot: str = "panda") -> int:
     """The experiments; ``how``: the RunOptions of every run's transport (default: in
-    process; ``{"compose": True}``, ``{}`` (processes) over DDS)."""
-    how = {"transport": "inprocess"} if how is None else how
+    process; ``{"compose": True}``, ``{}`` (processes) over DDS); ``robot``: the arm
+    (config/robots/). Experiments 4 and 5 are the Panda's (the paper's velocity limiter,
+    the Panda's contact frames); another arm runs 1 to 3 on its ``ideal`` plant."""
+    how = {"transport": "inprocess"} if how is None else dict(how)
+    wanted = set(only or [1, 2, 3, 4, 5])
+    if robot != "panda":
+        how["robot"], plant = robot, "ideal"
+        if wanted & {4, 5}:
+            print(f"kecbf experiments: {robot}: experiments 4 and 5 are the Panda's; running "
+                  f"{sorted(wanted - {4, 5}) or 'none'} on the ideal plant", flush=True)
+        wanted -= {4, 5}
     cfg = dict(QUICK if quick else FULL, plant=plant)
     out.mkdir(parents=True, exist_ok=True)
-    wanted = set(only or [1, 2, 3, 4, 5])
     start = time.monotonic()
     results: dict = {}
     lines = [f"# Experiments ({'quick' if quick else 'full'})", "",
@@ -368,13 +375,14 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
     return 0
 
 
-def demo(out: Path) -> int:
+def demo(out: Path, robot: str = "panda") -> int:
     """make demo: experiment 1 (step response) with the filter on (gamma 10) and off."""
     out.mkdir(parents=True, exist_ok=True)
-    print("kecbf demo: experiment 1 (40 cm step in y, K_max 1 J), three processes + recorder, "
-          "lockstep", flush=True)
-    runs = [_run(out, "filter_off", {}, scenario="step", filter="none"),
-            _run(out, "filter_on", {}, scenario="step", filter="agnostic", gamma=10.0)]
+    how, plant = ({}, "panda") if robot == "panda" else ({"robot": robot}, "ideal")
+    print(f"kecbf demo: experiment 1 (the step, K_max 1 J) on {robot}, three processes + "
+          "recorder, lockstep", flush=True)
+    runs = [_run(out, "filter_off", how, plant, scenario="step", filter="none"),
+            _run(out, "filter_on", how, plant, scenario="step", filter="agnostic", gamma=10.0)]
     fig, ax = plt.subplots(figsize=(9, 4))
     for s in runs:
         run = load_run(s["bag"])

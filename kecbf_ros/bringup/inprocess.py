@@ -15,14 +15,12 @@ import numpy as np
 
 from kecbf_ros.bringup.options import RunError, RunOptions, inprocess_refusal
 from kecbf_ros.contract import (
-    BASE_FRAME,
     DIAGNOSTICS,
     EXTERNAL_WRENCH,
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
     NOMINAL_TORQUE,
-    PANDA_JOINTS,
     PARAMETER_EVENTS,
     RECORDED_TOPICS,
     STATUS,
@@ -58,11 +56,13 @@ class Stack:
         self.now_ns = 0
         controller = values["impedance_controller"]
         self.loop = ImpedanceLoop.from_parameters(
-            controller, ArmModel(controller["urdf_path"], PANDA_JOINTS))
+            controller, ArmModel(controller["urdf_path"], tuple(controller["joint_names"]),
+                                 ee_frame=controller["ee_frame"]))
         self.cycle = self.delay_report = None
         if "safety_filter" in values:
             f = values["safety_filter"]
-            model = ArmModel(f["urdf_path"], tuple(f["joint_names"]), armature=f["armature"])
+            model = ArmModel(f["urdf_path"], tuple(f["joint_names"]), ee_frame=f["ee_frame"],
+                             armature=f["armature"])
             self.cycle = FilterCycle(model, f, lambda: self.now_ns)
             self.aware_source = self.cycle.inputs.external_source \
                 if self.cycle.filter.params.interaction_aware else None
@@ -71,10 +71,11 @@ class Stack:
             self.command_writer = SerializedJointStateWriter(tuple(f["joint_names"]),
                                                              ["effort"])
         self.state_writer = SerializedJointStateWriter(self.sim.joint_names)
-        self.nominal_writer = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])
+        self.nominal_writer = SerializedJointStateWriter(tuple(controller["joint_names"]),
+                                                         ["effort"])
         self.truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
         self.status_writer = SerializedLabelledArrayWriter(STATUS_FIELDS)
-        self.wrench_writer = SerializedWrenchWriter(BASE_FRAME)
+        self.wrench_writer = SerializedWrenchWriter(sim_values["base_frame"])
 
 
 def _step(stack: Stack, out: list) -> np.ndarray | None:
@@ -176,7 +177,7 @@ def run_inprocess(opts: RunOptions, bag_path: Path, args: dict) -> tuple:
         stack = Stack(opts, values)
     except KecbfError as err:
         raise RunError(str(err)) from None
-    opts.say(f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}, "
+    opts.say(f"kecbf run: {opts.scenario} ({opts.description}); filter {opts.filter}, "
              f"gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim, "
              "lockstep, in process")
     wall_start = time.monotonic()

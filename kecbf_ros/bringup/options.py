@@ -136,6 +136,12 @@ class RunOptions:
     # 'dds': the nodes as processes (or composed) over DDS; 'inprocess': their objects
     # stepped in this process without DDS (lockstep only)
     transport: str = "dds"
+    # the arm: config/robots/NAME.yaml (robots.py); the nodes' defaults are the Panda's
+    robot: str = "panda"
+
+    def _validate_robot(self) -> None:
+        if reason := _robot_refusal(self):
+            raise RunError(reason)
 
     def validate(self) -> "RunOptions":
         if self.scenario not in SCENARIOS:
@@ -164,6 +170,7 @@ class RunOptions:
                            "(lowest) to 99, or 0 for normal scheduling")
         if self.scheduling not in SCHEDULING:
             raise RunError(f"--scheduling {self.scheduling!r}: use one of {list(SCHEDULING)}")
+        self._validate_robot()
         if self.transport not in TRANSPORTS:
             raise RunError(f"--transport {self.transport!r}: use one of {list(TRANSPORTS)}")
         if self.transport == "inprocess" and (reason := inprocess_refusal(self)):
@@ -193,6 +200,17 @@ class RunOptions:
         return SCENARIOS[self.scenario]
 
     @property
+    def description(self) -> str:
+        """What the scenario does, on this run's arm (the step's move is the robot's)."""
+        if self.scenario != "step" or self.robot == "panda":
+            return self.spec.description
+        from kecbf_ros.robots import robot
+
+        arm = robot(self.robot)
+        return (f"setpoint moved {abs(arm.step_size) * 100:.0f} cm along "
+                f"{'-' if arm.step_size < 0 else ''}{arm.step_axis} at 0.5 s and back at 3.5 s")
+
+    @property
     def limit(self) -> float:
         return self.spec.k_max if self.k_max is None else self.k_max
 
@@ -213,6 +231,26 @@ class RunOptions:
         params = yaml.safe_load((config_dir() / "sim.yaml").read_text())
         configured = params["franka_sim"]["ros__parameters"] or {}
         return float(configured.get("timestep", row(PARAMETERS, "timestep").default))
+
+
+def _robot_refusal(opts: "RunOptions") -> str | None:
+    """Why the run cannot be on ``opts.robot`` (None: it can)."""
+    from kecbf_ros.errors import KecbfError
+    from kecbf_ros.robots import PLANT_NAMES, robot
+
+    try:
+        arm = robot(opts.robot)
+    except KecbfError as err:
+        return str(err)
+    plant = opts.overrides.get("sim", {}).get("plant")
+    # (a plant that is none: the sim's own rule refuses it, naming what is allowed)
+    if plant in PLANT_NAMES and plant not in arm.plants:
+        return (f"--set sim.plant={plant}: the plants of {arm.name} are {list(arm.plants)} "
+                f"(config/robots/{arm.name}.yaml says why)")
+    if arm.name != "panda" and opts.scenario == "power_injection":
+        return ("--scenario power_injection runs the paper's velocity rate limiter, whose "
+                f"values are the Panda's; there are none for {arm.name}")
+    return None
 
 
 def inprocess_refusal(opts: "RunOptions") -> str | None:

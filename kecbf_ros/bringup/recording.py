@@ -74,7 +74,7 @@ def record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple:
     import rclpy
 
     from kecbf_ros.bags.recorder import BagRecorder
-    from kecbf_ros.paths import panda_urdf_path
+    from kecbf_ros.robots import robot
     from kecbf_ros.ros.spinning import init, make_executor, shut_down
 
     out = bag_path.parent
@@ -89,11 +89,11 @@ def record(opts: RunOptions, bag_path: Path, args: dict, monitor=None) -> tuple:
     recorder = BagRecorder(bag_path, {t: v for t, v in RECORDED_TOPICS.items()
                                       if t != JOINT_STATES},
                            context=context, sim_time=uses_sim_time(opts, "recorder"),
-                           robot_description=panda_urdf_path().read_text())
+                           robot_description=robot(opts.robot).urdf.read_text())
     executor.add_node(recorder)
     group = ProcessGroup(out / "logs")  # its processes take this thread's policy
     wall_start = time.monotonic()
-    opts.say(f"kecbf run: {opts.scenario} ({opts.spec.description}); filter {opts.filter}, "
+    opts.say(f"kecbf run: {opts.scenario} ({opts.description}); filter {opts.filter}, "
              f"gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim, "
              f"{opts.mode}{', composed' if opts.compose else ''}")
     composed, faults = [], []

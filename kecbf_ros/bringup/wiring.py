@@ -50,7 +50,8 @@ def node_parameters(opts: RunOptions) -> dict[str, dict]:
     spec = opts.spec
     subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
     # the sim starts with the others and waits for the gate: the start checks' time too
-    sim_params = dict(spec.sim, mode=opts.mode, duration=opts.length,
+    arm = robot_parameters(opts)
+    sim_params = dict(arm.get("sim", {}), **spec.sim, mode=opts.mode, duration=opts.length,
                       wait_for_subscribers=subscribers, start_timeout=START_TIMEOUT,
                       wait_for_nodes=[readers_node()],
                       clock="sim" if opts.mode == "lockstep" else "wall")
@@ -59,13 +60,44 @@ def node_parameters(opts: RunOptions) -> dict[str, dict]:
         sim_params["power"] = float(opts.power)
     sim_params.update(opts.overrides.get("sim", {}))
     sim_params["use_sim_time"] = False  # the sim owns the clock
-    controller = {**spec.controller, "use_sim_time": uses_sim_time(opts, "impedance_controller"),
+    controller = {**spec.controller, **arm.get("controller", {}),
+                  "use_sim_time": uses_sim_time(opts, "impedance_controller"),
                   **opts.overrides.get("controller", {})}
     params = {"franka_sim": sim_params, "impedance_controller": controller}
     if opts.filter != "none":
         params["safety_filter"] = {"use_sim_time": uses_sim_time(opts, "safety_filter"),
                                    **filter_parameters(opts)}
     return params
+
+
+def robot_parameters(opts: RunOptions) -> dict[str, dict]:
+    """What the run's arm (config/robots/NAME.yaml) sets on each node: its URDF, joints,
+    frames, home, limits, the FCI-like behaviours it has, the step's move; the plant
+    ``ideal`` with no rotor inertia or friction. Nothing for the Panda: the nodes' defaults
+    are its (a test checks them against config/robots/panda.yaml)."""
+    if opts.robot == "panda":
+        return {}
+    from kecbf_ros.robots import robot
+
+    r = robot(opts.robot)
+    zeros, joints, urdf = [0.0] * r.dof, list(r.joint_names), str(r.urdf)
+    controller = dict(urdf_path=urdf, joint_names=joints, ee_frame=r.ee_frame,
+                      home=list(r.home), **dict(r.gains))
+    if opts.scenario == "step":
+        controller.update(square_axis=r.step_axis, square_step=r.step_size)
+    return {
+        "sim": dict(urdf_path=urdf, joint_names=joints, ee_frame=r.ee_frame,
+                    base_frame=r.base_frame, home=list(r.home),
+                    torque_limits=list(r.torque_limits), torque_rate_limit=r.torque_rate_limit,
+                    command_cutoff_hz=r.command_cutoff_hz, plant="ideal", armature=zeros,
+                    joint_damping=zeros, joint_friction=zeros),
+        "controller": controller,
+        "filter": dict(urdf_path=urdf, joint_names=joints, ee_frame=r.ee_frame,
+                       base_frame=r.base_frame, armature=zeros,
+                       torque_limits=list(r.torque_limits), velocity_rate_limit=zeros,
+                       contact_torque_uncertainty=zeros,
+                       robot_command_cutoff=r.command_cutoff_hz,
+                       robot_torque_rate_limit=r.torque_rate_limit)}
 
 
 def node_arguments(opts: RunOptions) -> dict[str, list[str]]:
@@ -162,6 +194,7 @@ def filter_parameters(opts: RunOptions) -> dict:
     configured = yaml.safe_load((config_dir() / "filter.yaml").read_text())
     params = defaults(FILTER_PARAMETERS)
     params.update(configured["kecbf_filter"]["ros__parameters"] or {})
+    params.update(robot_parameters(opts).get("filter", {}))
     params.update(opts.spec.filter)
     params.update(gamma=float(opts.gamma), k_max=float(opts.limit), solver=opts.solver,
                   interaction_aware=opts.filter == "aware")

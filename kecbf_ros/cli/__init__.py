@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="experiment 1 with the filter on and off (make demo)")
     p.add_argument("--out", default="runs/demo")
+    p.add_argument("--robot", default="panda", help="the arm (config/robots/NAME.yaml)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("experiments", help="the paper's four experiments, figures, results.md")
@@ -49,6 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --transport dds: the nodes of each run in one process")
     p.add_argument("--plant", choices=["panda", "ideal"], default="panda",
                    help="the sim's plant for every run (default panda)")
+    p.add_argument("--robot", default="panda", help="the arm (config/robots/NAME.yaml); "
+                   "another than the Panda runs experiments 1-3 on its ideal plant")
+    p.add_argument("--robots", action="store_true",
+                   help="instead: the step on every robot of config/robots/ with and without "
+                        "the filter (robot_steps.png, robots.md)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="[s] of sim time of each --robots run (default the step's 6.5)")
     p.set_defaults(func=cmd_experiments)
 
     p = sub.add_parser("sweep", help="a campaign of runs from a SPEC.yaml: results.csv, figures")

@@ -40,6 +40,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="the Linux policy of the run's processes outside SCHED_FIFO: batch "
                         "(default: SCHED_BATCH, a thread a message wakes does not preempt "
                         "the one running) or normal (SCHED_OTHER)")
+    p.add_argument("--robot", default="panda", metavar="NAME",
+                   help="the arm, config/robots/NAME.yaml: panda (default), ur5, xarm7")
     p.add_argument("--transport", choices=list(TRANSPORTS), default="dds",
                    help="dds (default): the nodes over DDS; inprocess: their objects stepped "
                         "in this process without DDS, lockstep only (bit-identical states)")
@@ -59,7 +61,7 @@ def cmd_run(a) -> int:
         out=a.out or f"runs/{a.scenario}", plots=not a.no_plots,
         overrides=parse_set(a.set), faults=tuple(parse_fault(f) for f in a.fault),
         realtime_priority=a.realtime_priority, scheduling=a.scheduling,
-        transport=a.transport))
+        transport=a.transport, robot=a.robot))
     print(f"kecbf run: wrote {summary['bag']}, {Path(summary['bag']).parent / 'summary.json'}"
           + (f" and {len(summary.get('plots', []))} plots" if summary.get("plots") else ""))
     if summary["robot_fault"]:
@@ -73,16 +75,23 @@ def cmd_run(a) -> int:
 def cmd_demo(a) -> int:
     from kecbf_ros.bringup.experiments import demo
 
-    return demo(Path(a.out))
+    return demo(Path(a.out), robot=a.robot)
 
 
 def cmd_experiments(a) -> int:
     from kecbf_ros.bringup.experiments import run_all
 
+    if a.robots:
+        from kecbf_ros.bringup.robot_steps import robot_steps
+
+        return robot_steps(Path(a.out), duration=a.duration)
+    if a.duration is not None:
+        raise KecbfError("--duration is --robots' (the experiments have their own)")
     if a.compose and a.transport == "inprocess":
         raise KecbfError("--compose is a DDS transport: give --transport dds with it")
     how = {"transport": "inprocess"} if a.transport == "inprocess" else {"compose": a.compose}
-    return run_all(Path(a.out), quick=a.quick, only=a.only, how=how, plant=a.plant)
+    return run_all(Path(a.out), quick=a.quick, only=a.only, how=how, plant=a.plant,
+                   robot=a.robot)
 
 
 def cmd_sweep(a) -> int:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.contract import PANDA_EE_FRAME, PANDA_HOME, PANDA_JOINTS
 from kecbf_ros.core.linalg import solve
 from kecbf_ros.errors import InvalidParameter
 from kecbf_ros.param_table import Param
@@ -218,7 +218,11 @@ CONTROLLER_PARAMETERS = (
     *(Param(name, value, f"{name.replace('_', ' ')} [{GAIN_UNITS[name]}]", low=0.0)
       for name, value in vars(ImpedanceGains()).items()),
     Param("enabled", True, "false = publish zero nominal torque", live=True),
-    Param("home", list(PANDA_HOME), "null-space target and setpoint pose [rad]", size=7),
+    Param("joint_names", list(PANDA_JOINTS), "the arm's joints, in the order of its states "
+          "and nominals", element="string"),
+    Param("ee_frame", PANDA_EE_FRAME, "the URDF frame the impedance acts at"),
+    Param("home", list(PANDA_HOME), "null-space target and setpoint pose, one per joint "
+          "[rad]"),
     Param("square_axis", _WAVE.axis, "square wave axis (base frame)", choices=AXES),
     Param("square_step", _WAVE.step, "square wave step, 0 = hold the home pose [m]",
           low=-1.0, high=1.0),

@@ -17,8 +17,10 @@ from functools import cached_property
 import numpy as np
 
 from kecbf_ros.contract import (
+    BASE_FRAME,
     CONTROL_PERIOD,
     PANDA_COMMAND_CUTOFF,
+    PANDA_EE_FRAME,
     PANDA_JOINT_FRICTION,
     PANDA_JOINTS,
     PANDA_TORQUE_LIMITS,
@@ -59,6 +61,9 @@ FILTER_PARAMETERS = (
           "constraint"),
     Param("urdf_path", "", "the arm's URDF; \"\" = the Panda of example-robot-data"),
     Param("joint_names", list(PANDA_JOINTS), "joint order of states and commands"),
+    Param("ee_frame", PANDA_EE_FRAME, "the URDF frame the external wrench estimate refers "
+          "to (its origin)"),
+    Param("base_frame", BASE_FRAME, "the frame of kecbf/human_point (the arm's base link)"),
     Param("armature", [0.0] * 7, "one per joint: reflected rotor inertia added to D(q); "
           "0 = the URDF's links [kg m^2]", low=0.0),
     Param("command_delay", 0.0, "how late the command acts after the state it answers; the "

@@ -18,6 +18,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
+from kecbf_ros.errors import BagError, InvalidInput
 from kecbf_ros.ros.messages import stamp_to_sec
 
 
@@ -50,6 +51,23 @@ class RunData:
         raw = self.metadata.get(record, {}).get(key)
         return default if raw is None else json.loads(raw)
 
+    def arm_model(self):
+        """The arm of the run (ArmModel): the filter's URDF and joints as the bag records
+        them, else the run's robot (config/robots/), else the Panda. Made once."""
+        if getattr(self, "_arm", None) is None:
+            from kecbf_ros.core.robot_model import ArmModel
+            from kecbf_ros.robots import robot
+
+            urdf = self.metadata_value("kecbf_filter", "urdf_path")
+            joints = self.metadata_value("kecbf_filter", "joint_names")
+            if urdf is not None and joints:
+                ee = self.metadata_value("kecbf_filter", "ee_frame")
+                self._arm = ArmModel(urdf, joints, **({"ee_frame": ee} if ee else {}))
+            else:
+                arm = robot(self.metadata_value("kecbf_run", "robot", "panda"))
+                self._arm = ArmModel(str(arm.urdf), arm.joint_names, ee_frame=arm.ee_frame)
+        return self._arm
+
     def status_field(self, name: str) -> np.ndarray:
         return self.status[:, STATUS_FIELDS.index(name)]
 
@@ -80,15 +98,29 @@ def load_run(bag_path: str | Path) -> RunData:
     wanted = [t for t in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND,
                           STATUS, GROUND_TRUTH, EXTERNAL_WRENCH,
                           DIAGNOSTICS) if t in topics]
+    from kecbf_ros.ros.cdr import JointStateReader
+
+    states = JointStateReader()  # JointStates read from their bytes: the bulk of a bag
     for msg in reader.messages(wanted):
+        if msg.topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND) and \
+                msg.type_name.endswith("JointState"):
+            try:
+                js = states.read(msg.data)
+            except InvalidInput as err:
+                raise BagError(f"a JointState on {msg.topic} (log time {msg.log_time_ns} "
+                               f"ns) is not valid CDR: {err}") from None
+            t = js.stamp_ns * 1e-9
+            if msg.topic == JOINT_STATES:
+                joints.append((t, *js.position, *js.velocity))
+            elif msg.topic == NOMINAL_TORQUE:
+                nominal.append((t, *js.effort))
+            else:
+                command.append((t, *js.effort))
+            continue
         m = msg.decode()
-        if msg.topic == JOINT_STATES:
-            joints.append((stamp_to_sec(m.header.stamp), *m.position, *m.velocity))
-        elif msg.topic == NOMINAL_TORQUE:
-            nominal.append((stamp_to_sec(m.header.stamp), *m.effort))
-        elif msg.topic == TORQUE_COMMAND:
-            command.append((stamp_to_sec(m.header.stamp), *m.effort))
-        elif msg.topic == STATUS:
+        if msg.topic in (NOMINAL_TORQUE, TORQUE_COMMAND):  # a Float64MultiArray: no stamp
+            continue
+        if msg.topic == STATUS:
             status.append(tuple(m.data))
         elif msg.topic == GROUND_TRUTH:
             truth.append(tuple(m.data))
@@ -102,11 +134,12 @@ def load_run(bag_path: str | Path) -> RunData:
                     run.sim_diagnostics = {kv.key: kv.value for kv in s.values}
                 elif s.name == PARAMETER_CHANGE:
                     run.parameter_changes.append(_parameter_change(s))
-    j = _stack(joints, 15)
-    run.joint_t, run.q, run.dq = j[:, 0], j[:, 1:8], j[:, 8:15]
-    n = _stack(nominal, 8)
+    dof = (len(joints[0]) - 1) // 2 if joints else 7  # the arm's joints (7: the Panda)
+    j = _stack(joints, 1 + 2 * dof)
+    run.joint_t, run.q, run.dq = j[:, 0], j[:, 1:1 + dof], j[:, 1 + dof:]
+    n = _stack(nominal, 1 + dof)
     run.nominal_t, run.nominal = n[:, 0], n[:, 1:]
-    c = _stack(command, 8)
+    c = _stack(command, 1 + dof)
     run.command_t, run.command = c[:, 0], c[:, 1:]
     run.truth_wall_t = np.array(truth_wall)
     run.status = _stack_fields(status, len(STATUS_FIELDS))
@@ -208,9 +241,8 @@ def contact_energies(run: RunData, frames, human_points=None,
     ``human_points`` [m] (N, 3) when given (approach only); ``human_masses`` {frame: kg}
     for ISO's reduced mass."""
     from kecbf_ros.core.contact_energy import point_energy
-    from kecbf_ros.core.robot_model import ArmModel
 
-    model = ArmModel()
+    model = run.arm_model()
     ids = [model.frame_id(f) for f in frames]
     out = {f: np.zeros(len(run.q)) for f in frames}
     for i, (q, dq) in enumerate(zip(run.q, run.dq, strict=True)):
@@ -231,12 +263,10 @@ def travel_time(run: RunData, axis: int, start: float, distance: float,
     """Time [s] from ``start`` [s] until the end effector has moved ``fraction`` of
     ``distance`` [m] along base ``axis`` (0 x, 1 y, 2 z) from where it was at ``start``;
     NaN if it never does."""
-    from kecbf_ros.core.robot_model import ArmModel
-
     after = run.joint_t >= start
     if not np.any(after):
         return float("nan")
-    position = ArmModel().ee_positions(run.q[after])[:, axis]
+    position = run.arm_model().ee_positions(run.q[after])[:, axis]
     moved = (position - position[0]) * np.sign(distance)
     reached = np.flatnonzero(moved >= fraction * abs(distance))
     return float(run.joint_t[after][reached[0]] - start) if len(reached) else float("nan")

@@ -8,7 +8,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from kecbf_ros.core.robot_model import ArmModel  # noqa: E402
 from kecbf_ros.offline.analysis import RunData  # noqa: E402
 
 
@@ -53,7 +52,8 @@ def plot_power(run: RunData, path: Path, title: str = "") -> Path:
 
 
 def plot_torques(run: RunData, path: Path, title: str = "") -> Path:
-    fig, axes = plt.subplots(7, 1, figsize=(8, 10), sharex=True)
+    dof = run.q.shape[1]
+    fig, axes = plt.subplots(dof, 1, figsize=(8, 10 * dof / 7), sharex=True)
     for j, ax in enumerate(axes):
         if len(run.nominal):
             ax.plot(run.nominal_t, run.nominal[:, j], label="u_nom")
@@ -69,7 +69,7 @@ def plot_torques(run: RunData, path: Path, title: str = "") -> Path:
 
 def plot_ee(run: RunData, path: Path, title: str = "") -> Path:
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    p = ArmModel().ee_positions(run.q)
+    p = run.arm_model().ee_positions(run.q)
     for i, axis in enumerate("xyz"):
         if len(p):
             ax.plot(run.joint_t, p[:, i], label=axis)

@@ -27,6 +27,7 @@ from kecbf_ros.contract import (
     HUMAN_POINT,
     JOINT_STATES,
     NOMINAL_TORQUE,
+    PANDA_EE_FRAME,
     PANDA_JOINTS,
     PANDA_TORQUE_RATE_LIMIT,
     ROBOT_DESCRIPTION,
@@ -248,7 +249,9 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     human_stamps = [human_stamps[i] for i in order]
     humans = [humans[i] for i in order]
 
-    model = ArmModel(armature=recorded.get("armature", 0.0))
+    model = ArmModel(recorded.get("urdf_path", ""), recorded.get("joint_names", PANDA_JOINTS),
+                     ee_frame=recorded.get("ee_frame", PANDA_EE_FRAME),
+                     armature=recorded.get("armature", 0.0))
     core = EnergyFilter(model, params)
     out = Path(out)
     if out.suffix not in (".csv", ".mcap"):
@@ -327,7 +330,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 if stamp is None:
                     break
                 writer.write_message(TORQUE_COMMAND, joint_state(
-                    PANDA_JOINTS, ns_to_stamp(stamp), effort=result.torque), stamp)
+                    model.joint_names, ns_to_stamp(stamp), effort=result.torque), stamp)
                 writer.write_message(STATUS, status_message(stamp * 1e-9, result, *ages),
                                      stamp)
             writer.add_metadata("kecbf_refilter", {

@@ -20,7 +20,6 @@ from kecbf_ros.contract import (
     EQUILIBRIUM_POSE,
     JOINT_STATES,
     NOMINAL_TORQUE,
-    PANDA_JOINTS,
 )
 from kecbf_ros.core.impedance import CONTROLLER_PARAMETERS as PARAMETERS
 from kecbf_ros.core.impedance import ImpedanceLoop
@@ -42,10 +41,11 @@ class ImpedanceControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("impedance_controller", **kwargs)
         values = declare(self, PARAMETERS)
-        self.model = ArmModel(values["urdf_path"], PANDA_JOINTS)
+        joints = tuple(values["joint_names"])
+        self.model = ArmModel(values["urdf_path"], joints, ee_frame=values["ee_frame"])
         self.loop = ImpedanceLoop.from_parameters(values, self.model)
-        self.order = JointOrder(PANDA_JOINTS)
-        self._writer = SerializedJointStateWriter(PANDA_JOINTS, ["effort"])  # CDR bytes
+        self.order = JointOrder(joints)
+        self._writer = SerializedJointStateWriter(joints, ["effort"])  # CDR bytes
         # the live `enabled`, kept by a callback: not a parameter read every state
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self.pub = self.create_publisher(JointState, NOMINAL_TORQUE, CONTROL_QOS)

@@ -22,7 +22,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from kecbf_ros.contract import (
-    BASE_FRAME,
     DIAGNOSTICS,
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
@@ -66,7 +65,8 @@ class SafetyFilterNode(Node):
         self.joint_names = tuple(values["joint_names"])
         self.order = JointOrder(self.joint_names)
         self.model = ArmModel(values["urdf_path"], self.joint_names,
-                              armature=values["armature"])
+                              ee_frame=values["ee_frame"], armature=values["armature"])
+        self.base_frame = values["base_frame"]
         self.dof = self.model.dof
         self._wall_clock = not self.get_parameter("use_sim_time").value
         self._last_log = {}
@@ -238,9 +238,10 @@ class SafetyFilterNode(Node):
     def _on_human_point(self, msg: PointStamped) -> None:
         p = np.array([msg.point.x, msg.point.y, msg.point.z])
         frame = msg.header.frame_id.lstrip("/")
-        if not np.all(np.isfinite(p)) or frame not in ("", BASE_FRAME):
+        if not np.all(np.isfinite(p)) or frame not in ("", self.base_frame):
             self.cycle.reject("human_point", f"rejected human point {p.tolist()} in frame "
-                              f"'{msg.header.frame_id}': needs finite values in '{BASE_FRAME}'")
+                              f"'{msg.header.frame_id}': needs finite values in "
+                              f"'{self.base_frame}'")
             return
         self.inputs.on_human_point(stamp_to_ns(msg.header.stamp), p)
 

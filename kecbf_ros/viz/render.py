@@ -13,8 +13,6 @@ from kecbf_ros.contract import (
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
     JOINT_STATES,
-    PANDA_HOME,
-    PANDA_JOINTS,
     STATUS,
     STATUS_FIELDS,
 )
@@ -30,9 +28,16 @@ class Recording:
     kinetic energy and K_max [J] at theirs (times [s] from the bag's start)."""
 
     def __init__(self, bag):
+        import json
+
+        from kecbf_ros.robots import robot
+
         reader = BagReader(bag)
         topics = reader.topics()
         self.notes: list[str] = []
+        run = reader.metadata().get("kecbf_run", {})
+        self.robot = robot(json.loads(run["robot"]) if "robot" in run else "panda")
+        joints = self.robot.joint_names
         stamps, positions, names = [], [], None
         energy_t, energy, limit = [], [], []
         start = None
@@ -43,7 +48,7 @@ class Recording:
             if msg.topic == JOINT_STATES:
                 names = names or list(m.name)
                 stamps.append(msg.log_time_ns)
-                positions.append(_in_order(m.name, m.position))
+                positions.append(_in_order(m.name, m.position, joints))
             elif msg.topic == STATUS:
                 row = dict(zip(STATUS_FIELDS, m.data, strict=False))
                 energy_t.append(msg.log_time_ns)
@@ -61,7 +66,7 @@ class Recording:
         end = max([start, *stamps, *energy_t])
         self.duration_s = (end - start) * 1e-9
         self.t = (np.array(stamps, dtype=np.int64) - start) * 1e-9
-        self.q = np.array(positions) if positions else np.array([PANDA_HOME])
+        self.q = np.array(positions) if positions else np.array([self.robot.home])
         if not positions:
             self.t = np.zeros(1)
             self.notes.append(f"no {JOINT_STATES} in {bag}: the arm is drawn at its home pose")
@@ -75,11 +80,11 @@ class Recording:
         return self.q[max(int(np.searchsorted(self.t, t, side="right")) - 1, 0)]
 
 
-def _in_order(names, values) -> np.ndarray:
-    """A joint state's positions in the Panda's joint order (the sim's)."""
+def _in_order(names, values, joints) -> np.ndarray:
+    """A joint state's positions in the order of the robot's ``joints`` (the sim's)."""
     index = {n: i for i, n in enumerate(names)}
-    return np.array([values[index[n]] for n in PANDA_JOINTS]) if set(PANDA_JOINTS) <= set(index) \
-        else np.asarray(values[:len(PANDA_JOINTS)], dtype=float)
+    return np.array([values[index[n]] for n in joints]) if set(joints) <= set(index) \
+        else np.asarray(values[:len(joints)], dtype=float)
 
 
 def energy_strip(rec: Recording, t: float, width: int, height: int) -> np.ndarray:
@@ -139,7 +144,11 @@ def render(bag, output, fps: float = 30.0, size: tuple[int, int] = (640, 480),
     frames = int(np.floor(rec.duration_s / speed * fps)) + 1
     from sim_bridge.panda_sim import PandaSim, SimConfig
 
-    sim = PandaSim(SimConfig())
+    arm = rec.robot
+    sim = PandaSim(SimConfig() if arm.name == "panda" else SimConfig(
+        plant="ideal", urdf_path=str(arm.urdf), joint_names=arm.joint_names,
+        ee_frame=arm.ee_frame, home=arm.home, torque_limits=arm.torque_limits,
+        armature=0.0, joint_damping=0.0, joint_friction=0.0))
     sim.model.vis.global_.offwidth = max(width, sim.model.vis.global_.offwidth)
     sim.model.vis.global_.offheight = max(height, sim.model.vis.global_.offheight)
     output.parent.mkdir(parents=True, exist_ok=True)
