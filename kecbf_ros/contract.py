@@ -121,6 +121,20 @@ GROUND_TRUTH_FIELD_DOCS = {
 }
 
 
+ROWS_LABEL = "rows"  # layout.dim[1] of a labelled array holding several rows
+
+
+def labelled_rows(msg) -> list[tuple[float, ...]]:
+    """The rows of a kecbf/status or sim/ground_truth message: one, or as many as its
+    ``layout.dim[1]`` "rows" says (realtime runs batch them), each a tuple of fields."""
+    dims, data = msg.layout.dim, msg.data
+    rows = dims[1].size if len(dims) > 1 and dims[1].label == ROWS_LABEL else 1
+    if rows <= 1:
+        return [tuple(data)]
+    width = len(data) // rows
+    return [tuple(data[i * width:(i + 1) * width]) for i in range(rows)]
+
+
 def labelled_row(fields: tuple[str, ...], values: Mapping[str, float]) -> tuple[float, ...]:
     """The values of a labelled array in its field order, by name: every field given, no
     other (a KeyError or ValueError names the difference). Cheap on the valid path: it

@@ -73,6 +73,8 @@ PARAMETERS = (
     Param("wait_for_nodes", [], "lockstep: nodes (names) whose joint_states subscriptions "
           "it waits for too before the first step", element="string"),
     Param("start_timeout", 30.0, "wall time to wait for them [s]", low=0.0, above_low=True),
+    Param("ground_truth_rows_per_message", 1, "sim/ground_truth rows a message: 1 = one per "
+          "step; more travel in fewer messages (every row kept)", low=1, high=100),
     Param("command_delay_steps", 0, "lockstep: the command answering the state of step k "
           "is applied from step k + d", low=0, high=1000),
     Param("state_faults", [], "faults injected on the published joint states, seeded by "

@@ -36,6 +36,7 @@ from kecbf_ros.contract import (
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 from kecbf_ros.ros.cdr import (
     JointStateReader,
+    RowBatch,
     SerializedJointStateWriter,
     SerializedLabelledArrayWriter,
     SerializedWrenchWriter,
@@ -122,6 +123,9 @@ class FrankaSimNode(Node):
                                                  CONTROL_QOS)
         self.truth_pub = self.create_publisher(Float64MultiArray, GROUND_TRUTH,
                                                CONTROL_QOS)
+        # only logged: with several rows a message, fewer messages a step
+        self._truth = RowBatch(self._truth_writer, lambda cdr: self.truth_pub.publish(cdr),
+                               self._value("ground_truth_rows_per_message"))
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         # the robot it simulates, as robot_state_publisher offers it: viewers and recorders
         # draw the arm from it
@@ -214,7 +218,7 @@ class FrankaSimNode(Node):
         if self._publish_ext_tau:
             self.ext_tau_pub.publish(self._ext_tau_writer.fill(
                 stamp_ns, sim.external_joint_torque_estimate()))
-        self.truth_pub.publish(self._truth_writer.fill(self.robot.ground_truth(stamp_ns)))
+        self._truth.add(self.robot.ground_truth(stamp_ns))
 
     def _publish_with_fault(self, state: bytes) -> None:
         """Publish this state (its CDR bytes) with a seeded fault, or none: held back ('late', sent
@@ -360,6 +364,7 @@ class FrankaSimNode(Node):
                     self._say_the_fault()
                 self.publish_diagnostics()
         self.publish_state()  # the final state, so recorders see t = duration
+        self._truth.flush()
         self.publish_diagnostics(final=True)
 
 

@@ -8,6 +8,8 @@ import sys
 import numpy as np
 import pytest
 
+from kecbf_ros.bringup.wiring import REALTIME_LOG_ROWS
+
 
 def test_quick_experiments(tmp_path):
     # Two halves at once (in process, the default: lockstep, the results do not depend on
@@ -111,10 +113,12 @@ def test_quick_bench(tmp_path):
     assert fifo == {"refused": refusal} if refusal else "refused" not in fifo
     normal = report["stack_realtime"]
     other = report["stack_realtime_normal_scheduling"]  # --scheduling normal
-    for realtime in [normal, other] + ([] if refusal else [fifo]):
+    ideal = report["stack_realtime_ideal"]  # the energy limit on the other plant too
+    for realtime in [normal, other, ideal] + ([] if refusal else [fifo]):
         # a loaded machine can starve the recorder: the steps it missed are counted lost
+        # (a realtime ground truth holds REALTIME_LOG_ROWS steps)
         assert 0 < realtime["steps"] <= 1001
-        assert 1001 - realtime["steps"] <= realtime["recorder_lost_messages"]
+        assert 1001 - realtime["steps"] <= REALTIME_LOG_ROWS * realtime["recorder_lost_messages"]
         assert 0 < realtime["realtime_factor"] and 0 <= realtime["fresh_command_fraction"] <= 1
         assert realtime["command_latency_ms_p50"] <= realtime["command_latency_ms_p99"]
         assert 0 <= realtime["commands_without_nominal"] <= realtime["steps"]
@@ -141,6 +145,26 @@ def test_quick_bench(tmp_path):
         assert 0 < probe[target]["p50_ms"] <= probe[target]["p99_ms"]
     assert probe["p50_ratio_filter_to_relay"] == pytest.approx(
         probe["filter"]["p50_ms"] / probe["relay"]["p50_ms"], abs=1e-3)
+    # the lockstep loop at best: the floor's cycle plus the math on the cycle's path
+    math, bound = report["cycle_math"], report["lockstep_bound"]
+    assert math["cycle_us"] == pytest.approx(math["sim"]["min_us"] + math["filter_step"]["min_us"]
+                                             + max(math["controller"]["min_us"],
+                                                   math["filter_prepare"]["min_us"]), abs=0.2)
+    assert bound["realtime_factor"] == pytest.approx(
+        1 / (1 / floor_x + math["cycle_us"] * 1e-3), rel=2e-3)
+    assert bound["of_the_floor"] < 1
+    # the targets, judged on this run's figures
+    judged = {t["what"]: t for t in report["targets"]}
+    assert len(judged) == 6
+    fresh = judged["realtime, default scheduling: share of states answered in time"]
+    assert fresh["figure"] == pytest.approx(normal["fresh_command_fraction"], abs=1e-3)
+    assert fresh["met"] == (normal["fresh_command_fraction"] >= 0.97)
+    lockstep = judged["lockstep, three processes + recorder, over the relay floor"]
+    assert lockstep["met"] == (ratios["lockstep_processes"] >= 0.75)
+    energy = judged["realtime: peak energy over K_max, plant ideal"]
+    assert energy["figure"] == pytest.approx(ideal["max_kinetic_energy"] / ideal["k_max"],
+                                             abs=1e-3)
+    assert "| target | this run | met |" in markdown(report)
 
 
 def test_floor_fresh_fraction_counts_as_the_sim_does():
@@ -182,5 +206,6 @@ def test_quick_soak(tmp_path):
     assert all(m["max_mb"] > 10 for m in report["memory"].values())
     # the bag holds what the recorder got, and every step it missed is counted lost
     assert report["bag_intact"]
-    assert report["bag_messages"]["sim/ground_truth"] == report["steps"]
-    assert 3001 - report["steps"] <= report["recorder_lost_messages"]
+    assert report["ground_truth_rows"] == report["steps"]
+    assert report["bag_messages"]["sim/ground_truth"] * REALTIME_LOG_ROWS >= report["steps"]
+    assert 3001 - report["steps"] <= REALTIME_LOG_ROWS * report["recorder_lost_messages"]

@@ -20,6 +20,7 @@ from kecbf_ros.contract import (
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
+    labelled_rows,
 )
 
 PY = sys.executable
@@ -263,7 +264,8 @@ def _answered(probe, since: float, until: float) -> tuple[int, float]:
 
 def _nominal_ages(probe, since: float, until: float) -> set[float]:
     age = STATUS_FIELDS.index("nominal_age")
-    return {m.data[age] for _, m in probe.messages(STATUS, since, until)}
+    return {row[age] for _, m in probe.messages(STATUS, since, until)
+            for row in labelled_rows(m)}
 
 
 @pytest.mark.timeout(300)

@@ -10,11 +10,12 @@ from mcap.reader import make_reader
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
+from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 
 from kecbf_ros.bags.recorder import BagRecorder, clock_stamp_ns
-from kecbf_ros.contract import PANDA_JOINTS
+from kecbf_ros.contract import PANDA_JOINTS, labelled_rows
 from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.messages import JointStateWriter, ns_to_stamp
 from kecbf_ros.ros.qos import CONTROL_QOS
@@ -105,7 +106,6 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
     """The CDR-bytes writers: read back as the message the message writers would send, by
     rclpy and by rosbags, and over DDS into a bag that rosbags reads back."""
     from geometry_msgs.msg import WrenchStamped
-    from rclpy.serialization import deserialize_message
     from rosbags.typesys import Stores, get_typestore
     from std_msgs.msg import Float64MultiArray
 
@@ -139,6 +139,17 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
             list(getattr(msg, "effort", getattr(msg, "data", None)))
     with pytest.raises(ValueError, match="2 values for 3 labelled fields"):
         status.fill([1.0, 2.0])
+    # several rows a message (realtime runs): dim[0] still names the fields, dim[1] says
+    # how many rows; rclpy and rosbags read the rows back
+    batch = status.fill([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])
+    rows_msg = deserialize_message(batch, Float64MultiArray)
+    assert rows_msg == labelled_array(("a", "b", "c"), range(6), rows=2)
+    assert rows_msg.layout.dim[0].label == "a,b,c" and rows_msg.layout.dim[1].size == 2
+    read = typestore.deserialize_cdr(batch, "std_msgs/msg/Float64MultiArray")
+    for m in (rows_msg, read):
+        assert labelled_rows(m) == [(0.0, 1.0, 2.0), (3.0, 4.0, 5.0)]
+    assert labelled_rows(deserialize_message(status.fill([7.0, 8.0, 9.0]),
+                                             Float64MultiArray)) == [(7.0, 8.0, 9.0)]
     for fields in (["torque", "effort"], ["position"]):
         with pytest.raises(ValueError, match="effort and any of position, velocity"):
             SerializedJointStateWriter(PANDA_JOINTS, fields)
@@ -177,6 +188,37 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
         assert list(st.data) == [k, 2.0, 3.0] and st.layout.dim[0].label == "a,b,c"
         assert w.header.frame_id == "panda_link0"
         assert [w.wrench.force.x, w.wrench.torque.z] == [k, 6.0]
+
+
+def test_a_row_batch_publishes_full_batches_and_whatever_stopped_filling():
+    from std_msgs.msg import Float64MultiArray
+
+    from kecbf_ros.ros.cdr import RowBatch, SerializedLabelledArrayWriter
+
+    sent = []
+    writer = SerializedLabelledArrayWriter(("a", "b"))
+
+    def rows():
+        return [labelled_rows(deserialize_message(m, Float64MultiArray)) for m in sent]
+
+    single = RowBatch(writer, sent.append)  # one row a message, at once
+    single.add((1.0, 2.0))
+    assert rows() == [[(1.0, 2.0)]]
+    sent.clear()
+    batch = RowBatch(writer, sent.append, rows=3)
+    for k in range(4):
+        batch.add((float(k), 0.0))
+    assert rows() == [[(0.0, 0.0), (1.0, 0.0), (2.0, 0.0)]]  # the fourth waits
+    batch.flush_waiting()  # it came since the last look: it may still fill
+    assert len(sent) == 1
+    batch.flush_waiting()  # pending a whole period: out
+    assert rows()[1] == [(3.0, 0.0)]
+    batch.flush_waiting()
+    batch.flush()  # nothing pending: nothing sent
+    assert len(sent) == 2
+    batch.add((5.0, 0.0))
+    batch.flush()
+    assert rows()[2] == [(5.0, 0.0)]
 
 
 def test_clock_stamp_from_cdr():

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from kecbf_ros.contract import STATUS_FIELDS
+from kecbf_ros.bringup.wiring import REALTIME_LOG_ROWS
+from kecbf_ros.contract import STATUS_FIELDS, labelled_rows
 
 KECBF = [sys.executable, "-m", "kecbf_ros.cli"]
 
@@ -31,10 +32,10 @@ def bag_series(path):
     with AnyReader([Path(path)]) as reader:
         for connection, _, raw in reader.messages():
             msg = reader.deserialize(raw, connection.msgtype)
-            if connection.topic == "sim/ground_truth":
-                series["truth"].append(msg.data.copy())
+            if connection.topic == "sim/ground_truth":  # several rows a message in realtime
+                series["truth"].extend(labelled_rows(msg))
             elif connection.topic == "kecbf/status":
-                series["status"].append(msg.data.copy())
+                series["status"].extend(labelled_rows(msg))
             elif connection.topic == "franka/joint_states":
                 series["q"].append(msg.position.copy())
             elif connection.topic == "franka/torque_command":
@@ -119,17 +120,21 @@ def test_realtime_three_processes(tmp_path):
     # the recorder: nothing is lost without being said)
     lost = recorder_losses(summary["bag"])
     assert summary["mode"] == "realtime"
-    assert summary["steps"] + lost.get("sim/ground_truth", 0) == 1501
+    # (a realtime ground truth holds REALTIME_LOG_ROWS steps)
+    missing = REALTIME_LOG_ROWS * lost.get("sim/ground_truth", 0)
+    assert summary["steps"] == 1501 if not missing else summary["steps"] + missing >= 1501
     assert summary["recorder_lost_messages"] == sum(lost.values())
     # paced at 1 kHz of wall time: the realtime factor is the recorded steps over the wall
-    # time between the first and last ground truth (their source times, from the bag)
+    # time between the first and last ground truth (their source times, from the bag; the
+    # first message leaves with its REALTIME_LOG_ROWS-th step)
     with AnyReader([Path(summary["bag"])]) as reader:
         wall = [t for c, t, _ in reader.messages() if c.topic == "sim/ground_truth"]
     from kecbf_ros.bags.bagfile import BagReader
 
     sent = [m.publish_time_ns for m in BagReader(summary["bag"]).messages(["sim/ground_truth"])]
-    assert summary["realtime_factor"] == pytest.approx(1.5 / ((sent[-1] - sent[0]) * 1e-9),
-                                                       rel=1e-3)
+    if not lost:
+        assert summary["realtime_factor"] == pytest.approx(
+            (1501 - REALTIME_LOG_ROWS) * 1e-3 / ((sent[-1] - sent[0]) * 1e-9), rel=1e-3)
     # paced by the wall clock: about 1 on a quiet machine; the bound holds with the machine's
     # cores busy beside the run (lockstep runs below it)
     assert 0.2 < summary["realtime_factor"] < 1.1
@@ -139,6 +144,25 @@ def test_realtime_three_processes(tmp_path):
     assert 0 < summary["command_latency_ms_p50"] <= summary["command_latency_ms_p99"] < 1000
     assert 0 <= summary["fresh_command_fraction"] <= 1
     assert summary["commands"] > 0.1 * summary["steps"]  # states answered, even when loaded
+    # the status and the ground truth, only logged, travel REALTIME_LOG_ROWS rows a
+    # message: every command has its row, every step its ground truth
+    if not lost:
+        assert len(series["status"]) == len(series["commands"])
+        assert len(series["truth"]) == summary["steps"]
+    batches = {"sim/ground_truth": 0, "kecbf/status": 0}
+    with AnyReader([Path(summary["bag"])]) as reader:
+        for connection, _, _ in reader.messages():
+            if connection.topic in batches:
+                batches[connection.topic] += 1
+    assert batches["sim/ground_truth"] <= summary["steps"] / REALTIME_LOG_ROWS + 2
+    assert batches["kecbf/status"] < len(series["status"]) / 2
+    from kecbf_ros.offline.report import export_csv  # a CSV row per status row
+
+    csv_path = next(p for p in export_csv(summary["bag"], tmp_path) if p.name ==
+                    "kecbf__status.csv")
+    lines = csv_path.read_text().splitlines()
+    assert len(lines) - 1 == len(series["status"])
+    assert "data.0" in lines[0] and "layout.dim.1.size" not in lines[0]
     assert summary["realtime_priority"] == 0  # normal scheduling unless asked
     assert_no_orphans(out)
 

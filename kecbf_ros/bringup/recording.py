@@ -20,6 +20,7 @@ from kecbf_ros.bringup.stack_guard import (
 from kecbf_ros.bringup.wiring import (
     MODULES,
     filter_parameters,
+    log_rows,
     niceness,
     node_classes,
     realtime_priority,
@@ -138,6 +139,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     wall_limit = time.monotonic() + 120.0 + 60.0 * opts.length
     next_report = next_sample = next_graph_check = time.monotonic() + 2.0
     timestep = opts.timestep  # [s] read once: it parses the sim's config
+    rows = log_rows(opts)
     pending = sorted(opts.faults, key=lambda f: f.at)
     applied = []
     k_max_pub = None
@@ -149,7 +151,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     while True:
         executor.spin_once(timeout_sec=0.05)
         stop.check()
-        now = recorder.counts.get(GROUND_TRUTH, 0) * timestep  # one a step
+        now = recorder.counts.get(GROUND_TRUTH, 0) * rows * timestep  # rows: steps a one
         while pending and now >= pending[0].at:
             fault = pending.pop(0)
             known = _publisher_gids(recorder, opts, fault.node) \

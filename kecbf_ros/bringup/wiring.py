@@ -7,6 +7,9 @@ from kecbf_ros.contract import NOMINAL_TORQUE, TORQUE_COMMAND
 from kecbf_ros.paths import config_dir
 
 CONTROLLER_NICENESS = 5  # realtime, outside the robot's loop: see niceness()
+# realtime: kecbf/status and sim/ground_truth, only logged, 10 rows a message (100 Hz)
+# instead of one a step: two fewer messages a 1 kHz cycle (docs/benchmarks.md measures it)
+REALTIME_LOG_ROWS = 10
 # [s] wall time the sim waits for its subscribers: the publishers' (60 s) and the other
 # stack's (25 s) waits and the announcement period, with room
 START_TIMEOUT = 120.0
@@ -54,7 +57,8 @@ def node_parameters(opts: RunOptions) -> dict[str, dict]:
     sim_params = dict(arm.get("sim", {}), **spec.sim, mode=opts.mode, duration=opts.length,
                       wait_for_subscribers=subscribers, start_timeout=START_TIMEOUT,
                       wait_for_nodes=[readers_node()],
-                      clock="sim" if opts.mode == "lockstep" else "wall")
+                      clock="sim" if opts.mode == "lockstep" else "wall",
+                      ground_truth_rows_per_message=log_rows(opts))
     sim_params.setdefault("scenario", "none")
     if opts.scenario == "power_injection":
         sim_params["power"] = float(opts.power)
@@ -182,6 +186,13 @@ def realtime_priority(opts: RunOptions, node: str) -> int:
     return opts.realtime_priority if in_the_robots_loop(opts, node) else 0
 
 
+def log_rows(opts: RunOptions) -> int:
+    """Rows a kecbf/status or sim/ground_truth message carries in this run: one in
+    lockstep (a message a step, as the in-process runner writes them), several in
+    realtime, where each message a cycle costs the robot's loop."""
+    return REALTIME_LOG_ROWS if opts.mode == "realtime" else 1
+
+
 def filter_parameters(opts: RunOptions) -> dict:
     """Every parameter the filter runs with: the node's defaults, config/filter.yaml, the
     scenario's, the run's options (also stored in the bag, so ``kecbf refilter`` can
@@ -200,6 +211,7 @@ def filter_parameters(opts: RunOptions) -> dict:
                   interaction_aware=opts.filter == "aware")
     if opts.mode == "realtime":  # in the robot's loop: a command per state, at once
         params["command_trigger"] = "state"
+    params["status_rows_per_message"] = log_rows(opts)
     params.update(opts.overrides.get("filter", {}))
     return params
 

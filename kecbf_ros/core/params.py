@@ -94,6 +94,9 @@ FILTER_PARAMETERS = (
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
+    Param("status_rows_per_message", 1, "kecbf/status rows a message: 1 = one per command; "
+          "more travel in fewer messages (every row kept, the rest sent within 10 ms)",
+          low=1, high=100),
     Param("contact_frames", [], "URDF frames whose contact energy is limited (their "
           "origins), [] = none", live=True, element="string"),
     Param("contact_energy_limits", [], "one per contact frame, or [] to use "

@@ -17,6 +17,7 @@ from kecbf_ros.contract import (
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
+    labelled_rows,
 )
 from kecbf_ros.errors import BagError, InvalidInput
 from kecbf_ros.ros.messages import stamp_to_sec
@@ -37,6 +38,7 @@ class RunData:
     command: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     status: np.ndarray = field(default_factory=lambda: np.zeros((0, len(STATUS_FIELDS))))
     truth: np.ndarray = field(default_factory=lambda: np.zeros((0, len(GROUND_TRUTH_FIELDS))))
+    truth_rows_per_message: int = 1  # the most rows a sim/ground_truth message held
     wrench_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
     wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
     sim_diagnostics: dict = field(default_factory=dict)
@@ -121,10 +123,13 @@ def load_run(bag_path: str | Path) -> RunData:
         if msg.topic in (NOMINAL_TORQUE, TORQUE_COMMAND):  # a Float64MultiArray: no stamp
             continue
         if msg.topic == STATUS:
-            status.append(tuple(m.data))
+            status.extend(labelled_rows(m))
         elif msg.topic == GROUND_TRUTH:
-            truth.append(tuple(m.data))
-            truth_wall.append(msg.publish_time_ns * 1e-9)
+            rows = labelled_rows(m)
+            truth.extend(rows)
+            # a batch leaves with its last row: the time of the newest step in it
+            truth_wall.extend([msg.publish_time_ns * 1e-9] * len(rows))
+            run.truth_rows_per_message = max(run.truth_rows_per_message, len(rows))
         elif msg.topic == EXTERNAL_WRENCH:
             f, tq = m.wrench.force, m.wrench.torque
             wrench.append((stamp_to_sec(m.header.stamp), f.x, f.y, f.z, tq.x, tq.y, tq.z))
@@ -220,9 +225,13 @@ def loop_figures(run: RunData, dt: float = 0.001) -> dict:
     the two newest states."""
     # a bag from before the recorder wrote its losses counts what it holds
     lost = run.metadata_value(RECORDER_METADATA, "lost_messages", {}).get(GROUND_TRUTH, 0)
-    steps = len(run.truth) + int(lost)
+    rows = run.truth_rows_per_message  # a lost message held this many steps
+    steps = len(run.truth) + int(lost) * rows
     wall = run.truth_wall_t
-    span = float(wall[-1] - wall[0]) if len(wall) > 1 else 0.0
+    # from the first message's to the last's: the steps they close
+    first = max(min(rows, len(wall)) - 1, 0)
+    span = float(wall[-1] - wall[first]) if len(wall) > 1 else 0.0
+    steps -= first
     fresh = _sim_count(run, "fresh_commands")
     sim_steps = _sim_count(run, "steps")
     return {

@@ -34,6 +34,7 @@ from kecbf_ros.contract import (
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
+    labelled_rows,
 )
 from kecbf_ros.core.contact_energy import energy_ratio
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
@@ -52,7 +53,7 @@ def recorded_parameters(reader: BagReader) -> dict:
     meta = reader.metadata_values("kecbf_filter")
     if meta:
         return meta
-    status = [m.decode().data for m in reader.messages([STATUS])]
+    status = [row for m in reader.messages([STATUS]) for row in labelled_rows(m.decode())]
     if not status:
         raise BagError("the bag has neither kecbf_filter metadata nor kecbf/status: give "
                        "--gamma and --k-max")
@@ -220,7 +221,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                                 EXTERNAL_JOINT_TORQUES, HUMAN_POINT, STATUS]):
         m = msg.decode()
         if msg.topic == STATUS:  # no header: its stamp is its first field
-            statuses.append(m.data)
+            statuses.extend(labelled_rows(m))
             continue
         stamp = stamp_to_ns(m.header.stamp)
         if msg.topic == JOINT_STATES:

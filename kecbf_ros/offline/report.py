@@ -5,6 +5,7 @@ import dataclasses
 from pathlib import Path
 
 from kecbf_ros.bags.bagfile import BagReader
+from kecbf_ros.contract import ROWS_LABEL, labelled_rows
 from kecbf_ros.offline.analysis import load_run
 from kecbf_ros.offline.plots import plot_run
 
@@ -39,13 +40,26 @@ def _flatten(msg, prefix: str = "") -> dict:
     return out
 
 
+def _csv_rows(msg) -> list[dict]:
+    """A message's CSV rows: one, or one per row of a labelled array holding several (a
+    realtime run's kecbf/status, sim/ground_truth), each as a one-row message would be."""
+    flat = _flatten(msg)
+    layout = getattr(msg, "layout", None)
+    if layout is None or len(layout.dim) < 2 or layout.dim[1].label != ROWS_LABEL:
+        return [flat]
+    base = {k: v for k, v in flat.items()
+            if not k.startswith(("data.", "layout.dim.1."))}
+    return [{**base, **{f"data.{i}": x for i, x in enumerate(row)}}
+            for row in labelled_rows(msg)]
+
+
 def export_csv(bag, out_dir: Path) -> list[Path]:
-    """One CSV per topic: log_time_ns, then the flattened fields."""
+    """One CSV per topic: log_time_ns, then the flattened fields (a row per labelled row)."""
     reader = BagReader(bag)
     paths = []
     for topic in sorted(reader.topics()):
-        rows = [{"log_time_ns": m.log_time_ns, **_flatten(m.decode())}
-                for m in reader.messages([topic])]
+        rows = [{"log_time_ns": m.log_time_ns, **row}
+                for m in reader.messages([topic]) for row in _csv_rows(m.decode())]
         if not rows:
             continue
         columns = list(dict.fromkeys(k for row in rows for k in row))

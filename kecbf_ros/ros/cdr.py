@@ -232,25 +232,64 @@ class SerializedJointStateWriter:
 
 class SerializedLabelledArrayWriter:
     """A Float64MultiArray with a fixed labelled layout (``labelled_array``) as CDR bytes for
-    ``Publisher.publish``. Values are published finite: an overflowed one (an absurd input
-    state) is clipped to the largest double, a NaN is 0, so no reader gets a non-finite
-    number."""
+    ``Publisher.publish``: one row of the fields, or several (a template for each count).
+    Values are published finite: an overflowed one (an absurd input state) is clipped to
+    the largest double, a NaN is 0, so no reader gets a non-finite number."""
 
     def __init__(self, labels: Sequence[str]):
-        self.size = len(labels)
-        marker = _marker(self.size, 0)
-        self._template = _SerializedTemplate(labelled_array(labels, marker),
-                                             {"data": marker}, stamped=False)
-        self._data = self._template.runs["data"]
+        self.labels, self.size = tuple(labels), len(labels)
+        self._templates: dict[int, tuple[_SerializedTemplate, np.ndarray]] = {}
+
+    def _template(self, rows: int) -> tuple["_SerializedTemplate", np.ndarray]:
+        if rows not in self._templates:
+            marker = _marker(self.size * rows, 0)
+            template = _SerializedTemplate(labelled_array(self.labels, marker, rows),
+                                           {"data": marker}, stamped=False)
+            self._templates[rows] = template, template.runs["data"]
+        return self._templates[rows]
 
     def fill(self, values) -> bytes:
+        """One row (``size`` values) or rows (``(n, size)``)."""
         values = np.asarray(values, dtype=np.float64)
-        if values.shape != (self.size,):
-            raise ValueError(f"{values.size} values for {self.size} labelled fields")
+        if values.shape[-1:] != (self.size,) or values.ndim > 2 or not values.size:
+            raise ValueError(f"{values.size if values.ndim < 2 else values.shape} values for "
+                             f"{self.size} labelled fields (a row, or rows of them)")
         if not np.isfinite(values).all():  # rare: checked first, cleaned only then
             values = np.nan_to_num(values, nan=0.0, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
-        self._data[:] = values
-        return self._template.bytes()
+        template, data = self._template(1 if values.ndim == 1 else len(values))
+        data[:] = values.ravel()
+        return template.bytes()
+
+
+class RowBatch:
+    """Rows published ``rows`` to a message (``publish(cdr bytes)``), the rest on
+    ``flush``: what is only logged travels in fewer messages. One row a message with
+    ``rows`` 1, at once."""
+
+    def __init__(self, writer: SerializedLabelledArrayWriter, publish, rows: int = 1):
+        self.writer, self.publish, self.rows = writer, publish, rows
+        self._pending: list = []
+        self._waiting = None  # the first pending row when flush_waiting last looked
+
+    def add(self, row) -> None:
+        if self.rows == 1:
+            self.publish(self.writer.fill(row))
+            return
+        self._pending.append(row)
+        if len(self._pending) >= self.rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._pending:
+            rows, self._pending = self._pending, []
+            self.publish(self.writer.fill(rows))
+
+    def flush_waiting(self) -> None:
+        """Called every period: flushes rows that were pending at the previous call too
+        (the batch stopped filling), so no row waits more than two periods."""
+        if self._pending and self._pending[0] is self._waiting:
+            self.flush()
+        self._waiting = self._pending[0] if self._pending else None
 
 
 class SerializedWrenchWriter:

@@ -40,6 +40,7 @@ from kecbf_ros.errors import InvalidInput, InvalidParameter
 from kecbf_ros.param_table import plain
 from kecbf_ros.ros.cdr import (
     JointStateReader,
+    RowBatch,
     SerializedJointStateWriter,
     SerializedLabelledArrayWriter,
 )
@@ -91,6 +92,9 @@ class SafetyFilterNode(Node):
             JointState if self._command_is_joint_state else Float64MultiArray,
             TORQUE_COMMAND, CONTROL_QOS)
         self.status_pub = self.create_publisher(Float64MultiArray, STATUS, CONTROL_QOS)
+        # rows for the log only: with several a message, after the command, fewer messages
+        self._status = RowBatch(self._status_writer, lambda cdr: self.status_pub.publish(cdr),
+                                values["status_rows_per_message"])
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
         # JointStates arrive as CDR bytes (raw), read without building messages
         self._state_reader, self._nominal_reader, self._ext_torque_reader = \
@@ -111,10 +115,18 @@ class SafetyFilterNode(Node):
         self.create_subscription(PointStamped, HUMAN_POINT, self._on_human_point, 10)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
-        self.create_timer(0.01, lambda: self._publish(self.cycle.check_stale()), clock=steady)
+        self.create_timer(0.01, self._every_10_ms, clock=steady)
         self._auditing = True  # from here on every set is a live change: audited
 
+    def _every_10_ms(self) -> None:
+        stale = self.cycle.check_stale()
+        self._publish(stale)
+        if stale:  # out of the robot's loop: each row at once (a run's last ones too)
+            self._status.flush()
+        self._status.flush_waiting()  # a batch that stopped filling leaves within 20 ms
+
     def destroy_node(self):
+        self._status.flush()
         if self._nominal_inbox is not None:
             self._nominal_inbox.destroy_node()
         return super().destroy_node()
@@ -270,7 +282,7 @@ class SafetyFilterNode(Node):
                                                                command.torque))
             else:
                 self.cmd_pub.publish(float_array(command.torque))
-            self.status_pub.publish(self._status_writer.fill(command.status))
+            self._status.add(command.status)
 
     def _publish_diagnostics(self) -> None:
         level, message = self.cycle.fault

@@ -8,7 +8,7 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from kecbf_ros.contract import STATUS_FIELDS
+from kecbf_ros.contract import ROWS_LABEL, STATUS_FIELDS
 from kecbf_ros.ros.status import status_values
 
 
@@ -61,10 +61,16 @@ class JointStateWriter:
         return msg
 
 
-def labelled_array(labels: Sequence[str], values: Sequence[float]) -> Float64MultiArray:
+def labelled_array(labels: Sequence[str], values: Sequence[float],
+                   rows: int = 1) -> Float64MultiArray:
+    """A Float64MultiArray of ``rows`` rows of the fields ``labels`` one after the other;
+    the fields named in ``layout.dim[0]`` (the contract's), and ``dim[1]`` "rows" only
+    for more than one row (contract.labelled_rows reads both)."""
     msg = Float64MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=",".join(labels), size=len(labels),
                                           stride=len(labels))]
+    if rows > 1:
+        msg.layout.dim.append(MultiArrayDimension(label=ROWS_LABEL, size=rows, stride=rows))
     msg.data = [float(v) for v in values]
     return msg
 

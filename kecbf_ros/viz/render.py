@@ -15,6 +15,7 @@ from kecbf_ros.contract import (
     JOINT_STATES,
     STATUS,
     STATUS_FIELDS,
+    labelled_rows,
 )
 from kecbf_ros.errors import KecbfError
 
@@ -50,15 +51,17 @@ class Recording:
                 stamps.append(msg.log_time_ns)
                 positions.append(_in_order(m.name, m.position, joints))
             elif msg.topic == STATUS:
-                row = dict(zip(STATUS_FIELDS, m.data, strict=False))
-                energy_t.append(msg.log_time_ns)
-                energy.append(row["kinetic_energy"])
-                limit.append(row["k_max"])
+                for values in labelled_rows(m):
+                    row = dict(zip(STATUS_FIELDS, values, strict=False))
+                    energy_t.append(msg.log_time_ns)
+                    energy.append(row["kinetic_energy"])
+                    limit.append(row["k_max"])
             elif STATUS not in topics:  # the sim's truth, when no filter ran
-                row = dict(zip(GROUND_TRUTH_FIELDS, m.data, strict=False))
-                energy_t.append(msg.log_time_ns)
-                energy.append(row["kinetic_energy"])
-                limit.append(np.nan)
+                for values in labelled_rows(m):
+                    row = dict(zip(GROUND_TRUTH_FIELDS, values, strict=False))
+                    energy_t.append(msg.log_time_ns)
+                    energy.append(row["kinetic_energy"])
+                    limit.append(np.nan)
         if start is None:
             start = min((m.log_time_ns for m in reader.messages()), default=None)
             if start is None:

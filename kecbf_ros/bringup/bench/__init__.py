@@ -15,7 +15,11 @@
   SCHED_FIFO, and in process (``--transport inprocess``), with the whole command's time.
 - ``sweep``: the same ``kecbf sweep`` on one worker and on two.
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
-  summary's realtime_factor, command latency and fresh_command_fraction.
+  summary's realtime_factor, command latency and fresh_command_fraction (also with normal
+  scheduling, with SCHED_FIFO, and on the ideal plant).
+- ``cycle_math``: the math on a lockstep cycle's path alone; ``lockstep_bound``: the floor's
+  cycle plus that math, the fastest lockstep loop they allow; ``targets``: the loop's
+  targets judged on this run's figures.
 - ``--soak SECONDS`` (alone): the realtime stack for that long; memory of each process over
   time, the loop's figures, energy, and the bag's integrity (``soak``).
 
@@ -29,6 +33,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from kecbf_ros.bringup.bench.core import filter_latency, stacked_qp_latency
+from kecbf_ros.bringup.bench.cycle_math import cycle_math
 from kecbf_ros.bringup.bench.probes import filter_vs_relay, floor_fresh_fraction, relay_floor
 from kecbf_ros.bringup.bench.stack import (
     soak,
@@ -38,6 +43,7 @@ from kecbf_ros.bringup.bench.stack import (
     versus_floor,
 )
 from kecbf_ros.bringup.bench.table import markdown
+from kecbf_ros.bringup.bench.targets import lockstep_bound, targets
 from kecbf_ros.bringup.scheduling import REALTIME_PRIORITY
 
 __all__ = ["bench", "filter_latency", "filter_vs_relay", "floor_fresh_fraction",
@@ -55,6 +61,7 @@ def bench(out: Path, quick: bool = False) -> dict:
         "filter_step": filter_latency(200 if quick else 5000),
         "stacked_qp": stacked_qp_latency(200 if quick else 5000),
         "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
+        "cycle_math": cycle_math(40 if quick else 300, 2 if quick else 10),
         # the bare loop, right before and right after the stack's runs
         "relay_floor": {"before": relay_floor(floor_steps)},
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
@@ -65,9 +72,13 @@ def bench(out: Path, quick: bool = False) -> dict:
                                                            scheduling="normal"),
         "stack_realtime_fifo": stack_realtime(out, 1.0 if quick else 10.0,
                                               REALTIME_PRIORITY),
+        # the energy limit in realtime on the other plant too
+        "stack_realtime_ideal": stack_realtime(out, 1.0 if quick else 10.0, plant="ideal"),
     }
     report["relay_floor"]["after"] = relay_floor(floor_steps)
     report["versus_floor"] = versus_floor(report)
+    report["lockstep_bound"] = lockstep_bound(report)
+    report["targets"] = targets(report)
     (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "bench.md").write_text(markdown(report))
     return report

@@ -11,7 +11,7 @@ import numpy as np
 from kecbf_ros.bringup.options import RunOptions
 from kecbf_ros.bringup.run import run_scenario
 from kecbf_ros.bringup.scheduling import REALTIME_PRIORITY, realtime_priority_refusal
-from kecbf_ros.contract import GROUND_TRUTH
+from kecbf_ros.contract import GROUND_TRUTH, labelled_rows
 
 LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50",
              "command_latency_ms_p99", "fresh_command_fraction", "missed_commands",
@@ -66,18 +66,20 @@ def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
 
 
 def stack_realtime(out: Path, duration: float, priority: int = 0,
-                   scheduling: str = "batch") -> dict:
+                   scheduling: str = "batch", plant: str = "panda") -> dict:
     """The realtime step scenario, three processes + recorder; ``priority``: the robot's
     loop with SCHED_FIFO at that priority (``{"refused": why}`` where it cannot be had);
-    ``scheduling``: the policy of the rest (RunOptions.scheduling)."""
+    ``scheduling``: the policy of the rest (RunOptions.scheduling); ``plant``: the sim's."""
     if priority and (refusal := realtime_priority_refusal(priority)) is not None:
         return {"refused": refusal}
     name = (f"realtime_fifo{priority}" if priority else "realtime") + \
-        ("" if scheduling == "batch" else f"_{scheduling}")
+        ("" if scheduling == "batch" else f"_{scheduling}") + \
+        ("" if plant == "panda" else f"_{plant}")
     s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
                                 out=str(out / name), progress=False, plots=False,
-                                realtime_priority=priority, scheduling=scheduling))
-    return {k: s[k] for k in LOOP_KEYS}
+                                realtime_priority=priority, scheduling=scheduling,
+                                overrides={"sim": {"plant": plant}}))
+    return {**{k: s[k] for k in LOOP_KEYS}, "k_max": s["k_max"]}
 
 
 def _rss_mb(pid: int) -> float | None:
@@ -113,10 +115,13 @@ def soak(out: Path, seconds: float) -> dict:
         s["wall_s"] = round(s["wall_s"] - start, 2)
     bag = Path(summary["bag"])
     counts: dict[str, int] = {}
+    truth_rows = 0  # the steps the bag's ground truths hold (several a message in realtime)
     with AnyReader([bag]) as reader:
         for connection, _, raw in reader.messages():
-            reader.deserialize(raw, connection.msgtype)  # every message decodes
+            msg = reader.deserialize(raw, connection.msgtype)  # every message decodes
             counts[connection.topic] = counts.get(connection.topic, 0) + 1
+            if connection.topic == GROUND_TRUTH:
+                truth_rows += len(labelled_rows(msg))
     names = [k for k in samples[-1] if k not in ("wall_s", "sim_s")] if samples else []
     memory = {}
     for name in names:
@@ -141,7 +146,8 @@ def soak(out: Path, seconds: float) -> dict:
         "time_above_limit_s": summary["time_above_limit_s"],
         "recorder_lost_messages": summary["recorder_lost_messages"],
         "bag_bytes": bag.stat().st_size, "bag_messages": counts,
-        "bag_intact": counts.get(GROUND_TRUTH, 0) == summary["steps"],
+        "ground_truth_rows": truth_rows,
+        "bag_intact": truth_rows == summary["steps"],
     }
     (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
     return report

@@ -54,8 +54,31 @@ def markdown(report: dict) -> str:
                     f"{sweep['wall_s_2_workers']:g} ({sweep['speedup']:g} x) |")
     for key, label in (("stack_realtime", "realtime, `--scheduling batch` (default)"),
                        ("stack_realtime_normal_scheduling", "realtime, `--scheduling normal`"),
-                       ("stack_realtime_fifo", "realtime, `--realtime-priority 50`")):
-        rows.append(f"| {label} | {_loop(report[key])} |")
+                       ("stack_realtime_fifo", "realtime, `--realtime-priority 50`"),
+                       ("stack_realtime_ideal", "realtime, plant `ideal`")):
+        if key in report:
+            run = report[key]
+            peak = "" if "refused" in run else \
+                f", peak K {_x(run.get('max_kinetic_energy'))} J"
+            rows.append(f"| {label} | {_loop(run)}{peak} |")
+    math = report.get("cycle_math")
+    if math:
+        rows.append(f"| math on a lockstep cycle's path (sim {math['sim']['min_us']:.0f}, "
+                    f"then controller {math['controller']['min_us']:.0f} or prepare "
+                    f"{math['filter_prepare']['min_us']:.0f}, then step "
+                    f"{math['filter_step']['min_us']:.0f}), minima [us] | "
+                    f"{math['cycle_us']:.0f} |")
+    bound = report.get("lockstep_bound")
+    if bound:
+        rows.append(f"| lockstep at best: the floor's cycle {bound['floor_cycle_ms']:.3g} ms + "
+                    f"that math {bound['math_cycle_ms']:.3g} ms | {_x(bound['realtime_factor'])}"
+                    f" x ({_x(bound['of_the_floor'])} of the floor; the stack runs at "
+                    f"{_x(bound['stack_of_the_bound'])} of it) |")
+    if report.get("targets"):
+        rows += ["", "| target | this run | met |", "|---|---|---|"]
+        for t in report["targets"]:
+            met = "-" if t["met"] is None else ("yes" if t["met"] else "no")
+            rows.append(f"| {t['what']} {t['target']} | {_x(t['figure'])} | {met} |")
     return "\n".join(rows) + "\n"
 
 
