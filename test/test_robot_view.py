@@ -115,6 +115,24 @@ def run_bag(tmp_path_factory):
     return Path(json.loads((out / "summary.json").read_text())["bag"])
 
 
+def test_the_tf_template_writes_the_bytes_rosbags_serializes():
+    """/tf is refilled in place every 10 ms: the same bytes as rosbags' own serialization
+    of the same transforms, for any pose and stamp (on the Panda and a UR5)."""
+    from kecbf_ros.bags.robot_view import RobotView
+    from kecbf_ros.bags.typestore import tf_message_cdr
+    from kecbf_ros.robots import robot
+
+    rng = np.random.default_rng(3)
+    for name in ("panda", "ur5"):
+        arm = robot(name)
+        view = RobotView(arm.urdf.read_text(), arm.joint_names)
+        for _ in range(50):
+            q = np.array(arm.home) + rng.normal(size=arm.dof)
+            stamp = int(rng.integers(0, 2**31 * 10**9))
+            assert view.tf_cdr(q, stamp) == \
+                tf_message_cdr(view.tree.moving_transforms(q), stamp), name
+
+
 def test_a_runs_bag_holds_the_robot_view_as_rosbags_reads_it(run_bag, arm_model):
     view = read_view(run_bag)
     assert_tf_matches_the_model(view, arm_model)

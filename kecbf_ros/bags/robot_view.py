@@ -8,7 +8,7 @@ tf2_msgs has no Python wheel here: its CDR comes from the ``rosbags`` typestore 
 bags/typestore.py).
 """
 
-from kecbf_ros.bags.typestore import TF_TYPE, tf_message_cdr
+from kecbf_ros.bags.typestore import TF_TYPE, TfMessageTemplate, tf_message_cdr
 from kecbf_ros.contract import ROBOT_DESCRIPTION, TF, TF_STATIC
 from kecbf_ros.core.link_tree import LinkTree, urdf_joints
 from kecbf_ros.errors import InvalidInput
@@ -45,6 +45,7 @@ class RobotView:
                                "robot_description")
         self._take = [self.names.index(n) for n in self.moving]
         self.tree = LinkTree(urdf_text, self.moving)
+        self._tf = None  # the /tf template, made with the first transforms
 
     def static_cdr(self, stamp_ns: int) -> bytes:
         return tf_message_cdr(self.tree.static_transforms(), stamp_ns)
@@ -52,7 +53,10 @@ class RobotView:
     def tf_cdr(self, positions, stamp_ns: int) -> bytes:
         """``positions`` in the order of the joint state's names [rad or m]."""
         q = [positions[i] for i in self._take]
-        return tf_message_cdr(self.tree.moving_transforms(q), stamp_ns)
+        transforms = self.tree.moving_transforms(q)
+        if self._tf is None:
+            self._tf = TfMessageTemplate([(t.parent, t.child) for t in transforms])
+        return self._tf.fill(transforms, stamp_ns)
 
 
 class RobotViewWriter:
