@@ -3,6 +3,7 @@ long soak, and the figures over the relay floor's of the same bench."""
 
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -57,8 +58,10 @@ def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
                     f"grid: {{k_max: {k_max}, gamma: {gamma}}}\n")
     result = {"cases": side * side, "duration_s": duration}
     for workers in (1, 2):
+        folder = out / f"sweep_{workers}"
+        shutil.rmtree(folder, ignore_errors=True)  # a sweep skips the cases already done
         start = time.monotonic()
-        report = run_sweep(spec, out / f"sweep_{workers}", workers=workers, progress=False)
+        report = run_sweep(spec, folder, workers=workers, progress=False)
         result[f"wall_s_{workers}_workers"] = round(time.monotonic() - start, 2)
         result[f"failed_{workers}_workers"] = report["failed"]
     result["speedup"] = round(result["wall_s_1_workers"] / result["wall_s_2_workers"], 2)
