@@ -111,7 +111,9 @@ def test_quick_bench(tmp_path):
         assert lockstep["fresh_command_fraction"] == 1.0  # lockstep answers every state
     fifo = report["stack_realtime_fifo"]  # the loop with SCHED_FIFO, where permitted
     assert fifo == {"refused": refusal} if refusal else "refused" not in fifo
-    normal = report["stack_realtime"]
+    normal = report["stack_realtime"]  # the median of repeated runs (two in --quick)
+    assert normal["runs"] == len(normal["fresh_command_fractions"]) == 2
+    assert normal["fresh_command_fraction"] == min(normal["fresh_command_fractions"])
     other = report["stack_realtime_normal_scheduling"]  # --scheduling normal
     ideal = report["stack_realtime_ideal"]  # the energy limit on the other plant too
     for realtime in [normal, other, ideal] + ([] if refusal else [fifo]):

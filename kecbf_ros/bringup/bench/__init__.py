@@ -15,8 +15,8 @@
   SCHED_FIFO, and in process (``--transport inprocess``), with the whole command's time.
 - ``sweep``: the same ``kecbf sweep`` on one worker and on two.
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
-  summary's realtime_factor, command latency and fresh_command_fraction (also with normal
-  scheduling, with SCHED_FIFO, and on the ideal plant).
+  summary's realtime_factor, command latency and fresh_command_fraction, of the median of
+  three runs (one each with normal scheduling, with SCHED_FIFO, and on the ideal plant).
 - ``cycle_math``: the math on a lockstep cycle's path alone; ``lockstep_bound``: the floor's
   cycle plus that math, the fastest lockstep loop they allow; ``targets``: the loop's
   targets judged on this run's figures.
@@ -38,6 +38,7 @@ from kecbf_ros.bringup.bench.probes import filter_vs_relay, floor_fresh_fraction
 from kecbf_ros.bringup.bench.stack import (
     soak,
     stack_realtime,
+    stack_realtime_median,
     stack_throughput,
     sweep_scaling,
     versus_floor,
@@ -66,7 +67,8 @@ def bench(out: Path, quick: bool = False) -> dict:
         "relay_floor": {"before": relay_floor(floor_steps)},
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
         "sweep": sweep_scaling(out, 4 if quick else 16, 0.3 if quick else 1.5),
-        "stack_realtime": stack_realtime(out, 1.0 if quick else 10.0),
+        "stack_realtime": stack_realtime_median(out, 1.0 if quick else 10.0,
+                                                2 if quick else 3),
         # the same with SCHED_OTHER everywhere: what the default SCHED_BATCH changes
         "stack_realtime_normal_scheduling": stack_realtime(out, 1.0 if quick else 10.0,
                                                            scheduling="normal"),

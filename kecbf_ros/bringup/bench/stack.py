@@ -68,16 +68,28 @@ def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
     return result
 
 
+def stack_realtime_median(out: Path, duration: float, runs: int) -> dict:
+    """The default realtime run ``runs`` times: the figures of the run whose fresh share is
+    the median (the lower one of an even count), and every run's fresh share and p99. One
+    10 s run is one sample of this machine's minute: the targets are judged on the median."""
+    results = [stack_realtime(out, duration, run=k) for k in range(runs)]
+    ranked = sorted(results, key=lambda r: r["fresh_command_fraction"] or 0.0)
+    return {**ranked[(runs - 1) // 2], "runs": runs,
+            "fresh_command_fractions": [r["fresh_command_fraction"] for r in results],
+            "command_latency_ms_p99s": [r["command_latency_ms_p99"] for r in results]}
+
+
 def stack_realtime(out: Path, duration: float, priority: int = 0,
-                   scheduling: str = "batch", plant: str = "panda") -> dict:
+                   scheduling: str = "batch", plant: str = "panda", run: int = 0) -> dict:
     """The realtime step scenario, three processes + recorder; ``priority``: the robot's
     loop with SCHED_FIFO at that priority (``{"refused": why}`` where it cannot be had);
-    ``scheduling``: the policy of the rest (RunOptions.scheduling); ``plant``: the sim's."""
+    ``scheduling``: the policy of the rest (RunOptions.scheduling); ``plant``: the sim's;
+    ``run``: which of repeated runs (its folder)."""
     if priority and (refusal := realtime_priority_refusal(priority)) is not None:
         return {"refused": refusal}
     name = (f"realtime_fifo{priority}" if priority else "realtime") + \
         ("" if scheduling == "batch" else f"_{scheduling}") + \
-        ("" if plant == "panda" else f"_{plant}")
+        ("" if plant == "panda" else f"_{plant}") + (f"_{run + 1}" if run else "")
     s = run_scenario(RunOptions(scenario="step", duration=duration, mode="realtime",
                                 out=str(out / name), progress=False, plots=False,
                                 realtime_priority=priority, scheduling=scheduling,

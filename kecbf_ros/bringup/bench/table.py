@@ -52,7 +52,13 @@ def markdown(report: dict) -> str:
         rows.append(f"| `kecbf sweep`, {sweep['cases']} cases of {sweep['duration_s']:g} s: 1 "
                     f"worker / 2 workers [s] | {sweep['wall_s_1_workers']:g} / "
                     f"{sweep['wall_s_2_workers']:g} ({sweep['speedup']:g} x) |")
-    for key, label in (("stack_realtime", "realtime, `--scheduling batch` (default)"),
+    median = report["stack_realtime"]
+    default = "realtime, `--scheduling batch` (default)" + (
+        f", the median of {median['runs']} runs (fresh "
+        f"{' / '.join(_x(f) for f in median['fresh_command_fractions'])}, p99 "
+        f"{' / '.join(_x(p) for p in median['command_latency_ms_p99s'])} ms)"
+        if "runs" in median else "")
+    for key, label in (("stack_realtime", default),
                        ("stack_realtime_normal_scheduling", "realtime, `--scheduling normal`"),
                        ("stack_realtime_fifo", "realtime, `--realtime-priority 50`"),
                        ("stack_realtime_ideal", "realtime, plant `ideal`")):
@@ -78,7 +84,8 @@ def markdown(report: dict) -> str:
         rows += ["", "| target | this run | met |", "|---|---|---|"]
         for t in report["targets"]:
             met = "-" if t["met"] is None else ("yes" if t["met"] else "no")
-            rows.append(f"| {t['what']} {t['target']} | {_x(t['figure'])} | {met} |")
+            figure = "-" if t["figure"] is None else f"{t['figure']:.4g}"
+            rows.append(f"| {t['what']} {t['target']} | {figure} | {met} |")
     return "\n".join(rows) + "\n"
 
 

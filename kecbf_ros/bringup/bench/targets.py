@@ -54,6 +54,6 @@ def targets(report: dict) -> list[dict]:
         figure = figures[key]
         met = None if figure is None else \
             (figure >= target if comparison == ">=" else figure <= target)
-        out.append({"what": what, "figure": None if figure is None else round(figure, 3),
+        out.append({"what": what, "figure": None if figure is None else round(figure, 4),
                     "target": f"{comparison} {target:g}", "met": met})
     return out
