@@ -101,45 +101,6 @@ def _dependencies(pkg: str, text: str) -> list[str]:
     return deps
 
 
-_PRIMITIVE_SIZES = {
-    "boolean": 1, "bool": 1, "octet": 1, "byte": 1, "char": 1, "int8": 1, "uint8": 1,
-    "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
-    "int64": 8, "uint64": 8, "double": 8, "float64": 8, "long double": 16,
-}
-
-
-def _align(pos: int, size: int) -> int:
-    return pos + (-pos) % size
-
-
-def _cdr_field_end(field_type: str, value, pos: int) -> int:
-    if field_type.startswith("sequence<"):
-        inner = field_type[len("sequence<"):-1].split(",")[0].strip()
-        pos = _align(pos, 4) + 4
-        for item in value:
-            pos = _cdr_field_end(inner, item, pos)
-        return pos
-    array = re.match(r"^(.+)\[(\d+)\]$", field_type)
-    if array:
-        for item in value:
-            pos = _cdr_field_end(array.group(1), item, pos)
-        return pos
-    if field_type.startswith("string"):
-        return _align(pos, 4) + 4 + len(value.encode()) + 1
-    if field_type.startswith("wstring"):
-        return _align(pos, 4) + 4 + 4 * len(value)
-    if field_type in _PRIMITIVE_SIZES:
-        size = _PRIMITIVE_SIZES[field_type]
-        return _align(pos, min(size, 8)) + size
-    return _cdr_message_end(value, pos)
-
-
-def _cdr_message_end(msg, pos: int = 0) -> int:
-    for name, field_type in msg.get_fields_and_field_types().items():
-        pos = _cdr_field_end(field_type, getattr(msg, name), pos)
-    return pos
-
-
 def serialize(msg) -> bytes:
     """rclpy's CDR bytes of ``msg``, cut to the message's true CDR length.
 
@@ -151,8 +112,11 @@ def serialize(msg) -> bytes:
     """
     from rclpy.serialization import serialize_message
 
+    from kecbf_ros.ros.cdr import cdr_message_end
+
     data = serialize_message(msg)
-    length = 4 + _align(_cdr_message_end(msg), 4)  # DDS pads the payload to 4 bytes too
+    end = cdr_message_end(msg)
+    length = 4 + end + (-end) % 4  # DDS pads the payload to 4 bytes too
     return bytes(data[:length]).ljust(length, b"\0")
 
 

@@ -7,6 +7,7 @@ publication; a raw subscription hands over the bytes, and ``Publisher.publish`` 
 bytes too. The cost saved per message is in docs/benchmarks.md.
 """
 
+import re
 import struct
 from array import array
 from collections.abc import Sequence
@@ -130,19 +131,22 @@ def _marker(size: int, field: int) -> np.ndarray:
     return 1.0e5 + 1.0e3 * field + np.arange(size) * 0.1234567891
 
 
-_SIZES = {"boolean": 1, "octet": 1, "char": 1, "int8": 1, "uint8": 1, "int16": 2,
-          "uint16": 2, "int32": 4, "uint32": 4, "float": 4, "int64": 8, "uint64": 8,
-          "double": 8}
+_PRIMITIVE_SIZES = {
+    "boolean": 1, "bool": 1, "octet": 1, "byte": 1, "char": 1, "int8": 1, "uint8": 1,
+    "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+    "int64": 8, "uint64": 8, "double": 8, "float64": 8, "long double": 16,
+}
 
 
-def _zero_padding(msg, data: bytearray) -> bytes:
-    """``data`` (rclpy's CDR of ``msg``) with every alignment gap zeroed: rclpy leaves
-    whatever its buffer held there, so two processes' bytes of the same message would
-    differ. Plain XCDR1, alignment counted from the end of the 4-byte encapsulation."""
+def cdr_message_end(msg, pos: int = 0, padding=None) -> int:
+    """Where ``msg``'s plain XCDR1 body ends, from its own fields (alignment counted from
+    the end of the 4-byte encapsulation); ``padding(start, end)``, if given, is called with
+    every alignment gap of the body."""
 
     def align(pos: int, size: int) -> int:
         end = pos + (-pos) % size
-        data[4 + pos:4 + end] = bytes(end - pos)
+        if padding is not None and end > pos:
+            padding(pos, end)
         return end
 
     def field(kind: str, value, pos: int) -> int:
@@ -152,10 +156,18 @@ def _zero_padding(msg, data: bytearray) -> bytes:
             for item in value:
                 pos = field(inner, item, pos)
             return pos
+        array = re.match(r"^(.+)\[(\d+)\]$", kind)
+        if array:
+            for item in value:
+                pos = field(array.group(1), item, pos)
+            return pos
         if kind.startswith("string"):
             return align(pos, 4) + 4 + len(value.encode()) + 1
-        if kind in _SIZES:
-            return align(pos, _SIZES[kind]) + _SIZES[kind]
+        if kind.startswith("wstring"):
+            return align(pos, 4) + 4 + 4 * len(value)
+        if kind in _PRIMITIVE_SIZES:
+            size = _PRIMITIVE_SIZES[kind]
+            return align(pos, min(size, 8)) + size
         return message(value, pos)
 
     def message(m, pos: int) -> int:
@@ -163,7 +175,18 @@ def _zero_padding(msg, data: bytearray) -> bytes:
             pos = field(kind, getattr(m, name), pos)
         return pos
 
-    message(msg, 0)
+    return message(msg, pos)
+
+
+def _zero_padding(msg, data: bytearray) -> bytes:
+    """``data`` (rclpy's CDR of ``msg``) with every alignment gap zeroed: rclpy leaves
+    whatever its buffer held there, so two processes' bytes of the same message would
+    differ."""
+
+    def zero(start: int, end: int) -> None:
+        data[4 + start:4 + end] = bytes(end - start)
+
+    cdr_message_end(msg, padding=zero)
     return bytes(data)
 
 
