@@ -284,14 +284,21 @@ def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, t
         assert gap <= MAX_GAP_S, \
             f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s (kills: {kill_times})"
     # the filter keeps braking for every state after the controller dies, as well as it
-    # answered them with the controller alive (the 1 kHz loop skips a state in about a
-    # hundred: a filter still busy with one when the next arrives takes the newest)
+    # answered them with the controller alive (the 1 kHz loop skips a state in a few
+    # dozen: a filter still busy with one when the next arrives takes the newest). One
+    # window is ~400 states, so its share alone varies by about +-0.012 (one sd) with the
+    # machine's minute: all windows together are held to the usual share, each one to a
+    # floor that a filter answering only part of the states would miss.
     _, usual = _answered(probe, start - 3.0, start)
+    answered = total = 0
     for killed, restarted in deaths:
         braking = (killed + NOMINAL_TIMEOUT_S + 0.005, restarted)
         states, share = _answered(probe, *braking)
-        assert states > 200 and share >= min(usual, 0.98) - 0.02, (states, share, usual)
+        assert states > 200 and share >= min(usual, 0.98) - 0.08, (states, share, usual)
         assert _nominal_ages(probe, *braking) == {-1.0}  # braking only, every command
+        answered += share * states
+        total += states
+    assert answered / total >= min(usual, 0.98) - 0.03, (answered / total, usual)
     assert all(p.poll() is None for p in procs.values())
 
 

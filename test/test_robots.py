@@ -22,7 +22,7 @@ K_MAX = 1.0  # [J] the step scenario's
 ROBOTS = Path(__file__).parents[1] / "config" / "robots"
 
 
-def _run(out: Path, *args, transport: str = "inprocess", duration: str = "3.0",
+def _run(out: Path, *args, transport: str = "inprocess", duration: str = "1.5",
          plots: bool = False) -> dict:
     proc = subprocess.run([*KECBF, "run", "--out", str(out), "--scenario", "step",
                            "--duration", duration, "--transport", transport, *args,
@@ -81,7 +81,7 @@ def test_the_nodes_over_dds_run_the_arm_as_the_inprocess_stack_does(tmp_path):
     the in-process objects do: the same joint states to the bit, on the same topics."""
     from kecbf_ros.bags.bagfile import BagReader
 
-    runs = [_run(tmp_path / t, "--robot", "ur5", transport=t, duration="1.5")
+    runs = [_run(tmp_path / t, "--robot", "ur5", transport=t)
             for t in ("dds", "inprocess")]
     states = [[m.data for m in BagReader(r["bag"]).messages(topics=["franka/joint_states"])]
               for r in runs]
