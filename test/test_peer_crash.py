@@ -139,6 +139,26 @@ class Probe:
         gaps = np.diff(t)
         return float(gaps.max()), float(t[gaps.argmax()])
 
+    def across(self, at: float, gap: float) -> str:
+        """Whose gap it was, from the sim's diagnostics on either side of it: a sim that
+        stopped counts an overrun and its time falls behind the wall clock's; a probe
+        that lost messages sees neither."""
+        def sim(message):
+            for status in message.status:
+                if status.name.startswith("franka_sim"):
+                    values = {v.key: v.value for v in status.values}
+                    return float(values["sim_time"]), int(values["overruns"])
+            return None
+
+        diagnostics = [(t, sim(m)) for t, m in self.messages(DIAGNOSTICS)]
+        before = [(t, s) for t, s in diagnostics if s and t < at]
+        after = [(t, s) for t, s in diagnostics if s and t > at + gap]
+        if not (before and after):
+            return "no sim diagnostics on both sides"
+        (t0, (sim0, over0)), (t1, (sim1, over1)) = before[-1], after[0]
+        return f"the sim's time {sim1 - sim0:.3f} s in {t1 - t0:.3f} s of wall clock, " \
+               f"{over1 - over0} overruns"
+
     def close(self) -> None:
         self.inbox.destroy_node()
         self.node.destroy_node()
@@ -262,6 +282,13 @@ def _answered(probe, since: float, until: float) -> tuple[int, float]:
     return len(states), len(states & commands) / max(len(states), 1)
 
 
+def _steal_s() -> float:
+    """CPU time the hypervisor took from this VM since boot [s, summed over its CPUs]: a
+    pause of the whole VM stops every process, whatever the stack does."""
+    with open("/proc/stat") as stat:
+        return int(stat.readline().split()[8]) / os.sysconf("SC_CLK_TCK")
+
+
 def _nominal_ages(probe, since: float, until: float) -> set[float]:
     age = STATUS_FIELDS.index("nominal_age")
     return {row[age] for _, m in probe.messages(STATUS, since, until)
@@ -271,18 +298,20 @@ def _nominal_ages(probe, since: float, until: float) -> set[float]:
 @pytest.mark.timeout(300)
 def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, tmp_path):
     procs, probe = stack
-    start = time.time()
+    start, steal = time.time(), _steal_s()
     kills = _kill_subscribers(probe, batches=4, size=4)
     kills += _kill_recorders(probe, tmp_path, batches=2, size=3)
     deaths = _kill_controllers(procs, probe, times=7)
     kills += [killed for killed, _ in deaths]
-    end = time.time()
+    end, steal = time.time(), _steal_s() - steal
     assert len(kills) >= 29
     for topic in (JOINT_STATES, TORQUE_COMMAND):
         gap, at = probe.longest_gap(topic, start, end)
         kill_times = [round(k - start, 2) for k in kills]
         assert gap <= MAX_GAP_S, \
-            f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s (kills: {kill_times})"
+            f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s " \
+            f"({probe.across(at, gap)}; the VM's steal time {steal * 1e3:.0f} ms; " \
+            f"kills: {kill_times})"
     # the filter keeps braking for every state after the controller dies, as well as it
     # answered them with the controller alive (the 1 kHz loop skips a state in a few
     # dozen: a filter still busy with one when the next arrives takes the newest). One
