@@ -313,11 +313,11 @@ def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, t
             f"({probe.across(at, gap)}; the VM's steal time {steal * 1e3:.0f} ms; " \
             f"kills: {kill_times})"
     # the filter keeps braking for every state after the controller dies, as well as it
-    # answered them with the controller alive (the 1 kHz loop skips a state in a few
-    # dozen: a filter still busy with one when the next arrives takes the newest). One
-    # window is ~400 states, so its share alone varies by about +-0.012 (one sd) with the
-    # machine's minute: all windows together are held to the usual share, each one to a
-    # floor that a filter answering only part of the states would miss.
+    # answered them with the controller alive (the 1 kHz loop skips about one state in
+    # twenty here: a filter still busy with one when the next arrives takes the newest).
+    # One window is ~400 states, so its share alone varies by about 0.012 (one sd) from
+    # run to run: all windows together are held to the usual share, each one to a floor
+    # that a filter answering only part of the states would miss.
     _, usual = _answered(probe, start - 3.0, start)
     answered = total = 0
     for killed, restarted in deaths:
