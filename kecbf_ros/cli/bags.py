@@ -10,6 +10,7 @@ from kecbf_ros.errors import KecbfError
 
 def cmd_record(a) -> int:
     import rclpy
+    from rclpy._rclpy_pybind11 import RCLError
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from kecbf_ros.bags.recorder import BagRecorder
@@ -40,6 +41,9 @@ def cmd_record(a) -> int:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C, SIGINT via rclpy
         pass
+    except RCLError:  # SIGINT shut the context down between rclpy.ok() and the wait
+        if rclpy.ok():
+            raise
     finally:
         recorder.close()
         print(f"kecbf record: closed {a.output}: {recorder.writer.message_count} messages "
