@@ -1,10 +1,20 @@
 """ament_python package kecbf_ros (also installable with pip for the venv workflow)."""
 
-from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = "kecbf_ros"
+
+
+def config_files() -> list[tuple[str, list[str]]]:
+    """Every file of config/, its folders kept (robots/, sweeps/), under share/."""
+    folders: dict[str, list[str]] = {}
+    for path in sorted(Path("config").rglob("*")):
+        if path.is_file():
+            folders.setdefault(str(path.parent), []).append(str(path))
+    return [(f"share/{PACKAGE}/{folder}", files) for folder, files in folders.items()]
+
 
 setup(
     name=PACKAGE,
@@ -13,8 +23,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")
-         + glob("config/*.json")),
+        *config_files(),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -1,5 +1,5 @@
 """The outside contract, defined once: topic names and types, the labelled fields of
-``kecbf/status`` and ``sim/ground_truth``, and the Panda's constants (INTERFACE.md).
+``kecbf/status`` and ``sim/ground_truth``, and the Panda's constants (docs/nodes.md).
 
 Plain data, no rclpy: the math, the nodes, the bag tools and the tests all read it here.
 Labelled fields are only ever appended, never reordered: readers of older bags take the
@@ -74,6 +74,9 @@ STATUS_FIELDS = (
     # the same of the kecbf/human_point the contact rows aimed at [s] (negative: newer;
     # within human_point_timeout), -1 = none (each point's own motion, or no contact rows)
     "human_point_age",
+    # what the output gate decided for this command: the FilterStatus as its code
+    # (core/result.py, docs/nodes.md: 0 inactive, 1 active, 2 infeasible, ...)
+    "status",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")
@@ -109,6 +112,8 @@ STATUS_FIELD_DOCS = {
                           "(negative: newer); -1 none"),
     "human_point_age": ("s", "the same of the kecbf/human_point the contact rows aimed at; "
                              "-1 none"),
+    "status": ("code", "what the output gate decided for this command: the FilterStatus "
+                       "code (the table of codes below)"),
 }
 GROUND_TRUTH_FIELD_DOCS = {
     "stamp_s": ("s", "stamp of the state"),

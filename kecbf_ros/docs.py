@@ -42,7 +42,16 @@ def generated() -> dict[str, str]:
         "impedance_controller": markdown_table(CONTROLLER_PARAMETERS),
         "status_fields": _fields(STATUS_FIELDS, STATUS_FIELD_DOCS),
         "ground_truth_fields": _fields(GROUND_TRUTH_FIELDS, GROUND_TRUTH_FIELD_DOCS),
+        "status_codes": _status_codes(),
     }
+
+
+def _status_codes() -> str:
+    from kecbf_ros.core.result import STATUS_MEANINGS, FilterStatus
+
+    rows = ["| code | status | the command |", "|---|---|---|"]
+    rows += [f"| {s.code} | `{s.value}` | {STATUS_MEANINGS[s]} |" for s in FilterStatus]
+    return "\n".join(rows)
 
 
 _PART = re.compile(r"(<!-- generated: (?P<name>\w+) -->\n)(?P<body>.*?)(\n<!-- end: (?P=name) -->)",

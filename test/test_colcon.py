@@ -55,3 +55,12 @@ def test_colcon_build_installs_and_runs(tmp_path):
     lines = result.stdout.splitlines()
     assert len(lines) == 4 and all(str(prefix) in line for line in lines[:3]), result
     assert str(share / "config") in lines[3]
+    # all of config/ is installed: a robot's description and the sweeps too
+    for cfg in ("robots/ur5.yaml", "robots/xarm7.yaml", "sweeps/delay.yaml"):
+        assert (share / "config" / cfg).is_file(), cfg
+    # and a run on another arm works from the installed package alone
+    out = tmp_path / "ur5_run"
+    result = sourced(f"{sys.executable} -m kecbf_ros.cli run --robot ur5 --scenario step "
+                     f"--duration 0.3 --transport inprocess --no-plots --out {out}")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (out / "summary.json").is_file()

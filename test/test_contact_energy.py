@@ -249,8 +249,8 @@ def test_a_non_finite_human_point_is_refused(arm_model):
 @pytest.mark.parametrize("solver, hold", [("closed_form", False), ("closed_form", True),
                                           ("osqp", True)])
 def test_every_row_holds_at_the_filtered_torque(arm_model, solver, hold):
-    """Total + two contact rows (+ the box with OSQP): the torque meets every row, or it is
-    the most braking box torque, flagged."""
+    """Total + two contact rows + the box: the torque is in the box and meets every row, or
+    it is the gate's most braking box torque (the smallest largest violation), flagged."""
     params = FilterParams.paper(k_max=0.6, solver=solver, hold_condition=hold,
                           velocity_rate_limit=(0.0,) * 7,
                           contact_points=contact_points([TCP, ELBOW], [0.05, 0.02]))
@@ -261,11 +261,13 @@ def test_every_row_holds_at_the_filtered_torque(arm_model, solver, hold):
         dq *= 0.3
         result = core.step(q, dq, 20 * u, float(seed))
         statuses.add(result.status)
-        if result.status in ("infeasible", "solver_failed"):
-            np.testing.assert_allclose(result.torque, -np.array(params.torque_limits)
-                                       * np.sign(dq))
-            continue
+        limits = np.array(params.torque_limits)
+        assert np.all(np.abs(result.torque) <= limits)
         rows = core.contact_rows(q, dq, params)
+        if result.status == "solver_failed":  # the gate's fallback meets every row
+            assert all(row.holds(result.torque, 1e-5) for row in rows), seed
+        if result.status in ("infeasible", "solver_failed"):  # (test_gate: its optimality)
+            continue
         assert all(row.holds(result.torque, 1e-5) for row in rows), seed
         assert result.psi >= -1e-4  # [W]: OSQP's accuracy on the boxed hold condition
         assert result.safety_power <= 1e-4  # damping only: the rows add no energy either

@@ -111,10 +111,14 @@ def test_infeasible_gives_the_most_braking_box_torque():
 
 def test_zero_velocity_passes_the_nominal_without_dividing_by_zero():
     params = FilterParams.paper(k_max=0.0)
-    u_nom = np.full(7, 30.0)
+    u_nom = np.full(7, 10.0)
     r = solve_energy_cbf(np.zeros(7), np.eye(7), u_nom, params)
     assert r.status == "zero_velocity"
     np.testing.assert_array_equal(r.torque, u_nom)
+    # beyond the box (12 Nm on the wrist) the nominal is clipped into it: saturated
+    r = solve_energy_cbf(np.zeros(7), np.eye(7), np.full(7, 30.0), params)
+    assert r.status == "saturated"
+    np.testing.assert_array_equal(r.torque, [30.0] * 4 + [12.0] * 3)
 
 
 def test_disabled_is_pass_through_with_status():
@@ -123,6 +127,9 @@ def test_disabled_is_pass_through_with_status():
     assert r.status == "disabled"
     np.testing.assert_array_equal(r.torque, np.ones(7) * 5)
     assert r.psi_nominal < 0  # it would have acted
+    # disabled, the nominal is still brought inside the box
+    r = solve_energy_cbf(dq, np.eye(7), np.full(7, -50.0), FilterParams.paper(enabled=False))
+    np.testing.assert_array_equal(r.torque, [-50.0] * 4 + [-12.0] * 3)
 
 
 def test_gravity_enters_when_not_compensated():

@@ -65,17 +65,29 @@ def future(msg, timeout_s: float = 10.0) -> bool:
     return stamp - time.time() > timeout_s - 0.5  # the half second: the two clock reads
 
 
-def valid_field(msg, field: str) -> bool:
+# The filter's plausibility bounds (its max_* parameters' defaults): finite values beyond
+# them are refused at the door too
+FILTER_BOUNDS = {"position": 100.0, "velocity": 20.0, "effort": 1e4}
+
+
+def valid_field(msg, field: str, bound: float = math.inf) -> bool:
     """The contract: names empty and 7 values, or names each once, holding the Panda's, and a
-    value per name (other joints are left out); the Panda's 7 values finite."""
+    value per name (other joints are left out); the Panda's 7 values finite (and within
+    ``bound``: the filter's plausibility bound of the field)."""
     values = list(getattr(msg, field))
     if not msg.name:
-        return len(values) == 7 and all(math.isfinite(v) for v in values)
+        return len(values) == 7 and all(math.isfinite(v) and abs(v) <= bound
+                                        for v in values)
     names = list(msg.name)
     if len(names) != len(set(names)) or not set(PANDA_JOINTS) <= set(names) or \
             len(values) != len(names):
         return False
-    return all(math.isfinite(values[names.index(j)]) for j in PANDA_JOINTS)
+    return all(math.isfinite(values[names.index(j)]) and abs(values[names.index(j)]) <= bound
+               for j in PANDA_JOINTS)
+
+
+def filter_valid(msg, field: str) -> bool:
+    return valid_field(msg, field, FILTER_BOUNDS[field])
 
 
 class Tap:
@@ -138,7 +150,8 @@ def test_filter_joint_states(filter_node, names, position, velocity, stamp):
         return  # too close to the future limit to say which side of it the node saw
     before = filter_node.stats["rejected_state"]
     filter_node._on_state(cdr(msg))
-    valid = valid_field(msg, "position") and valid_field(msg, "velocity") and not future(msg)
+    valid = filter_valid(msg, "position") and filter_valid(msg, "velocity") and \
+        not future(msg)
     assert filter_node.stats["rejected_state"] == before + (0 if valid else 1)
     _outputs_finite(filter_node)
 
@@ -197,7 +210,7 @@ def test_filter_nominal_torques(filter_node, names, effort, stamp, velocity):
     before = filter_node.stats["rejected_nominal"]
     filter_node._on_nominal(cdr(msg))
     assert filter_node.stats["rejected_nominal"] == before + (
-        0 if valid_field(msg, "effort") and not future(msg) else 1)
+        0 if filter_valid(msg, "effort") and not future(msg) else 1)
     _outputs_finite(filter_node)
 
 
@@ -213,7 +226,7 @@ def test_filter_wrenches(filter_node, values, stamp):
     before = filter_node.stats["rejected_wrench"]
     filter_node._on_wrench(wire(msg))
     assert filter_node.stats["rejected_wrench"] == before + (
-        0 if all(math.isfinite(v) for v in values) else 1)
+        0 if all(math.isfinite(v) and abs(v) <= 1e4 for v in values) else 1)
     _outputs_finite(filter_node)
 
 

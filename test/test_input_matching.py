@@ -145,7 +145,7 @@ def test_duplicate_and_out_of_order_states_are_dropped_and_gaps_counted():
     m.on_state(6 * MS, Q, DQ)
     assert m.accepts_state(30 * MS)  # 24 ms later: a gap, accepted
     assert m.counts == dict(duplicate_state=1, out_of_order_state=1, state_gap=1,
-                            out_of_order_nominal=0)
+                            out_of_order_nominal=0, late_nominal=0, superseded_nominal=0)
 
 
 def test_duplicate_or_older_nominals_are_dropped_unless_their_stamp_is_borrowed():

@@ -65,7 +65,7 @@ def outsider(ros_context):
 
 def test_bounded_refuses_what_weakens_the_limit_and_reports_every_attempt(outsider):
     o = outsider
-    attempts = [("k_max", 1000.0, "k_max_ceiling"), ("gamma", 10000.0, "gamma_range"),
+    attempts = [("k_max", 1000.0, "k_max_ceiling"), ("gamma", 500.0, "gamma_range"),
                 ("enabled", False, "allow_disable"), ("hold_condition", False, "bounded"),
                 ("command_delay", 0.002, "bounded")]
     for name, value, why in attempts:

@@ -160,11 +160,14 @@ def test_the_box_asked_twice_a_step_is_computed_once_and_never_stale():
 def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
     """The sweep's one case over K_max + 3 %: the ideal plant, a true setpoint step, K_max
     0.3 J, gamma 50; the FCI's rate limit delays the braking torque (8 % over). With
-    torque_rate_limit = the robot's, the braking starts early enough (docs/method.md)."""
+    torque_rate_limit = the robot's, the braking starts early enough (docs/method.md); the
+    reserve's fraction beta matters: 0.1 gives 4 % over, 0.05 1.2 %, the default 0.02 none."""
     base = dict(gamma=50.0, k_max=0.3, velocity_rate_limit=NO_LIMITER, hold_condition=True)
     assert step_peak("ideal", 0, FilterParams.paper(**base), alpha=1.0, steps=3500) > 0.3 * 1.05
     modelled = FilterParams.paper(**base, torque_rate_limit=1000.0)
     assert step_peak("ideal", 0, modelled, alpha=1.0, steps=3500) <= 0.3 * 1.001
+    loose = modelled.with_changes(rate_reserve_fraction=0.1)
+    assert step_peak("ideal", 0, loose, alpha=1.0, steps=3500) > 0.3 * 1.02
 
 
 def test_the_rate_limit_condition_costs_no_speed_where_nothing_needs_it():
@@ -180,8 +183,9 @@ def test_the_rate_limit_condition_costs_no_speed_where_nothing_needs_it():
 
 def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_model):
     """Random states and nominal torques after a random applied torque: the command is
-    within the rate box (1 Nm of the torque applied before) whenever the plain condition's
-    answer left it, and never non-finite."""
+    finite, in the torque box, and meets the rate-limit condition at the torque the robot
+    applies of it (its clip into the rate box, 1 Nm of the torque applied before) unless it
+    is flagged infeasible, and then it lies in the rate box."""
     rng = np.random.default_rng(8)
     limits = np.asarray(FilterParams().torque_limits)
     params = FilterParams.paper(gamma=50.0, k_max=0.2, hold_condition=True,
@@ -193,12 +197,16 @@ def test_the_rate_limited_command_stays_within_what_the_robot_can_apply(arm_mode
         core = EnergyFilter(arm_model, params)
         previous = np.clip(rng.normal(size=7) * 10.0, -limits, limits)
         core.applied.add(0.0, previous, 1e9, 1e-3, limits)  # the robot applies this now
-        u = core.step(q, dq, rng.normal(size=7) * 30.0, 1e-3).torque
-        assert np.all(np.isfinite(u))
+        result = core.step(q, dq, rng.normal(size=7) * 30.0, 1e-3)
+        u = result.torque
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= limits)
+        assert result.condition_value <= 1e-6 or result.status == "infeasible"
         inside = np.all(u >= np.maximum(previous - 1.0, -limits) - 1e-9) and \
             np.all(u <= np.minimum(previous + 1.0, limits) + 1e-9)
+        if result.status == "infeasible":  # the most braking torque of the rate box
+            assert inside
         boxed += bool(inside)
-    assert boxed > 50
+    assert boxed > 30
 
 
 def test_the_projection_onto_a_quadric_meets_the_optimality_conditions():

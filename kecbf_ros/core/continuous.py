@@ -14,11 +14,12 @@ asks ``dh/dt + gamma h >= 0``, a condition linear in the torque:
 (``tau_ext_hat = 0`` interaction-agnostic, ``J^T F_ext_hat`` interaction-aware; ``g = 0``
 when the robot compensates gravity, as the FCI does). The filter is the least change:
 
-    u = argmin ||u - u_nom||^2  s.t.  Psi(u) >= 0        [and |u_i| <= limit_i with OSQP]
+    u = argmin ||u - u_nom||^2  s.t.  Psi(u) >= 0,  |u_i| <= limit_i
 
 In closed form ``u = u_nom + dq Psi(u_nom) / ||dq||^2`` when ``Psi(u_nom) < 0``, else
-``u = u_nom`` (minimally invasive). The correction only removes power,
-``P_safe = dq^T (u - u_nom) <= 0`` (Theorem 1: damping only), and a constant unmodelled
+``u = u_nom`` (minimally invasive), where that lies in the torque box; where the box binds
+the exact boxed least change (boxed.py) or OSQP (``solver: osqp``). The correction only
+removes power, ``P_safe = dq^T (u - sat(u_nom)) <= 0`` (Theorem 1: damping only), and a constant unmodelled
 inflow ``P_ext`` leaves a steady error ``K - K_max = P_ext / gamma`` (Theorem 2).
 
 What a digital robot adds to this (a torque held for a period, applied late, rate-limited)
@@ -30,6 +31,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.conditions import Box, Condition, linear
 from kecbf_ros.core.params import FilterParams
 from kecbf_ros.core.qp import OsqpEnergyQP, max_braking_torque
 from kecbf_ros.core.result import FilterResult, FilterStatus
@@ -73,36 +76,67 @@ def solve_energy_cbf(
     )
     external_power = float(dq @ tau_ext)
     g = np.zeros(n) if params.gravity_compensated or gravity is None else np.asarray(gravity)
-    # Psi(u) = offset - dq^T u
+    # Psi(u) = offset - dq^T u (paper_condition: the same, in the one form)
     offset = float(dq @ g) - external_power + params.gamma * h
     psi_nominal = offset - float(dq @ u_nom)
+    # the safety power is counted from what the robot would apply of the nominal: boxed
+    applied_nominal = np.minimum(np.maximum(u_nom, -limits), limits)
 
     def result(u, status: FilterStatus) -> FilterResult:
         u = np.asarray(u, dtype=float)
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
-            psi_nominal=psi_nominal, safety_power=float(dq @ (u - u_nom)),
+            psi_nominal=psi_nominal, safety_power=float(dq @ (u - applied_nominal)),
             external_power=external_power, active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6,
             gamma=params.gamma, psi=offset - float(dq @ u),
         )
 
+    box = Box.symmetric(limits)
     if not params.enabled:
-        return result(u_nom.copy(), FilterStatus.DISABLED)
+        return result(box.clip(u_nom), FilterStatus.DISABLED)
     speed_sq = float(dq @ dq)
-    if speed_sq < ZERO_VELOCITY**2:
-        return result(u_nom.copy(), FilterStatus.ZERO_VELOCITY)
-    if psi_nominal >= 0.0:
+    if speed_sq < ZERO_VELOCITY**2:  # no torque adds energy: the nominal, boxed
+        u = box.clip(u_nom)
+        return result(u, FilterStatus.ZERO_VELOCITY if (u == u_nom).all()
+                      else FilterStatus.SATURATED)
+    inside = box.contains(u_nom)
+    if psi_nominal >= 0.0 and inside:
         return result(u_nom.copy(), FilterStatus.INACTIVE)
     # The largest Psi reachable inside the box: offset + sum(limit |dq|).
     if offset + float(limits @ np.abs(dq)) < 0.0:
         return result(max_braking_torque(dq, limits), FilterStatus.INFEASIBLE)
     if params.solver == "closed_form":
-        return result(u_nom + dq * (psi_nominal / speed_sq), FilterStatus.ACTIVE)
+        if psi_nominal < 0.0:
+            u = u_nom + dq * (psi_nominal / speed_sq)  # the paper's closed form
+            if box.contains(u):
+                return result(u, FilterStatus.ACTIVE)
+        # the box binds: the exact boxed least change (boxed.py)
+        u, how = least_change(linear(dq, offset), u_nom, box)
+        return result(u, _STATUS_OF[how])
+    if psi_nominal >= 0.0:  # inside the condition, outside the box: clipped keeps it
+        return result(box.clip(u_nom), FilterStatus.SATURATED)
     u = (qp or OsqpEnergyQP(n)).solve(dq, u_nom, offset, limits)
     if u is None:
         return result(max_braking_torque(dq, limits), FilterStatus.SOLVER_FAILED)
     return result(u, FilterStatus.ACTIVE)
+
+
+# boxed.least_change's answers as statuses
+_STATUS_OF = {"inside": FilterStatus.INACTIVE, "saturated": FilterStatus.SATURATED,
+              "active": FilterStatus.ACTIVE, "infeasible": FilterStatus.INFEASIBLE}
+
+
+def paper_condition(dq: np.ndarray, mass_matrix: np.ndarray, params: FilterParams,
+                    tau_ext_hat: np.ndarray | None = None,
+                    gravity: np.ndarray | None = None) -> Condition:
+    """The paper's condition in the one form (conditions.py): ``-Psi(u) <= 0`` [W]."""
+    h = params.k_max - kinetic_energy(dq, mass_matrix)
+    external_power = float(dq @ tau_ext_hat) \
+        if params.interaction_aware and tau_ext_hat is not None else 0.0
+    gravity_power = float(dq @ gravity) \
+        if not params.gravity_compensated and gravity is not None else 0.0
+    return linear(dq, gravity_power - external_power + params.gamma * h, "energy")
 
 
 class LinearCondition(NamedTuple):

@@ -12,8 +12,8 @@ This module only orchestrates; each piece of math has its own module:
 
 A step: the velocity rate limiter, D(q) (computed when the state comes, ``prepare``);
 then the paper's filter, or the hold / delay condition at the state the command will
-meet, then the rate-limit condition, then the contact rows; a torque that is not finite
-is never returned (zero, flagged).
+meet, then the rate-limit condition, then the contact rows on the strongest of those, all
+inside the box; then the output gate (gate.py), which every returned torque passes.
 """
 
 import time
@@ -22,12 +22,17 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.conditions import Box, quadric
+from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     ZERO_VELOCITY,
     LinearCondition,
     kinetic_energy,
+    paper_condition,
     solve_energy_cbf,
 )
+from kecbf_ros.core.gate import GateCase, gate, hold_torque
 from kecbf_ros.core.params import SOLVERS, FilterParams  # noqa: F401
 from kecbf_ros.core.qp import EXACT, OsqpEnergyQP, QpSolver, max_braking_torque  # noqa: F401
 from kecbf_ros.core.rate_limit import AppliedTorque, VelocityRateLimiter, solve_rate_limited
@@ -35,18 +40,20 @@ from kecbf_ros.core.result import FilterResult, FilterStatus
 from kecbf_ros.core.sampled import (
     CommandHistory,
     SampledState,
-    ShiftedCondition,
     condition,
     predict,
     sampled_state,
     solve_sampled,
     torque_shift,
 )
-from kecbf_ros.core.stacking import rows_at, solve_on_tangent_planes, with_contact_rows
+from kecbf_ros.core.stacking import rows_at, with_contact_rows
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 
-# the model's terms of an absurd state overflow: the step then returns zero torque
+# the model's terms of an absurd state overflow: the candidate is then the gate's fallback
 _NUMERICAL_FAILURES = (np.linalg.LinAlgError, ValueError, FloatingPointError)
+# boxed.least_change's answers as statuses
+_STATUS_OF = {"inside": FilterStatus.INACTIVE, "saturated": FilterStatus.SATURATED,
+              "active": FilterStatus.ACTIVE, "infeasible": FilterStatus.INFEASIBLE}
 
 
 class PreparedState(NamedTuple):
@@ -70,16 +77,38 @@ class _Imposed(NamedTuple):
     inverse_mass: np.ndarray
 
 
-def zero_torque_result(dq: np.ndarray, mass: np.ndarray, params: FilterParams,
-                       status: FilterStatus) -> FilterResult:
-    """Zero torque (the robot's gravity compensation holds the arm), flagged ``status``."""
+class Candidate(NamedTuple):
+    """A solver's answer before the gate: the result, what the gate checks it against,
+    the plain energy condition (the safety power's: the paper's or the hold one, without
+    the rate reserve), the state it was imposed at (the contact rows'), and the most
+    braking torque where the solver computed it."""
+
+    result: FilterResult
+    case: GateCase
+    plain: object | None
+    at: _Imposed | None
+    braking: np.ndarray | None = None
+
+
+def hold_result(dq: np.ndarray, mass: np.ndarray | None, params: FilterParams,
+                status: FilterStatus, gravity: np.ndarray | None = None) -> FilterResult:
+    """The braking command where no condition can be evaluated (a stale state, a fault):
+    ``gate.hold_torque`` (zero, or the gravity torque without the robot's compensation),
+    flagged ``status``; the energy where the state allows it (NaN else)."""
     with np.errstate(all="ignore"):
-        energy = kinetic_energy(dq, mass)
+        energy = kinetic_energy(dq, mass) if mass is not None else float("nan")
+    torque = hold_torque(Box.symmetric(params.torque_limit_array),
+                         None if params.gravity_compensated else gravity)
     return FilterResult(
-        torque=np.zeros(dq.shape[0]), kinetic_energy=energy, k_max=params.k_max,
-        h=params.k_max - energy, psi_nominal=0.0, safety_power=0.0, external_power=0.0,
-        active=True, status=status, solve_time_us=0.0, gamma=params.gamma,
-        command_delay=params.command_delay, torque_rate_limit=params.torque_rate_limit)
+        torque=torque, kinetic_energy=energy, k_max=params.k_max,
+        h=params.k_max - energy, psi_nominal=float("nan"), safety_power=0.0,
+        external_power=0.0, active=True, status=status, solve_time_us=0.0,
+        gamma=params.gamma, psi=float("nan"), command_delay=params.command_delay,
+        torque_rate_limit=params.torque_rate_limit)
+
+
+# the old name: zero torque where the robot compensates gravity
+zero_torque_result = hold_result
 
 
 class EnergyFilter:
@@ -97,7 +126,7 @@ class EnergyFilter:
         self.qp = QpSolver(model.dof)
         self._prepared: PreparedState | None = None
         self._sampled: tuple[tuple, SampledState] | None = None  # (its key, the state)
-        self.history = CommandHistory()  # what was sent: the predictor's input
+        self.history = CommandHistory(self._history_length(self.params))
         self.applied = AppliedTorque()  # what the robot applies of it (torque_rate_limit)
 
     def _frame_ids(self, params: FilterParams) -> tuple[int, ...]:
@@ -112,11 +141,18 @@ class EnergyFilter:
                                        err.rule) from None
         return tuple(ids)
 
+    @staticmethod
+    def _history_length(params: FilterParams) -> int:
+        """Commands the predictor must remember: those acting within command_delay, every
+        cycle (a missed one leaves room), and a margin of 16 cycles; at least 256."""
+        return max(256, int(np.ceil(params.command_delay / params.control_period)) + 16)
+
     def set_params(self, params: FilterParams) -> None:
         """Swap in a new snapshot atomically (validated first)."""
         params.validate(self.model.dof)
         ids = self._frame_ids(params)
         self.params, self._contact_ids = params, ids
+        self.history.resize(self._history_length(params))
         self.rate_limiter.a_max = np.asarray(params.velocity_rate_limit, dtype=float)
 
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
@@ -158,42 +194,71 @@ class EnergyFilter:
         """Filter one command. q [rad], dq [rad/s], u_nom [Nm], stamp [s] of the state;
         tau_ext_hat [Nm] the external joint torque estimate (used interaction-aware);
         ``human_point`` [m], base frame: contact rows aim at it (None: each point's own
-        direction of motion); ``params``: this step's snapshot (default the filter's)."""
+        direction of motion); ``params``: this step's snapshot (default the filter's).
+        The torque returned has passed the output gate (gate.py)."""
         params = params or self.params
         self._check_inputs(u_nom, tau_ext_hat, human_point)
         prepared = self._prepared_for(q, dq, stamp)
         dq_limited, mass = prepared.dq_limited, prepared.mass
         gravity = None if params.gravity_compensated else (
             prepared.gravity if prepared.gravity is not None else self.model.gravity(q))
-        total = at = None  # the total-energy condition and its state, for the contact rows
-        if params.sampled and params.enabled:
+        torque_box = Box.symmetric(params.torque_limit_array)
+        if not params.enabled:  # no condition: the nominal, boxed
+            result = solve_energy_cbf(dq_limited, mass, u_nom, params)
+            candidate = Candidate(result, GateCase((), torque_box), None, None)
+        elif params.sampled:
             try:
-                result, total, at = self._solve_sampled(q, dq_limited, mass, u_nom, stamp,
-                                                        params, tau_ext_hat, gravity)
+                candidate = self._solve_sampled(q, dq_limited, mass, u_nom, stamp, params,
+                                                tau_ext_hat, gravity)
             except _NUMERICAL_FAILURES:
-                result = zero_torque_result(dq_limited, mass, params,
-                                            FilterStatus.SOLVER_FAILED)
+                candidate = self._failed(dq_limited, mass, params, gravity, torque_box)
         else:
-            qp = self.qp.workspace(0, EXACT) if params.solver == "osqp" else None
-            result = solve_energy_cbf(dq_limited, mass, u_nom, params,
-                                      tau_ext_hat=tau_ext_hat, gravity=gravity, qp=qp)
-            if params.contact_points and params.enabled:
-                total = LinearCondition(dq_limited,
-                                        result.psi + float(dq_limited @ result.torque))
-                at = _Imposed(q, dq_limited, mass, None)
-        if total is not None and params.contact_points and not result.status.braking_fallback:
+            candidate = self._solve_paper(q, dq_limited, mass, u_nom, params, tau_ext_hat,
+                                          gravity, torque_box)
+        if candidate.at is not None and params.contact_points:
             try:
-                result = self._with_contact_rows(result, total, at, u_nom, params,
-                                                 tau_ext_hat, gravity, human_point)
+                candidate = self._with_contact_rows(candidate, u_nom, params, tau_ext_hat,
+                                                    gravity, human_point)
             except _NUMERICAL_FAILURES:
-                result = zero_torque_result(dq_limited, mass, params,
-                                            FilterStatus.SOLVER_FAILED)
-        if not np.isfinite(result.torque).all():  # never a non-finite torque
-            result = replace(result, torque=np.zeros(self.model.dof),
-                             status=FilterStatus.SOLVER_FAILED)
+                candidate = self._failed(dq_limited, mass, params, gravity, torque_box)
+        result = self._through_the_gate(candidate, u_nom)
         self.rate_limiter.commit(dq_limited, stamp)
         self.record_command(stamp, result.torque, params)
         return result
+
+    def _failed(self, dq, mass, params, gravity, torque_box) -> Candidate:
+        """A numerical failure in the model's terms: braking that needs none of them."""
+        return Candidate(hold_result(dq, mass, params, FilterStatus.SOLVER_FAILED, gravity),
+                         GateCase((), torque_box), None, None)
+
+    def _through_the_gate(self, candidate: Candidate, u_nom: np.ndarray) -> FilterResult:
+        """The gate's check of the candidate; the result's derived fields follow a torque
+        the gate replaced."""
+        result, case = candidate.result, candidate.case
+        gated = gate(result.torque, result.status, case, candidate.braking)
+        changes = {"condition_value": gated.value}
+        if gated.replaced or gated.status != result.status:
+            u = gated.torque
+            changes.update(torque=u, status=gated.status, active=gated.status.acts)
+            main = case.conditions[0] if case.conditions else None
+            if main is not None:
+                changes["psi"] = -main.value(case.applied(u))
+            plain = candidate.plain
+            if plain is not None and gated.replaced:
+                changes["safety_power"] = plain.value(case.applied(u)) - \
+                    plain.value(case.torque_box.clip(u_nom))
+        return replace(result, **changes)
+
+    def _solve_paper(self, q, dq, mass, u_nom, params, tau_ext_hat, gravity,
+                     torque_box) -> Candidate:
+        """The paper's filter (continuous.py), boxed."""
+        qp = self.qp.workspace(0, EXACT) if params.solver == "osqp" else None
+        result = solve_energy_cbf(dq, mass, u_nom, params, tau_ext_hat=tau_ext_hat,
+                                  gravity=gravity, qp=qp)
+        main = paper_condition(dq, mass, params, tau_ext_hat, gravity)
+        braking = result.torque if result.status == FilterStatus.INFEASIBLE else None
+        return Candidate(result, GateCase((main,), torque_box), main,
+                         _Imposed(q, dq, mass, None), braking)
 
     def _check_inputs(self, u_nom, tau_ext_hat, human_point) -> None:
         n = self.model.dof
@@ -228,61 +293,66 @@ class EnergyFilter:
         if params.command_delay > 0.0:
             q_at, dq_at = predict(self.model, q, dq, stamp, params.command_delay, self.history,
                                   params.command_delay, params.control_period,
-                                  params.torque_limit_array, tau_ext)
+                                  params.torque_limit_array, tau_ext,
+                                  gravity_compensated=params.gravity_compensated)
             state = sampled_state(self.model, q_at, dq_at, params.command_delay)
         else:
             state = sampled_state(self.model, q, dq, 0.0, mass=mass)
         self._sampled = (key, state)
         return state
 
-    def _solve_sampled(self, q, dq, mass, u_nom, stamp, params, tau_ext_hat, gravity):
+    def _solve_sampled(self, q, dq, mass, u_nom, stamp, params, tau_ext_hat,
+                       gravity) -> Candidate:
         """The hold-interval condition and/or the delay predictor (sampled.py), then the
-        rate-limit condition (rate_limit.py) or the torque box: (FilterResult, the total
-        condition on the torque, the state it was imposed at)."""
+        rate-limit condition on the rate box (rate_limit.py), or the torque box."""
         start = time.perf_counter()
         limits = params.torque_limit_array
+        torque_box = Box.symmetric(limits)
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         energy = kinetic_energy(dq, mass)
         state = self._sampled_state(q, dq, mass, stamp, params, tau_ext)
         hold = params.control_period if params.hold_condition else 0.0
         G = condition(state, params.gamma, params.k_max, hold)
         shift = torque_shift(u_nom, tau_ext, gravity)
-        total = ShiftedCondition(G, shift)
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity,
                             terms=G, shift=shift)
         u, status = sol.torque, sol.status
         condition_at_u, hold_energy = sol.condition, sol.hold_energy
         plain_at_u = condition_at_u  # the plain condition at u (the safety power's)
+        plain = quadric(G.A, G.c, G.offset, G.hold, shift)
+        braking = None
         if params.torque_rate_limit > 0.0:
-            u, status, condition_at_u, hold_energy, plain_at_u = solve_rate_limited(
+            rated = solve_rate_limited(
                 state, G, shift, u, status, condition_at_u, hold_energy, u_nom,
                 params.gamma, params.torque_rate_limit, params.control_period, limits, stamp,
-                self.applied, self.qp)
-        elif status == FilterStatus.ACTIVE and params.solver == "osqp" and \
-                np.any(np.abs(u) > limits):
-            u, status = self._within_the_box(total, u_nom, u, limits, state)
-            condition_at_u, hold_energy = total.value(u), total.hold_energy(u)
-        return FilterResult(
+                self.applied, self.qp, params.rate_reserve_fraction)
+            u, status, condition_at_u, hold_energy, plain_at_u = rated[:5]
+            case = GateCase((rated.rate,), torque_box, rated.box)
+            braking = rated.braking
+        else:
+            case = GateCase((plain,), torque_box)
+            if status == FilterStatus.INFEASIBLE or not torque_box.contains(u):
+                u, how = least_change(plain, u_nom, torque_box)  # exact, boxed (boxed.py)
+                status = _STATUS_OF[how]
+                braking = u if how == "infeasible" else None
+                condition_at_u = plain_at_u = plain.value(u)
+                hold_energy = G.hold_energy(u + shift)
+        # the safety power is counted from what the robot would apply of the nominal: boxed
+        plain_nominal = sol.condition_nominal if torque_box.contains(u_nom) else \
+            plain.value(torque_box.clip(u_nom))
+        result = FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
             psi_nominal=-sol.condition_nominal,
             # the energy per second the correction changes over the hold (sampled.py)
-            safety_power=plain_at_u - sol.condition_nominal
-            if status != FilterStatus.INACTIVE else 0.0,
+            safety_power=plain_at_u - plain_nominal
+            if status not in (FilterStatus.INACTIVE, FilterStatus.SATURATED) else 0.0,
             external_power=float(dq @ tau_ext) if tau_ext is not None else 0.0,
             active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
             psi=-condition_at_u, predicted_kinetic_energy=state.kinetic_energy,
             command_delay=params.command_delay, hold_energy=hold_energy,
-            torque_rate_limit=params.torque_rate_limit), total, state
-
-    def _within_the_box(self, total: ShiftedCondition, u_nom, u, limits, state):
-        """OSQP with the torque box on the hold condition (its tangent planes, stacking.py):
-        (u, status); the most braking box torque when no answer meets the condition."""
-        boxed, status, _ = solve_on_tangent_planes([], total, u_nom, u, limits,
-                                                   state.mass @ state.dq, self.qp)
-        if boxed is None:
-            return max_braking_torque(state.dq, limits), status
-        return boxed, status
+            torque_rate_limit=params.torque_rate_limit)
+        return Candidate(result, case, plain, state, braking)
 
     def contact_rows(self, q: np.ndarray, dq: np.ndarray, params: FilterParams,
                      mass_inv: np.ndarray | None = None, tau_ext: np.ndarray | None = None,
@@ -294,9 +364,23 @@ class EnergyFilter:
         ids = self._frame_ids(params) if params is not self.params else self._contact_ids
         return rows_at(self.model, ids, q, dq, params, mass_inv, tau_ext, gravity, human_point)
 
-    def _with_contact_rows(self, result, total, at, u_nom, params, tau_ext_hat, gravity,
-                           human_point) -> FilterResult:
+    def _with_contact_rows(self, candidate: Candidate, u_nom, params, tau_ext_hat, gravity,
+                           human_point) -> Candidate:
+        """The contact rows stacked on the candidate's own (strongest) energy condition, in
+        its box (stacking.py); the gate then checks every row too."""
+        at, case = candidate.at, candidate.case
+        if not case.conditions:
+            return candidate
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         mass_inv = at.inverse_mass if at.inverse_mass is not None else np.linalg.inv(at.mass)
         rows = self.contact_rows(at.q, at.dq, params, mass_inv, tau_ext, gravity, human_point)
-        return with_contact_rows(result, total, at, rows, u_nom, params, self.qp)
+        if candidate.result.status.braking_fallback:  # the gate brakes on every row too
+            live = tuple(row_condition(r.r, r.b, r.frame) for r in rows if r.live)
+            return candidate._replace(braking=None, case=case._replace(
+                conditions=(case.conditions[0], *live)))
+        result, row_conditions = with_contact_rows(
+            candidate.result, case.conditions[0], candidate.plain, at, rows, u_nom,
+            case.torque_box.clip(u_nom), case.solve_box, case.applied, self.qp)
+        return candidate._replace(result=result, braking=None,
+                                  case=case._replace(conditions=(case.conditions[0],
+                                                                 *row_conditions)))

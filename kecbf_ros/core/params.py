@@ -38,8 +38,9 @@ MSG_TYPES = ("JointState", "Float64MultiArray")
 LIVE_TUNING = ("bounded", "locked", "open")  # what a live change may do (ros/live_tuning.py)
 
 FILTER_PARAMETERS = (
-    Param("gamma", 10.0, "CBF gain, alpha(h) = gamma h [1/s]", live=True, low=0.0,
-          high=1e4, above_low=True),
+    Param("gamma", 10.0, "CBF gain, alpha(h) = gamma h; gamma * control_period < 1, as the "
+          "discrete-time condition needs [1/s]", live=True, low=0.0, high=1e3,
+          above_low=True),
     Param("k_max", 1.0, "kinetic energy limit [J]", live=True, low=0.0, high=1e3),
     Param("enabled", True, "false = pass-through (status still published)", live=True),
     Param("interaction_aware", False, "use the external load estimate", live=True),
@@ -85,6 +86,23 @@ FILTER_PARAMETERS = (
           "applies it, rate-limited to robot_torque_rate_limit, and counts what a pushing "
           "torque adds while the limit ramps it down (its low-pass is not modelled)",
           live=True),
+    Param("rate_reserve_fraction", 0.02, "the fraction beta of the fastest torque ramp the "
+          "rate-limit condition's reserve counts on; (0, 1], smaller is more cautious "
+          "(docs/method.md, measured: 0.02 holds K_max on a true step at gamma 50) [1]",
+          live=True, low=0.0, high=1.0, above_low=True),
+    Param("max_joint_velocity", 20.0, "a joint state with a speed beyond this is refused as "
+          "implausible (the Panda's limits are 2.6 rad/s) [rad/s]", live=False, low=0.0,
+          above_low=True),
+    Param("max_joint_position", 100.0, "a joint state with a position beyond this is refused "
+          "as implausible [rad]", live=False, low=0.0, above_low=True),
+    Param("max_nominal_torque", 1e4, "a nominal torque beyond this on any joint is refused "
+          "as implausible (treated as zero: braking) [Nm]", live=False, low=0.0,
+          above_low=True),
+    Param("max_external_force", 1e4, "an external wrench with a force component beyond this "
+          "is refused as implausible [N]", live=False, low=0.0, above_low=True),
+    Param("max_external_torque", 1e4, "an external wrench torque component or external "
+          "joint torque beyond this is refused as implausible [Nm]", live=False, low=0.0,
+          above_low=True),
     Param("command_trigger", "nominal", "`nominal`: one command per nominal torque, from "
           "the state it answers (deterministic in lockstep); `state`: one per joint state at "
           "once, with the newest nominal of that state or an earlier one, within "
@@ -95,7 +113,7 @@ FILTER_PARAMETERS = (
     Param("command_msg_type", "JointState", "type of franka/torque_command (a "
           "Float64MultiArray is in joint_names order)", choices=MSG_TYPES),
     Param("status_rows_per_message", 1, "kecbf/status rows a message: 1 = one per command; "
-          "more travel in fewer messages (every row kept, the rest sent within 10 ms)",
+          "more travel in fewer messages (every row kept, the rest sent within 20 ms)",
           low=1, high=100),
     Param("contact_frames", [], "URDF frames whose contact energy is limited (their "
           "origins), [] = none", live=True, element="string"),
@@ -124,6 +142,9 @@ FILTER_PARAMETERS = (
     Param("allow_disable", False, "bounded: `enabled` may be set false live"),
 )
 TIMEOUT_PARAMETERS = ("state_timeout", "nominal_timeout", "human_point_timeout")
+# the door's bounds on inputs (ros/filter_cycle.py): beyond them an input is implausible
+PLAUSIBILITY_PARAMETERS = ("max_joint_position", "max_joint_velocity", "max_nominal_torque",
+                           "max_external_force", "max_external_torque")
 
 _NODE = defaults(FILTER_PARAMETERS)
 
@@ -149,14 +170,16 @@ def _rate_limit_of(values: dict) -> float:
 class FilterParams:
     """One consistent snapshot of the filter's tuning; defaults: the node's.
 
-    gamma [1/s] > 0; k_max [J] >= 0; torque_limits [Nm] > 0, shape (n,);
+    gamma [1/s] > 0 with gamma * control_period < 1; k_max [J] >= 0; torque_limits [Nm] > 0,
+    shape (n,);
     velocity_rate_limit [rad/s^2] >= 0, shape (n,), 0 = off for that joint;
     command_delay [s] >= 0: how late the command acts (the predictor, sampled.py);
     hold_condition: the discrete-time condition over one control_period [s] (sampled.py);
     contact_points: points whose contact energy is limited too (contact_energy.py);
     contact_torque_uncertainty [Nm] >= 0, shape (n,): unmodelled joint torque (friction)
     the contact rows hold against; torque_rate_limit [Nm/s] >= 0: the robot's (the FCI's
-    1000 Nm/s), 0 = not modelled (rate_limit.py).
+    1000 Nm/s), 0 = not modelled (rate_limit.py); rate_reserve_fraction in (0, 1]: the
+    share of the fastest ramp its reserve counts on.
     """
 
     gamma: float = _NODE["gamma"]
@@ -173,6 +196,7 @@ class FilterParams:
     contact_points: tuple[ContactPoint, ...] = _points_of(_NODE)
     contact_torque_uncertainty: tuple[float, ...] = tuple(_NODE["contact_torque_uncertainty"])
     torque_rate_limit: float = _rate_limit_of(_NODE)
+    rate_reserve_fraction: float = _NODE["rate_reserve_fraction"]
 
     @classmethod
     def paper(cls, **changes) -> "FilterParams":
@@ -209,6 +233,13 @@ class FilterParams:
                      strictly_positive=False)
         check_number("torque_rate_limit", self.torque_rate_limit, lambda x: x >= 0.0,
                      "a finite number >= 0 [Nm/s], 0 = not modelled")
+        check_number("rate_reserve_fraction", self.rate_reserve_fraction,
+                     lambda x: 0.0 < x <= 1.0, "a number in (0, 1]")
+        # h(k+1) >= (1 - gamma dt) h(k) contracts only for gamma dt < 1 (docs/method.md)
+        if not self.gamma * self.control_period < 1.0:
+            raise InvalidParameter("gamma", self.gamma, f"gamma * control_period < 1 "
+                                   f"(control_period {self.control_period:g} s: gamma < "
+                                   f"{1.0 / self.control_period:g} 1/s)")
         for point in self.contact_points:
             if not isinstance(point, ContactPoint) or not math.isfinite(point.limit) or \
                     point.limit < 0 or (point.human_mass is not None and
@@ -238,6 +269,8 @@ class FilterParams:
             hold_condition=bool(get("hold_condition", base.hold_condition)),
             control_period=float(get("control_period", base.control_period)),
             torque_rate_limit=_rate_limit_of(values),
+            rate_reserve_fraction=float(get("rate_reserve_fraction",
+                                            base.rate_reserve_fraction)),
             contact_points=_points_of(values),
             contact_torque_uncertainty=tuple(float(x) for x in get(
                 "contact_torque_uncertainty", base.contact_torque_uncertainty)),

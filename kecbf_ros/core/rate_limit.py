@@ -14,17 +14,18 @@ beta of that ramp,
 
     R(u) = max(0, dq . u)^2 / (2 beta r ||dq||_1)   [J]
 
-(``RATE_RESERVE_FRACTION``; dq held over the ramp). The barrier is ``h_r = K_max - K - R(a)``
-with a the applied torque, and its discrete-time condition
+(the filter parameter ``rate_reserve_fraction``; dq held over the ramp). The barrier is
+``h_r = K_max - K - R(a)`` with a the applied torque, and its discrete-time condition
 ``h_r(k+1) >= (1 - gamma dt) h_r(k)`` reads
 
     G_rate(u) = G(u + shift) + gamma R(a_prev) + (R(u) - R(a_prev)) / dt <= 0,
 
 G the hold condition (sampled.py), convex since R is. It is solved on the rate box: in
 closed form where the power is positive and the answer lies in the box (a convex quadric
-there, ``project_onto_quadric``), else by OSQP on tangent planes (stacking.py); where no
-torque of the box meets it, the box torque that makes it smallest. beta is measured, not
-derived (docs/method.md, "A rate-limited robot").
+there, ``project_onto_quadric``), else on its tangent planes in the rate box (OSQP,
+stacking.py), else exactly on the box (boxed.py); where no torque of the box meets it, the
+box torque that makes it smallest. beta is measured, not derived
+(docs/method.md, "A rate-limited robot"): a parameter whose range the node checks.
 """
 
 from collections.abc import Sequence
@@ -32,24 +33,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.conditions import Box, Condition, quadric, with_reserve
 from kecbf_ros.core.continuous import ZERO_VELOCITY
 from kecbf_ros.core.linalg import eigh
-from kecbf_ros.core.qp import (
-    CONSTRAINT_TOLERANCE,
-    QpSolver,
-    clip,
-    max_braking_torque,
-    project_onto_quadric,
-)
+from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QpSolver, clip, project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.core.sampled import HoldCondition, SampledState
 from kecbf_ros.core.stacking import solve_on_tangent_planes
-
-# The fraction of the fastest power ramp the reserve counts on: the filter's corrections
-# are least ones, not full braking ramps, the velocities change meanwhile, and the nominal
-# may keep pushing. 0.1 holds every case of the K_max x gamma sweep on both plants; larger
-# overshoots, smaller slows the arm (docs/method.md).
-RATE_RESERVE_FRACTION = 0.1
 
 
 class AppliedTorque:
@@ -133,50 +124,72 @@ class RateCondition(NamedTuple):
 
 class RateLimited(NamedTuple):
     """The rate-limit condition's answer: the command [Nm], its status, the condition
-    imposed at the torque the robot applies of it, the hold energy [W] there, and the plain
-    hold condition G there (the safety power's) [W]."""
+    imposed at the torque the robot applies of it, the hold energy [W] there, the plain
+    hold condition G there (the safety power's) [W]; the condition in the one form, the
+    rate box, and the most braking torque where it was computed (None: not)."""
 
     torque: np.ndarray
     status: FilterStatus
     condition: float
     hold_energy: float
     plain_condition: float
+    rate: Condition
+    box: Box
+    braking: np.ndarray | None
 
 
 def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
                        u: np.ndarray, status: FilterStatus, condition_at_u: float,
                        hold_energy: float, u_nom: np.ndarray, gamma: float, rate: float,
                        period: float, limits: np.ndarray, stamp: float,
-                       applied: AppliedTorque, qp: QpSolver) -> RateLimited:
+                       applied: AppliedTorque, qp: QpSolver,
+                       reserve_fraction: float) -> RateLimited:
     """The least correction of u_nom [Nm] under G_rate on the rate box, given the hold
     condition's own answer ``u`` (``status``, ``condition_at_u``, ``hold_energy``): kept
-    where the torque the robot applies of it meets G_rate. rate [Nm/s], period [s],
-    limits [Nm] the torque box, stamp [s] of the state."""
+    where the torque the robot applies of it meets G_rate (clipped into the torque box,
+    which changes nothing the robot applies). rate [Nm/s], period [s], limits [Nm] the
+    torque box, stamp [s] of the state; reserve_fraction: beta (module docstring)."""
     lower, upper = applied.box(rate, period, limits, stamp)
+    rate_box = Box(lower, upper)
     dq = state.dq
     # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
-    ramp = RATE_RESERVE_FRACTION * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
+    ramp = reserve_fraction * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
     previous = applied.torque if applied.torque is not None else np.zeros_like(u)
     rc = RateCondition(G, shift, dq, ramp, period, gamma, 0.0)
     rc = rc._replace(reserve_now=rc.reserve(previous))
-    if rc.value(clip(u, lower, upper)) <= CONSTRAINT_TOLERANCE:
-        return RateLimited(u, status, condition_at_u, hold_energy, condition_at_u)
-    boxed = _rate_closed_form(rc, u_nom, lower, upper)
+    condition = rate_condition(rc)
+    if condition.value(rate_box.clip(u)) <= CONSTRAINT_TOLERANCE:
+        if not ((u <= limits).all() and (u >= -limits).all()):  # the robot clips it anyway
+            u = clip(u, -limits, limits)
+            status = FilterStatus.SATURATED if status == FilterStatus.INACTIVE else status
+        return RateLimited(u, status, condition_at_u, hold_energy, condition_at_u, condition,
+                           rate_box, None)
+    boxed, braking = _rate_closed_form(rc, u_nom, lower, upper), None
     if boxed is not None:
         status = FilterStatus.ACTIVE
-    else:
-        boxed, status, _ = solve_on_tangent_planes([], rc, u_nom, u, upper,
+    else:  # on its tangent planes in the rate box, closed by a step along -D dq
+        boxed, status, _ = solve_on_tangent_planes([], condition, u_nom, u, upper,
                                                    state.mass @ state.dq, qp, lower)
-    if boxed is None:  # the box torque that makes the condition smallest
-        # the reserve's quadratic, where the power of the torque applied now is positive
-        P = G.hold * G.A + (np.outer(dq, dq) / (ramp * period)
-                            if float(dq @ previous) > 0.0 else 0.0)
-        boxed = qp.minimize_on_box(P, G.hold * (G.A @ shift) + G.c, lower, upper).x
-        if boxed is None:
-            boxed = max_braking_torque(state.dq, upper, lower)
-    at = clip(boxed, lower, upper)
-    w = at + shift
-    return RateLimited(boxed, status, rc.value(at), G.hold_energy(w), G(w))
+    if boxed is None:  # none found there: the exact least change on the rate box
+        boxed, how = least_change(condition, u_nom, rate_box)
+        status = _STATUS_OF[how]
+        braking = boxed if how == "infeasible" else None
+    w = boxed + shift
+    return RateLimited(boxed, status, condition.value(boxed), G.hold_energy(w), G(w),
+                       condition, rate_box, braking)
+
+
+def rate_condition(rc: RateCondition) -> Condition:
+    """G_rate in the one form (conditions.py): the hold condition on u, plus the reserve
+    ``max(0, dq . u)^2 / (2 ramp period)`` and ``gamma R(a_prev) - R(a_prev) / period``."""
+    G = rc.hold
+    base = quadric(G.A, G.c, G.offset, G.hold, rc.shift)
+    return with_reserve(base, rc.dq, 1.0 / (rc.ramp * rc.period),
+                        rc.gamma * rc.reserve_now - rc.reserve_now / rc.period)
+
+
+_STATUS_OF = {"inside": FilterStatus.INACTIVE, "saturated": FilterStatus.SATURATED,
+              "active": FilterStatus.ACTIVE, "infeasible": FilterStatus.INFEASIBLE}
 
 
 def _rate_closed_form(rc: RateCondition, u_nom: np.ndarray, lower: np.ndarray,
@@ -203,6 +216,12 @@ def _rate_closed_form(rc: RateCondition, u_nom: np.ndarray, lower: np.ndarray,
     return v
 
 
+# [s] a gap in the states this long restarts the limiter from the raw velocity: a hundred
+# 1 kHz cycles, beyond which the last velocity says nothing about the next (a restart, a
+# replay, a stalled robot), while a few missed cycles are still limited across.
+LIMITER_RESET_AFTER = 0.1
+
+
 class VelocityRateLimiter:
     """The paper's velocity rate limiter against measurement noise:
 
@@ -211,7 +230,7 @@ class VelocityRateLimiter:
     does not advance, or a gap over ``reset_after`` [s] starts again from the raw value.
     """
 
-    def __init__(self, a_max: Sequence[float], reset_after: float = 0.1):
+    def __init__(self, a_max: Sequence[float], reset_after: float = LIMITER_RESET_AFTER):
         self.a_max = np.asarray(a_max, dtype=float)
         self.reset_after = reset_after
         self._last: np.ndarray | None = None

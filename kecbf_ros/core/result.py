@@ -8,14 +8,32 @@ import numpy as np
 
 
 class FilterStatus(StrEnum):
-    """What a step did. A StrEnum: ``FilterStatus.ACTIVE == "active"``."""
+    """What the output gate decided for one command (core/gate.py). A StrEnum:
+    ``FilterStatus.ACTIVE == "active"``; ``code`` is the number kecbf/status carries.
+    Members are only ever appended: a code never changes meaning."""
 
-    INACTIVE = "inactive"  # the condition holds at u_nom: u == u_nom, bit for bit
-    ACTIVE = "active"  # the condition shaped u: the least change of u_nom that meets it
+    INACTIVE = "inactive"  # the condition holds at u_nom, inside the box: u == u_nom, bit for bit
+    ACTIVE = "active"  # the condition shaped u: the least change of u_nom that meets it in the box
     INFEASIBLE = "infeasible"  # no torque of the box meets it: the most braking one
-    ZERO_VELOCITY = "zero_velocity"  # dq ~ 0: no torque can add energy, u_nom passes
-    DISABLED = "disabled"  # the filter is off: u_nom passes, the status is still published
-    SOLVER_FAILED = "solver_failed"  # no usable answer: the most braking torque (or zero)
+    ZERO_VELOCITY = "zero_velocity"  # dq ~ 0: no torque can add energy, u_nom passes (boxed)
+    DISABLED = "disabled"  # the filter is off: u_nom passes, brought inside the box
+    SOLVER_FAILED = "solver_failed"  # the candidate failed the gate: the most braking torque
+    SATURATED = "saturated"  # u_nom outside the box, its boxed least change meets the condition
+    STALE_STATE = "stale_state"  # no fresh joint state: zero torque (gravity held), unfiltered
+    FAULT = "fault"  # the step raised: zero torque (gravity held), counted, on /diagnostics
+
+    @property
+    def code(self) -> int:
+        """The status as a number (kecbf/status's ``status`` field; docs/nodes.md)."""
+        return _CODES[self]
+
+    @classmethod
+    def from_code(cls, code: float) -> "FilterStatus | None":
+        """The member of a recorded code, None for NaN or an unknown code."""
+        try:
+            return _MEMBERS[int(code)]
+        except (ValueError, KeyError, OverflowError):
+            return None
 
     @property
     def acts(self) -> bool:
@@ -25,8 +43,34 @@ class FilterStatus(StrEnum):
 
     @property
     def braking_fallback(self) -> bool:
-        """No torque met every condition: the returned one brakes as hard as the box lets."""
-        return self in (FilterStatus.INFEASIBLE, FilterStatus.SOLVER_FAILED)
+        """No candidate met every condition: the returned torque is the gate's most braking
+        one (or, for a stale state or a fault, zero torque with gravity held)."""
+        return self in (FilterStatus.INFEASIBLE, FilterStatus.SOLVER_FAILED,
+                        FilterStatus.STALE_STATE, FilterStatus.FAULT)
+
+
+_MEMBERS = dict(enumerate(FilterStatus))
+# What each status means, for the docs' table of codes (docs/nodes.md)
+STATUS_MEANINGS = {
+    FilterStatus.INACTIVE: "the condition holds at the nominal, inside the box: the nominal, "
+                           "bit for bit",
+    FilterStatus.ACTIVE: "the condition bound: the least change of the nominal that meets it "
+                         "inside the box",
+    FilterStatus.INFEASIBLE: "no torque of the box meets the condition: the most braking one",
+    FilterStatus.ZERO_VELOCITY: "at rest (|dq| < 1e-9 rad/s) with the paper's condition: no "
+                                "torque adds energy, the nominal passes",
+    FilterStatus.DISABLED: "the filter is off (`enabled` false): the nominal, clipped into "
+                           "the box",
+    FilterStatus.SOLVER_FAILED: "the candidate failed the gate's check (or the model's terms "
+                                "failed): the most braking torque, which meets the condition",
+    FilterStatus.SATURATED: "the nominal lies outside the box and its clip into the box meets "
+                            "the condition: that clip",
+    FilterStatus.STALE_STATE: "no joint state within state_timeout: zero torque (gravity held "
+                              "without the robot's compensation), not filtered",
+    FilterStatus.FAULT: "the step raised: zero torque (the last gravity torque without the "
+                        "robot's compensation), counted, ERROR on /diagnostics",
+}
+_CODES = {member: code for code, member in _MEMBERS.items()}
 
 
 @dataclass(frozen=True)
@@ -64,6 +108,9 @@ class FilterResult:
     contact_energy_limit: float = math.nan
     # [Nm/s] the robot's torque-rate limit the condition held for (0 = not modelled)
     torque_rate_limit: float = 0.0
+    # [W] the active condition's value at the torque the robot applies of the command
+    # (<= GATE_TOLERANCE: it holds), NaN where no condition applies (disabled, stale, fault)
+    condition_value: float = math.nan
 
     @property
     def infeasible(self) -> bool:

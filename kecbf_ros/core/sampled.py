@@ -195,6 +195,11 @@ class CommandHistory:
     def clear(self) -> None:
         self._items.clear()
 
+    def resize(self, length: int) -> None:
+        """Hold ``length`` commands (the newest kept): sized from command_delay."""
+        if length != self._items.maxlen:
+            self._items = deque(self._items, maxlen=length)
+
     def add(self, stamp: float, torque: np.ndarray) -> None:
         if self._items and stamp < self._items[-1][0]:
             self._items.clear()  # time went backwards (a restart, a replay): start again
@@ -215,9 +220,11 @@ class CommandHistory:
 def predict(model, q: np.ndarray, dq: np.ndarray, stamp: float, horizon: float,
             history: CommandHistory, delay: float, step: float,
             torque_limits: np.ndarray, tau_ext: np.ndarray | None = None,
-            applied: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            applied: np.ndarray | None = None,
+            gravity_compensated: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The state ``horizon`` [s] after ``stamp`` [s], integrating the model (semi-implicit
-    Euler with substeps of at most ``step`` [s], gravity compensated by the robot) under
+    Euler with substeps of at most ``step`` [s], gravity compensated by the robot, or, with
+    ``gravity_compensated`` False as the filter has it, in the commands themselves) under
     the commands already sent, each acting ``delay`` [s] after its state, saturated at
     ``torque_limits``; before the first known command, ``applied`` (the robot's reported
     torque) or zero. tau_ext [Nm] is held."""
@@ -230,7 +237,7 @@ def predict(model, q: np.ndarray, dq: np.ndarray, stamp: float, horizon: float,
         u = fallback if u is None else np.clip(u, -torque_limits, torque_limits)
         if tau_ext is not None:
             u = u + tau_ext
-        ddq = model.forward_dynamics(q, dq, u, gravity=False)
+        ddq = model.forward_dynamics(q, dq, u, gravity=not gravity_compensated)
         dq = dq + h * ddq
         q = q + h * dq
         t += h

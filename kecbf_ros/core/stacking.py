@@ -2,9 +2,9 @@
 total-energy condition, and a convex condition within a torque box, both solved on the
 condition's tangent plane.
 
-A condition here is any object with ``value(u)`` [W] (<= 0 holds) and ``gradient(u)``
-[W/Nm] of the torque u [Nm]: ``LinearCondition`` (the paper's), ``ShiftedCondition``
-(the hold condition, sampled.py), ``RateCondition`` (rate_limit.py).
+A condition here is one of conditions.py (``value(u)`` [W], <= 0 holds, and
+``gradient(u)``): the paper's, the hold or the rate-limit condition, the strongest in
+force; the box is the torque box, or the rate box where the rate limit is modelled.
 
 The stack stays damping-only: the correction may not add energy either, so the total
 condition becomes ``G(u) <= min(0, G(u_nom))`` (``Bounded``). The answer is the filter's
@@ -14,7 +14,7 @@ else the QP of the rows, the box and the total condition's tangent plane
 OSQP). The hold's curvature can leave G slightly positive at that answer: a step along the
 damping direction ``-D dq``, which lowers the total energy and every contact row's energy
 rate at once, brings G to 0 (a quadratic along it: the root in closed form). If no torque
-meets them all, the most braking torque of the box, flagged.
+meets them all, the output gate's most braking torque (gate.py), flagged.
 """
 
 import math
@@ -23,14 +23,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.conditions import Box
+from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.contact_energy import ContactRow, binding, contact_row, project_onto_row
-from kecbf_ros.core.qp import (
-    CONSTRAINT_TOLERANCE,
-    Projection,
-    QpSolver,
-    clip,
-    max_braking_torque,
-)
+from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, Projection, QpSolver, clip
 from kecbf_ros.core.result import FilterResult, FilterStatus
 
 
@@ -129,20 +125,24 @@ def rows_at(model, frame_ids, q: np.ndarray, dq: np.ndarray, params,
             for point, (p, J, dJ) in zip(params.contact_points, kinematics, strict=True)]
 
 
-def with_contact_rows(result: FilterResult, total, at, rows: list[ContactRow],
-                      u_nom: np.ndarray, params, qp: QpSolver) -> FilterResult:
-    """``result`` with the contact ``rows`` stacked on the total condition ``total``
-    imposed at ``at`` (with its ``dq`` [rad/s] and ``mass`` D [kg m^2]), damping only
-    (module docstring)."""
+def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactRow],
+                      u_nom: np.ndarray, boxed_nominal: np.ndarray, box: Box, applied,
+                      qp: QpSolver):
+    """``result`` with the contact ``rows`` stacked on the energy condition ``main`` (the
+    strongest one in force: the rate-limit condition where the rate limit is modelled),
+    imposed at ``at`` (with its ``dq`` [rad/s] and ``mass`` D [kg m^2]), inside ``box``
+    (the rate box where modelled), damping only (module docstring); ``plain``: the energy
+    condition without the rate reserve (the safety power's); ``applied(u)``: the torque
+    the robot applies of a command; ``boxed_nominal``: u_nom clipped to the torque box
+    (what the robot would apply of it, the safety power's reference). Returns (the
+    result, the live rows as conditions for the gate)."""
     # G(u) <= G(u_nom) is the safety power <= 0
-    bounded = Bounded(total, min(0.0, total.value(u_nom)))
-    limits = params.torque_limit_array
-    boxed = params.solver == "osqp"
+    bounded = Bounded(main, min(0.0, main.value(applied(boxed_nominal))))
     u, status = result.torque, result.status
 
     def meets_all(v) -> bool:
         return bounded.value(v) <= CONSTRAINT_TOLERANCE and all(r.holds(v) for r in rows) \
-            and (not boxed or bool(np.all(np.abs(v) <= limits + CONSTRAINT_TOLERANCE)))
+            and box.contains(v, CONSTRAINT_TOLERANCE)
 
     violated = [r for r in rows if not r.holds(u)]
     if violated:
@@ -150,15 +150,18 @@ def with_contact_rows(result: FilterResult, total, at, rows: list[ContactRow],
         if candidate is not None and meets_all(candidate):
             u, status = candidate, FilterStatus.ACTIVE
         else:
-            u, status, _ = solve_on_tangent_planes(rows, bounded, u_nom, u, limits,
-                                                   at.mass @ at.dq, qp)
-            if u is None:  # no torque found that meets them all: brake
-                u = max_braking_torque(at.dq, limits)
+            u, status, _ = solve_on_tangent_planes(rows, bounded, u_nom, u, box.upper,
+                                                   at.mass @ at.dq, qp, box.lower)
+            if u is None:  # none found that meets them all: the gate's most braking
+                u, status = result.torque, FilterStatus.SOLVER_FAILED
+            else:
+                u = box.clip(u)  # within CONSTRAINT_TOLERANCE of it already
     k = binding(rows)
-    hold_energy = total.hold_energy(u)
+    live = tuple(row_condition(r.r, r.b, r.frame) for r in rows if r.live)
+    safety = plain if plain is not None else main
     return replace(
         result, torque=u, status=status, active=status.acts,
-        safety_power=total.value(u) - total.value(u_nom), psi=-total.value(u),
-        hold_energy=result.hold_energy if hold_energy is None else hold_energy,
+        safety_power=safety.value(applied(u)) - safety.value(boxed_nominal),
+        psi=-main.value(applied(u)),
         contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
-        contact_energy_limit=rows[k].limit)
+        contact_energy_limit=rows[k].limit), live

@@ -256,8 +256,8 @@ class SerializedJointStateWriter:
 class SerializedLabelledArrayWriter:
     """A Float64MultiArray with a fixed labelled layout (``labelled_array``) as CDR bytes for
     ``Publisher.publish``: one row of the fields, or several (a template for each count).
-    Values are published finite: an overflowed one (an absurd input state) is clipped to
-    the largest double, a NaN is 0, so no reader gets a non-finite number."""
+    An overflowed value (an absurd input state) is clipped to the largest double; a NaN
+    stays NaN (a field with no value: a reader must not take it for a measured 0)."""
 
     def __init__(self, labels: Sequence[str]):
         self.labels, self.size = tuple(labels), len(labels)
@@ -278,7 +278,7 @@ class SerializedLabelledArrayWriter:
             raise ValueError(f"{values.size if values.ndim < 2 else values.shape} values for "
                              f"{self.size} labelled fields (a row, or rows of them)")
         if not np.isfinite(values).all():  # rare: checked first, cleaned only then
-            values = np.nan_to_num(values, nan=0.0, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
+            values = np.nan_to_num(values, nan=np.nan, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
         template, data = self._template(1 if values.ndim == 1 else len(values))
         data[:] = values.ravel()
         return template.bytes()

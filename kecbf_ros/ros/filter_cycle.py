@@ -3,9 +3,14 @@
 ``kecbf/status`` row of every command. The node converts messages to arrays and publishes
 what comes out; ``kecbf run --transport inprocess`` drives the same object directly.
 
-Every output is a command: stamped with the state it answers, or, for a stale state (no
-state within ``state_timeout`` on the node's clock), the node's clock with zero torque
-(the robot's gravity compensation holds the arm; nothing is filtered).
+Every output is a command, and every command has passed the output gate (core/gate.py):
+stamped with the state it answers, or, for a stale state (no state within
+``state_timeout`` on the node's clock), the node's clock with the braking command (zero
+torque where the robot compensates gravity, else the gravity torque of the last state;
+nothing is filtered). A step that raises, whatever the input, becomes that braking
+command too, flagged ``fault``, counted and on /diagnostics: no input ends the node.
+Inputs beyond physical plausibility (``max_*`` parameters) are refused at the door, with
+the reason, as non-finite ones are.
 """
 
 import time
@@ -15,8 +20,9 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core.delay_estimate import CommandDelayEstimator
-from kecbf_ros.core.energy_filter import EnergyFilter
-from kecbf_ros.core.params import TIMEOUT_PARAMETERS, FilterParams
+from kecbf_ros.core.energy_filter import EnergyFilter, hold_result
+from kecbf_ros.core.params import PLAUSIBILITY_PARAMETERS, TIMEOUT_PARAMETERS, FilterParams
+from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.errors import InvalidInput
 from kecbf_ros.ros.input_matching import Compute, InputMatcher
 from kecbf_ros.ros.status import status_values, zero_torque_status
@@ -24,7 +30,7 @@ from kecbf_ros.ros.status import status_values, zero_torque_status
 COUNTS = ("commands", "active", "infeasible", "rejected_state", "rejected_nominal",
           "rejected_wrench", "rejected_k_max", "rejected_human_point", "stale_state",
           "stale_nominal", "stale_wrench", "stale_human_point", "parameter_changes",
-          "refused_changes")
+          "refused_changes", "faults")
 
 
 class Command(NamedTuple):
@@ -61,7 +67,10 @@ class FilterCycle:
             rate_limit=values["robot_torque_rate_limit"]) \
             if values["estimate_command_delay"] else None
         self.stats = dict.fromkeys(COUNTS, 0)
+        self.status_counts = dict.fromkeys((s.value for s in FilterStatus), 0)
+        self.bounds = self.bounds_from(values)
         self.fault = ("OK", "waiting for joint states")
+        self._gravity = None  # g(q) [Nm] of the last state whose model terms were computed
         self.binding = ""  # the contact point closest to its limit at the last command
 
     def params_from(self, values: dict) -> FilterParams:
@@ -70,9 +79,15 @@ class FilterCycle:
         return FilterParams.from_node_parameters(
             {**values, "gravity_compensated": self.gravity_compensated}).validate(self.dof)
 
+    @staticmethod
+    def bounds_from(values: dict) -> dict:
+        """The door's plausibility bounds (PLAUSIBILITY_PARAMETERS) by name."""
+        return {name: float(values[name]) for name in PLAUSIBILITY_PARAMETERS}
+
     def configure(self, values: dict) -> None:
         """A live change, all or nothing: InvalidParameter leaves everything as it was."""
         self.filter.set_params(self.params_from(values))
+        self.bounds = self.bounds_from(values)
         state_ns, nominal_ns, human_ns = timeouts_ns(values)
         self.inputs.configure(state_ns, nominal_ns, self.filter.params.interaction_aware,
                               values["external_input"], human_ns)
@@ -99,19 +114,42 @@ class FilterCycle:
         if self.from_the_future(stamp_ns):
             self.reject("state", "rejected joint state stamped in the future")
             return []
+        implausible = self.implausible_state(q, dq)
+        if implausible:
+            self.reject("state", f"rejected joint state: {implausible}", fault=True)
+            return []
         if not self.inputs.accepts_state(stamp_ns):  # a duplicate or out of order: counted
             return []
         out = self.run(self.inputs.flush())  # the old state's nominal, before the new state
         if self.delay_estimator is not None and effort is not None:
             self.delay_estimator.on_reported(stamp_ns * 1e-9, effort)
-        self.filter.prepare(q, dq, stamp_ns * 1e-9)  # now, while the nominal is on its way
+        try:  # now, while the nominal is on its way (a failure: the step says so)
+            self.filter.prepare(q, dq, stamp_ns * 1e-9)
+            self._gravity = self.filter._prepared.gravity
+        except Exception:  # noqa: BLE001 - the step that follows becomes a fault command
+            self.filter._prepared = None
         return out + self.run(self.inputs.on_state(stamp_ns, q, dq))
+
+    def implausible_state(self, q: np.ndarray, dq: np.ndarray) -> str:
+        """Why a finite joint state cannot be a real arm's ('' if it can)."""
+        b = self.bounds
+        if np.abs(q).max(initial=0.0) > b["max_joint_position"]:
+            return (f"a position of {np.abs(q).max():.6g} rad is beyond max_joint_position "
+                    f"({b['max_joint_position']:g} rad)")
+        if np.abs(dq).max(initial=0.0) > b["max_joint_velocity"]:
+            return (f"a speed of {np.abs(dq).max():.6g} rad/s is beyond max_joint_velocity "
+                    f"({b['max_joint_velocity']:g} rad/s)")
+        return ""
 
     def on_nominal(self, stamp_ns: int, u: np.ndarray, ordered: bool = True) -> list[Command]:
         """A nominal torque [Nm]; ``ordered``: stamped by its own header (a JointState)."""
         if self.from_the_future(stamp_ns):
             self.reject("nominal", "rejected nominal torque stamped in the future")
             return []
+        limit = self.bounds["max_nominal_torque"]
+        if np.abs(u).max(initial=0.0) > limit:
+            return self.on_rejected_nominal(f"a torque of {np.abs(u).max():.6g} Nm is beyond "
+                                            f"max_nominal_torque ({limit:g} Nm)")
         return self.run(self.inputs.on_nominal(stamp_ns, u, ordered=ordered))
 
     def on_rejected_nominal(self, text: str, with_state: bool = False) -> list[Command]:
@@ -122,8 +160,30 @@ class FilterCycle:
         return [] if with_state else self.run(braking)
 
     def on_external(self, source: str, stamp_ns: int, value: np.ndarray) -> list[Command]:
-        """An external-load sample: a wrench (6,) [N, Nm] or joint torques (n,) [Nm]."""
+        """An external-load sample: a wrench (6,) [N, Nm] or joint torques (n,) [Nm];
+        refused (counted, told) when not finite or beyond the max_external_* bounds."""
+        why = self.implausible_external(source, value)
+        if why:
+            self.reject("wrench", f"rejected external {source}: {why}")
+            return []
         return self.run(self.inputs.on_external(source, stamp_ns, value))
+
+    def implausible_external(self, source: str, value: np.ndarray) -> str:
+        """Why an external-load sample cannot be used ('' if it can)."""
+        if not np.isfinite(value).all():
+            return f"non-finite values {np.asarray(value).tolist()}"
+        force, torque = self.bounds["max_external_force"], self.bounds["max_external_torque"]
+        if source == "wrench":
+            if np.abs(value[:3]).max() > force:
+                return (f"a force of {np.abs(value[:3]).max():.6g} N is beyond "
+                        f"max_external_force ({force:g} N)")
+            if np.abs(value[3:]).max() > torque:
+                return (f"a torque of {np.abs(value[3:]).max():.6g} Nm is beyond "
+                        f"max_external_torque ({torque:g} Nm)")
+        elif np.abs(value).max(initial=0.0) > torque:
+            return (f"a joint torque of {np.abs(value).max():.6g} Nm is beyond "
+                    f"max_external_torque ({torque:g} Nm)")
+        return ""
 
     def check_stale(self) -> list[Command]:
         """Joint states stopped while the clock runs: a zero torque per call."""
@@ -151,9 +211,29 @@ class FilterCycle:
         return self.filter.external_torque_from_wrench(action.state.q, value), age
 
     def compute(self, action: Compute) -> Command:
-        """The command of one action: filtered, or zero torque for a stale state."""
+        """The command of one action: filtered, braking for a stale state, or, when the
+        step raises, the braking command flagged ``fault`` (counted; /diagnostics)."""
         if self.inputs.state_is_stale(self.clock()):
             return self.stale_state()
+        try:
+            return self._filtered(action)
+        except Exception as err:  # noqa: BLE001 - no input may end the node: brake, say why
+            return self._fault(action, err)
+
+    def _fault(self, action: Compute, err: Exception) -> Command:
+        self.stats["faults"] += 1
+        self.stats["commands"] += 1
+        text = f"fault in the filter step ({type(err).__name__}: {err}): braking"
+        self.fault = ("ERROR", text[:500])
+        self.warn("fault", text[:500])
+        params, state = self.filter.params, action.state
+        result = hold_result(state.dq, None, params, FilterStatus.FAULT, self._gravity)
+        self.filter.record_command(state.stamp_ns * 1e-9, result.torque)
+        self.status_counts[result.status.value] += 1
+        return self._sent(Command(state.stamp_ns, result.torque, status_values(
+            state.stamp_ns * 1e-9, result, action.nominal_age)))
+
+    def _filtered(self, action: Compute) -> Command:
         state, params, faults = action.state, self.filter.params, []
         u_nom = action.nominal
         if u_nom is None:
@@ -180,6 +260,7 @@ class FilterCycle:
         self.binding = result.contact_frame
         self.stats["commands"] += 1
         self.stats["active"] += int(result.active)
+        self.status_counts[result.status.value] += 1
         if result.infeasible:
             self.stats["infeasible"] += 1
             faults.append(f"{result.status}: most braking torque in the box")
@@ -189,17 +270,22 @@ class FilterCycle:
             human_point_age)))
 
     def stale_state(self) -> Command:
-        """The newest joint state is older than state_timeout: zero torque, ERROR, and a
-        status whose energy is that of the stale state; nothing is filtered."""
+        """The newest joint state is older than state_timeout: the braking command (zero
+        torque, or the last state's gravity torque without the robot's compensation),
+        ERROR, and a status whose energy is that of the stale state; nothing is filtered."""
         self.stats["stale_state"] += 1
-        self.fault = ("ERROR", "stale joint state: publishing zero torque")
+        self.status_counts[FilterStatus.STALE_STATE.value] += 1
+        self.fault = ("ERROR", "stale joint state: publishing the braking command")
         stamp_ns = self.clock()
-        zero = np.zeros(self.dof)
-        self.filter.record_command(stamp_ns * 1e-9, zero)  # it acts too
+        params = self.filter.params
+        torque = hold_result(np.zeros(self.dof), None, params, FilterStatus.STALE_STATE,
+                             self._gravity).torque
+        self.filter.record_command(stamp_ns * 1e-9, torque)  # it acts too
         state = self.inputs.state
-        energy = self.model.kinetic_energy(state.q, state.dq)
-        return self._sent(Command(stamp_ns, zero, zero_torque_status(
-            stamp_ns * 1e-9, energy, self.filter.params)))
+        with np.errstate(all="ignore"):
+            energy = self.model.kinetic_energy(state.q, state.dq)
+        return self._sent(Command(stamp_ns, torque, zero_torque_status(
+            stamp_ns * 1e-9, energy, params)))
 
     def _sent(self, command: Command) -> Command:
         if self.delay_estimator is not None:
@@ -211,6 +297,7 @@ class FilterCycle:
         """The counts and the running configuration, for /diagnostics."""
         values = dict(self.stats)
         values.update(self.inputs.counts)
+        values.update({f"status_{name}": n for name, n in self.status_counts.items() if n})
         commands = self.stats["commands"]
         values["fraction_active"] = self.stats["active"] / commands if commands else 0.0
         params = self.filter.params

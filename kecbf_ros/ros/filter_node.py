@@ -58,7 +58,7 @@ PARAMETERS = FILTER_PARAMETERS
 
 
 class SafetyFilterNode(Node):
-    """ROS wrapper of :class:`FilterCycle`; parameters: ``PARAMETERS`` (INTERFACE.md)."""
+    """ROS wrapper of :class:`FilterCycle`; parameters: ``PARAMETERS`` (docs/nodes.md)."""
 
     def __init__(self, **kwargs):
         super().__init__("kecbf_filter", **kwargs)
@@ -240,11 +240,7 @@ class SafetyFilterNode(Node):
 
     def _on_wrench(self, msg: WrenchStamped) -> None:
         f, t = msg.wrench.force, msg.wrench.torque
-        w = np.array([f.x, f.y, f.z, t.x, t.y, t.z])
-        if not np.all(np.isfinite(w)):
-            self.cycle.reject("wrench", f"rejected external wrench with non-finite values "
-                                        f"{w.tolist()}")
-            return
+        w = np.array([f.x, f.y, f.z, t.x, t.y, t.z])  # checked at the cycle's door
         self._publish(self.cycle.on_external("wrench", stamp_to_ns(msg.header.stamp), w))
 
     def _on_human_point(self, msg: PointStamped) -> None:

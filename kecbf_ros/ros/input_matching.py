@@ -21,6 +21,12 @@ The rules (docs/nodes.md, "The safety filter"):
   dropped and counted.
 - While no nominal has come for ``nominal_timeout``, one command per joint state with zero
   nominal (braking only). A nominal that cannot be used is treated the same way at once.
+- A nominal is applied only to a state within ``nominal_timeout`` of it: one older than
+  that when it arrives (a controller that stalled) is dropped and counted
+  (``late_nominal``). A nominal of an earlier state makes a command for the newest state
+  only if none has answered that state yet, so a burst of late nominals after a stall makes
+  no burst of commands for one state (the rest are counted as ``superseded_nominal``); the
+  nominal of the state itself (same stamp) is always used.
 - A joint state older than ``state_timeout`` by the node's clock is stale: no command is
   computed from it (the node sends zero torque and says why).
 - A joint state whose stamp is not newer than the newest one (a duplicate, or one
@@ -89,7 +95,8 @@ class InputMatcher:
         self.human_point: tuple[int, np.ndarray] | None = None  # newest (stamp, p [m])
         self._first_state_ns: int | None = None
         self.counts = dict(duplicate_state=0, out_of_order_state=0, state_gap=0,
-                           out_of_order_nominal=0)
+                           out_of_order_nominal=0, late_nominal=0, superseded_nominal=0)
+        self._answered_ns: int | None = None  # the state a nominal's command answered last
         self.configure(state_timeout_ns, nominal_timeout_ns, interaction_aware,
                        external_source, human_point_timeout_ns)
 
@@ -240,9 +247,19 @@ class InputMatcher:
         if self.pending is None or self.state is None:
             return []
         stamp, u = self.pending
-        if stamp > self.state.stamp_ns:
+        state_ns = self.state.stamp_ns
+        if stamp > state_ns:
             return []  # its state has not come yet
-        if not flush and not self._external_ready(self.state.stamp_ns):
+        if state_ns - stamp > self.nominal_timeout_ns:  # too old for this state
+            self.pending = None
+            self.counts["late_nominal"] += 1
+            return []
+        if stamp < state_ns and self._answered_ns == state_ns:  # this state has its command
+            self.pending = None
+            self.counts["superseded_nominal"] += 1
+            return []
+        if not flush and not self._external_ready(state_ns):
             return []
         self.pending = None
+        self._answered_ns = state_ns
         return [Compute(self.state, u, "nominal", stamp)]

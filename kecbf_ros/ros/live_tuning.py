@@ -37,6 +37,7 @@ BOUNDED = {
                                  "points may be added"),
     "contact_reduced_mass": "false only (the reduced mass lowers the energy counted)",
     "contact_torque_uncertainty": "each value no lower than at start",
+    "rate_reserve_fraction": "no higher than at start (lower is more cautious)",
 }
 
 
@@ -104,6 +105,8 @@ class LiveTuning:
             ok = self._contact_kept(after)
         elif name == "contact_torque_uncertainty":
             ok = all(float(v) >= float(s) for v, s in zip(value, start, strict=True))
+        elif name == "rate_reserve_fraction":
+            ok = float(value) <= float(start)
         else:
             ok = plain(value) == plain(start)
         if not ok:

@@ -22,8 +22,9 @@ def status_values(stamp_s: float, result, nominal_age: float = 0.0,
         predicted_kinetic_energy=result.kinetic_energy if math.isnan(predicted) else predicted,
         command_delay=result.command_delay, hold_energy=result.hold_energy,
         **contact_fields(result), torque_rate_limit=result.torque_rate_limit,
-        nominal_age=nominal_age, stale_state=0.0, external_age=external_age,
-        human_point_age=human_point_age))
+        nominal_age=nominal_age, stale_state=float(result.status == "stale_state"),
+        external_age=external_age, human_point_age=human_point_age,
+        status=result.status.code))
 
 
 def contact_fields(result) -> dict:
@@ -36,8 +37,10 @@ def contact_fields(result) -> dict:
 
 
 def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[float, ...]:
-    """The kecbf/status of a zero torque sent without filtering (stale state): the energy
-    is that of the last state [J]; no power, no solve."""
+    """The kecbf/status of the braking command sent without filtering (stale state): the
+    energy is that of the last state [J]; no power, no solve."""
+    from kecbf_ros.core.result import FilterStatus
+
     return labelled_row(STATUS_FIELDS, dict(
         stamp_s=stamp_s, kinetic_energy=kinetic_energy, k_max=params.k_max,
         h=params.k_max - kinetic_energy, psi_nominal=0.0, safety_power=0.0,
@@ -45,4 +48,4 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
         hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
         torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0, stale_state=1.0,
-        external_age=-1.0, human_point_age=-1.0))
+        external_age=-1.0, human_point_age=-1.0, status=FilterStatus.STALE_STATE.code))

@@ -1,0 +1,280 @@
+"""Exact answers inside a box for the conditions of conditions.py: the least change of a
+torque that meets one condition, and the most braking torque (the box torque that makes
+the conditions' largest value smallest).
+
+**Least change, linear condition** (the paper's, a contact row): ``min ||u - u_nom||^2 s.t.
+b . u + e <= 0, lower <= u <= upper``. Its KKT point is ``u(lam) = clip(u_nom - lam b)``
+with the multiplier ``lam >= 0`` the root of ``phi(lam) = b . u(lam) + e``, which is
+continuous, piecewise linear and non-increasing: the breakpoints (where a joint meets a
+bound) are sorted and the root found on its segment in closed form. Exact.
+
+**Least change, convex condition** (the hold and rate-limit conditions): with the
+multiplier fixed, ``u(lam) = argmin over the box of 1/2 ||u - u_nom||^2 + lam C(u)`` is a
+strictly convex problem on a box, solved exactly by a projected Newton method
+(``minimize_on_box``: Bertsekas 1982, its active set identified in a few steps, then one
+Newton step on the free joints solves the face); ``C(u(lam))`` is non-increasing in lam,
+so a safeguarded Newton search on lam finds its root (to ROOT_TOLERANCE). The tests
+check both against independent references (bisection, OSQP, Clarabel).
+
+**Most braking**: ``argmin over the box of C(u)`` (linear: each joint at the bound its
+coefficient's sign asks for; convex: ``minimize_on_box``). With several conditions (contact
+rows stacked on the energy condition) the smallest largest value, an epigraph problem
+(min t s.t. every condition <= t, the box) solved by Clarabel.
+"""
+
+import math
+
+import numpy as np
+
+from kecbf_ros.core.conditions import Box, Condition
+
+# [W] a condition is met at the gate when its value is at most this: over one 1 ms hold it
+# is 1e-9 J, nine orders below any limit the filter is given.
+GATE_TOLERANCE = 1e-6
+# Projected Newton: a face is solved by one Newton step once the active set is right; the
+# rate reserve's kink (a piecewise quadratic) may cost a few more. 50 is several times what
+# the tests' random problems need; a solve that does not converge still returns a point of
+# the box that the gate then checks.
+NEWTON_STEPS = 50
+# Armijo's sufficient-decrease fraction and the smallest step tried (the usual values).
+ARMIJO = 1e-4
+SMALLEST_STEP = 1e-12
+# The multiplier search: a safeguarded Newton iteration (a handful of steps where the
+# active set settles; 80 bounds a pathological one, whose feasible end is then returned);
+# an unbounded bracket grows 4x a step; the root is taken when the condition is within
+# ROOT_TOLERANCE of zero, relative to its value at the clipped nominal, and within a tenth
+# of GATE_TOLERANCE.
+BRACKET_GROWTH = 4.0
+ROOT_STEPS = 80
+ROOT_TOLERANCE = 1e-10
+
+
+class _Penalised:
+    """``1/2 ||u - u_nom||^2 + lam C(u)``: the multiplier problem of the least change."""
+
+    def __init__(self, condition: Condition, u_nom: np.ndarray, lam: float):
+        self.c, self.u_nom, self.lam = condition, u_nom, lam
+        self._eye = np.eye(len(u_nom))
+
+    def value(self, u):
+        d = u - self.u_nom
+        return 0.5 * float(d @ d) + self.lam * self.c.value(u)
+
+    def gradient(self, u):
+        return (u - self.u_nom) + self.lam * self.c.gradient(u)
+
+    def hessian(self, u):
+        H = self.c.hessian(u)
+        return self._eye if H is None else self._eye + self.lam * H
+
+
+def minimize_on_box(objective, box: Box, start: np.ndarray) -> np.ndarray:
+    """argmin over ``box`` of a convex, twice piecewise-differentiable ``objective`` (with
+    ``value``, ``gradient``, ``hessian``; a positive definite Hessian on the free joints),
+    from ``start``: projected Newton with an Armijo search along the projection arc."""
+    lower, upper = box
+    x = box.clip(start)
+    fx = objective.value(x)
+    for _ in range(NEWTON_STEPS):
+        g = objective.gradient(x)
+        projected = x - box.clip(x - g)
+        scale = 1.0 + float(np.abs(x).max()) + float(np.abs(g).max())
+        if float(np.abs(projected).max()) <= 1e-13 * scale:
+            return x
+        # the joints at a bound their gradient pushes against stay there (epsilon-active)
+        eps = min(1e-9 * scale, float(np.abs(projected).max()))
+        held = ((x <= lower + eps) & (g > 0.0)) | ((x >= upper - eps) & (g < 0.0))
+        free = ~held
+        if not free.any():
+            return x
+        H = objective.hessian(x)
+        step = np.zeros_like(x)
+        if H is None:  # linear: a gradient step (only reached for a degenerate objective)
+            step[free] = -g[free]
+        else:
+            index = np.flatnonzero(free)
+            step[index] = -np.linalg.solve(H[np.ix_(index, index)], g[index])
+        t = 1.0
+        while True:
+            candidate = box.clip(x + t * step)
+            fc = objective.value(candidate)
+            if fc <= fx + ARMIJO * float(g @ (candidate - x)):
+                break
+            t *= 0.5
+            if t < SMALLEST_STEP:
+                return x
+        if (candidate == x).all():
+            return x
+        x, fx = candidate, fc
+    return x
+
+
+def most_braking(condition: Condition, box: Box) -> np.ndarray:
+    """The box torque [Nm] that makes ``condition`` smallest."""
+    if condition.linear:  # each joint at the bound its coefficient asks for
+        b = condition.b
+        return np.where(b > 0.0, box.lower,
+                        np.where(b < 0.0, box.upper, box.clip(np.zeros_like(b))))
+    start = most_braking(Condition(None, condition.b, condition.e), box)
+    return minimize_on_box(condition, box, start)
+
+
+def most_braking_of(conditions, box: Box) -> np.ndarray:
+    """The box torque [Nm] whose largest condition value is smallest (one condition:
+    ``most_braking``; several: the epigraph problem in Clarabel, and, should Clarabel give
+    no answer, the energy condition's own most braking torque)."""
+    if len(conditions) == 1:
+        return most_braking(conditions[0], box)
+    u = _epigraph(conditions, box)
+    return most_braking(conditions[0], box) if u is None else u
+
+
+def least_change(condition: Condition, u_nom: np.ndarray, box: Box,
+                 braking: np.ndarray | None = None):
+    """(u [Nm], how): the least change of u_nom that meets ``condition`` inside ``box``.
+    how: 'inside' (u is u_nom itself), 'saturated' (u is u_nom clipped to the box, where
+    the condition holds), 'active' (the condition binds), 'infeasible' (no box torque
+    meets it: u is the most braking one). ``braking``: that torque, if known."""
+    x = box.clip(u_nom)
+    if condition.value(x) <= 0.0:
+        return (u_nom, "inside") if (x == u_nom).all() else (x, "saturated")
+    braking = most_braking(condition, box) if braking is None else braking
+    if condition.value(braking) > 0.0:
+        return braking, "infeasible"
+    if condition.linear:
+        return _linear_least_change(condition.b, condition.e, u_nom, box), "active"
+    return _convex_least_change(condition, u_nom, box, x, braking), "active"
+
+
+def _linear_least_change(b, e, u_nom, box: Box) -> np.ndarray:
+    """The exact KKT point on the breakpoint segment where phi crosses zero (module
+    docstring); the caller knows phi(0) > 0 and that the box holds a feasible point."""
+    lower, upper = box
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ends = np.concatenate([(u_nom - upper) / b, (u_nom - lower) / b])
+    ends = np.unique(ends[np.isfinite(ends) & (ends > 0.0)])
+    if not len(ends):
+        return box.clip(u_nom)
+    points = np.minimum(np.maximum(u_nom[None, :] - ends[:, None] * b[None, :], lower), upper)
+    phi = points @ b + e
+    k = int(np.argmax(phi <= 0.0)) if (phi <= 0.0).any() else len(ends) - 1
+    start = ends[k - 1] if k > 0 else 0.0
+    phi_start = float(phi[k - 1]) if k > 0 else float(box.clip(u_nom) @ b + e)
+    middle = u_nom - 0.5 * (start + ends[k]) * b
+    free = (middle > lower) & (middle < upper)
+    slope = float(b[free] @ b[free])
+    lam = start + phi_start / slope if slope > 0.0 else ends[k]
+    lam = min(lam, float(ends[k]))
+    return box.clip(u_nom - lam * b)
+
+
+def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
+    """The multiplier search (module docstring): a Newton step on lam from the slope of
+    C(u(lam)) on the free joints, ``-g_F^T (I + lam H_FF)^-1 g_F``, kept inside the bracket
+    (else bisection); ``braking`` meets the condition, the answer if the search fails."""
+    lower, upper = box
+    v0 = condition.value(clipped)
+    grad = condition.gradient(clipped)
+    lo, hi, x_hi = 0.0, math.inf, None
+    lam = v0 / max(float(grad @ grad), 1e-300)
+    x = clipped
+    tolerance = min(ROOT_TOLERANCE * max(1.0, abs(v0)), 0.1 * GATE_TOLERANCE)
+    for _ in range(ROOT_STEPS):
+        x = minimize_on_box(_Penalised(condition, u_nom, lam), box, x)
+        v = condition.value(x)
+        if v <= 0.0:
+            hi, x_hi = lam, x
+        else:
+            lo = lam
+        if abs(v) <= tolerance:  # on the boundary, to well within the gate's tolerance
+            return x
+        g = condition.gradient(x)
+        free = np.flatnonzero((x > lower) & (x < upper))
+        slope = 0.0
+        if len(free):
+            H = condition.hessian(x)
+            K = np.eye(len(free)) if H is None else \
+                np.eye(len(free)) + lam * H[np.ix_(free, free)]
+            slope = -float(g[free] @ np.linalg.solve(K, g[free]))
+        step = lam - v / slope if slope < 0.0 else math.nan
+        if not lo < step < hi:
+            step = 0.5 * (lo + hi) if math.isfinite(hi) else max(BRACKET_GROWTH * lam,
+                                                                  BRACKET_GROWTH * lo)
+        if step == lam:
+            break
+        lam = step
+    return braking if x_hi is None else x_hi
+
+
+def _epigraph(conditions, box: Box) -> np.ndarray | None:
+    """min t s.t. every condition <= t, u in the box, in Clarabel: variables (u, t, z), z
+    the reserve's positive power where a condition has one. A quadric with reserve,
+    1/2 u^T P u + b u + e + kappa/2 z^2 <= t, is the rotated cone ||(L^T u, sqrt(kappa) z)||^2
+    <= 2 (t - b u - e), P = L L^T."""
+    import clarabel
+    import scipy.sparse as sp
+
+    n = len(box.lower)
+    quadrics = [c for c in conditions if not c.linear]
+    size = n + 1 + len(quadrics)  # u, t, one z per quadric (unused without a reserve)
+    rows, rhs, cones = [], [], []
+
+    def line(u_part=None, t=0.0, z=None):
+        r = np.zeros(size)
+        if u_part is not None:
+            r[:n] = u_part
+        r[n] = t
+        if z is not None:
+            r[z[0]] = z[1]
+        return r
+
+    for sign, bound in ((1.0, box.upper), (-1.0, -box.lower)):  # sign u <= bound
+        for i in range(n):
+            e = np.zeros(n)
+            e[i] = sign
+            rows.append(line(e))
+            rhs.append(bound[i])
+    for c in conditions:
+        if c.linear:  # b u + e <= t
+            rows.append(line(c.b, -1.0))
+            rhs.append(-c.e)
+    k = 0
+    for c in quadrics:
+        z = n + 1 + k
+        k += 1
+        if c.kappa > 0.0:  # z >= d u, z >= 0
+            rows.append(line(c.d, 0.0, (z, -1.0)))
+            rhs.append(0.0)
+            rows.append(line(None, 0.0, (z, -1.0)))
+            rhs.append(0.0)
+    cones.append(clarabel.NonnegativeConeT(len(rows)))
+    root2 = math.sqrt(2.0)
+    k = 0
+    for c in quadrics:
+        z = n + 1 + k
+        k += 1
+        P = c.P if c.P is not None else np.zeros((n, n))
+        w, V = np.linalg.eigh(P)
+        L = V * np.sqrt(np.maximum(w, 0.0))  # P = L L^T
+        rows.append(line(c.b / root2, -1.0 / root2))
+        rhs.append((1.0 - c.e) / root2)
+        rows.append(line(c.b / root2, -1.0 / root2))
+        rhs.append((-1.0 - c.e) / root2)
+        for j in range(n):
+            rows.append(line(-L[:, j]))
+            rhs.append(0.0)
+        rows.append(line(None, 0.0, (z, -math.sqrt(c.kappa))))
+        rhs.append(0.0)
+        cones.append(clarabel.SecondOrderConeT(n + 3))
+    objective = np.zeros(size)
+    objective[n] = 1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    solver = clarabel.DefaultSolver(sp.csc_matrix((size, size)), objective,
+                                    sp.csc_matrix(np.array(rows)), np.array(rhs), cones,
+                                    settings)
+    solution = solver.solve()
+    if str(solution.status) not in ("Solved", "AlmostSolved"):
+        return None
+    u = np.array(solution.x[:n], dtype=float)
+    return box.clip(u) if np.isfinite(u).all() else None

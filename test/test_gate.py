@@ -1,0 +1,279 @@
+"""The output gate (core/gate.py) and its exact solvers (core/boxed.py): every command that
+leaves the filter is finite, inside the torque box, and meets the active condition at the
+torque the robot applies, or is the flagged most braking torque; the solvers against
+independent references (OSQP, Clarabel, bisection)."""
+
+import math
+
+import clarabel
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking, most_braking_of
+from kecbf_ros.core.conditions import Box, linear, quadric, row, with_reserve
+from kecbf_ros.core.contact_energy import contact_points
+from kecbf_ros.core.energy_filter import EnergyFilter
+from kecbf_ros.core.params import FilterParams
+from kecbf_ros.core.qp import OsqpEnergyQP
+from kecbf_ros.errors import InvalidParameter
+from test.problems import exact_box_projection, random_spd
+
+LIMITS = np.array([87.0] * 4 + [12.0] * 3)
+BOX = Box.symmetric(LIMITS)
+NO_LIMITER = (0.0,) * 7
+
+
+def _clarabel_least_change(c, u_nom, box):
+    """min 1/2 ||u - u_nom||^2 s.t. c(u) <= 0, box: c as a rotated second-order cone
+    (independent of boxed.py's multiplier search)."""
+    n, r2 = len(u_nom), math.sqrt(2.0)
+    size = n + 1  # u, z (the reserve's positive power)
+    rows, rhs = [], []
+    for i in range(n):
+        for sign, bound in ((1.0, box.upper[i]), (-1.0, -box.lower[i])):
+            r = np.zeros(size)
+            r[i] = sign
+            rows.append(r)
+            rhs.append(bound)
+    r = np.zeros(size)
+    r[n] = -1.0
+    rows.append(r)
+    rhs.append(0.0)  # z >= 0
+    if c.kappa > 0.0:
+        r = np.zeros(size)
+        r[:n], r[n] = c.d, -1.0
+        rows.append(r)
+        rhs.append(0.0)  # z >= d u
+    cone = len(rows)
+    w, V = np.linalg.eigh(c.P)
+    L = V * np.sqrt(np.maximum(w, 0.0))
+    for sign in (1.0, -1.0):
+        r = np.zeros(size)
+        r[:n] = c.b / r2
+        rows.append(r)
+        rhs.append((sign - c.e) / r2)
+    for j in range(n):
+        r = np.zeros(size)
+        r[:n] = -L[:, j]
+        rows.append(r)
+        rhs.append(0.0)
+    r = np.zeros(size)
+    r[n] = -math.sqrt(c.kappa)
+    rows.append(r)
+    rhs.append(0.0)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    P = sp.csc_matrix(np.diag([1.0] * n + [0.0]))
+    solution = clarabel.DefaultSolver(
+        P, np.concatenate([-u_nom, [0.0]]), sp.csc_matrix(np.array(rows)), np.array(rhs),
+        [clarabel.NonnegativeConeT(cone), clarabel.SecondOrderConeT(n + 3)],
+        settings).solve()
+    assert str(solution.status) in ("Solved", "AlmostSolved")
+    return np.array(solution.x[:n])
+
+
+def _random_condition(rng, k):
+    D = random_spd(rng)
+    dq = rng.normal(size=7)
+    c = quadric(np.linalg.inv(D), dq, rng.uniform(-5.0, 40.0), (1e-3, 0.05)[k % 2],
+                rng.normal(size=7))
+    if k % 3 == 0:
+        c = with_reserve(c, dq, 1.0 / (0.02 * 1000.0 * np.abs(dq).sum() * 1e-3),
+                         rng.uniform(-5.0, 5.0))
+    return c
+
+
+def test_the_linear_least_change_is_exact_against_bisection_and_osqp():
+    rng = np.random.default_rng(3)
+    qp = OsqpEnergyQP(7)
+    active = 0
+    for _ in range(300):
+        dq, u_nom, offset = rng.normal(size=7), rng.normal(size=7) * 80, rng.normal() * 30
+        u, how = least_change(linear(dq, offset), u_nom, BOX)
+        if how == "infeasible":
+            np.testing.assert_array_equal(u, -LIMITS * np.sign(dq))
+            continue
+        reference = exact_box_projection(dq, u_nom, offset, LIMITS)
+        np.testing.assert_allclose(u, reference, atol=1e-9)
+        assert BOX.contains(u) and float(dq @ u) <= offset + 1e-9
+        if how == "active":
+            active += 1
+            np.testing.assert_allclose(u, qp.solve(dq, u_nom, offset, LIMITS), atol=1e-5)
+    assert active > 100
+
+
+def test_the_convex_least_change_is_the_optimum_clarabel_finds():
+    """The hold and rate-limit conditions in a box: feasible, and no farther from the
+    nominal than Clarabel's interior-point optimum (within its accuracy)."""
+    rng = np.random.default_rng(4)
+    active = 0
+    for k in range(120):
+        c, u_nom = _random_condition(rng, k), rng.normal(size=7) * 80
+        u, how = least_change(c, u_nom, BOX)
+        assert BOX.contains(u) and np.isfinite(u).all()
+        if how == "infeasible":
+            assert c.value(u) > 0.0
+            continue
+        assert c.value(u) <= GATE_TOLERANCE
+        if how == "active":
+            active += 1
+            reference = _clarabel_least_change(c, u_nom, BOX)
+            ours, theirs = np.sum((u - u_nom) ** 2), np.sum((reference - u_nom) ** 2)
+            assert ours <= theirs * (1 + 1e-7) + 1e-6, k
+            np.testing.assert_allclose(u, reference, atol=2e-2 * (1 + np.abs(u).max()))
+    assert active > 40
+
+
+def test_the_most_braking_torque_minimises_the_condition_on_the_box():
+    rng = np.random.default_rng(5)
+    for k in range(60):
+        c = _random_condition(rng, k)
+        u = most_braking(c, BOX)
+        assert BOX.contains(u)
+        for trial in rng.uniform(-LIMITS, LIMITS, (300, 7)):
+            assert c.value(u) <= c.value(trial) + 1e-9
+        # along each box direction from u, nothing lower (first-order optimality)
+        g = c.gradient(u)
+        assert np.all(g[u < LIMITS - 1e-9] >= -1e-6 * (1 + np.abs(g).max()))
+        assert np.all(g[u > -LIMITS + 1e-9] <= 1e-6 * (1 + np.abs(g).max()))
+
+
+def test_several_rows_brake_on_the_smallest_largest_violation():
+    rng = np.random.default_rng(6)
+    for k in range(20):
+        conditions = (_random_condition(rng, k), row(rng.normal(size=7), -400.0, "a"),
+                      row(rng.normal(size=7), -300.0, "b"))
+        u = most_braking_of(conditions, BOX)
+        worst = max(c.value(u) for c in conditions)
+        for trial in rng.uniform(-LIMITS, LIMITS, (400, 7)):
+            assert worst <= max(c.value(trial) for c in conditions) + 1e-5
+
+
+CONFIGURATIONS = {
+    "paper": FilterParams.paper(velocity_rate_limit=NO_LIMITER),
+    "paper_osqp": FilterParams.paper(velocity_rate_limit=NO_LIMITER, solver="osqp"),
+    "defaults": FilterParams(),
+    "delay": FilterParams(command_delay=0.003, velocity_rate_limit=NO_LIMITER),
+    "contact_rate": FilterParams(velocity_rate_limit=NO_LIMITER,
+                                 contact_points=contact_points(
+                                     ["panda_hand_tcp", "panda_link4"], [0.05, 0.02])),
+    "aware": FilterParams(interaction_aware=True),
+    "hold_osqp": FilterParams(solver="osqp", velocity_rate_limit=NO_LIMITER),
+}
+
+
+def _hold_value(model, q, dq, u, params, tau_ext=None):
+    """The hold condition at u [W], recomputed here in plain numpy (sampled.py's docstring)."""
+    D = model.mass_matrix(q)
+    Di = np.linalg.inv(D)
+    w = u + (0.0 if tau_ext is None else tau_ext)
+    dt = params.control_period
+    c = dq - 0.5 * dt * Di @ model.coriolis(q, dq)
+    return 0.5 * dt * w @ Di @ w + c @ w - params.gamma * (params.k_max -
+                                                           0.5 * dq @ D @ dq)
+
+
+@pytest.mark.parametrize("name", list(CONFIGURATIONS))
+def test_every_command_leaving_the_gate_is_finite_boxed_and_safe(arm_model, name):
+    """Random states, nominals up to 3 x the box, random limits and gains: finite, inside
+    the box, the nominal bit for bit where inactive, and the condition met at the torque
+    the robot applies (recomputed here for the paper's and the hold condition), or the
+    most braking torque, flagged."""
+    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    base = CONFIGURATIONS[name]
+    core = EnergyFilter(arm_model, base)
+    statuses = set()
+    for k in range(120):
+        params = base.with_changes(k_max=float(rng.uniform(0.0, 2.0)),
+                                   gamma=float(rng.uniform(1.0, 200.0)))
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.5
+        dq = rng.normal(size=7) * rng.choice([0.0, 0.01, 0.5, 2.0])
+        u_nom = rng.uniform(-3.0, 3.0, 7) * LIMITS
+        tau_ext = rng.normal(size=7) * 5.0 if params.interaction_aware else None
+        result = core.step(q, dq, u_nom, 0.001 * (k + 1), tau_ext_hat=tau_ext,
+                           params=params)
+        u, status = result.torque, result.status
+        statuses.add(status.value)
+        assert np.isfinite(u).all(), (k, status)
+        assert np.all(np.abs(u) <= LIMITS), (k, status, u)
+        if status == "inactive":
+            assert u is not u_nom and np.array_equal(u, u_nom)
+        if status == "infeasible":
+            assert result.condition_value > GATE_TOLERANCE
+            continue
+        assert result.condition_value <= GATE_TOLERANCE, (k, status)
+        if not params.sampled:  # the paper's condition, independently: -Psi at u
+            D = arm_model.mass_matrix(q)
+            ext = 0.0 if tau_ext is None else float(dq @ tau_ext)
+            value = float(dq @ u) + ext - params.gamma * (params.k_max - 0.5 * dq @ D @ dq)
+            assert value <= 1e-6 * (1 + abs(value)), (k, status)
+        elif params.torque_rate_limit == 0.0 and params.command_delay == 0.0:
+            value = _hold_value(arm_model, q, dq, u, params, tau_ext)
+            assert value <= 1e-6 * (1 + abs(value)), (k, status)
+        if params.contact_points:
+            for r in core.contact_rows(q, dq, params):
+                assert r.holds(u, 1e-5), (k, status)
+    assert "active" in statuses or "saturated" in statuses
+
+
+def test_with_the_rate_limit_the_condition_holds_at_the_applied_torque(arm_model):
+    """The robot clips each command into its rate box: the gate checks the condition
+    there, and an infeasible command is the most braking torque of the rate box."""
+    core = EnergyFilter(arm_model, FilterParams(velocity_rate_limit=NO_LIMITER, k_max=0.1,
+                                                gamma=50.0))
+    rng = np.random.default_rng(9)
+    for k in range(60):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.3
+        dq = rng.normal(size=7)
+        lower, upper = core.applied.box(1000.0, 0.001, LIMITS, 0.001 * (k + 1))
+        result = core.step(q, dq, rng.uniform(-3, 3, 7) * LIMITS, 0.001 * (k + 1))
+        assert np.all(np.abs(result.torque) <= LIMITS)
+        if result.status == "infeasible":
+            assert np.all(result.torque >= lower - 1e-12)
+            assert np.all(result.torque <= upper + 1e-12)
+        else:
+            assert result.condition_value <= GATE_TOLERANCE
+
+
+def test_gamma_times_the_period_must_stay_below_one(arm_model):
+    with pytest.raises(InvalidParameter, match="gamma \\* control_period < 1"):
+        EnergyFilter(arm_model, FilterParams(gamma=1000.0))
+    with pytest.raises(InvalidParameter, match="gamma \\* control_period < 1"):
+        FilterParams(gamma=60.0, control_period=0.02).validate()
+    EnergyFilter(arm_model, FilterParams(gamma=999.0))
+
+
+def test_the_command_history_covers_the_command_delay(arm_model):
+    core = EnergyFilter(arm_model, FilterParams(command_delay=0.0))
+    assert core.history._items.maxlen == 256
+    core.set_params(FilterParams(command_delay=0.9))
+    assert core.history._items.maxlen >= 900 + 16
+
+
+def test_without_gravity_compensation_braking_holds_gravity(arm_model):
+    """gravity_compensated false: the command includes gravity, so the fallback of a
+    failed step and of a stale state is the gravity torque, not zero."""
+    from kecbf_ros.core.params import FILTER_PARAMETERS
+    from kecbf_ros.param_table import defaults
+    from kecbf_ros.ros.filter_cycle import FilterCycle
+
+    values = {**defaults(FILTER_PARAMETERS), "gravity_compensated": False}
+    now = [0]
+    cycle = FilterCycle(arm_model, values, lambda: now[0])
+    q, dq = np.array(PANDA_HOME), np.full(7, 0.1)
+    gravity = arm_model.gravity(q)
+    cycle.on_state(1_000_000, q, dq)
+    (command,) = cycle.on_nominal(1_000_000, gravity + 1.0)
+    assert np.all(np.abs(command.torque) <= LIMITS)
+    cycle.filter.step = None  # the next step raises: a fault
+    cycle.on_state(2_000_000, q, dq)
+    (fault,) = cycle.on_nominal(2_000_000, gravity)
+    np.testing.assert_allclose(fault.torque, np.clip(gravity, -LIMITS, LIMITS))
+    assert fault.status[-1] == 8 and cycle.stats["faults"] == 1
+    assert cycle.fault[0] == "ERROR" and "fault in the filter step" in cycle.fault[1]
+    now[0] = 1_000_000_000  # a second later: the state is stale
+    (stale,) = cycle.check_stale()
+    np.testing.assert_allclose(stale.torque, np.clip(gravity, -LIMITS, LIMITS))
+    assert stale.status[-1] == 7
