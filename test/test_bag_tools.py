@@ -241,8 +241,8 @@ def test_refilter_with_new_parameters_changes_the_commands(tmp_path):
 
 def test_refilter_with_the_rate_limit_condition_records_it(tmp_path):
     """--torque-rate-limit replays the condition for a rate-limited robot: it is in the
-    summary and in the output's filter metadata, and the commands differ from the
-    recording's (whose filter did not model it) while staying finite."""
+    summary and in the output's filter metadata, and the commands differ from a replay
+    that does not model it (--torque-rate-limit 0) while staying finite."""
     from kecbf_ros.offline.refilter import recorded_parameters, refilter
 
     proc = subprocess.run([*KECBF, "refilter", str(SAMPLE), "--torque-rate-limit", "1000",
@@ -254,8 +254,12 @@ def test_refilter_with_the_rate_limit_condition_records_it(tmp_path):
     recorded = recorded_parameters(BagReader(tmp_path / "rate.mcap"))
     assert recorded["rate_limit_condition"] is True
     assert recorded["robot_torque_rate_limit"] == 1000.0
-    plain = refilter(SAMPLE, tmp_path / "plain.mcap", gamma=50, k_max=0.3, plot=False)
-    assert result["max_abs_diff_to_recorded_Nm"] > plain["max_abs_diff_to_recorded_Nm"]
+    plain = refilter(SAMPLE, tmp_path / "plain.mcap", gamma=50, k_max=0.3, plot=False,
+                     torque_rate_limit=0.0)
+    assert plain["torque_rate_limit"] == 0.0
+    with_limit, without = (np.array([m.effort for _, m in read_with_rosbags(
+        tmp_path / name)["franka/torque_command"]]) for name in ("rate.mcap", "plain.mcap"))
+    assert np.isfinite(with_limit).all() and np.abs(with_limit - without).max() > 1e-3
 
 
 def test_report_makes_figures_and_tables(tmp_path):
@@ -294,10 +298,12 @@ def test_play_refuses_bad_arguments(args, text):
 
 
 def test_serialize_gives_the_wire_length_for_every_sample_message():
-    """rclpy's serialize_message may pad or leave junk; ours matches what DDS sent."""
+    """rclpy's serialize_message may pad or leave junk; ours matches what DDS sent (every
+    topic with an rclpy type: /tf's tf2_msgs come from the rosbags typestore)."""
     from kecbf_ros.bags.bagfile import serialize
+    from kecbf_ros.contract import RECORDED_TOPICS
 
-    for m in BagReader(SAMPLE).messages():
+    for m in BagReader(SAMPLE).messages(list(RECORDED_TOPICS)):
         assert len(serialize(m.decode())) == len(m.data), m.topic
 
 

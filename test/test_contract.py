@@ -8,7 +8,7 @@ from kecbf_ros.contract import GROUND_TRUTH_FIELDS, STATUS_FIELDS, labelled_row
 def test_fields_are_unique_and_only_appended():
     assert len(set(STATUS_FIELDS)) == len(STATUS_FIELDS)
     assert len(set(GROUND_TRUTH_FIELDS)) == len(GROUND_TRUTH_FIELDS)
-    # INTERFACE.md's first ten status fields and six ground-truth fields, in order
+    # the contract's (docs/nodes.md) first ten status fields and six ground-truth fields, in order
     assert STATUS_FIELDS[:10] == ("stamp_s", "kinetic_energy", "k_max", "h", "psi_nominal",
                                   "safety_power", "external_power", "active",
                                   "solve_time_us", "gamma")

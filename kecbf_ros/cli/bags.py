@@ -120,6 +120,11 @@ def cmd_report(a) -> int:
     paths = report(a.bag, Path(a.out) if a.out else None, csv=a.csv)
     for p in paths:
         print(p)
+    counts = json.loads(next(p for p in paths if p.name == "status_counts.json").read_text())
+    total = sum(counts.values())
+    print(f"kecbf report: {total} commands in kecbf/status, by status:")
+    for name, n in counts.items():  # total > 0 whenever there is a name
+        print(f"  {name:<14} {n:>8}  ({n / total:.1%})")
     return 0
 
 

@@ -19,7 +19,8 @@ when the robot compensates gravity, as the FCI does). The filter is the least ch
 In closed form ``u = u_nom + dq Psi(u_nom) / ||dq||^2`` when ``Psi(u_nom) < 0``, else
 ``u = u_nom`` (minimally invasive), where that lies in the torque box; where the box binds
 the exact boxed least change (boxed.py) or OSQP (``solver: osqp``). The correction only
-removes power, ``P_safe = dq^T (u - sat(u_nom)) <= 0`` (Theorem 1: damping only), and a constant unmodelled
+removes power, ``P_safe = dq^T (u - sat(u_nom)) <= 0`` (Theorem 1: damping only; sat the
+box's clip, what the robot would apply of the nominal), and a constant unmodelled
 inflow ``P_ext`` leaves a steady error ``K - K_max = P_ext / gamma`` (Theorem 2).
 
 What a digital robot adds to this (a torque held for a period, applied late, rate-limited)

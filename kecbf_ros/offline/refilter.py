@@ -1,5 +1,7 @@
-"""``kecbf refilter``: the filter core re-run offline on a recorded bag, to tune gamma and
-K_max before touching the robot.
+"""``kecbf refilter``: the filter re-run offline on a recorded bag, to tune gamma and K_max
+before touching the robot. Each command goes through the node's own cycle
+(ros/filter_cycle.py: the same step, output gate, fallbacks and status rows as the node),
+with the inputs the node matched to it, which the recorded status says.
 
 Each recorded command answered one joint state (same stamp) or was the node's zero torque
 for a stale state (its status's ``stale_state``; stamped with the node's clock). The
@@ -37,12 +39,14 @@ from kecbf_ros.contract import (
     labelled_rows,
 )
 from kecbf_ros.core.contact_energy import energy_ratio
-from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
+from kecbf_ros.core.params import FILTER_PARAMETERS, FilterParams
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import BagError, InvalidInput
+from kecbf_ros.param_table import defaults
 from kecbf_ros.paths import panda_urdf_path
-from kecbf_ros.ros.messages import joint_state, ns_to_stamp, stamp_to_ns, status_message
-from kecbf_ros.ros.status import status_values
+from kecbf_ros.ros.filter_cycle import FilterCycle
+from kecbf_ros.ros.input_matching import Compute, JointStateSample
+from kecbf_ros.ros.messages import joint_state, labelled_array, ns_to_stamp, stamp_to_ns
 
 
 def recorded_parameters(reader: BagReader) -> dict:
@@ -253,7 +257,10 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     model = ArmModel(recorded.get("urdf_path", ""), recorded.get("joint_names", PANDA_JOINTS),
                      ee_frame=recorded.get("ee_frame", PANDA_EE_FRAME),
                      armature=recorded.get("armature", 0.0))
-    core = EnergyFilter(model, params)
+    # the node's own cycle (its gate, its fallbacks, its status rows), on the bag's clock
+    clock = [0]
+    cycle = FilterCycle(model, _cycle_values(values, params), lambda: clock[0])
+    core = cycle.filter
     out = Path(out)
     if out.suffix not in (".csv", ".mcap"):
         out = out.with_name(out.name + ".mcap")
@@ -261,11 +268,12 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
     new_commands = []
     view_error = None
     without_state = stale_zeros = 0
+    source = "wrench" if external_input == "wrench" else "joint_torques"
     for stamp, recorded_u in commands:
         recorded_age, stale, external_age, human_age = status_for(stamp)
         if stale or (stale is None and stamp not in states):
-            # the node's zero torque for a stale state: nothing to re-filter, but the robot
-            # applied it (the rate-limit condition and the predictor remember it)
+            # the node's braking command for a stale state: nothing to re-filter, but the
+            # robot applied it (the rate-limit condition and the predictor remember it)
             core.record_command(stamp * 1e-9, recorded_u)
             stale_zeros += 1
             continue
@@ -274,9 +282,7 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
             continue
         q, dq = states[stamp]
         u_nom, age = _nominal_filtered(nominals, nominal_stamps, stamp, recorded_age)
-        if u_nom is None:
-            u_nom = np.zeros(model.dof)
-        tau_ext, used_external_age, used_human_age = None, -1.0, -1.0
+        cycle.inputs.external.pop(source, None)
         if params.interaction_aware:
             if recorded_aware and external_age is not None:  # the estimate the node used
                 i = None if external_age == -1.0 else \
@@ -285,13 +291,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 i = bisect.bisect_right(wrench_stamps, stamp) - 1
                 i = i if i >= 0 and stamp - wrench_stamps[i] <= fresh_ns else None
             if i is not None:
-                kind, value = wrenches[i]
-                tau_ext = core.external_torque_from_wrench(q, value) if kind == "wrench" \
-                    else value
-                used_external_age = (stamp - wrench_stamps[i]) * 1e-9
-        step_params = params if tau_ext is not None or not params.interaction_aware \
-            else params.with_changes(interaction_aware=False)
-        human_point = None
+                cycle.inputs.external[source] = (wrench_stamps[i], wrenches[i][1])
+        cycle.inputs.human_point = None
         if params.contact_points and human_stamps:
             if recorded_contacts and human_age is not None:  # the point the node aimed at
                 i = None if human_age == -1.0 else \
@@ -300,28 +301,31 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 i = bisect.bisect_right(human_stamps, stamp) - 1
                 i = i if i >= 0 and stamp - human_stamps[i] <= human_timeout_ns else None
             if i is not None:
-                human_point = humans[i]
-                used_human_age = (stamp - human_stamps[i]) * 1e-9
-        result = core.step(q, dq, u_nom, stamp * 1e-9, tau_ext_hat=tau_ext, params=step_params,
-                           human_point=human_point)
-        ages = (age, used_external_age, used_human_age)  # what this replay used, as the node
-        new_commands.append((stamp, result, ages))
-        diffs.append(float(np.max(np.abs(result.torque - recorded_u))))
-        rows.append((stamp * 1e-9, result, ages))
+                cycle.inputs.human_point = (human_stamps[i], humans[i])
+        # what the node decided to compute for this command, through the node's own step
+        state = JointStateSample(stamp, q, dq)
+        cycle.inputs.state, clock[0] = state, stamp
+        nominal_stamp = None if u_nom is None else stamp - round(age * 1e9)
+        command = cycle.compute(Compute(state, u_nom, "nominal" if u_nom is not None
+                                        else "stale_nominal", nominal_stamp))
+        row = command.status
+        new_commands.append((stamp, command))
+        diffs.append(float(np.max(np.abs(command.torque - recorded_u))))
+        rows.append((stamp * 1e-9, row, command.torque))
 
     if out.suffix == ".csv":
         with open(out, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow([*STATUS_FIELDS, *[f"u{j + 1}" for j in range(model.dof)]])
-            for t, r, ages in rows:
-                w.writerow([*status_values(t, r, *ages), *r.torque])
+            for _, row, torque in rows:
+                w.writerow([*row, *torque])
     else:
         with BagWriter(out) as writer:
             # the arm, for viewers: the recording's description (else the Panda's) and
             # /tf from the recorded states, in time order with the commands
             view = RobotViewWriter(writer, _robot_description(reader))
             view_states = sorted(states)
-            for stamp, result, ages in [*new_commands, (None, None, None)]:
+            for stamp, command in [*new_commands, (None, None)]:
                 while view_states and (stamp is None or view_states[0] <= stamp):
                     at = view_states.pop(0)
                     try:
@@ -331,8 +335,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
                 if stamp is None:
                     break
                 writer.write_message(TORQUE_COMMAND, joint_state(
-                    model.joint_names, ns_to_stamp(stamp), effort=result.torque), stamp)
-                writer.write_message(STATUS, status_message(stamp * 1e-9, result, *ages),
+                    model.joint_names, ns_to_stamp(stamp), effort=command.torque), stamp)
+                writer.write_message(STATUS, labelled_array(STATUS_FIELDS, command.status),
                                      stamp)
             writer.add_metadata("kecbf_refilter", {
                 "source": str(bag), "gamma": params.gamma, "k_max": params.k_max,
@@ -361,18 +365,34 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         "torque_rate_limit": params.torque_rate_limit,
         "max_abs_diff_to_recorded_Nm": max(diffs) if diffs else None,
         "robot_view": view_error or "ok",
-        "max_kinetic_energy_J": max((r.kinetic_energy for _, r, _ in rows), default=None),
-        "max_safety_power_W": max((r.safety_power for _, r, _ in rows), default=None),
-        "fraction_active": float(np.mean([r.active for _, r, _ in rows])) if rows else None,
+        "max_kinetic_energy_J": max((_field(r, "kinetic_energy") for _, r, _ in rows),
+                                    default=None),
+        "max_safety_power_W": max((_field(r, "safety_power") for _, r, _ in rows),
+                                  default=None),
+        "fraction_active": float(np.mean([_field(r, "active") for _, r, _ in rows]))
+        if rows else None,
+        "faults": cycle.stats["faults"],
     }
     if params.contact_points:
         summary["contact_points"] = contact_metadata(params)
         summary["max_contact_energy_ratio"] = max(
-            (energy_ratio(r.contact_energy, r.contact_energy_limit) for _, r, _ in rows),
-            default=None)
+            (energy_ratio(_field(r, "contact_energy"), _field(r, "contact_energy_limit"))
+             for _, r, _ in rows), default=None)
     if plot and rows:
         summary["plot"] = str(_plot(bag, rows, commands, params, out))
     return summary
+
+
+def _field(row, name: str) -> float:
+    return row[STATUS_FIELDS.index(name)]
+
+
+def _cycle_values(values: dict, params: FilterParams) -> dict:
+    """The node's parameters for the replay's cycle: the node's defaults, the recording's
+    (and the replay's) values, no delay estimate (an advisory figure, not a command)."""
+    return {**defaults(FILTER_PARAMETERS), **values,
+            "gravity_compensated": params.gravity_compensated,
+            "estimate_command_delay": False}
 
 
 def _plot(bag, rows, commands, params, out: Path) -> Path:
@@ -384,7 +404,7 @@ def _plot(bag, rows, commands, params, out: Path) -> Path:
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     if len(run.command):
         axes[0].plot(run.command_t, np.linalg.norm(run.command, axis=1), label="recorded |u|")
-    axes[0].plot(t_new, [np.linalg.norm(r.torque) for _, r, _ in rows], "--",
+    axes[0].plot(t_new, [np.linalg.norm(u) for _, _, u in rows], "--",
                  label="re-filtered |u|")
     if len(run.nominal):
         axes[0].plot(run.nominal_t, np.linalg.norm(run.nominal, axis=1), ":", label="|u_nom|")
@@ -392,13 +412,14 @@ def _plot(bag, rows, commands, params, out: Path) -> Path:
     if len(run.status):
         axes[1].plot(run.status_field("stamp_s"), run.status_field("k_max"), "r:",
                      label="recorded K_max")
-    axes[1].plot(t_new, [r.kinetic_energy for _, r, _ in rows], label="K (recorded states)")
+    axes[1].plot(t_new, [_field(r, "kinetic_energy") for _, r, _ in rows],
+                 label="K (recorded states)")
     axes[1].axhline(params.k_max, color="m", ls="--", label=f"new K_max {params.k_max:g} J")
     axes[1].set_ylabel("kinetic energy [J]")
     if len(run.status):
         axes[2].plot(run.status_field("stamp_s"), run.status_field("safety_power"),
                      label="recorded safety power")
-    axes[2].plot(t_new, [r.safety_power for _, r, _ in rows], "--",
+    axes[2].plot(t_new, [_field(r, "safety_power") for _, r, _ in rows], "--",
                  label=f"re-filtered (gamma {params.gamma:g})")
     axes[2].set(ylabel="power [W]", xlabel="time [s]")
     for ax in axes:

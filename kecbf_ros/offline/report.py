@@ -2,7 +2,10 @@
 
 import csv
 import dataclasses
+import json
 from pathlib import Path
+
+import numpy as np
 
 from kecbf_ros.bags.bagfile import BagReader
 from kecbf_ros.contract import ROWS_LABEL, labelled_rows
@@ -72,6 +75,24 @@ def export_csv(bag, out_dir: Path) -> list[Path]:
     return paths
 
 
+def status_counts(run) -> dict[str, int]:
+    """How many commands of each status the bag's kecbf/status holds, by name (a code the
+    bag predates: 'unrecorded'; one this version does not know: 'unknown')."""
+    from kecbf_ros.core.result import FilterStatus
+
+    counts: dict[str, int] = {}
+    codes = run.status_field("status") if len(run.status) else []
+    for code in codes:
+        if np.isnan(code):
+            name = "unrecorded"
+        else:
+            member = FilterStatus.from_code(code)
+            name = member.value if member is not None else "unknown"
+        counts[name] = counts.get(name, 0) + 1
+    order = [s.value for s in FilterStatus] + ["unknown", "unrecorded"]
+    return {name: counts[name] for name in order if name in counts}
+
+
 def report(bag, out_dir: Path | None = None, csv: bool = False) -> list[Path]:
     bag = Path(bag)
     out_dir = Path(out_dir) if out_dir else bag.parent / f"{bag.stem}_report"
@@ -82,6 +103,9 @@ def report(bag, out_dir: Path | None = None, csv: bool = False) -> list[Path]:
     else:
         k_max = float(run.metadata_value("kecbf_run", "k_max", float("nan")))
     paths = plot_run(run, k_max, out_dir, title=bag.stem)
+    counts = out_dir / "status_counts.json"
+    counts.write_text(json.dumps(status_counts(run), indent=2) + "\n")
+    paths.append(counts)
     if csv:
         paths += export_csv(bag, out_dir)
     return paths

@@ -72,6 +72,10 @@ def layout() -> dict:
         "Plot!power": _plot("Safety power [W] (never > 0: damping only)", [
             _series(STATUS, status["safety_power"], "safety power", COLOURS["k"]),
         ], "W"),
+        "Plot!status": _plot("The gate's status code (docs/nodes.md: 0 inactive, 1 active, "
+                             "2 infeasible, 6 saturated, 7 stale state, 8 fault)", [
+            _series(STATUS, status["status"], "status", COLOURS["k"]),
+        ], "code"),
         "Plot!wrist": _plot(f"{PANDA_JOINTS[WRIST]}: command against nominal [Nm]", [
             _series(TORQUE_COMMAND, wrist, "command", COLOURS["k"]),
             _series(NOMINAL_TORQUE, wrist, "nominal", COLOURS["nominal"]),
@@ -84,7 +88,8 @@ def layout() -> dict:
         "direction": "row", "splitPercentage": 50, "first": "3D!arm",
         "second": {"direction": "column", "splitPercentage": 25, "first": "Plot!energy",
                    "second": {"direction": "column", "splitPercentage": 33,
-                              "first": "Plot!power",
+                              "first": {"direction": "row", "splitPercentage": 50,
+                                        "first": "Plot!power", "second": "Plot!status"},
                               "second": {"direction": "column", "splitPercentage": 50,
                                          "first": "Plot!wrist",
                                          "second": "DiagnosticSummary!stack"}}},

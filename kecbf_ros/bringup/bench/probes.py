@@ -214,7 +214,7 @@ def relay_floor(steps: int) -> dict:
     processes of bare rclpy relays (controller, filter, recorder: ``floor_role_main``) and
     this process as the sim, which publishes a JointState per step and (lockstep) waits
     for its command, or (realtime) keeps a 1 kHz wall-clock schedule without waiting.
-    As ``../shared/bench/relay_floor.py`` with the stack's QoS. Lockstep: x real time at
+    A floor of bare relays with the stack's QoS. Lockstep: x real time at
     1 kHz and the commands missed (0.5 s each); realtime: the schedule kept (x wall
     time), the share of states answered, state -> command latency p50 / p99 [ms] and the
     fresh share as the sim counts it (``floor_fresh_fraction``). The latency runs from
