@@ -1,4 +1,5 @@
-"""Test session setup: DDS on loopback, a ROS domain of this session's own."""
+"""Test session setup: DDS on loopback, a ROS domain of each test module's own, and
+rclpy contexts whose nodes and executors end with the test, pass or fail."""
 
 import os
 import random
@@ -8,10 +9,31 @@ import random
 from kecbf_ros.environment import set_defaults  # noqa: E402 - imports nothing else
 
 set_defaults()
-os.environ["ROS_DOMAIN_ID"] = os.environ.get("KECBF_TEST_DOMAIN_ID",
-                                             str(random.SystemRandom().randint(1, 100)))
+# The session's base domain; each module takes the next one (modulo the 100 domains used),
+# so a node that outlived a failed test cannot be heard by the next module's stacks.
+_BASE_DOMAIN = int(os.environ.get("KECBF_TEST_DOMAIN_ID",
+                                  str(random.SystemRandom().randint(1, 100))))
+os.environ["ROS_DOMAIN_ID"] = str(_BASE_DOMAIN)
+_modules_seen: list[str] = []
 
 import pytest  # noqa: E402
+
+pytest_plugins = ["pytester"]
+
+
+def module_domain(module_name: str) -> int:
+    """The ROS domain of a test module: the session's base plus the module's place in the
+    run, within 1..100."""
+    if module_name not in _modules_seen:
+        _modules_seen.append(module_name)
+    return 1 + (_BASE_DOMAIN - 1 + _modules_seen.index(module_name)) % 100
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _module_ros_domain(request):
+    """Each module on its own ROS domain (processes it starts inherit it)."""
+    os.environ["ROS_DOMAIN_ID"] = str(module_domain(request.module.__name__))
+    yield
 
 
 @pytest.fixture(scope="session")
@@ -22,11 +44,59 @@ def arm_model():
 
 
 @pytest.fixture
-def ros_context():
-    """A fresh rclpy context per test, shut down afterwards."""
+def ros_context(monkeypatch):
+    """A fresh rclpy context per test. Every executor and node made on it during the test
+    is shut down and destroyed afterwards, whatever the test did, and then the context:
+    a failed test's traceback keeps its frame, and so its nodes, alive, and a live node on
+    the session's domain would disturb the tests after it."""
     import rclpy
+    import rclpy.experimental
+    from rclpy.executors import Executor
+    from rclpy.node import Node
 
     context = rclpy.Context()
     rclpy.init(context=context)
+    nodes, executors = [], []
+    node_init, executor_init = Node.__init__, Executor.__init__
+
+    def tracked_node(self, *args, **kwargs):
+        node_init(self, *args, **kwargs)
+        if self.context is context:
+            nodes.append(self)
+
+    def tracked_executor(self, *args, **kwargs):
+        executor_init(self, *args, **kwargs)
+        executors.append(self)
+
+    events_executor = rclpy.experimental.EventsExecutor  # a factory of a C++ executor
+
+    def tracked_events_executor(*args, **kwargs):
+        executor = events_executor(*args, **kwargs)
+        executors.append(executor)
+        return executor
+
+    monkeypatch.setattr(Node, "__init__", tracked_node)
+    monkeypatch.setattr(Executor, "__init__", tracked_executor)
+    monkeypatch.setattr(rclpy.experimental, "EventsExecutor", tracked_events_executor)
     yield context
+    end_ros(context, nodes, executors)
+
+
+def end_ros(context, nodes, executors) -> list[str]:
+    """Shut the executors down, destroy the nodes, shut the context down (the safe order,
+    kecbf_ros.ros.spinning); returns what refused, for the teardown's own test."""
+    import rclpy
+
+    refused = []
+    for executor in executors:
+        try:
+            executor.shutdown(timeout_sec=2.0)
+        except Exception as err:  # noqa: BLE001 - one refusal must not spare the rest
+            refused.append(f"executor: {err!r}")
+    for node in reversed(nodes):
+        try:
+            node.destroy_node()
+        except Exception as err:  # noqa: BLE001
+            refused.append(f"node {node!r}: {err!r}")
     rclpy.try_shutdown(context=context)
+    return refused

@@ -209,7 +209,7 @@ def test_the_rate_limit_condition_is_switched_live_with_the_robots_rate(ros_cont
 
 
 @pytest.mark.parametrize("name, value, reason", [
-    ("gamma", 0.0, "parameter 'gamma' = 0.0 rejected: must be in (0, 10000] [1/s]"),
+    ("gamma", 0.0, "parameter 'gamma' = 0.0 rejected: must be in (0, 1000] [1/s]"),
     ("gamma", -3.0, "Parameter gamma out of range"),
     ("k_max", -1.0, "Parameter k_max out of range"),
     ("solver", "qp", "parameter 'solver' = 'qp' rejected: must be one of"),
@@ -477,7 +477,10 @@ def test_contact_rows_over_ros_status_diagnostics_and_the_human_point(ros_contex
     from kecbf_ros.core.contact_energy import contact_points
 
     # a long state timeout: the diagnostics read at the end must not see a stale state
-    h = Harness(ros_context, {"k_max": 1000.0, "state_timeout": 5.0})
+    # (the rate limit's condition off: its applied torque would carry over between this
+    # test's steps, which the fresh reference filter does not have)
+    h = Harness(ros_context, {"k_max": 1000.0, "state_timeout": 5.0,
+                              "rate_limit_condition": False})
     try:
         result = h.filter.set_parameters_atomically([
             Parameter("contact_frames", Parameter.Type.STRING_ARRAY,

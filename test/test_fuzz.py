@@ -135,9 +135,15 @@ def filter_node(context):
     node.destroy_node()
 
 
-def _outputs_finite(node):
+def _outputs_finite(node, limits=None):
+    """Every command finite (and inside ``limits`` [Nm] when given); every status value
+    finite or NaN (a field without a value, kept as such)."""
     assert all_finite(node.cmd_pub.messages, "effort")
-    assert all_finite(node.status_pub.messages, "data")
+    if limits is not None:
+        assert all(np.all(np.abs(np.asarray(m.effort)) <= limits)
+                   for m in node.cmd_pub.messages)
+    assert all(not np.any(np.isinf(np.asarray(m.data, dtype=float)))
+               for m in node.status_pub.messages)
     node.cmd_pub.messages.clear()
     node.status_pub.messages.clear()
 
@@ -459,3 +465,87 @@ def test_hostile_messages_over_dds_leave_the_filter_answering(context):
         executor.shutdown()
         node.destroy_node()
         peer.destroy_node()
+
+
+EXTREMES = (1.7e308, -1.7e308, 1e300, 1e6, -1e5, 5e-324)
+MODES = {  # the filter's configurations, each fed the extremes on every input topic
+    "hold": [Parameter("rate_limit_condition", value=False)],
+    "rate_limit": [],
+    "contact_rows": [Parameter("contact_frames", Parameter.Type.STRING_ARRAY,
+                               ["panda_hand_tcp", "panda_link4"]),
+                     Parameter("contact_energy_limits", Parameter.Type.DOUBLE_ARRAY,
+                               [0.02, 0.05])],
+    "aware": [Parameter("interaction_aware", value=True)],
+    "aware_joint_torques": [Parameter("interaction_aware", value=True),
+                            Parameter("external_input", value="joint_torques")],
+}
+
+
+@pytest.mark.parametrize("mode", list(MODES))
+def test_extreme_finite_inputs_on_every_topic_leave_the_filter_answering(context, mode):
+    """Absurd but finite values (up to 1.7e308) on every input of the filter, in each mode:
+    each is refused or used, nothing raises, and after each the filter still answers a
+    valid state with a finite command inside the box."""
+    from geometry_msgs.msg import PointStamped
+    from std_msgs.msg import Float64
+
+    from kecbf_ros.ros.filter_node import SafetyFilterNode
+
+    node = SafetyFilterNode(context=context, namespace=f"extreme_{mode}", parameter_overrides=[
+        Parameter("live_tuning", value="open"), Parameter("k_max", value=0.05),
+        Parameter("state_timeout", value=10.0), Parameter("nominal_timeout", value=10.0),
+        *MODES[mode]])
+    node.cmd_pub, node.status_pub = Tap(node.cmd_pub), Tap(node.status_pub)
+    limits = np.array(node.filter.params.torque_limits)
+    t0 = int(time.time())
+    step = [0]
+
+    def stamp():
+        step[0] += 1
+        return t0, step[0] * 1_000_000
+
+    def answers_a_valid_state():
+        s = stamp()
+        node._on_state(cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), [0.3] * 7,
+                                       [], s)))
+        node._on_wrench(_wrench([1.0] * 6, s))
+        node._on_ext_torque(cdr(joint_state(list(PANDA_JOINTS), [], [], [0.5] * 7, s)))
+        node.cmd_pub.messages.clear()
+        node._on_nominal(cdr(joint_state(list(PANDA_JOINTS), [], [], [40.0] * 7, s)))
+        commands = node.cmd_pub.messages
+        assert commands, "no command for a valid state and nominal"
+        u = np.array(commands[-1].effort)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= limits), u
+        node.cmd_pub.messages.clear()
+        node.status_pub.messages.clear()
+
+    try:
+        answers_a_valid_state()
+        for x in EXTREMES:
+            s = stamp()
+            node._on_state(cdr(joint_state(list(PANDA_JOINTS), [x] * 7, [0.1] * 7, [], s)))
+            node._on_state(cdr(joint_state(list(PANDA_JOINTS), list(PANDA_HOME), [x] * 7,
+                                           [], stamp())))
+            node._on_nominal(cdr(joint_state(list(PANDA_JOINTS), [], [], [x] * 7, s)))
+            node._on_wrench(_wrench([x] * 6, s))
+            node._on_ext_torque(cdr(joint_state(list(PANDA_JOINTS), [], [], [x] * 7, s)))
+            point = PointStamped()
+            point.header.stamp.sec, point.header.stamp.nanosec = s
+            point.point.x = point.point.y = point.point.z = x
+            node._on_human_point(wire(point))
+            node._on_k_max(Float64(data=x))
+            _outputs_finite(node, limits)
+            answers_a_valid_state()
+        assert node.stats["faults"] == 0  # refused at the door, not caught in the step
+    finally:
+        node.destroy_node()
+
+
+def _wrench(values, stamp):
+    from geometry_msgs.msg import WrenchStamped
+
+    msg = WrenchStamped()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = stamp
+    w = msg.wrench
+    w.force.x, w.force.y, w.force.z, w.torque.x, w.torque.y, w.torque.z = values
+    return wire(msg)

@@ -192,8 +192,12 @@ def test_every_command_leaving_the_gate_is_finite_boxed_and_safe(arm_model, name
         dq = rng.normal(size=7) * rng.choice([0.0, 0.01, 0.5, 2.0])
         u_nom = rng.uniform(-3.0, 3.0, 7) * LIMITS
         tau_ext = rng.normal(size=7) * 5.0 if params.interaction_aware else None
-        result = core.step(q, dq, u_nom, 0.001 * (k + 1), tau_ext_hat=tau_ext,
-                           params=params)
+        stamp = 0.001 * (k + 1)
+        applied = Box.symmetric(LIMITS)  # where the robot's rate limit is modelled: its box
+        if params.torque_rate_limit > 0.0:
+            applied = Box(*core.applied.box(params.torque_rate_limit, params.control_period,
+                                            params.torque_limit_array, stamp))
+        result = core.step(q, dq, u_nom, stamp, tau_ext_hat=tau_ext, params=params)
         u, status = result.torque, result.status
         statuses.add(status.value)
         assert np.isfinite(u).all(), (k, status)
@@ -212,9 +216,9 @@ def test_every_command_leaving_the_gate_is_finite_boxed_and_safe(arm_model, name
         elif params.torque_rate_limit == 0.0 and params.command_delay == 0.0:
             value = _hold_value(arm_model, q, dq, u, params, tau_ext)
             assert value <= 1e-6 * (1 + abs(value)), (k, status)
-        if params.contact_points:
+        if params.contact_points:  # at the torque the robot applies
             for r in core.contact_rows(q, dq, params):
-                assert r.holds(u, 1e-5), (k, status)
+                assert r.holds(applied.clip(u), 1e-5), (k, status)
     assert "active" in statuses or "saturated" in statuses
 
 

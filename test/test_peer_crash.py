@@ -28,6 +28,10 @@ WATCHDOG_S = 0.020  # the FCI's (sim_bridge's command_timeout)
 # The robot's watchdog plus the loop's own jitter on this 2-core machine with peers
 # starting beside it (8-12 ms measured; a stall is whole seconds).
 MAX_GAP_S = WATCHDOG_S + 0.030
+# The braking windows' answered share may fall below the usual one by these (measured
+# spread below); a filter answering only part of the states misses them.
+WINDOW_MARGIN = 0.08
+OVERALL_MARGIN = 0.03
 NOMINAL_TIMEOUT_S = 0.010  # the filter's nominal_timeout: braking only after it
 
 # A user's tool on ROS's default transports (shared memory + UDP): reliable subscriptions
@@ -57,6 +61,17 @@ def _user_environment():
 
 
 _started: list[subprocess.Popen] = []  # every process a test started: none outlives it
+
+
+def _record_figures(test: str, **figures) -> None:
+    """The figures this run measured, appended as a JSON line to $KECBF_TEST_FIGURES when
+    set: how the bounds below were chosen (tools/test_spread.py runs the tests that way)."""
+    path = os.environ.get("KECBF_TEST_FIGURES")
+    if path:
+        import json
+
+        with open(path, "a") as f:
+            f.write(json.dumps({"test": test, **figures}) + "\n")
 
 
 def _start(argv, env=None, nice=0, stdout=subprocess.DEVNULL):
@@ -305,8 +320,17 @@ def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, t
     kills += [killed for killed, _ in deaths]
     end, steal = time.time(), _steal_s() - steal
     assert len(kills) >= 29
+    gaps = {topic: probe.longest_gap(topic, start, end) for topic in (JOINT_STATES,
+                                                                        TORQUE_COMMAND)}
+    _, usual = _answered(probe, start - 3.0, start)
+    windows = [_answered(probe, killed + NOMINAL_TIMEOUT_S + 0.005, restarted)
+               for killed, restarted in deaths]
+    _record_figures("kills", gaps={t: g for t, (g, _) in gaps.items()}, usual=usual,
+                    windows=[share for _, share in windows],
+                    overall=sum(n * share for n, share in windows) /
+                    max(sum(n for n, _ in windows), 1))
     for topic in (JOINT_STATES, TORQUE_COMMAND):
-        gap, at = probe.longest_gap(topic, start, end)
+        gap, at = gaps[topic]
         kill_times = [round(k - start, 2) for k in kills]
         assert gap <= MAX_GAP_S, \
             f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s " \
@@ -318,16 +342,15 @@ def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, t
     # One window is ~400 states, so its share alone varies by about 0.012 (one sd) from
     # run to run: all windows together are held to the usual share, each one to a floor
     # that a filter answering only part of the states would miss.
-    _, usual = _answered(probe, start - 3.0, start)
     answered = total = 0
-    for killed, restarted in deaths:
+    for (killed, restarted), (states, share) in zip(deaths, windows, strict=True):
         braking = (killed + NOMINAL_TIMEOUT_S + 0.005, restarted)
-        states, share = _answered(probe, *braking)
-        assert states > 200 and share >= min(usual, 0.98) - 0.08, (states, share, usual)
+        assert states > 200 and share >= min(usual, 0.98) - WINDOW_MARGIN, \
+            (states, share, usual)
         assert _nominal_ages(probe, *braking) == {-1.0}  # braking only, every command
         answered += share * states
         total += states
-    assert answered / total >= min(usual, 0.98) - 0.03, (answered / total, usual)
+    assert answered / total >= min(usual, 0.98) - OVERALL_MARGIN, (answered / total, usual)
     assert all(p.poll() is None for p in procs.values())
 
 
@@ -347,6 +370,7 @@ def test_the_filter_killed_and_restarted_the_sim_keeps_its_loop_and_resumes(stac
     resumed = probe.times(TORQUE_COMMAND, killed + 0.1)[0]
     probe.watch(1.0)
     gap, at = probe.longest_gap(JOINT_STATES, killed - 1.0, time.time())
+    _record_figures("filter_killed", gap=gap)
     assert gap <= MAX_GAP_S, f"the sim's states stopped for {gap * 1e3:.0f} ms"
     said = [(t, s.message) for t, m in probe.messages(DIAGNOSTICS, killed) for s in m.status
             if s.name.startswith("franka_sim")]
@@ -400,8 +424,10 @@ def test_a_view_client_that_vanishes_stalls_neither_the_stack_nor_the_view(stack
         _kill(client)
         probe.watch(0.3)
     end = time.time()
-    for topic in (JOINT_STATES, TORQUE_COMMAND):
-        gap, at = probe.longest_gap(topic, start, end)
+    gaps = {topic: probe.longest_gap(topic, start, end) for topic in (JOINT_STATES,
+                                                                        TORQUE_COMMAND)}
+    _record_figures("view_clients", gaps={t: g for t, (g, _) in gaps.items()})
+    for topic, (gap, at) in gaps.items():
         assert gap <= MAX_GAP_S, f"{topic} stopped for {gap * 1e3:.0f} ms at {at - start:.2f} s"
     assert view.poll() is None  # the view lives on and serves a new client
     client = _start([PY, "-c", VIEW_CLIENT, f"ws://127.0.0.1:{port}"], stdout=subprocess.PIPE)

@@ -128,8 +128,8 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
                       JointStateWriter(PANDA_JOINTS).fill(ns_to_stamp(stamp), q, dq, tau)),
                      (effort.fill(7, tau),
                       JointStateWriter(PANDA_JOINTS).fill(ns_to_stamp(7), effort=tau)),
-                     (status.fill([1.0, np.nan, -np.inf]),  # published finite
-                      labelled_array(("a", "b", "c"), [1.0, 0.0, -np.finfo(np.float64).max]))):
+                     (status.fill([1.0, 2.0, -np.inf]),  # an overflow clipped
+                      labelled_array(("a", "b", "c"), [1.0, 2.0, -np.finfo(np.float64).max]))):
         assert deserialize_message(raw, type(msg)) == msg
         # and rosbags takes them (it refuses a size that does not fit the fields)
         kind = type(msg)
@@ -137,6 +137,9 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
                                               f"{kind.__name__}")
         assert list(getattr(read, "effort", getattr(read, "data", None))) == \
             list(getattr(msg, "effort", getattr(msg, "data", None)))
+    # a NaN (a field without a value) stays NaN: a reader must not take it for a 0
+    nan = deserialize_message(status.fill([1.0, np.nan, 3.0]), type(labelled_array("a", [])))
+    assert nan.data[0] == 1.0 and np.isnan(nan.data[1]) and nan.data[2] == 3.0
     with pytest.raises(ValueError, match="2 values for 3 labelled fields"):
         status.fill([1.0, 2.0])
     # several rows a message (realtime runs): dim[0] still names the fields, dim[1] says

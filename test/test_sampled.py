@@ -160,14 +160,14 @@ def test_the_box_asked_twice_a_step_is_computed_once_and_never_stale():
 def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
     """The sweep's one case over K_max + 3 %: the ideal plant, a true setpoint step, K_max
     0.3 J, gamma 50; the FCI's rate limit delays the braking torque (8 % over). With
-    torque_rate_limit = the robot's, the braking starts early enough (docs/method.md); the
-    reserve's fraction beta matters: 0.1 gives 4 % over, 0.05 1.2 %, the default 0.02 none."""
+    torque_rate_limit = the robot's, the braking starts early enough (docs/method.md) with a
+    cautious reserve: beta 0.02 holds it, the default 0.1 is about 4 % over."""
     base = dict(gamma=50.0, k_max=0.3, velocity_rate_limit=NO_LIMITER, hold_condition=True)
     assert step_peak("ideal", 0, FilterParams.paper(**base), alpha=1.0, steps=3500) > 0.3 * 1.05
-    modelled = FilterParams.paper(**base, torque_rate_limit=1000.0)
+    modelled = FilterParams.paper(**base, torque_rate_limit=1000.0, rate_reserve_fraction=0.02)
     assert step_peak("ideal", 0, modelled, alpha=1.0, steps=3500) <= 0.3 * 1.001
-    loose = modelled.with_changes(rate_reserve_fraction=0.1)
-    assert step_peak("ideal", 0, loose, alpha=1.0, steps=3500) > 0.3 * 1.02
+    default = modelled.with_changes(rate_reserve_fraction=0.1)
+    assert 0.3 * 1.02 < step_peak("ideal", 0, default, alpha=1.0, steps=3500) < 0.3 * 1.06
 
 
 def test_the_rate_limit_condition_costs_no_speed_where_nothing_needs_it():

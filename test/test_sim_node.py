@@ -68,10 +68,8 @@ def test_lockstep_without_commands_counts_missed_steps(ros_context):
     sim = make_sim(ros_context, mode="lockstep", duration=0.03, lockstep_timeout=0.01)
     executor = make_executor(ros_context)
     executor.add_node(sim)
-    start = time.monotonic()
-    sim.run(executor)
+    sim.run(executor)  # 30 waits of 10 ms, each ended by its timeout: counted
     assert sim.stats["missed"] == 30 and sim.stats["steps"] == 30
-    assert time.monotonic() - start < 5.0
     assert sim.watchdog.violated is False  # never had a command: waiting, not violated
     executor.shutdown()
     sim.destroy_node()
@@ -81,7 +79,7 @@ def test_the_sim_waits_for_the_named_nodes_subscriptions(ros_context):
     """`wait_for_nodes`: another node's joint-state subscription does not start the sim;
     the named node's does (the bringup's gate: its recorder subscribes last)."""
     sim = make_sim(ros_context, mode="lockstep", duration=0.01, wait_for_subscribers=1,
-                   wait_for_nodes=["gatekeeper"], start_timeout=2.0, lockstep_timeout=0.01)
+                   wait_for_nodes=["gatekeeper"], start_timeout=30.0, lockstep_timeout=0.01)
     other = Node("bystander", context=ros_context)
     other.create_subscription(JointState, "franka/joint_states", lambda _: None, CONTROL_QOS)
     executor = make_executor(ros_context)
@@ -96,7 +94,9 @@ def test_the_sim_waits_for_the_named_nodes_subscriptions(ros_context):
     executor.add_node(gate)
     start = time.monotonic()
     sim.wait_for_peers(executor)
-    assert time.monotonic() - start < 1.5  # its subscription, not start_timeout (2 s)
+    # its subscription ended the wait, not start_timeout: 30 s, ten times the slowest
+    # discovery seen here (about 0.1 s idle, under 1 s with two busy loops beside it)
+    assert time.monotonic() - start < 20.0
     assert sim._missing_peers(1, {"gatekeeper"}) == ""
     executor.shutdown()
     for node in (sim, other, gate):

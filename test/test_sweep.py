@@ -6,7 +6,6 @@ and the spec's table."""
 import csv
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -55,11 +54,10 @@ def test_a_grid_runs_on_two_workers_and_a_rerun_skips_what_is_done(tmp_path):
     table = (out / "table.md").read_text()
     assert "| k_max | 5.0 | 20.0 |" in table and table.count("\n| ") == 3
     assert not (out / "cases").exists() or not any((out / "cases").iterdir())  # no bags
-    # again: everything is there already
-    start = time.monotonic()
+    # again: everything is there already (counted: nothing runs, whatever the machine's speed)
     again = _sweep(spec, out, "--workers", "2")
     assert again.returncode == 0 and "0 run, 4 already in results.csv" in again.stdout
-    assert time.monotonic() - start < 30 and _rows(out) == rows
+    assert _rows(out) == rows
 
 
 def test_a_failing_case_is_a_row_with_its_error_and_the_others_run(tmp_path):

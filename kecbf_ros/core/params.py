@@ -86,9 +86,10 @@ FILTER_PARAMETERS = (
           "applies it, rate-limited to robot_torque_rate_limit, and counts what a pushing "
           "torque adds while the limit ramps it down (its low-pass is not modelled)",
           live=True),
-    Param("rate_reserve_fraction", 0.02, "the fraction beta of the fastest torque ramp the "
-          "rate-limit condition's reserve counts on; (0, 1], smaller is more cautious "
-          "(docs/method.md, measured: 0.02 holds K_max on a true step at gamma 50) [1]",
+    Param("rate_reserve_fraction", 0.1, "the fraction beta of the fastest torque ramp the "
+          "rate-limit condition's reserve counts on; (0, 1], smaller is more cautious and "
+          "slower (docs/method.md: 0.02 holds K_max on a true step at gamma 50, 0.1 is 4 % "
+          "over there) [1]",
           live=True, low=0.0, high=1.0, above_low=True),
     Param("max_joint_velocity", 20.0, "a joint state with a speed beyond this is refused as "
           "implausible (the Panda's limits are 2.6 rad/s) [rad/s]", live=False, low=0.0,

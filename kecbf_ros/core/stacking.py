@@ -43,6 +43,28 @@ class Bounded(NamedTuple):
         return self.condition.gradient(u)
 
 
+class Worst(NamedTuple):
+    """The largest of several conditions, ``max_i c_i(u) <= 0``: they all hold. Each
+    piece gets its own tangent plane in the QP, and the closing step brings each to 0."""
+
+    pieces: tuple
+
+    def value(self, u: np.ndarray) -> float:
+        return max(c.value(u) for c in self.pieces)
+
+    def gradient(self, u: np.ndarray) -> np.ndarray:
+        return max(self.pieces, key=lambda c: c.value(u)).gradient(u)
+
+
+def _tangent_planes(condition, point: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """(gradient, offset) of each piece's tangent plane at ``point``: g . u <= offset."""
+    planes = []
+    for piece in getattr(condition, "pieces", (condition,)):
+        grad = piece.gradient(point)
+        planes.append((grad, float(grad @ point) - piece.value(point)))
+    return planes
+
+
 class StackAnswer(NamedTuple):
     """A stacked solve: the torque [Nm] (None: none meets every condition), its status
     (ACTIVE, INFEASIBLE: the QP found none, SOLVER_FAILED: the closing step left the box),
@@ -64,10 +86,10 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
     always (the bench's comparison)."""
     lower = -upper if lower is None else lower
     point = clip(start, lower, upper)
-    grad = condition.gradient(point)
-    offset = float(grad @ point) - condition.value(point)
-    problem = Projection(u_nom, np.array([grad, *(r.r for r in rows)]),
-                         np.array([offset, *(r.b if r.live else np.inf for r in rows)]),
+    planes = _tangent_planes(condition, point)
+    problem = Projection(u_nom, np.array([*(g for g, _ in planes), *(r.r for r in rows)]),
+                         np.array([*(b for _, b in planes),
+                                   *(r.b if r.live else np.inf for r in rows)]),
                          upper, lower)
     solution = qp.project(problem, closed_form=closed_form)
     if not solution.found:
@@ -79,25 +101,27 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
 
 def _closing_step(rows, condition, u: np.ndarray, upper, lower,
                   damping) -> np.ndarray | None:
-    """u moved along -damping until the condition holds (G(u - mu d) is a quadratic in
-    mu: excess - mu slope + mu^2 curvature, slope = grad G(u) . d > 0); None where that
+    """u moved along -damping until the condition holds (each piece's G(u - mu d) is a
+    quadratic in mu: excess - mu slope + mu^2 curvature, slope = grad G(u) . d > 0; every
+    piece falls along -damping, so a step for one leaves the others lower); None where that
     leaves the box or a row."""
-    excess = condition.value(u)
-    if excess <= CONSTRAINT_TOLERANCE:
-        return u
     d = np.asarray(damping, dtype=float)
-    slope = float(condition.gradient(u) @ d)
-    curvature = condition.value(u - d) - excess + slope
-    if slope <= 0.0:
-        return None
-    if curvature > 1e-12 * slope:
-        disc = slope * slope - 4.0 * curvature * excess
-        if disc < 0.0:
+    for _ in range(len(getattr(condition, "pieces", (condition,))) + 1):
+        excess = condition.value(u)
+        if excess <= CONSTRAINT_TOLERANCE:
+            break
+        slope = float(condition.gradient(u) @ d)
+        curvature = condition.value(u - d) - excess + slope
+        if slope <= 0.0:
             return None
-        mu = (slope - math.sqrt(disc)) / (2.0 * curvature)
-    else:
-        mu = excess / slope
-    u = u - mu * d
+        if curvature > 1e-12 * slope:
+            disc = slope * slope - 4.0 * curvature * excess
+            if disc < 0.0:
+                return None
+            mu = (slope - math.sqrt(disc)) / (2.0 * curvature)
+        else:
+            mu = excess / slope
+        u = u - mu * d
     # ndarray.all, not np.any: the module functions' wrappers cost 3 us each here
     if not ((u <= upper + CONSTRAINT_TOLERANCE).all() and
             (u >= lower - CONSTRAINT_TOLERANCE).all()) or \
@@ -136,8 +160,12 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
     the robot applies of a command; ``boxed_nominal``: u_nom clipped to the torque box
     (what the robot would apply of it, the safety power's reference). Returns (the
     result, the live rows as conditions for the gate)."""
-    # G(u) <= G(u_nom) is the safety power <= 0
-    bounded = Bounded(main, min(0.0, main.value(applied(boxed_nominal))))
+    # damping only: the plain energy condition no higher than at the nominal (the safety
+    # power <= 0), and the strongest condition in force (the rate limit's) met
+    safety = plain if plain is not None else main
+    bounded = Bounded(safety, min(0.0, safety.value(applied(boxed_nominal))))
+    if safety is not main:
+        bounded = Worst((bounded, main))
     u, status = result.torque, result.status
 
     def meets_all(v) -> bool:
@@ -153,15 +181,15 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
             u, status, _ = solve_on_tangent_planes(rows, bounded, u_nom, u, box.upper,
                                                    at.mass @ at.dq, qp, box.lower)
             if u is None:  # none found that meets them all: the gate's most braking
-                u, status = result.torque, FilterStatus.SOLVER_FAILED
+                u = np.full_like(result.torque, np.nan)  # no candidate: the gate's fallback
+                status = FilterStatus.SOLVER_FAILED
             else:
                 u = box.clip(u)  # within CONSTRAINT_TOLERANCE of it already
     k = binding(rows)
     live = tuple(row_condition(r.r, r.b, r.frame) for r in rows if r.live)
-    safety = plain if plain is not None else main
     return replace(
         result, torque=u, status=status, active=status.acts,
-        safety_power=safety.value(applied(u)) - safety.value(boxed_nominal),
+        safety_power=safety.value(applied(u)) - safety.value(applied(boxed_nominal)),
         psi=-main.value(applied(u)),
         contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
         contact_energy_limit=rows[k].limit), live
