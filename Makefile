@@ -38,12 +38,13 @@ lint: setup
 	$(BIN)/ruff check kecbf_ros sim_bridge test tools setup.py
 
 test: setup lint
-	$(BIN)/python -m pytest test
+	$(BIN)/python -m pytest test --durations=20
 
 experiments: setup
 	$(BIN)/kecbf experiments --out runs/experiments
 	$(BIN)/kecbf experiments --plant ideal --out runs/experiments_ideal
 	$(BIN)/kecbf experiments --robots --out runs/experiments_robots
+	$(BIN)/python tools/stop_table.py --out runs/experiments_stop
 
 tables: setup
 	$(BIN)/kecbf sweep config/sweeps/kmax_gamma.yaml --out runs/sweeps/kmax_gamma

@@ -16,6 +16,9 @@ EXTERNAL_WRENCH = "franka/external_wrench"
 EXTERNAL_JOINT_TORQUES = "franka/external_joint_torques"
 K_MAX_TOPIC = "kecbf/k_max"
 HUMAN_POINT = "kecbf/human_point"
+PROTECTIVE_STOP = "kecbf/protective_stop"  # std_srvs/srv/SetBool: true = stop
+PROTECTIVE_STOP_STATE = "kecbf/protective_stop_state"  # std_msgs/msg/Bool, latched
+HEARTBEAT = "kecbf/heartbeat"  # std_msgs/msg/Header: the supervisor's
 STATUS = "kecbf/status"
 GROUND_TRUTH = "sim/ground_truth"
 APPLIED_WRENCH = "sim/applied_wrench"
@@ -77,6 +80,8 @@ STATUS_FIELDS = (
     # what the output gate decided for this command: the FilterStatus as its code
     # (core/result.py, docs/nodes.md: 0 inactive, 1 active, 2 infeasible, ...)
     "status",
+    # 1: the protective stop is in force (the limit 0, the hold condition), 0: it is not
+    "protective_stop",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
                        "rotor_kinetic_energy", "friction_power")
@@ -114,6 +119,8 @@ STATUS_FIELD_DOCS = {
                              "-1 none"),
     "status": ("code", "what the output gate decided for this command: the FilterStatus "
                        "code (the table of codes below)"),
+    "protective_stop": ("0/1", "1: the protective stop is in force (k_max 0 here, the hold "
+                                "condition on)"),
 }
 GROUND_TRUTH_FIELD_DOCS = {
     "stamp_s": ("s", "stamp of the state"),

@@ -36,6 +36,38 @@ def _module_ros_domain(request):
     yield
 
 
+@pytest.fixture(autouse=True)
+def _no_process_outlives_its_test():
+    """Every child process a test starts (subprocess.Popen) is ended when the test ends,
+    pass or fail: SIGTERM, then SIGKILL; its own children die with it (the bringup's
+    children ask for SIGTERM when their parent dies). A module's shared stack, started by
+    a module fixture, is that fixture's to end."""
+    import signal
+    import subprocess
+
+    started = []
+    popen_init = subprocess.Popen.__init__
+
+    def tracked(self, *args, **kwargs):
+        popen_init(self, *args, **kwargs)
+        started.append(self)
+
+    subprocess.Popen.__init__ = tracked
+    try:
+        yield
+    finally:
+        subprocess.Popen.__init__ = popen_init
+    for proc in started:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+    for proc in started:
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+
+
 @pytest.fixture(scope="session")
 def arm_model():
     from kecbf_ros.core.robot_model import ArmModel

@@ -13,7 +13,12 @@ from test.conftest import module_domain
 INNER = '''
 import builtins
 import os
+import subprocess
 from std_msgs.msg import String
+
+def test_fails_while_its_child_process_runs():
+    builtins._kecbf_inner_child = subprocess.Popen(["sleep", "60"])
+    assert False, "deliberately failing, its child still running"
 
 def test_fails_while_holding_a_publishing_node(ros_context):
     import rclpy
@@ -45,7 +50,7 @@ def _node_names(domain: int, wait_s: float, wanted: str) -> set[str]:
         rclpy.try_shutdown(context=context)
 
 
-def test_a_failed_tests_node_is_destroyed_and_gone_from_the_graph(pytester):
+def test_a_failed_tests_node_and_process_are_gone_afterwards(pytester):
     pytester.makeconftest((Path(__file__).parent / "conftest.py").read_text())
     pytester.makepyfile(test_inner=INNER)
     domain_before = os.environ["ROS_DOMAIN_ID"]
@@ -53,7 +58,10 @@ def test_a_failed_tests_node_is_destroyed_and_gone_from_the_graph(pytester):
         result = pytester.runpytest_inprocess("-p", "no:cacheprovider", "-q")
     finally:
         os.environ["ROS_DOMAIN_ID"] = domain_before
-    result.assert_outcomes(failed=1)
+    result.assert_outcomes(failed=2)
+    child = builtins._kecbf_inner_child
+    del builtins._kecbf_inner_child
+    assert child.poll() is not None  # ended by the teardown, not left running
     node, executor, domain = builtins._kecbf_inner
     del builtins._kecbf_inner
     from rclpy.exceptions import InvalidHandle

@@ -24,14 +24,21 @@ from kecbf_ros.contract import (
 )
 
 PY = sys.executable
-WATCHDOG_S = 0.020  # the FCI's (sim_bridge's command_timeout)
-# The robot's watchdog plus the loop's own jitter on this 2-core machine with peers
-# starting beside it (8-12 ms measured; a stall is whole seconds).
-MAX_GAP_S = WATCHDOG_S + 0.030
-# The braking windows' answered share may fall below the usual one by these (measured
-# spread below); a filter answering only part of the states misses them.
-WINDOW_MARGIN = 0.08
-OVERALL_MARGIN = 0.03
+# The bounds below keep 5 standard deviations of the figures' spread as this suite meets
+# them with two busy loops beside it (`tools/test_spread.py --runs 6 --busy 2`, this
+# machine, 2026-12-22): the longest gap of a stream during the kills 22.5 +- 7.2 ms, the
+# filter killed 12.2 +- 1.5 ms, the view clients killed 29.8 +- 36.1 ms (one run 104 ms);
+# the largest mean + 5 sd is 0.21 s. The stall this test exists for stopped the streams
+# for 0.74-3 s (docs/robustness.md).
+MAX_GAP_S = 0.25
+# The braking windows' answered share against the usual one (the three seconds before the
+# kills), the same runs: a window's share less the usual +0.127 +- 0.104 (42 windows), all
+# seven windows' together +0.122 +- 0.062 (6 runs); usual itself 0.46 under that load,
+# about 0.95 on a quiet machine. Mean - 5 sd gives these floors: a filter that stops
+# answering fails the first, one that answers half the states on a quiet machine the
+# second.
+WINDOW_MARGIN = 0.40
+OVERALL_MARGIN = 0.19
 NOMINAL_TIMEOUT_S = 0.010  # the filter's nominal_timeout: braking only after it
 
 # A user's tool on ROS's default transports (shared memory + UDP): reliable subscriptions
@@ -337,11 +344,8 @@ def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, t
             f"({probe.across(at, gap)}; the VM's steal time {steal * 1e3:.0f} ms; " \
             f"kills: {kill_times})"
     # the filter keeps braking for every state after the controller dies, as well as it
-    # answered them with the controller alive (the 1 kHz loop skips about one state in
-    # twenty here: a filter still busy with one when the next arrives takes the newest).
-    # One window is ~400 states, so its share alone varies by about 0.012 (one sd) from
-    # run to run: all windows together are held to the usual share, each one to a floor
-    # that a filter answering only part of the states would miss.
+    # answered them with the controller alive (a filter still busy with one state when the
+    # next arrives takes the newest): held to the usual share less the margins above.
     answered = total = 0
     for (killed, restarted), (states, share) in zip(deaths, windows, strict=True):
         braking = (killed + NOMINAL_TIMEOUT_S + 0.005, restarted)

@@ -189,7 +189,15 @@ def run_inprocess(opts: RunOptions, bag_path: Path, args: dict) -> tuple:
         for event in _parameter_events(values):
             writer.write(PARAMETER_EVENTS, event, 0)
         next_report = time.monotonic() + 2.0
+        pending, applied = sorted(opts.scheduled, key=lambda f: f.at), []
         while True:
+            while pending and stack.cycle is not None and \
+                    stack.sim.time >= pending[0].at - 0.5 * dt:  # the filter's stop service
+                fault = pending.pop(0)
+                stack.now_ns = int(round(stack.sim.time * 1e9))
+                stack.cycle.request_stop(fault.kind == "stop")
+                applied.append({**asdict(fault), "applied_at_s": stack.sim.time})
+                opts.say(f"  fault: {fault.describe()} (applied at {stack.sim.time:.3f} s sim)")
             out, start = [], time.perf_counter()
             final = not stack.sim.time < opts.length - 0.5 * dt
             command = _step(stack, out)
@@ -218,4 +226,4 @@ def run_inprocess(opts: RunOptions, bag_path: Path, args: dict) -> tuple:
         writer.add_metadata("kecbf_recorder", {"lost_messages": {}, "robot_description":
                                                "given", "tf_messages": view.count})
     stack.sim.close()
-    return time.monotonic() - wall_start, 0, []
+    return time.monotonic() - wall_start, 0, applied

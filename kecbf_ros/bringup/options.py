@@ -68,14 +68,17 @@ def _as_declared(node: str, name: str, value):
     return value
 
 
-FAULT_KINDS = ("kill", "restart", "k_max")
+FAULT_KINDS = ("kill", "restart", "k_max", "stop", "release")
+# what a run can do to the filter without DDS of its own (--transport inprocess too)
+STOP_KINDS = ("stop", "release")
 
 
 @dataclass(frozen=True)
 class Fault:
     """A fault injected at sim time ``at`` [s]: ``kill`` a node's process (SIGKILL),
-    ``restart`` it (its process again, same arguments), or publish ``k_max`` = ``value``
-    [J] on kecbf/k_max (a limit lowered live). ``node``: a short name of SET_NODES."""
+    ``restart`` it (its process again, same arguments), publish ``k_max`` = ``value``
+    [J] on kecbf/k_max (a limit lowered live), or call the filter's protective stop
+    (``stop``) or its release (``release``). ``node``: a short name of SET_NODES."""
 
     kind: str
     at: float
@@ -88,9 +91,11 @@ class Fault:
 
 
 def parse_fault(text: str) -> Fault:
-    """``--fault KIND:ARG@T``: kill:controller@1.2, restart:filter@1.5, k_max:0.3@1.0."""
-    rule = ("KIND:ARG@T with KIND kill or restart and ARG controller or filter, or KIND "
-            "k_max and ARG a limit [J]; T the sim time [s]")
+    """``--fault KIND:ARG@T``: kill:controller@1.2, restart:filter@1.5, k_max:0.3@1.0,
+    stop:filter@1.0, release:filter@6.0."""
+    rule = ("KIND:ARG@T with KIND kill or restart and ARG controller or filter, KIND "
+            "k_max and ARG a limit [J], or KIND stop or release and ARG filter; T the sim "
+            "time [s]")
     try:
         head, at = text.rsplit("@", 1)
         kind, arg = head.split(":", 1)
@@ -104,6 +109,10 @@ def parse_fault(text: str) -> Fault:
             return Fault(kind, at_s, value=float(arg))
         except ValueError:
             raise RunError(f"--fault {text!r}: {arg!r} is not a number [J]") from None
+    if kind in STOP_KINDS:
+        if arg != "filter":
+            raise RunError(f"--fault {text!r}: the protective stop is the filter's")
+        return Fault(kind, at_s, node=arg)
     if arg not in ("controller", "filter"):
         raise RunError(f"--fault {text!r}: only the controller or the filter can be killed "
                        "or restarted (the sim ends the run)")
@@ -211,6 +220,13 @@ class RunOptions:
                 f"{'-' if arm.step_size < 0 else ''}{arm.step_axis} at 0.5 s and back at 3.5 s")
 
     @property
+    def scheduled(self) -> tuple[Fault, ...]:
+        """What the run injects: --fault's, else the scenario's own (the protective stop's
+        request and release)."""
+        return self.faults or tuple(Fault(kind, at, node="filter")
+                                    for kind, at in self.spec.faults)
+
+    @property
     def limit(self) -> float:
         return self.spec.k_max if self.k_max is None else self.k_max
 
@@ -261,7 +277,7 @@ def inprocess_refusal(opts: "RunOptions") -> str | None:
                "timing: run it over DDS)"
     if opts.compose:
         return "--compose is a DDS transport of its own; --transport inprocess has none"
-    if opts.faults:
+    if any(f.kind not in STOP_KINDS for f in opts.faults):
         return "--fault kills and restarts processes or publishes on DDS; run faults over DDS"
     if opts.realtime_priority:
         return "--realtime-priority is for processes in realtime; --transport inprocess is " \

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
 
-from kecbf_ros.bringup.options import SET_NODES, Fault, RunError, RunOptions
+from kecbf_ros.bringup.options import SET_NODES, STOP_KINDS, Fault, RunError, RunOptions
 from kecbf_ros.bringup.processes import ProcessGroup
 from kecbf_ros.bringup.stack_guard import (
     expected_publishers,
@@ -31,6 +31,7 @@ from kecbf_ros.contract import (
     JOINT_STATES,
     K_MAX_TOPIC,
     NOMINAL_TORQUE,
+    PROTECTIVE_STOP,
     RECORDED_TOPICS,
     ROBOT_FAULT_EXIT,
     STATUS,
@@ -140,13 +141,17 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
     next_report = next_sample = next_graph_check = time.monotonic() + 2.0
     timestep = opts.timestep  # [s] read once: it parses the sim's config
     rows = log_rows(opts)
-    pending = sorted(opts.faults, key=lambda f: f.at)
+    pending = sorted(opts.scheduled, key=lambda f: f.at)
     applied = []
-    k_max_pub = None
+    k_max_pub = stop_client = None
     if any(f.kind == "k_max" for f in pending):
         from std_msgs.msg import Float64
 
         k_max_pub = recorder.create_publisher(Float64, K_MAX_TOPIC, 10)
+    if any(f.kind in STOP_KINDS for f in pending):
+        from std_srvs.srv import SetBool
+
+        stop_client = recorder.create_client(SetBool, PROTECTIVE_STOP)
     rejoining: list[tuple[dict, set]] = []  # restarted, not yet seen again in the graph
     while True:
         executor.spin_once(timeout_sec=0.05)
@@ -156,7 +161,7 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
             fault = pending.pop(0)
             known = _publisher_gids(recorder, opts, fault.node) \
                 if fault.kind == "restart" else None
-            applied.append(_inject(fault, group, k_max_pub, now, opts))
+            applied.append(_inject(fault, group, k_max_pub, now, opts, stop_client))
             if known is not None:
                 applied[-1]["rejoined_at_s"] = None
                 rejoining.append((applied[-1], known))
@@ -193,9 +198,14 @@ def _run_processes(args, group: ProcessGroup, executor, recorder, opts: RunOptio
 
 
 def _inject(fault: Fault, group: ProcessGroup, k_max_pub, now: float,
-            opts: RunOptions) -> dict:
-    """Apply one fault; returns it with the sim time [s] it was applied at."""
-    if fault.kind == "k_max":
+            opts: RunOptions, stop_client=None) -> dict:
+    """Apply one fault; returns it with the sim time [s] it was applied at (a protective
+    stop's call is answered asynchronously: the filter's status records when it took)."""
+    if fault.kind in STOP_KINDS:
+        from std_srvs.srv import SetBool
+
+        stop_client.call_async(SetBool.Request(data=fault.kind == "stop"))
+    elif fault.kind == "k_max":
         from std_msgs.msg import Float64
 
         k_max_pub.publish(Float64(data=float(fault.value)))

@@ -54,6 +54,10 @@ def run_scenario(opts: RunOptions, monitor=None, analyse=None) -> dict:
         title = f"{opts.scenario}, filter {opts.filter}" + (
             f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
         summary["plots"] = [str(p) for p in plot_run(run, opts.limit, out, title)]
+        if summary.get("stop_requested_s") is not None:
+            from kecbf_ros.offline.stop_analysis import plot_stop
+
+            summary["plots"].append(str(plot_stop(run, opts.gamma, out)))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     opts.say(f"kecbf run: {summary['steps']} steps in {wall:.1f} s wall; max K "
              f"{summary['max_kinetic_energy']:.3f} J (K_max {opts.limit:g} J), "

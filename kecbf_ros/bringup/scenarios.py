@@ -5,6 +5,10 @@ from dataclasses import dataclass, field
 
 from kecbf_ros.contract import PANDA_VELOCITY_RATE_LIMITS
 
+# The protective stop's scenario: the step, a stop near its peak speed, a 5 s hold with
+# the controller still pushing, the release, the motion resumed.
+STOP_AT, HOLD_S = 1.0, 5.0
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -17,6 +21,9 @@ class Scenario:
     controller: dict = field(default_factory=dict)
     filter: dict = field(default_factory=dict)
     description: str = ""
+    # what the run injects unless --fault says otherwise: (kind, sim time [s]) of the
+    # filter's protective stop and release (options.Fault)
+    faults: tuple = ()
 
 
 SCENARIOS = {
@@ -52,4 +59,13 @@ SCENARIOS = {
                     hold_condition=False, rate_limit_condition=False),
         description="controller off; an 8 N push along y for 0.15 s, then a constant "
                     "unmodelled power P_ext along the end-effector velocity"),
+    "protective_stop": Scenario(
+        "protective_stop", 1.0, STOP_AT + 1.0 + HOLD_S + 2.5,
+        controller=dict(square_axis="y", square_step=0.4, square_period=0.0, square_start=0.5),
+        description=f"setpoint moved 40 cm along y at 0.5 s; a protective stop at "
+                    f"{STOP_AT:g} s, near the peak speed; released {HOLD_S + 1.0:g} s later "
+                    "(a 5 s hold after the energy has fallen), the controller pushing all "
+                    "along",
+        faults=(("stop", STOP_AT), ("release", STOP_AT + 1.0 + HOLD_S)),
+    ),
 }

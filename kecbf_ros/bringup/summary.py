@@ -56,11 +56,15 @@ def summary_of(opts: RunOptions, run, bag_path: Path, wall: float, lost: int,
         "scheduling": opts.scheduling,
         # messages published while the recorder listened that are not in the bag
         "recorder_lost_messages": lost,
-        **({"faults": faults} if opts.faults else {}),
+        **({"faults": faults} if opts.scheduled else {}),
         "bag": str(bag_path),
     }
     if opts.scenario == "power_injection":
         summary["power"] = opts.power
+    if any(f.kind in ("stop", "release") for f in opts.scheduled):
+        from kecbf_ros.offline.stop_analysis import stop_figures
+
+        summary.update(stop_figures(run))
     if opts.filter != "none":
         summary.update(contact_summary(run, filter_parameters(opts)))
     return summary

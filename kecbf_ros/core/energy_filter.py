@@ -107,9 +107,6 @@ def hold_result(dq: np.ndarray, mass: np.ndarray | None, params: FilterParams,
         torque_rate_limit=params.torque_rate_limit)
 
 
-# the old name: zero torque where the robot compensates gravity
-zero_torque_result = hold_result
-
 
 class EnergyFilter:
     """The filter on an arm model (``kecbf_ros.core.robot_model.ArmModel``).

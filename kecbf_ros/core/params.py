@@ -47,10 +47,11 @@ FILTER_PARAMETERS = (
     Param("external_input", "wrench", "aware mode source: `wrench` (J^T F of "
           "franka/external_wrench) or `joint_torques` (franka/external_joint_torques)",
           live=True, choices=EXTERNAL_SOURCES),
-    Param("solver", "closed_form", "`osqp` adds the torque box to the QP", live=True,
-          choices=SOLVERS),
-    Param("torque_limits", list(PANDA_TORQUE_LIMITS), "one per joint: the OSQP box and the "
-          "braking fallback [Nm]", live=True, low=0.0, above_low=True),
+    Param("solver", "closed_form", "how the paper's condition is solved in the torque box: "
+          "`closed_form` (its closed form, exact boxed search where the box binds) or `osqp`; "
+          "the output gate checks either", live=True, choices=SOLVERS),
+    Param("torque_limits", list(PANDA_TORQUE_LIMITS), "one per joint: the box every command "
+          "lies in (the output gate's) [Nm]", live=True, low=0.0, above_low=True),
     Param("velocity_rate_limit", list(PANDA_VELOCITY_RATE_LIMITS), "one per joint: "
           "acceleration bound of the velocity rate limiter, 0 = off [rad/s^2]", live=True,
           low=0.0),
@@ -104,6 +105,16 @@ FILTER_PARAMETERS = (
     Param("max_external_torque", 1e4, "an external wrench torque component or external "
           "joint torque beyond this is refused as implausible [Nm]", live=False, low=0.0,
           above_low=True),
+    Param("supervisor_timeout", 0.0, "the supervisor's heartbeat (kecbf/heartbeat) must come "
+          "at least this often on the node's clock, else the filter makes a protective "
+          "stop; with a supervisor the node starts stopped; 0 = no supervisor [s]", low=0.0,
+          high=60.0),
+    Param("stop_margin", 0.5, "the protective stop's standstill watch: how long beyond "
+          "ln(K0 / 1e-4 J) / gamma the arm may take to come to rest [s]", low=0.0,
+          high=60.0),
+    Param("stop_handover", True, "a failed standstill (not at rest in time, or moving "
+          "during the stop) hands over to the robot's own stop: the filter stops "
+          "commanding, and the robot's watchdog stops the arm; false: ERROR only"),
     Param("command_trigger", "nominal", "`nominal`: one command per nominal torque, from "
           "the state it answers (deterministic in lockstep); `state`: one per joint state at "
           "once, with the newest nominal of that state or an earlier one, within "

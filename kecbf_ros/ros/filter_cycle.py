@@ -10,7 +10,8 @@ torque where the robot compensates gravity, else the gravity torque of the last 
 nothing is filtered). A step that raises, whatever the input, becomes that braking
 command too, flagged ``fault``, counted and on /diagnostics: no input ends the node.
 Inputs beyond physical plausibility (``max_*`` parameters) are refused at the door, with
-the reason, as non-finite ones are.
+the reason, as non-finite ones are. The protective stop (protective_stop.py) runs the same
+step with a limit of zero and the hold condition, and watches the arm come to rest.
 """
 
 import time
@@ -25,10 +26,12 @@ from kecbf_ros.core.params import PLAUSIBILITY_PARAMETERS, TIMEOUT_PARAMETERS, F
 from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.errors import InvalidInput
 from kecbf_ros.ros.input_matching import Compute, InputMatcher
+from kecbf_ros.ros.protective_stop import ProtectiveStop
 from kecbf_ros.ros.status import status_values, zero_torque_status
 
 COUNTS = ("commands", "active", "infeasible", "rejected_state", "rejected_nominal",
-          "rejected_wrench", "rejected_k_max", "rejected_human_point", "stale_state",
+          "rejected_wrench", "rejected_k_max", "rejected_human_point", "rejected_heartbeat",
+          "stale_state",
           "stale_nominal", "stale_wrench", "stale_human_point", "parameter_changes",
           "refused_changes", "faults")
 
@@ -71,6 +74,9 @@ class FilterCycle:
         self.bounds = self.bounds_from(values)
         self.fault = ("OK", "waiting for joint states")
         self._gravity = None  # g(q) [Nm] of the last state whose model terms were computed
+        self.stop = ProtectiveStop(int(float(values["supervisor_timeout"]) * 1e9),
+                                   margin_s=float(values["stop_margin"]))
+        self.stop_handover = bool(values["stop_handover"])
         self.binding = ""  # the contact point closest to its limit at the last command
 
     def params_from(self, values: dict) -> FilterParams:
@@ -114,6 +120,7 @@ class FilterCycle:
         if self.from_the_future(stamp_ns):
             self.reject("state", "rejected joint state stamped in the future")
             return []
+        self.check_supervisor()
         implausible = self.implausible_state(q, dq)
         if implausible:
             self.reject("state", f"rejected joint state: {implausible}", fault=True)
@@ -186,8 +193,43 @@ class FilterCycle:
         return ""
 
     def check_stale(self) -> list[Command]:
-        """Joint states stopped while the clock runs: a zero torque per call."""
+        """Joint states stopped while the clock runs: a braking command per call (none once
+        the standstill watch handed over to the robot's own stop); the supervisor too."""
+        self.check_supervisor()
+        if self.stop.handed_over:
+            return []
         return [self.stale_state()] if self.inputs.state_is_stale(self.clock()) else []
+
+    # --- the protective stop ----------------------------------------------------------
+    def check_supervisor(self) -> None:
+        """A silent supervisor stops the filter (once), and says so."""
+        if self.stop.check_heartbeat(self.clock()):
+            self.fault = ("ERROR", "protective stop: the supervisor went silent (no "
+                          "kecbf/heartbeat within supervisor_timeout)")
+            self.warn("stop", self.fault[1])
+
+    def request_stop(self, stop: bool) -> tuple[bool, str]:
+        """The protective stop service: True stops (always accepted), False releases."""
+        accepted, text = self.stop.request(stop, self.clock())
+        self.warn("stop", f"protective stop: {text}")
+        return accepted, text
+
+    def on_heartbeat(self, stamp_ns: int) -> tuple[bool, str]:
+        """The supervisor's heartbeat, stamped ``stamp_ns``; a future one is refused."""
+        accepted, text = self.stop.on_heartbeat(stamp_ns, self.clock(),
+                                                self.inputs.state_timeout_ns)
+        if not accepted:
+            self.reject("heartbeat", text)
+        return accepted, text
+
+    def step_params(self) -> FilterParams:
+        """The parameters a command is computed with: the node's, or, during a protective
+        stop, with a limit of zero, the filter on and the hold condition (at rest it
+        allows no torque)."""
+        params = self.filter.params
+        if self.stop.stopped:
+            return params.with_changes(k_max=0.0, enabled=True, hold_condition=True)
+        return params
 
     # --- the step -------------------------------------------------------------------
     def run(self, actions: list[Compute]) -> list[Command]:
@@ -195,7 +237,9 @@ class FilterCycle:
         for action in actions:
             if action.reason == "stale_nominal":
                 self.stats["stale_nominal"] += 1
-            out.append(self.compute(action))
+            command = self.compute(action)
+            if command is not None:  # None: handed over to the robot's own stop
+                out.append(command)
         return out
 
     def external_torque(self, action: Compute) -> tuple[np.ndarray | None, float]:
@@ -213,6 +257,8 @@ class FilterCycle:
     def compute(self, action: Compute) -> Command:
         """The command of one action: filtered, braking for a stale state, or, when the
         step raises, the braking command flagged ``fault`` (counted; /diagnostics)."""
+        if self.stop.handed_over:
+            return None
         if self.inputs.state_is_stale(self.clock()):
             return self.stale_state()
         try:
@@ -226,15 +272,16 @@ class FilterCycle:
         text = f"fault in the filter step ({type(err).__name__}: {err}): braking"
         self.fault = ("ERROR", text[:500])
         self.warn("fault", text[:500])
-        params, state = self.filter.params, action.state
+        params, state = self.step_params(), action.state
         result = hold_result(state.dq, None, params, FilterStatus.FAULT, self._gravity)
         self.filter.record_command(state.stamp_ns * 1e-9, result.torque)
         self.status_counts[result.status.value] += 1
         return self._sent(Command(state.stamp_ns, result.torque, status_values(
-            state.stamp_ns * 1e-9, result, action.nominal_age)))
+            state.stamp_ns * 1e-9, result, action.nominal_age,
+            protective_stop=self.stop.stopped)))
 
     def _filtered(self, action: Compute) -> Command:
-        state, params, faults = action.state, self.filter.params, []
+        state, params, faults = action.state, self.step_params(), []
         u_nom = action.nominal
         if u_nom is None:
             u_nom = np.zeros(self.dof)
@@ -264,10 +311,22 @@ class FilterCycle:
         if result.infeasible:
             self.stats["infeasible"] += 1
             faults.append(f"{result.status}: most braking torque in the box")
-        self.fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
+        if self.stop.stopped:
+            faults.insert(0, f"protective stop ({self.stop.cause}): the limit is 0")
+            watched = self.stop.watch(state.stamp_ns, result.kinetic_energy, params.gamma)
+            if watched:
+                self.fault = ("ERROR", f"protective stop failed: {watched}" + (
+                    "; handed over to the robot's own stop (no more commands)"
+                    if self.stop_handover else ""))
+                self.warn("stop", self.fault[1])
+                if self.stop_handover:
+                    self.stop.handed_over = True
+                    return None
+        if not self.stop.fault:
+            self.fault = ("WARN", "; ".join(faults)) if faults else ("OK", "filtering")
         return self._sent(Command(state.stamp_ns, result.torque, status_values(
             state.stamp_ns * 1e-9, result, action.nominal_age, external_age,
-            human_point_age)))
+            human_point_age, protective_stop=self.stop.stopped)))
 
     def stale_state(self) -> Command:
         """The newest joint state is older than state_timeout: the braking command (zero
@@ -277,7 +336,7 @@ class FilterCycle:
         self.status_counts[FilterStatus.STALE_STATE.value] += 1
         self.fault = ("ERROR", "stale joint state: publishing the braking command")
         stamp_ns = self.clock()
-        params = self.filter.params
+        params = self.step_params()
         torque = hold_result(np.zeros(self.dof), None, params, FilterStatus.STALE_STATE,
                              self._gravity).torque
         self.filter.record_command(stamp_ns * 1e-9, torque)  # it acts too
@@ -285,7 +344,7 @@ class FilterCycle:
         with np.errstate(all="ignore"):
             energy = self.model.kinetic_energy(state.q, state.dq)
         return self._sent(Command(stamp_ns, torque, zero_torque_status(
-            stamp_ns * 1e-9, energy, params)))
+            stamp_ns * 1e-9, energy, params, self.stop.stopped)))
 
     def _sent(self, command: Command) -> Command:
         if self.delay_estimator is not None:
@@ -303,6 +362,7 @@ class FilterCycle:
         params = self.filter.params
         values.update(gamma=params.gamma, k_max=params.k_max, enabled=params.enabled,
                       solver=params.solver, interaction_aware=params.interaction_aware)
+        values.update(self.stop.diagnostic_values())
         if params.contact_points:
             values.update(contact_points=",".join(p.frame for p in params.contact_points),
                           contact_limits_J=",".join(f"{p.limit:g}"

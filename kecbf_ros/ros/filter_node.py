@@ -19,17 +19,21 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Bool, Float64, Float64MultiArray, Header
+from std_srvs.srv import SetBool
 
 from kecbf_ros.contract import (
     DIAGNOSTICS,
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
+    HEARTBEAT,
     HUMAN_POINT,
     JOINT_STATES,
     K_MAX_TOPIC,
     NOMINAL_TORQUE,
     PARAMETER_CHANGE,
+    PROTECTIVE_STOP,
+    PROTECTIVE_STOP_STATE,
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
@@ -51,7 +55,7 @@ from kecbf_ros.ros.joint_order import JointOrder
 from kecbf_ros.ros.live_tuning import LiveTuning
 from kecbf_ros.ros.messages import float_array, stamp_to_ns
 from kecbf_ros.ros.parameters import declare, validate_changes
-from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS
+from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS, LATCHED_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
 PARAMETERS = FILTER_PARAMETERS
@@ -112,6 +116,12 @@ class SafetyFilterNode(Node):
         self._external_subscriptions = {}
         self._subscribe_external()
         self.create_subscription(Float64, K_MAX_TOPIC, self._on_k_max, 10)
+        # the protective stop: a service, its state latched (an output only), the heartbeat
+        self._stop_pub = self.create_publisher(Bool, PROTECTIVE_STOP_STATE, LATCHED_QOS)
+        self._published_stop = None
+        self._publish_stop_state()
+        self.create_service(SetBool, PROTECTIVE_STOP, self._on_protective_stop)
+        self.create_subscription(Header, HEARTBEAT, self._on_heartbeat, 10)
         self.create_subscription(PointStamped, HUMAN_POINT, self._on_human_point, 10)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
@@ -119,7 +129,8 @@ class SafetyFilterNode(Node):
         self._auditing = True  # from here on every set is a live change: audited
 
     def _every_10_ms(self) -> None:
-        stale = self.cycle.check_stale()
+        stale = self.cycle.check_stale()  # and the supervisor's heartbeat
+        self._publish_stop_state()
         self._publish(stale)
         if stale:  # out of the robot's loop: each row at once (a run's last ones too)
             self._status.flush()
@@ -192,6 +203,24 @@ class SafetyFilterNode(Node):
             dict(node=self.get_fully_qualified_name(), name=name, old=repr(old),
                  value=repr(new), accepted=bool(result.successful),
                  reason=result.reason or "", stamp_s=stamp.nanoseconds * 1e-9)))
+
+    def _on_protective_stop(self, request: SetBool.Request,
+                            response: SetBool.Response) -> SetBool.Response:
+        """true: stop (always accepted, whatever live_tuning says); false: release (refused
+        without a stop, or while the supervisor is silent)."""
+        response.success, response.message = self.cycle.request_stop(bool(request.data))
+        self._publish_stop_state()
+        self._publish_diagnostics()
+        return response
+
+    def _on_heartbeat(self, msg: Header) -> None:
+        self.cycle.on_heartbeat(stamp_to_ns(msg.stamp))
+
+    def _publish_stop_state(self) -> None:
+        stopped = self.cycle.stop.stopped
+        if stopped != self._published_stop:
+            self._stop_pub.publish(Bool(data=stopped))
+            self._published_stop = stopped
 
     def _on_k_max(self, msg: Float64) -> None:
         result = self.set_parameters([Parameter("k_max", Parameter.Type.DOUBLE, msg.data)])[0]

@@ -7,8 +7,8 @@ from kecbf_ros.contract import STATUS_FIELDS, labelled_row
 
 
 def status_values(stamp_s: float, result, nominal_age: float = 0.0,
-                  external_age: float = -1.0,
-                  human_point_age: float = -1.0) -> tuple[float, ...]:
+                  external_age: float = -1.0, human_point_age: float = -1.0,
+                  protective_stop: bool = False) -> tuple[float, ...]:
     """The kecbf/status fields (STATUS_FIELDS) of one FilterResult, by name; nominal_age
     [s]: how much older than the state its nominal is, -1 = none (braking only);
     external_age, human_point_age [s]: the same of its external estimate and of the
@@ -24,7 +24,7 @@ def status_values(stamp_s: float, result, nominal_age: float = 0.0,
         **contact_fields(result), torque_rate_limit=result.torque_rate_limit,
         nominal_age=nominal_age, stale_state=float(result.status == "stale_state"),
         external_age=external_age, human_point_age=human_point_age,
-        status=result.status.code))
+        status=result.status.code, protective_stop=float(protective_stop)))
 
 
 def contact_fields(result) -> dict:
@@ -36,7 +36,8 @@ def contact_fields(result) -> dict:
                 contact_point=float(result.contact_point))
 
 
-def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[float, ...]:
+def zero_torque_status(stamp_s: float, kinetic_energy: float, params,
+                       protective_stop: bool = False) -> tuple[float, ...]:
     """The kecbf/status of the braking command sent without filtering (stale state): the
     energy is that of the last state [J]; no power, no solve."""
     from kecbf_ros.core.result import FilterStatus
@@ -48,4 +49,5 @@ def zero_torque_status(stamp_s: float, kinetic_energy: float, params) -> tuple[f
         predicted_kinetic_energy=kinetic_energy, command_delay=params.command_delay,
         hold_energy=0.0, contact_energy=0.0, contact_energy_limit=0.0, contact_point=-1.0,
         torque_rate_limit=params.torque_rate_limit, nominal_age=-1.0, stale_state=1.0,
-        external_age=-1.0, human_point_age=-1.0, status=FilterStatus.STALE_STATE.code))
+        external_age=-1.0, human_point_age=-1.0, status=FilterStatus.STALE_STATE.code,
+        protective_stop=float(protective_stop)))
