@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.contract import PANDA_HOME, STATUS_FIELDS
 from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking, most_braking_of
 from kecbf_ros.core.conditions import Box, linear, quadric, row, with_reserve
 from kecbf_ros.core.contact_energy import contact_points
 from kecbf_ros.core.energy_filter import EnergyFilter
 from kecbf_ros.core.params import FilterParams
 from kecbf_ros.core.qp import OsqpEnergyQP
+from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.errors import InvalidParameter
 from test.problems import exact_box_projection, random_spd
 
@@ -275,9 +276,10 @@ def test_without_gravity_compensation_braking_holds_gravity(arm_model):
     cycle.on_state(2_000_000, q, dq)
     (fault,) = cycle.on_nominal(2_000_000, gravity)
     np.testing.assert_allclose(fault.torque, np.clip(gravity, -LIMITS, LIMITS))
-    assert fault.status[-1] == 8 and cycle.stats["faults"] == 1
+    code = STATUS_FIELDS.index("status")
+    assert fault.status[code] == FilterStatus.FAULT.code and cycle.stats["faults"] == 1
     assert cycle.fault[0] == "ERROR" and "fault in the filter step" in cycle.fault[1]
     now[0] = 1_000_000_000  # a second later: the state is stale
     (stale,) = cycle.check_stale()
     np.testing.assert_allclose(stale.torque, np.clip(gravity, -LIMITS, LIMITS))
-    assert stale.status[-1] == 7
+    assert stale.status[code] == FilterStatus.STALE_STATE.code

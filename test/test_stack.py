@@ -293,12 +293,14 @@ def test_a_delayed_command_is_compensated_end_to_end(tmp_path):
 def test_the_rate_limit_condition_holds_k_max_where_the_rate_limit_broke_it(tmp_path):
     """Lockstep, the ideal plant, a true setpoint step, K_max 0.3 J, gamma 50: the FCI's
     rate limit delays the braking and the energy goes 8 % over K_max (test_sampled.py, the
-    same loop without ROS); with rate_limit_condition on it stays within 0.5 % (energies
-    from the bag)."""
+    same loop without ROS); with rate_limit_condition on and its cautious reserve
+    (rate_reserve_fraction 0.02; the default 0.1 is about 4 % over here, docs/method.md) it
+    stays within 0.5 % (energies from the bag)."""
     summary, _ = kecbf_run(tmp_path / "limited", "--scenario", "step", "--duration", "1.4",
                            "--k-max", "0.3", "--gamma", "50", "--set", "sim.plant=ideal",
                            "--set", "controller.setpoint_filter=1",
-                           "--set", "filter.rate_limit_condition=true")
+                           "--set", "filter.rate_limit_condition=true",
+                           "--set", "filter.rate_reserve_fraction=0.02")
     check_summary_against_bag(summary, bag_series(summary["bag"]), 0.3)
     assert summary["missed_commands"] == 0
     assert summary["max_kinetic_energy"] <= 0.3 * 1.005
