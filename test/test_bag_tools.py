@@ -270,6 +270,22 @@ def test_report_makes_figures_and_tables(tmp_path):
         assert (tmp_path / name).stat().st_size > 10_000
     table = (tmp_path / "franka__joint_states.csv").read_text().splitlines()
     assert len(table) == 1502 and "position.6" in table[0]
+    # every command's status, counted by name, against the bag's own status column read
+    # by an independent reader (rosbags)
+    from kecbf_ros.contract import STATUS_FIELDS
+    from kecbf_ros.core.result import FilterStatus
+
+    codes = [m.data[STATUS_FIELDS.index("status")]
+             for _, m in read_with_rosbags(SAMPLE)["kecbf/status"]]
+    expected = {}
+    for code in codes:
+        name = FilterStatus.from_code(code).value
+        expected[name] = expected.get(name, 0) + 1
+    counts = json.loads((tmp_path / "status_counts.json").read_text())
+    assert counts == expected and sum(counts.values()) == 1501
+    assert set(counts) <= {"inactive", "active", "saturated"} and counts["active"] > 0
+    for name, n in counts.items():
+        assert f"  {name}" in proc.stdout and f" {n} " in proc.stdout
 
 
 def test_bad_bag_paths_are_clear_errors(tmp_path):
