@@ -25,18 +25,14 @@ from kecbf_ros.contract import (
 
 PY = sys.executable
 # The bounds below keep 5 standard deviations of the figures' spread as this suite meets
-# them with two busy loops beside it (`tools/test_spread.py --runs 6 --busy 2`, this
-# machine, 2026-12-22): the longest gap of a stream during the kills 22.5 +- 7.2 ms, the
-# filter killed 12.2 +- 1.5 ms, the view clients killed 29.8 +- 36.1 ms (one run 104 ms);
-# the largest mean + 5 sd is 0.21 s. The stall this test exists for stopped the streams
-# for 0.74-3 s (docs/robustness.md).
+# them with two busy loops beside it (`tools/test_spread.py --runs 6 --busy 2`; the figures
+# in docs/robustness.md, "The test's bounds"): the largest gap's mean + 5 sd is 0.21 s,
+# while the stall this test exists for stopped the streams for 0.74-3 s.
 MAX_GAP_S = 0.25
-# The braking windows' answered share against the usual one (the three seconds before the
-# kills), the same runs: a window's share less the usual +0.127 +- 0.104 (42 windows), all
-# seven windows' together +0.122 +- 0.062 (6 runs); usual itself 0.46 under that load,
-# about 0.95 on a quiet machine. Mean - 5 sd gives these floors: a filter that stops
-# answering fails the first, one that answers half the states on a quiet machine the
-# second.
+# The braking windows' answered share less the usual one (the three seconds before the
+# kills), there: mean - 5 sd per window and over all seven windows. A filter that stops
+# answering fails the first, one that answers half the states on a quiet machine (where
+# the usual share is about 0.95) the second.
 WINDOW_MARGIN = 0.40
 OVERALL_MARGIN = 0.19
 NOMINAL_TIMEOUT_S = 0.010  # the filter's nominal_timeout: braking only after it
