@@ -235,6 +235,31 @@ def test_trigger_nominal_reports_the_age_of_its_nominal():
     assert summary(late) == [(3, 2.0, "nominal")] and late[0].nominal_age == pytest.approx(1e-3)
 
 
+def test_a_nominal_older_than_nominal_timeout_is_dropped_not_applied():
+    """A controller that stalled: its nominal of a state 12 ms older than the newest is not
+    applied to the newest (nominal_timeout 10 ms), and is counted."""
+    m = matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_state(13 * MS, Q, DQ)
+    assert m.on_nominal(1 * MS, u(2.0)) == []
+    assert m.counts["late_nominal"] == 1
+
+
+def test_a_burst_of_late_nominals_makes_no_burst_of_commands_for_one_state():
+    """After a stall, the nominals of states 2..6 arrive at once while the newest state is
+    7: one command for state 7 (the first late nominal), the rest superseded; the nominal
+    of state 7 itself still makes its own."""
+    m = matcher()
+    for k in range(1, 8):
+        m.on_state(k * MS, Q, DQ)  # the controller stalled: no nominal for 7 ms
+    commands = [a for k in range(2, 7) for a in m.on_nominal(k * MS, u(float(k)))]
+    assert summary(commands) == [(7, 2.0, "nominal")]
+    assert m.counts["superseded_nominal"] == 4
+    assert summary(m.on_nominal(7 * MS, u(7.0))) == [(7, 7.0, "nominal")]
+    m.on_state(8 * MS, Q, DQ)
+    assert summary(m.on_nominal(8 * MS, u(8.0))) == [(8, 8.0, "nominal")]
+
+
 def test_an_unknown_trigger_is_refused():
     with pytest.raises(ValueError, match="command_trigger 'robot': one of"):
         InputMatcher(10 * MS, 10 * MS, command_trigger="robot")

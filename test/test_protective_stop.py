@@ -155,10 +155,27 @@ def test_the_scenario_stops_the_arm_holds_it_and_resumes_on_the_panda_plant(tmp_
     assert energy[resumed].max() > 100 * REST_ENERGY  # the arm moves again
 
 
-def test_the_stop_over_dds_service_state_and_a_silent_supervisor(ros_context):
-    """The filter node: the service stops and releases (the latched state says so, the
-    status field too); with a supervisor it starts stopped, runs after a heartbeat and a
-    release, stops when the heartbeats stop, and refuses a release while they are gone."""
+SUPERVISOR = """
+import time, rclpy
+from std_msgs.msg import Header
+rclpy.init(); node = rclpy.create_node('kecbf_test_supervisor')
+pub = node.create_publisher(Header, 'kecbf/heartbeat', 10)
+print('beating', flush=True)
+while True:
+    pub.publish(Header(stamp=node.get_clock().now().to_msg()))
+    time.sleep(0.02)
+"""
+
+
+def test_the_stop_over_dds_service_state_and_a_killed_supervisor(ros_context):
+    """The filter node over DDS with a supervisor process: it starts stopped (the latched
+    state says so), a release is refused until the heartbeats come, then accepted; the
+    supervisor SIGKILLed, the filter stops by itself, and refuses a release while the
+    heartbeats are gone; a stop is always accepted; neither a k_max parameter change nor
+    kecbf/k_max clears it; a heartbeat from the future is refused."""
+    import os
+    import signal
+
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -171,59 +188,88 @@ def test_the_stop_over_dds_service_state_and_a_silent_supervisor(ros_context):
 
     node = SafetyFilterNode(context=ros_context, parameter_overrides=[
         Parameter("supervisor_timeout", value=0.3)])
-    peer = Node("supervisor", context=ros_context)
+    peer = Node("operator", context=ros_context)
     states = []
     peer.create_subscription(Bool, "kecbf/protective_stop_state",
                              lambda m: states.append(m.data), LATCHED_QOS)
-    beat = peer.create_publisher(Header, "kecbf/heartbeat", 10)
     client = peer.create_client(SetBool, "kecbf/protective_stop")
     executor = make_executor(ros_context)
     executor.add_node(node)
     executor.add_node(peer)
 
-    def spin(seconds, heartbeat=False):
+    def spin(seconds):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            if heartbeat:
-                beat.publish(Header(stamp=node.get_clock().now().to_msg()))
             executor.spin_once(timeout_sec=0.02)
+
+    def spin_until(condition, timeout=30.0):
+        end = time.monotonic() + timeout
+        while not condition() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        return condition()
 
     def call(stop: bool):
         assert client.wait_for_service(timeout_sec=10.0)
         future = client.call_async(SetBool.Request(data=stop))
-        end = time.monotonic() + 10.0
-        while not future.done() and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.02)
+        assert spin_until(future.done, 10.0)
         return future.result()
 
+    supervisor = None
     try:
-        spin(1.0)
-        assert states and states[-1] is True  # supervised: it starts stopped
+        assert spin_until(lambda: states and states[-1] is True)  # supervised: stopped
         refused = call(False)
         assert not refused.success and "supervisor is silent" in refused.message
-        spin(0.5, heartbeat=True)
+        supervisor = subprocess.Popen([sys.executable, "-c", SUPERVISOR],
+                                      stdout=subprocess.PIPE, text=True,
+                                      env=dict(os.environ))
+        assert supervisor.stdout.readline().startswith("beating")
+        assert spin_until(lambda: not node.cycle.stop.supervisor_silent(node._now_ns()))
         released = call(False)
         assert released.success, released.message
-        spin(0.5, heartbeat=True)
-        assert states[-1] is False
-        spin(0.8)  # the supervisor goes silent
-        assert states[-1] is True and node.cycle.stop.cause == "heartbeat"
-        assert not call(False).success  # still silent
-        spin(0.3, heartbeat=True)
-        assert call(False).success
-        spin(0.2, heartbeat=True)
-        assert call(True).success and node.cycle.stop.cause == "service"
-        spin(0.2, heartbeat=True)
-        assert states[-1] is True
-        # a k_max change cannot clear it
+        assert spin_until(lambda: states[-1] is False)
+        supervisor.send_signal(signal.SIGKILL)
+        supervisor.wait(timeout=10)
+        assert spin_until(lambda: states[-1] is True, 5.0)  # stopped by the silence
+        assert node.cycle.stop.cause == "heartbeat"
+        assert not call(False).success  # still silent: refused
+        # a stop is always accepted (here: already stopped), and no parameter change, nor
+        # kecbf/k_max, clears it
+        stopped_again = call(True)
+        assert stopped_again.success and "already stopped" in stopped_again.message
         node.set_parameters([Parameter("k_max", value=0.5)])
-        assert node.cycle.stop.stopped
-        future = Header(stamp=rclpy.time.Time(seconds=time.time() + 30).to_msg())
+        from std_msgs.msg import Float64
+
+        k_max = peer.create_publisher(Float64, "kecbf/k_max", 10)
+        spin_until(lambda: k_max.get_subscription_count() > 0, 10.0)
+        k_max.publish(Float64(data=0.4))
+        assert spin_until(lambda: node.filter.params.k_max == 0.4, 10.0)
+        assert node.cycle.stop.stopped and states[-1] is True
         before = node.stats["rejected_heartbeat"]
-        beat.publish(future)
-        spin(0.2)
-        assert node.stats["rejected_heartbeat"] == before + 1
+        beat = peer.create_publisher(Header, "kecbf/heartbeat", 10)
+        spin_until(lambda: beat.get_subscription_count() > 0, 10.0)
+        beat.publish(Header(stamp=rclpy.time.Time(seconds=time.time() + 30).to_msg()))
+        assert spin_until(lambda: node.stats["rejected_heartbeat"] == before + 1, 10.0)
     finally:
+        if supervisor is not None and supervisor.poll() is None:
+            supervisor.kill()
         executor.shutdown()
         node.destroy_node()
         peer.destroy_node()
+
+
+def test_the_scenario_over_dds_calls_the_running_filters_service(tmp_path):
+    """The three processes in lockstep: the run's own process calls the filter's
+    kecbf/protective_stop at 1.0 s and releases at 2.0 s; the bag's status says when the
+    stop was in force, and the arm came to rest in between."""
+    out = tmp_path / "dds"
+    proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "run", "--scenario",
+                           "protective_stop", "--duration", "2.5", "--fault",
+                           "stop:filter@1.0", "--fault", "release:filter@2.0", "--no-plots",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    # the call is answered between two steps: within a few of the request
+    assert 1.0 <= s["stop_requested_s"] <= 1.05 and 2.0 <= s["released_s"] <= 2.05
+    assert s["stop_time_s"] < 0.5 and s["rest_time_s"] is not None
+    assert s["hold_drift_m"] < 1e-3
+    assert [f["kind"] for f in s["faults"]] == ["stop", "release"]
