@@ -4,8 +4,9 @@ within a box, and the box torque that makes a convex quadratic smallest.
 One call, ``QpSolver.project(Projection, accuracy)``, answers the first kind with an
 explicit ``Solution`` (the torque or None, which solver answered, its status): exactly in
 closed form where the box binds nowhere (``project_onto_rows``: the KKT point of one active
-set), else with OSQP. ``QpSolver.minimize_on_box`` answers the second. The convex
-quadric's projection (the hold condition's) is exact too: ``project_onto_quadric``.
+set), else with OSQP. The second kind, and every boxed least change of one condition, is
+boxed.py's. The convex quadric's projection (the hold condition's) is exact too:
+``project_onto_quadric``.
 
 OSQP is driven through its compiled solver object (``OSQP._solver``: update_data_vec,
 update_data_mat, solve) rather than the Python wrapper's ``update``/``solve``: the
@@ -28,8 +29,20 @@ import scipy.sparse as sp
 
 from kecbf_ros.errors import InvalidInput
 
-# Slack [W] allowed on a condition when checking a numerical solver's answer.
+# Slack [W] allowed on a condition when checking a numerical solver's answer: the gate's
+# (boxed.GATE_TOLERANCE), 1e-9 J over a 1 ms hold.
 CONSTRAINT_TOLERANCE = 1e-6
+# project_onto_quadric: the multiplier's root is taken within this share of the condition's
+# value at the nominal (1e-9 of it, or of 1 W: far inside CONSTRAINT_TOLERANCE), in at
+# most QUADRIC_STEPS safeguarded Newton steps (a handful converge it; the bracket's
+# bisection halves its width each of the rest, so 60 reach float64's resolution).
+QUADRIC_TOLERANCE = 1e-9
+QUADRIC_STEPS = 60
+# A Gram matrix this close to singular (its determinant against the product of its
+# diagonal) has dependent rows: the active set is skipped (another one has the minimiser).
+SINGULAR_GRAM = 1e-12
+# The other rows' slack in project_onto_rows, relative to 1 + |b| [W].
+ROW_SLACK = 1e-9
 
 
 def clip(x, lower, upper) -> np.ndarray:
@@ -99,7 +112,6 @@ class QpSolver:
     def __init__(self, dof: int):
         self.dof = dof
         self._projections: dict[tuple[int, OsqpSettings], OsqpEnergyQP] = {}
-        self._box: OsqpBoxQP | None = None
 
     def workspace(self, extra_rows: int, accuracy: OsqpSettings) -> "OsqpEnergyQP":
         qp = self._projections.get((extra_rows, accuracy))
@@ -126,14 +138,6 @@ class QpSolver:
         x = qp.solve(problem.R[0], problem.x_nom, float(problem.b[0]), problem.upper,
                      problem.lower)
         return Solution(x, "osqp", qp.last_status)
-
-    def minimize_on_box(self, P: np.ndarray, q: np.ndarray, lower: np.ndarray,
-                        upper: np.ndarray) -> Solution:
-        """argmin 1/2 x^T P x + q^T x over the box (P symmetric positive semi-definite)."""
-        if self._box is None:
-            self._box = OsqpBoxQP(self.dof)
-        x = self._box.solve(P, q, lower, upper)
-        return Solution(x, "osqp", "solved" if x is not None else "not solved")
 
 
 class OsqpEnergyQP:
@@ -217,37 +221,6 @@ class OsqpEnergyQP:
         return u.clip(lower[1 : 1 + n], limits)
 
 
-class OsqpBoxQP:
-    """``min 1/2 u^T P u + q^T u`` over the box ``lower <= u <= upper`` (P dense, symmetric
-    positive semi-definite, shape (n, n)), built once and updated in place. No polishing:
-    OSQP prints a line to stdout whenever a polish finds no active set (an interior
-    minimiser, common here), and the answer is clipped to the box."""
-
-    def __init__(self, dof: int):
-        self.dof = dof
-        upper_triangle = sp.csc_matrix(np.triu(np.ones((dof, dof))))
-        self._p_rows = upper_triangle.indices.copy()
-        self._p_cols = np.repeat(np.arange(dof), np.diff(upper_triangle.indptr))
-        wrapper = osqp.OSQP()
-        wrapper.setup(P=upper_triangle, q=np.zeros(dof), A=sp.csc_matrix(sp.eye(dof)),
-                      l=-np.ones(dof), u=np.ones(dof), eps_abs=1e-9, eps_rel=1e-9,
-                      max_iter=4000, polishing=False, verbose=False)
-        self._wrapper, self._solver = wrapper, wrapper._solver
-
-    def solve(self, P: np.ndarray, q: np.ndarray, lower: np.ndarray,
-              upper: np.ndarray) -> np.ndarray | None:
-        """The minimiser [Nm], clipped to the box, or None if OSQP gives none."""
-        solver = self._solver
-        solver.update_data_mat(P_x=np.asarray(P, dtype=float)[self._p_rows, self._p_cols],
-                               P_i=None, A_x=None, A_i=None)
-        solver.update_data_vec(q=np.asarray(q, dtype=float), l=lower, u=upper)
-        solver.solve()
-        if solver.info.status_val not in _OSQP_ANSWERED:
-            return None
-        u = np.array(solver.solution.x, dtype=float)
-        return u.clip(lower, upper) if np.all(np.isfinite(u)) else None
-
-
 _OSQP_ANSWERED = (int(osqp.SolverStatus.OSQP_SOLVED),
                   int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
 
@@ -267,13 +240,13 @@ def project_onto_quadric(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.
         return V @ (-c_t / p), False
     # Newton from lam = 0, where q > 0: on a convex decreasing q(x(lam)) each step lands at
     # or before the root, so it converges from one side; a bracket guards the rest
-    tol = 1e-9 * max(1.0, abs(g0))
+    tol = QUADRIC_TOLERANCE * max(1.0, abs(g0))
     lo, hi, lam = 0.0, math.inf, 0.0
     kc = c_t + p * n_t
     # in Python floats: a handful of steps over n numbers, where numpy's per-call overhead
     # (about 14 calls a step) cost 4x the arithmetic
     terms = list(zip(p.tolist(), n_t.tolist(), c_t.tolist(), kc.tolist(), strict=True))
-    for _ in range(60):
+    for _ in range(QUADRIC_STEPS):
         g, slope, w = -offset, 0.0, []
         for p_i, n_i, c_i, kc_i in terms:
             d_i = 1.0 + lam * p_i
@@ -305,13 +278,13 @@ def _solve_small(g: list[list[float]], rhs: list[float]) -> list[float] | None:
     if k == 2:
         (a, b), (c, d) = g
         det = a * d - b * c
-        if det <= 1e-12 * a * d:
+        if det <= SINGULAR_GRAM * a * d:
             return None
         return [(d * rhs[0] - b * rhs[1]) / det, (a * rhs[1] - c * rhs[0]) / det]
     (a, b, c), (d, e, f), (h, i, j) = g
     co = (e * j - f * i, f * h - d * j, d * i - e * h)  # cofactors of the first row
     det = a * co[0] + b * co[1] + c * co[2]
-    if det <= 1e-12 * a * e * j:
+    if det <= SINGULAR_GRAM * a * e * j:
         return None
     x, y, z = rhs
     return [(x * co[0] + b * (f * z - y * j) + c * (y * i - e * z)) / det,
@@ -330,7 +303,7 @@ def _active_sets(m: int, violated: tuple[int, ...]) -> tuple[tuple[int, ...], ..
 
 
 def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
-                      tolerance: float = 1e-9) -> np.ndarray | None:
+                      tolerance: float = ROW_SLACK) -> np.ndarray | None:
     """The least-norm change of u_nom [Nm] that meets every row ``R u <= b`` (R (m, n),
     b (m,), m of 1-3), exactly, without a torque box: ``u = u_nom - R_S^T lam`` for the
     active set S whose multipliers ``lam = (R_S R_S^T)^-1 (R_S u_nom - b_S)`` are >= 0 and
