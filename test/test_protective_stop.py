@@ -268,8 +268,10 @@ def test_the_scenario_over_dds_calls_the_running_filters_service(tmp_path):
                            "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     s = json.loads((out / "summary.json").read_text())
-    # the call is answered between two steps: within a few of the request
-    assert 1.0 <= s["stop_requested_s"] <= 1.05 and 2.0 <= s["released_s"] <= 2.05
+    # the call is answered between two steps, within a few of the request: the run counts
+    # sim time from the ground truths it has recorded, so the filter may take it while it
+    # answers the state one step before (seen: 0.999 s under load)
+    assert 0.99 <= s["stop_requested_s"] <= 1.05 and 1.99 <= s["released_s"] <= 2.05
     assert s["stop_time_s"] < 0.5 and s["rest_time_s"] is not None
     assert s["hold_drift_m"] < 1e-3
     assert [f["kind"] for f in s["faults"]] == ["stop", "release"]
