@@ -96,6 +96,9 @@ def quadric(A: np.ndarray, c: np.ndarray, offset: float, hold: float, shift: np.
             name: str = "hold") -> Condition:
     """``hold/2 w^T A w + c^T w - offset <= 0`` at w = u + shift [Nm]: the hold condition
     (sampled.py); hold [s], A = D^-1, c [rad/s], offset [W]."""
+    if not shift.any():  # the usual case (the robot compensates gravity, agnostic)
+        return Condition(hold * A, c, -float(offset), name=name) if hold > 0.0 else \
+            linear(c, offset, name)
     if hold <= 0.0:
         return linear(c, offset - float(c @ shift), name)
     As = A @ shift

@@ -17,13 +17,12 @@ inside the box; then the output gate (gate.py), which every returned torque pass
 """
 
 import time
-from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
 
 from kecbf_ros.core.boxed import least_change
-from kecbf_ros.core.conditions import Box, quadric
+from kecbf_ros.core.conditions import quadric
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     ZERO_VELOCITY,
@@ -97,7 +96,7 @@ def hold_result(dq: np.ndarray, mass: np.ndarray | None, params: FilterParams,
     flagged ``status``; the energy where the state allows it (NaN else)."""
     with np.errstate(all="ignore"):
         energy = kinetic_energy(dq, mass) if mass is not None else float("nan")
-    torque = hold_torque(Box.symmetric(params.torque_limit_array),
+    torque = hold_torque(params.torque_box,
                          None if params.gravity_compensated else gravity)
     return FilterResult(
         torque=torque, kinetic_energy=energy, k_max=params.k_max,
@@ -199,7 +198,7 @@ class EnergyFilter:
         dq_limited, mass = prepared.dq_limited, prepared.mass
         gravity = None if params.gravity_compensated else (
             prepared.gravity if prepared.gravity is not None else self.model.gravity(q))
-        torque_box = Box.symmetric(params.torque_limit_array)
+        torque_box = params.torque_box
         if not params.enabled:  # no condition: the nominal, boxed
             result = solve_energy_cbf(dq_limited, mass, u_nom, params)
             candidate = Candidate(result, GateCase((), torque_box), None, None)
@@ -244,7 +243,9 @@ class EnergyFilter:
             if plain is not None and gated.replaced:
                 changes["safety_power"] = plain.value(case.applied(u)) - \
                     plain.value(case.torque_box.clip(u_nom))
-        return replace(result, **changes)
+        for name, value in changes.items():  # the candidate's result is this step's own
+            setattr(result, name, value)
+        return result
 
     def _solve_paper(self, q, dq, mass, u_nom, params, tau_ext_hat, gravity,
                      torque_box) -> Candidate:
@@ -304,10 +305,11 @@ class EnergyFilter:
         rate-limit condition on the rate box (rate_limit.py), or the torque box."""
         start = time.perf_counter()
         limits = params.torque_limit_array
-        torque_box = Box.symmetric(limits)
+        torque_box = params.torque_box
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
-        energy = kinetic_energy(dq, mass)
         state = self._sampled_state(q, dq, mass, stamp, params, tau_ext)
+        # measured there (no delay): the same product of the same dq and D
+        energy = state.kinetic_energy if state.horizon == 0.0 else kinetic_energy(dq, mass)
         hold = params.control_period if params.hold_condition else 0.0
         G = condition(state, params.gamma, params.k_max, hold)
         shift = torque_shift(u_nom, tau_ext, gravity)
@@ -322,7 +324,7 @@ class EnergyFilter:
             rated = solve_rate_limited(
                 state, G, shift, u, status, condition_at_u, hold_energy, u_nom,
                 params.gamma, params.torque_rate_limit, params.control_period, limits, stamp,
-                self.applied, self.qp, params.rate_reserve_fraction)
+                self.applied, self.qp, params.rate_reserve_fraction, plain)
             u, status, condition_at_u, hold_energy, plain_at_u = rated[:5]
             case = GateCase((rated.rate,), torque_box, rated.box)
             braking = rated.braking

@@ -79,8 +79,10 @@ def gate(u: np.ndarray, status: FilterStatus, case: GateCase,
         safe = case.torque_box.clip(np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0))
         return Gated(safe, status if np.isfinite(u).all() else FilterStatus.SOLVER_FAILED,
                      float("nan"), True)
-    if passes(u, case):
-        return Gated(u, status, case.value(u), False)
+    if np.isfinite(u).all() and case.torque_box.contains(u):  # passes(), valued once
+        value = case.value(u)
+        if value <= GATE_TOLERANCE:
+            return Gated(u, status, value, False)
     if braking is None:
         braking = most_braking_of(case.conditions, case.solve_box)
     value = case.value(braking)

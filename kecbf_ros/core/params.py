@@ -27,6 +27,7 @@ from kecbf_ros.contract import (
     PANDA_TORQUE_RATE_LIMIT,
     PANDA_VELOCITY_RATE_LIMITS,
 )
+from kecbf_ros.core.conditions import Box
 from kecbf_ros.core.contact_energy import ISO_TS_15066_REGIONS, ContactPoint, contact_points
 from kecbf_ros.errors import InvalidParameter
 from kecbf_ros.param_table import Param, defaults
@@ -223,6 +224,14 @@ class FilterParams:
         limits = np.array(self.torque_limits, dtype=float)
         limits.setflags(write=False)
         return limits
+
+    @cached_property
+    def torque_box(self) -> Box:
+        """The symmetric box of ``torque_limits`` (conditions.Box) [Nm], made once per
+        snapshot like the array."""
+        lower = -self.torque_limit_array
+        lower.setflags(write=False)
+        return Box(lower, self.torque_limit_array)
 
     @property
     def sampled(self) -> bool:

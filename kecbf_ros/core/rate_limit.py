@@ -143,21 +143,22 @@ def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
                        hold_energy: float, u_nom: np.ndarray, gamma: float, rate: float,
                        period: float, limits: np.ndarray, stamp: float,
                        applied: AppliedTorque, qp: QpSolver,
-                       reserve_fraction: float) -> RateLimited:
+                       reserve_fraction: float, plain: Condition | None = None) -> RateLimited:
     """The least correction of u_nom [Nm] under G_rate on the rate box, given the hold
     condition's own answer ``u`` (``status``, ``condition_at_u``, ``hold_energy``): kept
     where the torque the robot applies of it meets G_rate (clipped into the torque box,
     which changes nothing the robot applies). rate [Nm/s], period [s], limits [Nm] the
-    torque box, stamp [s] of the state; reserve_fraction: beta (module docstring)."""
+    torque box, stamp [s] of the state; reserve_fraction: beta (module docstring);
+    ``plain``: G in the one form, where the caller has it."""
     lower, upper = applied.box(rate, period, limits, stamp)
     rate_box = Box(lower, upper)
     dq = state.dq
     # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
     ramp = reserve_fraction * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
-    previous = applied.torque if applied.torque is not None else np.zeros_like(u)
-    rc = RateCondition(G, shift, dq, ramp, period, gamma, 0.0)
-    rc = rc._replace(reserve_now=rc.reserve(previous))
-    condition = rate_condition(rc)
+    previous_power = 0.0 if applied.torque is None else max(0.0, float(dq @ applied.torque))
+    rc = RateCondition(G, shift, dq, ramp, period, gamma,
+                       previous_power * previous_power / (2.0 * ramp))  # R(a_prev)
+    condition = rate_condition(rc, plain)
     if condition.value(rate_box.clip(u)) <= CONSTRAINT_TOLERANCE:
         if not ((u <= limits).all() and (u >= -limits).all()):  # the robot clips it anyway
             u = clip(u, -limits, limits)
@@ -179,11 +180,13 @@ def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
                        condition, rate_box, braking)
 
 
-def rate_condition(rc: RateCondition) -> Condition:
-    """G_rate in the one form (conditions.py): the hold condition on u, plus the reserve
-    ``max(0, dq . u)^2 / (2 ramp period)`` and ``gamma R(a_prev) - R(a_prev) / period``."""
+def rate_condition(rc: RateCondition, base: Condition | None = None) -> Condition:
+    """G_rate in the one form (conditions.py): the hold condition on u (``base``, made
+    here if not given), plus the reserve ``max(0, dq . u)^2 / (2 ramp period)`` and
+    ``gamma R(a_prev) - R(a_prev) / period``."""
     G = rc.hold
-    base = quadric(G.A, G.c, G.offset, G.hold, rc.shift)
+    if base is None:
+        base = quadric(G.A, G.c, G.offset, G.hold, rc.shift)
     return with_reserve(base, rc.dq, 1.0 / (rc.ramp * rc.period),
                         rc.gamma * rc.reserve_now - rc.reserve_now / rc.period)
 

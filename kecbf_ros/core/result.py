@@ -73,9 +73,12 @@ STATUS_MEANINGS = {
 _CODES = {member: code for code, member in _MEMBERS.items()}
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class FilterResult:
-    """One filter step: the torque [Nm] shape (n,), energies [J], powers [W].
+    """One filter step: the torque [Nm] shape (n,), energies [J], powers [W]. Read-only
+    by convention once returned (``dataclasses.replace`` makes a changed copy): not
+    frozen, because a frozen dataclass's constructor costs five times a plain one's on the
+    1 kHz path.
 
     ``psi_nominal`` and ``psi`` are the condition imposed (Psi >= 0 holds) at the nominal
     and at the returned torque; ``safety_power`` is what the correction changes of the

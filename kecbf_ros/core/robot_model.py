@@ -94,6 +94,12 @@ class ArmModel:
         M = M[self._mass_rows, self._mass_cols]
         return M
 
+    def inverse_mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """D(q)^-1, symmetric, shape (n, n) [1/(kg m^2)]: Pinocchio's computeMinverse (a
+        quarter of an eigendecomposition's time on the Panda)."""
+        Minv = pin.computeMinverse(self.model, self.data, self._to_model(q))  # upper triangle
+        return Minv[self._mass_rows, self._mass_cols]
+
     def kinetic_energy(self, q: np.ndarray, dq: np.ndarray) -> float:
         """1/2 dq^T D(q) dq [J]."""
         return 0.5 * float(dq @ self.mass_matrix(q) @ dq)

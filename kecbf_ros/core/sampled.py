@@ -39,6 +39,7 @@ within the delay (measured: worse than no compensation at all).
 
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -61,21 +62,36 @@ class SampledState:
     coriolis: np.ndarray
     kinetic_energy: float
     horizon: float
-    # D^-1 = V diag(inverse_eigenvalues) V^T: the basis the solver works in
-    inverse_eigenvalues: np.ndarray
-    eigenvectors: np.ndarray
+
+    @cached_property
+    def _eigenbasis(self) -> tuple[np.ndarray, np.ndarray]:
+        # only a step whose nominal violates the hold condition projects: computed then
+        evals, V = eigh(self.mass)
+        return 1.0 / evals, V
+
+    @property
+    def inverse_eigenvalues(self) -> np.ndarray:
+        """1 / the eigenvalues of D, ascending order of D's: D^-1 = V diag(these) V^T."""
+        return self._eigenbasis[0]
+
+    @property
+    def eigenvectors(self) -> np.ndarray:
+        """V, D's eigenvectors as columns: the basis the projection works in."""
+        return self._eigenbasis[1]
 
 
 def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
                   mass: np.ndarray | None = None) -> SampledState:
-    """The terms at (q, dq): D(q) (or the one given), its inverse and eigenbasis, C dq."""
+    """The terms at (q, dq): D(q) (or the one given, D at q), its inverse, C dq; D's
+    eigenbasis when a projection first asks for it. FloatingPointError where the terms of
+    an absurd state do not come out finite."""
     mass = model.mass_matrix(q) if mass is None else mass
-    evals, V = eigh(mass)
-    inverse_evals = 1.0 / evals
-    return SampledState(q=q, dq=dq, mass=mass, inverse_mass=(V * inverse_evals) @ V.T,
+    inverse = model.inverse_mass_matrix(q)
+    if not np.isfinite(inverse).all():
+        raise FloatingPointError(f"D(q)^-1 is not finite at q = {q!r}")
+    return SampledState(q=q, dq=dq, mass=mass, inverse_mass=inverse,
                         coriolis=model.coriolis(q, dq),
-                        kinetic_energy=0.5 * float(dq @ mass @ dq), horizon=horizon,
-                        inverse_eigenvalues=inverse_evals, eigenvectors=V)
+                        kinetic_energy=0.5 * float(dq @ mass @ dq), horizon=horizon)
 
 
 @dataclass(frozen=True)
@@ -172,9 +188,11 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
                                g - g0 if status != FilterStatus.INACTIVE else 0.0)
 
     w_nom = u_nom + shift
-    g0 = G(w_nom)
-    if g0 <= 0.0:
-        return result(w_nom, FilterStatus.INACTIVE)
+    hold_nominal = G.hold_energy(w_nom)
+    g0 = hold_nominal + float(G.c @ w_nom) - G.offset  # G(w_nom), its two terms kept
+    if g0 <= 0.0:  # most steps: nothing more to compute
+        return SampledSolution(u_nom.copy() if not shift.any() else w_nom - shift,
+                               FilterStatus.INACTIVE, g0, g0, hold_nominal, 0.0)
     if hold <= 0.0:  # linear: the paper's closed form along c
         cc = float(G.c @ G.c)
         if cc < 1e-18:
