@@ -6,6 +6,10 @@ BIN := $(VENV)/bin
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export MUJOCO_GL ?= egl
 DEMO_OUT ?= runs/demo
+# make test's pytest-xdist workers, each test file on one of them (a file's module stack
+# and ROS domain stay together; the domains of two stay disjoint, test/conftest.py); the
+# tests marked serial (pytest.ini) run after them, alone
+TEST_WORKERS ?= 2
 
 .PHONY: setup demo test lint experiments tables bench clean
 
@@ -38,7 +42,8 @@ lint: setup
 	$(BIN)/ruff check kecbf_ros sim_bridge test tools setup.py
 
 test: setup lint
-	$(BIN)/python -m pytest test --durations=20
+	$(BIN)/python -m pytest test -n $(TEST_WORKERS) --dist loadfile -m 'not serial' --durations=20
+	$(BIN)/python -m pytest test -m serial --durations=5
 
 experiments: setup
 	$(BIN)/kecbf experiments --out runs/experiments

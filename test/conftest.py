@@ -9,11 +9,16 @@ import random
 from kecbf_ros.environment import set_defaults  # noqa: E402 - imports nothing else
 
 set_defaults()
-# The session's base domain; each module takes the next one (modulo the 100 domains used),
-# so a node that outlived a failed test cannot be heard by the next module's stacks.
-_BASE_DOMAIN = int(os.environ.get("KECBF_TEST_DOMAIN_ID",
-                                  str(random.SystemRandom().randint(1, 100))))
-os.environ["ROS_DOMAIN_ID"] = str(_BASE_DOMAIN)
+# The session's base domain, drawn once (pytest-xdist's workers inherit it from the
+# controller); each module takes the next one of its worker's own (module_domain), so a
+# node that outlived a failed test cannot be heard by the next module's stacks, nor by
+# the other worker's.
+_BASE_DOMAIN = int(os.environ.setdefault("KECBF_TEST_DOMAIN_ID",
+                                         str(random.SystemRandom().randint(1, 100))))
+# pytest-xdist: this worker's index and the number of workers (0 and 1 without it)
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+os.environ["ROS_DOMAIN_ID"] = str(1 + (_BASE_DOMAIN - 1 + _WORKER) % 100)  # domain_of(.., 0)
 _modules_seen: list[str] = []
 
 import pytest  # noqa: E402
@@ -22,11 +27,17 @@ pytest_plugins = ["pytester"]
 
 
 def module_domain(module_name: str) -> int:
-    """The ROS domain of a test module: the session's base plus the module's place in the
-    run, within 1..100."""
+    """The ROS domain of a test module, within 1..100: the session's base plus the module's
+    place in its worker's run, the workers interleaved (worker k of n takes base + k,
+    base + k + n, ...): disjoint while no worker runs over 100 / n modules."""
     if module_name not in _modules_seen:
         _modules_seen.append(module_name)
-    return 1 + (_BASE_DOMAIN - 1 + _modules_seen.index(module_name)) % 100
+    return domain_of(_BASE_DOMAIN, _WORKER, _WORKERS, _modules_seen.index(module_name))
+
+
+def domain_of(base: int, worker: int, workers: int, place: int) -> int:
+    """The domain of the ``place``-th module (from 0) of worker ``worker`` of ``workers``."""
+    return 1 + (base - 1 + worker + workers * place) % 100
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -132,3 +143,20 @@ def end_ros(context, nodes, executors) -> list[str]:
             refused.append(f"node {node!r}: {err!r}")
     rclpy.try_shutdown(context=context)
     return refused
+
+
+# The slowest files first (make test's --durations, summed per file), so that the two
+# workers of make test, each taking a whole file at a time, finish together instead of
+# one of them starting the longest file last. A file not listed keeps its place after them.
+_SLOWEST_FIRST = ("test_stack", "test_experiments", "test_bag_tools", "test_inprocess",
+                  "test_robots", "test_filter_node", "test_robot_view", "test_sweep",
+                  "test_protective_stop", "test_sampled", "test_contact_energy")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item) -> int:
+        module = getattr(item, "module", None)
+        name = module.__name__.rsplit(".", 1)[-1] if module else ""
+        return _SLOWEST_FIRST.index(name) if name in _SLOWEST_FIRST else len(_SLOWEST_FIRST)
+
+    items.sort(key=rank)  # stable: each file's own order kept

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from test.conftest import module_domain
+from test.conftest import domain_of, module_domain
 
 INNER = '''
 import builtins
@@ -93,3 +93,11 @@ def test_each_module_has_a_domain_of_its_own():
     assert int(os.environ["ROS_DOMAIN_ID"]) == here
     others = {module_domain(f"test.other_{i}") for i in range(30)}
     assert here not in others and len(others) == 30
+
+
+@pytest.mark.parametrize("base", [1, 57, 100])
+def test_the_workers_of_a_parallel_run_never_share_a_domain(base):
+    """Two pytest-xdist workers (make test) with up to 50 modules each: 100 domains, each
+    taken once, all within 1..100."""
+    taken = [domain_of(base, worker, 2, place) for worker in (0, 1) for place in range(50)]
+    assert sorted(taken) == list(range(1, 101))

@@ -23,6 +23,9 @@ from kecbf_ros.contract import (
     labelled_rows,
 )
 
+# The bounds were measured with this module alone on the machine (beside busy loops, not
+# other tests): make test runs it after the parallel tests.
+pytestmark = pytest.mark.serial
 PY = sys.executable
 # The bounds below keep 5 standard deviations of the figures' spread as this suite meets
 # them with two busy loops beside it (`tools/test_spread.py --runs 6 --busy 2`; the figures

@@ -756,6 +756,7 @@ def _run_sampling_policies(out: Path, *args: str, prefix=()) -> tuple[dict, dict
     return json.loads((out / "summary.json").read_text()), policies, stderr
 
 
+@pytest.mark.serial  # SCHED_FIFO processes: alone, after the parallel tests
 def test_realtime_priority_runs_the_robots_loop_with_sched_fifo(tmp_path):
     """kecbf run --realtime-priority 50: every thread of the sim and of the filter runs with
     SCHED_FIFO 50 while the sim steps, the controller and the recorder SCHED_BATCH (the
@@ -790,6 +791,7 @@ def test_every_process_of_a_run_is_sched_batch_unless_scheduling_normal(tmp_path
         RunOptions(scheduling="fifo").validate()
 
 
+@pytest.mark.serial  # SCHED_FIFO processes: alone, after the parallel tests
 def test_a_caller_under_sched_fifo_keeps_it_for_every_node(tmp_path):
     """kecbf run started under SCHED_FIFO (chrt -f 10): batch scheduling leaves the caller's
     policy as it is, and every node inherits it instead of being made SCHED_BATCH."""
