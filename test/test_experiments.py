@@ -73,6 +73,7 @@ def test_quick_experiments(tmp_path):
         1.3 * contact["exp5_contact"]["time_to_90_percent_s"]
 
 
+@pytest.mark.serial  # SCHED_FIFO runs and timings: alone, after the parallel tests
 def test_quick_bench(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--quick",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
@@ -140,7 +141,7 @@ def test_quick_bench(tmp_path):
             report["stack_lockstep"][mode]["realtime_factor"] / floor_x, abs=1e-3)
     assert ratios["realtime_fresh_command_fraction"] >= 0
     probe = report["filter_vs_relay"]
-    for target in ("filter", "relay"):
+    for target in ("filter", "relay", "plain_relay"):
         # a timing figure: the share answered falls with the machine's load (0.2 seen under
         # the suite on a slow minute); here only that both answered and were timed
         assert 0 < probe[target]["answered"] <= 1
@@ -157,7 +158,20 @@ def test_quick_bench(tmp_path):
     assert bound["of_the_floor"] < 1
     # the targets, judged on this run's figures
     judged = {t["what"]: t for t in report["targets"]}
-    assert len(judged) == 6
+    assert len(judged) == 16
+    defaults = judged["filter step, node defaults: p50 [us]"]
+    assert defaults["figure"] == pytest.approx(report["filter_step"]["node_defaults"]["p50_us"],
+                                               abs=1e-3)
+    assert defaults["met"] == (report["filter_step"]["node_defaults"]["p50_us"] <= 40)
+    reference = report["compute_all_terms_us"]
+    for figures in report["filter_step"].values():  # each over the same process's reference
+        assert figures["over_compute_all_terms"] == pytest.approx(
+            figures["p50_us"] / reference, abs=0.01)
+    assert math["sim_over_mj_step"] == pytest.approx(
+        math["sim"]["min_us"] / math["mj_step"]["min_us"], abs=0.01)
+    assert 0 < math["controller_p50_us"]
+    plain = judged["state -> command p50, the filter process over a plain rclpy relay"]
+    assert plain["figure"] == pytest.approx(probe["p50_ratio_filter_to_plain_relay"], abs=1e-3)
     fresh = judged["realtime, default scheduling: share of states answered in time"]
     assert fresh["figure"] == pytest.approx(normal["fresh_command_fraction"], abs=1e-3)
     assert fresh["met"] == (normal["fresh_command_fraction"] >= 0.97)

@@ -1,6 +1,8 @@
 """``kecbf bench``: what a step costs, and how well the stack keeps the robot's loop.
 
-- ``filter_step``: the filter core alone (mass matrix + solve) per solver [us].
+- ``filter_step``: the filter core alone (mass matrix + solve) per configuration [us],
+  ``node_defaults`` the node's own; each p50 over Pinocchio's ``computeAllTerms`` timed in
+  the same process (``compute_all_terms_us``).
 - ``stacked_qp``: the total condition, two contact rows and the box, as the filter solves
   them (the rows' closed form where the box does not bind, else OSQP) and by OSQP alone.
 - ``filter_vs_relay``: one probe sends the same state + nominal pairs on a 1 kHz wall-clock
@@ -55,11 +57,13 @@ __all__ = ["bench", "filter_latency", "filter_vs_relay", "floor_fresh_fraction",
 def bench(out: Path, quick: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     floor_steps = 300 if quick else 3000
+    filter_step, compute_all_terms = filter_latency(200 if quick else 5000)
     report = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": f"{platform.node()} {platform.machine()}, "
                    f"{os.cpu_count()} cores, Python {platform.python_version()}",
-        "filter_step": filter_latency(200 if quick else 5000),
+        "filter_step": filter_step,
+        "compute_all_terms_us": compute_all_terms,  # the reference of filter_step's ratios
         "stacked_qp": stacked_qp_latency(200 if quick else 5000),
         "filter_vs_relay": filter_vs_relay(500 if quick else 5000),
         "cycle_math": cycle_math(40 if quick else 300, 2 if quick else 10),

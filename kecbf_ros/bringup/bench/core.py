@@ -26,13 +26,41 @@ FILTER_VARIANTS = {
 }
 
 
+def compute_all_terms_us(model: ArmModel, samples: int) -> float:
+    """Pinocchio's computeAllTerms (D, C dq, g, the Jacobians) on the Panda [us], the
+    median of ``samples`` calls at random states: the reference the filter's step is
+    measured against, in the same process."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(2)
+    times = []
+    for _ in range(samples):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
+        dq = rng.normal(size=7)
+        start = time.perf_counter()
+        pin.computeAllTerms(model.model, model.data, q, dq)
+        times.append((time.perf_counter() - start) * 1e6)
+    return float(np.median(times))
+
+
+def _node_defaults(k_max: float) -> FilterParams:
+    from kecbf_ros.bringup.bench.cycle_math import default_params
+
+    return default_params().with_changes(k_max=k_max)
+
+
 def filter_latency(samples: int) -> dict:
-    """Wall time of EnergyFilter.step (mass matrix + solve) [us], active constraint."""
+    """Wall time of EnergyFilter.step (mass matrix + solve) [us], active constraint; each
+    p50 also over Pinocchio's computeAllTerms timed in the same process
+    (``over_compute_all_terms``). Returns (figures per variant, computeAllTerms [us])."""
     model = ArmModel()
     rng = np.random.default_rng(0)
     out = {}
-    for name, variant in FILTER_VARIANTS.items():
-        core = EnergyFilter(model, FilterParams.paper(k_max=0.05, **variant))
+    variants = {"node_defaults": None, **FILTER_VARIANTS}
+    for name, variant in variants.items():
+        params = _node_defaults(0.05) if variant is None else \
+            FilterParams.paper(k_max=0.05, **variant)
+        core = EnergyFilter(model, params)
         times, active = [], 0
         for k in range(samples):
             q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
@@ -61,7 +89,10 @@ def filter_latency(samples: int) -> dict:
     out["closed_form_hold_rate_limit_smooth"] = {
         "fraction_active": active / samples, "p50_us": float(np.percentile(t, 50)),
         "p99_us": float(np.percentile(t, 99)), "max_us": float(t.max())}
-    return out
+    reference = compute_all_terms_us(model, max(samples, 1000))
+    for figures in out.values():
+        figures["over_compute_all_terms"] = round(figures["p50_us"] / reference, 2)
+    return out, reference
 
 
 def stacked_qp_latency(samples: int) -> dict:

@@ -87,9 +87,38 @@ def time_controller(states, steps: int, controller, target) -> float:
     return (time.perf_counter() - start) / steps * 1e6
 
 
+def time_mj_step(steps: int) -> float:
+    """Mean time per step [us] of MuJoCo's ``mj_step`` alone on the Panda plant's model:
+    the floor of the sim's step."""
+    import mujoco
+
+    from sim_bridge.panda_sim import PandaSim, SimConfig
+
+    sim = PandaSim(SimConfig())
+    model, data = sim.model, sim.data
+    start = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, data)
+    return (time.perf_counter() - start) / steps * 1e6
+
+
+def controller_p50(states, controller, target) -> float:
+    """The median time [us] of one controller step over the states, each timed alone."""
+    import numpy as np
+
+    times, clock = [], time.perf_counter
+    for q, dq, *_ in states:
+        start = clock()
+        controller.torque(q, dq, target, controller.home_rotation)
+        times.append(clock() - start)
+    return float(np.median(times)) * 1e6
+
+
 def cycle_math(steps: int = 300, rounds: int = 10) -> dict:
     """Per kind the minimum and the median over ``rounds`` of the mean time per step [us]
-    over ``steps`` states, and ``cycle_us``: the minima's sum on the lockstep path."""
+    over ``steps`` states; ``cycle_us``: the minima's sum on the lockstep path;
+    ``controller_p50_us``: the controller's median step; ``sim_over_mj_step``: the sim's
+    step with what it publishes over ``mj_step`` alone on the same model."""
     import numpy as np
 
     from kecbf_ros.contract import PANDA_HOME, PANDA_JOINTS
@@ -106,10 +135,16 @@ def cycle_math(steps: int = 300, rounds: int = 10) -> dict:
                           ("filter_step", lambda: time_filter(states, steps, "step")),
                           ("controller",
                            lambda: time_controller(states, steps, controller, target)),
-                          ("sim", lambda: time_sim(states, steps))):
+                          ("sim", lambda: time_sim(states, steps)),
+                          ("mj_step", lambda: time_mj_step(steps))):
         times = sorted(measure() for _ in range(rounds))
         out[kind] = {"min_us": round(times[0], 1), "median_us": round(times[len(times) // 2], 1)}
-    minima = {kind: figures["min_us"] for kind, figures in out.items()}
+    out["controller_p50_us"] = round(min(controller_p50(states, controller, target)
+                                         for _ in range(rounds)), 1)
+    # the sim's step with what its node publishes, over MuJoCo's step alone
+    out["sim_over_mj_step"] = round(out["sim"]["min_us"] / out["mj_step"]["min_us"], 2)
+    minima = {kind: figures["min_us"] for kind, figures in out.items()
+              if isinstance(figures, dict)}
     out["cycle_us"] = round(minima["sim"] + max(minima["controller"], minima["filter_prepare"])
                             + minima["filter_step"], 1)
     out.update(steps=steps, rounds=rounds)

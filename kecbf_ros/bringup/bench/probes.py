@@ -67,6 +67,36 @@ def _stop_probe(executor, node, context, procs) -> None:
     stop_processes(procs)
 
 
+# The reference of filter_vs_relay: a relay written as a user would, with none of this
+# project's code (rclpy's own executor, messages and QoS written out): the filter node's
+# cost beyond DDS is measured against rclpy alone, not against the project's machinery.
+PLAIN_RELAY = """
+import sys, rclpy
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+rclpy.init()
+node = Node('plain_relay', namespace=sys.argv[1])
+out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                     history=HistoryPolicy.KEEP_LAST)
+in_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                    history=HistoryPolicy.KEEP_LAST)
+pub = node.create_publisher(JointState, 'franka/torque_command', out_qos)
+def relay(m):
+    out = JointState()
+    out.header.stamp = m.header.stamp
+    out.name = m.name
+    out.effort = m.effort
+    pub.publish(out)
+node.create_subscription(JointState, 'franka/joint_states', lambda m: None, in_qos)
+node.create_subscription(JointState, 'kecbf/nominal_torque', relay, in_qos)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+    pass
+"""
+
+
 def relay_main() -> None:
     """``python -m kecbf_ros.bringup.bench relay``: the bare relay of ``filter_vs_relay``; it
     subscribes like the filter (joint states and nominal) and copies nominal to command."""
@@ -89,8 +119,10 @@ def filter_vs_relay(steps: int) -> dict:
         "filter": [sys.executable, "-m", "kecbf_ros.ros.filter_node", "--ros-args", "-r",
                    "__ns:=/bench_filter", "-p", "state_timeout:=1.0",
                    "-p", "nominal_timeout:=1.0", "-p", "command_trigger:=state"],
+        # the project's bare relay (its node machinery, no math) and a plain rclpy one
         "relay": [sys.executable, "-m", "kecbf_ros.bringup.bench", "relay", "--ros-args", "-r",
                   "__ns:=/bench_relay"],
+        "plain_relay": [sys.executable, "-c", PLAIN_RELAY, "/bench_plain_relay"],
     }
     procs, context, node, executor = _start_probe(targets.values(), "bench_probe")
     sent: dict[int, float] = {}
@@ -137,9 +169,10 @@ def filter_vs_relay(steps: int) -> dict:
         lat = np.array([got[name][s] - sent[s] for s in sent if s in got[name]]) * 1e3
         out[name] = {"answered": round(len(lat) / steps, 4),
                      "p50_ms": _percentile_ms(lat, 50), "p99_ms": _percentile_ms(lat, 99)}
-    if out["filter"]["p50_ms"] and out["relay"]["p50_ms"]:
-        out["p50_ratio_filter_to_relay"] = round(out["filter"]["p50_ms"]
-                                                 / out["relay"]["p50_ms"], 3)
+    for relay, key in (("relay", "p50_ratio_filter_to_relay"),
+                       ("plain_relay", "p50_ratio_filter_to_plain_relay")):
+        if out["filter"]["p50_ms"] and out[relay]["p50_ms"]:
+            out[key] = round(out["filter"]["p50_ms"] / out[relay]["p50_ms"], 3)
     return out
 
 

@@ -26,15 +26,24 @@ def markdown(report: dict) -> str:
     versus = report["versus_floor"]
     rows = [f"`kecbf bench`, {report['date']}, {report['machine']}.", "",
             "| what | figure |", "|---|---|"]
+    reference = report.get("compute_all_terms_us")
+    if reference:
+        rows.append(f"| Pinocchio's computeAllTerms (the reference), p50 [us] | "
+                    f"{reference:.1f} |")
     for name, figures in report["filter_step"].items():
-        rows.append(f"| filter step `{name}`, p50 / p99 [us] | {_us(figures)} |")
+        ratio = figures.get("over_compute_all_terms")
+        rows.append(f"| filter step `{name}`, p50 / p99 [us] | {_us(figures)}"
+                    f"{'' if ratio is None else f' ({ratio:g} x computeAllTerms)'} |")
     stacked = report["stacked_qp"]
     rows.append(f"| stacked QP (total + two contact rows + box), p50 / p99 [us]: as the "
                 f"filter solves it; by OSQP alone | {_us(stacked)}; {_us(stacked['osqp_only'])} |")
     relay = report["filter_vs_relay"]
-    rows.append(f"| state -> command, a filter process / a bare relay, p50 [ms] | "
-                f"{_x(relay['filter']['p50_ms'])} / {_x(relay['relay']['p50_ms'])} "
-                f"({_x(relay.get('p50_ratio_filter_to_relay'))} x) |")
+    rows.append(f"| state -> command, a filter process / the project's bare relay / a "
+                f"plain rclpy relay, p50 [ms] | {_x(relay['filter']['p50_ms'])} / "
+                f"{_x(relay['relay']['p50_ms'])} / "
+                f"{_x(relay.get('plain_relay', {}).get('p50_ms'))} "
+                f"({_x(relay.get('p50_ratio_filter_to_relay'))} x, "
+                f"{_x(relay.get('p50_ratio_filter_to_plain_relay'))} x) |")
     for when in ("before", "after"):
         floor = floors[when]
         rows.append(f"| relay floor {when} the stack's runs: lockstep; realtime | "
@@ -74,6 +83,11 @@ def markdown(report: dict) -> str:
                     f"{math['filter_prepare']['min_us']:.0f}, then step "
                     f"{math['filter_step']['min_us']:.0f}), minima [us] | "
                     f"{math['cycle_us']:.0f} |")
+        if "controller_p50_us" in math:
+            rows.append(f"| controller step p50 [us]; the sim's step with what it "
+                        f"publishes over `mj_step` alone ({math['mj_step']['min_us']:.0f} us)"
+                        f" | {math['controller_p50_us']:.0f}; "
+                        f"{math['sim_over_mj_step']:.3g} x |")
     bound = report.get("lockstep_bound")
     if bound:
         rows.append(f"| lockstep at best: the floor's cycle {bound['floor_cycle_ms']:.3g} ms + "

@@ -6,12 +6,22 @@ import numpy as np
 
 # (what, report figure, comparison, target)
 TARGETS = (
+    ("filter step, node defaults: p50 [us]", "defaults_p50", "<=", 40.0),
+    ("filter step, node defaults: p99 [us]", "defaults_p99", "<=", 120.0),
+    ("filter step, node defaults: p50 over computeAllTerms", "defaults_ratio", "<=", 8.0),
+    ("filter step, the paper's closed form: p50 [us]", "paper_p50", "<=", 12.0),
+    ("filter step, two contact rows: p50 [us]", "contacts_p50", "<=", 80.0),
+    ("controller step p50 [us]", "controller_p50", "<=", 25.0),
+    ("sim step with what it publishes over mj_step alone", "sim_ratio", "<=", 2.0),
+    ("in process: realtime factor", "inprocess", ">=", 4.0),
+    ("in process over the DDS lockstep run, whole commands", "inprocess_whole", ">=", 4.0),
+    ("sweep: two workers over one", "sweep", ">=", 1.8),
     ("realtime, default scheduling: share of states answered in time", "fresh", ">=", 0.97),
-    ("realtime, default scheduling: state -> command p99 [ms]", "p99", "<=", 2.5),
+    ("realtime, default scheduling: state -> command p99 [ms]", "p99", "<=", 2.0),
     ("realtime: peak energy over K_max, plant panda", "energy_panda", "<=", 1.0),
     ("realtime: peak energy over K_max, plant ideal", "energy_ideal", "<=", 1.0),
     ("lockstep, three processes + recorder, over the relay floor", "lockstep", ">=", 0.75),
-    ("state -> command p50, the filter process over a bare relay", "filter", "<=", 1.3),
+    ("state -> command p50, the filter process over a plain rclpy relay", "filter", "<=", 1.3),
 )
 
 
@@ -39,11 +49,23 @@ def _figures(report: dict) -> dict:
             return None
         return run["max_kinetic_energy"] / run["k_max"]
 
-    return {"fresh": realtime.get("fresh_command_fraction"),
+    steps, math = report["filter_step"], report["cycle_math"]
+    inprocess = report["stack_lockstep"].get("inprocess", {})
+    return {"defaults_p50": steps["node_defaults"]["p50_us"],
+            "defaults_p99": steps["node_defaults"]["p99_us"],
+            "defaults_ratio": steps["node_defaults"]["over_compute_all_terms"],
+            "paper_p50": steps["closed_form"]["p50_us"],
+            "contacts_p50": steps["osqp_hold_2_contacts"]["p50_us"],
+            "controller_p50": math.get("controller_p50_us"),
+            "sim_ratio": math.get("sim_over_mj_step"),
+            "inprocess": inprocess.get("realtime_factor"),
+            "inprocess_whole": inprocess.get("versus_processes_whole_command"),
+            "sweep": report.get("sweep", {}).get("speedup"),
+            "fresh": realtime.get("fresh_command_fraction"),
             "p99": realtime.get("command_latency_ms_p99"),
             "energy_panda": energy(realtime), "energy_ideal": energy(ideal),
             "lockstep": report["versus_floor"].get("lockstep_processes"),
-            "filter": report["filter_vs_relay"].get("p50_ratio_filter_to_relay")}
+            "filter": report["filter_vs_relay"].get("p50_ratio_filter_to_plain_relay")}
 
 
 def targets(report: dict) -> list[dict]:
