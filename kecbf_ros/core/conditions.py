@@ -37,6 +37,8 @@ class Box(NamedTuple):
 
     def contains(self, u: np.ndarray, slack: float = 0.0) -> bool:
         # ndarray.all, not np.all: the module function's wrapper costs microseconds here
+        if slack == 0.0:
+            return bool((u <= self.upper).all() and (u >= self.lower).all())
         return bool((u <= self.upper + slack).all() and (u >= self.lower - slack).all())
 
 
@@ -119,4 +121,6 @@ def row(r: np.ndarray, b: float, name: str) -> Condition:
 
 def worst(conditions, u: np.ndarray) -> float:
     """The largest value of ``conditions`` at u [W] (-inf without any)."""
+    if len(conditions) == 1:  # the usual case: no generator for it
+        return conditions[0].value(u)
     return max((c.value(u) for c in conditions), default=-np.inf)

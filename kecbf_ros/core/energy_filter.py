@@ -149,7 +149,7 @@ class EnergyFilter:
         ids = self._frame_ids(params)
         self.params, self._contact_ids = params, ids
         self.history.resize(self._history_length(params))
-        self.rate_limiter.a_max = np.asarray(params.velocity_rate_limit, dtype=float)
+        self.rate_limiter.a_max = params.velocity_rate_limit
 
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """J(q)^T F [Nm]: wrench (fx, fy, fz [N], tx, ty, tz [Nm]) in the base frame at the

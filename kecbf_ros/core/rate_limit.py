@@ -160,7 +160,7 @@ def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
                        previous_power * previous_power / (2.0 * ramp))  # R(a_prev)
     condition = rate_condition(rc, plain)
     if condition.value(rate_box.clip(u)) <= CONSTRAINT_TOLERANCE:
-        if not ((u <= limits).all() and (u >= -limits).all()):  # the robot clips it anyway
+        if not (np.abs(u) <= limits).all():  # outside the box: the robot clips it anyway
             u = clip(u, -limits, limits)
             status = FilterStatus.SATURATED if status == FilterStatus.INACTIVE else status
         return RateLimited(u, status, condition_at_u, hold_energy, condition_at_u, condition,
@@ -234,10 +234,20 @@ class VelocityRateLimiter:
     """
 
     def __init__(self, a_max: Sequence[float], reset_after: float = LIMITER_RESET_AFTER):
-        self.a_max = np.asarray(a_max, dtype=float)
+        self.a_max = a_max
         self.reset_after = reset_after
         self._last: np.ndarray | None = None
         self._last_stamp: float | None = None
+
+    @property
+    def a_max(self) -> np.ndarray:
+        """[rad/s^2] per joint, 0 = that joint unlimited."""
+        return self._a_max
+
+    @a_max.setter
+    def a_max(self, value: Sequence[float]) -> None:
+        self._a_max = np.asarray(value, dtype=float)
+        self._every_joint_limited = bool((self._a_max > 0.0).all())
 
     def reset(self) -> None:
         self._last, self._last_stamp = None, None
@@ -250,9 +260,9 @@ class VelocityRateLimiter:
         dt = stamp - self._last_stamp
         if dt <= 0.0 or dt > self.reset_after:
             return dq.copy()
-        step = dt * self.a_max
+        step = dt * self._a_max
         limited = self._last + clip(dq - self._last, -step, step)
-        return np.where(self.a_max > 0.0, limited, dq)
+        return limited if self._every_joint_limited else np.where(self._a_max > 0.0, limited, dq)
 
     def commit(self, dq_limited: np.ndarray, stamp: float) -> None:
         """The limited velocity [rad/s] at ``stamp`` [s] the next sample is limited from."""
