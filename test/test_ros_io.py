@@ -17,7 +17,7 @@ from sensor_msgs.msg import JointState
 from kecbf_ros.bags.recorder import BagRecorder, clock_stamp_ns
 from kecbf_ros.contract import PANDA_JOINTS, labelled_rows
 from kecbf_ros.ros.inbox import inbox_node, take_all
-from kecbf_ros.ros.messages import JointStateWriter, ns_to_stamp
+from kecbf_ros.ros.messages import JointStateWriter, labelled_array, ns_to_stamp
 from kecbf_ros.ros.qos import CONTROL_QOS
 from kecbf_ros.ros.spinning import make_executor, shut_down
 
@@ -360,6 +360,44 @@ def test_the_joint_state_reader_reads_what_rclpy_deserializes():
     for damaged in (b"", good[:3], good[:20], good[:-8], b"\x00\x01" + b"\xff" * 40):
         with pytest.raises(InvalidInput, match="malformed JointState"):
             reader.read(damaged)
+
+
+def test_the_labelled_array_reader_reads_what_labelled_rows_gives():
+    """LabelledArrayReader (load_run's status and ground truth) against rclpy's
+    deserialize_message and labelled_rows: one row or several ("rows" as the second dim),
+    labels of every length, a data length no row count divides, NaN and inf kept, a
+    layout repeated and then changed; damaged bytes are InvalidInput."""
+    import random
+
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    from kecbf_ros.contract import ROWS_LABEL
+    from kecbf_ros.errors import InvalidInput
+    from kecbf_ros.ros.cdr import LabelledArrayReader
+
+    reader, rng = LabelledArrayReader(), random.Random(11)
+    layouts = [[("fields", 5, 5)], [("fields", 3, 3), (ROWS_LABEL, 4, 12)],
+               [("é" * 3, 2, 2), ("other", 3, 6)], []]
+    for k in range(400):
+        dims = layouts[k % len(layouts)] if k % 5 else \
+            [("f" * rng.randrange(5), rng.randrange(4), 1),
+             (rng.choice([ROWS_LABEL, "x"]), rng.randrange(5), 1)][:rng.randrange(3)]
+        msg = Float64MultiArray()
+        msg.layout.dim = [MultiArrayDimension(label=a, size=b, stride=c) for a, b, c in dims]
+        msg.layout.data_offset = rng.randrange(3)
+        msg.data = [rng.choice([rng.uniform(-1e9, 1e9), float("nan"), float("inf")])
+                    for _ in range(rng.randrange(14))]
+        cdr = serialize_message(msg)
+        want = labelled_rows(deserialize_message(cdr, Float64MultiArray))
+        got = reader.rows(cdr)
+        assert got.shape[0] == len(want), (dims, len(msg.data))
+        for row, wanted in zip(got, want, strict=True):
+            np.testing.assert_array_equal(row, np.array(wanted, dtype=float))
+    good = serialize_message(labelled_array("a", [1.0, 2.0]))
+    for damaged in (good[:3], good[:10], good[:-8], b"\x00\x01" + b"\xff" * 40):
+        with pytest.raises(InvalidInput, match="malformed labelled array"):
+            reader.rows(damaged)
 
 
 def test_the_receive_cost_tool_measures_each_kind():

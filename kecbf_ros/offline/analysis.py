@@ -17,7 +17,6 @@ from kecbf_ros.contract import (
     STATUS,
     STATUS_FIELDS,
     TORQUE_COMMAND,
-    labelled_rows,
 )
 from kecbf_ros.errors import BagError, InvalidInput
 from kecbf_ros.ros.messages import stamp_to_sec
@@ -81,6 +80,16 @@ def _stack(rows, width) -> np.ndarray:
     return np.array(rows, dtype=float).reshape(-1, width) if rows else np.zeros((0, width))
 
 
+def _stack_blocks(blocks: list[np.ndarray], width: int) -> np.ndarray:
+    """``_stack_fields`` of blocks of rows (each (rows, fields)): runs of one field count
+    stacked at once."""
+    if not blocks:
+        return np.full((0, width), np.nan)
+    if all(b.shape[1] == width for b in blocks):  # a bag of this version
+        return np.vstack(blocks)
+    return np.vstack([_stack_fields(b, width) for b in blocks])
+
+
 def _stack_fields(rows, width) -> np.ndarray:
     """Rows of an append-only field list: a bag from an older version has fewer fields,
     filled with NaN here; fields a newer version appended are cut."""
@@ -100,9 +109,10 @@ def load_run(bag_path: str | Path) -> RunData:
     wanted = [t for t in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND,
                           STATUS, GROUND_TRUTH, EXTERNAL_WRENCH,
                           DIAGNOSTICS) if t in topics]
-    from kecbf_ros.ros.cdr import JointStateReader
+    from kecbf_ros.ros.cdr import JointStateReader, LabelledArrayReader
 
     states = JointStateReader()  # JointStates read from their bytes: the bulk of a bag
+    arrays = {STATUS: LabelledArrayReader(), GROUND_TRUTH: LabelledArrayReader()}
     for msg in reader.messages(wanted):
         if msg.topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND) and \
                 msg.type_name.endswith("JointState"):
@@ -119,18 +129,24 @@ def load_run(bag_path: str | Path) -> RunData:
             else:
                 command.append((t, *js.effort))
             continue
+        if msg.topic in (STATUS, GROUND_TRUTH):  # labelled arrays, read from their bytes
+            try:
+                rows = arrays[msg.topic].rows(msg.data)
+            except InvalidInput as err:
+                raise BagError(f"a labelled array on {msg.topic} (log time "
+                               f"{msg.log_time_ns} ns) is not valid CDR: {err}") from None
+            if msg.topic == STATUS:
+                status.append(rows)
+            else:
+                truth.append(rows)
+                # a batch leaves with its last row: the time of the newest step in it
+                truth_wall.extend([msg.publish_time_ns * 1e-9] * len(rows))
+                run.truth_rows_per_message = max(run.truth_rows_per_message, len(rows))
+            continue
         m = msg.decode()
         if msg.topic in (NOMINAL_TORQUE, TORQUE_COMMAND):  # a Float64MultiArray: no stamp
             continue
-        if msg.topic == STATUS:
-            status.extend(labelled_rows(m))
-        elif msg.topic == GROUND_TRUTH:
-            rows = labelled_rows(m)
-            truth.extend(rows)
-            # a batch leaves with its last row: the time of the newest step in it
-            truth_wall.extend([msg.publish_time_ns * 1e-9] * len(rows))
-            run.truth_rows_per_message = max(run.truth_rows_per_message, len(rows))
-        elif msg.topic == EXTERNAL_WRENCH:
+        if msg.topic == EXTERNAL_WRENCH:
             f, tq = m.wrench.force, m.wrench.torque
             wrench.append((stamp_to_sec(m.header.stamp), f.x, f.y, f.z, tq.x, tq.y, tq.z))
         elif msg.topic == DIAGNOSTICS:
@@ -147,8 +163,8 @@ def load_run(bag_path: str | Path) -> RunData:
     c = _stack(command, 1 + dof)
     run.command_t, run.command = c[:, 0], c[:, 1:]
     run.truth_wall_t = np.array(truth_wall)
-    run.status = _stack_fields(status, len(STATUS_FIELDS))
-    run.truth = _stack_fields(truth, len(GROUND_TRUTH_FIELDS))
+    run.status = _stack_blocks(status, len(STATUS_FIELDS))
+    run.truth = _stack_blocks(truth, len(GROUND_TRUTH_FIELDS))
     w = _stack(wrench, 7)
     run.wrench_t, run.wrench = w[:, 0], w[:, 1:]
     if run.sim_diagnostics.get("clock") == "wall" and len(run.truth):

@@ -16,6 +16,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import JointState
 
+from kecbf_ros.contract import ROWS_LABEL, labelled_rows
 from kecbf_ros.errors import InvalidInput
 from kecbf_ros.ros.messages import labelled_array, stamp_to_ns
 
@@ -101,6 +102,71 @@ class JointStateReader:
         return JointStateData(stamp_to_ns(msg.header.stamp), tuple(msg.name),
                               *(np.asarray(getattr(msg, f), dtype=np.float64)
                                 for f in ("position", "velocity", "effort")))
+
+
+class LabelledArrayReader:
+    """The rows of a labelled array (kecbf/status, sim/ground_truth: a Float64MultiArray,
+    ``contract.labelled_rows``) from its CDR bytes, as a (rows, width) float64 array, or
+    InvalidInput saying what is wrong with them. A stream repeats its layout (the labels):
+    the last one's bytes are kept, and a message with the same ones is read by an offset."""
+
+    def __init__(self):
+        self._layout, self._rows = b"", 1
+
+    def rows(self, cdr: bytes) -> np.ndarray:
+        try:
+            if cdr[:2] != _CDR_LE:
+                return self._deserialized(cdr)
+            return self._read_le(cdr)
+        except (struct.error, ValueError, UnicodeDecodeError, RuntimeError) as err:
+            raise InvalidInput(f"malformed labelled array ({len(cdr)} bytes of CDR): "
+                               f"{err}") from None
+
+    def _read_le(self, cdr: bytes) -> np.ndarray:
+        layout = self._layout
+        if layout and cdr[4:4 + len(layout)] == layout:
+            at, rows = 4 + len(layout), self._rows
+        else:
+            at, rows = self._read_layout(cdr)
+        (count,) = struct.unpack_from("<I", cdr, at)
+        at += 4
+        if count:
+            at = _aligned(at, 8)
+        _checked(cdr, at, count, 8)
+        data = np.frombuffer(cdr, dtype="<f8", count=count, offset=at)
+        if rows <= 1:
+            return data.reshape(1, count)
+        width = count // rows  # labelled_rows' rule: a remainder is no row's
+        return data[:rows * width].reshape(rows, width)
+
+    def _read_layout(self, cdr: bytes) -> tuple[int, int]:
+        """The layout's dims (label, size, stride) and data_offset: the offset of the data's
+        count after them, and the rows the second dim says (labelled_rows' rule)."""
+        unpack = struct.unpack_from
+        (dims,) = unpack("<I", cdr, 4)
+        at, labels, sizes = 8, [], []
+        for _ in range(_checked(cdr, at, dims, 12)):
+            (length,) = unpack("<I", cdr, at)
+            end = at + 4 + _checked(cdr, at + 4, length, 1)
+            if length == 0 or cdr[end - 1] != 0:
+                raise ValueError("a dimension's label is not NUL-terminated")
+            labels.append(bytes(cdr[at + 4:end - 1]).decode("utf-8"))
+            at = _aligned(end, 4)
+            size, _stride = unpack("<II", cdr, at)
+            sizes.append(size)
+            at += 8
+        at += 4  # data_offset
+        rows = sizes[1] if len(labels) > 1 and labels[1] == ROWS_LABEL else 1
+        self._layout, self._rows = bytes(cdr[4:at]), rows
+        return at, rows
+
+    @staticmethod
+    def _deserialized(cdr: bytes) -> np.ndarray:
+        from rclpy.serialization import deserialize_message
+        from std_msgs.msg import Float64MultiArray
+
+        rows = labelled_rows(deserialize_message(bytes(cdr), Float64MultiArray))
+        return np.array(rows, dtype=np.float64).reshape(len(rows), -1)
 
 
 def _aligned(offset: int, alignment: int) -> int:
