@@ -4,6 +4,7 @@ DDS on loopback; each summary is checked against its bag read by rosbags."""
 import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -882,7 +883,9 @@ def test_a_second_commander_stops_the_robot_with_the_fault_and_exit_3(tmp_path):
 
 def test_a_sim_that_starts_beside_two_commanders_refuses_its_session(tmp_path):
     """Two publishers on franka/torque_command already when the sim starts: it says why
-    and ends with exit code 3, without a step."""
+    and ends with exit code 3, without a step. The fault names the commanders the sim had
+    discovered by then: both, or (a new participant's discovery takes 0-3 s, longer under
+    load: seen with two busy loops) the one that appeared after the first."""
     rogues = [subprocess.Popen([sys.executable, "-c", ROGUE, name], stdout=subprocess.PIPE,
                                text=True) for name in ("commander_a", "commander_b")]
     try:
@@ -897,7 +900,9 @@ def test_a_sim_that_starts_beside_two_commanders_refuses_its_session(tmp_path):
             rogue.wait()
     assert sim.returncode == 3, sim.stdout + sim.stderr
     text = sim.stdout + sim.stderr
-    assert "second_commander: /commander_a, /commander_b" in text
+    named = re.search(r"second_commander: (/commander_[ab](?:, /commander_[ab])?)", text)
+    assert named, text
+    assert named.group(1) in ("/commander_a, /commander_b", "/commander_a", "/commander_b")
     assert "refusing to start the control session" in text
 
 
