@@ -169,8 +169,10 @@ def test_record_survives_sigkill_and_recovers(tmp_path, ros_context):
 
 def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
     """Every message, in order, paced by the recording: the player's own publication times
-    (DDS source timestamps) span the recording's 1.5 s divided by the rate; a player cannot
-    be early, so the lower bound is exact, and the upper bound is loose for a loaded
+    (DDS source timestamps) span the recording's 1.5 s divided by the rate. A player
+    cannot be early, but its first publications can be late (seen under two busy loops:
+    the whole span 56 ms short), so the span is measured from the first message of the
+    first tenth that went out on schedule; the upper bound is loose for a loaded
     machine."""
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -206,7 +208,10 @@ def test_play_republishes_with_recorded_timing(tmp_path, ros_context):
     assert stamps == sorted(stamps)
     sent = [info["source_timestamp"] * 1e-9 for _, info in received]
     span = stamps[-1] - stamps[0]  # 1.5 s of recording, played at rate 0.5
-    assert sent[-1] - sent[0] >= span / 0.5 - 0.05  # its schedule, within a few ms
+    # its schedule, within a few ms, from some message of the first tenth on: a player
+    # that ignored the rate (or ran ahead of it) fails for all of them
+    assert any(sent[-1] - sent[i] >= (stamps[-1] - stamps[i]) / 0.5 - 0.05
+               for i in range(len(sent) // 10))
     assert sent[-1] - sent[0] < 4 * span / 0.5  # loose: a loaded machine plays late
 
 
