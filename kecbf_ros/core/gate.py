@@ -61,13 +61,6 @@ class Gated(NamedTuple):
     replaced: bool  # the candidate failed the check: the torque is the gate's own
 
 
-def passes(u: np.ndarray, case: GateCase) -> bool:
-    """u is finite, in the torque box, and meets every condition at the torque applied."""
-    if not np.isfinite(u).all() or not case.torque_box.contains(u):
-        return False
-    return not case.conditions or case.value(u) <= GATE_TOLERANCE
-
-
 def gate(u: np.ndarray, status: FilterStatus, case: GateCase,
          braking: np.ndarray | None = None) -> Gated:
     """``u`` with its ``status`` if it passes, else the most braking torque, flagged.
@@ -79,7 +72,7 @@ def gate(u: np.ndarray, status: FilterStatus, case: GateCase,
         safe = case.torque_box.clip(np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0))
         return Gated(safe, status if np.isfinite(u).all() else FilterStatus.SOLVER_FAILED,
                      float("nan"), True)
-    if np.isfinite(u).all() and case.torque_box.contains(u):  # passes(), valued once
+    if np.isfinite(u).all() and case.torque_box.contains(u):  # finite, boxed: valued once
         value = case.value(u)
         if value <= GATE_TOLERANCE:
             return Gated(u, status, value, False)

@@ -102,8 +102,7 @@ class RateCondition(NamedTuple):
 
     def reserve(self, u: np.ndarray) -> float:
         """R(u) [J]."""
-        power = max(0.0, float(self.dq @ u))
-        return power * power / (2.0 * self.ramp)
+        return reserve_of(self.dq, u, self.ramp)
 
     def value(self, u: np.ndarray) -> float:
         return self.hold(u + self.shift) + self.gamma * self.reserve_now + \
@@ -120,6 +119,13 @@ class RateCondition(NamedTuple):
         b = G.hold * (G.A @ self.shift) + G.c
         e = G(self.shift) + (self.gamma * self.reserve_now - self.reserve_now / self.period)
         return P, b, e
+
+
+def reserve_of(dq: np.ndarray, u: np.ndarray, ramp: float) -> float:
+    """R(u) = max(0, dq . u)^2 / (2 ramp) [J]: the energy a torque's power could still add
+    while the rate limit ramps it down at ``ramp`` [W/s]."""
+    power = max(0.0, float(dq @ u))
+    return power * power / (2.0 * ramp)
 
 
 class RateLimited(NamedTuple):
@@ -155,9 +161,8 @@ def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
     dq = state.dq
     # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
     ramp = reserve_fraction * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
-    previous_power = 0.0 if applied.torque is None else max(0.0, float(dq @ applied.torque))
-    rc = RateCondition(G, shift, dq, ramp, period, gamma,
-                       previous_power * previous_power / (2.0 * ramp))  # R(a_prev)
+    reserve_now = 0.0 if applied.torque is None else reserve_of(dq, applied.torque, ramp)
+    rc = RateCondition(G, shift, dq, ramp, period, gamma, reserve_now)
     condition = rate_condition(rc, plain)
     if condition.value(rate_box.clip(u)) <= CONSTRAINT_TOLERANCE:
         if not (np.abs(u) <= limits).all():  # outside the box: the robot clips it anyway
