@@ -631,7 +631,10 @@ def test_realtime_factor_counts_the_steps_the_recorder_lost():
     import json
 
     from kecbf_ros.contract import GROUND_TRUTH, GROUND_TRUTH_FIELDS
-    from kecbf_ros.offline.analysis import RunData, loop_figures
+    from kecbf_ros.offline.analysis import RunData, summarize
+
+    def loop_figures(run):
+        return summarize(run, 1.0)
 
     wall = np.arange(1001) * 1e-3  # a loop that kept its 1 kHz schedule
     kept = np.r_[0:300, 700:1001]  # the recorder lost 400 ground truths in between

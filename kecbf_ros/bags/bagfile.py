@@ -10,6 +10,7 @@ import importlib
 import json
 import os
 import re
+import struct
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from kecbf_ros.bags.chunks import ChunkDamage, chunk_messages, ordered_chunks
 from kecbf_ros.errors import BagError
 
 SEPARATOR = "=" * 80
@@ -299,6 +301,16 @@ class BagReader:
             return {c.topic: summary.schemas[c.schema_id].name
                     for c in summary.channels.values()}
 
+    def message_count(self) -> int | None:
+        """The messages the bag holds, from its summary's statistics (None without)."""
+        with open(self.path, "rb") as f:
+            try:
+                summary = make_reader(f).get_summary()
+            except Exception:  # noqa: BLE001 - topics() names the damage
+                return None
+        stats = summary.statistics if summary is not None else None
+        return stats.message_count if stats is not None else None
+
     def metadata(self) -> dict[str, dict]:
         with open(self.path, "rb") as f:
             out = {}
@@ -327,6 +339,26 @@ class BagReader:
         count = 0
         with open(self.path, "rb") as f:
             reader = make_reader(f, validate_crcs=True)  # damage is an error, not garbage
+            summary = reader.get_summary()
+            indexes = ordered_chunks(summary)
+            if indexes is not None:  # chunks that do not overlap: no heap needed
+                channels = {i: (c.topic, summary.schemas[c.schema_id].name)
+                            for i, c in summary.channels.items()
+                            if wanted is None or c.topic in wanted}
+                try:
+                    for channel, log_time, publish_time, data in chunk_messages(
+                            f, indexes, set(channels)):
+                        count += 1
+                        topic, type_name = channels[channel]
+                        yield BagMessage(topic, type_name, data, log_time, publish_time)
+                except (ChunkDamage, struct.error, KeyError, ValueError, OSError,
+                        ImportError) as err:
+                    raise self._damaged(err, f"after {count} messages") from err
+                except Exception as err:  # noqa: BLE001 - the decompressor's own kinds
+                    if type(err).__module__.startswith(("zstandard", "lz4")):
+                        raise self._damaged(err, f"after {count} messages") from err
+                    raise
+                return
             try:
                 for schema, channel, message in reader.iter_messages(
                         topics=list(wanted) if wanted is not None else None,

@@ -93,7 +93,7 @@ def _finish(fig, axes, title: str, path: Path) -> None:
 
 def experiment_1(out: Path, cfg: dict, how: dict) -> list[dict]:
     """Step response: 40 cm setpoint step in y, K_max 1 J."""
-    from kecbf_ros.offline.plots import plot_torques
+    from kecbf_ros.offline.plots import figures_of, plot_torques
 
     runs = _gamma_sweep(out, "exp1", "step", cfg, cfg["durations"][1], how)
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
@@ -104,7 +104,7 @@ def experiment_1(out: Path, cfg: dict, how: dict) -> list[dict]:
     _plot_energy_and_safety_power(axes[1], axes[2], runs, SCENARIOS["step"].k_max)
     _finish(fig, axes, "Experiment 1: step response (K_max = 1 J)",
             out / "exp1_step_response.png")
-    plot_torques(load_run(runs[-1]["bag"]), out / "exp1_torques.png",
+    plot_torques(figures_of(load_run(runs[-1]["bag"])), out / "exp1_torques.png",
                  f"Experiment 1: u vs u_nom, gamma = {runs[-1]['gamma']:g}")
     return runs
 

@@ -28,8 +28,6 @@ def run_scenario(opts: RunOptions, monitor=None, analyse=None) -> dict:
     steps, with the process id of each node (``kecbf bench --soak`` samples memory);
     ``analyse(run)``, if given, adds its figures (a dict) from the run's data to the
     summary (``kecbf sweep``: the step's travel time)."""
-    from kecbf_ros.offline.analysis import load_run
-
     opts.validate()
     opts = with_permitted_scheduling(with_permitted_priority(opts))
     out = Path(opts.out)
@@ -44,22 +42,60 @@ def run_scenario(opts: RunOptions, monitor=None, analyse=None) -> dict:
         check_overrides(opts, args)
         with batch_scheduling(opts.scheduling == "batch"):
             wall, lost, faults = record(opts, bag_path, args, monitor)
-    run = load_run(bag_path)
-    summary = summary_of(opts, run, bag_path, wall, lost, faults)
-    if analyse is not None:
-        summary.update(analyse(run))
-    if opts.plots:
-        from kecbf_ros.offline.plots import plot_run
-
-        title = f"{opts.scenario}, filter {opts.filter}" + (
-            f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
-        summary["plots"] = [str(p) for p in plot_run(run, opts.limit, out, title)]
-        if summary.get("stop_requested_s") is not None:
-            from kecbf_ros.offline.stop_analysis import plot_stop
-
-            summary["plots"].append(str(plot_stop(run, opts.gamma, out)))
+    summary = analyse_bag(opts, bag_path, wall, lost, faults, analyse)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     opts.say(f"kecbf run: {summary['steps']} steps in {wall:.1f} s wall; max K "
              f"{summary['max_kinetic_energy']:.3f} J (K_max {opts.limit:g} J), "
              f"{summary['missed_commands']} missed commands")
+    return summary
+
+
+def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults: list,
+                analyse=None) -> dict:
+    """The run's summary and its figures from its bag, read once in windows (memory that
+    does not grow with the run); a protective stop's figures and ``analyse`` take the run
+    in memory (load_run)."""
+    from kecbf_ros.bags.bagfile import BagReader
+    from kecbf_ros.bringup.summary import (
+        contact_points_of,
+        contact_summary,
+        has_stop,
+        steady_window_of,
+    )
+    from kecbf_ros.offline.analysis import ContactPeaks, arm_model_of, load_run
+    from kecbf_ros.offline.plots import RunFigures, plot_run
+    from kecbf_ros.offline.progress import Progress
+    from kecbf_ros.offline.run_summary import RunSummary, reduce_bag
+
+    reader = BagReader(bag_path)
+    metadata = reader.metadata()
+    figures = RunSummary(opts.limit, opts.timestep, steady_window_of(opts), metadata)
+    reducers: list = [figures]
+    points = contact_points_of(opts)
+    peaks = ContactPeaks(arm_model_of(metadata), points) if points else None
+    drawn = RunFigures(metadata) if opts.plots else None
+    reducers += [r for r in (peaks, drawn) if r is not None]
+    bar = Progress("kecbf run: reading the bag", reader.message_count(),
+                   enabled=opts.progress)
+    reduce_bag(reader, reducers, progress=bar.update)
+    bar.done()
+    stop, run = None, None
+    if has_stop(opts):
+        from kecbf_ros.offline.stop_analysis import stop_figures
+
+        run = load_run(bag_path)
+        stop = stop_figures(run)
+    summary = summary_of(opts, figures.result(), bag_path, wall, lost, faults,
+                         contact=contact_summary(peaks), stop=stop)
+    if analyse is not None:
+        summary.update(analyse(run if run is not None else load_run(bag_path)))
+    if drawn is not None:
+        title = f"{opts.scenario}, filter {opts.filter}" + (
+            f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
+        summary["plots"] = [str(p) for p in plot_run(drawn, opts.limit, Path(opts.out),
+                                                     title)]
+        if summary.get("stop_requested_s") is not None:
+            from kecbf_ros.offline.stop_analysis import plot_stop
+
+            summary["plots"].append(str(plot_stop(run, opts.gamma, Path(opts.out))))
     return summary

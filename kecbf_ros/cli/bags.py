@@ -117,7 +117,7 @@ def cmd_refilter(a) -> int:
 def cmd_report(a) -> int:
     from kecbf_ros.offline.report import report
 
-    paths = report(a.bag, Path(a.out) if a.out else None, csv=a.csv)
+    paths = report(a.bag, Path(a.out) if a.out else None, csv=a.csv, progress=True)
     for p in paths:
         print(p)
     counts = json.loads(next(p for p in paths if p.name == "status_counts.json").read_text())
