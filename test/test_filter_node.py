@@ -299,14 +299,22 @@ def test_stale_state_gives_zero_torque_and_error(harness):
     assert diag.level == DiagnosticStatus.ERROR and "stale joint state" in diag.message
 
 
-def test_stale_nominal_means_braking_only(harness):
-    harness.step()  # one good nominal, then only joint states
-    n = len(harness.commands)
-    time.sleep(0.6)  # the nominal is now older than nominal_timeout (0.5 s here)
-    harness.send_state()
-    harness.spin_until(lambda: len(harness.commands) > n)
-    np.testing.assert_allclose(harness.command(-1), expected(u_nom=np.zeros(7)), atol=1e-12)
-    assert harness.filter.stats["stale_nominal"] >= 1
+def test_stale_nominal_means_braking_only(ros_context):
+    # the state itself stays fresh however late a loaded machine handles it (state_timeout
+    # 5 s: a zero torque for a stale state was seen beside busy loops with 0.5 s)
+    harness = Harness(ros_context, {"k_max": 0.1, "rate_limit_condition": False,
+                                    "state_timeout": 5.0})
+    try:
+        harness.step()  # one good nominal, then only joint states
+        n = len(harness.commands)
+        time.sleep(0.6)  # the nominal is now older than nominal_timeout (0.5 s here)
+        harness.send_state()
+        harness.spin_until(lambda: len(harness.commands) > n)
+        np.testing.assert_allclose(harness.command(-1), expected(u_nom=np.zeros(7)),
+                                   atol=1e-12)
+        assert harness.filter.stats["stale_nominal"] >= 1
+    finally:
+        harness.close()
 
 
 def test_trigger_state_answers_each_state_at_once_with_the_newest_nominal(ros_context):

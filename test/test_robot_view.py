@@ -229,8 +229,19 @@ def test_kecbf_record_takes_the_published_description(tmp_path, arm_model):
     assert_tf_matches_the_model(view, arm_model)
     meta = BagReader(tmp_path / "r.mcap").metadata_values(RECORDER_METADATA)
     assert meta["robot_description"] == "/robot_description"  # the sim's, as published
-    # 100 Hz of the states recorded (each tenth of a 1 kHz stream)
-    assert abs(meta["tf_messages"] - len(view["q"]) / 10) <= len(view["q"]) / 100 + 2
+    # 100 Hz of the states recorded: a /tf for the first state, then for each state 10 ms
+    # of stamps after the last one drawn (each tenth of a 1 kHz stream, whatever pace the
+    # sim kept: counted from the recorded stamps, not from the wall clock)
+    from kecbf_ros.bags.robot_view import TF_PERIOD_NS
+
+    drawn, last = [], None
+    for sec, nanosec in view["q"]:  # the states in the order the bag holds them
+        stamp = sec * 1_000_000_000 + nanosec
+        if last is None or stamp - last >= TF_PERIOD_NS or stamp < last:
+            drawn.append((sec, nanosec))
+            last = stamp
+    assert [stamp for stamp, _ in view["tf"]] == drawn
+    assert meta["tf_messages"] == len(drawn)
 
 
 def test_kecbf_record_refuses_to_write_the_view_and_record_it_too(tmp_path):

@@ -110,14 +110,19 @@ def serialize(msg) -> bytes:
     estimate pads empty float64 sequences) with junk at the end, which strict readers such
     as rosbags refuse ("CDR message size mismatch"); the length is computed here from the
     message's own fields (4 bytes of encapsulation header + the XCDR1 body, padded to 4
-    bytes as the wire does).
+    bytes as the wire does). Its alignment gaps are zeroed (rclpy leaves whatever its
+    buffer held there), so that the same message always gives the same bytes.
     """
     from rclpy.serialization import serialize_message
 
     from kecbf_ros.ros.cdr import cdr_message_end
 
-    data = serialize_message(msg)
-    end = cdr_message_end(msg)
+    data = bytearray(serialize_message(msg))
+
+    def zero(start: int, end: int) -> None:  # rclpy leaves its buffer's old bytes there
+        data[4 + start:4 + end] = bytes(end - start)
+
+    end = cdr_message_end(msg, padding=zero)
     length = 4 + end + (-end) % 4  # DDS pads the payload to 4 bytes too
     return bytes(data[:length]).ljust(length, b"\0")
 

@@ -138,6 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--soak", type=float, metavar="SECONDS",
                    help="instead: the realtime stack for this long (memory, loop, bag)")
+    p.add_argument("--long", nargs="*", type=float, metavar="SECONDS",
+                   help="instead: the bag tools on bags of these lengths (default 60 300): "
+                        "their time and peak memory")
     p.set_defaults(func=cmd_bench)
     return parser
 

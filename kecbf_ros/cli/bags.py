@@ -107,7 +107,7 @@ def cmd_refilter(a) -> int:
                       interaction_aware=True if a.interaction_aware else None,
                       command_delay=a.command_delay, hold_condition=a.hold_condition,
                       torque_rate_limit=a.torque_rate_limit, contact_frames=a.contact_frames,
-                      contact_energy_limits=a.contact_limits,
+                      contact_energy_limits=a.contact_limits, progress=True,
                       contact_body_regions=a.contact_regions,
                       contact_reduced_mass=a.contact_reduced_mass)
     print(json.dumps(result, indent=2))

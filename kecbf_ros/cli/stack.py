@@ -115,6 +115,15 @@ def cmd_sweep(a) -> int:
 def cmd_bench(a) -> int:
     from kecbf_ros.bringup.bench import bench, soak
 
+    if a.long is not None:
+        from kecbf_ros.bringup.bench.long_bags import long_bags
+
+        lengths = tuple(a.long) or (60.0, 300.0)
+        if len(lengths) < 2 or not all(x > 0 for x in lengths):
+            raise KecbfError(f"--long {' '.join(map(str, a.long))}: two or more lengths "
+                             "> 0 [s]")
+        print(json.dumps(long_bags(Path(a.out) / "long", lengths), indent=2))
+        return 0
     if a.soak is not None:
         if not a.soak > 0:
             raise KecbfError(f"--soak {a.soak}: must be > 0 [s]")

@@ -12,6 +12,7 @@ import numpy as np
 
 BUCKETS = 2048
 FIRST_WIDTH_S = 1e-3  # a bin starts as one 1 kHz step
+BATCH = 4096  # samples given one at a time, added together
 
 
 class Envelope:
@@ -25,9 +26,26 @@ class Envelope:
         self.hi = np.full((buckets, columns), -np.inf)
         self.count = np.zeros(buckets, dtype=np.int64)
         self.total = 0
+        self._batch_t: list[float] = []
+        self._batch_v: list[tuple] = []
+
+    def add_one(self, t: float, *values: float) -> None:
+        """One sample, buffered: added with the next ``BATCH`` (a call per sample costs)."""
+        self._batch_t.append(t)
+        self._batch_v.append(values)
+        if len(self._batch_t) >= BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._batch_t:
+            t, v = self._batch_t, self._batch_v
+            self._batch_t, self._batch_v = [], []
+            self.add(np.array(t), np.array(v, dtype=float))
 
     def add(self, t: np.ndarray, values: np.ndarray) -> None:
         """Samples at times ``t`` [s] ((n,)), ``values`` (n,) or (n, columns)."""
+        if self._batch_t and len(t):
+            self._flush()  # in order
         t = np.asarray(t, dtype=float)
         if not len(t):
             return
@@ -54,11 +72,12 @@ class Envelope:
         self.width *= 2.0
 
     def __len__(self) -> int:
-        return self.total
+        return self.total + len(self._batch_t)
 
     def line(self, column: int = 0, shift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """(t [s], value) to draw: each filled bin's min then max at its centre, times less
         ``shift``."""
+        self._flush()
         filled = np.flatnonzero(self.count > 0)
         lo, hi = self.lo[filled, column], self.hi[filled, column]
         keep = np.isfinite(lo)
@@ -67,10 +86,12 @@ class Envelope:
         return np.repeat(centre, 2), np.column_stack([lo, hi]).ravel()
 
     def minimum(self, column: int = 0) -> float:
+        self._flush()
         values = self.lo[self.count > 0, column]
         return float(values.min()) if len(values) else float("nan")
 
     def maximum(self, column: int = 0) -> float:
+        self._flush()
         values = self.hi[self.count > 0, column]
         return float(values.max()) if len(values) else float("nan")
 

@@ -32,7 +32,7 @@ ENERGY_TOLERANCE = 1e-3
 LATE_STATUS_S = 1.0
 # The first ground truths' publish times kept for the realtime factor (a batch of the
 # realtime sim holds far fewer rows).
-WALL_HEAD = 4096
+WALL_HEAD = 1024
 
 _S = {name: STATUS_FIELDS.index(name) for name in (
     "stamp_s", "k_max", "safety_power", "active", "nominal_age", "stale_state")}

@@ -24,13 +24,36 @@ PLOT_COLOURS = {"background": (250, 250, 250), "k": (31, 119, 180), "k_max": (21
                 "now": (120, 120, 120), "text": (20, 20, 20)}
 
 
-class Recording:
-    """What a bag holds for a video: joint positions [rad] at their stamps, and the
-    kinetic energy and K_max [J] at theirs (times [s] from the bag's start)."""
+class _AtFrames:
+    """A series sampled at the frames' times (``period`` [s] apart from 0): each frame
+    takes the newest value at or before its time (the first value, before the series
+    begins), so a video holds a few values a frame, whatever the bag's length."""
 
-    def __init__(self, bag):
+    def __init__(self, period: float):
+        self.period, self.values, self.last = period, [], None
+
+    def add(self, t: float, value) -> None:
+        """A value at ``t`` [s] (times in order)."""
+        while len(self.values) * self.period < t:  # the frames before t: the last value
+            self.values.append(value if self.last is None else self.last)
+        self.last = value
+
+    def until(self, frames: int, default) -> list:
+        """The values of the first ``frames`` frames."""
+        last = self.last if self.last is not None else default
+        return (self.values + [last] * frames)[:frames]
+
+
+class Recording:
+    """What a bag holds for a video, read once in log order: the joint positions [rad] and
+    the kinetic energy and K_max [J] at each frame (``period`` [s] of bag time apart;
+    times [s] from the bag's first message), and the energy over the whole run as a
+    min/max envelope for the strip."""
+
+    def __init__(self, bag, period: float = 1 / 30):
         import json
 
+        from kecbf_ros.offline.envelope import Envelope
         from kecbf_ros.robots import robot
 
         reader = BagReader(bag)
@@ -39,48 +62,43 @@ class Recording:
         run = reader.metadata().get("kecbf_run", {})
         self.robot = robot(json.loads(run["robot"]) if "robot" in run else "panda")
         joints = self.robot.joint_names
-        stamps, positions, names = [], [], None
-        energy_t, energy, limit = [], [], []
-        start = None
+        positions, energies = _AtFrames(period), _AtFrames(period)
+        self.strip = Envelope(2)  # K, K_max [J] over the run
+        start = end = None
+        k_index, limit_index = STATUS_FIELDS.index("kinetic_energy"), \
+            STATUS_FIELDS.index("k_max")
+        truth_index = GROUND_TRUTH_FIELDS.index("kinetic_energy")
         for msg in reader.messages([t for t in (JOINT_STATES, STATUS, GROUND_TRUTH)
                                     if t in topics]):
-            start = msg.log_time_ns if start is None else min(start, msg.log_time_ns)
+            start = msg.log_time_ns if start is None else start
+            end = msg.log_time_ns
+            t = (msg.log_time_ns - start) * 1e-9
             m = msg.decode()
             if msg.topic == JOINT_STATES:
-                names = names or list(m.name)
-                stamps.append(msg.log_time_ns)
-                positions.append(_in_order(m.name, m.position, joints))
+                positions.add(t, _in_order(m.name, m.position, joints))
             elif msg.topic == STATUS:
                 for values in labelled_rows(m):
-                    row = dict(zip(STATUS_FIELDS, values, strict=False))
-                    energy_t.append(msg.log_time_ns)
-                    energy.append(row["kinetic_energy"])
-                    limit.append(row["k_max"])
+                    row = (values[k_index], values[limit_index])
+                    energies.add(t, row)
+                    self.strip.add_one(t, *row)
             elif STATUS not in topics:  # the sim's truth, when no filter ran
                 for values in labelled_rows(m):
-                    row = dict(zip(GROUND_TRUTH_FIELDS, values, strict=False))
-                    energy_t.append(msg.log_time_ns)
-                    energy.append(row["kinetic_energy"])
-                    limit.append(np.nan)
+                    row = (values[truth_index], np.nan)
+                    energies.add(t, row)
+                    self.strip.add_one(t, *row)
         if start is None:
-            start = min((m.log_time_ns for m in reader.messages()), default=None)
-            if start is None:
+            if reader.message_count() == 0 or next(iter(reader.messages()), None) is None:
                 raise KecbfError(f"{bag} holds no messages: nothing to render")
-        end = max([start, *stamps, *energy_t])
+            start = end = 0
         self.duration_s = (end - start) * 1e-9
-        self.t = (np.array(stamps, dtype=np.int64) - start) * 1e-9
-        self.q = np.array(positions) if positions else np.array([self.robot.home])
-        if not positions:
-            self.t = np.zeros(1)
+        self.frames = positions
+        self.energies = energies
+        self.has_positions = positions.last is not None
+        if not self.has_positions:
             self.notes.append(f"no {JOINT_STATES} in {bag}: the arm is drawn at its home pose")
-        self.energy_t = (np.array(energy_t, dtype=np.int64) - start) * 1e-9
-        self.energy, self.k_max = np.array(energy), np.array(limit)
-        if not energy:
+        self.has_energy = energies.last is not None
+        if not self.has_energy:
             self.notes.append(f"no {STATUS} or {GROUND_TRUTH} in {bag}: no energy drawn")
-
-    def q_at(self, t: float) -> np.ndarray:
-        """The newest recorded position at ``t`` [s] (the first before it begins)."""
-        return self.q[max(int(np.searchsorted(self.t, t, side="right")) - 1, 0)]
 
 
 def _in_order(names, values, joints) -> np.ndarray:
@@ -90,35 +108,38 @@ def _in_order(names, values, joints) -> np.ndarray:
         else np.asarray(values[:len(joints)], dtype=float)
 
 
-def energy_strip(rec: Recording, t: float, width: int, height: int) -> np.ndarray:
+def energy_strip(rec: Recording, t: float, now: tuple, width: int,
+                 height: int) -> np.ndarray:
     """The strip under the arm: K (blue) and K_max (red) over the whole run, up to ``t``
-    drawn solid, a cursor at ``t``, and the values at ``t`` in text."""
+    [s] drawn solid, a cursor at ``t``, and ``now`` (K, K_max [J] at ``t``) in text."""
     from PIL import Image, ImageDraw
 
     image = Image.new("RGB", (width, height), PLOT_COLOURS["background"])
     draw = ImageDraw.Draw(image)
-    if not len(rec.energy):
+    if not rec.has_energy:
         draw.text((10, height // 2 - 6), "no energy recorded", fill=PLOT_COLOURS["text"])
         return np.asarray(image)
-    top = float(np.nanmax([*rec.energy, *rec.k_max, 1e-9])) * 1.1
+    top = float(np.nanmax([rec.strip.maximum(0), rec.strip.maximum(1), 1e-9])) * 1.1
     left, right, low, high = 8, width - 8, height - 8, 24
     span = max(rec.duration_s, 1e-9)
 
     def point(time_s, value):
         return (left + (right - left) * time_s / span, low - (low - high) * value / top)
 
-    if np.isfinite(rec.k_max).any():
-        draw.line([point(a, b) for a, b in zip(rec.energy_t, rec.k_max, strict=True)
-                   if np.isfinite(b)], fill=PLOT_COLOURS["k_max"], width=2)
-    shown = rec.energy_t <= t
-    trace = [point(a, b) for a, b in zip(rec.energy_t[shown], rec.energy[shown], strict=True)]
+    limit_t, limit = rec.strip.line(1)
+    if len(limit) > 1:
+        draw.line([point(a, b) for a, b in zip(limit_t, limit, strict=True)],
+                  fill=PLOT_COLOURS["k_max"], width=2)
+    energy_t, energy = rec.strip.line(0)
+    shown = energy_t <= t
+    trace = [point(a, b) for a, b in zip(energy_t[shown], energy[shown], strict=True)]
     if len(trace) > 1:
         draw.line(trace, fill=PLOT_COLOURS["k"], width=2)
     x = point(t, 0)[0]
     draw.line([(x, high), (x, low)], fill=PLOT_COLOURS["now"], width=1)
-    i = max(int(np.searchsorted(rec.energy_t, t, side="right")) - 1, 0)
-    limit = f", K_max {rec.k_max[i]:.3f} J" if np.isfinite(rec.k_max[i]) else ""
-    draw.text((left, 4), f"t {t:6.2f} s   K {rec.energy[i]:.3f} J{limit}",
+    energy_now, limit_now = now
+    limit_text = f", K_max {limit_now:.3f} J" if np.isfinite(limit_now) else ""
+    draw.text((left, 4), f"t {t:6.2f} s   K {energy_now:.3f} J{limit_text}",
               fill=PLOT_COLOURS["text"])
     return np.asarray(image)
 
@@ -141,10 +162,12 @@ def render(bag, output, fps: float = 30.0, size: tuple[int, int] = (640, 480),
     if not (fps > 0 and speed > 0 and size[0] >= 64 and size[1] >= 64):
         raise KecbfError(f"fps {fps}, speed {speed}, size {size}: fps and speed > 0, "
                          "at least 64x64 pixels")
-    rec = Recording(bag)
+    rec = Recording(bag, period=speed / fps)
     width, height = size[0] // 16 * 16, size[1] // 16 * 16  # whole H.264 macroblocks
     strip = 128
     frames = int(np.floor(rec.duration_s / speed * fps)) + 1
+    poses = rec.frames.until(frames, None)
+    energies = rec.energies.until(frames, (np.nan, np.nan))
     from sim_bridge.panda_sim import PandaSim, SimConfig
 
     arm = rec.robot
@@ -160,9 +183,10 @@ def render(bag, output, fps: float = 30.0, size: tuple[int, int] = (640, 480),
     try:
         for k in range(frames):
             t = k * speed / fps
-            sim.reset(rec.q_at(t), np.zeros(sim.dof))
+            pose = poses[k] if poses[k] is not None else np.asarray(rec.robot.home)
+            sim.reset(pose, np.zeros(sim.dof))
             arm = sim.render(width, height)
-            sink.add(np.vstack([arm, energy_strip(rec, t, width, strip)]))
+            sink.add(np.vstack([arm, energy_strip(rec, t, energies[k], width, strip)]))
             if progress and (k % 10 == 9 or k == frames - 1):
                 _progress(k + 1, frames)
     finally:
