@@ -149,7 +149,8 @@ def end_ros(context, nodes, executors) -> list[str]:
 # workers of make test, each taking a whole file at a time, finish together instead of
 # one of them starting the longest file last. A file not listed keeps its place after them.
 _SLOWEST_FIRST = ("test_stack", "test_experiments", "test_bag_tools", "test_inprocess",
-                  "test_robots", "test_filter_node", "test_robot_view", "test_sweep",
+                  "test_robots", "test_filter_node", "test_long_bags", "test_robot_view",
+                  "test_sweep",
                   "test_protective_stop", "test_sampled", "test_contact_energy")
 
 

@@ -245,3 +245,25 @@ def test_a_bag_cut_mid_chunk_is_read_up_to_its_last_whole_message(bags, tmp_path
     summary = summarize_bag(tmp_path / "saved.mcap", 1.0)
     assert 0 < summary["steps"] < 2501
     assert BagReader(tmp_path / "saved.mcap").message_count() == saved.messages
+
+
+def test_bench_long_measures_every_tool_on_two_lengths(tmp_path):
+    """``kecbf bench --long`` on two short bags (its default lengths are 60 and 300 s): each
+    tool's time, speed and peak memory at each length, the streamed summary equal to the
+    loaded one and the replay exact; the targets judged (not asserted: they are timings)."""
+    out = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--long", "1",
+                          "2", "--out", str(tmp_path)], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads((tmp_path / "long" / "long.json").read_text())
+    assert report["lengths_s"] == [1.0, 2.0]
+    for length in ("1s", "2s"):
+        row = report["tools"][length]
+        for tool in ("summary", "report", "refilter", "render", "recover"):
+            assert row[tool]["wall_s"] > 0 and 50 < row[tool]["peak_rss_mb"] < 2000, tool
+        assert row["checks"]["summary_equal_to_loaded"]
+        assert row["checks"]["refilter_max_abs_diff_Nm"] == 0.0
+    assert all(isinstance(v, bool) for v in report["targets"].values())
+    bad = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--long", "5"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "two or more lengths" in bad.stderr

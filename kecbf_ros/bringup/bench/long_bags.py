@@ -2,9 +2,10 @@
 process (60 s and 300 s by default), and on each every tool that reads a whole bag, each in
 a process of its own: its wall time, how many times real time that is, and its peak
 resident memory (the kernel's maximum RSS of that process, from wait4). Then the targets:
-memory under ``RSS_LIMIT_MB`` at both lengths and within ``RSS_SPREAD`` of each other, time
-linear in the bag, the report and the refilter fast enough, and the streamed summary equal
-to the one of the whole run in memory, the re-filtered commands to the recorded ones."""
+memory under ``RSS_LIMIT_MB`` at both lengths and within ``RSS_SPREAD`` of each other,
+time linear in the bag (a bag second no dearer in the longer), the report and the refilter
+fast enough, and the streamed summary equal to the one of the whole run in memory, the
+re-filtered commands to the recorded ones."""
 
 import json
 import os
@@ -17,7 +18,7 @@ RSS_LIMIT_MB = 300.0
 RSS_SPREAD = 0.10  # the longer bag's peak RSS within 10 % of the shorter's
 REPORT_SPEED = 20.0  # x real time, at least
 REFILTER_SPEED = 1.0
-LINEARITY = 0.25  # time per bag second at both lengths within 25 % of each other
+LINEARITY = 0.25  # a bag second of the longer bag at most 25 % dearer than of the shorter
 
 # Each tool as a command on {bag} into {out}.
 TOOLS = {
@@ -104,8 +105,9 @@ def _targets(rows: dict, lengths) -> dict:
             max(a["peak_rss_mb"], b["peak_rss_mb"]) < RSS_LIMIT_MB
         judged[f"{name}: peak RSS within {RSS_SPREAD:.0%} across lengths"] = \
             b["peak_rss_mb"] <= a["peak_rss_mb"] * (1 + RSS_SPREAD)
-        judged[f"{name}: time linear in the bag (per second within {LINEARITY:.0%})"] = \
-            abs(b["wall_s"] / (a["wall_s"] * ratio) - 1) <= LINEARITY
+        # linear: a bag second costs no more in the longer bag (start-up costs aside)
+        judged[f"{name}: time linear in the bag (a bag second at most {LINEARITY:.0%} "
+               "dearer in the longer)"] = b["wall_s"] / (a["wall_s"] * ratio) <= 1 + LINEARITY
     for row in (short, long):
         judged.setdefault(f"report at least {REPORT_SPEED:g} x real time", True)
         judged[f"report at least {REPORT_SPEED:g} x real time"] &= \
