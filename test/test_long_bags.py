@@ -264,6 +264,8 @@ def test_bench_long_measures_every_tool_on_two_lengths(tmp_path):
         assert row["checks"]["summary_equal_to_loaded"]
         assert row["checks"]["refilter_max_abs_diff_Nm"] == 0.0
     assert all(isinstance(v, bool) for v in report["targets"].values())
+    table = (tmp_path / "long" / "long.md").read_text()
+    assert all(f"| {tool} |" in table for tool in ("summary", "report", "refilter"))
     bad = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--long", "5"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "two or more lengths" in bad.stderr
