@@ -153,6 +153,18 @@ def test_the_scenario_stops_the_arm_holds_it_and_resumes_on_the_panda_plant(tmp_
     assert np.all(energy[during] <= k0 * np.exp(-10.0 * (t[during] - t0 - ramp)) + 1e-6)
     resumed = t > s["released_s"] + 0.3
     assert energy[resumed].max() > 100 * REST_ENERGY  # the arm moves again
+    # the summary's keys, reduced as the bag streams (in windows of 16384 messages, and of
+    # 500), are the whole run's in memory, digit for digit
+    from kecbf_ros.offline.analysis import arm_model_of
+    from kecbf_ros.offline.run_summary import reduce_bag
+    from kecbf_ros.offline.stop_analysis import StopWatch, stop_figures
+
+    whole = stop_figures(run)
+    assert json.dumps({k: s[k] for k in whole}) == json.dumps(whole)
+    watch = StopWatch(arm_model_of(run.metadata))
+    reduce_bag(s["bag"], [watch], messages=500)
+    assert json.dumps(watch.result()) == json.dumps(whole)
+    assert watch.held() < 3000  # 2 s of states, not the run's
 
 
 SUPERVISOR = """

@@ -51,6 +51,13 @@ def _same_layout(block: np.ndarray, varying: list[tuple[int, int]]) -> bool:
     return bool((block[:, fixed] == block[0, fixed]).all())
 
 
+def _stamps_ns(block: np.ndarray) -> np.ndarray:
+    """header.stamp [ns] of each message of ``block`` (int32 sec, uint32 nanosec at 4)."""
+    sec = np.ascontiguousarray(block[:, 4:8]).view("<i4")[:, 0].astype(np.int64)
+    nanosec = np.ascontiguousarray(block[:, 8:12]).view("<u4")[:, 0]
+    return sec * 1_000_000_000 + nanosec
+
+
 def _floats(block: np.ndarray, offset: int, count: int) -> np.ndarray:
     return np.ascontiguousarray(block[:, offset:offset + 8 * count]).view("<f8")
 
@@ -71,9 +78,7 @@ def read_joint_states(messages: list[bytes], reader: JointStateReader | None = N
             block = np.frombuffer(b"".join(run), dtype=np.uint8).reshape(len(run), length)
             if runs is not None and _same_layout(
                     block, [(4, 12), *((at, at + 8 * n) for at, n in runs)]):
-                sec = np.ascontiguousarray(block[:, 4:8]).view("<i4")[:, 0].astype(np.int64)
-                nanosec = np.ascontiguousarray(block[:, 8:12]).view("<u4")[:, 0]
-                stamps.append(sec * 1_000_000_000 + nanosec)
+                stamps.append(_stamps_ns(block))
                 for name, (at, n) in zip(blocks, runs, strict=True):
                     blocks[name].append(_floats(block, at, n))
                 continue
@@ -143,9 +148,7 @@ def read_wrenches(messages: list[bytes]) -> np.ndarray:
             at = _aligned(16 + frame_len, 8)
             block = np.frombuffer(b"".join(run), dtype=np.uint8).reshape(len(run), length)
             if at + 48 <= length and _same_layout(block, [(4, 12), (at, at + 48)]):
-                sec = np.ascontiguousarray(block[:, 4:8]).view("<i4")[:, 0].astype(np.int64)
-                nanosec = np.ascontiguousarray(block[:, 8:12]).view("<u4")[:, 0]
-                stamps = (sec * 1_000_000_000 + nanosec) * 1e-9  # as stamp_to_sec
+                stamps = _stamps_ns(block) * 1e-9  # as stamp_to_sec
                 out.append(np.column_stack([stamps, _floats(block, at, 6)]))
                 continue
         from geometry_msgs.msg import WrenchStamped

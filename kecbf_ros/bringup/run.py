@@ -53,8 +53,8 @@ def run_scenario(opts: RunOptions, monitor=None, analyse=None) -> dict:
 def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults: list,
                 analyse=None) -> dict:
     """The run's summary and its figures from its bag, read once in windows (memory that
-    does not grow with the run); a protective stop's figures and ``analyse`` take the run
-    in memory (load_run)."""
+    does not grow with the run); ``analyse`` (the sweep's, on runs of seconds) takes the
+    run in memory (load_run)."""
     from kecbf_ros.bags.bagfile import BagReader
     from kecbf_ros.bringup.summary import (
         contact_points_of,
@@ -66,6 +66,7 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
     from kecbf_ros.offline.plots import RunFigures, plot_run
     from kecbf_ros.offline.progress import Progress
     from kecbf_ros.offline.run_summary import RunSummary, reduce_bag
+    from kecbf_ros.offline.stop_analysis import StopWatch
 
     reader = BagReader(bag_path)
     metadata = reader.metadata()
@@ -74,21 +75,17 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
     points = contact_points_of(opts)
     peaks = ContactPeaks(arm_model_of(metadata), points) if points else None
     drawn = RunFigures(metadata) if opts.plots else None
-    reducers += [r for r in (peaks, drawn) if r is not None]
+    watch = StopWatch(arm_model_of(metadata)) if has_stop(opts) else None
+    reducers += [r for r in (peaks, drawn, watch) if r is not None]
     bar = Progress("kecbf run: reading the bag", reader.message_count(),
                    enabled=opts.progress)
     reduce_bag(reader, reducers, progress=bar.update)
     bar.done()
-    stop, run = None, None
-    if has_stop(opts):
-        from kecbf_ros.offline.stop_analysis import stop_figures
-
-        run = load_run(bag_path)
-        stop = stop_figures(run)
     summary = summary_of(opts, figures.result(), bag_path, wall, lost, faults,
-                         contact=contact_summary(peaks), stop=stop)
+                         contact=contact_summary(peaks),
+                         stop=watch.result() if watch is not None else None)
     if analyse is not None:
-        summary.update(analyse(run if run is not None else load_run(bag_path)))
+        summary.update(analyse(load_run(bag_path)))
     if drawn is not None:
         title = f"{opts.scenario}, filter {opts.filter}" + (
             f", gamma {opts.gamma:g}" if opts.filter != "none" else "")
@@ -97,5 +94,5 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
         if summary.get("stop_requested_s") is not None:
             from kecbf_ros.offline.stop_analysis import plot_stop
 
-            summary["plots"].append(str(plot_stop(run, opts.gamma, Path(opts.out))))
+            summary["plots"].append(str(plot_stop(watch, opts.gamma, Path(opts.out))))
     return summary

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kecbf_ros.contract import JOINT_STATES, STATUS, STATUS_FIELDS
 from kecbf_ros.ros.protective_stop import REST_ENERGY
 
 # The energy counts as fallen once under this share of its value at the request.
@@ -19,37 +20,9 @@ def stop_figures(run) -> dict:
     until at rest: K under the standstill watch's 1e-4 J), ``hold_drift_m`` (the TCP's
     displacement from then until the release: the hold), ``released_s``; None where the
     run has no stop (or the bag predates the field)."""
-    keys = dict(stop_requested_s=None, stop_time_s=None, stop_distance_m=None,
-                rest_time_s=None, hold_drift_m=None, released_s=None, stop_energy_J=None)
-    if not len(run.status) or np.all(np.isnan(run.status_field("protective_stop"))):
-        return keys
-    stopped = run.status_field("protective_stop") == 1.0
-    if not stopped.any():
-        return keys
-    t, energy = run.status_field("stamp_s"), run.status_field("kinetic_energy")
-    i0 = int(np.argmax(stopped))
-    keys.update(stop_requested_s=float(t[i0]), stop_energy_J=float(energy[i0]))
-    after = np.flatnonzero(~stopped[i0:])
-    i_release = i0 + int(after[0]) if len(after) else None
-    if i_release is not None:
-        keys["released_s"] = float(t[i_release])
-    end = i_release if i_release is not None else len(t)
-    fallen = np.flatnonzero(energy[i0:end] < FALLEN_SHARE * energy[i0])
-    if not len(fallen):
-        return keys
-    i1 = i0 + int(fallen[0])
-    keys["stop_time_s"] = float(t[i1] - t[i0])
-    positions, times = tcp_positions(run)
-    keys["stop_distance_m"] = path_length(positions, times, t[i0], t[i1])
-    rest = np.flatnonzero(energy[i1:end] < REST_ENERGY)
-    if not len(rest):
-        return keys
-    i_rest = i1 + int(rest[0])
-    keys["rest_time_s"] = float(t[i_rest] - t[i0])
-    if i_release is not None:
-        keys["hold_drift_m"] = float(np.linalg.norm(_at(positions, times, t[i_release]) -
-                                                    _at(positions, times, t[i_rest])))
-    return keys
+    watch = StopWatch(run.arm_model())
+    watch.add(run.window())  # the run in memory as one window: the bag's reducer
+    return watch.result()
 
 
 def tcp_positions(run) -> tuple[np.ndarray, np.ndarray]:
@@ -58,26 +31,144 @@ def tcp_positions(run) -> tuple[np.ndarray, np.ndarray]:
     return model.ee_positions(run.q), run.joint_t
 
 
-def path_length(positions: np.ndarray, times: np.ndarray, start: float, end: float) -> float:
-    """The length of the path [m] the positions trace from ``start`` to ``end`` [s]."""
-    inside = (times >= start) & (times <= end)
-    p = positions[inside]
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+# [s] of joint states kept behind the newest status, for a stop whose status arrives after
+# the states it concerns
+_RECENT_S = 2.0
 
 
-def _at(positions, times, when: float) -> np.ndarray:
-    return positions[min(int(np.searchsorted(times, when)), len(times) - 1)]
+class StopWatch:
+    """stop_figures' keys reduced window by window (the same numbers as from the run in
+    memory), and the figure's series as envelopes. Held: the joint states of the last
+    ``_RECENT_S`` and of the fall itself (from the request until K < 1 % of K(t0)), whatever
+    the bag's length."""
+
+    topics = (STATUS, JOINT_STATES)
+
+    def __init__(self, model):
+        from kecbf_ros.offline.envelope import Envelope
+
+        self.model = model
+        self.keys = dict(stop_requested_s=None, stop_time_s=None, stop_distance_m=None,
+                         rest_time_s=None, hold_drift_m=None, released_s=None,
+                         stop_energy_J=None)
+        self.has_field, self.phase = False, "before"  # before, falling, fallen, at_rest, done
+        self.t0 = self.t1 = self.t_rest = None
+        self.recent = np.zeros((0, 0))  # joint states: t, q
+        self.fall = np.zeros((0, 0))  # the joint states from t0 on, until t1 is passed
+        self.wanted: dict[str, float] = {}  # positions wanted: the first state at or after
+        self.found: dict[str, np.ndarray] = {}
+        self.last_state = None
+        self.energy, self.speed = Envelope(), Envelope()
+        self._previous_tcp = None  # (t, p) of the window before's last state
+
+    def held(self) -> int:
+        return len(self.recent) + len(self.fall)
+
+    def add(self, w) -> None:
+        if len(w.joint):
+            self._add_states(w.joint[:, :1 + (w.joint.shape[1] - 1) // 2])
+        if not len(w.status):
+            return
+        t = w.status[:, STATUS_FIELDS.index("stamp_s")]
+        energy = w.status[:, STATUS_FIELDS.index("kinetic_energy")]
+        flag = w.status[:, STATUS_FIELDS.index("protective_stop")]
+        self.energy.add(t, energy)
+        self.has_field |= bool((~np.isnan(flag)).any())
+        for ti, ki, stopped in zip(t.tolist(), energy.tolist(), (flag == 1.0).tolist(),
+                                   strict=True):
+            self._status(ti, ki, stopped)
+        self._settle(final=False)
+        if len(self.recent):  # the recent states: the last _RECENT_S of statuses' (and any
+            # a position is still wanted from)
+            keep = min([t.max() - _RECENT_S, *self.wanted.values()])
+            self.recent = self.recent[self.recent[:, 0] >= keep]
+
+    def _status(self, t: float, energy: float, stopped: bool) -> None:
+        keys = self.keys
+        if self.phase == "before":
+            if stopped:
+                self.phase, self.t0 = "falling", t
+                keys.update(stop_requested_s=t, stop_energy_J=energy)
+                self.e0 = energy
+                self.fall = self.recent[self.recent[:, 0] >= t] if len(self.recent) else \
+                    self.recent
+            return
+        if self.phase == "done":
+            return
+        if not stopped:  # the release
+            keys["released_s"] = t
+            if self.phase == "at_rest":
+                self.wanted["release"] = t
+            self.phase = "done"
+            return
+        if self.phase == "falling" and energy < FALLEN_SHARE * self.e0:
+            self.phase, self.t1 = "fallen", t
+            keys["stop_time_s"] = t - self.t0
+        if self.phase == "fallen" and energy < REST_ENERGY:
+            self.phase, self.t_rest = "at_rest", t
+            keys["rest_time_s"] = t - self.t0
+            self.wanted["rest"] = t
+
+    def _add_states(self, rows: np.ndarray) -> None:
+        self.last_state = rows[-1]
+        self.recent = np.vstack([self.recent, rows]) if len(self.recent) else rows
+        if self.phase == "falling" or (self.t1 is not None and self.fall is not None
+                                       and len(self.fall) and self.keys["stop_distance_m"]
+                                       is None):
+            self.fall = np.vstack([self.fall, rows]) if len(self.fall) else rows
+        p = self.model.ee_positions(rows[:, 1:])
+        times = rows[:, 0]
+        if self._previous_tcp is not None:
+            times, p = np.r_[self._previous_tcp[0], times], np.vstack([self._previous_tcp[1],
+                                                                       p])
+        if len(times) > 1:
+            step = np.diff(times)
+            ok = step > 0
+            speed = np.linalg.norm(np.diff(p, axis=0), axis=1)[ok] / step[ok]
+            self.speed.add(times[1:][ok], speed)
+        self._previous_tcp = (times[-1:], p[-1:])
+
+    def _settle(self, final: bool) -> None:
+        """The distance once every state of the fall is in, the positions wanted once a
+        state at or after their time is (or at the end, the last state)."""
+        if self.t1 is not None and self.keys["stop_distance_m"] is None and len(self.fall) \
+                and (final or self.fall[-1, 0] > self.t1):
+            inside = (self.fall[:, 0] >= self.t0) & (self.fall[:, 0] <= self.t1)
+            p = self.model.ee_positions(self.fall[inside, 1:])
+            self.keys["stop_distance_m"] = float(np.linalg.norm(np.diff(p, axis=0),
+                                                                axis=1).sum()) \
+                if len(p) > 1 else 0.0
+            self.fall = np.zeros((0, 0))
+        for name, when in list(self.wanted.items()):
+            after = np.flatnonzero(self.recent[:, 0] >= when) if len(self.recent) else []
+            if len(after):
+                self.found[name] = self.recent[after[0], 1:]
+            elif final and self.last_state is not None:
+                self.found[name] = self.last_state[1:]
+            else:
+                continue
+            del self.wanted[name]
+        if {"rest", "release"} <= set(self.found) and self.keys["hold_drift_m"] is None:
+            rest, release = self.model.ee_positions(np.vstack([self.found["rest"],
+                                                               self.found["release"]]))
+            self.keys["hold_drift_m"] = float(np.linalg.norm(release - rest))
+
+    def result(self) -> dict:
+        self._settle(final=True)
+        if not self.has_field:
+            return {k: None for k in self.keys}
+        if self.t1 is not None and self.keys["stop_distance_m"] is None:
+            self.keys["stop_distance_m"] = 0.0  # no state in the fall
+        return dict(self.keys)
 
 
-def plot_stop(run, gamma: float, out_dir: Path) -> Path:
+def plot_stop(watch: StopWatch, gamma: float, out_dir: Path) -> Path:
     """The energy over the stop with its bound K(t0) exp(-gamma (t - t0)), and the TCP's
-    speed."""
+    speed, from what ``watch`` reduced of the bag (envelopes)."""
     from kecbf_ros.offline.plots import plt
 
-    keys = stop_figures(run)
-    t, energy = run.status_field("stamp_s"), run.status_field("kinetic_energy")
-    positions, times = tcp_positions(run)
-    speed = np.linalg.norm(np.gradient(positions, times, axis=0), axis=1)
+    keys = watch.result()
+    t, energy = watch.energy.line()
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     top.plot(t, energy, label="K (filter's model)")
     if keys["stop_requested_s"] is not None:
@@ -92,7 +183,7 @@ def plot_stop(run, gamma: float, out_dir: Path) -> Path:
     top.set(ylabel="kinetic energy [J]", yscale="log", ylim=(1e-7, None),
             title=f"protective stop: {_describe(keys)}")
     top.axhline(REST_ENERGY, color="grey", lw=0.8, ls="--", label="at rest (1e-4 J)")
-    bottom.plot(times, speed, label="TCP speed")
+    bottom.plot(*watch.speed.line(), label="TCP speed")
     bottom.set(ylabel="speed [m/s]", xlabel="time [s]")
     for ax in (top, bottom):
         ax.grid(alpha=0.3)

@@ -51,12 +51,6 @@ class Window:
     parameter_changes: list = field(default_factory=list)
 
 
-def _stack(rows, width: int | None = None) -> np.ndarray:
-    if rows:
-        return np.array(rows, dtype=float)
-    return np.zeros((0, width or 0))
-
-
 def stack_fields(blocks: list[np.ndarray], width: int) -> np.ndarray:
     """Blocks of rows of an append-only field list, as ``width`` fields: a bag from an
     older version has fewer fields, filled with NaN here; fields a newer one appended are
