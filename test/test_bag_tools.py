@@ -374,19 +374,41 @@ def _damaged_bags(folder: Path) -> dict[str, Path]:
     return out
 
 
-@pytest.mark.parametrize("kind", ["empty", "random", "truncated", "corrupted"])
+def _tool_args(tool: str, bag: Path, folder: Path) -> list[str]:
+    return {"report": ["report", str(bag), "--out", str(folder / "r")],
+            "refilter": ["refilter", str(bag), "-o", str(folder / "x.mcap")],
+            "play": ["play", str(bag), "--rate", "100", "--wait", "0"]}[tool]
+
+
+@pytest.mark.parametrize("kind", ["empty", "random", "corrupted"])
 @pytest.mark.parametrize("tool", ["report", "refilter", "play"])
 def test_damaged_bags_are_clear_errors_in_every_tool(tmp_path, tool, kind):
     bag = _damaged_bags(tmp_path)[kind]
-    args = {"report": ["report", str(bag), "--out", str(tmp_path / "r")],
-            "refilter": ["refilter", str(bag), "-o", str(tmp_path / "x.mcap")],
-            "play": ["play", str(bag), "--rate", "100", "--wait", "0"]}[tool]
-    proc = subprocess.run([*KECBF, *args], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([*KECBF, *_tool_args(tool, bag, tmp_path)], capture_output=True,
+                          text=True, timeout=120)
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
     assert str(bag) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     reason = {"empty": "is empty (0 bytes)", "random": "is not an MCAP file",
-              "truncated": "kecbf recover", "corrupted": "is damaged"}[kind]
+              "corrupted": "is damaged"}[kind]
     assert reason in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("tool", ["report", "refilter", "play"])
+def test_a_bag_cut_off_is_read_up_to_its_last_whole_chunk_and_the_cut_said(tmp_path, tool):
+    """The sample cut at 60 % (a recorder killed mid-chunk): every tool reads it up to its
+    last whole chunk, finishes (exit 0), and says on stderr where it stopped and that kecbf
+    recover saves the same messages in a closed bag."""
+    bag = _damaged_bags(tmp_path)["truncated"]
+    proc = subprocess.run([*KECBF, *_tool_args(tool, bag, tmp_path)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, (proc.stdout, proc.stderr)
+    assert f"{bag} was cut off" in proc.stderr and "kecbf recover" in proc.stderr, \
+        proc.stderr
+    assert "Traceback" not in proc.stderr
+    if tool == "refilter":
+        replay = json.loads(proc.stdout)
+        assert replay["bag_cut"] and 0 < replay["commands"] < 1501
+        assert replay["max_abs_diff_to_recorded_Nm"] <= 1e-9
 
 
 @pytest.mark.parametrize("kind", ["empty", "random"])
@@ -417,7 +439,7 @@ def test_a_flushed_chunk_is_readable_while_the_writer_is_open(tmp_path):
     or changes it, this fails."""
     import shutil
 
-    from kecbf_ros.bags.bagfile import recover
+    from kecbf_ros.bags.recovery import recover
 
     path = tmp_path / "open.mcap"
     writer = BagWriter(path)

@@ -228,23 +228,28 @@ def test_the_report_read_in_windows_draws_what_the_whole_run_gives(bags, tmp_pat
         counts.by_name()
 
 
-def test_a_bag_cut_mid_chunk_is_read_up_to_its_last_whole_message(bags, tmp_path):
-    """A recording cut off mid-chunk (its writer killed): the bag tools say where it breaks
-    and that kecbf recover saves what is intact; recover's copy then reads to the end."""
-    from kecbf_ros.bags.bagfile import BagReader, recover
-    from kecbf_ros.errors import BagError
-    from kecbf_ros.offline.run_summary import summarize_bag
+def test_a_bag_cut_mid_chunk_is_read_up_to_its_last_whole_chunk(bags, tmp_path):
+    """A recording cut off mid-chunk (its writer killed): the streamed summary reads it up
+    to its last whole chunk and the reader says where it stopped; kecbf recover's closed
+    copy holds the same messages and gives the same summary."""
+    from kecbf_ros.bags.bagfile import BagReader
+    from kecbf_ros.bags.recovery import recover
+    from kecbf_ros.offline.run_summary import RunSummary, reduce_bag, summarize_bag
 
     data = bags["short"].read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:len(data) * 2 // 3])
-    with pytest.raises(BagError, match="kecbf recover"):
-        summarize_bag(cut, 1.0)
+    reader = BagReader(cut)
+    summary = RunSummary(1.0, metadata=reader.metadata())
+    reduce_bag(reader, [summary])
+    assert reader.cut and "was cut off" in reader.cut and "kecbf recover" in reader.cut
+    streamed = summary.result()
+    assert 0 < streamed["steps"] < 2501
     saved = recover(cut, tmp_path / "saved.mcap")
-    assert saved.messages > 0 and saved.damage
-    summary = summarize_bag(tmp_path / "saved.mcap", 1.0)
-    assert 0 < summary["steps"] < 2501
-    assert BagReader(tmp_path / "saved.mcap").message_count() == saved.messages
+    assert saved.messages == sum(1 for _ in BagReader(cut).messages())
+    recovered = summarize_bag(tmp_path / "saved.mcap", 1.0)
+    assert {k: recovered[k] for k in ("steps", "max_kinetic_energy", "commands")} == \
+        {k: streamed[k] for k in ("steps", "max_kinetic_energy", "commands")}
 
 
 def test_bench_long_measures_every_tool_on_two_lengths(tmp_path):

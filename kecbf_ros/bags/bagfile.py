@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mcap.reader import make_reader
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from kecbf_ros.bags.chunks import ChunkDamage, chunk_messages, ordered_chunks
@@ -294,29 +293,35 @@ class BagReader:
         return BagError(f"{self.path} is damaged ({where}: {type(err).__name__}: {err}); "
                         f"kecbf recover {self.path} -o OUT.mcap saves the intact messages")
 
-    def topics(self) -> dict[str, str]:
+    def _summary(self):
+        """The file's summary, or None for a bag whose writer did not close it (cut off:
+        no closing magic, or no summary before it)."""
         with open(self.path, "rb") as f:
+            f.seek(max(0, self.path.stat().st_size - len(MCAP_MAGIC)))
+            if f.read() != MCAP_MAGIC:
+                return None
+            f.seek(0)
             try:
-                summary = make_reader(f).get_summary()
+                return make_reader(f).get_summary()
             except Exception as err:  # noqa: BLE001 - any library error: the file is bad
                 raise self._damaged(err, "reading its summary") from err
-            if summary is None:
-                raise BagError(f"{self.path} has no summary (its writer did not close it): "
-                               f"kecbf recover {self.path} -o OUT.mcap saves what is intact")
-            return {c.topic: summary.schemas[c.schema_id].name
-                    for c in summary.channels.values()}
+
+    def topics(self) -> dict[str, str]:
+        summary = self._summary()
+        if summary is None:  # cut off: the channels written before the cut
+            return self._scanned()[0]
+        return {c.topic: summary.schemas[c.schema_id].name
+                for c in summary.channels.values()}
 
     def message_count(self) -> int | None:
         """The messages the bag holds, from its summary's statistics (None without)."""
-        with open(self.path, "rb") as f:
-            try:
-                summary = make_reader(f).get_summary()
-            except Exception:  # noqa: BLE001 - topics() names the damage
-                return None
+        summary = self._summary()
         stats = summary.statistics if summary is not None else None
         return stats.message_count if stats is not None else None
 
     def metadata(self) -> dict[str, dict]:
+        if self._summary() is None:  # cut off: its records before the cut (usually none)
+            return self._scanned()[1]
         with open(self.path, "rb") as f:
             out = {}
             try:
@@ -325,6 +330,23 @@ class BagReader:
             except Exception as err:  # noqa: BLE001 - any library error: the file is bad
                 raise self._damaged(err, "reading its metadata") from err
             return out
+
+    def _cut_off(self):
+        """The reader of this bag as a cut-off one (bags/cut.py), made once."""
+        if getattr(self, "_cut_reader", None) is None:
+            from kecbf_ros.bags.cut import CutBag
+
+            self._cut_reader = CutBag(self.path)
+        return self._cut_reader
+
+    def _scanned(self) -> tuple[dict, dict]:
+        return self._cut_off().scanned()
+
+    @property
+    def cut(self) -> str | None:
+        """Where a bag cut off stopped being readable, once read (None: it was whole)."""
+        reader = getattr(self, "_cut_reader", None)
+        return reader.cut if reader is not None else None
 
     def metadata_values(self, name: str) -> dict:
         """A metadata record written by :meth:`BagWriter.add_metadata`, JSON-decoded."""
@@ -338,9 +360,13 @@ class BagReader:
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
         """Messages in log-time order; BagError naming the file and where it breaks if it
-        is damaged."""
-        self.topics()  # a file without its summary: the clear error, before any message
+        is damaged. A bag cut off (no summary: its writer killed) is read in file order up
+        to its last whole chunk, and ``cut`` then says where it stopped."""
         wanted = set(topics) if topics is not None else None
+        if self._summary() is None:
+            for fields in self._cut_off().messages(wanted):
+                yield BagMessage(*fields)
+            return
         count = 0
         with open(self.path, "rb") as f:
             reader = make_reader(f, validate_crcs=True)  # damage is an error, not garbage
@@ -391,49 +417,3 @@ def check_mcap_file(path: Path) -> None:
     if head != MCAP_MAGIC:
         raise BagError(f"{path} is not an MCAP file: it starts with {head!r}, an MCAP file "
                        f"with {MCAP_MAGIC!r}")
-
-
-@dataclass
-class Recovered:
-    """What ``recover`` saved: messages, and where the input stopped being readable."""
-
-    messages: int
-    topics: int
-    input_bytes: int
-    intact_bytes: int  # the input up to the last complete record read
-    damage: str  # why reading stopped ('' = the file ended cleanly)
-
-
-def recover(path: str | Path, out: str | Path) -> Recovered:
-    """Copy every complete message of a bag whose writer died (no summary, truncated last
-    chunk) or whose tail is damaged into a new, properly closed bag."""
-    from mcap.records import Channel, Message, Metadata, Schema
-
-    path = Path(path)
-    if not path.is_file():
-        raise BagError(f"bag {path} does not exist")
-    check_mcap_file(path)
-    schemas, channels, count = {}, {}, 0
-    damage, intact = "", 0
-    with open(path, "rb") as f, BagWriter(out) as writer:
-        stream = StreamReader(f, emit_chunks=False, validate_crcs=True)
-        try:
-            for record in stream.records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                    schema = schemas[record.schema_id]
-                    writer.add_topic(record.topic, schema.name,
-                                     record.metadata.get("offered_qos_profiles"))
-                elif isinstance(record, Message):
-                    channel = channels[record.channel_id]
-                    writer.write(channel.topic, record.data, record.log_time,
-                                 record.publish_time)
-                    count += 1
-                elif isinstance(record, Metadata):
-                    writer.add_raw_metadata(record.name, dict(record.metadata))
-                intact = f.tell()
-        except Exception as err:  # noqa: BLE001 - a truncated or damaged tail ends the stream
-            damage = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
-    return Recovered(count, len(channels), path.stat().st_size, intact, damage)

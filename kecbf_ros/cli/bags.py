@@ -91,6 +91,8 @@ def cmd_play(a) -> int:
         while True:
             n = player.play_once(executor)
             print(f"kecbf play: published {n} messages from {a.bag}", flush=True)
+            if player.reader.cut:
+                print(f"kecbf play: {player.reader.cut}", file=sys.stderr, flush=True)
             if not a.loop or not rclpy.ok():
                 break
     except KeyboardInterrupt:
@@ -110,6 +112,8 @@ def cmd_refilter(a) -> int:
                       contact_energy_limits=a.contact_limits, progress=True,
                       contact_body_regions=a.contact_regions,
                       contact_reduced_mass=a.contact_reduced_mass)
+    if result.get("bag_cut"):
+        print(f"kecbf refilter: {result['bag_cut']}", file=sys.stderr, flush=True)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -129,7 +133,7 @@ def cmd_report(a) -> int:
 
 
 def cmd_recover(a) -> int:
-    from kecbf_ros.bags.bagfile import recover
+    from kecbf_ros.bags.recovery import recover
 
     result = recover(a.bag, a.output)
     print(f"kecbf recover: {result.messages} messages on {result.topics} topics saved into "

@@ -206,6 +206,8 @@ def refilter(bag, out, gamma=None, k_max=None, solver=None, interaction_aware=No
         "max_safety_power_W": tally.max_power,
         "fraction_active": float(tally.active / tally.commands) if tally.commands else None,
         "faults": cycle.stats["faults"],
+        # a bag cut off (its writer killed): where it stopped being readable (None: whole)
+        "bag_cut": reader.cut,
     }
     if params.contact_points:
         summary["contact_points"] = contact_metadata(params)

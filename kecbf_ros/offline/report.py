@@ -160,6 +160,10 @@ def report(bag, out_dir: Path | None = None, csv: bool = False,
     bar = Progress("kecbf report", reader.message_count(), enabled=progress)
     reduce_bag(reader, [figures, counts], progress=bar.update)
     bar.done()
+    if reader.cut:  # read up to its last whole chunk: say so
+        import sys
+
+        print(f"kecbf report: {reader.cut}", file=sys.stderr, flush=True)
     if counts.first_k_max is not None:  # the start value; the plots follow the limit in force
         k_max = counts.first_k_max
     else:
