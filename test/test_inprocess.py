@@ -37,7 +37,8 @@ def _messages(bag) -> dict[str, list]:
 @pytest.mark.parametrize("scenario, duration", [("step", "2.0"), ("contact_loss", "2.5")])
 def test_inprocess_gives_the_lockstep_stacks_joint_states_to_the_bit(tmp_path, scenario,
                                                                      duration):
-    dds = _run(tmp_path / "dds", "--scenario", scenario, "--duration", duration)
+    dds = _run(tmp_path / "dds", "--scenario", scenario, "--duration", duration,
+               "--set", "sim.lockstep_timeout=30")  # no step missed on a loaded machine
     inprocess = _run(tmp_path / "inprocess", "--scenario", scenario, "--duration", duration,
                      "--transport", "inprocess")
     a, b = _messages(dds["bag"]), _messages(inprocess["bag"])

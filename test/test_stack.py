@@ -95,7 +95,11 @@ def check_summary_against_bag(summary, series, k_max):
 
 def test_lockstep_three_processes(tmp_path):
     out = tmp_path / "lockstep"
-    summary, stdout = kecbf_run(out, "--scenario", "step", "--duration", "1.2")
+    # a step waits for its command however long a loaded machine takes (the default 0.5 s
+    # of lockstep_timeout was passed beside two busy loops: a missed step, zero torque,
+    # and another trajectory)
+    patient = ("--set", "sim.lockstep_timeout=30")
+    summary, stdout = kecbf_run(out, "--scenario", "step", "--duration", "1.2", *patient)
     assert "kecbf run: wrote" in stdout
     series = bag_series(summary["bag"])
     check_summary_against_bag(summary, series, 1.0)
@@ -107,7 +111,8 @@ def test_lockstep_three_processes(tmp_path):
     # lockstep is deterministic: the same scenario composed in one process gives the same
     # joint trajectory, bit for bit
     composed, _ = kecbf_run(tmp_path / "composed", "--scenario", "step", "--duration", "1.2",
-                            "--compose")
+                            "--compose", *patient)
+    assert composed["missed_commands"] == 0
     np.testing.assert_array_equal(bag_series(composed["bag"])["q"], series["q"])
 
 
@@ -209,7 +214,8 @@ def test_ctrl_c_stops_everything_and_keeps_the_bag(tmp_path):
 def test_lockstep_aware_mode_does_not_depend_on_arrival_order(tmp_path):
     """Aware, the filter waits for the wrench estimate of the state it answers, so the
     processes and the composed stack give the same trajectory under a push."""
-    args = ("--scenario", "push", "--filter", "aware", "--duration", "1.2")
+    args = ("--scenario", "push", "--filter", "aware", "--duration", "1.2",
+            "--set", "sim.lockstep_timeout=30")  # no step missed on a loaded machine
     a, _ = kecbf_run(tmp_path / "processes", *args)
     b, _ = kecbf_run(tmp_path / "composed", *args, "--compose")
     qa, qb = bag_series(a["bag"]), bag_series(b["bag"])
