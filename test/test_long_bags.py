@@ -164,11 +164,15 @@ def test_what_the_summary_holds_does_not_grow_with_the_bag(bags):
 
 
 def test_what_refilter_holds_does_not_grow_with_the_bag(bags, monkeypatch, tmp_path):
-    """refilter keeps a horizon of inputs (1 s of stamps at most here, whatever the bag):
-    the most it holds is the same for a bag twice as long, and the replay is exact."""
+    """refilter keeps a horizon of inputs (1 s of stamps here) and the commands of the
+    last LAG_NS of log time (here shortened to 0.5 s, under both bags' lengths): the most
+    it holds is the same for a bag twice as long, and the replay is exact."""
     from kecbf_ros.offline import replay_inputs
     from kecbf_ros.offline.refilter import refilter
 
+    monkeypatch.setattr(replay_inputs, "LAG_NS", 500_000_000)
+    monkeypatch.setattr(replay_inputs.RecordedInputs.__init__, "__defaults__",
+                        (500_000_000,))
     most = {"now": 0}
     ready = replay_inputs.RecordedInputs.ready
 
@@ -274,3 +278,31 @@ def test_bench_long_measures_every_tool_on_two_lengths(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--long", "5"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "two or more lengths" in bad.stderr
+
+
+def test_refilter_waits_for_an_input_logged_after_later_statuses(bags, tmp_path):
+    """A starved controller: its nominal of one state reaches the recorder 50 ms late,
+    after the filter's statuses of the next states. The streamed replay still pairs that
+    command with it and gives every command back (seen in a realtime run beside two busy
+    loops, where a first version replayed the command as braking only: 2.7 Nm off)."""
+    from kecbf_ros.bags.bagfile import BagReader, BagWriter
+    from kecbf_ros.offline.refilter import refilter
+
+    reader = BagReader(bags["short"])
+    messages = list(reader.messages())
+    nominals = [i for i, m in enumerate(messages) if m.topic == "kecbf/nominal_torque"]
+    late = messages[nominals[len(nominals) // 2]]
+    late.log_time_ns += 50_000_000
+    messages.sort(key=lambda m: m.log_time_ns)  # stable: the rest as recorded
+    moved = tmp_path / "late.mcap"
+    with BagWriter(moved) as writer:
+        for topic, type_name in reader.topics().items():
+            writer.add_topic(topic, type_name)
+        for m in messages:
+            writer.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+        for name, values in reader.metadata().items():
+            writer.add_raw_metadata(name, values)
+    replay = refilter(moved, tmp_path / "replay.mcap", plot=False)
+    assert replay["max_abs_diff_to_recorded_Nm"] == 0.0
+    assert replay["commands"] == refilter(bags["short"], tmp_path / "r.mcap",
+                                          plot=False)["commands"]

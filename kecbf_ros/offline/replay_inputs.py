@@ -5,9 +5,8 @@ the status's ages).
 
 Each input is kept only as long as a command can still ask for it: ``horizon_ns`` of
 stamps behind the newest command replayed (longer than any age the node accepts). A
-command is replayed once the bag has moved ``LAG_NS`` of log time past it, or a status
-stamped after it has arrived (its own status and inputs are then in), so what is held
-does not grow with the bag."""
+command is replayed once the bag has moved ``LAG_NS`` of log time past it (its own status
+and inputs are then in), so what is held does not grow with the bag."""
 
 import bisect
 import heapq
@@ -32,7 +31,10 @@ from kecbf_ros.ros.cdr import JointStateReader, LabelledArrayReader
 from kecbf_ros.ros.messages import stamp_to_ns
 
 MATCH_TOLERANCE_NS = 10_000  # a status's float stamp [s] against the ns stamps (wall clock)
-LAG_NS = 1_000_000_000  # log time after which a command's status and inputs are all in
+# Log time after which a command's status and inputs are all in the bag: the recorder logs
+# each topic as it receives it, and a starved controller's nominal was seen logged after
+# the filter's status of the next state (so no earlier sign is trusted).
+LAG_NS = 5_000_000_000
 _AGES = [STATUS_FIELDS.index(name) for name in ("nominal_age", "stale_state",
                                                  "external_age", "human_point_age")]
 
@@ -94,8 +96,8 @@ class RecordedInputs:
     topics = (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND, EXTERNAL_WRENCH,
               EXTERNAL_JOINT_TORQUES, HUMAN_POINT, STATUS)
 
-    def __init__(self, external_input: str, horizon_ns: int):
-        self.external_input, self.horizon_ns = external_input, horizon_ns
+    def __init__(self, external_input: str, horizon_ns: int, lag_ns: int = LAG_NS):
+        self.external_input, self.horizon_ns, self.lag_ns = external_input, horizon_ns, lag_ns
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.state_order: deque[int] = deque()  # states by arrival, to trim
         self.unviewed: list[int] = []  # a heap of the state stamps not yet given to the view
@@ -109,7 +111,7 @@ class RecordedInputs:
         self.taken: list[bool] = []
         self.arrivals = 0
         self.commands: deque[tuple[int, int, np.ndarray]] = deque()  # log time, stamp, u
-        self.newest_status = self.newest_state = -1
+        self.newest_state = -1
         self.log_time = 0
         self._states, self._arrays = JointStateReader(), LabelledArrayReader()
 
@@ -133,7 +135,6 @@ class RecordedInputs:
                 self.status_keys.insert(j, key)
                 self.status_rows.insert(j, row)
                 self.taken.insert(j, False)
-                self.newest_status = max(self.newest_status, key[0])
             return None, rows
         if topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND) and \
                 msg.type_name.endswith("JointState"):
@@ -179,8 +180,7 @@ class RecordedInputs:
         end), in the bag's order, each with what its status says."""
         while self.commands:
             log_time, stamp, torque = self.commands[0]
-            if not final and self.log_time < log_time + LAG_NS and \
-                    self.newest_status <= stamp + MATCH_TOLERANCE_NS:
+            if not final and self.log_time < log_time + self.lag_ns:
                 return
             self.commands.popleft()
             yield RecordedCommand(stamp, torque, *self._status_for(stamp))
