@@ -70,8 +70,8 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
 
     reader = BagReader(bag_path)
     metadata = reader.metadata()
-    figures = RunSummary(opts.limit, opts.timestep, steady_window_of(opts), metadata)
-    reducers: list = [figures]
+    numbers = RunSummary(opts.limit, opts.timestep, steady_window_of(opts), metadata)
+    reducers: list = [numbers]
     points = contact_points_of(opts)
     peaks = ContactPeaks(arm_model_of(metadata), points) if points else None
     drawn = RunFigures(metadata) if opts.plots else None
@@ -81,7 +81,7 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
                    enabled=opts.progress)
     reduce_bag(reader, reducers, progress=bar.update)
     bar.done()
-    summary = summary_of(opts, figures.result(), bag_path, wall, lost, faults,
+    summary = summary_of(opts, numbers.result(), bag_path, wall, lost, faults,
                          contact=contact_summary(peaks),
                          stop=watch.result() if watch is not None else None)
     if analyse is not None:

@@ -53,6 +53,7 @@ class StopWatch:
                          stop_energy_J=None)
         self.has_field, self.phase = False, "before"  # before, falling, fallen, at_rest, done
         self.t0 = self.t1 = self.t_rest = None
+        self.e0 = float("nan")  # K at the request [J]
         self.recent = np.zeros((0, 0))  # joint states: t, q
         self.fall = np.zeros((0, 0))  # the joint states from t0 on, until t1 is passed
         self.wanted: dict[str, float] = {}  # positions wanted: the first state at or after
@@ -112,9 +113,9 @@ class StopWatch:
     def _add_states(self, rows: np.ndarray) -> None:
         self.last_state = rows[-1]
         self.recent = np.vstack([self.recent, rows]) if len(self.recent) else rows
-        if self.phase == "falling" or (self.t1 is not None and self.fall is not None
-                                       and len(self.fall) and self.keys["stop_distance_m"]
-                                       is None):
+        # the fall's states: from t0 until one after t1 is in (then _settle measures them)
+        if self.phase == "falling" or (self.t1 is not None
+                                       and self.keys["stop_distance_m"] is None):
             self.fall = np.vstack([self.fall, rows]) if len(self.fall) else rows
         p = self.model.ee_positions(rows[:, 1:])
         times = rows[:, 0]
