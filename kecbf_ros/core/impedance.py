@@ -232,4 +232,25 @@ CONTROLLER_PARAMETERS = (
     Param("setpoint_filter", 0.005, "each 1 ms cycle the equilibrium moves this fraction of "
           "the way to its target; 0.005 = franka_ros' example controllers, 1 = a step",
           low=0.0, high=1.0, above_low=True),
+    Param("policy_file", "", "a policy of kecbf train (JSON) to run instead of the impedance "
+          "law; \"\" = the impedance law (docs/learning.md)"),
+    Param("policy_goal", [], "the policy's goal [m] in the base frame until an "
+          "equilibrium pose arrives; [] = the end effector's position at home", size=None,
+          element="double", check=lambda v: len(v) in (0, 3), rule="3 values or none"),
 )
+
+
+def controller_loop(values: dict, model):
+    """The controller's loop of its parameter ``values`` on the arm ``model``: a policy's
+    (PolicyLoop) when ``policy_file`` is set, else the impedance law's. The node and the
+    in-process runner both build it here."""
+    if not values["policy_file"]:
+        return ImpedanceLoop.from_parameters(values, model)
+    from kecbf_ros.core.policy import PolicyLoop, ReachPolicy
+
+    policy = ReachPolicy.load(values["policy_file"])
+    goal = np.asarray(values["policy_goal"], dtype=float) if len(values["policy_goal"]) \
+        else model.ee_pose(np.asarray(values["home"], dtype=float))[0]
+    loop = PolicyLoop(policy, model, goal)
+    loop.enabled = bool(values["enabled"])
+    return loop

@@ -2,7 +2,8 @@
 
 One nominal torque per joint state, stamped with that state's stamp. The setpoint is the
 home pose plus an optional built-in square wave, or the newest ``impedance/equilibrium_pose``
-(which stops the square wave).
+(which stops the square wave). With ``policy_file`` set the node runs that trained policy
+instead (core/policy.py), toward ``policy_goal`` or the newest equilibrium pose's position.
 """
 
 import sys
@@ -22,7 +23,7 @@ from kecbf_ros.contract import (
     NOMINAL_TORQUE,
 )
 from kecbf_ros.core.impedance import CONTROLLER_PARAMETERS as PARAMETERS
-from kecbf_ros.core.impedance import ImpedanceLoop
+from kecbf_ros.core.impedance import controller_loop
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput
 from kecbf_ros.ros.cdr import JointStateReader, SerializedJointStateWriter
@@ -43,7 +44,7 @@ class ImpedanceControllerNode(Node):
         values = declare(self, PARAMETERS)
         joints = tuple(values["joint_names"])
         self.model = ArmModel(values["urdf_path"], joints, ee_frame=values["ee_frame"])
-        self.loop = ImpedanceLoop.from_parameters(values, self.model)
+        self.loop = controller_loop(values, self.model)  # impedance, or a policy file's
         self.order = JointOrder(joints)
         self._writer = SerializedJointStateWriter(joints, ["effort"])  # CDR bytes
         # the live `enabled`, kept by a callback: not a parameter read every state
