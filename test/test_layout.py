@@ -23,6 +23,7 @@ LAYERS = [
     ("kecbf_ros.offline",),
     ("kecbf_ros.viz",),
     ("kecbf_ros.bringup",),
+    ("kecbf_ros.envs",),
     ("kecbf_ros.cli", "kecbf_ros.docs"),
 ]
 ROS_MODULES = ("rclpy", "rcl_interfaces", "builtin_interfaces", "rosgraph_msgs",

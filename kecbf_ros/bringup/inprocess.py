@@ -36,8 +36,10 @@ NODE_NAMES = {"franka_sim": "franka_sim", "impedance_controller": "impedance_con
 class Stack:
     """The three objects of a run and their CDR writers."""
 
-    def __init__(self, opts: RunOptions, values: dict):
-        from kecbf_ros.core.impedance import ImpedanceLoop
+    def __init__(self, values: dict, loop=None):
+        """``values``: every node's parameters (wiring.node_values); ``loop``: the
+        controller's loop (ImpedanceLoop's interface), else the one its values make."""
+        from kecbf_ros.core.impedance import controller_loop
         from kecbf_ros.core.robot_model import ArmModel
         from kecbf_ros.ros.cdr import (
             SerializedJointStateWriter,
@@ -55,7 +57,7 @@ class Stack:
         self.sim = self.robot.sim
         self.now_ns = 0
         controller = values["impedance_controller"]
-        self.loop = ImpedanceLoop.from_parameters(
+        self.loop = loop or controller_loop(
             controller, ArmModel(controller["urdf_path"], tuple(controller["joint_names"]),
                                  ee_frame=controller["ee_frame"]))
         self.cycle = self.delay_report = None
@@ -78,9 +80,10 @@ class Stack:
         self.wrench_writer = SerializedWrenchWriter(sim_values["base_frame"])
 
 
-def _step(stack: Stack, out: list) -> np.ndarray | None:
+def step_messages(stack: Stack, out: list) -> tuple[np.ndarray | None, tuple | None]:
     """One state through the controller and the filter: the messages of this step into
-    ``out`` as (topic, CDR), and the command [Nm] answering the state (None: none)."""
+    ``out`` as (topic, CDR), and the command [Nm] answering the state (None: none) with its
+    kecbf/status row (None without the filter)."""
     sim = stack.sim
     stamp = stack.now_ns = int(round(sim.time * 1e9))
     q, dq, applied = sim.q, sim.dq, sim.applied_torque
@@ -91,9 +94,9 @@ def _step(stack: Stack, out: list) -> np.ndarray | None:
     nominal = stack.loop.answer(stamp * 1e-9, q, dq)
     if stack.cycle is None:  # the controller commands the robot itself
         if nominal is None:
-            return None
+            return None, None
         out.append((TORQUE_COMMAND, stack.nominal_writer.fill(stamp, nominal)))
-        return nominal
+        return nominal, None
     cycle, commands = stack.cycle, []
     effort = applied if cycle.delay_estimator is not None else None
     commands += cycle.on_state(stamp, q, dq, effort)
@@ -105,14 +108,14 @@ def _step(stack: Stack, out: list) -> np.ndarray | None:
     if nominal is not None:
         out.append((NOMINAL_TORQUE, stack.nominal_writer.fill(stamp, nominal)))
         commands += cycle.on_nominal(stamp, nominal)
-    answer = None
+    answer = status = None
     for command in commands:
         out.append((TORQUE_COMMAND, stack.command_writer.fill(command.stamp_ns,
                                                               command.torque)))
         out.append((STATUS, stack.status_writer.fill(command.status)))
         if command.stamp_ns == stamp:  # the sim takes the one answering its state
-            answer = command.torque
-    return answer
+            answer, status = command.torque, command.status
+    return answer, status
 
 
 def _diagnostics(stack: Stack, latencies: list, final: bool = False) -> list[bytes]:
@@ -159,37 +162,73 @@ def _parameter_events(values: dict) -> list[bytes]:
     return events
 
 
+class InProcessBag:
+    """The bag of an in-process run, as a DDS run records it: the topics, /robot_description
+    and /tf (RobotViewWriter), the nodes' parameters, each step's messages with the nodes'
+    /diagnostics every DIAGNOSTICS_PERIOD_STEPS, and the run's metadata at ``finish``."""
+
+    def __init__(self, path: Path, stack: Stack, values: dict):
+        from kecbf_ros.bags.bagfile import BagWriter
+        from kecbf_ros.bags.robot_view import RobotViewWriter
+        from kecbf_ros.ros.cdr import JointStateReader
+
+        self.stack, self.states = stack, JointStateReader()
+        self.writer = BagWriter(path)
+        for topic, type_name in RECORDED_TOPICS.items():
+            self.writer.add_topic(topic, type_name)
+        self.view = RobotViewWriter(self.writer, Path(stack.sim.urdf_path).read_text())
+        for event in _parameter_events(values):
+            self.writer.write(PARAMETER_EVENTS, event, 0)
+
+    def write(self, out: list, latencies: list, final: bool = False) -> None:
+        """One step's messages (step_messages' ``out``), and the diagnostics when due;
+        ``latencies`` [s]: each command's computation so far (the sim's diagnostics)."""
+        stack = self.stack
+        if final or stack.robot.step_index % DIAGNOSTICS_PERIOD_STEPS == 0:
+            out += [(DIAGNOSTICS, m) for m in _diagnostics(stack, latencies, final)]
+        sent_ns = time.time_ns()  # publish time: the wall clock, as DDS stamps it
+        for topic, data in out:
+            self.writer.write(topic, data, stack.now_ns, sent_ns)
+            if topic == JOINT_STATES:
+                state = self.states.read(data)
+                self.view.on_joint_state(state.stamp_ns, state.name, state.position,
+                                         stack.now_ns)
+
+    def finish(self, run: dict, filter_parameters: dict | None) -> None:
+        """The run's metadata (``kecbf_run``; ``kecbf_filter``: the filter's parameters,
+        None without the filter), and the bag closed."""
+        self.writer.add_metadata("kecbf_run", run)
+        if filter_parameters is not None:
+            self.writer.add_metadata("kecbf_filter", filter_parameters)
+        self.writer.add_metadata("kecbf_recorder", {"lost_messages": {}, "robot_description":
+                                                    "given", "tf_messages": self.view.count})
+        self.writer.close()
+
+
 def run_inprocess(opts: RunOptions, bag_path: Path, args: dict) -> tuple:
     """The run in this process: (wall time [s], messages lost (0), faults applied ([]))."""
     from dataclasses import asdict
 
-    from kecbf_ros.bags.bagfile import BagWriter
-    from kecbf_ros.bags.robot_view import RobotViewWriter
     from kecbf_ros.bringup.wiring import filter_parameters, node_values
     from kecbf_ros.errors import KecbfError
-    from kecbf_ros.ros.cdr import JointStateReader
 
     reason = inprocess_refusal(opts)
     if reason:
         raise RunError(reason)
     try:
         values = node_values(opts)
-        stack = Stack(opts, values)
+        stack = Stack(values)
     except KecbfError as err:
         raise RunError(str(err)) from None
     opts.say(f"kecbf run: {opts.scenario} ({opts.description}); filter {opts.filter}, "
              f"gamma {opts.gamma:g} 1/s, K_max {opts.limit:g} J, {opts.length:g} s sim, "
              "lockstep, in process")
     wall_start = time.monotonic()
-    dt, states, latencies = stack.sim.config.timestep, JointStateReader(), []
-    with BagWriter(bag_path) as writer:
-        for topic, type_name in RECORDED_TOPICS.items():
-            writer.add_topic(topic, type_name)
-        view = RobotViewWriter(writer, Path(stack.sim.urdf_path).read_text())
-        for event in _parameter_events(values):
-            writer.write(PARAMETER_EVENTS, event, 0)
-        next_report = time.monotonic() + 2.0
-        pending, applied = sorted(opts.scheduled, key=lambda f: f.at), []
+    dt, latencies = stack.sim.config.timestep, []
+    bag = InProcessBag(bag_path, stack, values)
+    next_report = time.monotonic() + 2.0
+    pending, applied = sorted(opts.scheduled, key=lambda f: f.at), []
+    try:
         while True:
             while pending and stack.cycle is not None and \
                     stack.sim.time >= pending[0].at - 0.5 * dt:  # the filter's stop service
@@ -200,30 +239,20 @@ def run_inprocess(opts: RunOptions, bag_path: Path, args: dict) -> tuple:
                 opts.say(f"  fault: {fault.describe()} (applied at {stack.sim.time:.3f} s sim)")
             out, start = [], time.perf_counter()
             final = not stack.sim.time < opts.length - 0.5 * dt
-            command = _step(stack, out)
+            command, _ = step_messages(stack, out)
             if command is not None:
                 latencies.append(time.perf_counter() - start)
-            if final or stack.robot.step_index % DIAGNOSTICS_PERIOD_STEPS == 0:
-                out += [(DIAGNOSTICS, m) for m in _diagnostics(stack, latencies, final)]
-            sent_ns = time.time_ns()  # publish time: the wall clock, as DDS stamps it
-            for topic, data in out:
-                writer.write(topic, data, stack.now_ns, sent_ns)
-                if topic == JOINT_STATES:
-                    state = states.read(data)
-                    view.on_joint_state(state.stamp_ns, state.name, state.position,
-                                        stack.now_ns)
+            bag.write(out, latencies, final)
             if final:  # the last state is published, not stepped (as the sim node does)
                 break
             stack.robot.lockstep(command)
             if opts.progress and time.monotonic() > next_report:
                 next_report = time.monotonic() + 2.0
                 opts.say(f"  ... t = {stack.sim.time:5.2f} / {opts.length:g} s sim")
-        writer.add_metadata("kecbf_run", {
-            **{k: v for k, v in asdict(opts).items() if v is not None},
-            "k_max": opts.limit, "duration": opts.length, "node_arguments": args})
-        if opts.filter != "none":
-            writer.add_metadata("kecbf_filter", filter_parameters(opts))
-        writer.add_metadata("kecbf_recorder", {"lost_messages": {}, "robot_description":
-                                               "given", "tf_messages": view.count})
+        bag.finish({**{k: v for k, v in asdict(opts).items() if v is not None},
+                    "k_max": opts.limit, "duration": opts.length, "node_arguments": args},
+                   filter_parameters(opts) if opts.filter != "none" else None)
+    finally:  # a run that raises still leaves a readable bag
+        bag.writer.close()
     stack.sim.close()
     return time.monotonic() - wall_start, 0, applied
