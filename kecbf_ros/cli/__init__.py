@@ -1,12 +1,12 @@
 """kecbf: bringup and tools of kecbf_ros (run, demo, experiments, sweep, record, play, refilter,
-report, recover, view, render, param, bench). ``kecbf SUBCOMMAND --help`` for each."""
+report, recover, view, render, param, train, bench). ``kecbf SUBCOMMAND --help`` for each."""
 
 import argparse
 import signal
 import sys
 
 from kecbf_ros import __version__
-from kecbf_ros.cli import param, viz
+from kecbf_ros.cli import learn, param, viz
 from kecbf_ros.cli.bags import cmd_play, cmd_record, cmd_recover, cmd_refilter, cmd_report
 from kecbf_ros.cli.stack import (
     add_run_arguments,
@@ -132,6 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     viz.add_parsers(sub)
     param.add_parser(sub)
+    learn.add_parser(sub)
 
     p = sub.add_parser("bench", help="filter latency and stack throughput")
     p.add_argument("--out", default="runs/bench")
@@ -141,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--long", nargs="*", type=float, metavar="SECONDS",
                    help="instead: the bag tools on bags of these lengths (default 60 300): "
                         "their time and peak memory")
+    p.add_argument("--env", type=int, metavar="STEPS", nargs="?", const=300,
+                   help="instead: kecbf/PandaReach-v0's steps per second, one env and one "
+                        "per core (default 300 steps)")
     p.set_defaults(func=cmd_bench)
     return parser
 
