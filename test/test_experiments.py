@@ -91,6 +91,11 @@ def test_quick_bench(tmp_path):
     assert report["filter_step"]["osqp_hold_2_contacts"]["p50_us"] > 0
     smooth = report["filter_step"]["closed_form_hold_rate_limit_smooth"]
     assert 0 < smooth["p50_us"] <= smooth["p99_us"] and 0 < smooth["fraction_active"] <= 1
+    env = report["gym_env"]  # the Gymnasium env's steps per second, both action scales
+    assert env["inactive"]["active_share"] == 0 < env["active"]["active_share"]
+    for scale in ("inactive", "active"):
+        assert env[scale]["one_env_steps_per_s"] > 0 and env[scale]["vector_steps_per_s"] > 0
+    assert "PandaReach-v0" in markdown(report)
     stacked = report["stacked_qp"]
     assert stacked["statuses"] == {"active": stacked["samples"]}
     assert sum(stacked["solvers"].values()) == stacked["samples"]

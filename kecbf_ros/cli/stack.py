@@ -124,6 +124,13 @@ def cmd_bench(a) -> int:
                              "> 0 [s]")
         print(json.dumps(long_bags(Path(a.out) / "long", lengths), indent=2))
         return 0
+    if a.env is not None:
+        from kecbf_ros.bringup.bench.gym_env import env_throughput
+
+        if a.env < 1:
+            raise KecbfError(f"--env {a.env}: at least 1 step")
+        print(json.dumps(env_throughput(a.env), indent=2))
+        return 0
     if a.soak is not None:
         if not a.soak > 0:
             raise KecbfError(f"--soak {a.soak}: must be > 0 [s]")

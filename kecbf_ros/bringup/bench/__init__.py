@@ -16,6 +16,8 @@
 - ``stack_lockstep``: lockstep throughput of the step scenario: processes, composed, with
   SCHED_FIFO, and in process (``--transport inprocess``), with the whole command's time.
 - ``sweep``: the same ``kecbf sweep`` on one worker and on two.
+- ``gym_env``: ``kecbf/PandaReach-v0``'s steps per second, one env and AsyncVectorEnv with
+  one env per core (``--env`` alone: only this).
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
   summary's realtime_factor, command latency and fresh_command_fraction, of the median of
   three runs (one each with normal scheduling, with SCHED_FIFO, and on the ideal plant).
@@ -36,6 +38,7 @@ from pathlib import Path
 
 from kecbf_ros.bringup.bench.core import filter_latency, stacked_qp_latency
 from kecbf_ros.bringup.bench.cycle_math import cycle_math
+from kecbf_ros.bringup.bench.gym_env import env_throughput
 from kecbf_ros.bringup.bench.probes import filter_vs_relay, floor_fresh_fraction, relay_floor
 from kecbf_ros.bringup.bench.stack import (
     soak,
@@ -71,6 +74,7 @@ def bench(out: Path, quick: bool = False) -> dict:
         "relay_floor": {"before": relay_floor(floor_steps)},
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
         "sweep": sweep_scaling(out, 4 if quick else 16, 0.3 if quick else 1.5),
+        "gym_env": env_throughput(10 if quick else 300),
         "stack_realtime": stack_realtime_median(out, 1.0 if quick else 10.0,
                                                 2 if quick else 3),
         # the same with SCHED_OTHER everywhere: what the default SCHED_BATCH changes

@@ -56,6 +56,15 @@ def markdown(report: dict) -> str:
             figure += (f"; {_x(run['versus_processes'])} x the processes' speed, "
                        f"{_x(run['versus_processes_whole_command'])} x as whole commands")
         rows.append(f"| lockstep step scenario, {name.replace('_', ' ')} | {figure} |")
+    env = report.get("gym_env")
+    if env:
+        cells = "; ".join(
+            f"{name} ({env[name]['active_share']:.0%} active): {env[name]['one_env_steps_per_s']:g}"
+            f" / {env[name]['vector_steps_per_s']:g} ({env[name]['vector_speedup']:g} x)"
+            for name in ("inactive", "active"))
+        rows.append(f"| `kecbf/PandaReach-v0` ({env['frame_skip']} control periods a step): "
+                    f"env steps per second, one env / AsyncVectorEnv of {env['vector_envs']}, "
+                    f"the filter mostly inactive; active | {cells} |")
     sweep = report.get("sweep")
     if sweep:
         rows.append(f"| `kecbf sweep`, {sweep['cases']} cases of {sweep['duration_s']:g} s: 1 "
