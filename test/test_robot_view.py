@@ -213,6 +213,26 @@ def _sim():
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+RECORDED = 600  # joint states the recorder's test waits for: 60 /tf to check
+
+
+def _wait_for_states(bag: Path, count: int, timeout: float) -> None:
+    """Until the bag being written holds ``count`` joint states, read up to its last whole
+    chunk (a count, not a time: the pace a loaded machine keeps does not matter)."""
+    from kecbf_ros.bags.bagfile import BagReader
+    from kecbf_ros.errors import BagError
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        try:
+            if sum(1 for _ in BagReader(bag).messages([JOINT_STATES])) >= count:
+                return
+        except (BagError, OSError):  # not yet created, or no whole chunk yet
+            continue
+    raise AssertionError(f"{bag}: fewer than {count} joint states after {timeout:g} s")
+
+
 def test_kecbf_record_takes_the_published_description(tmp_path, arm_model):
     from kecbf_ros.bags.bagfile import RECORDER_METADATA, BagReader
     from kecbf_ros.bringup.processes import stop_processes
@@ -220,12 +240,12 @@ def test_kecbf_record_takes_the_published_description(tmp_path, arm_model):
     sim = _sim()
     rec = subprocess.Popen([*KECBF, "record", JOINT_STATES, "-o", str(tmp_path / "r.mcap")],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        time.sleep(6)
+    try:  # until the bag holds RECORDED states (its chunks are flushed once a second)
+        _wait_for_states(tmp_path / "r.mcap", RECORDED, timeout=120)
     finally:
         stop_processes([rec, sim])
     view = read_view(tmp_path / "r.mcap")
-    assert len(view["q"]) > 500, rec.stdout.read()
+    assert len(view["q"]) >= RECORDED, rec.stdout.read()
     assert_tf_matches_the_model(view, arm_model)
     meta = BagReader(tmp_path / "r.mcap").metadata_values(RECORDER_METADATA)
     assert meta["robot_description"] == "/robot_description"  # the sim's, as published
