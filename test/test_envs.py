@@ -110,13 +110,16 @@ def test_a_seed_reproduces_an_episode_and_recording_changes_nothing(tmp_path):
                                    "zero_velocity")
 
 
-def test_a_rollouts_bag_is_read_by_report_and_refilter(tmp_path):
+def test_a_rollouts_bag_is_read_by_report_render_and_refilter(tmp_path):
     env = ReachEnv(episode_s=0.3, record=tmp_path / "rollouts", k_max=0.05)
     _rollout(env, _policy(env, seed=2, scale=0.5), seed=0)
     env.close()
     bag = tmp_path / "rollouts" / "episode_0000.mcap"
     _kecbf("report", str(bag), "--out", str(tmp_path / "report"))
     assert list((tmp_path / "report").glob("*.png"))
+    _kecbf("render", str(bag), "-o", str(tmp_path / "rollout.gif"), "--fps", "10",
+           "--size", "160x120")
+    assert (tmp_path / "rollout.gif").stat().st_size > 1000
     proc = _kecbf("refilter", str(bag), "-o", str(tmp_path / "refiltered.mcap"))
     summary = json.loads(proc.stdout[proc.stdout.index("{"):])
     # replaying the recording's own parameters gives its commands back
