@@ -216,6 +216,12 @@ def test_a_bad_policy_file_stops_the_run_with_the_reason(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "policy_file" in proc.stderr and "a policy file of kecbf train" in proc.stderr
+    from kecbf_ros.core.impedance import CONTROLLER_PARAMETERS
+
+    goal = next(p for p in CONTROLLER_PARAMETERS if p.name == "policy_goal")
+    with pytest.raises(InvalidParameter, match="3 finite values or none"):
+        goal.validate([0.4, float("nan"), 0.5])
+    goal.validate([0.4, 0.1, 0.5])
 
 
 def test_the_policy_loop_holds_each_torque_for_its_period_toward_the_newest_pose(arm_model):

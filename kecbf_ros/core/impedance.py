@@ -6,6 +6,7 @@ with e the position and orientation error in the base frame; gravity is left to 
 (FCI convention), as in franka_ros2's cartesian_impedance_example_controller.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -235,8 +236,9 @@ CONTROLLER_PARAMETERS = (
     Param("policy_file", "", "a policy of kecbf train (JSON) to run instead of the impedance "
           "law; \"\" = the impedance law (docs/learning.md)"),
     Param("policy_goal", [], "the policy's goal [m] in the base frame until an "
-          "equilibrium pose arrives; [] = the end effector's position at home", size=None,
-          element="double", check=lambda v: len(v) in (0, 3), rule="3 values or none"),
+          "equilibrium pose arrives; [] = the end effector's position at home",
+          element="double", check=lambda v: len(v) in (0, 3) and all(map(math.isfinite, v)),
+          rule="3 finite values or none"),
 )
 
 

@@ -151,7 +151,8 @@ class ReachEnv(gymnasium.Env):
             self.bag_path = self.record / f"episode_{self.episodes:04d}.mcap"
             self.bag = InProcessBag(self.bag_path, self.stack, self.values)
         self.episodes += 1
-        return self._observation(), self._info(None, None, 0.0)
+        observation = self._observation()
+        return observation, self._info(None, None, 0.0, observation)
 
     def step(self, action):
         if self.stack is None:
@@ -187,7 +188,8 @@ class ReachEnv(gymnasium.Env):
         truncated = self.steps >= self.episode_steps
         if truncated:
             self._finish_bag()
-        return observation, reward, False, truncated, self._info(command, status, peak)
+        return observation, reward, False, truncated, self._info(command, status, peak,
+                                                                  observation)
 
     def _control_period(self, out: list):
         import time
@@ -196,7 +198,7 @@ class ReachEnv(gymnasium.Env):
 
         start = time.perf_counter()
         command, status = step_messages(self.stack, out)
-        if command is not None:
+        if command is not None and self.bag is not None:  # the bag's sim diagnostics
             self.latencies.append(time.perf_counter() - start)
         return command, status
 
@@ -204,7 +206,7 @@ class ReachEnv(gymnasium.Env):
         sim = self.stack.sim
         return reach_observation(self.model, sim.q, sim.dq, self.goal)
 
-    def _info(self, command, status, peak: float) -> dict:
+    def _info(self, command, status, peak: float, observation: np.ndarray) -> dict:
         """What the step did (docs/learning.md): the energies [J], the filter's last
         decision of the step, the torque it sent [Nm], the cost."""
         from kecbf_ros.contract import STATUS_FIELDS
@@ -221,8 +223,7 @@ class ReachEnv(gymnasium.Env):
         return {"kinetic_energy": energy, "max_kinetic_energy": peak, "k_max": self.k_max,
                 "safety_power": float(power), "status": name, "torque": torque,
                 "cost": max(0.0, peak - self.k_max),
-                "distance": float(np.linalg.norm(self.goal - self.model.ee_pose(
-                    self.stack.sim.q)[0])), "goal": self.goal.copy()}
+                "distance": float(np.linalg.norm(observation[-3:])), "goal": self.goal.copy()}
 
     # --- the episode's bag, pictures ------------------------------------------------------
     def _finish_bag(self) -> None:
