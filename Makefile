@@ -10,6 +10,9 @@ DEMO_OUT ?= runs/demo
 # and ROS domain stay together; the domains of two stay disjoint, test/conftest.py); the
 # tests marked serial (pytest.ini) run after them, alone
 TEST_WORKERS ?= 2
+# uv installs the pinned set: the same wheels pip would, in about 10 s instead of 80 s
+UV_VERSION := 0.13.15
+UV_INSTALL := $(BIN)/uv pip install --no-config --quiet --python $(BIN)/python
 
 .PHONY: setup demo test lint experiments tables bench clean
 
@@ -25,9 +28,10 @@ $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.
 		echo "make setup: creating $(VENV) with $$PY"; \
 		rm -rf $(VENV); "$$PY" -m venv $(VENV); \
 	else echo "make setup: updating $(VENV)"; fi; \
-	$(BIN)/python -m pip install --quiet --upgrade pip==26.3; \
-	$(BIN)/python -m pip install --quiet -c constraints.txt -r requirements.txt; \
-	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .; \
+	$(BIN)/python -m pip install --quiet uv==$(UV_VERSION); \
+	$(UV_INSTALL) pip==26.3; \
+	$(UV_INSTALL) -c constraints.txt -r requirements.txt; \
+	$(UV_INSTALL) --no-deps --no-build-isolation -e .; \
 	touch $@
 
 $(JS_DECODE)/node_modules/.installed: $(JS_DECODE)/package.json $(JS_DECODE)/package-lock.json
