@@ -21,6 +21,8 @@ PROTECTIVE_STOP_STATE = "kecbf/protective_stop_state"  # std_msgs/msg/Bool, latc
 HEARTBEAT = "kecbf/heartbeat"  # std_msgs/msg/Header: the supervisor's
 STATUS = "kecbf/status"
 GROUND_TRUTH = "sim/ground_truth"
+# the collision scenario's body for viewers: its pad as a visualization_msgs/Marker disk
+COLLISION_BODY = "sim/collision_body"
 APPLIED_WRENCH = "sim/applied_wrench"
 EQUILIBRIUM_POSE = "impedance/equilibrium_pose"
 DIAGNOSTICS = "/diagnostics"
@@ -47,6 +49,7 @@ RECORDED_TOPICS = {
     GROUND_TRUTH: "std_msgs/msg/Float64MultiArray",
     DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
     HUMAN_POINT: "geometry_msgs/msg/PointStamped",
+    COLLISION_BODY: "visualization_msgs/msg/Marker",
     PARAMETER_EVENTS: "rcl_interfaces/msg/ParameterEvent",
 }
 
@@ -84,7 +87,10 @@ STATUS_FIELDS = (
     "protective_stop",
 )
 GROUND_TRUTH_FIELDS = ("stamp_s", "kinetic_energy", "external_power", "disturbance_power",
-                       "rotor_kinetic_energy", "friction_power")
+                       "rotor_kinetic_energy", "friction_power",
+                       # a body in the arm's way (sim scenario collision): the pad's force
+                       # on it [N] and the energy it holds [J]; NaN without a body
+                       "contact_force", "body_energy")
 
 # What each field means, with its unit: the docs' tables (docs/nodes.md) come from these.
 STATUS_FIELD_DOCS = {
@@ -130,6 +136,10 @@ GROUND_TRUTH_FIELD_DOCS = {
     "disturbance_power": ("W", "the power of the scenario's unmodelled input"),
     "rotor_kinetic_energy": ("J", "the reflected rotor inertia's energy 1/2 sum a_i dq_i^2"),
     "friction_power": ("W", "the power of joint friction, never positive"),
+    "contact_force": ("N", "the force of the body's pad on the body, k delta (scenario "
+                           "collision; NaN without a body)"),
+    "body_energy": ("J", "the energy the body holds: its kinetic energy and the pad's, "
+                         "1/2 m_H v^2 + 1/2 k delta^2 (NaN without a body)"),
 }
 
 

@@ -178,6 +178,7 @@ class PandaSim:
         self._renderer = None
         self._jacobian = None
         self._mulM_out = np.zeros(self.model.nv)  # ground_truth's M qvel
+        self.body = None  # a CollisionBody in the arm's way (set_body), else none
         self.reset()
 
     # --- state ----------------------------------------------------------------------
@@ -191,6 +192,8 @@ class PandaSim:
         self._wrench_filtered = np.zeros(6)
         mujoco.mj_forward(self.model, self.data)
         self._jacobian = None
+        if self.body is not None:
+            self.body.reset(self)
         for disturbance in self.disturbances:
             disturbance.reset(self)
         self.refresh_loads()
@@ -237,13 +240,22 @@ class PandaSim:
         """(external, unmodelled) power [W] the world's loads put into the arm now."""
         return self._powers(self.dq)
 
-    def ground_truth(self) -> tuple[float, float, float, float, float]:
+    def ground_truth(self) -> tuple[float, ...]:
         """(kinetic_energy [J], external and unmodelled power [W] (``powers``),
-        rotor_kinetic_energy [J], friction_power [W]) now: those methods' numbers from one
-        read of the state (every step publishes them)."""
+        rotor_kinetic_energy [J], friction_power [W], contact_force [N], body_energy [J])
+        now: those methods' numbers from one read of the state (every step publishes
+        them); the last two NaN without a body (``set_body``)."""
         dq = self.dq
         rotor = self._rotor_energy(dq)
-        return (self._links_energy(rotor), *self._powers(dq), rotor, self._friction_power(dq))
+        external, unmodelled = self._powers(dq)
+        if self.body is None:
+            return (self._links_energy(rotor), external, unmodelled, rotor,
+                    self._friction_power(dq), math.nan, math.nan)
+        contact = self.contact_torque()
+        if contact is not None:
+            external += float(dq @ contact)
+        return (self._links_energy(rotor), external, unmodelled, rotor,
+                self._friction_power(dq), self.body.force(self), self.body.energy(self))
 
     # the terms above, of a velocity dq [rad/s] read once
     def _rotor_energy(self, dq: np.ndarray) -> float:
@@ -301,8 +313,22 @@ class PandaSim:
         self.loads.applied = w
 
     def external_joint_torque(self) -> np.ndarray:
-        """True J^T F of every external load [Nm]."""
-        return self.ee_jacobian().T @ self.loads.total()
+        """True J^T F of every external load [Nm], the body's contact included."""
+        tau = self.ee_jacobian().T @ self.loads.total()
+        contact = self.contact_torque() if self.body is not None else None
+        return tau if contact is None else tau + contact
+
+    # --- a body in the way ------------------------------------------------------------
+    def set_body(self, spec) -> None:
+        """Put the body of ``spec`` (collision.BodySpec) in the arm's way; refused
+        (InvalidParameter) where the arm is in it at the current state."""
+        from .collision import CollisionBody
+
+        self.body = CollisionBody(spec, self)
+
+    def contact_torque(self) -> np.ndarray | None:
+        """The joint torque [Nm] the body's pad puts on the arm now (None: no contact)."""
+        return self.body.contact_torque(self, self._vadr)
 
     def wrench_estimate(self) -> np.ndarray:
         """The estimate a real FCI would give: true load + bias + noise, low-passed."""
@@ -343,6 +369,10 @@ class PandaSim:
         self.data.qfrc_applied[self._vadr] = limited + self._ee_jacobian().T @ self.loads.total()
         if self._has_friction:
             self.data.qfrc_applied[self._vadr] += self.friction_torque()
+        if self.body is not None:  # the pad's mean force over the step, the body advanced
+            contact = self.body.step_torque(self, self._vadr, self.config.timestep)
+            if contact is not None:
+                self.data.qfrc_applied[self._vadr] += contact
         info = StepInfo(applied_torque=limited.copy(), saturated=applied.saturated,
                         rate_limited=applied.rate_limited)
         mujoco.mj_step(self.model, self.data)

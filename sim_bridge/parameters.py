@@ -3,18 +3,35 @@ config/sim.yaml is checked against it). Every sim parameter is read at start-up,
 are read-only. Defaults that are SimConfig's come from SimConfig; the plant's from PLANTS.
 """
 
+import math
+
 from kecbf_ros.contract import BASE_FRAME
 from kecbf_ros.param_table import Param
 
+from .collision import (
+    COLLISION_LINK,
+    COLLISION_NORMAL,
+    COLLISION_PATCH_RADIUS,
+    COLLISION_POSITION,
+    COLLISION_RADIUS,
+    COLLISION_TRAVEL,
+    TRANSIENT_REGIONS,
+)
 from .faults import STATE_FAULTS
 from .mjcf import INTEGRATORS
 from .panda_sim import SimConfig
 from .plants import PLANTS
 
-SCENARIOS = ("none", "contact_loss", "push", "power_injection")
+SCENARIOS = ("none", "contact_loss", "push", "power_injection", "collision")
 
 _CONFIG = SimConfig()  # its defaults are the parameters'
 PANDA_PLANT = PLANTS[_CONFIG.plant]
+
+
+def _positive_or_nan(value) -> bool:
+    return isinstance(value, float) and (math.isnan(value) or value > 0.0)
+
+
 PLANT_PARAMETER = Param(
     "plant", _CONFIG.plant, "`panda` = rotor inertia, friction and the FCI's low-pass; "
     "`ideal` = the URDF's links alone; sets the defaults of armature, joint_damping, "
@@ -67,6 +84,27 @@ PARAMETERS = (
     Param("push_duration", 0.6, "push: half-sine length [s]", low=0.0, above_low=True),
     Param("push_peak", [0.0, 12.0, 0.0], "push: peak force, base frame [N]", size=3),
     Param("power", 0.5, "power_injection: P_ext [W]"),
+    Param("collision_region", "chest", "collision: the ISO/TS 15066 body region in the arm's "
+          "way (its effective mass, stiffness and limits)",
+          check=lambda v: v in TRANSIENT_REGIONS,
+          rule="a region ISO/TS 15066 permits transient contact on (not skull_forehead or "
+               f"face): one of {list(TRANSIENT_REGIONS)}"),
+    Param("collision_link", COLLISION_LINK, "collision: the arm's link that meets the body "
+          "(a sphere of collision_radius around its frame's origin)"),
+    Param("collision_radius", COLLISION_RADIUS, "collision: the arm's contact sphere [m]",
+          low=0.0, above_low=True),
+    Param("collision_position", list(COLLISION_POSITION), "collision: the centre of the "
+          "body's pad face at rest, base frame [m]", size=3),
+    Param("collision_normal", list(COLLISION_NORMAL), "collision: the direction the arm "
+          "pushes the body (normalised)", size=3),
+    Param("collision_patch_radius", COLLISION_PATCH_RADIUS, "collision: the pad face's "
+          "radius [m]", low=0.0, above_low=True),
+    Param("collision_travel", COLLISION_TRAVEL, "collision: how far the body yields on its "
+          "slide before a wall clamps it [m]", low=0.0, above_low=True),
+    Param("collision_mass", math.nan, "collision: the body's effective mass m_H, NaN = the "
+          "region's [kg]", check=_positive_or_nan, rule="> 0, or NaN for the region's"),
+    Param("collision_stiffness", math.nan, "collision: the pad's stiffness k, NaN = the "
+          "region's [N/m]", check=_positive_or_nan, rule="> 0, or NaN for the region's"),
     Param("duration", 0.0, "stop after this much sim time, 0 = never [s]", low=0.0),
     Param("wait_for_subscribers", 0, "lockstep: joint_states subscribers to wait for before "
           "the first step", low=0, high=100),

@@ -78,6 +78,10 @@ class SimulatedRobot:
                       if len(latency) else float("nan"),
                       command_latency_ms_p99=float(np.percentile(latency, 99))
                       if len(latency) else float("nan"), robot_fault=fault or "none")
+        body = self.sim.body
+        if body is not None:  # the collision scenario's body: what it takes now
+            values.update(contact_force=body.force(self.sim), body_energy=body.energy(self.sim),
+                          collision_region=body.spec.region.name)
         return level, text, values
 
     def step(self, command: np.ndarray | None) -> None:
@@ -126,6 +130,7 @@ def build_robot(values: dict) -> SimulatedRobot:
     resolves them: parameters.resolved): the plant with the scenario's disturbance, the
     FCI's watchdog and the command delay. The node and the in-process runner both build it
     here."""
+    from .collision import collision_body_spec
     from .disturbances import PowerInjection, PushProfile, StringHold
     from .panda_sim import SimConfig
     from .parameters import SIM_CONFIG_PARAMETERS
@@ -142,4 +147,6 @@ def build_robot(values: dict) -> SimulatedRobot:
                                         values["push_peak"]))
     elif scenario == "power_injection":
         sim.add_disturbance(PowerInjection(power=values["power"]))
+    elif scenario == "collision":
+        sim.set_body(collision_body_spec(values))
     return SimulatedRobot(sim, CommandWatchdog(sim.dof, values["command_timeout"]), delay)

@@ -14,20 +14,23 @@ from array import array
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import WrenchStamped
+from geometry_msgs.msg import PointStamped, WrenchStamped
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
+from visualization_msgs.msg import Marker
 
 from kecbf_ros.contract import (
     APPLIED_WRENCH,
     CLOCK,
+    COLLISION_BODY,
     DIAGNOSTICS,
     EXTERNAL_JOINT_TORQUES,
     EXTERNAL_WRENCH,
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
+    HUMAN_POINT,
     JOINT_STATES,
     ROBOT_DESCRIPTION,
     ROBOT_FAULT_EXIT,
@@ -44,11 +47,12 @@ from kecbf_ros.ros.cdr import (
 from kecbf_ros.ros.diagnostics import diagnostics
 from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.joint_order import JointOrder
-from kecbf_ros.ros.messages import ns_to_stamp
+from kecbf_ros.ros.messages import body_marker, ns_to_stamp, point_stamped
 from kecbf_ros.ros.parameters import declare, ros_descriptor
 from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS, LATCHED_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
+from .collision import BODY_DRAW_PERIOD_STEPS
 from .faults import CLOCK_JUMP_NS, LATE_STEPS, REALTIME_STATE_FAULTS, StateFaults
 from .parameters import PARAMETERS, PLANT_PARAMETER, preset_defaults
 from .robot import OneCommander, build_robot
@@ -127,6 +131,14 @@ class FrankaSimNode(Node):
         self._truth = RowBatch(self._truth_writer, lambda cdr: self.truth_pub.publish(cdr),
                                self._value("ground_truth_rows_per_message"))
         self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        # the collision scenario's body: the point of it the arm is nearest, for the
+        # filter's contact row (its contact_frames' motion toward the person)
+        self._base_frame = values["base_frame"]
+        self.human_point_pub = self.body_pub = None
+        if self.sim.body is not None:
+            self.human_point_pub = self.create_publisher(PointStamped, HUMAN_POINT,
+                                                         CONTROL_QOS)
+            self.body_pub = self.create_publisher(Marker, COLLISION_BODY, 10)
         # the robot it simulates, as robot_state_publisher offers it: viewers and recorders
         # draw the arm from it
         self.description_pub = self.create_publisher(String, ROBOT_DESCRIPTION, LATCHED_QOS)
@@ -197,11 +209,18 @@ class FrankaSimNode(Node):
         return int(round(self.sim.time * 1e9)) + self._clock_offset_ns
 
     def publish_state(self) -> None:
-        """The state first (the controller and the filter wait for it), then the rest."""
+        """The state first (the controller and the filter wait for it), then the rest; the
+        person's point of a collision body before it (the filter's contact row takes it for
+        that state)."""
         sim = self.sim
         stamp_ns = self._stamp_ns = self._now_ns()
         if self.clock_pub is not None:
             self.clock_pub.publish(Clock(clock=ns_to_stamp(stamp_ns)))
+        if self.human_point_pub is not None:  # before the state: the filter's input for it
+            self.human_point_pub.publish(point_stamped(stamp_ns, self._base_frame,
+                                                       sim.body.nearest_point(sim)))
+            if self.step_index % BODY_DRAW_PERIOD_STEPS == 0:
+                self.body_pub.publish(body_marker(sim.body, stamp_ns, self._base_frame))
         if self._late is None or self.step_index >= self._late[0]:
             if self._late is not None:  # the held-back state, late, with its own stamp
                 self.state_pub.publish(self._old_state_writer.fill(*self._late[1:]))

@@ -15,7 +15,7 @@ def test_quick_experiments(tmp_path):
     # Two halves at once (in process, the default: lockstep, the results do not depend on
     # the load), to halve the suite's longest test.
     domain = int(os.environ["ROS_DOMAIN_ID"])
-    halves = {"a": ([1, 2, 3], domain), "b": ([4, 5], domain % 100 + 101)}
+    halves = {"a": ([1, 2, 3], domain), "b": ([4, 5, 6], domain % 100 + 101)}
     procs = {}
     try:
         for half, (numbers, half_domain) in halves.items():
@@ -35,12 +35,12 @@ def test_quick_experiments(tmp_path):
     results = (tmp_path / "a" / "results.md").read_text() + \
         (tmp_path / "b" / "results.md").read_text()
     for section in ("## 1. Step response", "## 2. Contact loss", "## 3. External interaction",
-                    "## 4. Kinetic energy error", "## 5. Contact energy"):
+                    "## 4. Kinetic energy error", "## 5. Contact energy", "## 6. A collision"):
         assert section in results
     for half, figure in (("a", "exp1_step_response.png"), ("a", "exp1_torques.png"),
                          ("a", "exp2_contact_loss.png"), ("a", "exp2_snapshots.png"),
                          ("a", "exp3_interaction.png"), ("b", "exp4_energy_error.png"),
-                         ("b", "exp5_contact_energy.png")):
+                         ("b", "exp5_contact_energy.png"), ("b", "exp6_collision_chest.png")):
         assert (tmp_path / half / figure).stat().st_size > 10_000, figure
     runs = [r for half in halves
             for r in json.loads((tmp_path / half / "summaries.json").read_text())]
@@ -71,6 +71,14 @@ def test_quick_experiments(tmp_path):
         contact["exp5_contact"]["panda_link4"]["max_energy_J"]  # the elbow's row acts
     assert contact["exp5_total"]["time_to_90_percent_s"] > \
         1.3 * contact["exp5_contact"]["time_to_90_percent_s"]
+    # the collision (quick: the chest, 1.2 s): past ISO unfiltered, within it under the
+    # total limit and under the chest's contact preset
+    hits = {r["mode"]: r
+            for r in json.loads((tmp_path / "b" / "exp6_collision.json").read_text())}
+    assert hits["none"]["max_impact_force"] > hits["none"]["iso_max_force"]
+    for mode in ("total", "contact"):
+        assert hits[mode]["max_impact_force"] < hits[mode]["iso_max_force"], mode
+        assert hits[mode]["max_body_energy"] < hits[mode]["iso_max_energy"], mode
 
 
 @pytest.mark.serial  # SCHED_FIFO runs and timings: alone, after the parallel tests

@@ -34,7 +34,7 @@ NO_ROS = ("kecbf_ros.contract", "kecbf_ros.errors", "kecbf_ros.paths", "kecbf_ro
           "kecbf_ros.ros.filter_cycle", "kecbf_ros.ros.status", "sim_bridge.panda_sim",
           "sim_bridge.disturbances", "sim_bridge.plants", "sim_bridge.mjcf",
           "sim_bridge.command_path", "sim_bridge.faults", "sim_bridge.robot",
-          "sim_bridge.parameters")
+          "sim_bridge.parameters", "sim_bridge.collision", "kecbf_ros.offline.collision_analysis")
 
 
 def _module_name(path: Path) -> str:

@@ -218,7 +218,9 @@ def test_ground_truth_is_the_separate_methods_to_the_last_bit(plant):
         external, unmodelled = sim.powers()
         want = (sim.kinetic_energy(), external, unmodelled, sim.rotor_kinetic_energy(),
                 sim.friction_power())
-        assert sim.ground_truth() == want
+        truth = sim.ground_truth()
+        assert truth[:5] == want
+        assert np.isnan(truth[5:]).all()  # no body in the way: contact_force, body_energy
     assert want[1] != 0.0 and want[2] != 0.0 and (want[4] < 0.0) == (plant == "panda")
 
 

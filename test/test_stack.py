@@ -266,7 +266,8 @@ def test_set_overrides_reach_the_nodes(tmp_path):
                            "--filter", "none")
     assert default["plant"] == "panda"
     truth = bag_series(default["bag"])["truth"]
-    assert truth.shape[1] == 6 and truth[:, 4].max() > 0 and truth[:, 5].max() <= 0.0
+    assert truth.shape[1] == 8 and truth[:, 4].max() > 0 and truth[:, 5].max() <= 0.0
+    assert np.isnan(truth[:, 6:]).all()  # contact_force, body_energy: no body in the way
     # a true step on the ideal plant is much faster than the smoothed one on the panda
     assert summary["max_kinetic_energy"] > 3 * default["max_kinetic_energy"]
 

@@ -22,21 +22,24 @@ FULL = dict(
     gammas=[1.0, 2.0, 10.0, 50.0],
     exp4_gammas=[5.0, 10.0, 20.0, 30.0, 40.0, 50.0],
     exp4_powers=[0.25, 0.5, 0.75, 1.0],
-    durations={1: None, 2: None, 3: None, 4: None, 5: 3.0},
+    durations={1: None, 2: None, 3: None, 4: None, 5: 3.0, 6: 2.5},
 )
 QUICK = dict(
     gammas=[10.0],
     exp4_gammas=[10.0, 50.0],
     exp4_powers=[0.25, 0.5],
-    durations={1: 1.5, 2: 2.5, 3: 1.5, 4: 1.5, 5: 2.0},
+    durations={1: 1.5, 2: 2.5, 3: 1.5, 4: 1.5, 5: 2.0, 6: 1.2},
 )
 
 
 def _run(out: Path, name: str, how: dict, plant: str = "panda",
-         filter_overrides: dict | None = None, **kwargs) -> dict:
-    overrides = {"sim": {"plant": plant}}
+         filter_overrides: dict | None = None, sim_overrides: dict | None = None,
+         controller_overrides: dict | None = None, **kwargs) -> dict:
+    overrides = {"sim": {"plant": plant, **(sim_overrides or {})}}
     if filter_overrides:
         overrides["filter"] = filter_overrides
+    if controller_overrides:
+        overrides["controller"] = controller_overrides
     opts = RunOptions(out=str(out / name), progress=False, overrides=overrides, **how,
                       **kwargs)
     start = time.monotonic()
@@ -303,13 +306,13 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
     (config/robots/). Experiments 4 and 5 are the Panda's (the paper's velocity limiter,
     the Panda's contact frames); another arm runs 1 to 3 on its ``ideal`` plant."""
     how = {"transport": "inprocess"} if how is None else dict(how)
-    wanted = set(only or [1, 2, 3, 4, 5])
+    wanted = set(only or [1, 2, 3, 4, 5, 6])
     if robot != "panda":
         how["robot"], plant = robot, "ideal"
-        if wanted & {4, 5}:
-            print(f"kecbf experiments: {robot}: experiments 4 and 5 are the Panda's; running "
-                  f"{sorted(wanted - {4, 5}) or 'none'} on the ideal plant", flush=True)
-        wanted -= {4, 5}
+        if wanted & {4, 5, 6}:
+            print(f"kecbf experiments: {robot}: experiments 4 to 6 are the Panda's; running "
+                  f"{sorted(wanted - {4, 5, 6}) or 'none'} on the ideal plant", flush=True)
+        wanted -= {4, 5, 6}
     cfg = dict(QUICK if quick else FULL, plant=plant)
     out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
@@ -364,6 +367,16 @@ def run_all(out: Path, quick: bool = False, only: list[int] | None = None,
         lines += ["", f"Time to 90 % under the total limit / under the contact limit: "
                       f"{ratio:.2f}.", "", *_table(runs), ""]
         (out / "exp5_contact.json").write_text(json.dumps(rows, indent=2) + "\n")
+    if 6 in wanted:
+        from kecbf_ros.bringup.collision_experiment import experiment_6
+
+        print("experiment 6: a collision (ISO/TS 15066)", flush=True)
+        runs, rows = experiment_6(out, _run, cfg, how)
+        results[6] = runs
+        lines += ["## 6. A collision (ISO/TS 15066 body regions at the wrist)", "",
+                  "The step's motion with a body region in the wrist's way; the impact from "
+                  "first contact to the first zero of the relative normal velocity; the "
+                  "body's energy is its kinetic energy and the pad's.", "", *rows, ""]
     all_runs = [s for rs in results.values() for s in rs]
     worst = max((s["max_safety_power"] for s in all_runs if s["filter"] != "none"),
                 default=0.0)

@@ -15,10 +15,12 @@ import numpy as np
 
 from kecbf_ros.bringup.options import RunError, RunOptions, inprocess_refusal
 from kecbf_ros.contract import (
+    COLLISION_BODY,
     DIAGNOSTICS,
     EXTERNAL_WRENCH,
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
+    HUMAN_POINT,
     JOINT_STATES,
     NOMINAL_TORQUE,
     PARAMETER_EVENTS,
@@ -27,6 +29,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
+from sim_bridge.collision import BODY_DRAW_PERIOD_STEPS
 
 DIAGNOSTICS_PERIOD_STEPS = 100  # 10 Hz of sim time, as the nodes' 0.1 s timers
 NODE_NAMES = {"franka_sim": "franka_sim", "impedance_controller": "impedance_controller",
@@ -78,6 +81,23 @@ class Stack:
         self.truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
         self.status_writer = SerializedLabelledArrayWriter(STATUS_FIELDS)
         self.wrench_writer = SerializedWrenchWriter(sim_values["base_frame"])
+        self.base_frame = sim_values["base_frame"]
+
+    def human_point_cdr(self, stamp_ns: int, point: np.ndarray) -> bytes:
+        """kecbf/human_point's CDR bytes, as the sim node publishes it."""
+        from rclpy.serialization import serialize_message
+
+        from kecbf_ros.ros.messages import point_stamped
+
+        return serialize_message(point_stamped(stamp_ns, self.base_frame, point))
+
+    def body_marker_cdr(self, stamp_ns: int) -> bytes:
+        """sim/collision_body's CDR bytes, as the sim node publishes it."""
+        from rclpy.serialization import serialize_message
+
+        from kecbf_ros.ros.messages import body_marker
+
+        return serialize_message(body_marker(self.sim.body, stamp_ns, self.base_frame))
 
 
 def step_messages(stack: Stack, out: list) -> tuple[np.ndarray | None, tuple | None]:
@@ -91,6 +111,13 @@ def step_messages(stack: Stack, out: list) -> tuple[np.ndarray | None, tuple | N
     wrench = sim.wrench_estimate()
     out.append((EXTERNAL_WRENCH, stack.wrench_writer.fill(stamp, wrench)))
     out.append((GROUND_TRUTH, stack.truth_writer.fill(stack.robot.ground_truth(stamp))))
+    if sim.body is not None:  # the collision scenario's person, as the sim node sends it
+        point = sim.body.nearest_point(sim)
+        out.append((HUMAN_POINT, stack.human_point_cdr(stamp, point)))
+        if stack.robot.step_index % BODY_DRAW_PERIOD_STEPS == 0:
+            out.append((COLLISION_BODY, stack.body_marker_cdr(stamp)))
+        if stack.cycle is not None:
+            stack.cycle.inputs.on_human_point(stamp, point)
     nominal = stack.loop.answer(stamp * 1e-9, q, dq)
     if stack.cycle is None:  # the controller commands the robot itself
         if nominal is None:

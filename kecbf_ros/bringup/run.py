@@ -62,7 +62,9 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
         has_stop,
         steady_window_of,
     )
+    from kecbf_ros.bringup.wiring import node_values
     from kecbf_ros.offline.analysis import ContactPeaks, arm_model_of, load_run
+    from kecbf_ros.offline.collision_analysis import collision_watch_of
     from kecbf_ros.offline.plots import RunFigures, plot_run
     from kecbf_ros.offline.progress import Progress
     from kecbf_ros.offline.run_summary import RunSummary, reduce_bag
@@ -76,7 +78,9 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
     peaks = ContactPeaks(arm_model_of(metadata), points) if points else None
     drawn = RunFigures(metadata) if opts.plots else None
     watch = StopWatch(arm_model_of(metadata)) if has_stop(opts) else None
-    reducers += [r for r in (peaks, drawn, watch) if r is not None]
+    collision = collision_watch_of(node_values(opts)["franka_sim"]) \
+        if opts.scenario == "collision" else None
+    reducers += [r for r in (peaks, drawn, watch, collision) if r is not None]
     bar = Progress("kecbf run: reading the bag", reader.message_count(),
                    enabled=opts.progress)
     reduce_bag(reader, reducers, progress=bar.update)
@@ -84,6 +88,8 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
     summary = summary_of(opts, numbers.result(), bag_path, wall, lost, faults,
                          contact=contact_summary(peaks),
                          stop=watch.result() if watch is not None else None)
+    if collision is not None:
+        summary.update(collision.result())
     if analyse is not None:
         summary.update(analyse(load_run(bag_path)))
     if drawn is not None:

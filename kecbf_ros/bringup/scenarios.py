@@ -8,6 +8,9 @@ from kecbf_ros.contract import PANDA_VELOCITY_RATE_LIMITS
 # The protective stop's scenario: the step, a stop near its peak speed, a 5 s hold with
 # the controller still pushing, the release, the motion resumed.
 STOP_AT, HOLD_S = 1.0, 5.0
+# The collision scenario's total limit: none in effect (the contact row is the limit), as
+# experiment 5's contact runs have it
+COLLISION_K_MAX = 1000.0
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,13 @@ SCENARIOS = {
                     hold_condition=False, rate_limit_condition=False),
         description="controller off; an 8 N push along y for 0.15 s, then a constant "
                     "unmodelled power P_ext along the end-effector velocity"),
+    "collision": Scenario(
+        "collision", COLLISION_K_MAX, 2.5,
+        sim=dict(scenario="collision"),
+        controller=dict(square_axis="y", square_step=0.4, square_period=6.0, square_start=0.5),
+        description="the step's motion (40 cm along y at 0.5 s) with a person's body region "
+                    "(sim.collision_region, ISO/TS 15066) in the wrist's way; the filter "
+                    "limits the wrist's contact energy with that region's preset"),
     "protective_stop": Scenario(
         "protective_stop", 1.0, STOP_AT + 1.0 + HOLD_S + 2.5,
         controller=dict(square_axis="y", square_step=0.4, square_period=0.0, square_start=0.5),

@@ -212,8 +212,26 @@ def filter_parameters(opts: RunOptions) -> dict:
     if opts.mode == "realtime":  # in the robot's loop: a command per state, at once
         params["command_trigger"] = "state"
     params["status_rows_per_message"] = log_rows(opts)
+    if opts.scenario == "collision":  # the point that meets the body, the body's preset
+        params.update(collision_contact(opts))
     params.update(opts.overrides.get("filter", {}))
     return params
+
+
+def collision_contact(opts: RunOptions) -> dict:
+    """The filter's contact row of the collision scenario: the sim's collision_link with
+    its collision_region's ISO/TS 15066 preset, on the arm's own effective mass (not ISO's
+    reduced mass with the body's): 1/2 m_a s^2 bounds all the arm's point can deliver, the
+    body's motion after the impact included, where the reduced mass bounds the pad's
+    deformation only (docs/experiments.md, experiment 6)."""
+    from sim_bridge.parameters import PARAMETERS
+
+    default = {p.name: p.default for p in PARAMETERS}
+    sim = {**opts.spec.sim, **opts.overrides.get("sim", {})}
+    return dict(contact_frames=[sim.get("collision_link", default["collision_link"])],
+                contact_body_regions=[sim.get("collision_region",
+                                              default["collision_region"])],
+                contact_reduced_mass=False)
 
 
 def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:

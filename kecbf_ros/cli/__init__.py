@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("experiments", help="the paper's four experiments, figures, results.md")
     p.add_argument("--out", default="runs/experiments")
     p.add_argument("--quick", action="store_true", help="short runs, fewer gammas (tests)")
-    p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4, 5],
+    p.add_argument("--only", type=int, action="append", choices=[1, 2, 3, 4, 5, 6],
                    help="run only these experiments (repeatable)")
     p.add_argument("--transport", choices=["inprocess", "dds"], default="inprocess",
                    help="inprocess (default): each run's nodes' objects stepped without DDS "

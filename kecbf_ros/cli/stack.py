@@ -18,7 +18,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gamma", type=float, default=10.0, help="[1/s] (default 10)")
     p.add_argument("--k-max", type=float, default=None,
                    help="[J] (default: the scenario's: step 1, contact_loss 1, push 0.3, "
-                        "power_injection 0)")
+                        "power_injection 0, protective_stop 1, collision 1000: its contact "
+                        "row is the limit)")
     p.add_argument("--solver", choices=["closed_form", "osqp"], default="closed_form")
     p.add_argument("--power", type=float, default=0.5, help="[W] power_injection P_ext")
     p.add_argument("--duration", type=float, default=None, help="[s] of sim time")

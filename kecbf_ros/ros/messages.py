@@ -5,8 +5,10 @@ from collections.abc import Sequence
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point, PointStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from visualization_msgs.msg import Marker
 
 from kecbf_ros.contract import ROWS_LABEL, STATUS_FIELDS
 from kecbf_ros.ros.status import status_values
@@ -88,3 +90,48 @@ def float_array(values) -> Float64MultiArray:
     msg = Float64MultiArray()
     msg.data = [float(v) for v in values]
     return msg
+
+
+def point_stamped(stamp_ns: int, frame: str, point) -> PointStamped:
+    """A geometry_msgs/PointStamped of ``point`` [m] in ``frame`` (kecbf/human_point)."""
+    msg = PointStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame
+    msg.point = Point(x=float(point[0]), y=float(point[1]), z=float(point[2]))
+    return msg
+
+
+# [m] how thick the body's pad is drawn (the model's pad has no thickness of its own)
+PAD_DRAWN_THICKNESS = 0.03
+
+
+def disk_marker(stamp_ns: int, frame: str, centre, normal, radius: float,
+                colour=(0.9, 0.45, 0.3, 0.8)) -> Marker:
+    """A visualization_msgs/Marker: a disk of ``radius`` [m] at ``centre`` [m] facing
+    ``normal`` (unit), for viewers (the collision scenario's body, sim/collision_body)."""
+    n = np.asarray(normal, dtype=float)
+    # the rotation taking z onto n: about z x n by the angle between them
+    axis = np.cross([0.0, 0.0, 1.0], n)
+    s, c = float(np.linalg.norm(axis)), float(n[2])
+    if s < 1e-12:
+        quaternion = (0.0, 0.0, 0.0, 1.0) if c > 0 else (1.0, 0.0, 0.0, 0.0)
+    else:
+        half = 0.5 * np.arctan2(s, c)
+        x, y, z = axis / s * np.sin(half)
+        quaternion = (x, y, z, np.cos(half))
+    msg = Marker()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame
+    msg.ns, msg.id, msg.type, msg.action = "collision_body", 0, Marker.CYLINDER, Marker.ADD
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in centre)
+    (msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
+     msg.pose.orientation.w) = (float(v) for v in quaternion)
+    msg.scale.x = msg.scale.y = 2.0 * float(radius)
+    msg.scale.z = PAD_DRAWN_THICKNESS
+    msg.color.r, msg.color.g, msg.color.b, msg.color.a = (float(v) for v in colour)
+    return msg
+
+
+def body_marker(body, stamp_ns: int, frame: str) -> Marker:
+    """sim/collision_body: the pad's face of a sim_bridge.collision.CollisionBody now."""
+    return disk_marker(stamp_ns, frame, body.face(), body.spec.normal, body.spec.patch_radius)

@@ -9,9 +9,11 @@ from pathlib import Path
 
 from kecbf_ros.contract import (
     BASE_FRAME,
+    COLLISION_BODY,
     DIAGNOSTICS,
     GROUND_TRUTH,
     GROUND_TRUTH_FIELDS,
+    HUMAN_POINT,
     NOMINAL_TORQUE,
     PANDA_JOINTS,
     ROBOT_DESCRIPTION,
@@ -55,6 +57,9 @@ def layout() -> dict:
                             "targetOrientation": [0, 0, 0, 1], "fovy": 45, "near": 0.01,
                             "far": 100},
             "scene": {"meshUpAxis": "z_up", "transforms": {"showLabel": False}},
+            # the collision scenario's body and the person's point the filter aims at
+            "topics": {COLLISION_BODY: {"visible": True},
+                       HUMAN_POINT: {"visible": True, "pointSize": 8}},
             "layers": {
                 "grid": {"layerId": "foxglove.Grid", "instanceId": "grid", "visible": True,
                          "frameLocked": True, "label": "Grid", "size": 2, "divisions": 20},

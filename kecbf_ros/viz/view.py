@@ -13,8 +13,10 @@ import time
 from kecbf_ros.bags.bagfile import message_class, message_definition
 from kecbf_ros.bags.robot_view import STRING_TYPE, TF_TYPE, RobotView, string_cdr
 from kecbf_ros.contract import (
+    COLLISION_BODY,
     DIAGNOSTICS,
     GROUND_TRUTH,
+    HUMAN_POINT,
     JOINT_STATES,
     NOMINAL_TORQUE,
     RECORDED_TOPICS,
@@ -27,7 +29,8 @@ from kecbf_ros.contract import (
 from kecbf_ros.errors import InvalidInput, KecbfError
 from kecbf_ros.paths import resolve_mesh_uri
 
-RELAYED = (JOINT_STATES, STATUS, TORQUE_COMMAND, NOMINAL_TORQUE, GROUND_TRUTH, DIAGNOSTICS)
+RELAYED = (JOINT_STATES, STATUS, TORQUE_COMMAND, NOMINAL_TORQUE, GROUND_TRUTH, DIAGNOSTICS,
+           HUMAN_POINT, COLLISION_BODY)
 MESH_SUFFIXES = (".dae", ".stl", ".obj", ".glb", ".gltf", ".png", ".jpg", ".jpeg")
 DESCRIPTION_WAIT_S = 2.0  # then the package's Panda, if the joint states are its
 
