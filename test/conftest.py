@@ -151,7 +151,8 @@ def end_ros(context, nodes, executors) -> list[str]:
 _SLOWEST_FIRST = ("test_stack", "test_experiments", "test_bag_tools", "test_inprocess",
                   "test_robots", "test_filter_node", "test_long_bags", "test_robot_view",
                   "test_sweep",
-                  "test_protective_stop", "test_sampled", "test_contact_energy")
+                  "test_protective_stop", "test_collision", "test_sampled",
+                  "test_contact_energy")
 
 
 def pytest_collection_modifyitems(items):

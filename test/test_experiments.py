@@ -81,8 +81,10 @@ def test_quick_experiments(tmp_path):
         assert hits[mode]["max_body_energy"] < hits[mode]["iso_max_energy"], mode
 
 
-@pytest.mark.serial  # SCHED_FIFO runs and timings: alone, after the parallel tests
 def test_quick_bench(tmp_path):
+    """The quick bench's report, whole and well-formed; none of its timings is asserted,
+    and it runs nothing under SCHED_FIFO (the full bench does), so it runs beside other
+    tests."""
     proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "bench", "--quick",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -109,28 +111,23 @@ def test_quick_bench(tmp_path):
     assert sum(stacked["solvers"].values()) == stacked["samples"]
     assert stacked["max_diff_to_osqp_Nm"] <= 1e-3  # the same answers (OSQP's eps 1e-4)
     assert 0 < stacked["osqp_only"]["p50_us"] <= stacked["osqp_only"]["p99_us"]
-    from kecbf_ros.bringup.scheduling import REALTIME_PRIORITY, realtime_priority_refusal
+    from kecbf_ros.bringup.bench.stack import QUICK_FIFO_REFUSAL
 
-    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
-    modes = ["processes", "composed"]
-    if refusal:
-        assert report["stack_lockstep"]["processes_fifo"] == {"refused": refusal}
-    else:
-        modes.append("processes_fifo")
-    for mode in modes:
+    # nothing under SCHED_FIFO in --quick: said so where the full bench has its figures
+    assert report["stack_lockstep"]["processes_fifo"] == {"refused": QUICK_FIFO_REFUSAL}
+    assert report["stack_realtime_fifo"] == {"refused": QUICK_FIFO_REFUSAL}
+    for mode in ("processes", "composed"):
         lockstep = report["stack_lockstep"][mode]
         # every step in the bag or counted lost (a starved recorder says so)
         assert 501 - lockstep["steps"] <= lockstep["recorder_lost_messages"]
         assert lockstep["missed_commands"] == 0
         assert lockstep["fresh_command_fraction"] == 1.0  # lockstep answers every state
-    fifo = report["stack_realtime_fifo"]  # the loop with SCHED_FIFO, where permitted
-    assert fifo == {"refused": refusal} if refusal else "refused" not in fifo
     normal = report["stack_realtime"]  # the median of repeated runs (two in --quick)
     assert normal["runs"] == len(normal["fresh_command_fractions"]) == 2
     assert normal["fresh_command_fraction"] == min(normal["fresh_command_fractions"])
     other = report["stack_realtime_normal_scheduling"]  # --scheduling normal
     ideal = report["stack_realtime_ideal"]  # the energy limit on the other plant too
-    for realtime in [normal, other, ideal] + ([] if refusal else [fifo]):
+    for realtime in (normal, other, ideal):
         # a loaded machine can starve the recorder: the steps it missed are counted lost
         # (a realtime ground truth holds REALTIME_LOG_ROWS steps)
         assert 0 < realtime["steps"] <= 1001
@@ -149,7 +146,7 @@ def test_quick_bench(tmp_path):
     ratios = report["versus_floor"]
     floor_x = np.mean([f["lockstep"]["realtime_factor"]
                        for f in report["relay_floor"].values()])
-    for mode in modes:
+    for mode in ("processes", "composed"):
         assert ratios[f"lockstep_{mode}"] == pytest.approx(
             report["stack_lockstep"][mode]["realtime_factor"] / floor_x, abs=1e-3)
     assert ratios["realtime_fresh_command_fraction"] >= 0

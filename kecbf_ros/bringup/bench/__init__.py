@@ -41,6 +41,7 @@ from kecbf_ros.bringup.bench.cycle_math import cycle_math
 from kecbf_ros.bringup.bench.gym_env import env_throughput
 from kecbf_ros.bringup.bench.probes import filter_vs_relay, floor_fresh_fraction, relay_floor
 from kecbf_ros.bringup.bench.stack import (
+    QUICK_FIFO_REFUSAL,
     soak,
     stack_realtime,
     stack_realtime_median,
@@ -72,7 +73,7 @@ def bench(out: Path, quick: bool = False) -> dict:
         "cycle_math": cycle_math(40 if quick else 300, 2 if quick else 10),
         # the bare loop, right before and right after the stack's runs
         "relay_floor": {"before": relay_floor(floor_steps)},
-        "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0),
+        "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0, fifo=not quick),
         "sweep": sweep_scaling(out, 4 if quick else 16, 0.3 if quick else 1.5),
         "gym_env": env_throughput(10 if quick else 300),
         "stack_realtime": stack_realtime_median(out, 1.0 if quick else 10.0,
@@ -80,8 +81,8 @@ def bench(out: Path, quick: bool = False) -> dict:
         # the same with SCHED_OTHER everywhere: what the default SCHED_BATCH changes
         "stack_realtime_normal_scheduling": stack_realtime(out, 1.0 if quick else 10.0,
                                                            scheduling="normal"),
-        "stack_realtime_fifo": stack_realtime(out, 1.0 if quick else 10.0,
-                                              REALTIME_PRIORITY),
+        "stack_realtime_fifo": {"refused": QUICK_FIFO_REFUSAL} if quick else
+        stack_realtime(out, 10.0, REALTIME_PRIORITY),
         # the energy limit in realtime on the other plant too
         "stack_realtime_ideal": stack_realtime(out, 1.0 if quick else 10.0, plant="ideal"),
     }

@@ -19,12 +19,17 @@ LOOP_KEYS = ("steps", "wall_time_s", "realtime_factor", "command_latency_ms_p50"
              "recorder_lost_messages", "max_kinetic_energy", "commands_without_nominal")
 
 
-def stack_throughput(out: Path, duration: float) -> dict:
+# why --quick runs nothing under SCHED_FIFO: it starves whatever runs beside it (the test
+# suite runs the quick bench beside other tests; the SCHED_FIFO path has tests of its own)
+QUICK_FIFO_REFUSAL = "not in --quick: SCHED_FIFO starves what runs beside it"
+
+
+def stack_throughput(out: Path, duration: float, fifo: bool = True) -> dict:
     """The lockstep step scenario with the filter on, processes and composed, and the
-    processes with SCHED_FIFO (``{"refused": why}`` where it cannot be had): the
-    summary's loop figures (LOOP_KEYS)."""
+    processes with SCHED_FIFO (``{"refused": why}`` where it cannot be had, or ``fifo``
+    is False): the summary's loop figures (LOOP_KEYS)."""
     result = {}
-    refusal = realtime_priority_refusal(REALTIME_PRIORITY)
+    refusal = realtime_priority_refusal(REALTIME_PRIORITY) if fifo else QUICK_FIFO_REFUSAL
     for name, how in (("processes", {}), ("composed", {"compose": True}),
                       ("processes_fifo", {"realtime_priority": REALTIME_PRIORITY}),
                       ("inprocess", {"transport": "inprocess"})):
