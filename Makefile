@@ -7,8 +7,10 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export MUJOCO_GL ?= egl
 DEMO_OUT ?= runs/demo
 # make test's pytest-xdist workers, each test file on one of them (a file's module stack
-# and ROS domain stay together; the domains of two stay disjoint, test/conftest.py); the
-# tests marked serial (pytest.ini) run after them, alone
+# and ROS domain stay together; the domains of two stay disjoint, test/conftest.py), in
+# conftest's slowest-first order (xdist's own reorder, by the number of tests a file has,
+# sent the 3-test, 110 s test_experiments.py last); the tests marked serial (pytest.ini)
+# run after them, alone
 TEST_WORKERS ?= 2
 # uv installs the pinned set: the same wheels pip would, in about 10 s instead of 80 s
 UV_VERSION := 0.13.15
@@ -46,7 +48,7 @@ lint: setup
 	$(BIN)/ruff check kecbf_ros sim_bridge test tools setup.py
 
 test: setup lint
-	$(BIN)/python -m pytest test -n $(TEST_WORKERS) --dist loadfile -m 'not serial' --durations=20
+	$(BIN)/python -m pytest test -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder -m 'not serial' --durations=20
 	$(BIN)/python -m pytest test -m serial --durations=5
 
 experiments: setup
