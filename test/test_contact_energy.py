@@ -164,7 +164,7 @@ def test_the_stacked_rows_answer_in_closed_form_as_osqp_does(arm_model):
     the closed form answers where the box does not bind, with OSQP's answer; a box that
     binds goes to OSQP."""
     from kecbf_ros.core.qp import QpSolver
-    from kecbf_ros.core.sampled import ShiftedCondition, condition, sampled_state, solve_sampled
+    from kecbf_ros.core.sampled import condition, sampled_state, solve_sampled
     from kecbf_ros.core.stacking import solve_on_tangent_planes
 
     base = FilterParams.paper(solver="osqp", hold_condition=True,
@@ -184,8 +184,8 @@ def test_the_stacked_rows_answer_in_closed_form_as_osqp_does(arm_model):
         params = base.with_changes(k_max=0.9 * state.kinetic_energy, contact_points=tuple(
             ContactPoint(p.frame, 0.8 * e)
             for p, e in zip(base.contact_points, energies, strict=True)))
-        total = ShiftedCondition(condition(state, params.gamma, params.k_max,
-                                           params.control_period), np.zeros(7))
+        total = condition(state, params.gamma, params.k_max,
+                          params.control_period).on_command(np.zeros(7))
         rows = core.contact_rows(q, dq, params, state.inverse_mass)
         first = solve_sampled(state, u_nom, params.gamma, params.k_max,
                               params.control_period).torque

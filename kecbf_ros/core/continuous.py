@@ -28,7 +28,6 @@ is in ``sampled.py`` and ``rate_limit.py``; with those off the filter is exactly
 """
 
 import time
-from typing import NamedTuple
 
 import numpy as np
 
@@ -138,21 +137,3 @@ def paper_condition(dq: np.ndarray, mass_matrix: np.ndarray, params: FilterParam
     gravity_power = float(dq @ gravity) \
         if not params.gravity_compensated and gravity is not None else 0.0
     return linear(dq, gravity_power - external_power + params.gamma * h, "energy")
-
-
-class LinearCondition(NamedTuple):
-    """The paper's condition on the torque, ``value(u) = c . u - offset <= 0`` [W] (that
-    is -Psi(u)): c = dq [rad/s], offset [W] what Psi holds besides -dq . u."""
-
-    c: np.ndarray
-    offset: float
-
-    def value(self, u: np.ndarray) -> float:
-        return float(self.c @ u) - self.offset
-
-    def gradient(self, u: np.ndarray) -> np.ndarray:
-        return self.c
-
-    def hold_energy(self, u: np.ndarray) -> None:
-        """None: continuous time has no hold."""
-        return None

@@ -22,11 +22,9 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core.boxed import least_change
-from kecbf_ros.core.conditions import quadric
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     ZERO_VELOCITY,
-    LinearCondition,
     kinetic_energy,
     paper_condition,
     solve_energy_cbf,
@@ -304,7 +302,6 @@ class EnergyFilter:
         """The hold-interval condition and/or the delay predictor (sampled.py), then the
         rate-limit condition on the rate box (rate_limit.py), or the torque box."""
         start = time.perf_counter()
-        limits = params.torque_limit_array
         torque_box = params.torque_box
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         state = self._sampled_state(q, dq, mass, stamp, params, tau_ext)
@@ -318,13 +315,11 @@ class EnergyFilter:
         u, status = sol.torque, sol.status
         condition_at_u, hold_energy = sol.condition, sol.hold_energy
         plain_at_u = condition_at_u  # the plain condition at u (the safety power's)
-        plain = quadric(G.A, G.c, G.offset, G.hold, shift)
+        plain = G.on_command(shift)
         braking = None
         if params.torque_rate_limit > 0.0:
-            rated = solve_rate_limited(
-                state, G, shift, u, status, condition_at_u, hold_energy, u_nom,
-                params.gamma, params.torque_rate_limit, params.control_period, limits, stamp,
-                self.applied, self.qp, params.rate_reserve_fraction, plain)
+            rated = solve_rate_limited(state, G, shift, sol, u_nom, params, stamp,
+                                       self.applied, self.qp, plain)
             u, status, condition_at_u, hold_energy, plain_at_u = rated[:5]
             case = GateCase((rated.rate,), torque_box, rated.box)
             braking = rated.braking

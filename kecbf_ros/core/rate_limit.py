@@ -34,12 +34,12 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core.boxed import least_change
-from kecbf_ros.core.conditions import Box, Condition, quadric, with_reserve
+from kecbf_ros.core.conditions import Box, Condition, with_reserve
 from kecbf_ros.core.continuous import ZERO_VELOCITY
 from kecbf_ros.core.linalg import eigh
 from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QpSolver, clip, project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
-from kecbf_ros.core.sampled import HoldCondition, SampledState
+from kecbf_ros.core.sampled import HoldTerms, SampledSolution, SampledState
 from kecbf_ros.core.stacking import solve_on_tangent_planes
 
 
@@ -86,13 +86,14 @@ class AppliedTorque:
         self._stamp, self._box = stamp, None
 
 
-class RateCondition(NamedTuple):
-    """G_rate(u) <= 0 [W] (module docstring): ``hold`` the hold condition on w = u +
-    ``shift`` [Nm]; ``dq`` [rad/s] where it is imposed; ``ramp`` [W/s] the power ramp
-    counted on; ``period`` [s]; ``gamma`` [1/s]; ``reserve_now`` [J] R of the torque
-    applied now."""
+class RateTerms(NamedTuple):
+    """G_rate's terms (module docstring), what its closed form projects with: ``hold``
+    the hold condition's on w = u + ``shift`` [Nm]; ``dq`` [rad/s] where it is imposed;
+    ``ramp`` [W/s] the power ramp counted on; ``period`` [s]; ``gamma`` [1/s];
+    ``reserve_now`` [J] R of the torque applied now. ``rate_condition`` gives G_rate in the
+    one form (conditions.py)."""
 
-    hold: HoldCondition
+    hold: HoldTerms
     shift: np.ndarray
     dq: np.ndarray
     ramp: float
@@ -144,25 +145,27 @@ class RateLimited(NamedTuple):
     braking: np.ndarray | None
 
 
-def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
-                       u: np.ndarray, status: FilterStatus, condition_at_u: float,
-                       hold_energy: float, u_nom: np.ndarray, gamma: float, rate: float,
-                       period: float, limits: np.ndarray, stamp: float,
-                       applied: AppliedTorque, qp: QpSolver,
-                       reserve_fraction: float, plain: Condition | None = None) -> RateLimited:
+def solve_rate_limited(state: SampledState, G: HoldTerms, shift: np.ndarray,
+                       hold_answer: SampledSolution, u_nom: np.ndarray, params,
+                       stamp: float, applied: AppliedTorque, qp: QpSolver,
+                       plain: Condition | None = None) -> RateLimited:
     """The least correction of u_nom [Nm] under G_rate on the rate box, given the hold
-    condition's own answer ``u`` (``status``, ``condition_at_u``, ``hold_energy``): kept
-    where the torque the robot applies of it meets G_rate (clipped into the torque box,
-    which changes nothing the robot applies). rate [Nm/s], period [s], limits [Nm] the
-    torque box, stamp [s] of the state; reserve_fraction: beta (module docstring);
-    ``plain``: G in the one form, where the caller has it."""
+    condition's own answer (``solve_sampled``'s): kept where the torque the robot applies
+    of it meets G_rate (clipped into the torque box, which changes nothing the robot
+    applies). ``params`` (FilterParams): gamma, the rate limit [Nm/s], the control period
+    [s], the torque box [Nm] and beta (module docstring); stamp [s] of the state; ``plain``:
+    G on the command in the one form, where the caller has it."""
+    u, status = hold_answer.torque, hold_answer.status
+    condition_at_u, hold_energy = hold_answer.condition, hold_answer.hold_energy
+    gamma, rate, period = params.gamma, params.torque_rate_limit, params.control_period
+    limits, reserve_fraction = params.torque_limit_array, params.rate_reserve_fraction
     lower, upper = applied.box(rate, period, limits, stamp)
     rate_box = Box(lower, upper)
     dq = state.dq
     # [W/s] the ramp counted on; dq = 0 leaves no power to ramp (the reserve is then 0)
     ramp = reserve_fraction * rate * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
     reserve_now = 0.0 if applied.torque is None else reserve_of(dq, applied.torque, ramp)
-    rc = RateCondition(G, shift, dq, ramp, period, gamma, reserve_now)
+    rc = RateTerms(G, shift, dq, ramp, period, gamma, reserve_now)
     condition = rate_condition(rc, plain)
     if condition.value(rate_box.clip(u)) <= CONSTRAINT_TOLERANCE:
         if not (np.abs(u) <= limits).all():  # outside the box: the robot clips it anyway
@@ -185,13 +188,13 @@ def solve_rate_limited(state: SampledState, G: HoldCondition, shift: np.ndarray,
                        condition, rate_box, braking)
 
 
-def rate_condition(rc: RateCondition, base: Condition | None = None) -> Condition:
+def rate_condition(rc: RateTerms, base: Condition | None = None) -> Condition:
     """G_rate in the one form (conditions.py): the hold condition on u (``base``, made
     here if not given), plus the reserve ``max(0, dq . u)^2 / (2 ramp period)`` and
     ``gamma R(a_prev) - R(a_prev) / period``."""
     G = rc.hold
     if base is None:
-        base = quadric(G.A, G.c, G.offset, G.hold, rc.shift)
+        base = G.on_command(rc.shift)
     return with_reserve(base, rc.dq, 1.0 / (rc.ramp * rc.period),
                         rc.gamma * rc.reserve_now - rc.reserve_now / rc.period)
 
@@ -200,7 +203,7 @@ _STATUS_OF = {"inside": FilterStatus.INACTIVE, "saturated": FilterStatus.SATURAT
               "active": FilterStatus.ACTIVE, "infeasible": FilterStatus.INFEASIBLE}
 
 
-def _rate_closed_form(rc: RateCondition, u_nom: np.ndarray, lower: np.ndarray,
+def _rate_closed_form(rc: RateTerms, u_nom: np.ndarray, lower: np.ndarray,
                       upper: np.ndarray) -> np.ndarray | None:
     """G_rate's minimiser in closed form, where it is the QP's: where the torque's power is
     positive, G_rate is the convex quadratic of ``rc.quadratic()``; the projection of u_nom

@@ -44,6 +44,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.conditions import Condition, quadric
 from kecbf_ros.core.linalg import eigh
 from kecbf_ros.core.qp import project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
@@ -122,11 +123,13 @@ def torque_shift(u_nom: np.ndarray, tau_ext: np.ndarray | None,
     return shift
 
 
-class HoldCondition(NamedTuple):
-    """The condition on the joint torque w = u + tau_ext - g [Nm] at a state (module
-    docstring): ``G(w) = hold/2 w^T A w + c^T w - offset <= 0`` [W] with A = D^-1,
+class HoldTerms(NamedTuple):
+    """The hold condition's terms at a state (module docstring), on the joint torque
+    w = u + tau_ext - g [Nm]: ``G(w) = hold/2 w^T A w + c^T w - offset`` [W] with A = D^-1,
     c = dq - hold/2 D^-1 C dq and offset = gamma (K_max - K); hold [s] the control period,
-    0 = the paper's continuous-time condition."""
+    0 = the paper's continuous-time condition. What the closed form projects with; the
+    condition on the command u, as the gate and the stack take it, is
+    ``conditions.quadric`` of these terms and the shift (``on_command``)."""
 
     A: np.ndarray
     c: np.ndarray
@@ -143,34 +146,21 @@ class HoldCondition(NamedTuple):
         """What one held torque adds within a period beyond first order, per second [W]."""
         return 0.5 * self.hold * float(w @ self.A @ w)
 
-
-class ShiftedCondition(NamedTuple):
-    """The hold condition on the command u [Nm]: ``value(u) = G(u + shift)`` with
-    ``shift = tau_ext - g`` [Nm] (``torque_shift``)."""
-
-    hold: HoldCondition
-    shift: np.ndarray
-
-    def value(self, u: np.ndarray) -> float:
-        return self.hold(u + self.shift)
-
-    def gradient(self, u: np.ndarray) -> np.ndarray:
-        return self.hold.gradient(u + self.shift)
-
-    def hold_energy(self, u: np.ndarray) -> float:
-        return self.hold.hold_energy(u + self.shift)
+    def on_command(self, shift: np.ndarray) -> Condition:
+        """The condition on the command u = w - shift [Nm], in the one form (conditions.py)."""
+        return quadric(self.A, self.c, self.offset, self.hold, shift)
 
 
-def condition(state: SampledState, gamma: float, k_max: float, hold: float) -> HoldCondition:
+def condition(state: SampledState, gamma: float, k_max: float, hold: float) -> HoldTerms:
     """The condition at ``state``: gamma [1/s], k_max [J], hold [s]."""
     A = state.inverse_mass
     c = state.dq - 0.5 * hold * (A @ state.coriolis) if hold > 0 else state.dq
-    return HoldCondition(A, c, gamma * (k_max - state.kinetic_energy), hold)
+    return HoldTerms(A, c, gamma * (k_max - state.kinetic_energy), hold)
 
 
 def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: float,
                   hold: float, tau_ext: np.ndarray | None = None,
-                  gravity: np.ndarray | None = None, terms: HoldCondition | None = None,
+                  gravity: np.ndarray | None = None, terms: HoldTerms | None = None,
                   shift: np.ndarray | None = None) -> SampledSolution:
     """min ||u - u_nom||^2 s.t. G(u + tau_ext - g) <= 0 at ``state``; ``hold`` [s] the
     control period (0 = the continuous-time condition: the paper's closed form there);

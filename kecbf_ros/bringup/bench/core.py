@@ -103,7 +103,7 @@ def stacked_qp_latency(samples: int) -> dict:
     OSQP: ``solvers`` counts which answered) and with OSQP alone (``osqp_only``), in
     alternating order; ``max_diff_to_osqp_Nm`` is the largest difference of the answers."""
     from kecbf_ros.core.qp import QpSolver
-    from kecbf_ros.core.sampled import ShiftedCondition, condition, sampled_state, solve_sampled
+    from kecbf_ros.core.sampled import condition, sampled_state, solve_sampled
     from kecbf_ros.core.stacking import Bounded, solve_on_tangent_planes
 
     model = ArmModel()
@@ -127,8 +127,8 @@ def stacked_qp_latency(samples: int) -> dict:
             k_max=0.9 * state.kinetic_energy,
             contact_points=tuple(ContactPoint(p.frame, 0.8 * e)
                                  for p, e in zip(base.contact_points, energies, strict=True)))
-        total = ShiftedCondition(condition(state, params.gamma, params.k_max,
-                                           params.control_period), np.zeros(7))
+        total = condition(state, params.gamma, params.k_max,
+                          params.control_period).on_command(np.zeros(7))
         rows = core.contact_rows(q, dq, params, state.inverse_mass)
         bounded = Bounded(total, min(0.0, total.value(u_nom)))
         # from the total condition's own answer, as the filter does
