@@ -170,6 +170,27 @@ def test_with_the_rate_limit_modelled_a_true_step_at_high_gamma_holds_k_max():
     assert 0.3 * 1.02 < step_peak("ideal", 0, default, alpha=1.0, steps=3500) < 0.3 * 1.06
 
 
+def test_the_reserve_at_beta_one_is_what_the_fastest_ramp_adds_with_dq_held():
+    """docs/method.md's derivation of beta's range: each joint's torque ramped at r against
+    its velocity (dq held) takes a positive power to 0 adding R(u) with beta = 1; a beta
+    below 1 counts more (R / beta), a beta above 1 would count less and is refused."""
+    from kecbf_ros.core.rate_limit import reserve_of
+
+    rng, rate, dt = np.random.default_rng(5), 1000.0, 1e-6
+    for _ in range(5):
+        dq, start = rng.normal(size=7), rng.normal(size=7) * 20.0
+        start = start if dq @ start > 0.0 else -start
+        speed, u, added = float(np.abs(dq).sum()), start.copy(), 0.0
+        while (power := float(dq @ u)) > 0.0:  # it falls at r ||dq||_1 on that ramp
+            added += power * dt
+            u -= rate * dt * np.sign(dq)
+        assert added == pytest.approx(reserve_of(dq, start, rate * speed), rel=1e-3)
+        assert reserve_of(dq, start, 0.1 * rate * speed) == \
+            pytest.approx(reserve_of(dq, start, rate * speed) / 0.1)
+    with pytest.raises(InvalidParameter, match="rate_reserve_fraction"):
+        FilterParams(rate_reserve_fraction=1.5).validate()
+
+
 def test_the_rate_limit_condition_costs_no_speed_where_nothing_needs_it():
     """Ideal plant, the default setpoint filter, K_max 1 J, gamma 10: the reserve never
     binds, the peak is the plain hold condition's (a reserve per joint held it at 0.76 J)."""
