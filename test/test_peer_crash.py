@@ -310,10 +310,21 @@ def _steal_s() -> float:
         return int(stat.readline().split()[8]) / os.sysconf("SC_CLK_TCK")
 
 
-def _nominal_ages(probe, since: float, until: float) -> set[float]:
-    age = STATUS_FIELDS.index("nominal_age")
-    return {row[age] for _, m in probe.messages(STATUS, since, until)
-            for row in labelled_rows(m)}
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def _braking_ages(probe, killed: float, restarted: float) -> set[float]:
+    """The nominal ages of the commands for the states stamped more than nominal_timeout
+    after the killed controller's last nominal and before the restarted one's first: the
+    states no nominal may be applied to. By the rows' own state stamps: a status message
+    carries up to 20 ms of rows (realtime batches them), so its publication time does not
+    say which states its rows answered."""
+    age, stamp = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stamp_s")
+    last = max(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, killed - 1.0, killed))
+    first = min(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, restarted))
+    return {row[age] for _, m in probe.messages(STATUS, killed)
+            for row in labelled_rows(m) if last + NOMINAL_TIMEOUT_S < row[stamp] < first}
 
 
 @pytest.mark.timeout(300)
@@ -347,10 +358,9 @@ def test_peers_killed_beside_the_realtime_stack_never_stall_its_streams(stack, t
     # next arrives takes the newest): held to the usual share less the margins above.
     answered = total = 0
     for (killed, restarted), (states, share) in zip(deaths, windows, strict=True):
-        braking = (killed + NOMINAL_TIMEOUT_S + 0.005, restarted)
         assert states > 200 and share >= min(usual, 0.98) - WINDOW_MARGIN, \
             (states, share, usual)
-        assert _nominal_ages(probe, *braking) == {-1.0}  # braking only, every command
+        assert _braking_ages(probe, killed, restarted) == {-1.0}  # braking only, every one
         answered += share * states
         total += states
     assert answered / total >= min(usual, 0.98) - OVERALL_MARGIN, (answered / total, usual)
