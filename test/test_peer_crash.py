@@ -316,15 +316,17 @@ def _stamp_s(msg) -> float:
 
 def _braking_ages(probe, killed: float, restarted: float) -> set[float]:
     """The nominal ages of the commands for the states stamped more than nominal_timeout
-    after the killed controller's last nominal and before the restarted one's first: the
-    states no nominal may be applied to. By the rows' own state stamps: a status message
-    carries up to 20 ms of rows (realtime batches them), so its publication time does not
-    say which states its rows answered."""
+    after the killed controller's last nominal, up to the last state published before the
+    new controller was started: the states no nominal may be applied to. By the rows' own
+    state stamps: a status message carries up to 20 ms of rows (realtime batches them), so
+    its publication time does not say which states its rows answered. (Not up to the new
+    controller's first nominal as this probe sees it: the filter may discover the new
+    publisher before the probe does, and take nominals the probe never got.)"""
     age, stamp = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stamp_s")
     last = max(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, killed - 1.0, killed))
-    first = min(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, restarted))
+    end = max(_stamp_s(m) for _, m in probe.messages(JOINT_STATES, killed, restarted))
     return {row[age] for _, m in probe.messages(STATUS, killed)
-            for row in labelled_rows(m) if last + NOMINAL_TIMEOUT_S < row[stamp] < first}
+            for row in labelled_rows(m) if last + NOMINAL_TIMEOUT_S < row[stamp] <= end}
 
 
 @pytest.mark.timeout(300)
