@@ -196,17 +196,20 @@ class CollisionBody:
         n = self.spec.normal
         return float(n @ self.face()) - float(n @ self.centre(sim)) - self.spec.radius
 
+    def _lateral(self, sim) -> tuple[np.ndarray, np.ndarray]:
+        """(the face's centre, the sphere's centre less it across the normal) [m]."""
+        face = self.face()
+        offset = self.centre(sim) - face
+        return face, offset - float(offset @ self.spec.normal) * self.spec.normal
+
     def _on_patch(self, sim) -> bool:
-        offset = self.centre(sim) - self.face()
-        lateral = offset - float(offset @ self.spec.normal) * self.spec.normal
+        _, lateral = self._lateral(sim)
         return float(lateral @ lateral) <= self.spec.patch_radius ** 2
 
     def nearest_point(self, sim) -> np.ndarray:
         """The point of the pad's face nearest the arm's sphere [m] (on the face's disk):
         the person's point the filter's contact row aims at (kecbf/human_point)."""
-        face = self.face()
-        offset = self.centre(sim) - face
-        lateral = offset - float(offset @ self.spec.normal) * self.spec.normal
+        face, lateral = self._lateral(sim)
         distance = float(np.linalg.norm(lateral))
         if distance > self.spec.patch_radius:
             lateral *= self.spec.patch_radius / distance

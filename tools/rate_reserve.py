@@ -18,7 +18,13 @@ import numpy as np
 
 from kecbf_ros.contract import PANDA_HOME, PANDA_TORQUE_RATE_LIMIT
 from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams
-from kecbf_ros.core.impedance import CartesianImpedance, ImpedanceGains, SetpointFilter, SquareWave
+from kecbf_ros.core.impedance import (
+    CartesianImpedance,
+    ImpedanceGains,
+    ImpedanceLoop,
+    SetpointFilter,
+    SquareWave,
+)
 from kecbf_ros.core.rate_limit import reserve_of
 from kecbf_ros.core.robot_model import ArmModel
 from sim_bridge.panda_sim import PandaSim, SimConfig
@@ -33,17 +39,14 @@ def run(beta: float) -> dict:
                                 rate_reserve_fraction=beta)
     rate = params.torque_rate_limit
     sim, model = PandaSim(SimConfig(plant="ideal")), ArmModel()
-    controller = CartesianImpedance(model, ImpedanceGains(), np.array(PANDA_HOME))
-    wave, setpoint = SquareWave("y", 0.4, 6.0, 0.5), SetpointFilter(1.0)
+    # the controller node's own loop, with the setpoint filter off: the true step
+    controller = ImpedanceLoop(CartesianImpedance(model, ImpedanceGains(), np.array(PANDA_HOME)),
+                               SquareWave("y", 0.4, 6.0, 0.5), SetpointFilter(1.0))
     core = EnergyFilter(model, params)
     peak, first_negative, rho_before, rho_near = 0.0, None, 0.0, 0.0
     for _ in range(STEPS):
         q, dq, t = sim.q, sim.dq, sim.time
-        if not setpoint.started:
-            setpoint.reset(t, *model.ee_pose(q))
-        position, rotation = setpoint.update(t, controller.home_position + wave.offset(t),
-                                             controller.home_rotation)
-        command = core.step(q, dq, controller.torque(q, dq, position, rotation), t).torque
+        command = core.step(q, dq, controller.torque(t, q, dq)[0], t).torque
         sim.step(command)
         q, dq, energy = sim.q, sim.dq, sim.kinetic_energy()
         peak = max(peak, energy)

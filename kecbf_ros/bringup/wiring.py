@@ -46,24 +46,30 @@ def configured(executable: str) -> dict:
     return yaml.safe_load((config_dir() / file).read_text())[node]["ros__parameters"] or {}
 
 
-def node_parameters(opts: RunOptions) -> dict[str, dict]:
-    """Each node's parameters this run sets beyond its config file (its ``-p`` values)."""
+def sim_parameters(opts: RunOptions) -> dict:
+    """The sim's parameters this run sets beyond its config file (its ``-p`` values, but
+    use_sim_time)."""
     from kecbf_ros.bags.recorder import readers_node
 
-    spec = opts.spec
     subscribers = 2 if opts.filter == "none" else 3  # controller, recorder (+ filter)
     # the sim starts with the others and waits for the gate: the start checks' time too
-    arm = robot_parameters(opts)
-    sim_params = dict(arm.get("sim", {}), **spec.sim, mode=opts.mode, duration=opts.length,
-                      wait_for_subscribers=subscribers, start_timeout=START_TIMEOUT,
-                      wait_for_nodes=[readers_node()],
+    sim_params = dict(robot_parameters(opts).get("sim", {}), **opts.spec.sim, mode=opts.mode,
+                      duration=opts.length, wait_for_subscribers=subscribers,
+                      start_timeout=START_TIMEOUT, wait_for_nodes=[readers_node()],
                       clock="sim" if opts.mode == "lockstep" else "wall",
                       ground_truth_rows_per_message=log_rows(opts))
     sim_params.setdefault("scenario", "none")
     if opts.scenario == "power_injection":
         sim_params["power"] = float(opts.power)
     sim_params.update(opts.overrides.get("sim", {}))
-    sim_params["use_sim_time"] = False  # the sim owns the clock
+    return sim_params
+
+
+def node_parameters(opts: RunOptions) -> dict[str, dict]:
+    """Each node's parameters this run sets beyond its config file (its ``-p`` values)."""
+    spec = opts.spec
+    arm = robot_parameters(opts)
+    sim_params = {**sim_parameters(opts), "use_sim_time": False}  # the sim owns the clock
     controller = {**spec.controller, **arm.get("controller", {}),
                   "use_sim_time": uses_sim_time(opts, "impedance_controller"),
                   **opts.overrides.get("controller", {})}
@@ -223,15 +229,18 @@ def collision_contact(opts: RunOptions) -> dict:
     its collision_region's ISO/TS 15066 preset, on the arm's own effective mass (not ISO's
     reduced mass with the body's): 1/2 m_a s^2 bounds all the arm's point can deliver, the
     body's motion after the impact included, where the reduced mass bounds the pad's
-    deformation only (docs/experiments.md, experiment 6)."""
-    from sim_bridge.parameters import PARAMETERS
+    deformation only (docs/experiments.md, experiment 6). The link and the region are the
+    sim's own values (its defaults, config file and this run's), read where the sim reads
+    them."""
+    from kecbf_ros.errors import InvalidParameter
+    from sim_bridge.parameters import resolved
 
-    default = {p.name: p.default for p in PARAMETERS}
-    sim = {**opts.spec.sim, **opts.overrides.get("sim", {})}
-    return dict(contact_frames=[sim.get("collision_link", default["collision_link"])],
-                contact_body_regions=[sim.get("collision_region",
-                                              default["collision_region"])],
-                contact_reduced_mass=False)
+    try:
+        sim = resolved({**configured("franka_sim"), **sim_parameters(opts)})
+    except InvalidParameter as err:
+        raise RunError(f"franka_sim: {err}") from None
+    return dict(contact_frames=[sim["collision_link"]],
+                contact_body_regions=[sim["collision_region"]], contact_reduced_mass=False)
 
 
 def check_overrides(opts: RunOptions, args: dict[str, list[str]]) -> None:
