@@ -215,3 +215,27 @@ def test_a_region_without_transient_contact_is_refused_before_anything_starts(tm
                            "--out", str(tmp_path / "stiffness")],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "collision_stiffness" in proc.stderr, proc.stderr
+
+
+def test_the_filters_contact_row_is_the_body_the_sim_resolves(monkeypatch):
+    """The filter's contact row is the sim's link and region as the sim itself resolves
+    them: its defaults, then its config file (config/sim.yaml), then the run's --set."""
+    from kecbf_ros.bringup import wiring
+    from kecbf_ros.bringup.options import RunError, RunOptions
+
+    def row(**sim):
+        params = wiring.filter_parameters(RunOptions(scenario="collision",
+                                                     overrides={"sim": sim} if sim else {}))
+        return params["contact_frames"], params["contact_body_regions"]
+
+    assert row() == (["panda_link5"], ["chest"])
+    assert row(collision_region="hand", collision_link="panda_link6") == \
+        (["panda_link6"], ["hand"])
+    configured = wiring.configured
+    monkeypatch.setattr(wiring, "configured", lambda executable: {
+        **configured(executable),
+        **({"collision_region": "lower_arm"} if executable == "franka_sim" else {})})
+    assert row() == (["panda_link5"], ["lower_arm"])  # the sim's config file
+    assert row(collision_region="hand") == (["panda_link5"], ["hand"])  # --set over it
+    with pytest.raises(RunError, match="franka_sim: .*collision_region"):
+        row(collision_region="face")
