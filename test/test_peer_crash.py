@@ -321,9 +321,14 @@ def _braking_ages(probe, killed: float, restarted: float) -> set[float]:
     state stamps: a status message carries up to 20 ms of rows (realtime batches them), so
     its publication time does not say which states its rows answered. (Not up to the new
     controller's first nominal as this probe sees it: the filter may discover the new
-    publisher before the probe does, and take nominals the probe never got.)"""
+    publisher before the probe does, and take nominals the probe never got.) The killed
+    controller's last nominal is the newest published before the new one was started, not
+    before the kill's time: ``_kill`` takes that before it signals, and the controller may
+    publish once more in between (a run found a 9.996 ms old nominal applied past a window
+    that ended at the kill's time)."""
     age, stamp = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stamp_s")
-    last = max(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, killed - 1.0, killed))
+    last = max(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, killed - 1.0,
+                                                      restarted))
     end = max(_stamp_s(m) for _, m in probe.messages(JOINT_STATES, killed, restarted))
     return {row[age] for _, m in probe.messages(STATUS, killed)
             for row in labelled_rows(m) if last + NOMINAL_TIMEOUT_S < row[stamp] <= end}
