@@ -15,6 +15,8 @@ TEST_WORKERS ?= 2
 # uv installs the pinned set: the same wheels pip would, in about 10 s instead of 80 s
 UV_VERSION := 0.13.15
 UV_INSTALL := $(BIN)/uv pip install --no-config --quiet --python $(BIN)/python
+# the package itself is rebuilt every time (--reinstall-package): its C kernel
+# (kecbf_ros/core/_loops.c, built in place) is not among what uv's cache looks at
 
 .PHONY: setup demo test lint experiments tables bench clean
 
@@ -23,7 +25,8 @@ JS_DECODE := test/foxglove_decode
 
 setup: $(VENV)/.installed $(JS_DECODE)/node_modules/.installed
 
-$(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml
+$(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml \
+		kecbf_ros/core/_loops.c
 	@set -e; \
 	if [ ! -x $(BIN)/python ] || ! $(BIN)/python -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then \
 		PY=$$(tools/find_python312.sh); \
@@ -33,7 +36,7 @@ $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.
 	$(BIN)/python -m pip install --quiet uv==$(UV_VERSION); \
 	$(UV_INSTALL) pip==26.3; \
 	$(UV_INSTALL) -c constraints.txt -r requirements.txt; \
-	$(UV_INSTALL) --no-deps --no-build-isolation -e .; \
+	$(UV_INSTALL) --no-deps --no-build-isolation --reinstall-package kecbf-ros -e .; \
 	touch $@
 
 $(JS_DECODE)/node_modules/.installed: $(JS_DECODE)/package.json $(JS_DECODE)/package-lock.json

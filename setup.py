@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 PACKAGE = "kecbf_ros"
 
@@ -16,6 +16,12 @@ def config_files() -> list[tuple[str, list[str]]]:
     return [(f"share/{PACKAGE}/{folder}", files) for folder, files in folders.items()]
 
 
+# the solvers' inner loops compiled (boxed.py's and qp.py's Python, their reference, runs
+# where no C compiler is: optional)
+LOOPS = Extension(f"{PACKAGE}.core._loops", [f"{PACKAGE}/core/_loops.c"],
+                  extra_compile_args=["-O2", "-std=c99"], optional=True)
+
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -25,8 +31,9 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         *config_files(),
     ],
+    ext_modules=[LOOPS],
     install_requires=["setuptools"],
-    zip_safe=True,
+    zip_safe=False,
     maintainer="kecbf_ros developers",
     maintainer_email="kecbf@example.org",
     description="Kinetic-energy CBF safety filter for torque-controlled arms",

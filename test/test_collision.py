@@ -98,9 +98,10 @@ def test_a_bad_body_is_refused_with_the_reason():
 
 def test_without_a_body_the_default_scene_is_the_one_before_bodies_existed():
     """The step in process (panda plant, the filter's defaults), 1 s: its joint states hash
-    to what the commit before the body existed gave on this machine (the sha256 of the
-    states' bytes; on another CPU a BLAS kernel may move their last bits); the new fields
-    are NaN."""
+    to what they were before the body existed (the sha256 of the states' bytes, on this
+    machine; on another CPU a BLAS kernel may move their last bits); the new fields are
+    NaN. Regenerated when the solvers' loops were compiled (_loops.c): those states are
+    within 7e-16 rad, rad/s (3e-14 relative) of the ones before, measured then."""
     from kecbf_ros.bringup.inprocess import Stack, step_messages
     from kecbf_ros.bringup.options import RunOptions
     from kecbf_ros.bringup.wiring import node_values
@@ -113,7 +114,7 @@ def test_without_a_body_the_default_scene_is_the_one_before_bodies_existed():
         rows.append(np.concatenate([stack.sim.q, stack.sim.dq]))
         stack.robot.lockstep(command)
     digest = hashlib.sha256(np.array(rows).tobytes()).hexdigest()
-    assert digest == "8e75f87352d584466800d43d24ec3c61e1e1b82f2a83af8cd885757db22f2a72"
+    assert digest == "c4958aeb6dbba2a290f466090998e1e8680bd5db829a8b8a4fc7157faa38d973"
     assert stack.sim.body is None and np.isnan(stack.sim.ground_truth()[5:]).all()
 
 

@@ -11,6 +11,7 @@ import pytest
 import scipy.sparse as sp
 
 from kecbf_ros.contract import PANDA_HOME, STATUS_FIELDS
+from kecbf_ros.core import boxed
 from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking, most_braking_of
 from kecbf_ros.core.conditions import Box, linear, quadric, row, with_reserve
 from kecbf_ros.core.contact_energy import contact_points
@@ -24,6 +25,14 @@ from test.problems import exact_box_projection, random_spd
 LIMITS = np.array([87.0] * 4 + [12.0] * 3)
 BOX = Box.symmetric(LIMITS)
 NO_LIMITER = (0.0,) * 7
+
+
+@pytest.fixture(params=["c", "python"])
+def solver_code(request, monkeypatch):
+    """The convex solves by the compiled kernel, then by boxed.py's Python reference."""
+    if request.param == "python":
+        monkeypatch.setattr(boxed, "_kernel", None)
+    return request.param
 
 
 def _clarabel_least_change(c, u_nom, box):
@@ -105,7 +114,7 @@ def test_the_linear_least_change_is_exact_against_bisection_and_osqp():
     assert active > 100
 
 
-def test_the_convex_least_change_is_the_optimum_clarabel_finds():
+def test_the_convex_least_change_is_the_optimum_clarabel_finds(solver_code):
     """The hold and rate-limit conditions in a box: feasible, and no farther from the
     nominal than Clarabel's interior-point optimum (within its accuracy)."""
     rng = np.random.default_rng(4)
@@ -127,7 +136,7 @@ def test_the_convex_least_change_is_the_optimum_clarabel_finds():
     assert active > 40
 
 
-def test_the_most_braking_torque_minimises_the_condition_on_the_box():
+def test_the_most_braking_torque_minimises_the_condition_on_the_box(solver_code):
     rng = np.random.default_rng(5)
     for k in range(60):
         c = _random_condition(rng, k)

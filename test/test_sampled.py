@@ -249,8 +249,7 @@ def test_the_projection_onto_a_quadric_meets_the_optimality_conditions():
         g0 = q(x_nom)
         if g0 <= 0.0:
             continue
-        eigenvalues, V = np.linalg.eigh(P)
-        x, met = project_onto_quadric(x_nom, eigenvalues, V, c, offset, g0)
+        x, met = project_onto_quadric(x_nom, P, c, offset, g0)
         assert met  # P > 0 and offset > 0: x = argmin q meets it
         assert abs(q(x)) <= 1e-8 * max(1.0, g0)
         correction, gradient = x - x_nom, P @ x + c

@@ -6,7 +6,7 @@ explicit ``Solution`` (the torque or None, which solver answered, its status): e
 closed form where the box binds nowhere (``project_onto_rows``: the KKT point of one active
 set), else with OSQP. The second kind, and every boxed least change of one condition, is
 boxed.py's. The convex quadric's projection (the hold condition's) is exact too:
-``project_onto_quadric``.
+``project_onto_quadric``, its loop compiled (compiled.py).
 
 OSQP is driven through its compiled solver object (``OSQP._solver``: update_data_vec,
 update_data_mat, solve) rather than the Python wrapper's ``update``/``solve``: the
@@ -27,6 +27,9 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from kecbf_ros.core.compiled import f64 as _f64
+from kecbf_ros.core.compiled import loops as _kernel
+from kecbf_ros.core.linalg import eigh
 from kecbf_ros.errors import InvalidInput
 
 # Slack [W] allowed on a condition when checking a numerical solver's answer: the gate's
@@ -226,15 +229,32 @@ _OSQP_ANSWERED = (int(osqp.SolverStatus.OSQP_SOLVED),
 
 
 # --- exact projections --------------------------------------------------------------------
-def project_onto_quadric(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.ndarray,
-                         offset: float, g0: float) -> tuple[np.ndarray, bool]:
-    """argmin ||x - x_nom||^2 s.t. q(x) = 1/2 x^T P x + c^T x - offset <= 0, P = V diag(p) V^T
-    positive definite, given q(x_nom) = g0 > 0: (x, True), or (argmin q, False) when even
-    that violates it.
+def project_onto_quadric(x_nom: np.ndarray, P: np.ndarray, c: np.ndarray, offset: float,
+                         g0: float) -> tuple[np.ndarray, bool] | None:
+    """argmin ||x - x_nom||^2 s.t. q(x) = 1/2 x^T P x + c^T x - offset <= 0, given
+    q(x_nom) = g0 > 0: (x, True), or (argmin q, False) when even that violates it; None
+    where P is not positive definite.
 
     The minimiser is ``x(lam) = (I + lam P)^-1 (x_nom - lam c)`` with the multiplier
     ``lam >= 0`` the root of the decreasing, convex ``q(x(lam))``, found by a safeguarded
-    Newton iteration in the eigenbasis of P (a handful of steps)."""
+    Newton iteration (a handful of steps): compiled (compiled.py) in Cholesky factors of
+    ``I + lam P``, else, and where those fail, ``project_in_eigenbasis`` (the reference)."""
+    if _kernel is not None:
+        out = np.empty(len(x_nom))
+        rc = _kernel.project_onto_quadric(_f64(x_nom), _f64(P), _f64(c), float(offset),
+                                          float(g0), QUADRIC_TOLERANCE, QUADRIC_STEPS, out)
+        if rc in (0, 1):
+            return out, bool(rc)
+    eigenvalues, V = eigh(P)
+    if not eigenvalues[0] > 0.0:
+        return None
+    return project_in_eigenbasis(x_nom, eigenvalues, V, c, offset, g0)
+
+
+def project_in_eigenbasis(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np.ndarray,
+                          offset: float, g0: float) -> tuple[np.ndarray, bool]:
+    """``project_onto_quadric`` for P = V diag(p) V^T positive definite, in its eigenbasis
+    (the compiled loop's reference)."""
     n_t, c_t = V.T @ x_nom, V.T @ c
     if -0.5 * float(c_t @ (c_t / p)) - offset > 0.0:  # even argmin q violates it
         return V @ (-c_t / p), False

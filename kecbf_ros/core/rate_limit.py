@@ -36,7 +36,6 @@ import numpy as np
 from kecbf_ros.core.boxed import least_change
 from kecbf_ros.core.conditions import Box, Condition, with_reserve
 from kecbf_ros.core.continuous import ZERO_VELOCITY
-from kecbf_ros.core.linalg import eigh
 from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QpSolver, clip, project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.core.sampled import HoldTerms, SampledSolution, SampledState
@@ -215,10 +214,10 @@ def _rate_closed_form(rc: RateTerms, u_nom: np.ndarray, lower: np.ndarray,
     g0 = 0.5 * float(u_nom @ P @ u_nom) + float(b @ u_nom) + e
     if g0 <= 0.0:
         return None  # u_nom meets it here: not the case this path is for
-    eigenvalues, V = eigh(P)
-    if eigenvalues[0] <= 0.0:
+    projected = project_onto_quadric(u_nom, P, b, -e, g0)
+    if projected is None:  # not positive definite
         return None
-    v, met = project_onto_quadric(u_nom, eigenvalues, V, b, -e, g0)
+    v, met = projected
     if not met or float(rc.dq @ v) <= 0.0 or \
             not ((v <= upper + CONSTRAINT_TOLERANCE).all() and
                  (v >= lower - CONSTRAINT_TOLERANCE).all()) or \

@@ -39,13 +39,11 @@ within the delay (measured: worse than no compensation at all).
 
 from collections import deque
 from dataclasses import dataclass
-from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
 
 from kecbf_ros.core.conditions import Condition, quadric
-from kecbf_ros.core.linalg import eigh
 from kecbf_ros.core.qp import project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
 
@@ -64,28 +62,11 @@ class SampledState:
     kinetic_energy: float
     horizon: float
 
-    @cached_property
-    def _eigenbasis(self) -> tuple[np.ndarray, np.ndarray]:
-        # only a step whose nominal violates the hold condition projects: computed then
-        evals, V = eigh(self.mass)
-        return 1.0 / evals, V
-
-    @property
-    def inverse_eigenvalues(self) -> np.ndarray:
-        """1 / the eigenvalues of D, ascending order of D's: D^-1 = V diag(these) V^T."""
-        return self._eigenbasis[0]
-
-    @property
-    def eigenvectors(self) -> np.ndarray:
-        """V, D's eigenvectors as columns: the basis the projection works in."""
-        return self._eigenbasis[1]
-
 
 def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
                   mass: np.ndarray | None = None) -> SampledState:
-    """The terms at (q, dq): D(q) (or the one given, D at q), its inverse, C dq; D's
-    eigenbasis when a projection first asks for it. FloatingPointError where the terms of
-    an absurd state do not come out finite."""
+    """The terms at (q, dq): D(q) (or the one given, D at q), its inverse, C dq.
+    FloatingPointError where the terms of an absurd state do not come out finite."""
     mass = model.mass_matrix(q) if mass is None else mass
     inverse = model.inverse_mass_matrix(q)
     if not np.isfinite(inverse).all():
@@ -188,8 +169,10 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
         if cc < 1e-18:
             return result(w_nom, FilterStatus.ZERO_VELOCITY)
         return result(w_nom - (g0 / cc) * G.c, FilterStatus.ACTIVE)
-    w, met = project_onto_quadric(w_nom, hold * state.inverse_eigenvalues,
-                                  state.eigenvectors, G.c, G.offset, g0)
+    projected = project_onto_quadric(w_nom, hold * G.A, G.c, G.offset, g0)
+    if projected is None:  # D^-1 not positive definite to rounding: an absurd state
+        raise np.linalg.LinAlgError("D(q)^-1 is not positive definite")
+    w, met = projected
     return result(w, FilterStatus.ACTIVE if met else FilterStatus.INFEASIBLE)
 
 

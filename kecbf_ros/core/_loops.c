@@ -1,0 +1,615 @@
+/* The solvers' inner loops, compiled: boxed.py's convex least change and most braking
+ * torque (projected Newton on the box, the safeguarded Newton search on the multiplier)
+ * and qp.py's projection onto a convex quadric (the same search, in Cholesky factors of
+ * I + lam P instead of P's eigenbasis): the same steps as the Python, in C loops over the
+ * n joints instead of some thirty numpy calls an iteration. The Python modules hold the
+ * reference and, in their docstrings, the method; the constants are passed in from there,
+ * so the two cannot drift apart. test_loops compares them on random problems.
+ *
+ * The condition is value(u) = 1/2 u'Pu + b'u + e + kappa/2 max(0, d'u)^2 (conditions.py),
+ * P (n, n) row-major or absent, d absent where kappa = 0. Return codes: KERNEL_OK (out
+ * holds the answer), KERNEL_BRAKING (the search saw no feasible point: out holds the
+ * braking torque given), KERNEL_SINGULAR (a face's Newton matrix was exactly singular,
+ * where np.linalg.solve raises LinAlgError), KERNEL_NOT_FINITE (an input or an iterate
+ * was not finite) and KERNEL_NOT_DEFINITE (a Cholesky factor failed): the caller then
+ * runs the Python reference, whose IEEE semantics and eigendecomposition then decide.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define MAX_JOINTS 32
+#define KERNEL_OK 0
+#define KERNEL_BRAKING 1
+#define KERNEL_SINGULAR -1
+#define KERNEL_NOT_FINITE -2
+#define KERNEL_NOT_DEFINITE -3
+
+typedef struct {
+    double newton_steps, armijo, smallest_step;  /* minimize_on_box */
+    double root_steps, root_tolerance, gate_tolerance, bracket_growth;  /* the search */
+} Constants;
+
+typedef struct {
+    int n;
+    const double *P, *b, *d;  /* P, d may be NULL */
+    double e, kappa;
+} Condition;
+
+typedef struct {  /* alpha/2 ||u - u_nom||^2 + lam value(u) */
+    const Condition *c;
+    const double *u_nom;  /* NULL where alpha = 0 */
+    double alpha, lam;
+} Objective;
+
+static double dot(int n, const double *x, const double *y) {
+    double s = 0.0;
+    for (int i = 0; i < n; i++) s += x[i] * y[i];
+    return s;
+}
+
+static double condition_value(const Condition *c, const double *u) {
+    int n = c->n;
+    double v = dot(n, c->b, u) + c->e;
+    if (c->P) {
+        double q = 0.0;
+        for (int i = 0; i < n; i++) q += u[i] * dot(n, c->P + i * n, u);
+        v += 0.5 * q;
+    }
+    if (c->kappa > 0.0) {
+        double p = dot(n, c->d, u);
+        if (p < 0.0) p = 0.0;
+        v += 0.5 * c->kappa * p * p;
+    }
+    return v;
+}
+
+static void condition_gradient(const Condition *c, const double *u, double *g) {
+    int n = c->n;
+    for (int i = 0; i < n; i++) g[i] = c->b[i] + (c->P ? dot(n, c->P + i * n, u) : 0.0);
+    if (c->kappa > 0.0) {
+        double p = dot(n, c->d, u);
+        if (p > 0.0)
+            for (int i = 0; i < n; i++) g[i] += c->kappa * p * c->d[i];
+    }
+}
+
+/* The condition's Hessian at u into H (n x n); 0 where it is zero (linear there). */
+static int condition_hessian(const Condition *c, const double *u, double *H) {
+    int n = c->n, has = 0;
+    if (c->P) {
+        memcpy(H, c->P, sizeof(double) * n * n);
+        has = 1;
+    } else {
+        memset(H, 0, sizeof(double) * n * n);
+    }
+    if (c->kappa > 0.0 && dot(n, c->d, u) > 0.0) {
+        for (int i = 0; i < n; i++)
+            for (int j = 0; j < n; j++) H[i * n + j] += c->kappa * c->d[i] * c->d[j];
+        has = 1;
+    }
+    return has;
+}
+
+static double objective_value(const Objective *o, const double *u) {
+    double v = o->lam * condition_value(o->c, u);
+    if (o->alpha != 0.0) {
+        double s = 0.0;
+        for (int i = 0; i < o->c->n; i++) {
+            double r = u[i] - o->u_nom[i];
+            s += r * r;
+        }
+        v += 0.5 * o->alpha * s;
+    }
+    return v;
+}
+
+static void objective_gradient(const Objective *o, const double *u, double *g) {
+    int n = o->c->n;
+    condition_gradient(o->c, u, g);
+    for (int i = 0; i < n; i++)
+        g[i] = o->lam * g[i] + (o->alpha != 0.0 ? o->alpha * (u[i] - o->u_nom[i]) : 0.0);
+}
+
+static int objective_hessian(const Objective *o, const double *u, double *H) {
+    int n = o->c->n, has = condition_hessian(o->c, u, H);
+    for (int k = 0; k < n * n; k++) H[k] *= o->lam;
+    if (o->alpha != 0.0) {
+        for (int i = 0; i < n; i++) H[i * n + i] += o->alpha;
+        has = 1;
+    }
+    return has;
+}
+
+static double clip1(double x, double lo, double hi) {
+    double v = x < lo ? lo : x;
+    return v > hi ? hi : v;
+}
+
+static double max_abs(int n, const double *x) {
+    double m = 0.0;
+    for (int i = 0; i < n; i++) {
+        double a = fabs(x[i]);
+        if (a > m) m = a;
+    }
+    return m;
+}
+
+static int all_finite(int n, const double *x) {
+    for (int i = 0; i < n; i++)
+        if (!isfinite(x[i])) return 0;
+    return 1;
+}
+
+/* x with A x = rhs, A (k x k, row-major, overwritten), by Gaussian elimination with
+ * partial pivoting (as LAPACK's dgesv); KERNEL_SINGULAR at an exactly zero pivot. */
+static int solve(int k, double *A, double *rhs, double *x) {
+    for (int col = 0; col < k; col++) {
+        int pivot = col;
+        for (int r = col + 1; r < k; r++)
+            if (fabs(A[r * k + col]) > fabs(A[pivot * k + col])) pivot = r;
+        if (A[pivot * k + col] == 0.0) return KERNEL_SINGULAR;
+        if (pivot != col) {
+            for (int j = 0; j < k; j++) {
+                double t = A[col * k + j];
+                A[col * k + j] = A[pivot * k + j];
+                A[pivot * k + j] = t;
+            }
+            double t = rhs[col];
+            rhs[col] = rhs[pivot];
+            rhs[pivot] = t;
+        }
+        for (int r = col + 1; r < k; r++) {
+            double f = A[r * k + col] / A[col * k + col];
+            for (int j = col; j < k; j++) A[r * k + j] -= f * A[col * k + j];
+            rhs[r] -= f * rhs[col];
+        }
+    }
+    for (int r = k - 1; r >= 0; r--) {
+        double s = rhs[r];
+        for (int j = r + 1; j < k; j++) s -= A[r * k + j] * x[j];
+        x[r] = s / A[r * k + r];
+    }
+    return KERNEL_OK;
+}
+
+/* s_F = (M_FF)^-1 v_F for the joints in index[0..k), M (n x n). */
+static int solve_on(int n, const double *M, const int *index, int k, const double *v,
+                    double *s_free) {
+    double A[MAX_JOINTS * MAX_JOINTS], rhs[MAX_JOINTS];
+    for (int a = 0; a < k; a++) {
+        rhs[a] = v[index[a]];
+        for (int c = 0; c < k; c++) A[a * k + c] = M[index[a] * n + index[c]];
+    }
+    return solve(k, A, rhs, s_free);
+}
+
+/* boxed.minimize_on_box: x (in: start, out: the minimiser). */
+static int minimize_on_box(const Objective *o, const double *lower, const double *upper,
+                           double *x, const Constants *k) {
+    int n = o->c->n, index[MAX_JOINTS];
+    double g[MAX_JOINTS], step[MAX_JOINTS], cand[MAX_JOINTS], s_free[MAX_JOINTS];
+    double H[MAX_JOINTS * MAX_JOINTS], projected[MAX_JOINTS];
+    for (int i = 0; i < n; i++) x[i] = clip1(x[i], lower[i], upper[i]);
+    double fx = objective_value(o, x);
+    if (!isfinite(fx)) return KERNEL_NOT_FINITE;
+    for (int it = 0; it < (int)k->newton_steps; it++) {
+        objective_gradient(o, x, g);
+        if (!all_finite(n, g)) return KERNEL_NOT_FINITE;
+        for (int i = 0; i < n; i++) projected[i] = x[i] - clip1(x[i] - g[i], lower[i], upper[i]);
+        double scale = 1.0 + max_abs(n, x) + max_abs(n, g), pmax = max_abs(n, projected);
+        if (pmax <= 1e-13 * scale) return KERNEL_OK;
+        double eps = 1e-9 * scale < pmax ? 1e-9 * scale : pmax;
+        int free = 0;
+        for (int i = 0; i < n; i++) {
+            int held = (x[i] <= lower[i] + eps && g[i] > 0.0) ||
+                       (x[i] >= upper[i] - eps && g[i] < 0.0);
+            if (!held) index[free++] = i;
+        }
+        if (!free) return KERNEL_OK;
+        memset(step, 0, sizeof(double) * n);
+        if (!objective_hessian(o, x, H)) {  /* linear: a gradient step */
+            for (int a = 0; a < free; a++) step[index[a]] = -g[index[a]];
+        } else {
+            int rc = solve_on(n, H, index, free, g, s_free);
+            if (rc != KERNEL_OK) return rc;
+            for (int a = 0; a < free; a++) step[index[a]] = -s_free[a];
+        }
+        double t = 1.0, fc;
+        for (;;) {
+            double descent = 0.0;
+            for (int i = 0; i < n; i++) {
+                cand[i] = clip1(x[i] + t * step[i], lower[i], upper[i]);
+                descent += g[i] * (cand[i] - x[i]);
+            }
+            fc = objective_value(o, cand);
+            if (!isfinite(fc)) return KERNEL_NOT_FINITE;
+            if (fc <= fx + k->armijo * descent) break;
+            t *= 0.5;
+            if (t < k->smallest_step) return KERNEL_OK;
+        }
+        int same = 1;
+        for (int i = 0; i < n; i++) same &= cand[i] == x[i];
+        if (same) return KERNEL_OK;
+        memcpy(x, cand, sizeof(double) * n);
+        fx = fc;
+    }
+    return KERNEL_OK;
+}
+
+/* boxed._convex_least_change: out the answer (KERNEL_OK) or braking (KERNEL_BRAKING). */
+static int convex_least_change(const Condition *c, const double *u_nom, const double *lower,
+                               const double *upper, const double *clipped,
+                               const double *braking, double *out, const Constants *k) {
+    int n = c->n, index[MAX_JOINTS], have_hi = 0;
+    double x[MAX_JOINTS], x_hi[MAX_JOINTS], g[MAX_JOINTS], H[MAX_JOINTS * MAX_JOINTS];
+    double s_free[MAX_JOINTS], K[MAX_JOINTS * MAX_JOINTS];
+    double v0 = condition_value(c, clipped);
+    condition_gradient(c, clipped, g);
+    double gg = dot(n, g, g);
+    double lo = 0.0, hi = INFINITY, lam = v0 / (gg > 1e-300 ? gg : 1e-300);
+    double tolerance = k->root_tolerance * (fabs(v0) > 1.0 ? fabs(v0) : 1.0);
+    if (0.1 * k->gate_tolerance < tolerance) tolerance = 0.1 * k->gate_tolerance;
+    if (!isfinite(v0) || !isfinite(lam)) return KERNEL_NOT_FINITE;
+    memcpy(x, clipped, sizeof(double) * n);
+    for (int it = 0; it < (int)k->root_steps; it++) {
+        Objective o = {c, u_nom, 1.0, lam};
+        int rc = minimize_on_box(&o, lower, upper, x, k);
+        if (rc != KERNEL_OK) return rc;
+        double v = condition_value(c, x);
+        if (!isfinite(v)) return KERNEL_NOT_FINITE;
+        if (v <= 0.0) {
+            hi = lam;
+            memcpy(x_hi, x, sizeof(double) * n);
+            have_hi = 1;
+        } else {
+            lo = lam;
+        }
+        if (fabs(v) <= tolerance) {
+            memcpy(out, x, sizeof(double) * n);
+            return KERNEL_OK;
+        }
+        condition_gradient(c, x, g);
+        int free = 0;
+        for (int i = 0; i < n; i++)
+            if (x[i] > lower[i] && x[i] < upper[i]) index[free++] = i;
+        double slope = 0.0;
+        if (free) {
+            condition_hessian(c, x, H);  /* zero where linear: K is then I */
+            for (int a = 0; a < n * n; a++) K[a] = lam * H[a];
+            for (int i = 0; i < n; i++) K[i * n + i] += 1.0;
+            rc = solve_on(n, K, index, free, g, s_free);
+            if (rc != KERNEL_OK) return rc;
+            for (int a = 0; a < free; a++) slope -= g[index[a]] * s_free[a];
+        }
+        double step = slope < 0.0 ? lam - v / slope : NAN;
+        if (!(lo < step && step < hi)) {
+            if (isfinite(hi)) {
+                step = 0.5 * (lo + hi);
+            } else {
+                double a = k->bracket_growth * lam, b = k->bracket_growth * lo;
+                step = b > a ? b : a;  /* Python's max(a, b): a unless b > a */
+            }
+        }
+        if (step == lam) break;
+        lam = step;
+    }
+    if (!have_hi) {
+        memcpy(out, braking, sizeof(double) * n);
+        return KERNEL_BRAKING;
+    }
+    memcpy(out, x_hi, sizeof(double) * n);
+    return KERNEL_OK;
+}
+
+
+/* L (lower, row-major) with L L' = A (k x k); KERNEL_NOT_DEFINITE where a pivot is not
+ * positive (A not positive definite to rounding). */
+static int cholesky(int k, const double *A, double *L) {
+    for (int i = 0; i < k; i++) {
+        for (int j = 0; j <= i; j++) {
+            double s = A[i * k + j];
+            for (int m = 0; m < j; m++) s -= L[i * k + m] * L[j * k + m];
+            if (i == j) {
+                if (!(s > 0.0)) return KERNEL_NOT_DEFINITE;
+                L[i * k + i] = sqrt(s);
+            } else {
+                L[i * k + j] = s / L[j * k + j];
+            }
+        }
+        for (int j = i + 1; j < k; j++) L[i * k + j] = 0.0;
+    }
+    return KERNEL_OK;
+}
+
+static void forward(int k, const double *L, const double *b, double *z) {  /* L z = b */
+    for (int i = 0; i < k; i++) {
+        double s = b[i];
+        for (int m = 0; m < i; m++) s -= L[i * k + m] * z[m];
+        z[i] = s / L[i * k + i];
+    }
+}
+
+static void backward(int k, const double *L, const double *z, double *x) {  /* L' x = z */
+    for (int i = k - 1; i >= 0; i--) {
+        double s = z[i];
+        for (int m = i + 1; m < k; m++) s -= L[m * k + i] * x[m];
+        x[i] = s / L[i * k + i];
+    }
+}
+
+/* qp.project_onto_quadric: argmin ||x - x_nom||^2 s.t. 1/2 x'Px + c'x - offset <= 0, P
+ * positive definite, q(x_nom) = g0 > 0. x(lam) = (I + lam P)^-1 (x_nom - lam c); the
+ * root of q(x(lam)) by the reference's safeguarded Newton steps, the slope
+ * -(Px + c)' (I + lam P)^-1 (Px + c). Returns 1 (met: out on the boundary, or the
+ * bracket's feasible end) or 0 (out = argmin q = -P^-1 c violates it too). */
+static int project_onto_quadric(int n, const double *x_nom, const double *P, const double *c,
+                                double offset, double g0, double tolerance_share,
+                                int steps, double *out) {
+    double L[MAX_JOINTS * MAX_JOINTS], M[MAX_JOINTS * MAX_JOINTS], r[MAX_JOINTS];
+    double z[MAX_JOINTS], x[MAX_JOINTS], y[MAX_JOINTS];
+    if (cholesky(n, P, L) != KERNEL_OK) return KERNEL_NOT_DEFINITE;
+    forward(n, L, c, z);  /* c'P^-1 c = z'z */
+    if (-0.5 * dot(n, z, z) - offset > 0.0) {  /* even argmin q violates it */
+        backward(n, L, z, out);
+        for (int i = 0; i < n; i++) out[i] = -out[i];
+        return all_finite(n, out) ? 0 : KERNEL_NOT_FINITE;
+    }
+    double tol = tolerance_share * (fabs(g0) > 1.0 ? fabs(g0) : 1.0);
+    double lo = 0.0, hi = INFINITY, lam = 0.0;
+    for (int it = 0; it < steps; it++) {
+        for (int a = 0; a < n * n; a++) M[a] = lam * P[a];
+        for (int i = 0; i < n; i++) {
+            M[i * n + i] += 1.0;
+            r[i] = x_nom[i] - lam * c[i];
+        }
+        if (cholesky(n, M, L) != KERNEL_OK) return KERNEL_NOT_DEFINITE;
+        forward(n, L, r, z);
+        backward(n, L, z, x);
+        for (int i = 0; i < n; i++) y[i] = dot(n, P + i * n, x) + c[i];
+        double g = 0.5 * dot(n, x, y) + 0.5 * dot(n, c, x) - offset;
+        forward(n, L, y, z);
+        double slope = -dot(n, z, z);
+        if (!isfinite(g) || !isfinite(slope)) return KERNEL_NOT_FINITE;
+        if (fabs(g) <= tol) {  /* on the boundary, to rounding */
+            memcpy(out, x, sizeof(double) * n);
+            return 1;
+        }
+        if (g > 0.0)
+            lo = lam;
+        else
+            hi = lam;
+        double step = slope < 0.0 ? lam - g / slope : INFINITY;
+        if (!(lo < step && step < hi)) {
+            if (isfinite(hi)) {
+                step = 0.5 * (lo + hi);
+            } else {
+                step = 2.0 * lo > 1.0 ? 2.0 * lo : 1.0;
+            }
+        }
+        lam = step;
+    }
+    if (!isfinite(hi)) {  /* no feasible multiplier seen: argmin q */
+        if (cholesky(n, P, L) != KERNEL_OK) return KERNEL_NOT_DEFINITE;
+        forward(n, L, c, z);
+        backward(n, L, z, out);
+        for (int i = 0; i < n; i++) out[i] = -out[i];
+        return 0;
+    }
+    for (int a = 0; a < n * n; a++) M[a] = hi * P[a];  /* the feasible end */
+    for (int i = 0; i < n; i++) {
+        M[i * n + i] += 1.0;
+        r[i] = x_nom[i] - hi * c[i];
+    }
+    if (cholesky(n, M, L) != KERNEL_OK) return KERNEL_NOT_DEFINITE;
+    forward(n, L, r, z);
+    backward(n, L, z, out);
+    return 1;
+}
+
+/* --- Python glue: float64 buffers of the right lengths, or None where optional ------- */
+typedef struct {
+    Py_buffer view;
+    int held;
+} Arg;
+
+static int get_vector(PyObject *obj, Py_ssize_t length, int writable, int optional, Arg *arg,
+                      const char *name) {
+    arg->held = 0;
+    if (optional && obj == Py_None) return 0;
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &arg->view, flags) < 0) return -1;
+    arg->held = 1;
+    if (strcmp(arg->view.format ? arg->view.format : "B", "d") != 0 ||
+        arg->view.len != length * (Py_ssize_t)sizeof(double)) {
+        /* a TypeError, a caller's bug: never taken for a numerical failure */
+        PyErr_Format(PyExc_TypeError, "%s must be %zd aligned, contiguous float64 numbers",
+                     name, length);
+        return -1;
+    }
+    return 0;
+}
+
+static void release(Arg *args, int count) {
+    for (int i = 0; i < count; i++)
+        if (args[i].held) PyBuffer_Release(&args[i].view);
+}
+
+static const double *data(const Arg *a) {
+    return a->held ? (const double *)a->view.buf : NULL;
+}
+
+static int constants_of(PyObject *tuple, Constants *k) {
+    double *fields[] = {&k->newton_steps, &k->armijo, &k->smallest_step, &k->root_steps,
+                        &k->root_tolerance, &k->gate_tolerance, &k->bracket_growth};
+    if (!PyTuple_Check(tuple) || PyTuple_GET_SIZE(tuple) != 7) {
+        PyErr_SetString(PyExc_TypeError, "constants must be a tuple of 7 numbers");
+        return -1;
+    }
+    for (int i = 0; i < 7; i++) {
+        *fields[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(tuple, i));
+        if (*fields[i] == -1.0 && PyErr_Occurred()) return -1;
+    }
+    return 0;
+}
+
+/* Shared by both calls: the condition's (P, b, e, d, kappa) from args[0..5). */
+static int condition_of(PyObject *const *args, Py_ssize_t n, Arg *held, Condition *c) {
+    if (get_vector(args[0], n * n, 0, 1, &held[0], "P") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "b") < 0 ||
+        get_vector(args[3], n, 0, 1, &held[2], "d") < 0)
+        return -1;
+    c->n = (int)n;
+    c->P = data(&held[0]);
+    c->b = data(&held[1]);
+    c->d = data(&held[2]);
+    c->e = PyFloat_AsDouble(args[2]);
+    c->kappa = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred()) return -1;
+    if (c->kappa > 0.0 && !c->d) {
+        PyErr_SetString(PyExc_TypeError, "d is needed where kappa > 0");
+        return -1;
+    }
+    int finite = isfinite(c->e) && isfinite(c->kappa) && all_finite((int)n, c->b) &&
+                 (!c->P || all_finite((int)(n * n), c->P)) && (!c->d || all_finite((int)n, c->d));
+    return finite ? 0 : 1;
+}
+
+static Py_ssize_t joints_of(PyObject *b) {
+    Py_ssize_t n = PyObject_Length(b);
+    if (n < 0) return -1;
+    if (n < 1 || n > MAX_JOINTS) {
+        PyErr_Format(PyExc_TypeError, "1 to %d joints; got %zd", MAX_JOINTS, n);
+        return -1;
+    }
+    return n;
+}
+
+/* convex_least_change(P, b, e, d, kappa, u_nom, lower, upper, clipped, braking, out,
+ * constants) -> return code */
+static PyObject *py_convex_least_change(PyObject *self, PyObject *const *args,
+                                        Py_ssize_t nargs) {
+    if (nargs != 12) {
+        PyErr_SetString(PyExc_TypeError, "convex_least_change takes 12 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[1]);
+    if (n < 0) return NULL;
+    Arg held[8];
+    memset(held, 0, sizeof held);
+    Condition c;
+    Constants k;
+    int rc = KERNEL_NOT_FINITE, finite = condition_of(args, n, held, &c);
+    const char *names[] = {"u_nom", "lower", "upper", "clipped", "braking"};
+    if (finite < 0 || constants_of(args[11], &k) < 0) goto fail;
+    for (int i = 0; i < 5; i++)
+        if (get_vector(args[5 + i], n, 0, 0, &held[3 + i], names[i]) < 0) goto fail;
+    Arg out;
+    if (get_vector(args[10], n, 1, 0, &out, "out") < 0) {
+        release(&out, 1);
+        goto fail;
+    }
+    int inputs_finite = 1;
+    for (int i = 3; i < 8; i++) inputs_finite &= all_finite((int)n, data(&held[i]));
+    if (finite == 0 && inputs_finite)
+        rc = convex_least_change(&c, data(&held[3]), data(&held[4]), data(&held[5]),
+                                 data(&held[6]), data(&held[7]), (double *)out.view.buf, &k);
+    PyBuffer_Release(&out.view);
+    release(held, 8);
+    return PyLong_FromLong(rc);
+fail:
+    release(held, 8);
+    return NULL;
+}
+
+/* most_braking(P, b, e, d, kappa, lower, upper, x, constants) -> return code: x (in: the
+ * start, out: argmin over the box of the condition) */
+static PyObject *py_most_braking(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "most_braking takes 9 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[1]);
+    if (n < 0) return NULL;
+    Arg held[5];
+    memset(held, 0, sizeof held);
+    Condition c;
+    Constants k;
+    int rc = KERNEL_NOT_FINITE, finite = condition_of(args, n, held, &c);
+    if (finite < 0 || constants_of(args[8], &k) < 0 ||
+        get_vector(args[5], n, 0, 0, &held[3], "lower") < 0 ||
+        get_vector(args[6], n, 0, 0, &held[4], "upper") < 0)
+        goto fail;
+    Arg x;
+    if (get_vector(args[7], n, 1, 0, &x, "x") < 0) {
+        release(&x, 1);
+        goto fail;
+    }
+    if (finite == 0 && all_finite((int)n, data(&held[3])) && all_finite((int)n, data(&held[4])) &&
+        all_finite((int)n, (double *)x.view.buf)) {
+        Objective o = {&c, NULL, 0.0, 1.0};
+        rc = minimize_on_box(&o, data(&held[3]), data(&held[4]), (double *)x.view.buf, &k);
+    }
+    PyBuffer_Release(&x.view);
+    release(held, 5);
+    return PyLong_FromLong(rc);
+fail:
+    release(held, 5);
+    return NULL;
+}
+
+/* project_onto_quadric(x_nom, P, c, offset, g0, tolerance_share, steps, out) -> 1 met,
+ * 0 not (out: argmin q), NOT_DEFINITE or NOT_FINITE (the caller's reference answers) */
+static PyObject *py_project_onto_quadric(PyObject *self, PyObject *const *args,
+                                         Py_ssize_t nargs) {
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "project_onto_quadric takes 8 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    int rc = KERNEL_NOT_FINITE;
+    double offset = PyFloat_AsDouble(args[3]), g0 = PyFloat_AsDouble(args[4]);
+    double share = PyFloat_AsDouble(args[5]);
+    long steps = PyLong_AsLong(args[6]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "x_nom") < 0 ||
+        get_vector(args[1], n * n, 0, 0, &held[1], "P") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "c") < 0 ||
+        get_vector(args[7], n, 1, 0, &held[3], "out") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    if (isfinite(offset) && isfinite(g0) && all_finite((int)n, data(&held[0])) &&
+        all_finite((int)(n * n), data(&held[1])) && all_finite((int)n, data(&held[2])))
+        rc = project_onto_quadric((int)n, data(&held[0]), data(&held[1]), data(&held[2]),
+                                  offset, g0, share, (int)steps, (double *)held[3].view.buf);
+    release(held, 4);
+    return PyLong_FromLong(rc);
+}
+
+static PyMethodDef methods[] = {
+    {"convex_least_change", (PyCFunction)(void (*)(void))py_convex_least_change,
+     METH_FASTCALL, "boxed._convex_least_change, compiled (see the module's source)"},
+    {"most_braking", (PyCFunction)(void (*)(void))py_most_braking, METH_FASTCALL,
+     "boxed.minimize_on_box of a condition alone, compiled"},
+    {"project_onto_quadric", (PyCFunction)(void (*)(void))py_project_onto_quadric,
+     METH_FASTCALL, "qp.project_onto_quadric, compiled (see the module's source)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_loops",
+                                    "the solvers' inner loops, compiled", -1, methods};
+
+PyMODINIT_FUNC PyInit__loops(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    PyModule_AddIntConstant(m, "OK", KERNEL_OK);
+    PyModule_AddIntConstant(m, "BRAKING", KERNEL_BRAKING);
+    PyModule_AddIntConstant(m, "SINGULAR", KERNEL_SINGULAR);
+    PyModule_AddIntConstant(m, "NOT_FINITE", KERNEL_NOT_FINITE);
+    PyModule_AddIntConstant(m, "NOT_DEFINITE", KERNEL_NOT_DEFINITE);
+    return m;
+}

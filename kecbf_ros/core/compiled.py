@@ -1,0 +1,30 @@
+"""The solvers' compiled inner loops (``_loops.c``, built in place by ``make setup``), or
+None where they were not built (no C compiler): boxed.py and qp.py then run their Python,
+which is the reference either way (test_loops compares the two)."""
+
+import numpy as np
+
+try:
+    from kecbf_ros.core import _loops as loops
+except ImportError:
+    loops = None
+
+
+def which() -> str:
+    """Which code runs the convex solves and the quadric projection: 'c' or 'python'."""
+    return "python" if loops is None else "c"
+
+
+_FLOAT64 = np.dtype(float)
+
+
+def f64(a):
+    """``a`` as the buffer the loops take: float64, C-contiguous and aligned (a message's
+    array read in place from its CDR bytes may be unaligned); itself when it is one."""
+    if a is None:
+        return None
+    if type(a) is np.ndarray and a.dtype is _FLOAT64:
+        flags = a.flags
+        if flags.c_contiguous and flags.aligned:
+            return a
+    return np.require(a, dtype=float, requirements="CA")

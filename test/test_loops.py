@@ -1,0 +1,173 @@
+"""The solvers' compiled loops (_loops.c, compiled.py) against their Python reference
+(boxed.py, qp.py): the same answers on random hold and rate-limit conditions in random
+boxes and on random quadrics (the searches' tolerances apart), the Python reference
+where a number is not finite or a factor fails, the reference's LinAlgError for a
+singular face, clear errors for bad arguments; and make setup builds them."""
+
+import numpy as np
+import pytest
+
+from kecbf_ros.core import boxed, compiled, qp
+from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking
+from kecbf_ros.core.conditions import Box, Condition, quadric, with_reserve
+from kecbf_ros.core.qp import QUADRIC_TOLERANCE, project_in_eigenbasis, project_onto_quadric
+from test.problems import random_spd
+
+LIMITS = np.array([87.0] * 4 + [12.0] * 3)
+
+
+def _problem(rng, k):
+    """A hold condition (with the rate reserve every other one) and a box that is the
+    torque box, or a rate box around a random applied torque inside it."""
+    D = random_spd(rng)
+    dq = rng.normal(size=7)
+    c = quadric(np.linalg.inv(D), dq, rng.uniform(-5.0, 40.0), (1e-3, 0.05)[k % 2],
+                rng.normal(size=7) * 5)
+    if k % 2 == 0:
+        c = with_reserve(c, dq, 1.0 / (0.02 * 1000.0 * np.abs(dq).sum() * 1e-3),
+                         rng.uniform(-5.0, 5.0))
+    if k % 3 == 0:
+        applied = rng.uniform(-LIMITS, LIMITS)
+        box = Box(np.maximum(applied - 1.0, -LIMITS), np.minimum(applied + 1.0, LIMITS))
+    else:
+        box = Box.symmetric(LIMITS)
+    return c, box, rng.normal(size=7) * 60
+
+
+def _both(call, *args):
+    """call(*args) with the compiled loops, then with the Python reference."""
+    try:
+        fast = call(*args)
+        boxed._kernel = qp._kernel = None
+        return fast, call(*args)
+    finally:
+        boxed._kernel = qp._kernel = compiled.loops
+
+
+def test_make_setup_builds_the_loops():
+    assert compiled.which() == "c", "kecbf_ros/core/_loops.c is built by make setup " \
+        "(setup.py's ext_modules; it needs a C compiler)"
+
+
+def test_the_kernel_gives_the_python_references_least_change():
+    rng = np.random.default_rng(11)
+    hows = {}
+    for k in range(400):
+        c, box, u_nom = _problem(rng, k)
+        (u, how), (ref, ref_how) = _both(least_change, c, u_nom, box)
+        assert how == ref_how, k
+        hows[how] = hows.get(how, 0) + 1
+        if how == "active":
+            # both meet it, at the search's tolerance, and are equally near the nominal
+            assert c.value(u) <= 0.1 * GATE_TOLERANCE
+            np.testing.assert_allclose(u, ref, rtol=1e-6, atol=1e-6)
+            ours, theirs = np.sum((u - u_nom) ** 2), np.sum((ref - u_nom) ** 2)
+            assert abs(ours - theirs) <= 1e-7 * theirs + 1e-6
+        else:  # the nominal itself or clipped (the same), or the most braking torque
+            np.testing.assert_allclose(u, ref, rtol=1e-9, atol=1e-9)
+    assert hows.get("active", 0) > 150 and hows.get("infeasible", 0) > 10, hows
+
+
+def test_the_kernel_gives_the_python_references_most_braking_torque():
+    rng = np.random.default_rng(12)
+    for k in range(200):
+        c, box, _ = _problem(rng, k)
+        u, ref = _both(most_braking, c, box)
+        assert box.contains(u)
+        np.testing.assert_allclose(u, ref, rtol=1e-9, atol=1e-9)
+        assert c.value(u) <= c.value(ref) + 1e-9
+
+
+def test_a_number_that_overflows_is_the_python_references_to_answer():
+    """1e300 on the nominal: the kernel's iterates overflow, it says so, and the Python
+    reference answers (whatever IEEE arithmetic gives, the gate then checks it)."""
+    c = quadric(np.eye(7), np.ones(7), 1.0, 1e-3, np.zeros(7))
+    box = Box.symmetric(np.full(7, 1e300))
+    u_nom = np.full(7, 1e300)
+    clipped, braking = box.clip(u_nom), np.zeros(7)
+    out = np.empty(7)
+    rc = boxed._kernel.convex_least_change(c.P, c.b, c.e, None, 0.0, u_nom, box.lower,
+                                           box.upper, clipped, braking, out,
+                                           boxed._KERNEL_CONSTANTS)
+    assert rc == boxed._kernel.NOT_FINITE
+    with np.errstate(all="ignore"):
+        u, ref = _both(boxed._convex_least_change, c, u_nom, box, clipped, braking)
+    np.testing.assert_array_equal(u, ref)
+
+
+def test_the_compiled_projection_onto_a_quadric_is_the_eigenbasis_ones():
+    """Cholesky factors of I + lam P against P's eigenbasis: the same point, on the boundary
+    to the tolerance, or the same argmin q where even that violates it."""
+    rng = np.random.default_rng(13)
+    met_count = 0
+    for k in range(300):
+        P = random_spd(rng, low=(1e-4, 0.01)[k % 2], high=5.0)
+        c, x_nom = rng.normal(size=7), rng.normal(size=7) * 20.0
+        offset = rng.uniform(-3.0, 10.0)
+        g0 = 0.5 * float(x_nom @ P @ x_nom) + float(c @ x_nom) - offset
+        if g0 <= 0.0:
+            continue
+        x, met = project_onto_quadric(x_nom, P, c, offset, g0)
+        evals, V = np.linalg.eigh(P)
+        ref, ref_met = project_in_eigenbasis(x_nom, evals, V, c, offset, g0)
+        assert met == ref_met, k
+        np.testing.assert_allclose(x, ref, rtol=1e-6, atol=1e-6 * (1 + np.abs(ref).max()))
+        if met:
+            met_count += 1
+            value = 0.5 * float(x @ P @ x) + float(c @ x) - offset
+            assert abs(value) <= 2 * QUADRIC_TOLERANCE * max(1.0, g0)
+    assert met_count > 100
+
+
+def test_an_unaligned_array_from_a_message_is_taken():
+    """A message's array read in place from its CDR bytes may be unaligned: compiled.f64
+    makes it the buffer the loops take, and the answer is the aligned array's."""
+    x_nom = np.frombuffer(bytes(4) + (np.arange(7.0) + 3.0).tobytes(), offset=4, count=7)
+    assert not x_nom.flags.aligned
+    P, c = np.eye(7), np.ones(7)
+    g0 = 0.5 * float(x_nom @ x_nom) + float(c @ x_nom) - 1.0
+    x, met = project_onto_quadric(x_nom, P, c, 1.0, g0)
+    assert met
+    np.testing.assert_array_equal(x, project_onto_quadric(x_nom.copy(), P, c, 1.0, g0)[0])
+
+
+def test_a_matrix_that_is_not_positive_definite_is_the_references_to_refuse():
+    """P with a zero eigenvalue: the Cholesky factor fails, the reference says None."""
+    P = np.diag([1.0] * 6 + [0.0])
+    x_nom = np.ones(7)
+    assert _both(project_onto_quadric, x_nom, P, np.ones(7), 0.0, 10.0) == (None, None)
+
+
+def test_a_singular_face_raises_what_numpy_raises():
+    """A singular Newton matrix cannot come from the filter (its P is D^-1 times the hold);
+    given one from an interior start, the kernel says so and boxed.py raises numpy's
+    LinAlgError, as the reference's np.linalg.solve does."""
+    c = Condition(np.zeros((7, 7)), np.ones(7), 1.0)
+    box = Box.symmetric(LIMITS)
+    with pytest.raises(np.linalg.LinAlgError):
+        boxed.minimize_on_box(c, box, np.zeros(7))
+    x = np.zeros(7)
+    rc = boxed._kernel.most_braking(c.P, c.b, c.e, None, 0.0, box.lower, box.upper, x,
+                                    boxed._KERNEL_CONSTANTS)
+    assert rc == boxed._kernel.SINGULAR
+    with pytest.raises(np.linalg.LinAlgError):
+        boxed._kernel_answer(rc, x)
+
+
+@pytest.mark.parametrize("case, message", [
+    (dict(b=np.ones(6)), "P must be 36"),
+    (dict(P=np.eye(6)), "P must be 49"),
+    (dict(u_nom=np.ones(7, dtype=np.float32)), "u_nom must be 7 aligned, contiguous float64"),
+    (dict(lower=np.frombuffer(bytes(60), offset=4, count=7)), "lower must be 7 aligned"),
+    (dict(kappa=1.0), "d is needed where kappa > 0"),
+    (dict(b=np.ones(40)), "1 to 32 joints"),
+])
+def test_bad_arguments_are_named(case, message):
+    """A TypeError (a caller's bug, which the filter never takes for a numerical failure)
+    naming the argument."""
+    args = dict(P=np.eye(7), b=np.ones(7), e=1.0, d=None, kappa=0.0, u_nom=np.ones(7),
+                lower=-LIMITS, upper=LIMITS, clipped=np.ones(7), braking=np.zeros(7),
+                out=np.empty(7))
+    args.update(case)
+    with pytest.raises(TypeError, match=message):
+        boxed._kernel.convex_least_change(*args.values(), boxed._KERNEL_CONSTANTS)
