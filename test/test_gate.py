@@ -11,7 +11,7 @@ import pytest
 import scipy.sparse as sp
 
 from kecbf_ros.contract import PANDA_HOME, STATUS_FIELDS
-from kecbf_ros.core import boxed
+from kecbf_ros.core import compiled
 from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking, most_braking_of
 from kecbf_ros.core.conditions import Box, linear, quadric, row, with_reserve
 from kecbf_ros.core.contact_energy import contact_points
@@ -31,7 +31,7 @@ NO_LIMITER = (0.0,) * 7
 def solver_code(request, monkeypatch):
     """The convex solves by the compiled kernel, then by boxed.py's Python reference."""
     if request.param == "python":
-        monkeypatch.setattr(boxed, "_kernel", None)
+        monkeypatch.setattr(compiled, "loops", None)
     return request.param
 
 

@@ -7,7 +7,7 @@ singular face, clear errors for bad arguments; and make setup builds them."""
 import numpy as np
 import pytest
 
-from kecbf_ros.core import boxed, compiled, qp
+from kecbf_ros.core import boxed, compiled
 from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking
 from kecbf_ros.core.conditions import Box, Condition, quadric, with_reserve
 from kecbf_ros.core.qp import QUADRIC_TOLERANCE, project_in_eigenbasis, project_onto_quadric
@@ -36,12 +36,13 @@ def _problem(rng, k):
 
 def _both(call, *args):
     """call(*args) with the compiled loops, then with the Python reference."""
+    loops = compiled.loops
     try:
         fast = call(*args)
-        boxed._kernel = qp._kernel = None
+        compiled.loops = None
         return fast, call(*args)
     finally:
-        boxed._kernel = qp._kernel = compiled.loops
+        compiled.loops = loops
 
 
 def test_make_setup_builds_the_loops():
@@ -86,10 +87,10 @@ def test_a_number_that_overflows_is_the_python_references_to_answer():
     u_nom = np.full(7, 1e300)
     clipped, braking = box.clip(u_nom), np.zeros(7)
     out = np.empty(7)
-    rc = boxed._kernel.convex_least_change(c.P, c.b, c.e, None, 0.0, u_nom, box.lower,
+    rc = compiled.loops.convex_least_change(c.P, c.b, c.e, None, 0.0, u_nom, box.lower,
                                            box.upper, clipped, braking, out,
                                            boxed._KERNEL_CONSTANTS)
-    assert rc == boxed._kernel.NOT_FINITE
+    assert rc == compiled.loops.NOT_FINITE
     with np.errstate(all="ignore"):
         u, ref = _both(boxed._convex_least_change, c, u_nom, box, clipped, braking)
     np.testing.assert_array_equal(u, ref)
@@ -147,9 +148,9 @@ def test_a_singular_face_raises_what_numpy_raises():
     with pytest.raises(np.linalg.LinAlgError):
         boxed.minimize_on_box(c, box, np.zeros(7))
     x = np.zeros(7)
-    rc = boxed._kernel.most_braking(c.P, c.b, c.e, None, 0.0, box.lower, box.upper, x,
+    rc = compiled.loops.most_braking(c.P, c.b, c.e, None, 0.0, box.lower, box.upper, x,
                                     boxed._KERNEL_CONSTANTS)
-    assert rc == boxed._kernel.SINGULAR
+    assert rc == compiled.loops.SINGULAR
     with pytest.raises(np.linalg.LinAlgError):
         boxed._kernel_answer(rc, x)
 
@@ -170,4 +171,27 @@ def test_bad_arguments_are_named(case, message):
                 out=np.empty(7))
     args.update(case)
     with pytest.raises(TypeError, match=message):
-        boxed._kernel.convex_least_change(*args.values(), boxed._KERNEL_CONSTANTS)
+        compiled.loops.convex_least_change(*args.values(), boxed._KERNEL_CONSTANTS)
+
+
+def test_the_compiled_values_and_checks_are_numpys():
+    """Condition.value, the hold terms' G and hold energy, all_finite and inside: the
+    compiled ones against numpy's, on random numbers with NaN and infinities among them."""
+    from kecbf_ros.core.sampled import HoldTerms
+
+    rng = np.random.default_rng(14)
+    for k in range(300):
+        c, box, u = _problem(rng, k)
+        terms = HoldTerms(random_spd(rng), rng.normal(size=7), rng.normal(), 1e-3)
+        fast, ref = _both(lambda c=c, t=terms, u=u: (c.value(u), t(u), t.hold_energy(u)))
+        np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-12)
+        x = rng.normal(size=7) * 100
+        x[rng.integers(7)] = (np.nan, np.inf, -np.inf, 1.0)[k % 4]
+        for v in (x, u):
+            assert compiled.all_finite(v) == bool(np.isfinite(v).all())
+            for slack in (0.0, 1e-6):
+                assert box.contains(v, slack) == bool(
+                    (v <= box.upper + slack).all() and (v >= box.lower - slack).all())
+    assert _both(compiled.all_finite, np.ones(3)) == (True, True)
+    assert _both(compiled.all_finite, np.array([np.nan])) == (False, False)
+    assert _both(compiled.inside, np.zeros(7), -LIMITS, LIMITS) == (True, True)

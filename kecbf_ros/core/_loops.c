@@ -59,7 +59,7 @@ static double condition_value(const Condition *c, const double *u) {
     }
     if (c->kappa > 0.0) {
         double p = dot(n, c->d, u);
-        if (p < 0.0) p = 0.0;
+        p = p > 0.0 ? p : 0.0;  /* Python's max(0.0, p), NaN included */
         v += 0.5 * c->kappa * p * p;
     }
     return v;
@@ -590,11 +590,94 @@ static PyObject *py_project_onto_quadric(PyObject *self, PyObject *const *args,
     return PyLong_FromLong(rc);
 }
 
+/* value(P, scale, b, e, d, kappa, u) -> scale/2 u'Pu + b'u + e + kappa/2 max(0, d'u)^2:
+ * conditions.Condition.value (scale 1) and sampled.HoldTerms' (scale the hold), P, b, d
+ * None where absent; IEEE arithmetic throughout, as the Python's. */
+static PyObject *py_value(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "value takes 7 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[6]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    double scale = PyFloat_AsDouble(args[1]), e = PyFloat_AsDouble(args[3]);
+    double kappa = PyFloat_AsDouble(args[5]);
+    if (PyErr_Occurred() || get_vector(args[0], n * n, 0, 1, &held[0], "P") < 0 ||
+        get_vector(args[2], n, 0, 1, &held[1], "b") < 0 ||
+        get_vector(args[4], n, 0, 1, &held[2], "d") < 0 ||
+        get_vector(args[6], n, 0, 0, &held[3], "u") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    const double *P = data(&held[0]), *b = data(&held[1]), *d = data(&held[2]);
+    const double *u = data(&held[3]);
+    double v = (b ? dot((int)n, b, u) : 0.0) + e;
+    if (P) {
+        double q = 0.0;
+        for (int i = 0; i < n; i++) q += u[i] * dot((int)n, P + i * n, u);
+        v += 0.5 * scale * q;
+    }
+    if (kappa > 0.0 && d) {
+        double p = dot((int)n, d, u);
+        p = p > 0.0 ? p : 0.0;
+        v += 0.5 * kappa * p * p;
+    }
+    release(held, 4);
+    return PyFloat_FromDouble(v);
+}
+
+/* finite(x) -> True where every number of the float64 buffer x is finite */
+static PyObject *py_finite(PyObject *self, PyObject *x) {
+    Py_buffer view;
+    if (PyObject_GetBuffer(x, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    if (strcmp(view.format ? view.format : "B", "d") != 0) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_TypeError, "x must be aligned, contiguous float64 numbers");
+        return NULL;
+    }
+    int ok = all_finite((int)(view.len / (Py_ssize_t)sizeof(double)), (const double *)view.buf);
+    PyBuffer_Release(&view);
+    return PyBool_FromLong(ok);
+}
+
+/* inside(u, lower, upper, slack) -> lower - slack <= u <= upper + slack, every joint
+ * (False where a number is NaN, as numpy's comparisons) */
+static PyObject *py_inside(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "inside takes 4 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[3];
+    memset(held, 0, sizeof held);
+    double slack = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "u") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "lower") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "upper") < 0) {
+        release(held, 3);
+        return NULL;
+    }
+    const double *u = data(&held[0]), *lower = data(&held[1]), *upper = data(&held[2]);
+    int ok = 1;
+    for (int i = 0; i < n && ok; i++)
+        ok = u[i] <= upper[i] + slack && u[i] >= lower[i] - slack;
+    release(held, 3);
+    return PyBool_FromLong(ok);
+}
+
 static PyMethodDef methods[] = {
     {"convex_least_change", (PyCFunction)(void (*)(void))py_convex_least_change,
      METH_FASTCALL, "boxed._convex_least_change, compiled (see the module's source)"},
     {"most_braking", (PyCFunction)(void (*)(void))py_most_braking, METH_FASTCALL,
      "boxed.minimize_on_box of a condition alone, compiled"},
+    {"finite", (PyCFunction)py_finite, METH_O, "every number finite"},
+    {"inside", (PyCFunction)(void (*)(void))py_inside, METH_FASTCALL,
+     "every joint inside the box, within the slack"},
+    {"value", (PyCFunction)(void (*)(void))py_value, METH_FASTCALL,
+     "a condition's value (see the module's source)"},
     {"project_onto_quadric", (PyCFunction)(void (*)(void))py_project_onto_quadric,
      METH_FASTCALL, "qp.project_onto_quadric, compiled (see the module's source)"},
     {NULL, NULL, 0, NULL},

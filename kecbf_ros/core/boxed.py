@@ -31,8 +31,8 @@ import math
 
 import numpy as np
 
+from kecbf_ros.core import compiled
 from kecbf_ros.core.compiled import f64 as _f64
-from kecbf_ros.core.compiled import loops as _kernel
 from kecbf_ros.core.conditions import Box, Condition
 
 # [W] a condition is met at the gate when its value is at most this: over one 1 ms hold it
@@ -54,7 +54,7 @@ SMALLEST_STEP = 1e-12
 BRACKET_GROWTH = 4.0
 ROOT_STEPS = 80
 ROOT_TOLERANCE = 1e-10
-# the compiled kernel's copy of the constants above, in its order
+# the compiled loops' copy of the constants above, in their order
 _KERNEL_CONSTANTS = (float(NEWTON_STEPS), ARMIJO, SMALLEST_STEP, float(ROOT_STEPS),
                      ROOT_TOLERANCE, GATE_TOLERANCE, BRACKET_GROWTH)
 
@@ -63,9 +63,9 @@ def _kernel_answer(rc: int, x: np.ndarray):
     """The kernel's answer x, or None where the Python reference must answer instead
     (a non-finite number met); np.linalg.solve's error for a singular face, as the
     reference would raise it."""
-    if rc == _kernel.SINGULAR:
+    if rc == compiled.loops.SINGULAR:  # the codes are the loops' (never None here)
         raise np.linalg.LinAlgError("Singular matrix")
-    return None if rc == _kernel.NOT_FINITE else x
+    return None if rc == compiled.loops.NOT_FINITE else x
 
 
 class _Penalised:
@@ -135,11 +135,12 @@ def most_braking(condition: Condition, box: Box) -> np.ndarray:
         return np.where(b > 0.0, box.lower,
                         np.where(b < 0.0, box.upper, box.clip(np.zeros_like(b))))
     start = most_braking(Condition(None, condition.b, condition.e), box)
-    if _kernel is not None:
+    loops = compiled.loops
+    if loops is not None:
         x = np.array(start, dtype=float)
-        rc = _kernel.most_braking(_f64(condition.P), _f64(condition.b), float(condition.e),
-                                  _f64(condition.d), float(condition.kappa), _f64(box.lower),
-                                  _f64(box.upper), x, _KERNEL_CONSTANTS)
+        rc = loops.most_braking(_f64(condition.P), _f64(condition.b), float(condition.e),
+                                _f64(condition.d), float(condition.kappa), _f64(box.lower),
+                                _f64(box.upper), x, _KERNEL_CONSTANTS)
         if _kernel_answer(rc, x) is not None:
             return x
     return minimize_on_box(condition, box, start)
@@ -198,9 +199,10 @@ def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
     """The multiplier search (module docstring): a Newton step on lam from the slope of
     C(u(lam)) on the free joints, ``-g_F^T (I + lam H_FF)^-1 g_F``, kept inside the bracket
     (else bisection); ``braking`` meets the condition, the answer if the search fails."""
-    if _kernel is not None:
+    loops = compiled.loops
+    if loops is not None:
         out = np.empty(len(u_nom))
-        rc = _kernel.convex_least_change(
+        rc = loops.convex_least_change(
             _f64(condition.P), _f64(condition.b), float(condition.e), _f64(condition.d),
             float(condition.kappa), _f64(u_nom), _f64(box.lower), _f64(box.upper),
             _f64(clipped), _f64(braking), out, _KERNEL_CONSTANTS)

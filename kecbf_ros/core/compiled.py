@@ -28,3 +28,17 @@ def f64(a):
         if flags.c_contiguous and flags.aligned:
             return a
     return np.require(a, dtype=float, requirements="CA")
+
+
+def all_finite(x: np.ndarray) -> bool:
+    """Every number of the float array x finite (``np.isfinite(x).all()``)."""
+    if loops is None:
+        return bool(np.isfinite(x).all())
+    return loops.finite(f64(x))
+
+
+def inside(u: np.ndarray, lower: np.ndarray, upper: np.ndarray, slack: float = 0.0) -> bool:
+    """lower - slack <= u <= upper + slack, every joint (False where a number is NaN)."""
+    if loops is None:
+        return bool((u <= upper + slack).all() and (u >= lower - slack).all())
+    return loops.inside(f64(u), f64(lower), f64(upper), slack)

@@ -20,6 +20,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core import compiled
+from kecbf_ros.core.compiled import f64 as _f64
+from kecbf_ros.core.compiled import inside
+
 
 class Box(NamedTuple):
     """lower <= u <= upper [Nm], shape (n,) each: the torque box, or the part of it the
@@ -36,10 +40,7 @@ class Box(NamedTuple):
         return np.minimum(np.maximum(u, self.lower), self.upper)
 
     def contains(self, u: np.ndarray, slack: float = 0.0) -> bool:
-        # ndarray.all, not np.all: the module function's wrapper costs microseconds here
-        if slack == 0.0:
-            return bool((u <= self.upper).all() and (u >= self.lower).all())
-        return bool((u <= self.upper + slack).all() and (u >= self.lower - slack).all())
+        return inside(u, self.lower, self.upper, slack)  # compiled.py: a third of numpy's
 
 
 class Condition(NamedTuple):
@@ -64,6 +65,10 @@ class Condition(NamedTuple):
         return float(self.d @ u) if self.kappa > 0.0 else 0.0
 
     def value(self, u: np.ndarray) -> float:
+        loops = compiled.loops  # compiled.py: a tenth of the numpy below
+        if loops is not None:
+            return loops.value(_f64(self.P), 1.0, _f64(self.b), self.e, _f64(self.d),
+                                 self.kappa, _f64(u))
         v = float(self.b @ u) + self.e
         if self.P is not None:
             v += 0.5 * float(u @ self.P @ u)

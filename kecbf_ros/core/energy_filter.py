@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     ZERO_VELOCITY,
@@ -159,7 +160,7 @@ class EnergyFilter:
         the state arrives: the nominal answering it comes later, and then only the solve is
         left. ``step`` with the same state reuses it. q [rad], dq [rad/s], stamp [s]."""
         for name, v in (("q", q), ("dq", dq)):
-            if v.shape != (self.model.dof,) or not np.isfinite(v).all():
+            if v.shape != (self.model.dof,) or not all_finite(v):
                 raise InvalidInput(f"{name} must be {self.model.dof} finite numbers; got {v!r}")
         gravity = None if self.params.gravity_compensated else self.model.gravity(q)
         # limited from the last state a command answered: the limiter's memory is that of
@@ -177,8 +178,9 @@ class EnergyFilter:
 
     def _prepared_for(self, q: np.ndarray, dq: np.ndarray, stamp: float) -> PreparedState:
         p = self._prepared
-        if p is None or p.stamp != stamp or p.q.shape != q.shape or p.dq.shape != dq.shape \
-                or not (p.q == q).all() or not (p.dq == dq).all():
+        # the same bytes (a tenth of numpy's ==; a zero of the other sign prepares again)
+        if p is None or p.stamp != stamp or p.q.tobytes() != np.asarray(q).tobytes() \
+                or p.dq.tobytes() != np.asarray(dq).tobytes():
             self.prepare(q, dq, stamp)
         return self._prepared
 
@@ -261,10 +263,10 @@ class EnergyFilter:
         if human_point is not None and (np.shape(human_point) != (3,) or
                                         not np.isfinite(human_point).all()):
             raise InvalidInput(f"human_point must be 3 finite numbers [m]; got {human_point!r}")
-        if u_nom.shape != (n,) or not np.isfinite(u_nom).all():
+        if u_nom.shape != (n,) or not all_finite(u_nom):
             raise InvalidInput(f"u_nom must be {n} finite numbers; got {u_nom!r}")
         if tau_ext_hat is not None and (tau_ext_hat.shape != (n,) or
-                                        not np.isfinite(tau_ext_hat).all()):
+                                        not all_finite(tau_ext_hat)):
             raise InvalidInput(f"tau_ext_hat must be {n} finite numbers")
 
     def record_command(self, stamp: float, torque: np.ndarray,
@@ -319,7 +321,7 @@ class EnergyFilter:
         braking = None
         if params.torque_rate_limit > 0.0:
             rated = solve_rate_limited(state, G, shift, sol, u_nom, params, stamp,
-                                       self.applied, self.qp, plain)
+                                       self.applied, plain)
             u, status, condition_at_u, hold_energy, plain_at_u = rated[:5]
             case = GateCase((rated.rate,), torque_box, rated.box)
             braking = rated.braking

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core.boxed import GATE_TOLERANCE, most_braking_of
+from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.core.conditions import Box, Condition, worst
 from kecbf_ros.core.result import FilterStatus
 
@@ -72,7 +73,7 @@ def gate(u: np.ndarray, status: FilterStatus, case: GateCase,
         safe = case.torque_box.clip(np.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0))
         return Gated(safe, status if np.isfinite(u).all() else FilterStatus.SOLVER_FAILED,
                      float("nan"), True)
-    if np.isfinite(u).all() and case.torque_box.contains(u):  # finite, boxed: valued once
+    if all_finite(u) and case.torque_box.contains(u):  # finite, boxed: valued once
         value = case.value(u)
         if value <= GATE_TOLERANCE:
             return Gated(u, status, value, False)

@@ -27,8 +27,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from kecbf_ros.core import compiled
 from kecbf_ros.core.compiled import f64 as _f64
-from kecbf_ros.core.compiled import loops as _kernel
 from kecbf_ros.core.linalg import eigh
 from kecbf_ros.errors import InvalidInput
 
@@ -239,10 +239,11 @@ def project_onto_quadric(x_nom: np.ndarray, P: np.ndarray, c: np.ndarray, offset
     ``lam >= 0`` the root of the decreasing, convex ``q(x(lam))``, found by a safeguarded
     Newton iteration (a handful of steps): compiled (compiled.py) in Cholesky factors of
     ``I + lam P``, else, and where those fail, ``project_in_eigenbasis`` (the reference)."""
-    if _kernel is not None:
+    loops = compiled.loops
+    if loops is not None:
         out = np.empty(len(x_nom))
-        rc = _kernel.project_onto_quadric(_f64(x_nom), _f64(P), _f64(c), float(offset),
-                                          float(g0), QUADRIC_TOLERANCE, QUADRIC_STEPS, out)
+        rc = loops.project_onto_quadric(_f64(x_nom), _f64(P), _f64(c), float(offset),
+                                        float(g0), QUADRIC_TOLERANCE, QUADRIC_STEPS, out)
         if rc in (0, 1):
             return out, bool(rc)
     eigenvalues, V = eigh(P)

@@ -79,12 +79,18 @@ class ArmModel:
         self._no_gravity_data = self._no_gravity.createData()
 
     def _to_model(self, v: np.ndarray) -> np.ndarray:
+        """v in Pinocchio's order (v itself where that is the user's: Pinocchio only
+        reads it)."""
+        if self._in_model_order:
+            return v if type(v) is np.ndarray and v.dtype == np.float64 else \
+                np.asarray(v, dtype=float)
         out = np.empty(self.dof)
         out[self._index] = v
         return out
 
     def _from_model(self, v: np.ndarray) -> np.ndarray:
-        return np.asarray(v)[self._index]
+        """A new array of Pinocchio's v in the user's order (v is Pinocchio's buffer)."""
+        return np.array(v) if self._in_model_order else np.asarray(v)[self._index]
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """D(q), symmetric, shape (n, n) [kg m^2]."""
@@ -107,13 +113,13 @@ class ArmModel:
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """g(q) [Nm], shape (n,)."""
         return self._from_model(pin.computeGeneralizedGravity(self.model, self.data,
-                                                              self._to_model(q))).copy()
+                                                              self._to_model(q)))
 
     def coriolis(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """C(q, dq) dq [Nm], shape (n,): the non-linear effects without gravity."""
         qm, dqm = self._to_model(q), self._to_model(dq)
         return self._from_model(pin.nonLinearEffects(self._no_gravity, self._no_gravity_data,
-                                                     qm, dqm)).copy()
+                                                     qm, dqm))
 
     def ee_jacobian(self, q: np.ndarray) -> np.ndarray:
         """Jacobian of the end-effector frame, base-aligned axes: rows (v, w), shape (6, n)."""
@@ -150,7 +156,7 @@ class ArmModel:
         qm, dqm, taum = self._to_model(q), self._to_model(dq), self._to_model(tau)
         if not gravity:
             taum = taum + pin.computeGeneralizedGravity(self.model, self.data, qm)
-        return self._from_model(pin.aba(self.model, self.data, qm, dqm, taum)).copy()
+        return self._from_model(pin.aba(self.model, self.data, qm, dqm, taum))
 
     def frame_id(self, frame: str) -> int:
         """Pinocchio's index of a URDF frame; InvalidParameter naming the known ones."""

@@ -43,6 +43,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core import compiled
+from kecbf_ros.core.compiled import all_finite
+from kecbf_ros.core.compiled import f64 as _f64
 from kecbf_ros.core.conditions import Condition, quadric
 from kecbf_ros.core.qp import project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
@@ -69,7 +72,7 @@ def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
     FloatingPointError where the terms of an absurd state do not come out finite."""
     mass = model.mass_matrix(q) if mass is None else mass
     inverse = model.inverse_mass_matrix(q)
-    if not np.isfinite(inverse).all():
+    if not all_finite(inverse):
         raise FloatingPointError(f"D(q)^-1 is not finite at q = {q!r}")
     return SampledState(q=q, dq=dq, mass=mass, inverse_mass=inverse,
                         coriolis=model.coriolis(q, dq),
@@ -118,6 +121,10 @@ class HoldTerms(NamedTuple):
     hold: float
 
     def __call__(self, w: np.ndarray) -> float:
+        loops = compiled.loops  # compiled.py: a tenth of the numpy below
+        if loops is not None:
+            return loops.value(_f64(self.A), self.hold, _f64(self.c), -self.offset, None,
+                                 0.0, _f64(w))
         return 0.5 * self.hold * float(w @ self.A @ w) + float(self.c @ w) - self.offset
 
     def gradient(self, w: np.ndarray) -> np.ndarray:
@@ -125,6 +132,9 @@ class HoldTerms(NamedTuple):
 
     def hold_energy(self, w: np.ndarray) -> float:
         """What one held torque adds within a period beyond first order, per second [W]."""
+        loops = compiled.loops
+        if loops is not None:
+            return loops.value(_f64(self.A), self.hold, None, 0.0, None, 0.0, _f64(w))
         return 0.5 * self.hold * float(w @ self.A @ w)
 
     def on_command(self, shift: np.ndarray) -> Condition:
