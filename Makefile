@@ -12,9 +12,12 @@ DEMO_OUT ?= runs/demo
 # sent the 3-test, 110 s test_experiments.py last); the tests marked serial (pytest.ini)
 # run after them, alone
 TEST_WORKERS ?= 2
-# uv installs the pinned set: the same wheels pip would, in about 10 s instead of 80 s
+# uv installs the pinned set: the same wheels pip would, in about 10 s instead of 80 s;
+# compiled to bytecode at install, as pip does (uv does not by default): without the .pyc
+# files, where PYTHONDONTWRITEBYTECODE is set, every process compiles each module it
+# imports again (the filter node's imports: 0.9 s instead of 0.35 s)
 UV_VERSION := 0.13.15
-UV_INSTALL := $(BIN)/uv pip install --no-config --quiet --python $(BIN)/python
+UV_INSTALL := $(BIN)/uv pip install --no-config --quiet --compile-bytecode --python $(BIN)/python
 # the package itself is rebuilt every time (--reinstall-package): its C kernel
 # (kecbf_ros/core/_loops.c, built in place) is not among what uv's cache looks at
 
@@ -24,6 +27,7 @@ UV_INSTALL := $(BIN)/uv pip install --no-config --quiet --python $(BIN)/python
 JS_DECODE := test/foxglove_decode
 
 setup: $(VENV)/.installed $(JS_DECODE)/node_modules/.installed
+	@$(BIN)/python -m compileall -q kecbf_ros sim_bridge  # the tree's own, as they are now
 
 $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml \
 		kecbf_ros/core/_loops.c
