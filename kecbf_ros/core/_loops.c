@@ -668,12 +668,53 @@ static PyObject *py_inside(PyObject *self, PyObject *const *args, Py_ssize_t nar
     return PyBool_FromLong(ok);
 }
 
+/* symmetric(upper, out): out (n x n) the symmetric matrix of upper's upper triangle
+ * (Pinocchio's crba and computeMinverse fill only that); upper may be any strided float64
+ * n x n array (Eigen's buffers are column-major) */
+static PyObject *py_symmetric(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "symmetric takes 2 arguments");
+        return NULL;
+    }
+    Py_buffer in, out;
+    if (PyObject_GetBuffer(args[0], &in, PyBUF_STRIDES | PyBUF_FORMAT) < 0) return NULL;
+    if (PyObject_GetBuffer(args[1], &out, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&in);
+        return NULL;
+    }
+    int ok = in.ndim == 2 && in.shape[0] == in.shape[1] && in.shape[0] <= MAX_JOINTS &&
+             strcmp(in.format ? in.format : "B", "d") == 0 &&
+             strcmp(out.format ? out.format : "B", "d") == 0 &&
+             out.len == in.shape[0] * in.shape[0] * (Py_ssize_t)sizeof(double);
+    if (!ok) {
+        PyBuffer_Release(&in);
+        PyBuffer_Release(&out);
+        PyErr_SetString(PyExc_TypeError, "symmetric takes an n x n float64 matrix (n <= 32) "
+                                         "and an n x n C-contiguous float64 output");
+        return NULL;
+    }
+    Py_ssize_t n = in.shape[0], rs = in.strides[0], cs = in.strides[1];
+    double *o = (double *)out.buf;
+    const char *base = (const char *)in.buf;
+    for (Py_ssize_t i = 0; i < n; i++)
+        for (Py_ssize_t j = i; j < n; j++) {
+            double v;
+            memcpy(&v, base + i * rs + j * cs, sizeof v);
+            o[i * n + j] = o[j * n + i] = v;
+        }
+    PyBuffer_Release(&in);
+    PyBuffer_Release(&out);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"convex_least_change", (PyCFunction)(void (*)(void))py_convex_least_change,
      METH_FASTCALL, "boxed._convex_least_change, compiled (see the module's source)"},
     {"most_braking", (PyCFunction)(void (*)(void))py_most_braking, METH_FASTCALL,
      "boxed.minimize_on_box of a condition alone, compiled"},
     {"finite", (PyCFunction)py_finite, METH_O, "every number finite"},
+    {"symmetric", (PyCFunction)(void (*)(void))py_symmetric, METH_FASTCALL,
+     "the symmetric matrix of an upper triangle, into out"},
     {"inside", (PyCFunction)(void (*)(void))py_inside, METH_FASTCALL,
      "every joint inside the box, within the slack"},
     {"value", (PyCFunction)(void (*)(void))py_value, METH_FASTCALL,
@@ -689,6 +730,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_loops",
 PyMODINIT_FUNC PyInit__loops(void) {
     PyObject *m = PyModule_Create(&module);
     if (!m) return NULL;
+    PyModule_AddIntConstant(m, "MAX_JOINTS", MAX_JOINTS);
     PyModule_AddIntConstant(m, "OK", KERNEL_OK);
     PyModule_AddIntConstant(m, "BRAKING", KERNEL_BRAKING);
     PyModule_AddIntConstant(m, "SINGULAR", KERNEL_SINGULAR);

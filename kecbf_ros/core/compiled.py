@@ -30,6 +30,13 @@ def f64(a):
     return np.require(a, dtype=float, requirements="CA")
 
 
+def half_quadratic(M: np.ndarray, v: np.ndarray) -> float:
+    """1/2 v^T M v (a kinetic energy [J] of D(q) and dq)."""
+    if loops is None:
+        return 0.5 * float(v @ M @ v)
+    return loops.value(f64(M), 1.0, None, 0.0, None, 0.0, f64(v))
+
+
 def all_finite(x: np.ndarray) -> bool:
     """Every number of the float array x finite (``np.isfinite(x).all()``)."""
     if loops is None:

@@ -43,7 +43,9 @@ ZERO_VELOCITY = 1e-9
 
 
 def kinetic_energy(dq: np.ndarray, mass_matrix: np.ndarray) -> float:
-    """K = 1/2 dq^T D dq [J]."""
+    """K = 1/2 dq^T D dq [J]. In numpy, not compiled.half_quadratic: the power-injection
+    experiment (K_max 0, the rate limiter's chatter) turns a last-bit change of K into
+    6 % of its steady figures, so the paper's path keeps numpy's rounding."""
     return 0.5 * float(dq @ mass_matrix @ dq)
 
 
@@ -69,15 +71,13 @@ def solve_energy_cbf(
     limits = params.torque_limit_array
     energy = kinetic_energy(dq, mass_matrix)
     h = params.k_max - energy
-    tau_ext = (
-        np.asarray(tau_ext_hat, dtype=float)
-        if params.interaction_aware and tau_ext_hat is not None
-        else np.zeros(n)
-    )
-    external_power = float(dq @ tau_ext)
-    g = np.zeros(n) if params.gravity_compensated or gravity is None else np.asarray(gravity)
+    # the powers of what is absent are 0 (no products of zeros computed)
+    external_power = float(dq @ np.asarray(tau_ext_hat, dtype=float)) \
+        if params.interaction_aware and tau_ext_hat is not None else 0.0
+    gravity_power = 0.0 if params.gravity_compensated or gravity is None else \
+        float(dq @ np.asarray(gravity))
     # Psi(u) = offset - dq^T u (paper_condition: the same, in the one form)
-    offset = float(dq @ g) - external_power + params.gamma * h
+    offset = gravity_power - external_power + params.gamma * h
     psi_nominal = offset - float(dq @ u_nom)
     # the safety power is counted from what the robot would apply of the nominal: boxed
     applied_nominal = np.minimum(np.maximum(u_nom, -limits), limits)

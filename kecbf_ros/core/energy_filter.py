@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core import compiled
 from kecbf_ros.core.boxed import least_change
 from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.core.conditions import row as row_condition
@@ -114,6 +115,9 @@ class EnergyFilter:
     """
 
     def __init__(self, model, params: FilterParams | None = None):
+        if compiled.loops is not None and model.dof > compiled.loops.MAX_JOINTS:
+            raise InvalidParameter("joint_names", model.dof, f"at most "
+                                   f"{compiled.loops.MAX_JOINTS} joints (the compiled loops')")
         self.model = model
         self.params = (params or FilterParams()).validate(model.dof)
         self._contact_ids = self._frame_ids(self.params)

@@ -11,6 +11,7 @@ import numpy as np
 import pinocchio as pin
 
 from kecbf_ros.contract import PANDA_EE_FRAME, PANDA_JOINTS
+from kecbf_ros.core import compiled
 from kecbf_ros.errors import InvalidParameter
 from kecbf_ros.paths import resolve_urdf
 
@@ -94,17 +95,23 @@ class ArmModel:
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """D(q), symmetric, shape (n, n) [kg m^2]."""
-        qm = self._to_model(q)
-        M = pin.crba(self.model, self.data, qm)  # the upper triangle
-        # the lower from the upper by precomputed indices (a quarter of np.triu's time)
-        M = M[self._mass_rows, self._mass_cols]
-        return M
+        return self._symmetric(pin.crba(self.model, self.data, self._to_model(q)))
 
     def inverse_mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """D(q)^-1, symmetric, shape (n, n) [1/(kg m^2)]: Pinocchio's computeMinverse (a
         quarter of an eigendecomposition's time on the Panda)."""
-        Minv = pin.computeMinverse(self.model, self.data, self._to_model(q))  # upper triangle
-        return Minv[self._mass_rows, self._mass_cols]
+        return self._symmetric(pin.computeMinverse(self.model, self.data, self._to_model(q)))
+
+    def _symmetric(self, upper: np.ndarray) -> np.ndarray:
+        """A new symmetric matrix in the user's order of Pinocchio's upper triangle (crba's,
+        computeMinverse's): compiled where that order is the model's, else by precomputed
+        indices (a quarter of np.triu's time)."""
+        loops = compiled.loops
+        if loops is not None and self._in_model_order and self.dof <= loops.MAX_JOINTS:
+            out = np.empty((self.dof, self.dof))
+            loops.symmetric(upper, out)
+            return out
+        return upper[self._mass_rows, self._mass_cols]
 
     def kinetic_energy(self, q: np.ndarray, dq: np.ndarray) -> float:
         """1/2 dq^T D(q) dq [J]."""

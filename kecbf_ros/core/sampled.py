@@ -38,21 +38,19 @@ within the delay (measured: worse than no compensation at all).
 """
 
 from collections import deque
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from kecbf_ros.core import compiled
-from kecbf_ros.core.compiled import all_finite
+from kecbf_ros.core.compiled import all_finite, half_quadratic
 from kecbf_ros.core.compiled import f64 as _f64
 from kecbf_ros.core.conditions import Condition, quadric
 from kecbf_ros.core.qp import project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
 
 
-@dataclass(frozen=True)
-class SampledState:
+class SampledState(NamedTuple):
     """The state the condition is imposed at (measured, or predicted ``horizon`` [s]
     ahead) and the model terms there: q [rad], dq [rad/s], mass D(q) [kg m^2],
     inverse_mass D(q)^-1, coriolis C(q, dq) dq [Nm], kinetic_energy [J]."""
@@ -76,11 +74,10 @@ def sampled_state(model, q: np.ndarray, dq: np.ndarray, horizon: float = 0.0,
         raise FloatingPointError(f"D(q)^-1 is not finite at q = {q!r}")
     return SampledState(q=q, dq=dq, mass=mass, inverse_mass=inverse,
                         coriolis=model.coriolis(q, dq),
-                        kinetic_energy=0.5 * float(dq @ mass @ dq), horizon=horizon)
+                        kinetic_energy=half_quadratic(mass, dq), horizon=horizon)
 
 
-@dataclass(frozen=True)
-class SampledSolution:
+class SampledSolution(NamedTuple):
     """torque [Nm]; status INACTIVE, ACTIVE, INFEASIBLE (no torque meets the condition:
     the one that makes G smallest) or ZERO_VELOCITY (continuous-time at dq = 0: no torque
     adds energy, the nominal passes); condition G at the returned torque and
@@ -98,13 +95,10 @@ class SampledSolution:
 
 def torque_shift(u_nom: np.ndarray, tau_ext: np.ndarray | None,
                  gravity: np.ndarray | None) -> np.ndarray:
-    """w - u = tau_ext - g [Nm] (None = 0)."""
-    shift = np.zeros_like(u_nom)
-    if tau_ext is not None:
-        shift = shift + tau_ext
-    if gravity is not None:
-        shift = shift - gravity
-    return shift
+    """w - u = tau_ext - g [Nm] (None = 0): a new array (the caller's to keep)."""
+    if tau_ext is None:
+        return np.zeros_like(u_nom) if gravity is None else -gravity
+    return tau_ext.astype(float) if gravity is None else tau_ext - gravity
 
 
 class HoldTerms(NamedTuple):
