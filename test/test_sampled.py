@@ -281,8 +281,8 @@ def test_the_rate_limit_conditions_closed_form_is_never_further_than_osqps(arm_m
         return answer
 
     def osqp_answer(args):
-        """OSQP's answer to the same problem on its tangent planes (an independent
-        solver)."""
+        """OSQP's answer to the same problem: what solve_rate_limited asks the tangent
+        planes."""
         rc, u_nom, lower, upper = args
         start = np.clip(u_nom, lower, upper)
         return solve_on_tangent_planes([], rc, u_nom, start, upper, rc.dq, QpSolver(7),

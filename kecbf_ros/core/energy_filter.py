@@ -325,7 +325,7 @@ class EnergyFilter:
         braking = None
         if params.torque_rate_limit > 0.0:
             rated = solve_rate_limited(state, G, shift, sol, u_nom, params, stamp,
-                                       self.applied, plain)
+                                       self.applied, self.qp, plain)
             u, status, condition_at_u, hold_energy, plain_at_u = rated[:5]
             case = GateCase((rated.rate,), torque_box, rated.box)
             braking = rated.braking

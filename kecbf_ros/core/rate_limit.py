@@ -22,10 +22,10 @@ beta of that ramp,
 
 G the hold condition (sampled.py), convex since R is. It is solved on the rate box: in
 closed form where the power is positive and the answer lies in the box (a convex quadric
-there, ``project_onto_quadric``), else exactly on the box (boxed.py's least change,
-compiled); where no torque of the box meets it, the box torque that makes it smallest.
-beta is measured, not derived (docs/method.md, "A rate-limited robot"): a parameter whose
-range the node checks.
+there, ``project_onto_quadric``), else on its tangent planes in the rate box (OSQP,
+stacking.py), else exactly on the box (boxed.py); where no torque of the box meets it, the
+box torque that makes it smallest. beta is measured, not derived
+(docs/method.md, "A rate-limited robot"): a parameter whose range the node checks.
 """
 
 from collections.abc import Sequence
@@ -36,9 +36,10 @@ import numpy as np
 from kecbf_ros.core.boxed import least_change
 from kecbf_ros.core.conditions import Box, Condition, with_reserve
 from kecbf_ros.core.continuous import ZERO_VELOCITY
-from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, clip, project_onto_quadric
+from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QpSolver, clip, project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.core.sampled import HoldTerms, SampledSolution, SampledState
+from kecbf_ros.core.stacking import solve_on_tangent_planes
 
 
 class AppliedTorque:
@@ -145,7 +146,7 @@ class RateLimited(NamedTuple):
 
 def solve_rate_limited(state: SampledState, G: HoldTerms, shift: np.ndarray,
                        hold_answer: SampledSolution, u_nom: np.ndarray, params,
-                       stamp: float, applied: AppliedTorque,
+                       stamp: float, applied: AppliedTorque, qp: QpSolver,
                        plain: Condition | None = None) -> RateLimited:
     """The least correction of u_nom [Nm] under G_rate on the rate box, given the hold
     condition's own answer (``solve_sampled``'s): kept where the torque the robot applies
@@ -174,7 +175,10 @@ def solve_rate_limited(state: SampledState, G: HoldTerms, shift: np.ndarray,
     boxed, braking = _rate_closed_form(rc, u_nom, lower, upper), None
     if boxed is not None:
         status = FilterStatus.ACTIVE
-    else:  # the exact least change on the rate box
+    else:  # on its tangent planes in the rate box, closed by a step along -D dq
+        boxed, status, _ = solve_on_tangent_planes([], condition, u_nom, u, upper,
+                                                   state.mass @ state.dq, qp, lower)
+    if boxed is None:  # none found there: the exact least change on the rate box
         boxed, how = least_change(condition, u_nom, rate_box)
         status = _STATUS_OF[how]
         braking = boxed if how == "infeasible" else None
