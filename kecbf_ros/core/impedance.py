@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 from kecbf_ros.contract import PANDA_EE_FRAME, PANDA_HOME, PANDA_JOINTS
+from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.core.linalg import solve
 from kecbf_ros.errors import InvalidParameter
 from kecbf_ros.param_table import Param
@@ -109,17 +110,18 @@ class CartesianImpedance:
         self.gains = gains.validate()
         self.q_home = np.asarray(q_home, dtype=float)
         self.home_position, self.home_rotation = model.ee_pose(self.q_home)
+        g = self.gains  # per row of the twist (v, w): the same products as per gain
+        self._stiffness = np.repeat([g.translational_stiffness, g.rotational_stiffness], 3)
+        self._damping = np.repeat([g.translational_damping, g.rotational_damping], 3)
 
     def torque(self, q: np.ndarray, dq: np.ndarray, position: np.ndarray,
                rotation: np.ndarray) -> np.ndarray:
         g = self.gains
         J, p, R = self.model.ee_jacobian_and_pose(q)
-        twist = J @ dq
-        error = np.concatenate((position - p, pin.log3(rotation @ R.T)))
-        wrench = np.concatenate((
-            g.translational_stiffness * error[:3] - g.translational_damping * twist[:3],
-            g.rotational_stiffness * error[3:] - g.rotational_damping * twist[3:],
-        ))
+        error = np.empty(6)
+        error[:3] = position - p
+        error[3:] = pin.log3(rotation @ R.T)
+        wrench = self._stiffness * error - self._damping * (J @ dq)
         tau_task = J.T @ wrench
         # null-space projector I - J^T J^T#, with J^T# = (J J^T)^-1 J for a full-rank J:
         # a 6x6 solve instead of an SVD of J^T (the same matrix away from singularities)
@@ -204,7 +206,7 @@ class ImpedanceLoop:
             return np.zeros(dof), True
         with np.errstate(all="ignore"):
             u = self.controller.torque(q, dq, position, rotation)
-        if not np.all(np.isfinite(u)):
+        if not all_finite(u):
             return np.zeros(dof), False
         return u, True
 
