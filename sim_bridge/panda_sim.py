@@ -32,6 +32,7 @@ from kecbf_ros.contract import (
     PANDA_TORQUE_LIMITS,
     PANDA_TORQUE_RATE_LIMIT,
 )
+from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 from kecbf_ros.paths import resolve_urdf
 
@@ -151,6 +152,7 @@ class PandaSim:
         self.data = mujoco.MjData(self.model)
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in self.joint_names])
         self._vadr = np.array([self.model.joint(n).dofadr[0] for n in self.joint_names])
+        self._vadr_identity = bool(np.array_equal(self._vadr, np.arange(len(self._vadr))))
         if self.model.nv != self.dof:
             raise InvalidParameter("joint_names", list(self.joint_names),
                                    f"all {self.model.nv} moving joints of the model")
@@ -289,11 +291,13 @@ class PandaSim:
     def _ee_jacobian(self) -> np.ndarray:
         """``ee_jacobian()`` itself, not a copy: read only."""
         if self._jacobian is None:
-            jacp = np.zeros((3, self.model.nv))
-            jacr = np.zeros((3, self.model.nv))
-            mujoco.mj_jac(self.model, self.data, jacp, jacr, self.ee_position(), self._ee_body)
+            # rows (v, w) filled in place: the stacked array the two halves would make
+            jac = np.zeros((6, self.model.nv))
+            mujoco.mj_jac(self.model, self.data, jac[:3], jac[3:],
+                          self.data.xpos[self._ee_body], self._ee_body)
             # C order, as a copy of it is: the same products, to the last bit
-            self._jacobian = np.ascontiguousarray(np.vstack((jacp, jacr))[:, self._vadr])
+            self._jacobian = jac if self._vadr_identity else \
+                np.ascontiguousarray(jac[:, self._vadr])
         return self._jacobian
 
     def ee_velocity(self) -> np.ndarray:
@@ -352,7 +356,7 @@ class PandaSim:
         u = np.asarray(torque, dtype=float)
         if u.shape != (self.dof,):
             raise InvalidInput(f"torque command must have {self.dof} values; got {u.size}")
-        if not np.isfinite(u).all():
+        if not all_finite(u):
             raise InvalidInput(f"torque command has non-finite values: {u.tolist()}")
         return u
 
@@ -365,14 +369,18 @@ class PandaSim:
         applied = self.command_path.apply(u, self.applied_torque)
         limited = self.applied_torque = applied.torque
 
-        self.data.qfrc_applied[:] = 0.0
-        self.data.qfrc_applied[self._vadr] = limited + self._ee_jacobian().T @ self.loads.total()
+        forces = limited + self._ee_jacobian().T @ self.loads.total()
         if self._has_friction:
-            self.data.qfrc_applied[self._vadr] += self.friction_torque()
+            forces += self.friction_torque()
         if self.body is not None:  # the pad's mean force over the step, the body advanced
             contact = self.body.step_torque(self, self._vadr, self.config.timestep)
             if contact is not None:
-                self.data.qfrc_applied[self._vadr] += contact
+                forces += contact
+        if self._vadr_identity:  # the same sums as into qfrc_applied, one write
+            self.data.qfrc_applied[:] = forces
+        else:
+            self.data.qfrc_applied[:] = 0.0
+            self.data.qfrc_applied[self._vadr] = forces
         info = StepInfo(applied_torque=limited.copy(), saturated=applied.saturated,
                         rate_limited=applied.rate_limited)
         mujoco.mj_step(self.model, self.data)

@@ -65,7 +65,6 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
     from kecbf_ros.bringup.wiring import node_values
     from kecbf_ros.offline.analysis import ContactPeaks, arm_model_of, load_run
     from kecbf_ros.offline.collision_analysis import collision_watch_of
-    from kecbf_ros.offline.plots import RunFigures, plot_run
     from kecbf_ros.offline.progress import Progress
     from kecbf_ros.offline.run_summary import RunSummary, reduce_bag
     from kecbf_ros.offline.stop_analysis import StopWatch
@@ -76,7 +75,11 @@ def analyse_bag(opts: RunOptions, bag_path: Path, wall: float, lost: int, faults
     reducers: list = [numbers]
     points = contact_points_of(opts)
     peaks = ContactPeaks(arm_model_of(metadata), points) if points else None
-    drawn = RunFigures(metadata) if opts.plots else None
+    drawn = None
+    if opts.plots:  # matplotlib only where figures are drawn (its imports: 0.4 s)
+        from kecbf_ros.offline.plots import RunFigures, plot_run
+
+        drawn = RunFigures(metadata)
     watch = StopWatch(arm_model_of(metadata)) if has_stop(opts) else None
     collision = collision_watch_of(node_values(opts)["franka_sim"]) \
         if opts.scenario == "collision" else None
