@@ -145,6 +145,22 @@ def test_filters_and_reports_status(harness):
     assert values["command_delay"] == 0.0 and values["hold_energy"] > 0.0
 
 
+def test_without_the_compiled_loops_the_node_says_so_and_filters_alike(ros_context,
+                                                                       monkeypatch, capfd):
+    """Where _loops.c is not built, the node warns once at start and runs the Python
+    reference: the command is the compiled core's to rounding."""
+    from kecbf_ros.core import compiled
+
+    with_loops = expected()
+    monkeypatch.setattr(compiled, "loops", None)
+    h = Harness(ros_context, {"k_max": 0.1, "rate_limit_condition": False})
+    try:
+        np.testing.assert_allclose(h.step(), with_loops, rtol=1e-9, atol=1e-9)
+    finally:
+        h.close()
+    assert "compiled loops (kecbf_ros/core/_loops.c) are not built" in capfd.readouterr().err
+
+
 def test_with_every_compensation_off_the_node_is_the_papers_filter(ros_context):
     h = Harness(ros_context, {"k_max": 0.1, "hold_condition": False,
                               "rate_limit_condition": False, "live_tuning": "open"})

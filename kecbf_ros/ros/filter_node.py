@@ -38,6 +38,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
+from kecbf_ros.core import compiled
 from kecbf_ros.core.params import FILTER_PARAMETERS
 from kecbf_ros.core.robot_model import ArmModel
 from kecbf_ros.errors import InvalidInput, InvalidParameter
@@ -127,6 +128,10 @@ class SafetyFilterNode(Node):
         self.create_timer(0.1, self._publish_diagnostics, clock=steady)
         self.create_timer(0.01, self._every_10_ms, clock=steady)
         self._auditing = True  # from here on every set is a live change: audited
+        if compiled.which() != "c":  # the same numbers, several times the time
+            self.get_logger().warning(
+                "the solvers' compiled loops (kecbf_ros/core/_loops.c) are not built: their "
+                "Python reference runs (make setup builds them; it needs a C compiler)")
 
     def _every_10_ms(self) -> None:
         stale = self.cycle.check_stale()  # and the supervisor's heartbeat
