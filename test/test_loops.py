@@ -195,3 +195,32 @@ def test_the_compiled_values_and_checks_are_numpys():
     assert _both(compiled.all_finite, np.ones(3)) == (True, True)
     assert _both(compiled.all_finite, np.array([np.nan])) == (False, False)
     assert _both(compiled.inside, np.zeros(7), -LIMITS, LIMITS) == (True, True)
+
+
+def test_the_compiled_hold_projection_is_solve_sampleds_reference():
+    """solve_sampled's hold condition at the nominal and its projection in one compiled
+    call: the same status, torque, G and hold energy as the Python reference, on random
+    states of the Panda and nominals from inside the condition to far outside it."""
+    from kecbf_ros.contract import PANDA_HOME
+    from kecbf_ros.core.robot_model import ArmModel
+    from kecbf_ros.core.sampled import sampled_state, solve_sampled
+
+    model, rng = ArmModel(), np.random.default_rng(15)
+    statuses = set()
+    for k in range(300):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.2
+        dq = rng.normal(size=7) * (0.0, 0.3, 1.0)[k % 3]
+        state = sampled_state(model, q, dq)
+        u_nom = rng.normal(size=7) * (1.0, 10.0, 300.0)[k % 3]
+        tau_ext = rng.normal(size=7) if k % 2 else None
+        fast, ref = _both(solve_sampled, state, u_nom, 10.0, rng.uniform(0.0, 1.0), 1e-3,
+                          tau_ext)
+        assert fast.status == ref.status, k
+        statuses.add(fast.status)
+        np.testing.assert_allclose(fast.torque, ref.torque, rtol=1e-7, atol=1e-7)
+        for name in ("condition", "condition_nominal", "hold_energy", "safety_power"):
+            assert getattr(fast, name) == pytest.approx(getattr(ref, name), rel=1e-7,
+                                                        abs=1e-7), (k, name)
+    # (argmin G violates the hold condition only where K exceeds K_max about a
+    # thousandfold: not among these states)
+    assert {"inactive", "active"} <= set(statuses), statuses

@@ -707,6 +707,63 @@ static PyObject *py_symmetric(PyObject *self, PyObject *const *args, Py_ssize_t 
     Py_RETURN_NONE;
 }
 
+/* hold_projection(A, hold, c, offset, w_nom, tolerance_share, steps, out) ->
+ * (code, g0, hold_nominal, g, hold_energy): sampled.solve_sampled's hold condition
+ * G(w) = hold/2 w'Aw + c'w - offset at w_nom, and where it is violated its projection
+ * (project_onto_quadric with P = hold A) into out with G and the hold energy there.
+ * code 0: G(w_nom) <= 0 (out untouched), 1: projected, 2: even argmin G violates it (out
+ * that argmin), < 0: the caller's reference answers (NOT_DEFINITE, NOT_FINITE). */
+static PyObject *py_hold_projection(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "hold_projection takes 8 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[2]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    double hold = PyFloat_AsDouble(args[1]), offset = PyFloat_AsDouble(args[3]);
+    double share = PyFloat_AsDouble(args[5]);
+    long steps = PyLong_AsLong(args[6]);
+    if (PyErr_Occurred() || get_vector(args[0], n * n, 0, 0, &held[0], "A") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[1], "c") < 0 ||
+        get_vector(args[4], n, 0, 0, &held[2], "w_nom") < 0 ||
+        get_vector(args[7], n, 1, 0, &held[3], "out") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    const double *A = data(&held[0]), *c = data(&held[1]), *w_nom = data(&held[2]);
+    double *out = (double *)held[3].view.buf;
+    int code = KERNEL_NOT_FINITE;
+    double g0 = NAN, hold_nominal = NAN, g = NAN, hold_w = NAN;
+    if (isfinite(hold) && isfinite(offset) && all_finite((int)(n * n), A) &&
+        all_finite((int)n, c) && all_finite((int)n, w_nom)) {
+        double q = 0.0;
+        for (int i = 0; i < n; i++) q += w_nom[i] * dot((int)n, A + i * n, w_nom);
+        hold_nominal = 0.5 * hold * q;
+        g0 = hold_nominal + dot((int)n, c, w_nom) - offset;
+        if (g0 <= 0.0) {
+            code = 0;
+        } else {
+            double P[MAX_JOINTS * MAX_JOINTS];
+            for (int a = 0; a < n * n; a++) P[a] = hold * A[a];
+            int rc = project_onto_quadric((int)n, w_nom, P, c, offset, g0, share, (int)steps,
+                                          out);
+            if (rc == 0 || rc == 1) {
+                double qw = 0.0;
+                for (int i = 0; i < n; i++) qw += out[i] * dot((int)n, A + i * n, out);
+                hold_w = 0.5 * hold * qw;
+                g = hold_w + dot((int)n, c, out) - offset;
+                code = rc == 1 ? 1 : 2;
+            } else {
+                code = rc;
+            }
+        }
+    }
+    release(held, 4);
+    return Py_BuildValue("(idddd)", code, g0, hold_nominal, g, hold_w);
+}
+
 static PyMethodDef methods[] = {
     {"convex_least_change", (PyCFunction)(void (*)(void))py_convex_least_change,
      METH_FASTCALL, "boxed._convex_least_change, compiled (see the module's source)"},
@@ -719,6 +776,8 @@ static PyMethodDef methods[] = {
      "every joint inside the box, within the slack"},
     {"value", (PyCFunction)(void (*)(void))py_value, METH_FASTCALL,
      "a condition's value (see the module's source)"},
+    {"hold_projection", (PyCFunction)(void (*)(void))py_hold_projection, METH_FASTCALL,
+     "the hold condition at the nominal, and its projection (see the module's source)"},
     {"project_onto_quadric", (PyCFunction)(void (*)(void))py_project_onto_quadric,
      METH_FASTCALL, "qp.project_onto_quadric, compiled (see the module's source)"},
     {NULL, NULL, 0, NULL},

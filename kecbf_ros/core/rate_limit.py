@@ -167,7 +167,7 @@ def solve_rate_limited(state: SampledState, G: HoldTerms, shift: np.ndarray,
     rc = RateTerms(G, shift, dq, ramp, period, gamma, reserve_now)
     condition = rate_condition(rc, plain)
     if condition.value(rate_box.clip(u)) <= CONSTRAINT_TOLERANCE:
-        if not (np.abs(u) <= limits).all():  # outside the box: the robot clips it anyway
+        if not params.torque_box.contains(u):  # outside the box: the robot clips it anyway
             u = clip(u, -limits, limits)
             status = FilterStatus.SATURATED if status == FilterStatus.INACTIVE else status
         return RateLimited(u, status, condition_at_u, hold_energy, condition_at_u, condition,

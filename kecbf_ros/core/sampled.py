@@ -46,7 +46,7 @@ from kecbf_ros.core import compiled
 from kecbf_ros.core.compiled import all_finite, half_quadratic
 from kecbf_ros.core.compiled import f64 as _f64
 from kecbf_ros.core.conditions import Condition, quadric
-from kecbf_ros.core.qp import project_onto_quadric
+from kecbf_ros.core.qp import QUADRIC_STEPS, QUADRIC_TOLERANCE, project_onto_quadric
 from kecbf_ros.core.result import FilterStatus
 
 
@@ -163,6 +163,19 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
                                g - g0 if status != FilterStatus.INACTIVE else 0.0)
 
     w_nom = u_nom + shift
+    loops = compiled.loops
+    if hold > 0.0 and loops is not None:  # the lines below in one compiled call
+        w = np.empty(len(w_nom))
+        code, g0, hold_nominal, g, hold_w = loops.hold_projection(
+            _f64(G.A), float(hold), _f64(G.c), float(G.offset), _f64(w_nom),
+            QUADRIC_TOLERANCE, QUADRIC_STEPS, w)
+        if code == 0:
+            return SampledSolution(u_nom.copy() if not shift.any() else w_nom - shift,
+                                   FilterStatus.INACTIVE, g0, g0, hold_nominal, 0.0)
+        if code > 0:
+            return SampledSolution(w - shift, FilterStatus.ACTIVE if code == 1 else
+                                   FilterStatus.INFEASIBLE, g, g0, hold_w, g - g0)
+        # else a number the loops refuse: the reference below
     hold_nominal = G.hold_energy(w_nom)
     g0 = hold_nominal + float(G.c @ w_nom) - G.offset  # G(w_nom), its two terms kept
     if g0 <= 0.0:  # most steps: nothing more to compute
