@@ -1,6 +1,8 @@
-"""The solvers' compiled inner loops (``_loops.c``, built in place by ``make setup``), or
-None where they were not built (no C compiler): boxed.py and qp.py then run their Python,
-which is the reference either way (test_loops compares the two)."""
+"""The compiled inner loops (``_loops.c``, built in place by ``make setup``), or None where
+they were not built (no C compiler): the modules that call them (boxed.py, qp.py,
+conditions.py, sampled.py, robot_model.py, and the helpers below) then run their numpy,
+which is the reference either way (test_loops compares the two). ``loops`` is the one
+switch: the tests set it to None for the reference."""
 
 import numpy as np
 
@@ -11,7 +13,7 @@ except ImportError:
 
 
 def which() -> str:
-    """Which code runs the convex solves and the quadric projection: 'c' or 'python'."""
+    """Which code runs the loops: 'c' or 'python' (the reference)."""
     return "python" if loops is None else "c"
 
 
