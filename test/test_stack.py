@@ -391,13 +391,16 @@ def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_fall
 
 
 def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_path):
-    """SIGKILL to the filter at 1 s, started again at 1.03 s: the sim misses the commands,
+    """SIGKILL to the filter at 1 s, started again at 1.06 s: the sim misses the commands,
     its watchdog reports the violation, the restarted filter is seen again in the graph and
     answers again; the applied torque never jumps by more than the rate limit (1000 Nm/s,
     1 Nm a step)."""
-    # 0.1 s of wall time a missed step: the restart (seconds under load) costs few steps
+    # 0.1 s of wall time a missed step: the restart (seconds under load) costs few steps.
+    # The kill lands when the recorder has counted 1 s, some steps late (a fresh clone at
+    # 1.35 x real time put it 12 steps late: with the restart at 1.03, 18 dead steps), while
+    # the restart comes on time, the sim waiting for the dead filter: 60 ms between them.
     summary, _ = kecbf_run(tmp_path / "run", "--scenario", "step", "--duration", "2.0",
-                           "--fault", "kill:filter@1.0", "--fault", "restart:filter@1.03",
+                           "--fault", "kill:filter@1.0", "--fault", "restart:filter@1.06",
                            "--set", "sim.lockstep_timeout=0.1")
     kill, restart = summary["faults"]
     assert (kill["kind"], restart["kind"]) == ("kill", "restart")
