@@ -4,6 +4,7 @@ torque the robot applies, or is the flagged most braking torque; the solvers aga
 independent references (OSQP, Clarabel, bisection)."""
 
 import math
+import zlib
 
 import clarabel
 import numpy as np
@@ -191,7 +192,8 @@ def test_every_command_leaving_the_gate_is_finite_boxed_and_safe(arm_model, name
     the box, the nominal bit for bit where inactive, and the condition met at the torque
     the robot applies (recomputed here for the paper's and the hold condition), or the
     most braking torque, flagged."""
-    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    # a seed of the name's own (str hash() changes with every process: PYTHONHASHSEED)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
     base = CONFIGURATIONS[name]
     core = EnergyFilter(arm_model, base)
     statuses = set()

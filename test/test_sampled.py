@@ -90,6 +90,30 @@ def test_sampled_solution_is_the_least_correction_that_meets_the_condition(arm_m
                 assert np.linalg.norm(other - u_nom) >= distance - 1e-9
 
 
+@pytest.mark.parametrize("code", ["c", "python"])
+def test_where_the_nominal_meets_the_condition_it_is_the_command_bit_for_bit(arm_model,
+                                                                           monkeypatch, code):
+    """With an external torque (or gravity) shifting w = u + shift, an inactive step's
+    command is u_nom itself, not (u_nom + shift) - shift, which rounding moves by up to
+    1e-14 Nm (6 of 300 of test_gate's random aware runs did before this test)."""
+    from kecbf_ros.core import compiled
+
+    if code == "python":
+        monkeypatch.setattr(compiled, "loops", None)
+    rng = np.random.default_rng(21)
+    state = sampled_state(arm_model, np.array(PANDA_HOME), np.full(7, 0.1))
+    moved = inactive = 0
+    for _ in range(300):
+        u_nom = rng.normal(size=7) * 3.0
+        shift = rng.normal(size=7) * 5.0
+        sol = solve_sampled(state, u_nom, 10.0, 50.0, 1e-3, tau_ext=shift)
+        if sol.status == "inactive":
+            inactive += 1
+            assert sol.torque is not u_nom and np.array_equal(sol.torque, u_nom)
+            moved += not np.array_equal((u_nom + shift) - shift, u_nom)
+    assert inactive > 250 and moved > 0  # rounding would have shown here
+
+
 def test_command_history_gives_what_acts_after_the_delay():
     h = CommandHistory()
     for k in range(5):

@@ -170,7 +170,7 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
             _f64(G.A), float(hold), _f64(G.c), float(G.offset), _f64(w_nom),
             QUADRIC_TOLERANCE, QUADRIC_STEPS, w)
         if code == 0:
-            return SampledSolution(u_nom.copy() if not shift.any() else w_nom - shift,
+            return SampledSolution(u_nom.copy(),
                                    FilterStatus.INACTIVE, g0, g0, hold_nominal, 0.0)
         if code > 0:
             return SampledSolution(w - shift, FilterStatus.ACTIVE if code == 1 else
@@ -179,7 +179,7 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
     hold_nominal = G.hold_energy(w_nom)
     g0 = hold_nominal + float(G.c @ w_nom) - G.offset  # G(w_nom), its two terms kept
     if g0 <= 0.0:  # most steps: nothing more to compute
-        return SampledSolution(u_nom.copy() if not shift.any() else w_nom - shift,
+        return SampledSolution(u_nom.copy(),
                                FilterStatus.INACTIVE, g0, g0, hold_nominal, 0.0)
     if hold <= 0.0:  # linear: the paper's closed form along c
         cc = float(G.c @ G.c)
