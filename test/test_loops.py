@@ -224,3 +224,8 @@ def test_the_compiled_hold_projection_is_solve_sampleds_reference():
     # (argmin G violates the hold condition only where K exceeds K_max about a
     # thousandfold: not among these states)
     assert {"inactive", "active"} <= set(statuses), statuses
+
+
+def test_a_value_with_a_reserve_needs_its_direction():
+    with pytest.raises(TypeError, match="d is needed where kappa > 0"):
+        compiled.loops.value(np.eye(7), 1.0, np.ones(7), 0.0, None, 1.0, np.ones(7))

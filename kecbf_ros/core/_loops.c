@@ -33,7 +33,7 @@ typedef struct {
 
 typedef struct {
     int n;
-    const double *P, *b, *d;  /* P, d may be NULL */
+    const double *P, *b, *d;  /* P, d may be NULL (b too, in scaled_value) */
     double e, kappa;
 } Condition;
 
@@ -49,20 +49,28 @@ static double dot(int n, const double *x, const double *y) {
     return s;
 }
 
-static double condition_value(const Condition *c, const double *u) {
+static double quadratic(int n, const double *P, const double *u) {  /* u'Pu */
+    double q = 0.0;
+    for (int i = 0; i < n; i++) q += u[i] * dot(n, P + i * n, u);
+    return q;
+}
+
+/* scale/2 u'Pu + b'u + e + kappa/2 max(0, d'u)^2, P and b absent where NULL: the condition's
+ * value at scale 1, the hold terms' at scale the hold */
+static double scaled_value(const Condition *c, double scale, const double *u) {
     int n = c->n;
-    double v = dot(n, c->b, u) + c->e;
-    if (c->P) {
-        double q = 0.0;
-        for (int i = 0; i < n; i++) q += u[i] * dot(n, c->P + i * n, u);
-        v += 0.5 * q;
-    }
+    double v = (c->b ? dot(n, c->b, u) : 0.0) + c->e;
+    if (c->P) v += 0.5 * scale * quadratic(n, c->P, u);
     if (c->kappa > 0.0) {
         double p = dot(n, c->d, u);
         p = p > 0.0 ? p : 0.0;  /* Python's max(0.0, p), NaN included */
         v += 0.5 * c->kappa * p * p;
     }
     return v;
+}
+
+static double condition_value(const Condition *c, const double *u) {
+    return scaled_value(c, 1.0, u);
 }
 
 static void condition_gradient(const Condition *c, const double *u, double *g) {
@@ -611,19 +619,13 @@ static PyObject *py_value(PyObject *self, PyObject *const *args, Py_ssize_t narg
         release(held, 4);
         return NULL;
     }
-    const double *P = data(&held[0]), *b = data(&held[1]), *d = data(&held[2]);
-    const double *u = data(&held[3]);
-    double v = (b ? dot((int)n, b, u) : 0.0) + e;
-    if (P) {
-        double q = 0.0;
-        for (int i = 0; i < n; i++) q += u[i] * dot((int)n, P + i * n, u);
-        v += 0.5 * scale * q;
+    Condition c = {(int)n, data(&held[0]), data(&held[1]), data(&held[2]), e, kappa};
+    if (kappa > 0.0 && !c.d) {
+        release(held, 4);
+        PyErr_SetString(PyExc_TypeError, "d is needed where kappa > 0");
+        return NULL;
     }
-    if (kappa > 0.0 && d) {
-        double p = dot((int)n, d, u);
-        p = p > 0.0 ? p : 0.0;
-        v += 0.5 * kappa * p * p;
-    }
+    double v = scaled_value(&c, scale, data(&held[3]));
     release(held, 4);
     return PyFloat_FromDouble(v);
 }
@@ -738,9 +740,7 @@ static PyObject *py_hold_projection(PyObject *self, PyObject *const *args, Py_ss
     double g0 = NAN, hold_nominal = NAN, g = NAN, hold_w = NAN;
     if (isfinite(hold) && isfinite(offset) && all_finite((int)(n * n), A) &&
         all_finite((int)n, c) && all_finite((int)n, w_nom)) {
-        double q = 0.0;
-        for (int i = 0; i < n; i++) q += w_nom[i] * dot((int)n, A + i * n, w_nom);
-        hold_nominal = 0.5 * hold * q;
+        hold_nominal = 0.5 * hold * quadratic((int)n, A, w_nom);
         g0 = hold_nominal + dot((int)n, c, w_nom) - offset;
         if (g0 <= 0.0) {
             code = 0;
@@ -750,9 +750,7 @@ static PyObject *py_hold_projection(PyObject *self, PyObject *const *args, Py_ss
             int rc = project_onto_quadric((int)n, w_nom, P, c, offset, g0, share, (int)steps,
                                           out);
             if (rc == 0 || rc == 1) {
-                double qw = 0.0;
-                for (int i = 0; i < n; i++) qw += out[i] * dot((int)n, A + i * n, out);
-                hold_w = 0.5 * hold * qw;
+                hold_w = 0.5 * hold * quadratic((int)n, A, out);
                 g = hold_w + dot((int)n, c, out) - offset;
                 code = rc == 1 ? 1 : 2;
             } else {
