@@ -36,13 +36,18 @@ def _spec(tmp_path: Path, text: str) -> Path:
 
 def test_a_grid_runs_on_two_workers_and_a_rerun_skips_what_is_done(tmp_path):
     spec, out = _spec(tmp_path, SPEC), tmp_path / "out"
-    proc = _sweep(spec, out, "--workers", "2")
+    popen = subprocess.Popen([*KECBF, "sweep", str(spec), "--out", str(out), "--workers", "2"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stdout, stderr = popen.communicate(timeout=600)
+    proc = subprocess.CompletedProcess(popen.args, popen.returncode, stdout, stderr)
     assert proc.returncode == 0, proc.stderr
     rows = _rows(out)
     assert len(rows) == 4 and not any(r["error"] for r in rows)
     assert {(r["k_max"], r["gamma"]) for r in rows} == \
            {("0.3", "5.0"), ("0.3", "20.0"), ("1.0", "5.0"), ("1.0", "20.0")}
-    assert len({r["worker"] for r in rows}) == 2  # both processes took cases
+    workers = {r["worker"].rsplit(":", 1)[1] for r in rows}
+    # both processes took cases, the command's own one of them
+    assert len(workers) == 2 and str(popen.pid) in workers
     for r in rows:
         assert float(r["max_kinetic_energy"]) > 0.0 and float(r["wall_s"]) > 0.0
         assert float(r["max_safety_power"]) <= 1e-9

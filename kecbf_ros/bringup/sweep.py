@@ -250,7 +250,8 @@ def run_sweep(spec_path, out, workers: int | None = None, scheduler: str | None 
 
 
 def _execute(jobs: list, workers: int | None, scheduler: str | None):
-    """Each job's row as it ends: on a Dask cluster, in worker processes, or here."""
+    """Each job's row as it ends: on a Dask cluster, or on ``workers`` processes, this one
+    among them."""
     if not jobs:
         return
     if scheduler:
@@ -261,13 +262,59 @@ def _execute(jobs: list, workers: int | None, scheduler: str | None):
         for job in jobs:
             yield run_case(*job)
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    yield from _here_and_spawned(jobs, workers - 1)
 
-    with ProcessPoolExecutor(max_workers=workers,
+
+def _here_and_spawned(jobs: list, spawned: int):
+    """The jobs on this process and ``spawned`` spawned ones, each taking the next job as it
+    ends one. This process has the stack imported already, where a spawned one first
+    imports it (0.8 s here, two of the bench's 1.5 s cases); each spawned process has
+    one job at a time, so none waits queued behind a busy one while another is idle."""
+    import multiprocessing
+    import queue
+    import threading
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    pending, rows = deque(jobs), queue.SimpleQueue()
+
+    def feed(pool) -> None:  # one thread a spawned process: its next job when it ends one
+        try:
+            while True:
+                try:
+                    job = pending.popleft()
+                except IndexError:
+                    return
+                rows.put(pool.submit(run_case, *job).result())
+        except BaseException as err:  # noqa: BLE001 - raised again by the caller's thread
+            rows.put(err)
+
+    with ProcessPoolExecutor(max_workers=spawned,
                              mp_context=multiprocessing.get_context("spawn")) as pool:
-        for future in as_completed([pool.submit(run_case, *job) for job in jobs]):
-            yield future.result()
+        feeders = [threading.Thread(target=feed, args=(pool,), daemon=True)
+                   for _ in range(spawned)]
+        for t in feeders:
+            t.start()
+        try:
+            done = 0
+            while done < len(jobs):
+                try:
+                    job = pending.popleft()
+                except IndexError:  # every job taken: the spawned ones' rows still to come
+                    arrived = [rows.get()]
+                else:
+                    arrived = [run_case(*job)]
+                while not rows.empty():
+                    arrived.append(rows.get())
+                for row in arrived:
+                    if isinstance(row, BaseException):
+                        raise row
+                    done += 1
+                    yield row
+        finally:
+            pending.clear()  # a failure or an interrupt here: the feeders take no more
+            for t in feeders:
+                t.join()
 
 
 def _on_dask(jobs: list, scheduler: str):
