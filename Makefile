@@ -18,8 +18,9 @@ TEST_WORKERS ?= 2
 # imports again (the filter node's imports: 0.9 s instead of 0.35 s)
 UV_VERSION := 0.13.15
 UV_INSTALL := $(BIN)/uv pip install --no-config --quiet --compile-bytecode --python $(BIN)/python
-# the package itself is rebuilt every time (--reinstall-package): its C kernel
-# (kecbf_ros/core/_loops.c, built in place) is not among what uv's cache looks at
+# the package itself is rebuilt every time (--reinstall-package): its C kernels
+# (kecbf_ros/core/_loops.c, sim_bridge/_fci_loops.c, built in place) are not among what
+# uv's cache looks at
 
 .PHONY: setup demo test lint experiments tables bench clean
 
@@ -30,7 +31,7 @@ setup: $(VENV)/.installed $(JS_DECODE)/node_modules/.installed
 	@$(BIN)/python -m compileall -q kecbf_ros sim_bridge  # the tree's own, as they are now
 
 $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml \
-		kecbf_ros/core/_loops.c
+		kecbf_ros/core/_loops.c sim_bridge/_fci_loops.c
 	@set -e; \
 	if [ ! -x $(BIN)/python ] || ! $(BIN)/python -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then \
 		PY=$$(tools/find_python312.sh); \

@@ -16,10 +16,14 @@ def config_files() -> list[tuple[str, list[str]]]:
     return [(f"share/{PACKAGE}/{folder}", files) for folder, files in folders.items()]
 
 
-# the solvers' inner loops compiled (boxed.py's and qp.py's Python, their reference, runs
-# where no C compiler is: optional)
+# the solvers' inner loops and the sim's per-step arithmetic compiled (their Python, the
+# reference, runs where no C compiler is: optional); no fused multiply-adds, so that an
+# elementwise operation rounds as numpy's does whatever CFLAGS asks of the target
+FLAGS = ["-O2", "-std=c99", "-ffp-contract=off"]
 LOOPS = Extension(f"{PACKAGE}.core._loops", [f"{PACKAGE}/core/_loops.c"],
-                  extra_compile_args=["-O2", "-std=c99"], optional=True)
+                  extra_compile_args=FLAGS, optional=True)
+FCI_LOOPS = Extension("sim_bridge._fci_loops", ["sim_bridge/_fci_loops.c"],
+                      extra_compile_args=FLAGS, optional=True)
 
 
 setup(
@@ -31,7 +35,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         *config_files(),
     ],
-    ext_modules=[LOOPS],
+    ext_modules=[LOOPS, FCI_LOOPS],
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="kecbf_ros developers",

@@ -7,7 +7,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.compiled import f64
 from kecbf_ros.errors import InvalidParameter
+
+from . import compiled
 
 
 class Applied(NamedTuple):
@@ -34,7 +37,14 @@ class CommandPath:
             self.lowpass_gain = 1.0
 
     def apply(self, u: np.ndarray, previous: np.ndarray) -> Applied:
-        """The torque applied for command ``u`` [Nm] after ``previous`` [Nm] was."""
+        """The torque applied for finite command ``u`` [Nm] after ``previous`` [Nm] was."""
+        loops = compiled.loops  # compiled.py: the same numbers, a tenth of the time
+        if loops is not None and len(u) <= loops.MAX_JOINTS:
+            out = np.empty(len(u))
+            saturated, rate_limited = loops.command_path(
+                f64(u), f64(previous), self.limits, self.lowpass_gain,
+                self.rate * self.timestep if self.rate > 0 else 0.0, out)
+            return Applied(out, saturated, rate_limited)
         if self.lowpass_gain < 1.0:
             u = self.lowpass_gain * u + (1.0 - self.lowpass_gain) * previous
         # np.minimum / np.maximum: np.clip's values, without its Python wrapper (finite u)

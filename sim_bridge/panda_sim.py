@@ -32,10 +32,11 @@ from kecbf_ros.contract import (
     PANDA_TORQUE_LIMITS,
     PANDA_TORQUE_RATE_LIMIT,
 )
-from kecbf_ros.core.compiled import all_finite
+from kecbf_ros.core.compiled import all_finite, f64
 from kecbf_ros.errors import InvalidInput, InvalidParameter
 from kecbf_ros.paths import resolve_urdf
 
+from . import compiled
 from .command_path import CommandPath
 from .disturbances import Disturbance
 from .mjcf import INTEGRATORS, build_mjcf_from_urdf, decorate, middle_link
@@ -129,8 +130,16 @@ class ExternalLoads:
     scenario: np.ndarray = field(default_factory=lambda: np.zeros(6))  # string, push
     unmodelled: np.ndarray = field(default_factory=lambda: np.zeros(6))  # power injection
 
+    def __setattr__(self, name, value) -> None:  # a load replaced: its total again
+        object.__setattr__(self, name, value)
+        object.__setattr__(self, "_total", None)
+
     def total(self) -> np.ndarray:
-        return self.applied + self.scenario + self.unmodelled
+        """Their sum, read only: computed once per change of a load (replaced, never
+        changed in place), where every step asks for it three times."""
+        if self._total is None:
+            object.__setattr__(self, "_total", self.applied + self.scenario + self.unmodelled)
+        return self._total
 
 
 class PandaSim:
@@ -156,13 +165,14 @@ class PandaSim:
         if self.model.nv != self.dof:
             raise InvalidParameter("joint_names", list(self.joint_names),
                                    f"all {self.model.nv} moving joints of the model")
-        self.armature = np.asarray(cfg.armature)
+        self.armature = np.asarray(cfg.armature, dtype=float)
         self.model.dof_armature[self._vadr] = self.armature
         # Friction is applied explicitly (friction_torque), so that its power is exact; the
         # URDF's <dynamics> values are not MuJoCo's to apply.
         self.model.dof_damping[self._vadr] = 0.0
         self.model.dof_frictionloss[self._vadr] = 0.0
         self._damping = np.asarray(cfg.joint_damping)
+        self._minus_damping = -self._damping  # the friction's factor, once
         self._coulomb = np.asarray(cfg.joint_friction)
         self._has_friction = bool(np.any(self._damping > 0) or np.any(self._coulomb > 0))
         self._ee_body = self.model.body(cfg.ee_frame).id
@@ -173,12 +183,12 @@ class PandaSim:
         self._rng = np.random.default_rng(cfg.seed)
         self._wrench_filtered = np.zeros(6)
         # the estimate's constants, once (each step uses them)
-        self._wrench_bias = np.asarray(cfg.wrench_bias)
-        self._wrench_noise_std = np.asarray(cfg.wrench_noise_std)
+        self._wrench_bias = np.asarray(cfg.wrench_bias, dtype=float)
+        self._wrench_noise_std = np.asarray(cfg.wrench_noise_std, dtype=float)
         self._wrench_alpha = 1.0 - np.exp(-2 * np.pi * cfg.wrench_cutoff_hz * cfg.timestep) \
             if cfg.wrench_cutoff_hz > 0 else None
         self._renderer = None
-        self._jacobian = None
+        self._jacobian = self._friction_now = None  # of the current state (_state_changed)
         self._mulM_out = np.zeros(self.model.nv)  # ground_truth's M qvel
         self.body = None  # a CollisionBody in the arm's way (set_body), else none
         self.reset()
@@ -193,12 +203,17 @@ class PandaSim:
         self.loads = ExternalLoads()
         self._wrench_filtered = np.zeros(6)
         mujoco.mj_forward(self.model, self.data)
-        self._jacobian = None
+        self._state_changed()
         if self.body is not None:
             self.body.reset(self)
         for disturbance in self.disturbances:
             disturbance.reset(self)
         self.refresh_loads()
+
+    def _state_changed(self) -> None:
+        """The terms computed once per state (the Jacobian, the friction) are of the state
+        before: gone. reset and step are the only writers of the state."""
+        self._jacobian = self._friction_now = None
 
     @property
     def time(self) -> float:
@@ -211,7 +226,8 @@ class PandaSim:
 
     @property
     def dq(self) -> np.ndarray:
-        return self.data.qvel[self._vadr].copy()
+        qvel = self.data.qvel  # a slice's copy where the order is MuJoCo's: a third faster
+        return qvel.copy() if self._vadr_identity else qvel[self._vadr]
 
     def mass_matrix(self) -> np.ndarray:
         """MuJoCo's mass matrix [kg m^2], shape (n, n), joint order of ``joint_names``: the
@@ -222,25 +238,25 @@ class PandaSim:
 
     def rotor_kinetic_energy(self) -> float:
         """Energy in the reflected rotor inertia, 1/2 sum a_i dq_i^2 [J]."""
-        return self._rotor_energy(self.dq)
+        return self._sums(self.dq)[3]
 
     def kinetic_energy(self) -> float:
         """The links' kinetic energy 1/2 dq^T D(q) dq [J] (the paper's K; rotors excluded)."""
-        return self._links_energy(self._rotor_energy(self.dq))
+        return self._sums(self.dq)[0]
 
     def friction_torque(self) -> np.ndarray:
         """Joint friction at the current velocity [Nm]: -d dq - fc tanh(dq / v_s)."""
         if not self._has_friction:
             return np.zeros(self.dof)
-        return self._friction(self.dq)
+        return self._friction_of_state().copy()
 
     def friction_power(self) -> float:
         """Power of joint friction now [W], never positive."""
-        return self._friction_power(self.dq)
+        return self._sums(self.dq)[4]
 
     def powers(self) -> tuple[float, float]:
         """(external, unmodelled) power [W] the world's loads put into the arm now."""
-        return self._powers(self.dq)
+        return self._sums(self.dq)[1:3]
 
     def ground_truth(self) -> tuple[float, ...]:
         """(kinetic_energy [J], external and unmodelled power [W] (``powers``),
@@ -248,32 +264,43 @@ class PandaSim:
         now: those methods' numbers from one read of the state (every step publishes
         them); the last two NaN without a body (``set_body``)."""
         dq = self.dq
-        rotor = self._rotor_energy(dq)
-        external, unmodelled = self._powers(dq)
+        links, external, unmodelled, rotor, friction = self._sums(dq)
         if self.body is None:
-            return (self._links_energy(rotor), external, unmodelled, rotor,
-                    self._friction_power(dq), math.nan, math.nan)
+            return links, external, unmodelled, rotor, friction, math.nan, math.nan
         contact = self.contact_torque()
         if contact is not None:
             external += float(dq @ contact)
-        return (self._links_energy(rotor), external, unmodelled, rotor,
-                self._friction_power(dq), self.body.force(self), self.body.energy(self))
+        return (links, external, unmodelled, rotor, friction, self.body.force(self),
+                self.body.energy(self))
 
-    # the terms above, of a velocity dq [rad/s] read once
-    def _rotor_energy(self, dq: np.ndarray) -> float:
-        return 0.5 * float(self.armature @ (dq * dq))
-
-    def _links_energy(self, rotor_energy: float) -> float:
-        """1/2 qvel^T M qvel less the rotors' energy [J] (M holds the armature)."""
-        qvel = self.data.qvel.copy()
+    def _sums(self, dq: np.ndarray) -> tuple[float, float, float, float, float]:
+        """(the links' kinetic energy [J], the external and the unmodelled power [W] of the
+        loads, the rotors' energy [J], the friction's power [W]) now, of the velocity dq
+        [rad/s] read once: compiled (compiled.py, a quarter of the time) or in numpy (the
+        reference), the same to rounding. The links' energy is 1/2 qvel^T M qvel less the
+        rotors' (MuJoCo's M holds the armature); the powers are the end effector's twist J
+        dq against each wrench."""
+        qvel = self.data.qvel  # read only, by mj_mulM too
         mujoco.mj_mulM(self.model, self.data, self._mulM_out, qvel)
-        return 0.5 * float(qvel @ self._mulM_out) - rotor_energy
+        friction = self._friction_of_state() if self._has_friction else None
+        loops = compiled.loops
+        if loops is not None and self.dof <= loops.MAX_JOINTS:
+            return loops.truth(dq, self.armature, qvel, self._mulM_out, self._ee_jacobian(),
+                               f64(self.loads.total()), f64(self.loads.unmodelled), friction)
+        rotor = 0.5 * float(self.armature @ (dq * dq))
+        through = dq @ self._ee_jacobian().T
+        return (0.5 * float(qvel @ self._mulM_out) - rotor,
+                float(through @ self.loads.total()), float(through @ self.loads.unmodelled),
+                rotor, 0.0 if friction is None else float(dq @ friction))
 
-    def _friction(self, dq: np.ndarray) -> np.ndarray:
-        return -self._damping * dq - self._coulomb * np.tanh(dq / self.config.friction_velocity)
-
-    def _friction_power(self, dq: np.ndarray) -> float:
-        return float(dq @ self._friction(dq)) if self._has_friction else 0.0
+    def _friction_of_state(self) -> np.ndarray:
+        """The friction torque at the current state [Nm], read only: computed once per
+        state (the ground truth's power after a step, the next step's force)."""
+        if self._friction_now is None:
+            dq = self.dq
+            slip = np.tanh(dq / self.config.friction_velocity)
+            self._friction_now = self._minus_damping * dq - self._coulomb * slip
+        return self._friction_now
 
     def _powers(self, dq: np.ndarray) -> tuple[float, float]:
         through = dq @ self._ee_jacobian().T
@@ -342,6 +369,15 @@ class PandaSim:
         return self.ee_jacobian().T @ self._wrench_filtered
 
     def _update_estimate(self) -> None:
+        loops = compiled.loops  # compiled.py: the same numbers
+        if loops is not None:
+            noise = self._rng.normal(0.0, 1.0, 6)
+            alpha = self._wrench_alpha
+            # in place: wrench_estimate hands out copies
+            loops.estimate(f64(self.loads.total()), self._wrench_bias, noise,
+                           self._wrench_noise_std, -1.0 if alpha is None else alpha,
+                           self._wrench_filtered)
+            return
         raw = (self.loads.total() + self._wrench_bias
                + self._rng.normal(0.0, 1.0, 6) * self._wrench_noise_std)
         alpha = self._wrench_alpha
@@ -371,7 +407,7 @@ class PandaSim:
 
         forces = limited + self._ee_jacobian().T @ self.loads.total()
         if self._has_friction:
-            forces += self.friction_torque()
+            forces += self._friction_of_state()
         if self.body is not None:  # the pad's mean force over the step, the body advanced
             contact = self.body.step_torque(self, self._vadr, self.config.timestep)
             if contact is not None:
@@ -384,7 +420,7 @@ class PandaSim:
         info = StepInfo(applied_torque=limited.copy(), saturated=applied.saturated,
                         rate_limited=applied.rate_limited)
         mujoco.mj_step(self.model, self.data)
-        self._jacobian = None
+        self._state_changed()
         self.refresh_loads()
         return info
 
