@@ -302,10 +302,6 @@ class PandaSim:
             self._friction_now = self._minus_damping * dq - self._coulomb * slip
         return self._friction_now
 
-    def _powers(self, dq: np.ndarray) -> tuple[float, float]:
-        through = dq @ self._ee_jacobian().T
-        return float(through @ self.loads.total()), float(through @ self.loads.unmodelled)
-
     def ee_position(self) -> np.ndarray:
         """End-effector reference point in base [m]."""
         return self.data.xpos[self._ee_body].copy()
@@ -369,18 +365,14 @@ class PandaSim:
         return self.ee_jacobian().T @ self._wrench_filtered
 
     def _update_estimate(self) -> None:
-        loops = compiled.loops  # compiled.py: the same numbers
-        if loops is not None:
-            noise = self._rng.normal(0.0, 1.0, 6)
-            alpha = self._wrench_alpha
-            # in place: wrench_estimate hands out copies
+        loops, alpha = compiled.loops, self._wrench_alpha  # compiled.py: the same numbers
+        noise = self._rng.normal(0.0, 1.0, 6)
+        if loops is not None:  # in place: wrench_estimate hands out copies
             loops.estimate(f64(self.loads.total()), self._wrench_bias, noise,
                            self._wrench_noise_std, -1.0 if alpha is None else alpha,
                            self._wrench_filtered)
             return
-        raw = (self.loads.total() + self._wrench_bias
-               + self._rng.normal(0.0, 1.0, 6) * self._wrench_noise_std)
-        alpha = self._wrench_alpha
+        raw = self.loads.total() + self._wrench_bias + noise * self._wrench_noise_std
         if alpha is not None:
             self._wrench_filtered = self._wrench_filtered + alpha * (raw - self._wrench_filtered)
         else:

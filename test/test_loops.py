@@ -2,7 +2,8 @@
 (boxed.py, qp.py): the same answers on random hold and rate-limit conditions in random
 boxes and on random quadrics (the searches' tolerances apart), the Python reference
 where a number is not finite or a factor fails, the reference's LinAlgError for a
-singular face, clear errors for bad arguments; and make setup builds them."""
+singular face, clear errors for bad arguments; the velocity limiter and f64 the same
+as their numpy; and make setup builds them."""
 
 import numpy as np
 import pytest
@@ -229,3 +230,48 @@ def test_the_compiled_hold_projection_is_solve_sampleds_reference():
 def test_a_value_with_a_reserve_needs_its_direction():
     with pytest.raises(TypeError, match="d is needed where kappa > 0"):
         compiled.loops.value(np.eye(7), 1.0, np.ones(7), 0.0, None, 1.0, np.ones(7))
+
+
+def test_the_compiled_velocity_limiter_is_numpys_to_the_bit():
+    """VelocityRateLimiter.limited, compiled and in numpy: the same bits, joints limited
+    or not (a_max 0), steps inside the limit and beyond it, ties on the limit."""
+    from kecbf_ros.core.rate_limit import VelocityRateLimiter
+
+    rng = np.random.default_rng(21)
+    for a_max in (np.full(7, 50.0), np.array([50.0, 0.0, 20.0, 0.0, 80.0, 80.0, 1.0])):
+        limiter = VelocityRateLimiter(a_max)
+        stamp = 0.0
+        limiter.commit(rng.normal(size=7), stamp)
+        clipped = 0
+        for k in range(2000):
+            dt = (1e-3, 2e-3, 0.05)[k % 3]
+            stamp += dt
+            dq = limiter._last + rng.normal(size=7) * (0.01, 0.1, 3.0)[k % 3]
+            if k % 7 == 0:  # on the limit
+                dq[0] = limiter._last[0] + dt * a_max[0]
+            fast, ref = _both(limiter.limited, dq, stamp)
+            assert fast.tobytes() == ref.tobytes(), k
+            clipped += int((fast != dq).any())
+            limiter.commit(fast, stamp)
+        assert 100 < clipped < 2000
+
+
+@pytest.mark.parametrize("a", [
+    None, np.ones(7), np.ones(7, dtype=np.float32), np.ones((7, 7))[:, 0], np.ones((3, 3)).T,
+    np.arange(7.0).astype(">f8"), [1.0, 2.0], np.ones(0), np.float64(3.0),
+    np.frombuffer(bytes(4) + np.arange(7.0).tobytes(), offset=4, count=7),
+], ids=lambda a: type(a).__name__ if not isinstance(a, np.ndarray) else
+    f"{a.dtype.str}{a.shape}{'C' if a.flags.c_contiguous else 'S'}"
+    f"{'A' if a.flags.aligned else 'U'}")
+def test_the_compiled_f64_is_the_pythons(a):
+    """compiled.f64 (_loops.f64) and its Python: the array itself where it is the loops'
+    buffer, else the same aligned, contiguous float64 copy."""
+    fast, ref = compiled.f64(a), compiled.python_f64(a)
+    assert compiled.f64 is compiled.loops.f64
+    assert (fast is a) == (ref is a)
+    if ref is None:
+        assert fast is None
+    else:
+        assert type(fast) is type(ref) and fast.dtype == ref.dtype == np.float64
+        assert fast.flags.c_contiguous and fast.flags.aligned and fast.shape == ref.shape
+        np.testing.assert_array_equal(fast, ref)

@@ -17,6 +17,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 #define MAX_JOINTS 32
@@ -762,7 +763,71 @@ static PyObject *py_hold_projection(PyObject *self, PyObject *const *args, Py_ss
     return Py_BuildValue("(idddd)", code, g0, hold_nominal, g, hold_w);
 }
 
+/* velocity_limited(dq, last, a_max, dt, out): the velocity rate limiter's step
+ * (rate_limit.VelocityRateLimiter.limited): out = last + clip(dq - last, -dt a_max,
+ * dt a_max), dq itself on a joint whose a_max is 0; elementwise, each operation rounded
+ * once in numpy's order, so numpy's numbers to the bit */
+static PyObject *py_velocity_limited(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "velocity_limited takes 5 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    double dt = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "dq") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "last") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "a_max") < 0 ||
+        get_vector(args[4], n, 1, 0, &held[3], "out") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    const double *dq = data(&held[0]), *last = data(&held[1]), *a_max = data(&held[2]);
+    double *out = (double *)held[3].view.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double step = dt * a_max[i], change = dq[i] - last[i];
+        change = change < -step ? -step : change;  /* np.maximum, np.minimum of finite */
+        change = change > step ? step : change;
+        out[i] = a_max[i] > 0.0 ? last[i] + change : dq[i];
+    }
+    release(held, 4);
+    Py_RETURN_NONE;
+}
+
+/* f64(a) -> a itself where it is a numpy array of aligned, C-contiguous, native float64
+ * numbers, else numpy.require(a, float, "CA") (None stays None): compiled.py's f64, which
+ * some thirty calls a step make, at a quarter of its Python's time */
+static PyObject *ndarray_type, *numpy_require, *float64_type, *requirements;
+
+static PyObject *py_f64(PyObject *self, PyObject *a) {
+    if (a == Py_None) Py_RETURN_NONE;
+    if ((PyObject *)Py_TYPE(a) == ndarray_type) {
+        Py_buffer view;
+        if (PyObject_GetBuffer(a, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0) {
+            int ok = view.format && strcmp(view.format, "d") == 0 &&
+                     ((uintptr_t)view.buf % sizeof(double)) == 0;
+            PyBuffer_Release(&view);
+            if (ok) {
+                Py_INCREF(a);
+                return a;
+            }
+        } else {
+            PyErr_Clear();  /* not exportable so (unaligned, strided): numpy's copy below */
+        }
+    }
+    PyObject *args = PyTuple_Pack(3, a, float64_type, requirements);
+    if (!args) return NULL;
+    PyObject *out = PyObject_CallObject(numpy_require, args);
+    Py_DECREF(args);
+    return out;
+}
+
 static PyMethodDef methods[] = {
+    {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
+    {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
+     "rate_limit.VelocityRateLimiter.limited's step, compiled"},
     {"convex_least_change", (PyCFunction)(void (*)(void))py_convex_least_change,
      METH_FASTCALL, "boxed._convex_least_change, compiled (see the module's source)"},
     {"most_braking", (PyCFunction)(void (*)(void))py_most_braking, METH_FASTCALL,
@@ -785,6 +850,14 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_loops",
                                     "the solvers' inner loops, compiled", -1, methods};
 
 PyMODINIT_FUNC PyInit__loops(void) {
+    PyObject *numpy = PyImport_ImportModule("numpy");
+    if (!numpy) return NULL;
+    ndarray_type = PyObject_GetAttrString(numpy, "ndarray");
+    numpy_require = PyObject_GetAttrString(numpy, "require");
+    float64_type = PyObject_GetAttrString(numpy, "float64");
+    requirements = PyUnicode_FromString("CA");
+    Py_DECREF(numpy);
+    if (!ndarray_type || !numpy_require || !float64_type || !requirements) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (!m) return NULL;
     PyModule_AddIntConstant(m, "MAX_JOINTS", MAX_JOINTS);

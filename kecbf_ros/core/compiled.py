@@ -20,9 +20,11 @@ def which() -> str:
 _FLOAT64 = np.dtype(float)
 
 
-def f64(a):
+def python_f64(a):
     """``a`` as the buffer the loops take: float64, C-contiguous and aligned (a message's
-    array read in place from its CDR bytes may be unaligned); itself when it is one."""
+    array read in place from its CDR bytes may be unaligned); itself when it is one (None
+    stays None). ``f64`` is this, compiled where the loops are (_loops.f64: a quarter of
+    the time, some thirty calls a step)."""
     if a is None:
         return None
     if type(a) is np.ndarray and a.dtype is _FLOAT64:
@@ -30,6 +32,9 @@ def f64(a):
         if flags.c_contiguous and flags.aligned:
             return a
     return np.require(a, dtype=float, requirements="CA")
+
+
+f64 = python_f64 if loops is None else loops.f64
 
 
 def half_quadratic(M: np.ndarray, v: np.ndarray) -> float:

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from kecbf_ros.core.boxed import least_change
-from kecbf_ros.core.conditions import Box, Condition, linear
+from kecbf_ros.core.conditions import Condition, linear
 from kecbf_ros.core.params import FilterParams
 from kecbf_ros.core.qp import OsqpEnergyQP, max_braking_torque
 from kecbf_ros.core.result import FilterResult, FilterStatus
@@ -66,6 +66,13 @@ def solve_energy_cbf(
     ``params.interaction_aware``; gravity: g(q) [Nm], used when not ``gravity_compensated``;
     qp: the OSQP problem to reuse with ``solver`` 'osqp' (built on first use otherwise).
     """
+    return solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat, gravity, qp)[0]
+
+
+def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravity=None,
+                         qp=None) -> tuple[FilterResult, Condition]:
+    """``solve_energy_cbf``'s result and the condition it imposed (``paper_condition``'s,
+    its terms computed once)."""
     start = time.perf_counter()
     n = dq.shape[0]
     limits = params.torque_limit_array
@@ -80,9 +87,12 @@ def solve_energy_cbf(
     offset = gravity_power - external_power + params.gamma * h
     psi_nominal = offset - float(dq @ u_nom)
     # the safety power is counted from what the robot would apply of the nominal: boxed
-    applied_nominal = np.minimum(np.maximum(u_nom, -limits), limits)
+    box = params.torque_box
+    applied_nominal = box.clip(u_nom)
 
-    def result(u, status: FilterStatus) -> FilterResult:
+    condition = linear(dq, offset)
+
+    def result(u, status: FilterStatus) -> tuple[FilterResult, Condition]:
         u = np.asarray(u, dtype=float)
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
@@ -90,9 +100,8 @@ def solve_energy_cbf(
             external_power=external_power, active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6,
             gamma=params.gamma, psi=offset - float(dq @ u),
-        )
+        ), condition
 
-    box = Box.symmetric(limits)
     if not params.enabled:
         return result(box.clip(u_nom), FilterStatus.DISABLED)
     speed_sq = float(dq @ dq)
@@ -112,7 +121,7 @@ def solve_energy_cbf(
             if box.contains(u):
                 return result(u, FilterStatus.ACTIVE)
         # the box binds: the exact boxed least change (boxed.py)
-        u, how = least_change(linear(dq, offset), u_nom, box)
+        u, how = least_change(condition, u_nom, box)
         return result(u, _STATUS_OF[how])
     if psi_nominal >= 0.0:  # inside the condition, outside the box: clipped keeps it
         return result(box.clip(u_nom), FilterStatus.SATURATED)

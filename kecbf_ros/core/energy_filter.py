@@ -30,6 +30,7 @@ from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     kinetic_energy,
     paper_condition,
     solve_energy_cbf,
+    solve_with_condition,
 )
 from kecbf_ros.core.gate import GateCase, gate, hold_torque
 from kecbf_ros.core.params import SOLVERS, FilterParams  # noqa: F401
@@ -236,17 +237,19 @@ class EnergyFilter:
         the gate replaced."""
         result, case = candidate.result, candidate.case
         gated = gate(result.torque, result.status, case, candidate.braking)
-        changes = {"condition_value": gated.value}
-        if gated.replaced or gated.status != result.status:
-            u = gated.torque
-            changes.update(torque=u, status=gated.status, active=gated.status.acts)
-            main = case.conditions[0] if case.conditions else None
-            if main is not None:
-                changes["psi"] = -main.value(case.applied(u))
-            plain = candidate.plain
-            if plain is not None and gated.replaced:
-                changes["safety_power"] = plain.value(case.applied(u)) - \
-                    plain.value(case.torque_box.clip(u_nom))
+        if not gated.replaced and gated.status == result.status:  # passed: as it came
+            result.condition_value = gated.value
+            return result
+        u = gated.torque
+        changes = {"condition_value": gated.value, "torque": u, "status": gated.status,
+                   "active": gated.status.acts}
+        main = case.conditions[0] if case.conditions else None
+        if main is not None:
+            changes["psi"] = -main.value(case.applied(u))
+        plain = candidate.plain
+        if plain is not None and gated.replaced:
+            changes["safety_power"] = plain.value(case.applied(u)) - \
+                plain.value(case.torque_box.clip(u_nom))
         for name, value in changes.items():  # the candidate's result is this step's own
             setattr(result, name, value)
         return result
@@ -255,9 +258,7 @@ class EnergyFilter:
                      torque_box) -> Candidate:
         """The paper's filter (continuous.py), boxed."""
         qp = self.qp.workspace(0, EXACT) if params.solver == "osqp" else None
-        result = solve_energy_cbf(dq, mass, u_nom, params, tau_ext_hat=tau_ext_hat,
-                                  gravity=gravity, qp=qp)
-        main = paper_condition(dq, mass, params, tau_ext_hat, gravity)
+        result, main = solve_with_condition(dq, mass, u_nom, params, tau_ext_hat, gravity, qp)
         braking = result.torque if result.status == FilterStatus.INFEASIBLE else None
         return Candidate(result, GateCase((main,), torque_box), main,
                          _Imposed(q, dq, mass, None), braking)

@@ -33,7 +33,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core import compiled
 from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.compiled import f64
 from kecbf_ros.core.conditions import Box, Condition, with_reserve
 from kecbf_ros.core.continuous import ZERO_VELOCITY
 from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QpSolver, clip, project_onto_quadric
@@ -253,7 +255,7 @@ class VelocityRateLimiter:
 
     @a_max.setter
     def a_max(self, value: Sequence[float]) -> None:
-        self._a_max = np.asarray(value, dtype=float)
+        self._a_max = np.require(value, dtype=float, requirements="CA")
         self._every_joint_limited = bool((self._a_max > 0.0).all())
 
     def reset(self) -> None:
@@ -267,6 +269,11 @@ class VelocityRateLimiter:
         dt = stamp - self._last_stamp
         if dt <= 0.0 or dt > self.reset_after:
             return dq.copy()
+        loops = compiled.loops  # compiled.py: the same numbers, a fifth of the time
+        if loops is not None and len(dq) <= loops.MAX_JOINTS:
+            out = np.empty(len(dq))
+            loops.velocity_limited(f64(dq), f64(self._last), self._a_max, dt, out)
+            return out
         step = dt * self._a_max
         limited = self._last + clip(dq - self._last, -step, step)
         return limited if self._every_joint_limited else np.where(self._a_max > 0.0, limited, dq)
