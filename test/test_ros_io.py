@@ -193,6 +193,28 @@ def test_serialized_writers_publish_what_the_message_writers_would(tmp_path, ros
         assert [w.wrench.force.x, w.wrench.torque.z] == [k, 6.0]
 
 
+def test_a_labelled_arrays_cleaning_is_nan_to_nums_to_the_bit():
+    """What the labelled writer does to a row with NaN or infinities (every ground truth
+    without a body in the way has NaN fields): numpy's nan_to_num with the largest double
+    for an overflow, a NaN of any sign or payload numpy's NaN, byte for byte."""
+    from kecbf_ros.ros.cdr import FLOAT_MAX, SerializedLabelledArrayWriter, _cleaned
+
+    rng = np.random.default_rng(8)
+    writer = SerializedLabelledArrayWriter(tuple(f"f{i}" for i in range(20)))
+    for k in range(500):
+        v = rng.normal(size=(2, 20)) * 10.0 ** rng.integers(-300, 300, size=(2, 20))
+        pick = rng.random(size=v.shape)
+        v[pick < 0.1] = np.nan
+        v[(pick > 0.1) & (pick < 0.15)] = np.inf
+        v[(pick > 0.15) & (pick < 0.2)] = -np.inf
+        v[(pick > 0.2) & (pick < 0.25)] = -np.nan
+        v[(pick > 0.25) & (pick < 0.3)] = np.frombuffer(b"\x01\x00\x00\x00\x00\x00\xf8\x7f", "<f8")
+        v[(pick > 0.3) & (pick < 0.35)] = -0.0
+        want = np.nan_to_num(v, nan=np.nan, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
+        assert _cleaned(v).tobytes() == want.tobytes(), k
+        assert writer.fill(v[0]) == writer.fill(want[0])
+
+
 def test_a_row_batch_publishes_full_batches_and_whatever_stopped_filling():
     from std_msgs.msg import Float64MultiArray
 

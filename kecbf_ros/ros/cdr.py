@@ -17,6 +17,7 @@ from builtin_interfaces.msg import Time
 from sensor_msgs.msg import JointState
 
 from kecbf_ros.contract import ROWS_LABEL, labelled_rows
+from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.errors import InvalidInput
 from kecbf_ros.ros.messages import labelled_array, stamp_to_ns
 
@@ -343,11 +344,19 @@ class SerializedLabelledArrayWriter:
         if values.shape[-1:] != (self.size,) or values.ndim > 2 or not values.size:
             raise ValueError(f"{values.size if values.ndim < 2 else values.shape} values for "
                              f"{self.size} labelled fields (a row, or rows of them)")
-        if not np.isfinite(values).all():  # rare: checked first, cleaned only then
-            values = np.nan_to_num(values, nan=np.nan, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)
+        if not all_finite(values):  # checked first, cleaned only then
+            values = _cleaned(values)
         template, data = self._template(1 if values.ndim == 1 else len(values))
         data[:] = values.ravel()
         return template.bytes()
+
+
+def _cleaned(values: np.ndarray) -> np.ndarray:
+    """``np.nan_to_num(values, nan=np.nan, posinf=FLOAT_MAX, neginf=-FLOAT_MAX)``, the same
+    bits (every NaN numpy's own), at a third of its time: a ground truth without a body in
+    the way has NaN fields every step."""
+    boxed = np.minimum(np.maximum(values, -FLOAT_MAX), FLOAT_MAX)
+    return np.where(np.isnan(values), np.nan, boxed)
 
 
 class RowBatch:
