@@ -275,3 +275,16 @@ def test_the_compiled_f64_is_the_pythons(a):
         assert type(fast) is type(ref) and fast.dtype == ref.dtype == np.float64
         assert fast.flags.c_contiguous and fast.flags.aligned and fast.shape == ref.shape
         np.testing.assert_array_equal(fast, ref)
+
+
+def test_the_compiled_largest_magnitude_is_numpys():
+    """compiled.max_abs (the filter cycle's plausibility checks): numpy's
+    np.abs(x).max(initial=0.0), NaN and infinities, an empty array and slices included."""
+    rng = np.random.default_rng(4)
+    for k in range(300):
+        x = rng.normal(size=rng.integers(0, 12)) * 10.0 ** rng.integers(-5, 300)
+        if k % 5 == 1 and x.size:
+            x[rng.integers(x.size)] = (np.nan, np.inf, -np.inf, -0.0)[k % 4]
+        for v in (x, x[1:4]):
+            want, got = float(np.abs(v).max(initial=0.0)), compiled.max_abs(v)
+            assert (np.isnan(got) and np.isnan(want)) or got == want, (k, v)

@@ -796,6 +796,30 @@ static PyObject *py_velocity_limited(PyObject *self, PyObject *const *args, Py_s
     Py_RETURN_NONE;
 }
 
+/* max_abs(x) -> the largest |x_i| of any number of float64 (0 for none), NaN where one is
+ * NaN: numpy's np.abs(x).max(initial=0.0), the filter cycle's plausibility checks */
+static PyObject *py_max_abs(PyObject *self, PyObject *x) {
+    Py_buffer view;
+    if (PyObject_GetBuffer(x, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    if (strcmp(view.format ? view.format : "B", "d") != 0 ||
+        ((uintptr_t)view.buf % sizeof(double)) != 0) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_TypeError, "x must be aligned, contiguous float64 numbers");
+        return NULL;
+    }
+    const double *v = (const double *)view.buf;
+    Py_ssize_t n = view.len / (Py_ssize_t)sizeof(double);
+    double largest = 0.0;
+    int nan = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double a = fabs(v[i]);
+        nan |= isnan(a);
+        largest = a > largest ? a : largest;
+    }
+    PyBuffer_Release(&view);
+    return PyFloat_FromDouble(nan ? NAN : largest);
+}
+
 /* f64(a) -> a itself where it is a numpy array of aligned, C-contiguous, native float64
  * numbers, else numpy.require(a, float, "CA") (None stays None): compiled.py's f64, which
  * some thirty calls a step make, at a quarter of its Python's time */
@@ -826,6 +850,7 @@ static PyObject *py_f64(PyObject *self, PyObject *a) {
 
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
+    {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
     {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
      "rate_limit.VelocityRateLimiter.limited's step, compiled"},
     {"convex_least_change", (PyCFunction)(void (*)(void))py_convex_least_change,

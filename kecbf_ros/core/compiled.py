@@ -51,6 +51,13 @@ def all_finite(x: np.ndarray) -> bool:
     return loops.finite(f64(x))
 
 
+def max_abs(x: np.ndarray) -> float:
+    """The largest |x_i| (0 for none; NaN where one is NaN), ``np.abs(x).max(initial=0)``."""
+    if loops is None:
+        return float(np.abs(x).max(initial=0.0))
+    return loops.max_abs(f64(x))
+
+
 def inside(u: np.ndarray, lower: np.ndarray, upper: np.ndarray, slack: float = 0.0) -> bool:
     """lower - slack <= u <= upper + slack, every joint (False where a number is NaN)."""
     if loops is None:

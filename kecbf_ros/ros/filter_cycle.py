@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.compiled import max_abs
 from kecbf_ros.core.delay_estimate import CommandDelayEstimator
 from kecbf_ros.core.energy_filter import EnergyFilter, hold_result
 from kecbf_ros.core.params import PLAUSIBILITY_PARAMETERS, TIMEOUT_PARAMETERS, FilterParams
@@ -140,10 +141,10 @@ class FilterCycle:
     def implausible_state(self, q: np.ndarray, dq: np.ndarray) -> str:
         """Why a finite joint state cannot be a real arm's ('' if it can)."""
         b = self.bounds
-        if np.abs(q).max(initial=0.0) > b["max_joint_position"]:
+        if max_abs(q) > b["max_joint_position"]:  # compiled.py: a tenth of numpy's time
             return (f"a position of {np.abs(q).max():.6g} rad is beyond max_joint_position "
                     f"({b['max_joint_position']:g} rad)")
-        if np.abs(dq).max(initial=0.0) > b["max_joint_velocity"]:
+        if max_abs(dq) > b["max_joint_velocity"]:
             return (f"a speed of {np.abs(dq).max():.6g} rad/s is beyond max_joint_velocity "
                     f"({b['max_joint_velocity']:g} rad/s)")
         return ""
@@ -154,7 +155,7 @@ class FilterCycle:
             self.reject("nominal", "rejected nominal torque stamped in the future")
             return []
         limit = self.bounds["max_nominal_torque"]
-        if np.abs(u).max(initial=0.0) > limit:
+        if max_abs(u) > limit:
             return self.on_rejected_nominal(f"a torque of {np.abs(u).max():.6g} Nm is beyond "
                                             f"max_nominal_torque ({limit:g} Nm)")
         return self.run(self.inputs.on_nominal(stamp_ns, u, ordered=ordered))
@@ -181,13 +182,13 @@ class FilterCycle:
             return f"non-finite values {np.asarray(value).tolist()}"
         force, torque = self.bounds["max_external_force"], self.bounds["max_external_torque"]
         if source == "wrench":
-            if np.abs(value[:3]).max() > force:
+            if max_abs(value[:3]) > force:
                 return (f"a force of {np.abs(value[:3]).max():.6g} N is beyond "
                         f"max_external_force ({force:g} N)")
-            if np.abs(value[3:]).max() > torque:
+            if max_abs(value[3:]) > torque:
                 return (f"a torque of {np.abs(value[3:]).max():.6g} Nm is beyond "
                         f"max_external_torque ({torque:g} Nm)")
-        elif np.abs(value).max(initial=0.0) > torque:
+        elif max_abs(value) > torque:
             return (f"a joint torque of {np.abs(value).max():.6g} Nm is beyond "
                     f"max_external_torque ({torque:g} Nm)")
         return ""
