@@ -226,7 +226,7 @@ class PandaSim:
 
     @property
     def dq(self) -> np.ndarray:
-        qvel = self.data.qvel  # a slice's copy where the order is MuJoCo's: a third faster
+        qvel = self.data.qvel  # where the orders agree, a copy: cheaper than indexing
         return qvel.copy() if self._vadr_identity else qvel[self._vadr]
 
     def mass_matrix(self) -> np.ndarray:

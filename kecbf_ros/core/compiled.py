@@ -1,8 +1,10 @@
 """The compiled inner loops (``_loops.c``, built in place by ``make setup``), or None where
 they were not built (no C compiler): the modules that call them (boxed.py, qp.py,
-conditions.py, sampled.py, robot_model.py, and the helpers below) then run their numpy,
-which is the reference either way (test_loops compares the two). ``loops`` is the one
-switch: the tests set it to None for the reference."""
+conditions.py, sampled.py, robot_model.py, rate_limit.py, and the helpers below, which
+the filter's modules, ros/cdr.py, ros/filter_cycle.py and the sim take) then run their
+numpy, which is the reference either way (test_loops compares the two). ``loops`` is the
+one switch: the tests set it to None for the reference (``f64``, the same either way,
+stays compiled)."""
 
 import numpy as np
 
@@ -23,7 +25,7 @@ _FLOAT64 = np.dtype(float)
 def python_f64(a):
     """``a`` as the buffer the loops take: float64, C-contiguous and aligned (a message's
     array read in place from its CDR bytes may be unaligned); itself when it is one (None
-    stays None). ``f64`` is this, compiled where the loops are (_loops.f64: a quarter of
+    stays None). ``f64`` is this, compiled where the loops are (_loops.f64: a third of
     the time, some thirty calls a step)."""
     if a is None:
         return None
