@@ -13,6 +13,10 @@
  * where np.linalg.solve raises LinAlgError), KERNEL_NOT_FINITE (an input or an iterate
  * was not finite) and KERNEL_NOT_DEFINITE (a Cholesky factor failed): the caller then
  * runs the Python reference, whose IEEE semantics and eigendecomposition then decide.
+ *
+ * Beside them, small helpers a step calls many times (compiled.py): f64, the finite and
+ * box checks, max_abs, D and D^-1 made symmetric, and the velocity rate limiter
+ * (elementwise, numpy's bits).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -822,7 +826,7 @@ static PyObject *py_max_abs(PyObject *self, PyObject *x) {
 
 /* f64(a) -> a itself where it is a numpy array of aligned, C-contiguous, native float64
  * numbers, else numpy.require(a, float, "CA") (None stays None): compiled.py's f64, which
- * some thirty calls a step make, at a quarter of its Python's time */
+ * some thirty calls a step make, at a third of its Python's time */
 static PyObject *ndarray_type, *numpy_require, *float64_type, *requirements;
 
 static PyObject *py_f64(PyObject *self, PyObject *a) {
