@@ -52,6 +52,7 @@ from kecbf_ros.ros.parameters import declare, ros_descriptor
 from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS, LATCHED_QOS
 from kecbf_ros.ros.spinning import print_help_if_asked, run_node
 
+from . import compiled
 from .collision import BODY_DRAW_PERIOD_STEPS
 from .faults import CLOCK_JUMP_NS, LATE_STEPS, REALTIME_STATE_FAULTS, StateFaults
 from .parameters import PARAMETERS, PLANT_PARAMETER, preset_defaults
@@ -115,6 +116,10 @@ class FrankaSimNode(Node):
         self._ext_tau_writer = SerializedJointStateWriter(self.sim.joint_names, ["effort"])
         self._truth_writer = SerializedLabelledArrayWriter(GROUND_TRUTH_FIELDS)
         self._wrench_writer = SerializedWrenchWriter(values["base_frame"])
+        if compiled.loops is None:  # the same numbers (to rounding), about twice the step
+            self.get_logger().warning(
+                "the sim's compiled arithmetic (sim_bridge/_fci_loops.c) is not built: its "
+                "numpy reference runs (make setup builds it; it needs a C compiler)")
 
         self.clock_pub = None if self.wall_clock else self.create_publisher(Clock, CLOCK, 10)
         # Created when the start's wait ends (wait_for_peers): a sim still waiting for its

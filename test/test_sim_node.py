@@ -75,6 +75,32 @@ def test_lockstep_without_commands_counts_missed_steps(ros_context):
     sim.destroy_node()
 
 
+def test_without_its_compiled_arithmetic_the_sim_says_so_and_steps_alike(ros_context,
+                                                                         monkeypatch, capfd):
+    """Where _fci_loops.c is not built, the node warns once at start and runs the numpy
+    reference: the same states, to the bit."""
+    from sim_bridge import compiled
+
+    def states(steps: int) -> list:
+        sim = make_sim(ros_context, mode="lockstep")
+        try:
+            out = []
+            for k in range(steps):
+                sim.robot.lockstep(np.full(7, 2.0 * np.sin(0.01 * k)))
+                out.append(np.concatenate([sim.sim.q, sim.sim.dq, sim.sim.applied_torque]))
+            return out
+        finally:
+            sim.destroy_node()
+
+    fast = states(200)
+    assert "compiled arithmetic" not in capfd.readouterr().err
+    monkeypatch.setattr(compiled, "loops", None)
+    reference = states(200)
+    assert "sim's compiled arithmetic (sim_bridge/_fci_loops.c) is not built" in \
+        capfd.readouterr().err
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(fast, reference, strict=True))
+
+
 def test_the_sim_waits_for_the_named_nodes_subscriptions(ros_context):
     """`wait_for_nodes`: another node's joint-state subscription does not start the sim;
     the named node's does (the bringup's gate: its recorder subscribes last)."""
