@@ -385,8 +385,10 @@ def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_fall
     assert np.all(np.diff(after) <= 1e-9), np.diff(after).max()
     assert summary["steps"] == 1601
     assert "nominal stale or invalid: braking only" in _filter_messages(summary["bag"])
-    # braking on every state from nominal_timeout (10 ms) after the kill to the end
-    expected = (1.6 - fault["applied_at_s"] - 0.010) / 0.001
+    # braking on every state from nominal_timeout (10 ms) after the kill to the end: a
+    # count of steps, against the expected one rounded (unrounded, 586.0000000000001 made
+    # a count 3 steps off fail a bound of 3)
+    expected = round((1.6 - fault["applied_at_s"] - 0.010) / 0.001)
     assert abs(summary["commands_without_nominal"] - expected) <= 3, (summary, expected)
 
 
