@@ -436,3 +436,24 @@ def test_the_receive_cost_tool_measures_each_kind():
     assert set(lines) == {"message", "bytes"}
     for text in lines.values():  # "233.6 us CPU per message"
         assert text.endswith(" us CPU per message") and float(text.split()[0]) > 0
+
+
+def test_the_clock_cost_tool_runs_the_floor_with_and_without_a_clock():
+    """tools/clock_cost.py (benchmarks.md's /clock figure), short: a line per run and kind,
+    the medians and their ratio; both floors answered every state."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "clock_cost.py"
+    proc = subprocess.run([sys.executable, str(tool), "200", "1"], capture_output=True,
+                          text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert [line.split()[0] for line in lines[:2]] == ["floor", "floor_with_clock"]
+    speeds = [float(line.split()[1]) for line in lines[:2]]
+    assert all(speed > 0 and line.endswith(", 0 missed") for speed, line in
+               zip(speeds, lines[:2], strict=True)), lines
+    ratio = float(lines[-1].rsplit(None, 1)[1])
+    assert lines[-1].startswith("with the clock over without:")
+    assert ratio == pytest.approx(speeds[1] / speeds[0], abs=1e-3)

@@ -178,23 +178,29 @@ def filter_vs_relay(steps: int) -> dict:
 
 # --- the relay floor: the stack's loop with no work in it -----------------------------
 FLOOR_NS = "/bench_floor"
+FLOOR_CLOCK = "clock"  # in FLOOR_NS: the stack's own /clock stays untouched
 FLOOR_ROLES = ("controller", "filter", "recorder")
 
 
-def floor_role_main(role: str) -> None:
-    """``python -m kecbf_ros.bringup.bench floor ROLE``: one process of ``relay_floor``."""
+def floor_role_main(role: str, clock: bool = False) -> None:
+    """``python -m kecbf_ros.bringup.bench floor ROLE [--clock]``: one process of
+    ``relay_floor``."""
     if role not in FLOOR_ROLES:
         raise SystemExit(f"bench floor: role '{role}', expected one of {list(FLOOR_ROLES)}")
-    relay_process(role, f"floor_{role}", FLOOR_NS)
+    relay_process(role, f"floor_{role}", FLOOR_NS, clock)
 
 
-def relay_process(role: str, name: str, namespace: str | None = None) -> None:
+def relay_process(role: str, name: str, namespace: str | None = None,
+                  clock: bool = False) -> None:
     """A process of bare rclpy relays on the stack's topics and QoS, rclpy messages, no
     math, until shutdown: the controller answers each joint state with a nominal, the
     filter (subscribed to the state too, as the filter is) each nominal with a command,
     the recorder takes all three as CDR bytes (rosbag2's way). ``namespace`` None: the
-    command line's (``--ros-args -r __ns:=...``)."""
+    command line's (``--ros-args -r __ns:=...``). ``clock``: the filter and the recorder
+    also take a clock message (the lockstep stack's ``/clock``, which they keep time by),
+    doing nothing with it."""
     from rclpy.node import Node
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.ros.messages import JointStateWriter
@@ -220,6 +226,8 @@ def relay_process(role: str, name: str, namespace: str | None = None) -> None:
             for topic in (JOINT_STATES, NOMINAL_TORQUE, TORQUE_COMMAND):
                 node.create_subscription(JointState, topic, lambda m: None, CONTROL_QOS,
                                          raw=True)
+        if clock and role != "controller":
+            node.create_subscription(Clock, FLOOR_CLOCK, lambda m: None, 10)
         return node
 
     run_node(make_node, name)
@@ -242,7 +250,7 @@ def floor_fresh_fraction(sent: dict[int, float], got: dict[int, float]) -> float
     return fresh / max(len(stamps) - 2, 1)
 
 
-def relay_floor(steps: int) -> dict:
+def relay_floor(steps: int, clock: bool = False) -> dict:
     """What the stack's loop costs with no work in it, on this machine, now: three
     processes of bare rclpy relays (controller, filter, recorder: ``floor_role_main``) and
     this process as the sim, which publishes a JointState per step and (lockstep) waits
@@ -253,24 +261,30 @@ def relay_floor(steps: int) -> dict:
     fresh share as the sim counts it (``floor_fresh_fraction``). The latency runs from
     before the state's publication to the command's callback (as the shared script's);
     the sim's runs from after it to the command's reception by DDS, so the floor's holds
-    a publication and a callback more."""
+    a publication and a callback more. ``clock``: the sim also publishes a clock message
+    before each state, which the filter and the recorder take (``relay_process``): what
+    the lockstep stack's ``/clock`` costs the loop (tools/clock_cost.py)."""
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
     from kecbf_ros.ros.messages import JointStateWriter, ns_to_stamp, stamp_to_ns
     from kecbf_ros.ros.qos import CONTROL_INPUT_QOS, CONTROL_QOS
 
     procs, context, node, executor = _start_probe(
-        [[sys.executable, "-m", "kecbf_ros.bringup.bench", "floor", role]
-         for role in FLOOR_ROLES], "floor_sim", FLOOR_NS)
+        [[sys.executable, "-m", "kecbf_ros.bringup.bench", "floor", role,
+          *(["--clock"] if clock else [])] for role in FLOOR_ROLES], "floor_sim", FLOOR_NS)
     got: dict[int, float] = {}
     pub = node.create_publisher(JointState, JOINT_STATES, CONTROL_QOS)
     node.create_subscription(JointState, TORQUE_COMMAND, lambda m: got.setdefault(
         stamp_to_ns(m.header.stamp), time.perf_counter()), CONTROL_INPUT_QOS)
+    clock_pub = node.create_publisher(Clock, FLOOR_CLOCK, 10) if clock else None
     writer = JointStateWriter(PANDA_JOINTS)
     q, dq, zero = np.array(PANDA_HOME), np.zeros(7), np.zeros(7)
 
     def publish(k: int) -> float:
         start = time.perf_counter()
+        if clock_pub is not None:  # before the state, as the stack's sim sends it
+            clock_pub.publish(Clock(clock=ns_to_stamp(k)))
         pub.publish(writer.fill(ns_to_stamp(k), q, dq, zero))
         return start
 
