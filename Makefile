@@ -31,7 +31,7 @@ setup: $(VENV)/.installed $(JS_DECODE)/node_modules/.installed
 	@$(BIN)/python -m compileall -q kecbf_ros sim_bridge  # the tree's own, as they are now
 
 $(VENV)/.installed: constraints.txt requirements.txt setup.py setup.cfg package.xml \
-		kecbf_ros/core/_loops.c sim_bridge/_fci_loops.c
+		kecbf_ros/core/_loops.c kecbf_ros/core/_buffers.h sim_bridge/_fci_loops.c
 	@set -e; \
 	if [ ! -x $(BIN)/python ] || ! $(BIN)/python -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then \
 		PY=$$(tools/find_python312.sh); \

@@ -18,12 +18,13 @@ def config_files() -> list[tuple[str, list[str]]]:
 
 # the solvers' inner loops and the sim's per-step arithmetic compiled (their Python, the
 # reference, runs where no C compiler is: optional); no fused multiply-adds, so that an
-# elementwise operation rounds as numpy's does whatever CFLAGS asks of the target
+# elementwise operation rounds as numpy's does whatever CFLAGS asks of the target; both
+# share core/_buffers.h, their Python glue
 FLAGS = ["-O2", "-std=c99", "-ffp-contract=off"]
-LOOPS = Extension(f"{PACKAGE}.core._loops", [f"{PACKAGE}/core/_loops.c"],
-                  extra_compile_args=FLAGS, optional=True)
-FCI_LOOPS = Extension("sim_bridge._fci_loops", ["sim_bridge/_fci_loops.c"],
-                      extra_compile_args=FLAGS, optional=True)
+SHARED = {"include_dirs": [f"{PACKAGE}/core"], "depends": [f"{PACKAGE}/core/_buffers.h"],
+          "extra_compile_args": FLAGS, "optional": True}
+LOOPS = Extension(f"{PACKAGE}.core._loops", [f"{PACKAGE}/core/_loops.c"], **SHARED)
+FCI_LOOPS = Extension("sim_bridge._fci_loops", ["sim_bridge/_fci_loops.c"], **SHARED)
 
 
 setup(

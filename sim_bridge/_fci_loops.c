@@ -9,50 +9,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
-#include <string.h>
 
-#define MAX_JOINTS 32
-
-typedef struct {
-    Py_buffer view;
-    int held;
-} Arg;
-
-/* obj as `count` aligned, C-contiguous float64 numbers (writable where asked); else a
- * TypeError naming the argument (a caller's bug) */
-static int get_vector(PyObject *obj, Py_ssize_t count, int writable, Arg *a, const char *name) {
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &a->view, flags) < 0) {
-        PyErr_Clear();
-        PyErr_Format(PyExc_TypeError, "%s must be %zd aligned, contiguous%s float64 numbers",
-                     name, count, writable ? ", writable" : "");
-        return -1;
-    }
-    a->held = 1;
-    if (strcmp(a->view.format ? a->view.format : "B", "d") != 0 ||
-        a->view.len != count * (Py_ssize_t)sizeof(double) ||
-        ((uintptr_t)a->view.buf % sizeof(double)) != 0) {
-        PyErr_Format(PyExc_TypeError, "%s must be %zd aligned, contiguous%s float64 numbers",
-                     name, count, writable ? ", writable" : "");
-        return -1;
-    }
-    return 0;
-}
-
-static void release(Arg *args, int count) {
-    for (int i = 0; i < count; i++)
-        if (args[i].held) PyBuffer_Release(&args[i].view);
-}
-
-static Py_ssize_t joints_of(PyObject *v) {
-    Py_ssize_t n = PyObject_Length(v);
-    if (n < 0) return -1;
-    if (n < 1 || n > MAX_JOINTS) {
-        PyErr_Format(PyExc_TypeError, "1 to %d joints; got %zd", MAX_JOINTS, n);
-        return -1;
-    }
-    return n;
-}
+#include "_buffers.h"  /* kecbf_ros/core/: the glue the compiled loops share */
 
 /* command_path(u, previous, limits, gain, max_delta, out) -> (saturated, rate_limited):
  * out = the torque applied [Nm] (CommandPath.apply: the low-pass where gain < 1, the box
@@ -68,16 +26,15 @@ static PyObject *py_command_path(PyObject *self, PyObject *const *args, Py_ssize
     Arg held[4];
     memset(held, 0, sizeof held);
     double gain = PyFloat_AsDouble(args[3]), max_delta = PyFloat_AsDouble(args[4]);
-    if (PyErr_Occurred() || get_vector(args[0], n, 0, &held[0], "u") < 0 ||
-        get_vector(args[1], n, 0, &held[1], "previous") < 0 ||
-        get_vector(args[2], n, 0, &held[2], "limits") < 0 ||
-        get_vector(args[5], n, 1, &held[3], "out") < 0) {
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "u") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "previous") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "limits") < 0 ||
+        get_vector(args[5], n, 1, 0, &held[3], "out") < 0) {
         release(held, 4);
         return NULL;
     }
-    const double *u = held[0].view.buf, *previous = held[1].view.buf,
-                 *limits = held[2].view.buf;
-    double *out = held[3].view.buf;
+    const double *u = data(&held[0]), *previous = data(&held[1]), *limits = data(&held[2]);
+    double *out = (double *)held[3].view.buf;
     int saturated = 0, rate_limited = 0;
     double rest = 1.0 - gain;
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -122,18 +79,15 @@ static PyObject *py_truth(PyObject *self, PyObject *const *args, Py_ssize_t narg
     const char *names[] = {"dq", "armature", "qvel", "m_qvel", "jacobian", "total",
                            "unmodelled", "friction"};
     Py_ssize_t counts[] = {n, n, n, n, 6 * n, 6, 6, n};
-    int args_held = args[7] == Py_None ? 7 : 8;
-    for (int i = 0; i < args_held; i++) {
-        if (get_vector(args[i], counts[i], 0, &held[i], names[i]) < 0) {
+    for (int i = 0; i < 8; i++) {  /* friction None: there is none */
+        if (get_vector(args[i], counts[i], 0, i == 7, &held[i], names[i]) < 0) {
             release(held, 8);
             return NULL;
         }
     }
-    const double *dq = held[0].view.buf, *armature = held[1].view.buf,
-                 *qvel = held[2].view.buf, *m_qvel = held[3].view.buf,
-                 *jacobian = held[4].view.buf, *total = held[5].view.buf,
-                 *unmodelled = held[6].view.buf;
-    const double *friction = args_held == 8 ? held[7].view.buf : NULL;
+    const double *dq = data(&held[0]), *armature = data(&held[1]), *qvel = data(&held[2]),
+                 *m_qvel = data(&held[3]), *jacobian = data(&held[4]), *total = data(&held[5]),
+                 *unmodelled = data(&held[6]), *friction = data(&held[7]);
     double rotor = 0.0, moving = 0.0, friction_power = 0.0, external = 0.0, unknown = 0.0;
     for (Py_ssize_t i = 0; i < n; i++) {
         rotor += armature[i] * (dq[i] * dq[i]);
@@ -164,17 +118,17 @@ static PyObject *py_estimate(PyObject *self, PyObject *const *args, Py_ssize_t n
     Arg held[5];
     memset(held, 0, sizeof held);
     double alpha = PyFloat_AsDouble(args[4]);
-    if (PyErr_Occurred() || get_vector(args[0], 6, 0, &held[0], "total") < 0 ||
-        get_vector(args[1], 6, 0, &held[1], "bias") < 0 ||
-        get_vector(args[2], 6, 0, &held[2], "noise") < 0 ||
-        get_vector(args[3], 6, 0, &held[3], "std") < 0 ||
-        get_vector(args[5], 6, 1, &held[4], "filtered") < 0) {
+    if (PyErr_Occurred() || get_vector(args[0], 6, 0, 0, &held[0], "total") < 0 ||
+        get_vector(args[1], 6, 0, 0, &held[1], "bias") < 0 ||
+        get_vector(args[2], 6, 0, 0, &held[2], "noise") < 0 ||
+        get_vector(args[3], 6, 0, 0, &held[3], "std") < 0 ||
+        get_vector(args[5], 6, 1, 0, &held[4], "filtered") < 0) {
         release(held, 5);
         return NULL;
     }
-    const double *total = held[0].view.buf, *bias = held[1].view.buf,
-                 *noise = held[2].view.buf, *std = held[3].view.buf;
-    double *filtered = held[4].view.buf;
+    const double *total = data(&held[0]), *bias = data(&held[1]), *noise = data(&held[2]),
+                 *std = data(&held[3]);
+    double *filtered = (double *)held[4].view.buf;
     for (int k = 0; k < 6; k++) {
         double loaded = total[k] + bias[k], noisy = noise[k] * std[k];
         double raw = loaded + noisy;

@@ -161,6 +161,8 @@ def test_a_singular_face_raises_what_numpy_raises():
     (dict(P=np.eye(6)), "P must be 49"),
     (dict(u_nom=np.ones(7, dtype=np.float32)), "u_nom must be 7 aligned, contiguous float64"),
     (dict(lower=np.frombuffer(bytes(60), offset=4, count=7)), "lower must be 7 aligned"),
+    (dict(upper=np.ones(14)[::2]), "upper must be 7 aligned, contiguous"),
+    (dict(out=np.ones(7)[::-1]), "out must be 7 aligned, contiguous, writable"),
     (dict(kappa=1.0), "d is needed where kappa > 0"),
     (dict(b=np.ones(40)), "1 to 32 joints"),
 ])

@@ -21,10 +21,8 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
-#include <stdint.h>
-#include <string.h>
 
-#define MAX_JOINTS 32
+#include "_buffers.h"
 #define KERNEL_OK 0
 #define KERNEL_BRAKING 1
 #define KERNEL_SINGULAR -1
@@ -421,38 +419,7 @@ static int project_onto_quadric(int n, const double *x_nom, const double *P, con
     return 1;
 }
 
-/* --- Python glue: float64 buffers of the right lengths, or None where optional ------- */
-typedef struct {
-    Py_buffer view;
-    int held;
-} Arg;
-
-static int get_vector(PyObject *obj, Py_ssize_t length, int writable, int optional, Arg *arg,
-                      const char *name) {
-    arg->held = 0;
-    if (optional && obj == Py_None) return 0;
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &arg->view, flags) < 0) return -1;
-    arg->held = 1;
-    if (strcmp(arg->view.format ? arg->view.format : "B", "d") != 0 ||
-        arg->view.len != length * (Py_ssize_t)sizeof(double)) {
-        /* a TypeError, a caller's bug: never taken for a numerical failure */
-        PyErr_Format(PyExc_TypeError, "%s must be %zd aligned, contiguous float64 numbers",
-                     name, length);
-        return -1;
-    }
-    return 0;
-}
-
-static void release(Arg *args, int count) {
-    for (int i = 0; i < count; i++)
-        if (args[i].held) PyBuffer_Release(&args[i].view);
-}
-
-static const double *data(const Arg *a) {
-    return a->held ? (const double *)a->view.buf : NULL;
-}
-
+/* --- Python glue: _buffers.h's buffers, the constants, a condition ----------------- */
 static int constants_of(PyObject *tuple, Constants *k) {
     double *fields[] = {&k->newton_steps, &k->armijo, &k->smallest_step, &k->root_steps,
                         &k->root_tolerance, &k->gate_tolerance, &k->bracket_growth};
@@ -487,16 +454,6 @@ static int condition_of(PyObject *const *args, Py_ssize_t n, Arg *held, Conditio
     int finite = isfinite(c->e) && isfinite(c->kappa) && all_finite((int)n, c->b) &&
                  (!c->P || all_finite((int)(n * n), c->P)) && (!c->d || all_finite((int)n, c->d));
     return finite ? 0 : 1;
-}
-
-static Py_ssize_t joints_of(PyObject *b) {
-    Py_ssize_t n = PyObject_Length(b);
-    if (n < 0) return -1;
-    if (n < 1 || n > MAX_JOINTS) {
-        PyErr_Format(PyExc_TypeError, "1 to %d joints; got %zd", MAX_JOINTS, n);
-        return -1;
-    }
-    return n;
 }
 
 /* convex_least_change(P, b, e, d, kappa, u_nom, lower, upper, clipped, braking, out,
@@ -637,15 +594,11 @@ static PyObject *py_value(PyObject *self, PyObject *const *args, Py_ssize_t narg
 
 /* finite(x) -> True where every number of the float64 buffer x is finite */
 static PyObject *py_finite(PyObject *self, PyObject *x) {
-    Py_buffer view;
-    if (PyObject_GetBuffer(x, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
-    if (strcmp(view.format ? view.format : "B", "d") != 0) {
-        PyBuffer_Release(&view);
-        PyErr_SetString(PyExc_TypeError, "x must be aligned, contiguous float64 numbers");
-        return NULL;
-    }
-    int ok = all_finite((int)(view.len / (Py_ssize_t)sizeof(double)), (const double *)view.buf);
-    PyBuffer_Release(&view);
+    Arg held;
+    Py_ssize_t n = get_numbers(x, -1, 0, &held, "x");
+    if (n < 0) return NULL;
+    int ok = all_finite((int)n, data(&held));
+    release(&held, 1);
     return PyBool_FromLong(ok);
 }
 
@@ -803,16 +756,10 @@ static PyObject *py_velocity_limited(PyObject *self, PyObject *const *args, Py_s
 /* max_abs(x) -> the largest |x_i| of any number of float64 (0 for none), NaN where one is
  * NaN: numpy's np.abs(x).max(initial=0.0), the filter cycle's plausibility checks */
 static PyObject *py_max_abs(PyObject *self, PyObject *x) {
-    Py_buffer view;
-    if (PyObject_GetBuffer(x, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
-    if (strcmp(view.format ? view.format : "B", "d") != 0 ||
-        ((uintptr_t)view.buf % sizeof(double)) != 0) {
-        PyBuffer_Release(&view);
-        PyErr_SetString(PyExc_TypeError, "x must be aligned, contiguous float64 numbers");
-        return NULL;
-    }
-    const double *v = (const double *)view.buf;
-    Py_ssize_t n = view.len / (Py_ssize_t)sizeof(double);
+    Arg held;
+    Py_ssize_t n = get_numbers(x, -1, 0, &held, "x");
+    if (n < 0) return NULL;
+    const double *v = data(&held);
     double largest = 0.0;
     int nan = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -820,7 +767,7 @@ static PyObject *py_max_abs(PyObject *self, PyObject *x) {
         nan |= isnan(a);
         largest = a > largest ? a : largest;
     }
-    PyBuffer_Release(&view);
+    release(&held, 1);
     return PyFloat_FromDouble(nan ? NAN : largest);
 }
 

@@ -71,8 +71,8 @@ def solve_energy_cbf(
 
 def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravity=None,
                          qp=None) -> tuple[FilterResult, Condition]:
-    """``solve_energy_cbf``'s result and the condition it imposed (``paper_condition``'s,
-    its terms computed once)."""
+    """``solve_energy_cbf``'s result and the condition it imposed, ``-Psi(u) <= 0`` [W] in
+    the one form (conditions.py), its terms computed once."""
     start = time.perf_counter()
     n = dq.shape[0]
     limits = params.torque_limit_array
@@ -83,7 +83,7 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
         if params.interaction_aware and tau_ext_hat is not None else 0.0
     gravity_power = 0.0 if params.gravity_compensated or gravity is None else \
         float(dq @ np.asarray(gravity))
-    # Psi(u) = offset - dq^T u (paper_condition: the same, in the one form)
+    # Psi(u) = offset - dq^T u; the condition in the one form is -Psi(u) <= 0
     offset = gravity_power - external_power + params.gamma * h
     psi_nominal = offset - float(dq @ u_nom)
     # the safety power is counted from what the robot would apply of the nominal: boxed
@@ -134,15 +134,3 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
 # boxed.least_change's answers as statuses
 _STATUS_OF = {"inside": FilterStatus.INACTIVE, "saturated": FilterStatus.SATURATED,
               "active": FilterStatus.ACTIVE, "infeasible": FilterStatus.INFEASIBLE}
-
-
-def paper_condition(dq: np.ndarray, mass_matrix: np.ndarray, params: FilterParams,
-                    tau_ext_hat: np.ndarray | None = None,
-                    gravity: np.ndarray | None = None) -> Condition:
-    """The paper's condition in the one form (conditions.py): ``-Psi(u) <= 0`` [W]."""
-    h = params.k_max - kinetic_energy(dq, mass_matrix)
-    external_power = float(dq @ tau_ext_hat) \
-        if params.interaction_aware and tau_ext_hat is not None else 0.0
-    gravity_power = float(dq @ gravity) \
-        if not params.gravity_compensated and gravity is not None else 0.0
-    return linear(dq, gravity_power - external_power + params.gamma * h, "energy")

@@ -28,7 +28,6 @@ from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     ZERO_VELOCITY,
     kinetic_energy,
-    paper_condition,
     solve_energy_cbf,
     solve_with_condition,
 )
