@@ -194,17 +194,17 @@ class CollisionBody:
     def gap(self, sim) -> float:
         """[m] from the sphere's leading point to the face, along the normal (< 0: in it)."""
         n = self.spec.normal
-        return float(n @ self.face()) - float(n @ self.centre(sim)) - self.spec.radius
+        return float(n.dot(self.face())) - float(n.dot(self.centre(sim))) - self.spec.radius
 
     def _lateral(self, sim) -> tuple[np.ndarray, np.ndarray]:
         """(the face's centre, the sphere's centre less it across the normal) [m]."""
         face = self.face()
         offset = self.centre(sim) - face
-        return face, offset - float(offset @ self.spec.normal) * self.spec.normal
+        return face, offset - float(offset.dot(self.spec.normal)) * self.spec.normal
 
     def _on_patch(self, sim) -> bool:
         _, lateral = self._lateral(sim)
-        return float(lateral @ lateral) <= self.spec.patch_radius ** 2
+        return float(lateral.dot(lateral)) <= self.spec.patch_radius ** 2
 
     def nearest_point(self, sim) -> np.ndarray:
         """The point of the pad's face nearest the arm's sphere [m] (on the face's disk):
@@ -235,7 +235,7 @@ class CollisionBody:
         if force == 0.0:
             return None
         mujoco.mj_jac(sim.model, sim.data, self._jacp, None, self.centre(sim), self.link_id)
-        return self._jacp[:, vadr].T @ (-force * self.spec.normal)
+        return self._jacp[:, vadr].T.dot(-force * self.spec.normal)
 
     # --- one step --------------------------------------------------------------------
     def step_torque(self, sim, vadr: np.ndarray, dt: float) -> np.ndarray | None:
@@ -245,16 +245,16 @@ class CollisionBody:
         spec, n = self.spec, self.spec.normal
         mujoco.mj_jac(sim.model, sim.data, self._jacp, None, self.centre(sim), self.link_id)
         J = self._jacp[:, vadr]
-        approach = float(n @ (J @ sim.data.qvel[vadr]))  # [m/s] the point along n
+        approach = float(n.dot(J.dot(sim.data.qvel[vadr])))  # [m/s] the point along n
         gap = self.gap(sim)
         if (gap - max(approach, 0.0) * dt > NEAR_GAP and self.x == 0.0 and self.v == 0.0) \
                 or not self._on_patch(sim):
             self._free(dt)
             return None
-        Jn = n @ self._jacp  # (nv,) the normal row, every dof (MuJoCo's M is nv x nv)
+        Jn = n.dot(self._jacp)  # (nv,) the normal row, every dof (MuJoCo's M is nv x nv)
         Minv_Jn = np.zeros(sim.model.nv)
         mujoco.mj_solveM(sim.model, sim.data, Minv_Jn.reshape(1, -1), Jn.reshape(1, -1))
-        inverse_mass = float(Jn @ Minv_Jn)  # 1 / the arm's effective mass along n
+        inverse_mass = float(Jn.dot(Minv_Jn))  # 1 / the arm's effective mass along n
         h = dt / SUBSTEPS
         lead = -gap  # the sphere's leading point less the face, both along n [m]
         impulse = 0.0
@@ -267,7 +267,7 @@ class CollisionBody:
             lead += h * (approach - self.v)
         if impulse == 0.0:
             return None
-        return J.T @ (-(impulse / dt) * n)
+        return J.T.dot(-(impulse / dt) * n)
 
     def _free(self, dt: float) -> None:
         """The body alone on its spring over ``dt`` [s] (at rest it stays so)."""

@@ -269,7 +269,7 @@ class PandaSim:
             return links, external, unmodelled, rotor, friction, math.nan, math.nan
         contact = self.contact_torque()
         if contact is not None:
-            external += float(dq @ contact)
+            external += float(dq.dot(contact))
         return (links, external, unmodelled, rotor, friction, self.body.force(self),
                 self.body.energy(self))
 
@@ -287,11 +287,11 @@ class PandaSim:
         if loops is not None and self.dof <= loops.MAX_JOINTS:
             return loops.truth(dq, self.armature, qvel, self._mulM_out, self._ee_jacobian(),
                                f64(self.loads.total()), f64(self.loads.unmodelled), friction)
-        rotor = 0.5 * float(self.armature @ (dq * dq))
-        through = dq @ self._ee_jacobian().T
-        return (0.5 * float(qvel @ self._mulM_out) - rotor,
-                float(through @ self.loads.total()), float(through @ self.loads.unmodelled),
-                rotor, 0.0 if friction is None else float(dq @ friction))
+        rotor = 0.5 * float(self.armature.dot(dq * dq))
+        through = dq.dot(self._ee_jacobian().T)
+        return (0.5 * float(qvel.dot(self._mulM_out)) - rotor,
+                float(through.dot(self.loads.total())), float(through.dot(self.loads.unmodelled)),
+                rotor, 0.0 if friction is None else float(dq.dot(friction)))
 
     def _friction_of_state(self) -> np.ndarray:
         """The friction torque at the current state [Nm], read only: computed once per
@@ -325,7 +325,7 @@ class PandaSim:
 
     def ee_velocity(self) -> np.ndarray:
         """End-effector linear velocity [m/s] in base."""
-        return self.ee_jacobian()[:3] @ self.dq
+        return self.ee_jacobian()[:3].dot(self.dq)
 
     # --- loads and estimates --------------------------------------------------------
     def set_applied_wrench(self, wrench: Sequence[float]) -> None:
@@ -341,7 +341,7 @@ class PandaSim:
 
     def external_joint_torque(self) -> np.ndarray:
         """True J^T F of every external load [Nm], the body's contact included."""
-        tau = self.ee_jacobian().T @ self.loads.total()
+        tau = self.ee_jacobian().T.dot(self.loads.total())
         contact = self.contact_torque() if self.body is not None else None
         return tau if contact is None else tau + contact
 
@@ -362,7 +362,7 @@ class PandaSim:
         return self._wrench_filtered.copy()
 
     def external_joint_torque_estimate(self) -> np.ndarray:
-        return self.ee_jacobian().T @ self._wrench_filtered
+        return self.ee_jacobian().T.dot(self._wrench_filtered)
 
     def _update_estimate(self) -> None:
         loops, alpha = compiled.loops, self._wrench_alpha  # compiled.py: the same numbers
@@ -397,7 +397,7 @@ class PandaSim:
         applied = self.command_path.apply(u, self.applied_torque)
         limited = self.applied_torque = applied.torque
 
-        forces = limited + self._ee_jacobian().T @ self.loads.total()
+        forces = limited + self._ee_jacobian().T.dot(self.loads.total())
         if self._has_friction:
             forces += self._friction_of_state()
         if self.body is not None:  # the pad's mean force over the step, the body advanced

@@ -81,3 +81,26 @@ def test_the_step_cost_tool_times_the_filter_the_controller_and_the_sim(tmp_path
     proc = subprocess.run([sys.executable, str(tool), "--source", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and f"--source {tmp_path}: kecbf_ros came from" in proc.stderr
+
+
+def test_ndarray_dot_is_matmul_to_the_last_bit():
+    """The per-step paths write products as ``a.dot(b)`` (core/__init__.py): the same BLAS
+    call as ``a @ b`` at less than half its cost. Every shape they use, both ways."""
+    rng = np.random.default_rng(7)
+    for _ in range(3000):
+        n = int(rng.integers(1, 13))
+        v, w = rng.normal(size=n) * 10.0 ** rng.integers(-6, 6), rng.normal(size=n)
+        M = rng.normal(size=(n, n))
+        S = M + M.T
+        J, dJ, t = rng.normal(size=(3, n)), rng.normal(size=(3, n)), rng.normal(size=3)
+        R = rng.normal(size=(int(rng.integers(1, 4)), n))
+        x = rng.normal(size=len(R))
+        pairs = [
+            (v @ w, v.dot(w)), (v @ S @ v, v.dot(S).dot(v)), (M @ v, M.dot(v)),
+            (v @ M, v.dot(M)), (M.T @ v, M.T.dot(v)), (J @ S, J.dot(S)),
+            (J @ S @ J.T, J.dot(S).dot(J.T)), (dJ @ (J @ S).T, dJ.dot(J.dot(S).T)),
+            (J.T @ t, J.T.dot(t)), (t @ J, t.dot(J)), (R @ R.T, R.dot(R.T)),
+            (x @ R, x.dot(R)), (R @ v, R.dot(v)), (M @ M, M.dot(M)),
+        ]
+        for matmul, dot in pairs:
+            assert np.asarray(matmul).tobytes() == np.asarray(dot).tobytes()

@@ -77,7 +77,7 @@ class _Penalised:
 
     def value(self, u):
         d = u - self.u_nom
-        return 0.5 * float(d @ d) + self.lam * self.c.value(u)
+        return 0.5 * float(d.dot(d)) + self.lam * self.c.value(u)
 
     def gradient(self, u):
         return (u - self.u_nom) + self.lam * self.c.gradient(u)
@@ -117,7 +117,7 @@ def minimize_on_box(objective, box: Box, start: np.ndarray) -> np.ndarray:
         while True:
             candidate = box.clip(x + t * step)
             fc = objective.value(candidate)
-            if fc <= fx + ARMIJO * float(g @ (candidate - x)):
+            if fc <= fx + ARMIJO * float(g.dot(candidate - x)):
                 break
             t *= 0.5
             if t < SMALLEST_STEP:
@@ -183,13 +183,13 @@ def _linear_least_change(b, e, u_nom, box: Box) -> np.ndarray:
     if not len(ends):
         return box.clip(u_nom)
     points = np.minimum(np.maximum(u_nom[None, :] - ends[:, None] * b[None, :], lower), upper)
-    phi = points @ b + e
+    phi = points.dot(b) + e
     k = int(np.argmax(phi <= 0.0)) if (phi <= 0.0).any() else len(ends) - 1
     start = ends[k - 1] if k > 0 else 0.0
-    phi_start = float(phi[k - 1]) if k > 0 else float(box.clip(u_nom) @ b + e)
+    phi_start = float(phi[k - 1]) if k > 0 else float(box.clip(u_nom).dot(b) + e)
     middle = u_nom - 0.5 * (start + ends[k]) * b
     free = (middle > lower) & (middle < upper)
-    slope = float(b[free] @ b[free])
+    slope = float(b[free].dot(b[free]))
     lam = start + phi_start / slope if slope > 0.0 else ends[k]
     lam = min(lam, float(ends[k]))
     return box.clip(u_nom - lam * b)
@@ -212,7 +212,7 @@ def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
     v0 = condition.value(clipped)
     grad = condition.gradient(clipped)
     lo, hi, x_hi = 0.0, math.inf, None
-    lam = v0 / max(float(grad @ grad), 1e-300)
+    lam = v0 / max(float(grad.dot(grad)), 1e-300)
     x = clipped
     tolerance = min(ROOT_TOLERANCE * max(1.0, abs(v0)), 0.1 * GATE_TOLERANCE)
     for _ in range(ROOT_STEPS):
@@ -231,7 +231,7 @@ def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
             H = condition.hessian(x)
             K = np.eye(len(free)) if H is None else \
                 np.eye(len(free)) + lam * H[np.ix_(free, free)]
-            slope = -float(g[free] @ np.linalg.solve(K, g[free]))
+            slope = -float(g[free].dot(np.linalg.solve(K, g[free])))
         step = lam - v / slope if slope < 0.0 else math.nan
         if not lo < step < hi:
             step = 0.5 * (lo + hi) if math.isfinite(hi) else max(BRACKET_GROWTH * lam,

@@ -42,7 +42,7 @@ f64 = python_f64 if loops is None else loops.f64
 def half_quadratic(M: np.ndarray, v: np.ndarray) -> float:
     """1/2 v^T M v (a kinetic energy [J] of D(q) and dq)."""
     if loops is None:
-        return 0.5 * float(v @ M @ v)
+        return 0.5 * float(v.dot(M).dot(v))
     return loops.value(f64(M), 1.0, None, 0.0, None, 0.0, f64(v))
 
 

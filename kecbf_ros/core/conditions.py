@@ -62,25 +62,25 @@ class Condition(NamedTuple):
 
     def power(self, u: np.ndarray) -> float:
         """d . u [W]: the power the rate reserve counts (0 without one)."""
-        return float(self.d @ u) if self.kappa > 0.0 else 0.0
+        return float(self.d.dot(u)) if self.kappa > 0.0 else 0.0
 
     def value(self, u: np.ndarray) -> float:
         loops = compiled.loops  # compiled.py: a tenth of the numpy below
         if loops is not None:
             return loops.value(_f64(self.P), 1.0, _f64(self.b), self.e, _f64(self.d),
                                  self.kappa, _f64(u))
-        v = float(self.b @ u) + self.e
+        v = float(self.b.dot(u)) + self.e
         if self.P is not None:
-            v += 0.5 * float(u @ self.P @ u)
+            v += 0.5 * float(u.dot(self.P).dot(u))
         if self.kappa > 0.0:
-            p = max(0.0, float(self.d @ u))
+            p = max(0.0, float(self.d.dot(u)))
             v += 0.5 * self.kappa * p * p
         return v
 
     def gradient(self, u: np.ndarray) -> np.ndarray:
-        g = self.b if self.P is None else self.P @ u + self.b
+        g = self.b if self.P is None else self.P.dot(u) + self.b
         if self.kappa > 0.0:
-            p = float(self.d @ u)
+            p = float(self.d.dot(u))
             if p > 0.0:
                 g = g + (self.kappa * p) * self.d
         return g
@@ -88,7 +88,7 @@ class Condition(NamedTuple):
     def hessian(self, u: np.ndarray) -> np.ndarray | None:
         """The Hessian at u (None: zero); the reserve's where its power is positive."""
         H = self.P
-        if self.kappa > 0.0 and float(self.d @ u) > 0.0:
+        if self.kappa > 0.0 and float(self.d.dot(u)) > 0.0:
             extra = self.kappa * np.outer(self.d, self.d)
             H = extra if H is None else H + extra
         return H
@@ -107,10 +107,10 @@ def quadric(A: np.ndarray, c: np.ndarray, offset: float, hold: float, shift: np.
         return Condition(hold * A, c, -float(offset), name=name) if hold > 0.0 else \
             linear(c, offset, name)
     if hold <= 0.0:
-        return linear(c, offset - float(c @ shift), name)
-    As = A @ shift
+        return linear(c, offset - float(c.dot(shift)), name)
+    As = A.dot(shift)
     return Condition(hold * A, hold * As + c,
-                     0.5 * hold * float(shift @ As) + float(c @ shift) - offset, name=name)
+                     0.5 * hold * float(shift.dot(As)) + float(c.dot(shift)) - offset, name=name)
 
 
 def with_reserve(base: Condition, d: np.ndarray, kappa: float, constant: float,

@@ -165,7 +165,7 @@ class ContactRow:
     live: bool
 
     def holds(self, u: np.ndarray, tolerance: float = 1e-6) -> bool:
-        return not self.live or float(self.r @ u) <= self.b + tolerance
+        return not self.live or float(self.r.dot(u)) <= self.b + tolerance
 
 
 def point_energy(J: np.ndarray, mass_inv: np.ndarray, dq: np.ndarray, direction: np.ndarray
@@ -173,7 +173,7 @@ def point_energy(J: np.ndarray, mass_inv: np.ndarray, dq: np.ndarray, direction:
     """E [J] of one point: J (3, n) its linear Jacobian, mass_inv D^-1 (n, n), dq [rad/s];
     ``direction`` a unit vector (None: the point's motion); ``human_mass`` [kg] for the
     reduced mass (None: the arm's mass alone). Approach only along a given direction."""
-    v = J @ dq
+    v = J.dot(dq)
     if direction is None:
         speed = float(np.linalg.norm(v))
         if speed < ZERO_SPEED:
@@ -181,8 +181,8 @@ def point_energy(J: np.ndarray, mass_inv: np.ndarray, dq: np.ndarray, direction:
         u, s = v / speed, speed
     else:
         u = np.asarray(direction, dtype=float)
-        s = max(float(u @ v), 0.0)
-    a = float(u @ J @ mass_inv @ J.T @ u)
+        s = max(float(u.dot(v)), 0.0)
+    a = float(u.dot(J).dot(mass_inv).dot(J.T).dot(u))
     c = 0.0 if human_mass is None else 1.0 / human_mass
     return 0.5 * s * s / (a + c)
 
@@ -202,51 +202,51 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
     in the base frame (None: the motion direction); ``uncertainty`` [Nm] (n,): a bound on
     an unmodelled joint torque (joint friction), met in the worst case: the row becomes
     ``r^T u <= b - |r|^T uncertainty``."""
-    v = J @ dq
-    JMi = J @ mass_inv
-    lam_inv = JMi @ J.T
-    dlam_inv = dJ @ JMi.T  # D^-1 symmetric: dJ D^-1 J^T
-    dlam_inv = dlam_inv + dlam_inv.T - JMi @ (coriolis + coriolis.T) @ JMi.T
+    v = J.dot(dq)
+    JMi = J.dot(mass_inv)
+    lam_inv = JMi.dot(J.T)
+    dlam_inv = dJ.dot(JMi.T)  # D^-1 symmetric: dJ D^-1 J^T
+    dlam_inv = dlam_inv + dlam_inv.T - JMi.dot(coriolis + coriolis.T).dot(JMi.T)
     c = 0.0 if point.human_mass is None else 1.0 / point.human_mass
     if human_point is None:
-        speed = math.sqrt(float(v @ v))
+        speed = math.sqrt(float(v.dot(v)))
         if speed < ZERO_SPEED:
             return _void_row(point, dq.shape[0])
         u, s = v / speed, speed
-        a = float(u @ lam_inv @ u)
+        a = float(u.dot(lam_inv).dot(u))
         k = a + c
         # a' = 2 u^T Lambda^-1 (I - u u^T) v'/|v| + u^T (Lambda^-1)' u; s' = u^T v'
-        lam_u = lam_inv @ u
-        alpha = (s / k) * u - (s * s / (k * k)) * (lam_u - u * float(u @ lam_u)) / speed
-        beta = -0.5 * (s * s / (k * k)) * float(u @ dlam_inv @ u)
+        lam_u = lam_inv.dot(u)
+        alpha = (s / k) * u - (s * s / (k * k)) * (lam_u - u * float(u.dot(lam_u))) / speed
+        beta = -0.5 * (s * s / (k * k)) * float(u.dot(dlam_inv).dot(u))
     else:
         d = np.asarray(human_point, dtype=float) - p
-        distance = math.sqrt(float(d @ d))
+        distance = math.sqrt(float(d.dot(d)))
         if distance < 1e-6:  # at the person: the direction is undefined; brake on motion
             return contact_row(point, J, dJ, p, mass_inv, coriolis, dq, gamma, drift,
                                uncertainty=uncertainty)
         u = d / distance
-        s = float(u @ v)
+        s = float(u.dot(v))
         if s <= ZERO_SPEED:  # receding (or still): no energy towards the person
             return _void_row(point, dq.shape[0])
         du = -(v - u * s) / distance
-        a = float(u @ lam_inv @ u)
+        a = float(u.dot(lam_inv).dot(u))
         k = a + c
         alpha = (s / k) * u
-        da = 2.0 * float(u @ lam_inv @ du) + float(u @ dlam_inv @ u)
-        beta = (s / k) * float(du @ v) - 0.5 * (s * s / (k * k)) * da
+        da = 2.0 * float(u.dot(lam_inv).dot(du)) + float(u.dot(dlam_inv).dot(u))
+        beta = (s / k) * float(du.dot(v)) - 0.5 * (s * s / (k * k)) * da
     energy = 0.5 * s * s / k
-    r = JMi.T @ alpha
-    b = gamma * (point.limit - energy) - float(alpha @ (JMi @ drift + dJ @ dq)) - beta
+    r = JMi.T.dot(alpha)
+    b = gamma * (point.limit - energy) - float(alpha.dot(JMi.dot(drift) + dJ.dot(dq))) - beta
     if uncertainty is not None:
-        b -= float(np.abs(r) @ uncertainty)
+        b -= float(np.abs(r).dot(uncertainty))
     return ContactRow(point.frame, energy, point.limit, r, b, True)
 
 
 def project_onto_row(u_nom: np.ndarray, row: ContactRow) -> np.ndarray:
     """The least-norm change of u_nom [Nm] that satisfies one row: the closed form."""
-    excess = float(row.r @ u_nom) - row.b
-    norm_sq = float(row.r @ row.r)
+    excess = float(row.r.dot(u_nom)) - row.b
+    norm_sq = float(row.r.dot(row.r))
     if not row.live or excess <= 0.0 or norm_sq == 0.0:
         return u_nom.copy()
     return u_nom - row.r * (excess / norm_sq)

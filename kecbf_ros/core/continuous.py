@@ -46,7 +46,7 @@ def kinetic_energy(dq: np.ndarray, mass_matrix: np.ndarray) -> float:
     """K = 1/2 dq^T D dq [J]. In numpy, not compiled.half_quadratic: the power-injection
     experiment (K_max 0, the rate limiter's chatter) turns a last-bit change of K into
     6 % of its steady figures, so the paper's path keeps numpy's rounding."""
-    return 0.5 * float(dq @ mass_matrix @ dq)
+    return 0.5 * float(dq.dot(mass_matrix).dot(dq))
 
 
 def solve_energy_cbf(
@@ -79,13 +79,13 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
     energy = kinetic_energy(dq, mass_matrix)
     h = params.k_max - energy
     # the powers of what is absent are 0 (no products of zeros computed)
-    external_power = float(dq @ np.asarray(tau_ext_hat, dtype=float)) \
+    external_power = float(dq.dot(np.asarray(tau_ext_hat, dtype=float))) \
         if params.interaction_aware and tau_ext_hat is not None else 0.0
     gravity_power = 0.0 if params.gravity_compensated or gravity is None else \
-        float(dq @ np.asarray(gravity))
+        float(dq.dot(np.asarray(gravity)))
     # Psi(u) = offset - dq^T u; the condition in the one form is -Psi(u) <= 0
     offset = gravity_power - external_power + params.gamma * h
-    psi_nominal = offset - float(dq @ u_nom)
+    psi_nominal = offset - float(dq.dot(u_nom))
     # the safety power is counted from what the robot would apply of the nominal: boxed
     box = params.torque_box
     applied_nominal = box.clip(u_nom)
@@ -96,15 +96,15 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
         u = np.asarray(u, dtype=float)
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
-            psi_nominal=psi_nominal, safety_power=float(dq @ (u - applied_nominal)),
+            psi_nominal=psi_nominal, safety_power=float(dq.dot(u - applied_nominal)),
             external_power=external_power, active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6,
-            gamma=params.gamma, psi=offset - float(dq @ u),
+            gamma=params.gamma, psi=offset - float(dq.dot(u)),
         ), condition
 
     if not params.enabled:
         return result(box.clip(u_nom), FilterStatus.DISABLED)
-    speed_sq = float(dq @ dq)
+    speed_sq = float(dq.dot(dq))
     if speed_sq < ZERO_VELOCITY**2:  # no torque adds energy: the nominal, boxed
         u = box.clip(u_nom)
         return result(u, FilterStatus.ZERO_VELOCITY if (u == u_nom).all()
@@ -113,7 +113,7 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
     if psi_nominal >= 0.0 and inside:
         return result(u_nom.copy(), FilterStatus.INACTIVE)
     # The largest Psi reachable inside the box: offset + sum(limit |dq|).
-    if offset + float(limits @ np.abs(dq)) < 0.0:
+    if offset + float(limits.dot(np.abs(dq))) < 0.0:
         return result(max_braking_torque(dq, limits), FilterStatus.INFEASIBLE)
     if params.solver == "closed_form":
         if psi_nominal < 0.0:

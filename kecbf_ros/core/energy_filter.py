@@ -157,7 +157,7 @@ class EnergyFilter:
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """J(q)^T F [Nm]: wrench (fx, fy, fz [N], tx, ty, tz [Nm]) in the base frame at the
         end-effector reference point."""
-        return self.model.ee_jacobian(q).T @ wrench
+        return self.model.ee_jacobian(q).T.dot(wrench)
 
     def prepare(self, q: np.ndarray, dq: np.ndarray, stamp: float) -> None:
         """What a state alone determines (rate-limited velocity, D(q), g(q)), computed when
@@ -346,7 +346,7 @@ class EnergyFilter:
             # the energy per second the correction changes over the hold (sampled.py)
             safety_power=plain_at_u - plain_nominal
             if status not in (FilterStatus.INACTIVE, FilterStatus.SATURATED) else 0.0,
-            external_power=float(dq @ tau_ext) if tau_ext is not None else 0.0,
+            external_power=float(dq.dot(tau_ext)) if tau_ext is not None else 0.0,
             active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
             psi=-condition_at_u, predicted_kinetic_energy=state.kinetic_energy,

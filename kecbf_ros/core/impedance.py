@@ -97,8 +97,8 @@ class SetpointFilter:
             # slerp as the geodesic on SO(3): R exp(a log(R^T R_target)). (Not via
             # pin.Quaternion: building one from a matrix leaks ~80 B in this Pinocchio,
             # 40 MB in a 10-minute soak.)
-            step = pin.log3(self._rotation.T @ np.asarray(rotation, dtype=float))
-            self._rotation = self._rotation @ pin.exp3(a * step)
+            step = pin.log3(self._rotation.T.dot(np.asarray(rotation, dtype=float)))
+            self._rotation = self._rotation.dot(pin.exp3(a * step))
         return self._position.copy(), self._rotation.copy()
 
 
@@ -120,16 +120,16 @@ class CartesianImpedance:
         J, p, R = self.model.ee_jacobian_and_pose(q)
         error = np.empty(6)
         error[:3] = position - p
-        error[3:] = pin.log3(rotation @ R.T)
-        wrench = self._stiffness * error - self._damping * (J @ dq)
-        tau_task = J.T @ wrench
+        error[3:] = pin.log3(rotation.dot(R.T))
+        wrench = self._stiffness * error - self._damping * J.dot(dq)
+        tau_task = J.T.dot(wrench)
         # null-space projector I - J^T J^T#, with J^T# = (J J^T)^-1 J for a full-rank J:
         # a 6x6 solve instead of an SVD of J^T (the same matrix away from singularities)
         tau_ns = g.nullspace_stiffness * (self.q_home - q) - g.nullspace_damping * dq
         try:
-            tau_null = tau_ns - J.T @ solve(J @ J.T, J @ tau_ns)
+            tau_null = tau_ns - J.T.dot(solve(J.dot(J.T), J.dot(tau_ns)))
         except np.linalg.LinAlgError:
-            tau_null = tau_ns - J.T @ (np.linalg.pinv(J.T) @ tau_ns)
+            tau_null = tau_ns - J.T.dot(np.linalg.pinv(J.T).dot(tau_ns))
         return tau_task + tau_null
 
 

@@ -217,7 +217,7 @@ class OsqpEnergyQP:
         if info.status_val not in _OSQP_ANSWERED:
             return None
         u = np.array(solver.solution.x, dtype=float)
-        rows = self._a_values @ u
+        rows = self._a_values.dot(u)
         if not ((rows <= upper + CONSTRAINT_TOLERANCE).all()
                 and (rows >= lower - CONSTRAINT_TOLERANCE).all()):
             return None
@@ -256,9 +256,9 @@ def project_in_eigenbasis(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np
                           offset: float, g0: float) -> tuple[np.ndarray, bool]:
     """``project_onto_quadric`` for P = V diag(p) V^T positive definite, in its eigenbasis
     (the compiled loop's reference)."""
-    n_t, c_t = V.T @ x_nom, V.T @ c
-    if -0.5 * float(c_t @ (c_t / p)) - offset > 0.0:  # even argmin q violates it
-        return V @ (-c_t / p), False
+    n_t, c_t = V.T.dot(x_nom), V.T.dot(c)
+    if -0.5 * float(c_t.dot(c_t / p)) - offset > 0.0:  # even argmin q violates it
+        return V.dot(-c_t / p), False
     # Newton from lam = 0, where q > 0: on a convex decreasing q(x(lam)) each step lands at
     # or before the root, so it converges from one side; a bracket guards the rest
     tol = QUADRIC_TOLERANCE * max(1.0, abs(g0))
@@ -276,7 +276,7 @@ def project_in_eigenbasis(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np
             slope -= (p_i * w_i + c_i) * kc_i / (d_i * d_i)
             w.append(w_i)
         if abs(g) <= tol:  # on the boundary, to rounding
-            return V @ np.array(w), True
+            return V.dot(np.array(w)), True
         if g > 0.0:
             lo = lam
         else:
@@ -286,8 +286,8 @@ def project_in_eigenbasis(x_nom: np.ndarray, p: np.ndarray, V: np.ndarray, c: np
             step = 0.5 * (lo + hi) if math.isfinite(hi) else max(2.0 * lo, 1.0)
         lam = step
     if not math.isfinite(hi):  # no feasible multiplier seen: argmin q
-        return V @ (-c_t / p), False
-    return V @ ((n_t - hi * c_t) / (1.0 + hi * p)), True  # the feasible end
+        return V.dot(-c_t / p), False
+    return V.dot((n_t - hi * c_t) / (1.0 + hi * p)), True  # the feasible end
 
 
 def _solve_small(g: list[list[float]], rhs: list[float]) -> list[float] | None:
@@ -337,8 +337,8 @@ def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
     m = len(b)
     if not 1 <= m <= 3:
         raise ValueError(f"project_onto_rows takes 1-3 rows; got {m}")
-    gram = (R @ R.T).tolist()
-    excess = (R @ u_nom - b).tolist()
+    gram = R.dot(R.T).tolist()
+    excess = (R.dot(u_nom) - b).tolist()
     slack = [tolerance * (1.0 + abs(x)) for x in b.tolist()]
     violated = tuple(i for i in range(m) if excess[i] > 0.0)
     if not violated:
@@ -352,7 +352,7 @@ def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
             multipliers = [0.0] * m
             for k, x in zip(active, lam, strict=True):
                 multipliers[k] = x
-            return u_nom - np.array(multipliers) @ R
+            return u_nom - np.array(multipliers).dot(R)
     return None
 
 

@@ -112,13 +112,13 @@ class RateTerms(NamedTuple):
 
     def gradient(self, u: np.ndarray) -> np.ndarray:
         return self.hold.gradient(u + self.shift) + \
-            self.dq * (max(0.0, float(self.dq @ u)) / (self.ramp * self.period))
+            self.dq * (max(0.0, float(self.dq.dot(u))) / (self.ramp * self.period))
 
     def quadratic(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(P, b, e) of G_rate where the power is positive: 1/2 u^T P u + b^T u + e."""
         G = self.hold
         P = G.hold * G.A + np.outer(self.dq, self.dq) / (self.ramp * self.period)
-        b = G.hold * (G.A @ self.shift) + G.c
+        b = G.hold * G.A.dot(self.shift) + G.c
         e = G(self.shift) + (self.gamma * self.reserve_now - self.reserve_now / self.period)
         return P, b, e
 
@@ -126,7 +126,7 @@ class RateTerms(NamedTuple):
 def reserve_of(dq: np.ndarray, u: np.ndarray, ramp: float) -> float:
     """R(u) = max(0, dq . u)^2 / (2 ramp) [J]: the energy a torque's power could still add
     while the rate limit ramps it down at ``ramp`` [W/s]."""
-    power = max(0.0, float(dq @ u))
+    power = max(0.0, float(dq.dot(u)))
     return power * power / (2.0 * ramp)
 
 
@@ -179,7 +179,7 @@ def solve_rate_limited(state: SampledState, G: HoldTerms, shift: np.ndarray,
         status = FilterStatus.ACTIVE
     else:  # on its tangent planes in the rate box, closed by a step along -D dq
         boxed, status, _ = solve_on_tangent_planes([], condition, u_nom, u, upper,
-                                                   state.mass @ state.dq, qp, lower)
+                                                   state.mass.dot(state.dq), qp, lower)
     if boxed is None:  # none found there: the exact least change on the rate box
         boxed, how = least_change(condition, u_nom, rate_box)
         status = _STATUS_OF[how]
@@ -213,14 +213,14 @@ def _rate_closed_form(rc: RateTerms, u_nom: np.ndarray, lower: np.ndarray,
     optimality conditions) and, when it lies in the rate box, of the boxed problem. Else
     None (OSQP then solves it on the box)."""
     P, b, e = rc.quadratic()
-    g0 = 0.5 * float(u_nom @ P @ u_nom) + float(b @ u_nom) + e
+    g0 = 0.5 * float(u_nom.dot(P).dot(u_nom)) + float(b.dot(u_nom)) + e
     if g0 <= 0.0:
         return None  # u_nom meets it here: not the case this path is for
     projected = project_onto_quadric(u_nom, P, b, -e, g0)
     if projected is None:  # not positive definite
         return None
     v, met = projected
-    if not met or float(rc.dq @ v) <= 0.0 or \
+    if not met or float(rc.dq.dot(v)) <= 0.0 or \
             not ((v <= upper + CONSTRAINT_TOLERANCE).all() and
                  (v >= lower - CONSTRAINT_TOLERANCE).all()) or \
             rc.value(v) > CONSTRAINT_TOLERANCE:

@@ -115,7 +115,7 @@ class ArmModel:
 
     def kinetic_energy(self, q: np.ndarray, dq: np.ndarray) -> float:
         """1/2 dq^T D(q) dq [J]."""
-        return 0.5 * float(dq @ self.mass_matrix(q) @ dq)
+        return 0.5 * float(dq.dot(self.mass_matrix(q)).dot(dq))
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """g(q) [Nm], shape (n,)."""

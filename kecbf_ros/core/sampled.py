@@ -119,17 +119,17 @@ class HoldTerms(NamedTuple):
         if loops is not None:
             return loops.value(_f64(self.A), self.hold, _f64(self.c), -self.offset, None,
                                  0.0, _f64(w))
-        return 0.5 * self.hold * float(w @ self.A @ w) + float(self.c @ w) - self.offset
+        return 0.5 * self.hold * float(w.dot(self.A).dot(w)) + float(self.c.dot(w)) - self.offset
 
     def gradient(self, w: np.ndarray) -> np.ndarray:
-        return self.hold * (self.A @ w) + self.c
+        return self.hold * self.A.dot(w) + self.c
 
     def hold_energy(self, w: np.ndarray) -> float:
         """What one held torque adds within a period beyond first order, per second [W]."""
         loops = compiled.loops
         if loops is not None:
             return loops.value(_f64(self.A), self.hold, None, 0.0, None, 0.0, _f64(w))
-        return 0.5 * self.hold * float(w @ self.A @ w)
+        return 0.5 * self.hold * float(w.dot(self.A).dot(w))
 
     def on_command(self, shift: np.ndarray) -> Condition:
         """The condition on the command u = w - shift [Nm], in the one form (conditions.py)."""
@@ -139,7 +139,7 @@ class HoldTerms(NamedTuple):
 def condition(state: SampledState, gamma: float, k_max: float, hold: float) -> HoldTerms:
     """The condition at ``state``: gamma [1/s], k_max [J], hold [s]."""
     A = state.inverse_mass
-    c = state.dq - 0.5 * hold * (A @ state.coriolis) if hold > 0 else state.dq
+    c = state.dq - 0.5 * hold * A.dot(state.coriolis) if hold > 0 else state.dq
     return HoldTerms(A, c, gamma * (k_max - state.kinetic_energy), hold)
 
 
@@ -177,12 +177,12 @@ def solve_sampled(state: SampledState, u_nom: np.ndarray, gamma: float, k_max: f
                                    FilterStatus.INFEASIBLE, g, g0, hold_w, g - g0)
         # else a number the loops refuse: the reference below
     hold_nominal = G.hold_energy(w_nom)
-    g0 = hold_nominal + float(G.c @ w_nom) - G.offset  # G(w_nom), its two terms kept
+    g0 = hold_nominal + float(G.c.dot(w_nom)) - G.offset  # G(w_nom), its two terms kept
     if g0 <= 0.0:  # most steps: nothing more to compute
         return SampledSolution(u_nom.copy(),
                                FilterStatus.INACTIVE, g0, g0, hold_nominal, 0.0)
     if hold <= 0.0:  # linear: the paper's closed form along c
-        cc = float(G.c @ G.c)
+        cc = float(G.c.dot(G.c))
         if cc < 1e-18:
             return result(w_nom, FilterStatus.ZERO_VELOCITY)
         return result(w_nom - (g0 / cc) * G.c, FilterStatus.ACTIVE)

@@ -61,7 +61,7 @@ def _tangent_planes(condition, point: np.ndarray) -> list[tuple[np.ndarray, floa
     planes = []
     for piece in getattr(condition, "pieces", (condition,)):
         grad = piece.gradient(point)
-        planes.append((grad, float(grad @ point) - piece.value(point)))
+        planes.append((grad, float(grad.dot(point)) - piece.value(point)))
     return planes
 
 
@@ -110,7 +110,7 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower,
         excess = condition.value(u)
         if excess <= CONSTRAINT_TOLERANCE:
             break
-        slope = float(condition.gradient(u) @ d)
+        slope = float(condition.gradient(u).dot(d))
         curvature = condition.value(u - d) - excess + slope
         if slope <= 0.0:
             return None
@@ -138,7 +138,7 @@ def rows_at(model, frame_ids, q: np.ndarray, dq: np.ndarray, params,
     ``frame_ids``) at (q [rad], dq [rad/s]); mass_inv D^-1; tau_ext, gravity [Nm] or None;
     human_point [m] (None: each point's own motion)."""
     kinematics, C = model.point_kinematics(q, dq, frame_ids)
-    drift = -(C @ dq)
+    drift = -C.dot(dq)
     if tau_ext is not None:
         drift = drift + tau_ext
     if gravity is not None:
@@ -179,7 +179,7 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
             u, status = candidate, FilterStatus.ACTIVE
         else:
             u, status, _ = solve_on_tangent_planes(rows, bounded, u_nom, u, box.upper,
-                                                   at.mass @ at.dq, qp, box.lower)
+                                                   at.mass.dot(at.dq), qp, box.lower)
             if u is None:  # none found that meets them all: the gate's most braking
                 u = np.full_like(result.torque, np.nan)  # no candidate: the gate's fallback
                 status = FilterStatus.SOLVER_FAILED
