@@ -14,8 +14,9 @@ from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
 
-from kecbf_ros.bags.recorder import BagRecorder, clock_stamp_ns
+from kecbf_ros.bags.recorder import BagRecorder
 from kecbf_ros.contract import PANDA_JOINTS, labelled_rows
+from kecbf_ros.ros.cdr import clock_stamp_ns
 from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.messages import JointStateWriter, labelled_array, ns_to_stamp
 from kecbf_ros.ros.qos import CONTROL_QOS

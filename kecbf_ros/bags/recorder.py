@@ -20,7 +20,6 @@ recorded states.
 """
 
 import os
-import struct
 import time
 from collections.abc import Iterable
 
@@ -47,7 +46,7 @@ from kecbf_ros.bags.robot_view import (
 )
 from kecbf_ros.contract import CLOCK, DIAGNOSTICS, ROBOT_DESCRIPTION
 from kecbf_ros.errors import InvalidInput
-from kecbf_ros.ros.cdr import JointStateReader
+from kecbf_ros.ros.cdr import JointStateReader, clock_stamp_ns
 from kecbf_ros.ros.inbox import inbox_node, take_all
 from kecbf_ros.ros.messages import ns_to_stamp
 from kecbf_ros.ros.qos import CONTROL_QOS, LATCHED_QOS
@@ -66,13 +65,6 @@ def bag_topic_name(name: str) -> str:
     remap moves them on replay), except the global topics, which keep their slash."""
     bare = name.lstrip("/")
     return "/" + bare if "/" + bare in GLOBAL_TOPICS else bare
-
-
-def clock_stamp_ns(cdr: bytes) -> int:
-    """rosgraph_msgs/Clock in CDR: a 4-byte encapsulation header, then int32 sec and
-    uint32 nanosec (little endian, the only encoding rclpy publishes here)."""
-    sec, nanosec = struct.unpack_from("<iI", cdr, 4)
-    return sec * 1_000_000_000 + nanosec
 
 
 RECORDER_NODE = "kecbf_recorder"

@@ -29,6 +29,7 @@ from kecbf_ros.contract import (
     STATUS_FIELDS,
     TORQUE_COMMAND,
 )
+from kecbf_ros.ros.cdr import clock_stamp_ns
 from sim_bridge.collision import BODY_DRAW_PERIOD_STEPS
 
 DIAGNOSTICS_PERIOD_STEPS = 100  # 10 Hz of sim time, as the nodes' 0.1 s timers
@@ -216,7 +217,8 @@ class InProcessBag:
         sent_ns = time.time_ns()  # publish time: the wall clock, as DDS stamps it
         for topic, data in out:
             self.writer.write(topic, data, stack.now_ns, sent_ns)
-            if topic == JOINT_STATES:
+            # a state is read only when it gets a /tf (one in ten), as the recorder does
+            if topic == JOINT_STATES and self.view.due(clock_stamp_ns(data)):
                 state = self.states.read(data)
                 self.view.on_joint_state(state.stamp_ns, state.name, state.position,
                                          stack.now_ns)

@@ -29,6 +29,14 @@ FLOAT_MAX = float(np.finfo(np.float64).max)
 _CDR_LE = b"\x00\x01"
 
 
+def clock_stamp_ns(cdr: bytes) -> int:
+    """rosgraph_msgs/Clock in CDR: a 4-byte encapsulation header, then int32 sec and
+    uint32 nanosec (little endian, the only encoding rclpy publishes here). A Header's
+    stamp sits at the same place: a JointState's stamp, without reading the rest."""
+    sec, nanosec = struct.unpack_from("<iI", cdr, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
 class JointStateData:
     """A JointState as JointStateReader reads it: ``stamp_ns`` [ns], ``name`` (tuple of
     str), ``position`` [rad], ``velocity`` [rad/s], ``effort`` [Nm] (float64 arrays, read
