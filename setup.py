@@ -4,6 +4,13 @@ from pathlib import Path
 
 from setuptools import Extension, find_packages, setup
 
+try:  # _loops calls numpy's own dot (its C API): the bits of ndarray.dot
+    import numpy
+
+    NUMPY_INCLUDE = [numpy.get_include()]
+except ImportError:  # a build without numpy (isolated): _loops, optional, is then not built
+    NUMPY_INCLUDE = []
+
 PACKAGE = "kecbf_ros"
 
 
@@ -23,7 +30,8 @@ def config_files() -> list[tuple[str, list[str]]]:
 FLAGS = ["-O2", "-std=c99", "-ffp-contract=off"]
 SHARED = {"include_dirs": [f"{PACKAGE}/core"], "depends": [f"{PACKAGE}/core/_buffers.h"],
           "extra_compile_args": FLAGS, "optional": True}
-LOOPS = Extension(f"{PACKAGE}.core._loops", [f"{PACKAGE}/core/_loops.c"], **SHARED)
+LOOPS = Extension(f"{PACKAGE}.core._loops", [f"{PACKAGE}/core/_loops.c"],
+                  **{**SHARED, "include_dirs": [*SHARED["include_dirs"], *NUMPY_INCLUDE]})
 FCI_LOOPS = Extension("sim_bridge._fci_loops", ["sim_bridge/_fci_loops.c"], **SHARED)
 
 

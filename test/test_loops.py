@@ -290,3 +290,45 @@ def test_the_compiled_largest_magnitude_is_numpys():
         for v in (x, x[1:4]):
             want, got = float(np.abs(v).max(initial=0.0)), compiled.max_abs(v)
             assert (np.isnan(got) and np.isnan(want)) or got == want, (k, v)
+
+
+def test_the_compiled_paper_answers_are_the_references_to_the_bit():
+    """solve_with_condition with the closed_form solver: its inactive and closed-form
+    answers compiled (numpy's own dot for every product) and in numpy, every field of the
+    result the same bits, on random states of the Panda from at rest to fast, nominals
+    inside the box and far outside it, aware or not, with or without gravity; the other
+    answers (at rest, infeasible, the box binding) the reference's either way."""
+    import struct
+    from dataclasses import fields
+
+    from kecbf_ros.contract import PANDA_HOME
+    from kecbf_ros.core.continuous import solve_with_condition
+    from kecbf_ros.core.params import FilterParams
+    from kecbf_ros.core.robot_model import ArmModel
+
+    model, rng = ArmModel(), np.random.default_rng(23)
+    statuses = set()
+    for k in range(1500):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.2
+        dq = rng.normal(size=7) * (0.0, 1e-10, 0.3, 1.0, 3.0)[k % 5]
+        if k % 11 == 0:
+            dq[rng.integers(7)] = -0.0
+        u_nom = rng.normal(size=7) * (1.0, 10.0, 40.0)[k % 3]
+        params = FilterParams.paper(k_max=rng.uniform(0.0, 2.0), gamma=rng.uniform(1.0, 50.0),
+                                    interaction_aware=bool(k % 2),
+                                    gravity_compensated=bool(k % 4))
+        args = (dq, model.mass_matrix(q), u_nom, params, rng.normal(size=7),
+                model.gravity(q))
+        (fast, _), (ref, _) = _both(solve_with_condition, *args)
+        statuses.add(ref.status)
+        for field in fields(ref):
+            if field.name == "solve_time_us":
+                continue
+            a, b = getattr(fast, field.name), getattr(ref, field.name)
+            if isinstance(b, np.ndarray):
+                assert a.tobytes() == b.tobytes(), (k, field.name)
+            elif isinstance(b, float):
+                assert struct.pack("<d", a) == struct.pack("<d", b), (k, field.name, a, b)
+            else:
+                assert a == b, (k, field.name)
+    assert {"inactive", "active", "zero_velocity", "saturated"} <= statuses, statuses

@@ -16,11 +16,15 @@
  *
  * Beside them, small helpers a step calls many times (compiled.py): f64, the finite and
  * box checks, max_abs, D and D^-1 made symmetric, and the velocity rate limiter
- * (elementwise, numpy's bits).
+ * (elementwise, numpy's bits); and the paper's closed form (continuous.py), its products
+ * taken with numpy's own dot (its C API), so numpy's bits too.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+
+#define NPY_NO_DEPRECATED_API NPY_2_0_API_VERSION
+#include <numpy/arrayobject.h>
 
 #include "_buffers.h"
 #define KERNEL_OK 0
@@ -799,8 +803,92 @@ static PyObject *py_f64(PyObject *self, PyObject *a) {
     return out;
 }
 
+/* numpy's own float64 dot of two vectors (DOUBLE_dot, its BLAS ddot): the function
+ * ndarray.dot and @ call for two 1-D arrays, so a product taken here has their bits */
+static PyArray_DotFunc *numpy_dot;
+
+static double numpy_dot_of(const double *x, const double *y, Py_ssize_t n) {
+    double out;
+    numpy_dot((char *)x, sizeof(double), (char *)y, sizeof(double), (char *)&out, n, NULL);
+    return out;
+}
+
+static int in_box(const double *u, const double *lower, const double *upper, Py_ssize_t n) {
+    for (Py_ssize_t i = 0; i < n; i++)
+        if (!(u[i] <= upper[i] && u[i] >= lower[i])) return 0;
+    return 1;
+}
+
+#define PAPER_INACTIVE 0
+#define PAPER_ACTIVE 1
+#define PAPER_OTHER 2
+
+/* paper_closed_form(dq, u_nom, lower, upper, offset, out) -> (code, psi_nominal,
+ * safety_power, psi): continuous.solve_with_condition's two common answers with the
+ * closed_form solver, the torque box lower < 0 < upper (upper the torque limits): the
+ * nominal where Psi(u_nom) = offset - dq . u_nom >= 0 inside the box (PAPER_INACTIVE), the
+ * paper's closed form u_nom + dq Psi / |dq|^2 where it lies in the box (PAPER_ACTIVE); out
+ * holds the torque, safety_power = dq . (u - clip(u_nom)), psi = offset - dq . u. Anything
+ * else (at rest, infeasible, the box binding) is PAPER_OTHER, out untouched: the caller
+ * runs the Python. The same operations in numpy's order, its dot for every product, so
+ * numpy's bits (test_loops) */
+static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
+                                      Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "paper_closed_form takes 6 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[5];
+    memset(held, 0, sizeof held);
+    double offset = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "dq") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "u_nom") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "lower") < 0 ||
+        get_vector(args[3], n, 0, 0, &held[3], "upper") < 0 ||
+        get_vector(args[5], n, 1, 0, &held[4], "out") < 0) {
+        release(held, 5);
+        return NULL;
+    }
+    const double *dq = data(&held[0]), *u_nom = data(&held[1]);
+    const double *lower = data(&held[2]), *upper = data(&held[3]);
+    double *out = (double *)held[4].view.buf;
+    double applied[MAX_JOINTS], scratch[MAX_JOINTS], u[MAX_JOINTS];
+    int code = PAPER_OTHER;
+    double psi_nominal = offset - numpy_dot_of(dq, u_nom, n), safety_power = 0.0, psi = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {  /* np.minimum(np.maximum(u_nom, lower), upper) */
+        double a = u_nom[i] >= lower[i] ? u_nom[i] : lower[i];
+        applied[i] = a <= upper[i] ? a : upper[i];
+    }
+    double speed_sq = numpy_dot_of(dq, dq, n);
+    if (!(speed_sq < 1e-18)) {  /* continuous.ZERO_VELOCITY ** 2: at rest, the Python's */
+        if (psi_nominal >= 0.0 && in_box(u_nom, lower, upper, n)) {
+            code = PAPER_INACTIVE;
+            memcpy(u, u_nom, n * sizeof(double));
+        } else {
+            for (Py_ssize_t i = 0; i < n; i++) scratch[i] = fabs(dq[i]);
+            if (!(offset + numpy_dot_of(upper, scratch, n) < 0.0) && psi_nominal < 0.0) {
+                double scale = psi_nominal / speed_sq;
+                for (Py_ssize_t i = 0; i < n; i++) u[i] = u_nom[i] + dq[i] * scale;
+                if (in_box(u, lower, upper, n)) code = PAPER_ACTIVE;
+            }
+        }
+    }
+    if (code != PAPER_OTHER) {
+        for (Py_ssize_t i = 0; i < n; i++) scratch[i] = u[i] - applied[i];
+        safety_power = numpy_dot_of(dq, scratch, n);
+        psi = offset - numpy_dot_of(dq, u, n);
+        memcpy(out, u, n * sizeof(double));
+    }
+    release(held, 5);
+    return Py_BuildValue("(iddd)", code, psi_nominal, safety_power, psi);
+}
+
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
+    {"paper_closed_form", (PyCFunction)(void (*)(void))py_paper_closed_form, METH_FASTCALL,
+     "continuous.solve_with_condition's inactive and closed-form answers, compiled"},
     {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
     {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
      "rate_limit.VelocityRateLimiter.limited's step, compiled"},
@@ -826,6 +914,11 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_loops",
                                     "the solvers' inner loops, compiled", -1, methods};
 
 PyMODINIT_FUNC PyInit__loops(void) {
+    import_array();
+    PyArray_Descr *float64 = PyArray_DescrFromType(NPY_DOUBLE);
+    if (!float64) return NULL;
+    numpy_dot = PyDataType_GetArrFuncs(float64)->dotfunc;
+    Py_DECREF(float64);
     PyObject *numpy = PyImport_ImportModule("numpy");
     if (!numpy) return NULL;
     ndarray_type = PyObject_GetAttrString(numpy, "ndarray");
@@ -842,5 +935,8 @@ PyMODINIT_FUNC PyInit__loops(void) {
     PyModule_AddIntConstant(m, "SINGULAR", KERNEL_SINGULAR);
     PyModule_AddIntConstant(m, "NOT_FINITE", KERNEL_NOT_FINITE);
     PyModule_AddIntConstant(m, "NOT_DEFINITE", KERNEL_NOT_DEFINITE);
+    PyModule_AddIntConstant(m, "PAPER_INACTIVE", PAPER_INACTIVE);
+    PyModule_AddIntConstant(m, "PAPER_ACTIVE", PAPER_ACTIVE);
+    PyModule_AddIntConstant(m, "PAPER_OTHER", PAPER_OTHER);
     return m;
 }

@@ -31,7 +31,9 @@ import time
 
 import numpy as np
 
+from kecbf_ros.core import compiled
 from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.compiled import f64
 from kecbf_ros.core.conditions import Condition, linear
 from kecbf_ros.core.params import FilterParams
 from kecbf_ros.core.qp import OsqpEnergyQP, max_braking_torque
@@ -85,22 +87,36 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
         float(dq.dot(np.asarray(gravity)))
     # Psi(u) = offset - dq^T u; the condition in the one form is -Psi(u) <= 0
     offset = gravity_power - external_power + params.gamma * h
+    box = params.torque_box
+    condition = linear(dq, offset)
+
+    def answer(u, status, psi_nominal, safety_power, psi) -> tuple[FilterResult, Condition]:
+        return FilterResult(
+            torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
+            psi_nominal=psi_nominal, safety_power=safety_power, external_power=external_power,
+            active=status.acts, status=status,
+            solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma, psi=psi,
+        ), condition
+
+    loops = compiled.loops
+    if loops is not None and params.enabled and params.solver == "closed_form" and \
+            n <= loops.MAX_JOINTS:
+        # the inactive and closed-form answers in one call, numpy's bits (test_loops);
+        # the rest (at rest, infeasible, the box binding) below
+        u = np.empty(n)
+        code, psi_nominal, safety_power, psi = loops.paper_closed_form(
+            f64(dq), f64(u_nom), box.lower, box.upper, offset, u)
+        if code != loops.PAPER_OTHER:
+            return answer(u, FilterStatus.INACTIVE if code == loops.PAPER_INACTIVE
+                          else FilterStatus.ACTIVE, psi_nominal, safety_power, psi)
     psi_nominal = offset - float(dq.dot(u_nom))
     # the safety power is counted from what the robot would apply of the nominal: boxed
-    box = params.torque_box
     applied_nominal = box.clip(u_nom)
-
-    condition = linear(dq, offset)
 
     def result(u, status: FilterStatus) -> tuple[FilterResult, Condition]:
         u = np.asarray(u, dtype=float)
-        return FilterResult(
-            torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
-            psi_nominal=psi_nominal, safety_power=float(dq.dot(u - applied_nominal)),
-            external_power=external_power, active=status.acts, status=status,
-            solve_time_us=(time.perf_counter() - start) * 1e6,
-            gamma=params.gamma, psi=offset - float(dq.dot(u)),
-        ), condition
+        return answer(u, status, psi_nominal, float(dq.dot(u - applied_nominal)),
+                      offset - float(dq.dot(u)))
 
     if not params.enabled:
         return result(box.clip(u_nom), FilterStatus.DISABLED)
