@@ -89,7 +89,7 @@ class Condition(NamedTuple):
         """The Hessian at u (None: zero); the reserve's where its power is positive."""
         H = self.P
         if self.kappa > 0.0 and float(self.d.dot(u)) > 0.0:
-            extra = self.kappa * np.outer(self.d, self.d)
+            extra = self.kappa * (self.d[:, None] * self.d)  # np.outer's own product
             H = extra if H is None else H + extra
         return H
 

@@ -130,9 +130,12 @@ class QpSolver:
         QP's optimum: the box binds nowhere), else OSQP's checked answer."""
         lower = -problem.upper if problem.lower is None else problem.lower
         if closed_form:
-            live = ~np.isposinf(problem.b)
-            if 1 <= int(live.sum()) <= 3:  # the closed form's sizes
-                x = project_onto_rows(problem.x_nom, problem.R[live], problem.b[live])
+            live = problem.b != math.inf  # ~np.isposinf, without its Python wrapper
+            count = int(np.count_nonzero(live))
+            if 1 <= count <= 3:  # the closed form's sizes
+                R, b = (problem.R, problem.b) if count == len(live) else \
+                    (problem.R[live], problem.b[live])
+                x = project_onto_rows(problem.x_nom, R, b)
                 if x is not None and (x <= problem.upper).all() and (x >= lower).all():
                     return Solution(x, "closed_form", "solved")
         qp = self.workspace(len(problem.b) - 1, accuracy)

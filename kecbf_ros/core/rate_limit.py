@@ -117,7 +117,8 @@ class RateTerms(NamedTuple):
     def quadratic(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(P, b, e) of G_rate where the power is positive: 1/2 u^T P u + b^T u + e."""
         G = self.hold
-        P = G.hold * G.A + np.outer(self.dq, self.dq) / (self.ramp * self.period)
+        # np.outer's own product, without its Python wrapper
+        P = G.hold * G.A + self.dq[:, None] * self.dq / (self.ramp * self.period)
         b = G.hold * G.A.dot(self.shift) + G.c
         e = G(self.shift) + (self.gamma * self.reserve_now - self.reserve_now / self.period)
         return P, b, e
