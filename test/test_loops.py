@@ -332,3 +332,21 @@ def test_the_compiled_paper_answers_are_the_references_to_the_bit():
             else:
                 assert a == b, (k, field.name)
     assert {"inactive", "active", "zero_velocity", "saturated"} <= statuses, statuses
+
+
+def test_the_compiled_linear_braking_torque_is_numpys_to_the_bit():
+    """boxed._linear_braking (the most braking torque of a linear condition, and where the
+    convex search starts), compiled and in numpy: the same bits, on torque boxes and rate
+    boxes (some with a bound at 0), coefficients of either sign and zeros."""
+    rng = np.random.default_rng(25)
+    for k in range(2000):
+        b = rng.normal(size=7)
+        b[rng.random(7) < 0.2] = (0.0, -0.0)[k % 2]
+        if k % 3:
+            applied = rng.uniform(-LIMITS, LIMITS)
+            applied[k % 7] = (1.0, -1.0, 0.5)[k % 3]  # a bound at 0 itself
+            box = Box(np.maximum(applied - 1.0, -LIMITS), np.minimum(applied + 1.0, LIMITS))
+        else:
+            box = Box.symmetric(LIMITS)
+        fast, ref = _both(boxed._linear_braking, b, box)
+        assert fast.tobytes() == ref.tobytes(), k

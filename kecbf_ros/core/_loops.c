@@ -885,10 +885,42 @@ static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
     return Py_BuildValue("(iddd)", code, psi_nominal, safety_power, psi);
 }
 
+/* linear_braking(b, lower, upper, out): the box torque that makes b . u smallest
+ * (boxed._linear_braking): each joint at lower where b > 0, at upper where b < 0, else 0
+ * clipped into the box; a selection, so numpy's bits */
+static PyObject *py_linear_braking(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "linear_braking takes 4 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    if (get_vector(args[0], n, 0, 0, &held[0], "b") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "lower") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "upper") < 0 ||
+        get_vector(args[3], n, 1, 0, &held[3], "out") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    const double *b = data(&held[0]), *lower = data(&held[1]), *upper = data(&held[2]);
+    double *out = (double *)held[3].view.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double zero = 0.0 >= lower[i] ? 0.0 : lower[i];  /* np.minimum(np.maximum(0, l), u) */
+        zero = zero <= upper[i] ? zero : upper[i];
+        out[i] = b[i] > 0.0 ? lower[i] : (b[i] < 0.0 ? upper[i] : zero);
+    }
+    release(held, 4);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
     {"paper_closed_form", (PyCFunction)(void (*)(void))py_paper_closed_form, METH_FASTCALL,
      "continuous.solve_with_condition's inactive and closed-form answers, compiled"},
+    {"linear_braking", (PyCFunction)(void (*)(void))py_linear_braking, METH_FASTCALL,
+     "boxed._linear_braking, compiled"},
     {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
     {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
      "rate_limit.VelocityRateLimiter.limited's step, compiled"},

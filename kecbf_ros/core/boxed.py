@@ -128,13 +128,22 @@ def minimize_on_box(objective, box: Box, start: np.ndarray) -> np.ndarray:
     return x
 
 
+def _linear_braking(b: np.ndarray, box: Box) -> np.ndarray:
+    """The box torque [Nm] that makes ``b . u`` smallest: each joint at the bound its
+    coefficient asks for (compiled: a selection, the same numbers at a fifth of the time)."""
+    loops = compiled.loops
+    if loops is not None and len(b) <= loops.MAX_JOINTS:
+        out = np.empty(len(b))
+        loops.linear_braking(_f64(b), _f64(box.lower), _f64(box.upper), out)
+        return out
+    return np.where(b > 0.0, box.lower, np.where(b < 0.0, box.upper, box.clip(np.zeros_like(b))))
+
+
 def most_braking(condition: Condition, box: Box) -> np.ndarray:
     """The box torque [Nm] that makes ``condition`` smallest."""
-    if condition.linear:  # each joint at the bound its coefficient asks for
-        b = condition.b
-        return np.where(b > 0.0, box.lower,
-                        np.where(b < 0.0, box.upper, box.clip(np.zeros_like(b))))
-    start = most_braking(Condition(None, condition.b, condition.e), box)
+    if condition.linear:
+        return _linear_braking(condition.b, box)
+    start = _linear_braking(condition.b, box)  # the linear part's, where the search starts
     loops = compiled.loops
     if loops is not None:
         x = np.array(start, dtype=float)
