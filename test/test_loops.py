@@ -350,3 +350,25 @@ def test_the_compiled_linear_braking_torque_is_numpys_to_the_bit():
             box = Box.symmetric(LIMITS)
         fast, ref = _both(boxed._linear_braking, b, box)
         assert fast.tobytes() == ref.tobytes(), k
+
+
+def test_the_compiled_rate_box_is_numpys_to_the_bit():
+    """AppliedTorque.box (what a rate-limited robot can apply next), compiled and in numpy:
+    the same bits from rest, from applied torques inside the box, on its faces and beyond
+    them, and where a bound falls on 0 exactly; missed cycles widen it."""
+    from kecbf_ros.core.rate_limit import AppliedTorque
+
+    def box(applied, stamp):
+        applied._box = None  # not the other side's box, remembered
+        return applied.box(1000.0, 1e-3, LIMITS, stamp)
+
+    rng = np.random.default_rng(27)
+    for k in range(2000):
+        applied = AppliedTorque()
+        if k % 5:
+            torque = rng.uniform(-1.2 * LIMITS, 1.2 * LIMITS)
+            torque[k % 7] = (1.0, -1.0, LIMITS[k % 7], -LIMITS[k % 7])[k % 4]
+            applied.torque, applied._stamp = torque, 0.0
+        fast, ref = _both(box, applied, (1e-3, 3e-3, 0.5)[k % 3])
+        for a, b in zip(fast, ref, strict=True):
+            assert a.tobytes() == b.tobytes(), k

@@ -915,12 +915,48 @@ static PyObject *py_linear_braking(PyObject *self, PyObject *const *args, Py_ssi
     Py_RETURN_NONE;
 }
 
+/* rate_box(previous, step, limits, lower, upper): what a rate-limited robot can apply
+ * next (rate_limit.AppliedTorque.box): lower = clip(previous - step, -limits, limits),
+ * upper = clip(previous + step, -limits, limits), limits > 0; elementwise, each
+ * operation rounded once in numpy's order, so numpy's bits */
+static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "rate_box takes 5 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    double step = PyFloat_AsDouble(args[1]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "previous") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[1], "limits") < 0 ||
+        get_vector(args[3], n, 1, 0, &held[2], "lower") < 0 ||
+        get_vector(args[4], n, 1, 0, &held[3], "upper") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    const double *previous = data(&held[0]), *limits = data(&held[1]);
+    double *lower = (double *)held[2].view.buf, *upper = (double *)held[3].view.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double low = previous[i] - step, high = previous[i] + step, limit = limits[i];
+        low = low >= -limit ? low : -limit;  /* np.maximum, then np.minimum, of finite */
+        lower[i] = low <= limit ? low : limit;
+        high = high >= -limit ? high : -limit;
+        upper[i] = high <= limit ? high : limit;
+    }
+    release(held, 4);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
     {"paper_closed_form", (PyCFunction)(void (*)(void))py_paper_closed_form, METH_FASTCALL,
      "continuous.solve_with_condition's inactive and closed-form answers, compiled"},
     {"linear_braking", (PyCFunction)(void (*)(void))py_linear_braking, METH_FASTCALL,
      "boxed._linear_braking, compiled"},
+    {"rate_box", (PyCFunction)(void (*)(void))py_rate_box, METH_FASTCALL,
+     "rate_limit.AppliedTorque.box's bounds, compiled"},
     {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
     {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
      "rate_limit.VelocityRateLimiter.limited's step, compiled"},

@@ -162,8 +162,9 @@ class OsqpEnergyQP:
         pattern[1 : 1 + dof, :] = np.eye(dof)
         pattern[1 + dof :, :] = 1.0
         a_pattern = sp.csc_matrix(pattern)
-        self._rows_of_data = a_pattern.indices.copy()
-        self._cols_of_data = np.repeat(np.arange(dof), np.diff(a_pattern.indptr))
+        # where each of A's stored values sits in the dense rows (CSC order)
+        self._data_index = a_pattern.indices * dof + \
+            np.repeat(np.arange(dof), np.diff(a_pattern.indptr))
         self._a_values = pattern.copy()
         wrapper = osqp.OSQP()
         wrapper.setup(
@@ -210,7 +211,7 @@ class OsqpEnergyQP:
         solver = self._solver
         solver.update_data_vec(q=-np.asarray(u_nom, dtype=float), l=lower, u=upper)
         solver.update_data_mat(P_x=None, P_i=None,
-                               A_x=self._a_values[self._rows_of_data, self._cols_of_data],
+                               A_x=self._a_values.take(self._data_index),
                                A_i=None)
         solver.solve()
         info = solver.info
@@ -221,8 +222,7 @@ class OsqpEnergyQP:
             return None
         u = np.array(solver.solution.x, dtype=float)
         rows = self._a_values.dot(u)
-        if not ((rows <= upper + CONSTRAINT_TOLERANCE).all()
-                and (rows >= lower - CONSTRAINT_TOLERANCE).all()):
+        if not compiled.inside(rows, lower, upper, CONSTRAINT_TOLERANCE):
             return None
         return u.clip(lower[1 : 1 + n], limits)
 

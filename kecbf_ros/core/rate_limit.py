@@ -71,7 +71,12 @@ class AppliedTorque:
         if stamp is not None and self._stamp is not None:
             periods = max(1.0, round((stamp - self._stamp) / period))
         step = rate * period * periods
-        box = (clip(previous - step, -limits, limits), clip(previous + step, -limits, limits))
+        loops = compiled.loops  # compiled.py: the same numbers, a fraction of the time
+        if loops is not None and len(limits) <= loops.MAX_JOINTS:
+            box = (np.empty(len(limits)), np.empty(len(limits)))
+            loops.rate_box(f64(previous), step, f64(limits), *box)
+        else:
+            box = (clip(previous - step, -limits, limits), clip(previous + step, -limits, limits))
         for bound in box:  # handed out again: nobody may change them in place
             bound.setflags(write=False)
         self._box = ((rate, period, stamp), limits, box)

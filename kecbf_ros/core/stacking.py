@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from kecbf_ros.core.compiled import inside
 from kecbf_ros.core.conditions import Box
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.contact_energy import ContactRow, binding, contact_row, project_onto_row
@@ -122,9 +123,7 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower,
         else:
             mu = excess / slope
         u = u - mu * d
-    # ndarray.all, not np.any: the module functions' wrappers cost 3 us each here
-    if not ((u <= upper + CONSTRAINT_TOLERANCE).all() and
-            (u >= lower - CONSTRAINT_TOLERANCE).all()) or \
+    if not inside(u, lower, upper, CONSTRAINT_TOLERANCE) or \
             condition.value(u) > CONSTRAINT_TOLERANCE or not all(r.holds(u) for r in rows):
         return None
     return u
