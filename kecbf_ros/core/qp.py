@@ -342,6 +342,11 @@ def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
         raise ValueError(f"project_onto_rows takes 1-3 rows; got {m}")
     gram = R.dot(R.T).tolist()
     excess = (R.dot(u_nom) - b).tolist()
+    if m == 1:  # the tangent plane alone (the rate limit's): the sets below, written out
+        if not excess[0] > 0.0:
+            return u_nom.copy()
+        lam = _solve_small(gram, excess)
+        return None if lam is None or lam[0] < 0.0 else u_nom - np.array(lam).dot(R)
     slack = [tolerance * (1.0 + abs(x)) for x in b.tolist()]
     violated = tuple(i for i in range(m) if excess[i] > 0.0)
     if not violated:
