@@ -5,6 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from kecbf_ros.contract import PANDA_HOME
 from kecbf_ros.core.energy_filter import (
     EnergyFilter,
     FilterParams,
@@ -250,3 +251,54 @@ def test_node_parameters_map_to_filter_params_and_an_absent_name_is_the_nodes_de
     off = FilterParams.from_node_parameters({"rate_limit_condition": False,
                                              "robot_torque_rate_limit": 800})
     assert off.torque_rate_limit == 0.0
+
+
+@pytest.mark.parametrize("base", [
+    FilterParams(k_max=0.05),  # the node's defaults: hold and rate-limit conditions
+    FilterParams.paper(k_max=0.05, solver="osqp"),
+    FilterParams(k_max=0.05, solver="osqp"),
+], ids=["defaults", "paper_osqp", "defaults_osqp"])
+def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, base):
+    """EnergyFilter.warm_up builds every OSQP workspace the filter's steps ask for (two
+    contact points, the rate limit's tangent plane, the paper's QP): states that push
+    energy in, with and without binding rows, take OSQP's path and build none."""
+    from kecbf_ros.core import qp as qp_module
+    from kecbf_ros.core.contact_energy import contact_points
+
+    solves = []
+    solve = qp_module.OsqpEnergyQP.solve
+    monkeypatch.setattr(qp_module.OsqpEnergyQP, "solve",
+                        lambda self, *a, **k: solves.append(1) or solve(self, *a, **k))
+    params = base.with_changes(
+        contact_points=contact_points(["panda_hand_tcp", "panda_link4"], [0.05, 0.05]))
+    core = EnergyFilter(arm_model, params)
+    core.warm_up()
+    built = dict(core.qp._projections)
+    rng = np.random.default_rng(8)
+    for k in range(600):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
+        dq = rng.normal(size=7)
+        core.step(q, dq, 5.0 * dq + rng.normal(size=7) * (1.0, 30.0)[k % 2], k * 1e-3)
+    assert solves, "no step took OSQP's path: the test shows nothing"
+    assert core.qp._projections == built
+
+
+def test_a_filter_that_never_needs_osqp_never_imports_it():
+    """osqp (and its scipy.sparse, a tenth of a second of a start) is imported with the
+    first QP workspace: a process whose steps never need one does without."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, numpy as np\n"
+        "from kecbf_ros.contract import PANDA_HOME\n"
+        "from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams\n"
+        "from kecbf_ros.core.robot_model import ArmModel\n"
+        "for params in (FilterParams.paper(), FilterParams()):\n"
+        "    core = EnergyFilter(ArmModel(), params)\n"
+        "    for k in range(50):\n"
+        "        core.step(np.array(PANDA_HOME), np.full(7, 0.1), np.zeros(7), k * 1e-3)\n"
+        "print(sorted(m for m in ('osqp', 'scipy') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]", out

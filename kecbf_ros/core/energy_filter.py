@@ -154,6 +154,13 @@ class EnergyFilter:
         self.history.resize(self._history_length(params))
         self.rate_limiter.a_max = params.velocity_rate_limit
 
+    def warm_up(self) -> None:
+        """Build now what a first constrained step would build (the OSQP workspaces, osqp
+        imported with them: a tenth of a second), so that no step on a robot pays for it;
+        the node calls this at start-up and after each parameter change. The answers are
+        the same either way."""
+        self.qp.warm_up(len(self.params.contact_points))
+
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """J(q)^T F [Nm]: wrench (fx, fy, fz [N], tx, ty, tz [Nm]) in the base frame at the
         end-effector reference point."""

@@ -13,8 +13,9 @@ update_data_mat, solve) rather than the Python wrapper's ``update``/``solve``: t
 wrapper's checks and result namespaces cost several times the solve of a 7-variable
 problem. osqp is pinned (constraints.txt), and test_energy_filter compares these calls
 with the public wrapper's answers. Each workspace is built once per problem shape and
-accuracy and updated in place (its sparsity pattern never changes); never trust ``x``
-without checking it meets the rows.
+accuracy and updated in place (its sparsity pattern never changes), osqp imported with
+the first (``QpSolver.warm_up`` builds them before a robot's first step); never trust
+``x`` without checking it meets the rows.
 """
 
 import math
@@ -24,8 +25,6 @@ from itertools import combinations
 from typing import NamedTuple
 
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from kecbf_ros.core import compiled
 from kecbf_ros.core.compiled import f64 as _f64
@@ -124,6 +123,18 @@ class QpSolver:
                 check_termination=accuracy.check_termination)
         return qp
 
+    def warm_up(self, contact_rows: int = 0) -> None:
+        """Every workspace a filter with ``contact_rows`` contact points can ask for, built
+        now (the first one imports osqp): the paper's QP (EXACT), the tangent plane alone
+        (the rate limit's), and the plane or two planes (the energy condition and the rate
+        limit's) stacked with the rows. A workspace built early is the one a first use
+        would build: the answers do not change."""
+        self.workspace(0, EXACT)
+        self.workspace(0, STACKED)
+        if contact_rows:
+            self.workspace(contact_rows, STACKED)
+            self.workspace(contact_rows + 1, STACKED)
+
     def project(self, problem: Projection, accuracy: OsqpSettings = STACKED,
                 closed_form: bool = True) -> Solution:
         """The projection: in closed form when its answer lies in the box (then it is the
@@ -155,6 +166,11 @@ class OsqpEnergyQP:
     def __init__(self, dof: int, extra_rows: int = 0, eps: float = EXACT.eps,
                  max_iter: int = EXACT.max_iter,
                  check_termination: int = EXACT.check_termination):
+        # imported here: most runs never build a workspace, and osqp's scipy.sparse is a
+        # tenth of a second of a process's start (EnergyFilter.warm_up builds them early)
+        import osqp
+        import scipy.sparse as sp
+
         self.dof, self.extra_rows = dof, extra_rows
         rows = 1 + dof + extra_rows
         pattern = np.zeros((rows, dof))
@@ -176,6 +192,8 @@ class OsqpEnergyQP:
         )
         self._wrapper = wrapper  # owns the solver's data
         self._solver = wrapper._solver
+        self._answered = (int(osqp.SolverStatus.OSQP_SOLVED),
+                          int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
         infinity = float(wrapper.constant("OSQP_INFTY"))  # OSQP's own "no bound"
         self._lower = np.full(rows, -infinity)
         self._upper = np.full(rows, infinity)
@@ -218,17 +236,13 @@ class OsqpEnergyQP:
         self.last_status = info.status
         # Trust x only when it satisfies the rows (status alone may say "solved inaccurate");
         # a NaN fails both comparisons. One product checks every row (the box rows are u).
-        if info.status_val not in _OSQP_ANSWERED:
+        if info.status_val not in self._answered:
             return None
         u = np.array(solver.solution.x, dtype=float)
         rows = self._a_values.dot(u)
         if not compiled.inside(rows, lower, upper, CONSTRAINT_TOLERANCE):
             return None
         return u.clip(lower[1 : 1 + n], limits)
-
-
-_OSQP_ANSWERED = (int(osqp.SolverStatus.OSQP_SOLVED),
-                  int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
 
 
 # --- exact projections --------------------------------------------------------------------
