@@ -289,32 +289,36 @@ def _here_and_spawned(jobs: list, spawned: int):
         except BaseException as err:  # noqa: BLE001 - raised again by the caller's thread
             rows.put(err)
 
-    with ProcessPoolExecutor(max_workers=spawned,
-                             mp_context=multiprocessing.get_context("spawn")) as pool:
-        feeders = [threading.Thread(target=feed, args=(pool,), daemon=True)
-                   for _ in range(spawned)]
+    pool = ProcessPoolExecutor(max_workers=spawned,
+                               mp_context=multiprocessing.get_context("spawn"))
+    feeders = [threading.Thread(target=feed, args=(pool,), daemon=True)
+               for _ in range(spawned)]
+    for t in feeders:
+        t.start()
+    try:
+        done = 0
+        while done < len(jobs):
+            try:
+                job = pending.popleft()
+            except IndexError:  # every job taken: the spawned ones' rows still to come
+                arrived = [rows.get()]
+            else:
+                arrived = [run_case(*job)]
+            while not rows.empty():
+                arrived.append(rows.get())
+            for row in arrived:
+                if isinstance(row, BaseException):
+                    raise row
+                done += 1
+                yield row
+    finally:
+        pending.clear()  # a failure or an interrupt here: the feeders take no more
         for t in feeders:
-            t.start()
-        try:
-            done = 0
-            while done < len(jobs):
-                try:
-                    job = pending.popleft()
-                except IndexError:  # every job taken: the spawned ones' rows still to come
-                    arrived = [rows.get()]
-                else:
-                    arrived = [run_case(*job)]
-                while not rows.empty():
-                    arrived.append(rows.get())
-                for row in arrived:
-                    if isinstance(row, BaseException):
-                        raise row
-                    done += 1
-                    yield row
-        finally:
-            pending.clear()  # a failure or an interrupt here: the feeders take no more
-            for t in feeders:
-                t.join()
+            t.join()
+        # every row is in: the spawned processes end on their own (a tenth of a second
+        # of their interpreters' teardown that the sweep need not wait for; the
+        # interpreter's exit joins them)
+        pool.shutdown(wait=False)
 
 
 def _on_dask(jobs: list, scheduler: str):
