@@ -11,6 +11,7 @@ import re
 import struct
 from array import array
 from collections.abc import Sequence
+from functools import cache
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -225,32 +226,57 @@ def cdr_message_end(msg, pos: int = 0, padding=None) -> int:
         return end
 
     def field(kind: str, value, pos: int) -> int:
-        if kind.startswith("sequence<"):
-            inner = kind[len("sequence<"):-1].split(",")[0].strip()
-            pos = align(pos, 4) + 4
+        layout = _layout(kind)
+        what = layout[0]
+        if what in ("sequence", "array"):
+            if what == "sequence":
+                pos = align(pos, 4) + 4
+            inner = _layout(layout[1])
+            if inner[0] == "primitive":  # aligned once: every item's size is its alignment
+                return align(pos, min(inner[1], 8)) + inner[1] * len(value) if len(value) \
+                    else pos
             for item in value:
-                pos = field(inner, item, pos)
+                pos = field(layout[1], item, pos)
             return pos
-        array = re.match(r"^(.+)\[(\d+)\]$", kind)
-        if array:
-            for item in value:
-                pos = field(array.group(1), item, pos)
-            return pos
-        if kind.startswith("string"):
+        if what == "string":
             return align(pos, 4) + 4 + len(value.encode()) + 1
-        if kind.startswith("wstring"):
+        if what == "wstring":
             return align(pos, 4) + 4 + 4 * len(value)
-        if kind in _PRIMITIVE_SIZES:
-            size = _PRIMITIVE_SIZES[kind]
-            return align(pos, min(size, 8)) + size
+        if what == "primitive":
+            return align(pos, min(layout[1], 8)) + layout[1]
         return message(value, pos)
 
     def message(m, pos: int) -> int:
-        for name, kind in m.get_fields_and_field_types().items():
+        for name, kind in _fields_of(type(m)):
             pos = field(kind, getattr(m, name), pos)
         return pos
 
     return message(msg, pos)
+
+
+@cache
+def _layout(kind: str) -> tuple:
+    """How a field of this IDL type lies in CDR: ("sequence", inner kind), ("array", inner
+    kind), ("string",), ("wstring",), ("primitive", size) or ("message",); parsed once a
+    type (a diagnostics message has a hundred fields)."""
+    if kind.startswith("sequence<"):
+        return ("sequence", kind[len("sequence<"):-1].split(",")[0].strip())
+    array = re.match(r"^(.+)\[(\d+)\]$", kind)
+    if array:
+        return ("array", array.group(1))
+    if kind.startswith("string"):
+        return ("string",)
+    if kind.startswith("wstring"):
+        return ("wstring",)
+    if kind in _PRIMITIVE_SIZES:
+        return ("primitive", _PRIMITIVE_SIZES[kind])
+    return ("message",)
+
+
+@cache
+def _fields_of(message_type) -> tuple:
+    """(name, kind) of a message type's fields, in order (rclpy copies its dict each call)."""
+    return tuple(message_type.get_fields_and_field_types().items())
 
 
 def _zero_padding(msg, data: bytearray) -> bytes:
