@@ -156,9 +156,9 @@ class EnergyFilter:
 
     def warm_up(self) -> None:
         """Build now what a first constrained step would build (the OSQP workspaces, osqp
-        imported with them: a tenth of a second), so that no step on a robot pays for it;
-        the node calls this at start-up and after each parameter change. The answers are
-        the same either way."""
+        imported with them: a tenth of a second), so that no step pays for it; the filter
+        cycle (the node's, the in-process runner's) calls this at start and after each
+        parameter change. The answers are the same either way."""
         self.qp.warm_up(len(self.params.contact_points))
 
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:

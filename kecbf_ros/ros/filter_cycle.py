@@ -60,6 +60,7 @@ class FilterCycle:
         self.model, self.dof, self.clock, self.warn = model, model.dof, clock, warn
         self.gravity_compensated = bool(values["gravity_compensated"])
         self.filter = EnergyFilter(model, self.params_from(values))
+        self.filter.warm_up()  # no first constrained command builds a QP workspace
         state_ns, nominal_ns, human_ns = timeouts_ns(values)
         self.inputs = InputMatcher(state_ns, nominal_ns, self.filter.params.interaction_aware,
                                    values["external_input"], human_ns,
@@ -98,6 +99,7 @@ class FilterCycle:
         state_ns, nominal_ns, human_ns = timeouts_ns(values)
         self.inputs.configure(state_ns, nominal_ns, self.filter.params.interaction_aware,
                               values["external_input"], human_ns)
+        self.filter.warm_up()  # the workspaces of new contact points, before their use
 
     # --- inputs ---------------------------------------------------------------------
     def reject(self, kind: str, text: str, fault: bool = False) -> None:

@@ -79,7 +79,6 @@ class SafetyFilterNode(Node):
         self.cycle = FilterCycle(self.model, values, self._now_ns, self._warn)
         self.filter, self.inputs, self.stats = \
             self.cycle.filter, self.cycle.inputs, self.cycle.stats
-        self.filter.warm_up()  # no first constrained command builds a QP workspace
         self._delay_report = DelayReport(self.cycle.delay_estimator) \
             if self.cycle.delay_estimator is not None else None
         self.tuning = LiveTuning(values)
@@ -175,7 +174,6 @@ class SafetyFilterNode(Node):
             self.cycle.configure(values)
         except InvalidParameter as err:
             return SetParametersResult(successful=False, reason=str(err))
-        self.filter.warm_up()  # the workspaces of new contact points, before their use
         self._subscribe_external()
         return SetParametersResult(successful=True)
 
