@@ -823,7 +823,7 @@ static int in_box(const double *u, const double *lower, const double *upper, Py_
 #define PAPER_ACTIVE 1
 #define PAPER_OTHER 2
 
-/* paper_closed_form(dq, u_nom, lower, upper, offset, out) -> (code, psi_nominal,
+/* paper_closed_form(dq, u_nom, lower, upper, offset, at_rest, out) -> (code, psi_nominal,
  * safety_power, psi): continuous.solve_with_condition's two common answers with the
  * closed_form solver, the torque box lower < 0 < upper (upper the torque limits): the
  * nominal where Psi(u_nom) = offset - dq . u_nom >= 0 inside the box (PAPER_INACTIVE), the
@@ -834,20 +834,20 @@ static int in_box(const double *u, const double *lower, const double *upper, Py_
  * numpy's bits (test_loops) */
 static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
                                       Py_ssize_t nargs) {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "paper_closed_form takes 6 arguments");
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "paper_closed_form takes 7 arguments");
         return NULL;
     }
     Py_ssize_t n = joints_of(args[0]);
     if (n < 0) return NULL;
     Arg held[5];
     memset(held, 0, sizeof held);
-    double offset = PyFloat_AsDouble(args[4]);
+    double offset = PyFloat_AsDouble(args[4]), at_rest = PyFloat_AsDouble(args[5]);
     if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "dq") < 0 ||
         get_vector(args[1], n, 0, 0, &held[1], "u_nom") < 0 ||
         get_vector(args[2], n, 0, 0, &held[2], "lower") < 0 ||
         get_vector(args[3], n, 0, 0, &held[3], "upper") < 0 ||
-        get_vector(args[5], n, 1, 0, &held[4], "out") < 0) {
+        get_vector(args[6], n, 1, 0, &held[4], "out") < 0) {
         release(held, 5);
         return NULL;
     }
@@ -862,7 +862,7 @@ static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
         applied[i] = a <= upper[i] ? a : upper[i];
     }
     double speed_sq = numpy_dot_of(dq, dq, n);
-    if (!(speed_sq < 1e-18)) {  /* continuous.ZERO_VELOCITY ** 2: at rest, the Python's */
+    if (!(speed_sq < at_rest)) {  /* |dq|^2 below ZERO_VELOCITY^2: at rest, the Python's */
         if (psi_nominal >= 0.0 && in_box(u_nom, lower, upper, n)) {
             code = PAPER_INACTIVE;
             memcpy(u, u_nom, n * sizeof(double));

@@ -105,7 +105,7 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
         # the rest (at rest, infeasible, the box binding) below
         u = np.empty(n)
         code, psi_nominal, safety_power, psi = loops.paper_closed_form(
-            f64(dq), f64(u_nom), box.lower, box.upper, offset, u)
+            f64(dq), f64(u_nom), box.lower, box.upper, offset, ZERO_VELOCITY**2, u)
         if code != loops.PAPER_OTHER:
             return answer(u, FilterStatus.INACTIVE if code == loops.PAPER_INACTIVE
                           else FilterStatus.ACTIVE, psi_nominal, safety_power, psi)
