@@ -130,7 +130,7 @@ def minimize_on_box(objective, box: Box, start: np.ndarray) -> np.ndarray:
 
 def _linear_braking(b: np.ndarray, box: Box) -> np.ndarray:
     """The box torque [Nm] that makes ``b . u`` smallest: each joint at the bound its
-    coefficient asks for (compiled: a selection, the same numbers at a fifth of the time)."""
+    coefficient asks for (compiled: a selection, the same numbers at an eighth of the time)."""
     loops = compiled.loops
     if loops is not None and len(b) <= loops.MAX_JOINTS:
         out = np.empty(len(b))

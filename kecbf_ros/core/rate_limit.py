@@ -71,7 +71,7 @@ class AppliedTorque:
         if stamp is not None and self._stamp is not None:
             periods = max(1.0, round((stamp - self._stamp) / period))
         step = rate * period * periods
-        loops = compiled.loops  # compiled.py: the same numbers, a fraction of the time
+        loops = compiled.loops  # compiled.py: the same numbers in under half the time
         if loops is not None and len(limits) <= loops.MAX_JOINTS:
             box = (np.empty(len(limits)), np.empty(len(limits)))
             loops.rate_box(f64(previous), step, f64(limits), *box)
