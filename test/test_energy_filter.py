@@ -260,8 +260,9 @@ def test_node_parameters_map_to_filter_params_and_an_absent_name_is_the_nodes_de
 ], ids=["defaults", "paper_osqp", "defaults_osqp"])
 def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, base):
     """EnergyFilter.warm_up builds every OSQP workspace the filter's steps ask for (two
-    contact points, the rate limit's tangent plane, the paper's QP): states that push
-    energy in, with and without binding rows, take OSQP's path and build none."""
+    contact points, the rate limit's tangent plane, the paper's QP) and solves one
+    epigraph problem (Clarabel's first): states that push energy in, with and without
+    binding rows, take OSQP's path and build none."""
     from kecbf_ros.core import qp as qp_module
     from kecbf_ros.core.contact_energy import contact_points
 
@@ -271,8 +272,15 @@ def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, bas
                         lambda self, *a, **k: solves.append(1) or solve(self, *a, **k))
     params = base.with_changes(
         contact_points=contact_points(["panda_hand_tcp", "panda_link4"], [0.05, 0.05]))
+    from kecbf_ros.core import boxed
+
+    epigraphs = []
+    epigraph = boxed._epigraph
+    monkeypatch.setattr(boxed, "_epigraph",
+                        lambda *a, **k: epigraphs.append(1) or epigraph(*a, **k))
     core = EnergyFilter(arm_model, params)
     core.warm_up()
+    assert epigraphs == [1]  # Clarabel's first solve, the braking fallback's with rows
     built = dict(core.qp._projections)
     rng = np.random.default_rng(8)
     for k in range(600):

@@ -165,6 +165,15 @@ def most_braking_of(conditions, box: Box) -> np.ndarray:
     return most_braking(conditions[0], box) if u is None else u
 
 
+def warm_up_epigraph(box: Box) -> None:
+    """One epigraph problem solved in ``box`` and thrown away: Clarabel imported and its
+    first solve's set-up done (0.5 ms against 0.13 ms for the next), so that a first
+    braking fallback with contact rows costs what the others do."""
+    n = len(box.lower)
+    ones = np.ones(n)
+    _epigraph((Condition(None, ones, 0.0), Condition(None, -ones, 0.0)), box)
+
+
 def least_change(condition: Condition, u_nom: np.ndarray, box: Box,
                  braking: np.ndarray | None = None):
     """(u [Nm], how): the least change of u_nom that meets ``condition`` inside ``box``.

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core import compiled
-from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.boxed import least_change, warm_up_epigraph
 from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
@@ -156,10 +156,13 @@ class EnergyFilter:
 
     def warm_up(self) -> None:
         """Build now what a first constrained step would build (the OSQP workspaces, osqp
-        imported with them: a tenth of a second), so that no step pays for it; the filter
-        cycle (the node's, the in-process runner's) calls this at start and after each
-        parameter change. The answers are the same either way."""
+        imported with them: a tenth of a second; with contact points, Clarabel's first
+        solve, the gate's braking fallback), so that no step pays for it; the filter cycle
+        (the node's, the in-process runner's) calls this at start and after each parameter
+        change. The answers are the same either way."""
         self.qp.warm_up(len(self.params.contact_points))
+        if self.params.contact_points:
+            warm_up_epigraph(self.params.torque_box)
 
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """J(q)^T F [Nm]: wrench (fx, fy, fz [N], tx, ty, tz [Nm]) in the base frame at the
