@@ -385,11 +385,25 @@ def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_fall
     assert np.all(np.diff(after) <= 1e-9), np.diff(after).max()
     assert summary["steps"] == 1601
     assert "nominal stale or invalid: braking only" in _filter_messages(summary["bag"])
-    # braking on every state from nominal_timeout (10 ms) after the kill to the end: a
-    # count of steps, against the expected one rounded (unrounded, 586.0000000000001 made
-    # a count 3 steps off fail a bound of 3)
-    expected = round((1.6 - fault["applied_at_s"] - 0.010) / 0.001)
+    # braking on every state from nominal_timeout (10 ms) after the controller's last
+    # nominal to the end: a count of steps, against the expected one rounded (unrounded,
+    # 586.0000000000001 made a count 3 steps off fail a bound of 3). Counted from the last
+    # nominal in the bag, not from applied_at_s: that is the recorder's sim time when the
+    # kill was sent, which lags the sim by up to its 10 ms take under load (a run of the
+    # whole suite: 5 steps off)
+    last_nominal = _last_stamp(summary["bag"], "kecbf/nominal_torque")
+    assert fault["applied_at_s"] - 0.002 <= last_nominal <= fault["applied_at_s"] + 0.05
+    expected = round((1.6 - last_nominal - 0.010) / 0.001)
     assert abs(summary["commands_without_nominal"] - expected) <= 3, (summary, expected)
+
+
+def _last_stamp(path, topic: str) -> float:
+    """The newest header stamp [s] of ``topic`` in the bag, as rosbags reads it."""
+    with AnyReader([Path(path)]) as reader:
+        connections = [c for c in reader.connections if c.topic == topic]
+        stamps = [reader.deserialize(raw, c.msgtype).header.stamp
+                  for c, _, raw in reader.messages(connections=connections)]
+    return max(s.sec + s.nanosec * 1e-9 for s in stamps)
 
 
 def test_filter_killed_the_watchdog_zeroes_and_a_restarted_filter_resumes(tmp_path):
