@@ -263,6 +263,7 @@ def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, bas
     contact points, the rate limit's tangent plane, the paper's QP) and solves one
     epigraph problem (Clarabel's first): states that push energy in, with and without
     binding rows, take OSQP's path and build none."""
+    from kecbf_ros.core import boxed
     from kecbf_ros.core import qp as qp_module
     from kecbf_ros.core.contact_energy import contact_points
 
@@ -272,8 +273,6 @@ def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, bas
                         lambda self, *a, **k: solves.append(1) or solve(self, *a, **k))
     params = base.with_changes(
         contact_points=contact_points(["panda_hand_tcp", "panda_link4"], [0.05, 0.05]))
-    from kecbf_ros.core import boxed
-
     epigraphs = []
     epigraph = boxed._epigraph
     monkeypatch.setattr(boxed, "_epigraph",
