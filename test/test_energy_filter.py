@@ -277,8 +277,10 @@ def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, bas
     epigraph = boxed._epigraph
     monkeypatch.setattr(boxed, "_epigraph",
                         lambda *a, **k: epigraphs.append(1) or epigraph(*a, **k))
+    boxed.warm_up_epigraph.cache_clear()  # as in a fresh process
     core = EnergyFilter(arm_model, params)
     core.warm_up()
+    core.warm_up()  # a live change: Clarabel's first solve is done once a process
     assert epigraphs == [1]  # Clarabel's first solve, the braking fallback's with rows
     built = dict(core.qp._projections)
     rng = np.random.default_rng(8)

@@ -28,6 +28,7 @@ semantics then decide).
 """
 
 import math
+from functools import cache
 
 import numpy as np
 
@@ -165,13 +166,13 @@ def most_braking_of(conditions, box: Box) -> np.ndarray:
     return most_braking(conditions[0], box) if u is None else u
 
 
-def warm_up_epigraph(box: Box) -> None:
-    """One epigraph problem solved in ``box`` and thrown away: Clarabel imported and its
-    first solve's set-up done (0.5 ms against 0.13 ms for the next), so that a first
-    braking fallback with contact rows costs what the others do."""
-    n = len(box.lower)
+@cache
+def warm_up_epigraph(n: int) -> None:
+    """One epigraph problem of ``n`` joints solved and thrown away, once a process:
+    Clarabel imported and its first solve's set-up done (0.5 ms against 0.13 ms for the
+    next), so that a first braking fallback with contact rows costs what the others do."""
     ones = np.ones(n)
-    _epigraph((Condition(None, ones, 0.0), Condition(None, -ones, 0.0)), box)
+    _epigraph((Condition(None, ones, 0.0), Condition(None, -ones, 0.0)), Box(-ones, ones))
 
 
 def least_change(condition: Condition, u_nom: np.ndarray, box: Box,

@@ -162,7 +162,7 @@ class EnergyFilter:
         change. The answers are the same either way."""
         self.qp.warm_up(len(self.params.contact_points))
         if self.params.contact_points:
-            warm_up_epigraph(self.params.torque_box)
+            warm_up_epigraph(self.model.dof)  # once a process: a live change costs nothing
 
     def external_torque_from_wrench(self, q: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """J(q)^T F [Nm]: wrench (fx, fy, fz [N], tx, ty, tz [Nm]) in the base frame at the
