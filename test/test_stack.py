@@ -390,9 +390,10 @@ def test_controller_killed_mid_motion_the_filter_brakes_and_the_energy_only_fall
     # 586.0000000000001 made a count 3 steps off fail a bound of 3). Counted from the last
     # nominal in the bag, not from applied_at_s: that is the recorder's sim time when the
     # kill was sent, which lags the sim by up to its 10 ms take under load (a run of the
-    # whole suite: 5 steps off)
+    # whole suite: 5 steps off); the controller itself may lag the recorder by a few steps
+    # (two busy loops beside the suite: its last nominal 2 ms before applied_at_s)
     last_nominal = _last_stamp(summary["bag"], "kecbf/nominal_torque")
-    assert fault["applied_at_s"] - 0.002 <= last_nominal <= fault["applied_at_s"] + 0.05
+    assert fault["applied_at_s"] - 0.02 <= last_nominal <= fault["applied_at_s"] + 0.05
     expected = round((1.6 - last_nominal - 0.010) / 0.001)
     assert abs(summary["commands_without_nominal"] - expected) <= 3, (summary, expected)
 
