@@ -325,13 +325,21 @@ def _braking_ages(probe, killed: float, restarted: float) -> set[float]:
     controller's last nominal is the newest published before the new one was started, not
     before the kill's time: ``_kill`` takes that before it signals, and the controller may
     publish once more in between (a run found a 9.996 ms old nominal applied past a window
-    that ended at the kill's time)."""
+    that ended at the kill's time). And it is the newer of the newest the probe got and the
+    newest the filter's rows say they applied (a row's stamp less its nominal age): beside
+    two busy loops the probe missed the last one, and a row answered with it (8.8 ms old,
+    rightly) fell inside a window counted from the one before (fresh-clone run 134). A row
+    that applied a nominal older than nominal_timeout is returned wherever it is."""
     age, stamp = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("stamp_s")
-    last = max(_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, killed - 1.0,
-                                                      restarted))
     end = max(_stamp_s(m) for _, m in probe.messages(JOINT_STATES, killed, restarted))
-    return {row[age] for _, m in probe.messages(STATUS, killed)
-            for row in labelled_rows(m) if last + NOMINAL_TIMEOUT_S < row[stamp] <= end}
+    rows = [row for _, m in probe.messages(STATUS, killed - 1.0) for row in labelled_rows(m)
+            if row[stamp] <= end]
+    last = max([_stamp_s(m) for _, m in probe.messages(NOMINAL_TORQUE, killed - 1.0,
+                                                       restarted)] +
+               [row[stamp] - row[age] for row in rows if row[age] >= 0.0])
+    # a microsecond of slack: a row exactly nominal_timeout after it, computed in floats
+    return {row[age] for row in rows if last + NOMINAL_TIMEOUT_S + 1e-6 < row[stamp] or
+            row[age] > NOMINAL_TIMEOUT_S + 1e-6}
 
 
 @pytest.mark.timeout(300)
