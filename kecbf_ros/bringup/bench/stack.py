@@ -52,12 +52,18 @@ def stack_throughput(out: Path, duration: float, fifo: bool = True) -> dict:
 
 def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
     """The same sweep (the step, ``cases`` K_max x gamma cases of ``duration`` [s]) on one
-    worker process and on two: the wall time of each [s] and their ratio."""
+    worker process and on two: the wall time of each [s] and their ratio. A one-case sweep
+    runs first, untimed: the first timed run would otherwise pay this process's first
+    figures (matplotlib's import, its font cache) and the second not."""
     from kecbf_ros.bringup.sweep import run_sweep
 
     side = int(round(cases ** 0.5))
     k_max = [round(0.3 + 0.5 * i, 2) for i in range(side)]
     gamma = [5.0 * (i + 1) for i in range(side)]
+    warm_up = out / "sweep_warm_up.yaml"
+    warm_up.write_text("base: {scenario: step, duration: 0.05}\ngrid: {k_max: [0.3]}\n")
+    shutil.rmtree(out / "sweep_warm_up", ignore_errors=True)
+    run_sweep(warm_up, out / "sweep_warm_up", workers=1, progress=False)
     spec = out / "sweep_spec.yaml"
     spec.write_text(f"base: {{scenario: step, duration: {duration}}}\n"
                     f"grid: {{k_max: {k_max}, gamma: {gamma}}}\n")
