@@ -101,6 +101,7 @@ def test_ndarray_dot_is_matmul_to_the_last_bit():
             (J @ S @ J.T, J.dot(S).dot(J.T)), (dJ @ (J @ S).T, dJ.dot(J.dot(S).T)),
             (J.T @ t, J.T.dot(t)), (t @ J, t.dot(J)), (R @ R.T, R.dot(R.T)),
             (x @ R, x.dot(R)), (R @ v, R.dot(v)), (M @ M, M.dot(M)),
+            (J.T.copy() @ t, J.T.copy().dot(t)),  # a policy's gains (n, 3) on its error
         ]
         for matmul, dot in pairs:
             assert np.asarray(matmul).tobytes() == np.asarray(dot).tobytes()

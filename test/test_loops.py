@@ -198,6 +198,12 @@ def test_the_compiled_values_and_checks_are_numpys():
     assert _both(compiled.all_finite, np.ones(3)) == (True, True)
     assert _both(compiled.all_finite, np.array([np.nan])) == (False, False)
     assert _both(compiled.inside, np.zeros(7), -LIMITS, LIMITS) == (True, True)
+    # any count, beyond MAX_JOINTS too (OSQP's rows: the joints, the box, the extra rows)
+    rows = np.linspace(-1.0, 1.0, 40)
+    for upper in (np.ones(40), np.full(40, 0.99)):
+        assert _both(compiled.inside, rows, -upper, upper, 1e-6) == (upper[0] == 1.0,) * 2
+    with pytest.raises(TypeError, match="lower must be 40 aligned"):
+        compiled.inside(rows, -np.ones(7), np.ones(40))
 
 
 def test_the_compiled_hold_projection_is_solve_sampleds_reference():

@@ -606,27 +606,27 @@ static PyObject *py_finite(PyObject *self, PyObject *x) {
     return PyBool_FromLong(ok);
 }
 
-/* inside(u, lower, upper, slack) -> lower - slack <= u <= upper + slack, every joint
- * (False where a number is NaN, as numpy's comparisons) */
+/* inside(u, lower, upper, slack) -> lower - slack <= u <= upper + slack, every number
+ * (False where one is NaN, as numpy's comparisons) */
 static PyObject *py_inside(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 4) {
         PyErr_SetString(PyExc_TypeError, "inside takes 4 arguments");
         return NULL;
     }
-    Py_ssize_t n = joints_of(args[0]);
-    if (n < 0) return NULL;
     Arg held[3];
     memset(held, 0, sizeof held);
     double slack = PyFloat_AsDouble(args[3]);
-    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "u") < 0 ||
-        get_vector(args[1], n, 0, 0, &held[1], "lower") < 0 ||
+    if (PyErr_Occurred()) return NULL;
+    /* any count (no buffer of its own): the joints, or OSQP's rows */
+    Py_ssize_t n = get_numbers(args[0], -1, 0, &held[0], "u");
+    if (n < 0 || get_vector(args[1], n, 0, 0, &held[1], "lower") < 0 ||
         get_vector(args[2], n, 0, 0, &held[2], "upper") < 0) {
         release(held, 3);
         return NULL;
     }
     const double *u = data(&held[0]), *lower = data(&held[1]), *upper = data(&held[2]);
     int ok = 1;
-    for (int i = 0; i < n && ok; i++)
+    for (Py_ssize_t i = 0; i < n && ok; i++)
         ok = u[i] <= upper[i] + slack && u[i] >= lower[i] - slack;
     release(held, 3);
     return PyBool_FromLong(ok);

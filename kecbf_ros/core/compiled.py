@@ -61,8 +61,8 @@ def max_abs(x: np.ndarray) -> float:
 
 
 def inside(u: np.ndarray, lower: np.ndarray, upper: np.ndarray, slack: float = 0.0) -> bool:
-    """lower - slack <= u <= upper + slack, every joint (False where a number is NaN); any
-    count of numbers (the loops take up to MAX_JOINTS: numpy beyond)."""
-    if loops is None or len(u) > loops.MAX_JOINTS:
+    """lower - slack <= u <= upper + slack, every number (False where one is NaN): the
+    joints, or OSQP's rows."""
+    if loops is None:
         return bool((u <= upper + slack).all() and (u >= lower - slack).all())
     return loops.inside(f64(u), f64(lower), f64(upper), slack)

@@ -63,7 +63,8 @@ class ReachPolicy:
         q, dq, e = observation[:n], observation[n:2 * n], observation[2 * n:2 * n + 3]
         w = self.weights
         gain, damping, posture = w[:3 * n].reshape(n, 3), w[3 * n:4 * n], w[4 * n:]
-        a = gain @ (e / E_SCALE) + damping * (dq / DQ_SCALE) + posture * ((q - self.home) / Q_SCALE)
+        a = gain.dot(e / E_SCALE) + damping * (dq / DQ_SCALE) + \
+            posture * ((q - self.home) / Q_SCALE)
         return np.clip(a, -1.0, 1.0)
 
     def torque(self, observation: np.ndarray) -> np.ndarray:
