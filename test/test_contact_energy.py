@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core import compiled
 from kecbf_ros.core.contact_energy import (
     ISO_TS_15066_REGIONS,
     ContactPoint,
@@ -87,6 +88,54 @@ def test_the_analytic_energy_rate_matches_a_numerical_one(arm_model, seed, aim, 
     assert float(row.r @ u) - row.b == pytest.approx(numerical, rel=1e-5, abs=1e-7)
 
 
+def _reference_row(*args, **kwargs):
+    """contact_row by its numpy reference (the compiled loops switched off)."""
+    loops = compiled.loops
+    compiled.loops = None
+    try:
+        return contact_row(*args, **kwargs)
+    finally:
+        compiled.loops = loops
+
+
+def test_the_compiled_row_is_the_numpy_reference_within_rounding(arm_model):
+    """_loops.contact_row against the numpy on random states, points and people: the same
+    rows live and void, the same energy, r and b within rounding of their size; with the
+    human's mass, the friction bound, a person behind the point (void), and one at the
+    point (the motion's direction, as the reference falls back to)."""
+    assert compiled.which() == "c"
+    rng = np.random.default_rng(21)
+    lives = []
+    for k in range(300):
+        q, dq, _ = _state(1000 + k)
+        dq = dq * (1e-10 if k % 50 == 7 else 1.0)  # now and then a still point: void
+        frame = (TCP, ELBOW, "panda_link6")[k % 3]
+        p, J, dJ, C, Mi = _terms(arm_model, q, dq, frame)
+        drift = rng.normal(size=7) * 5.0 - C @ dq
+        human = (None, p + rng.normal(size=3) * 0.4, p.copy())[k % 3]
+        point = ContactPoint(frame, rng.uniform(0.0, 0.5), (None, 0.6, 2.0)[k % 3 - 1])
+        uncertainty = None if k % 4 == 0 else rng.uniform(0.0, 2.0, 7)
+        args = (point, J, dJ, p, Mi, C, dq, rng.uniform(0.0, 50.0), drift, human, uncertainty)
+        row, ref = contact_row(*args), _reference_row(*args)
+        assert row.live == ref.live, k
+        lives.append(row.live)
+        if not ref.live:
+            assert (row.energy, row.b, row.r.tolist()) == (0.0, np.inf, [0.0] * 7), k
+            continue
+        assert row.energy == pytest.approx(ref.energy, rel=1e-12), k
+        scale = np.abs(ref.r).max()
+        np.testing.assert_allclose(row.r, ref.r, rtol=0, atol=1e-12 * scale)
+        assert row.b == pytest.approx(ref.b, rel=1e-11, abs=1e-11 * (1.0 + scale)), k
+    assert 150 < sum(lives) < 300, sum(lives)  # both kinds were compared
+
+
+def test_the_compiled_row_refuses_a_bad_buffer_by_name():
+    with pytest.raises(TypeError, match="mass_inv must be 49"):
+        compiled.loops.contact_row(*(np.zeros(21),) * 2, np.zeros(3), np.zeros(48),
+                                   np.zeros(49), np.zeros(7), np.zeros(7), None, None,
+                                   np.zeros(7), 1.0, 1.0, 0.0, 1e-9)
+
+
 def test_receding_from_the_person_carries_no_energy(arm_model):
     q, dq, _ = _state(3)
     p, J, dJ, C, Mi = _terms(arm_model, q, dq, TCP)
@@ -157,6 +206,35 @@ def test_the_rows_closed_form_with_dependent_or_contradicting_rows():
     assert project_onto_rows(u_nom, np.array([r, -r]), np.array([-1.0, -1.0])) is None
     with pytest.raises(ValueError, match="1-3 rows; got 4"):
         project_onto_rows(u_nom, np.ones((4, 7)), np.zeros(4))
+
+
+def test_the_compiled_rows_projection_is_the_python_references():
+    """_loops.rows_projection against project_onto_rows' Python: the same answer or the
+    same None on 1-3 random rows, dependent and contradicting ones among them, within
+    rounding of the nominal's size."""
+    rng = np.random.default_rng(17)
+    kinds = {"nominal": 0, "projected": 0, "none": 0}
+    loops = compiled.loops
+    for k in range(600):
+        m = 1 + k % 3
+        R = rng.normal(size=(m, 7))
+        if k % 5 == 0 and m > 1:  # a dependent or an opposite row
+            R[1] = R[0] * rng.choice([2.0, -1.0])
+        u_nom = rng.normal(size=7) * 5.0
+        b = R @ u_nom - rng.normal(size=m) * 3.0
+        u = project_onto_rows(u_nom, R, b)
+        compiled.loops = None
+        try:
+            ref = project_onto_rows(u_nom, R, b)
+        finally:
+            compiled.loops = loops
+        assert (u is None) == (ref is None), k
+        if ref is None:
+            kinds["none"] += 1
+            continue
+        kinds["nominal" if np.array_equal(ref, u_nom) else "projected"] += 1
+        np.testing.assert_allclose(u, ref, rtol=0, atol=1e-11 * (1.0 + np.abs(u_nom).max()))
+    assert min(kinds.values()) >= 10, kinds
 
 
 def test_the_stacked_rows_answer_in_closed_form_as_osqp_does(arm_model):

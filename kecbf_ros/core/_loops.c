@@ -16,8 +16,10 @@
  *
  * Beside them, small helpers a step calls many times (compiled.py): f64, the finite and
  * box checks, max_abs, D and D^-1 made symmetric, and the velocity rate limiter
- * (elementwise, numpy's bits); and the paper's closed form (continuous.py), its products
- * taken with numpy's own dot (its C API), so numpy's bits too.
+ * (elementwise, numpy's bits); the paper's closed form (continuous.py), its products
+ * taken with numpy's own dot (its C API), so numpy's bits too; and a contact point's
+ * barrier row (contact_energy.py) and the projection onto 1-3 rows (qp.py), in plain
+ * loops, so their numbers within rounding.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -949,6 +951,264 @@ static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_RETURN_NONE;
 }
 
+/* contact_row(J, dJ, p, mass_inv, coriolis, dq, drift, human_point, uncertainty, r,
+ * gamma, limit, c, zero_speed) -> (live, energy, b): contact_energy.contact_row's barrier
+ * row r'u <= b of one point (that module's docstring has the method), r into `r`; live 0:
+ * the row is void (still, or receding from the person; r untouched). J, dJ (3, n) and
+ * mass_inv, coriolis (n, n) row-major; human_point (3,) and uncertainty (n,) or None; c
+ * is 1 / the human's mass (0 without it). The same operations as the numpy, in plain
+ * loops, so its numbers within rounding (test_contact_energy); a non-finite input gives
+ * what IEEE arithmetic gives, as the numpy does, and the gate then decides. */
+static void contact_terms(int n, const double *J, const double *dJ, const double *Mi,
+                          const double *C, double *JMi, double *lam, double *dlam) {
+    double sym[MAX_JOINTS * MAX_JOINTS], JMiS[3 * MAX_JOINTS];
+    for (int i = 0; i < 3; i++)  /* JMi = J D^-1 */
+        for (int j = 0; j < n; j++) {
+            double s = 0.0;
+            for (int k = 0; k < n; k++) s += J[i * n + k] * Mi[k * n + j];
+            JMi[i * n + j] = s;
+        }
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < n; j++) sym[i * n + j] = C[i * n + j] + C[j * n + i];
+    for (int i = 0; i < 3; i++)  /* JMi (C + C') */
+        for (int j = 0; j < n; j++) {
+            double s = 0.0;
+            for (int k = 0; k < n; k++) s += JMi[i * n + k] * sym[k * n + j];
+            JMiS[i * n + j] = s;
+        }
+    double lower[9];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            lam[i * 3 + j] = dot(n, JMi + i * n, J + j * n);  /* J D^-1 J' */
+            lower[i * 3 + j] = dot(n, dJ + i * n, JMi + j * n);  /* dJ D^-1 J' */
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            dlam[i * 3 + j] = lower[i * 3 + j] + lower[j * 3 + i] -
+                              dot(n, JMiS + i * n, JMi + j * n);
+}
+
+static void mat3_vec(const double *A, const double *x, double *y) {
+    for (int i = 0; i < 3; i++)
+        y[i] = A[i * 3] * x[0] + A[i * 3 + 1] * x[1] + A[i * 3 + 2] * x[2];
+}
+
+static PyObject *py_contact_row(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 14) {
+        PyErr_SetString(PyExc_TypeError, "contact_row takes 14 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[5]);
+    if (n < 0) return NULL;
+    Arg held[10];
+    memset(held, 0, sizeof held);
+    double gamma = PyFloat_AsDouble(args[10]), limit = PyFloat_AsDouble(args[11]);
+    double c = PyFloat_AsDouble(args[12]), zero_speed = PyFloat_AsDouble(args[13]);
+    if (PyErr_Occurred() || get_vector(args[0], 3 * n, 0, 0, &held[0], "J") < 0 ||
+        get_vector(args[1], 3 * n, 0, 0, &held[1], "dJ") < 0 ||
+        get_vector(args[2], 3, 0, 0, &held[2], "p") < 0 ||
+        get_vector(args[3], n * n, 0, 0, &held[3], "mass_inv") < 0 ||
+        get_vector(args[4], n * n, 0, 0, &held[4], "coriolis") < 0 ||
+        get_vector(args[5], n, 0, 0, &held[5], "dq") < 0 ||
+        get_vector(args[6], n, 0, 0, &held[6], "drift") < 0 ||
+        get_vector(args[7], 3, 0, 1, &held[7], "human_point") < 0 ||
+        get_vector(args[8], n, 0, 1, &held[8], "uncertainty") < 0 ||
+        get_vector(args[9], n, 1, 0, &held[9], "r") < 0) {
+        release(held, 10);
+        return NULL;
+    }
+    const int m = (int)n;
+    const double *J = data(&held[0]), *dJ = data(&held[1]), *p = data(&held[2]);
+    const double *dq = data(&held[5]), *drift = data(&held[6]);
+    const double *human = data(&held[7]), *uncertainty = data(&held[8]);
+    double *r = (double *)held[9].view.buf;
+    double JMi[3 * MAX_JOINTS], lam[9], dlam[9], v[3], u[3], alpha[3], w[3];
+    for (int i = 0; i < 3; i++) v[i] = dot(m, J + i * m, dq);
+    double s, k, beta;
+    int live = 0, motion = 1;
+    double distance = 0.0;
+    if (human) {
+        double d[3] = {human[0] - p[0], human[1] - p[1], human[2] - p[2]};
+        distance = sqrt(dot(3, d, d));
+        if (!(distance < 1e-6)) {  /* at the person the direction is undefined: motion */
+            motion = 0;
+            for (int i = 0; i < 3; i++) u[i] = d[i] / distance;
+        }
+    }
+    if (motion) {
+        double speed = sqrt(dot(3, v, v));
+        if (speed < zero_speed) goto done;
+        for (int i = 0; i < 3; i++) u[i] = v[i] / speed;
+        s = speed;
+        contact_terms(m, J, dJ, data(&held[3]), data(&held[4]), JMi, lam, dlam);
+        mat3_vec(lam, u, w);  /* Lambda^-1 u */
+        double a = dot(3, u, w), uw = a;
+        k = a + c;
+        double q = s * s / (k * k);
+        for (int i = 0; i < 3; i++) alpha[i] = (s / k) * u[i] - q * (w[i] - u[i] * uw) / speed;
+        mat3_vec(dlam, u, w);
+        beta = -0.5 * q * dot(3, u, w);
+    } else {
+        s = dot(3, u, v);
+        if (s <= zero_speed) goto done;  /* receding (or still): nothing towards the person */
+        double du[3];
+        for (int i = 0; i < 3; i++) du[i] = -(v[i] - u[i] * s) / distance;
+        contact_terms(m, J, dJ, data(&held[3]), data(&held[4]), JMi, lam, dlam);
+        mat3_vec(lam, u, w);
+        double a = dot(3, u, w);
+        k = a + c;
+        for (int i = 0; i < 3; i++) alpha[i] = (s / k) * u[i];
+        mat3_vec(lam, du, w);
+        double da = 2.0 * dot(3, u, w);
+        mat3_vec(dlam, u, w);
+        da += dot(3, u, w);
+        beta = (s / k) * dot(3, du, v) - 0.5 * (s * s / (k * k)) * da;
+    }
+    live = 1;
+    double energy = 0.5 * s * s / k;
+    for (int j = 0; j < m; j++)  /* r = D^-1 J' alpha = JMi' alpha */
+        r[j] = JMi[j] * alpha[0] + JMi[m + j] * alpha[1] + JMi[2 * m + j] * alpha[2];
+    double forced = 0.0;  /* alpha' (J D^-1 drift + dJ dq) */
+    for (int i = 0; i < 3; i++) forced += alpha[i] * (dot(m, JMi + i * m, drift) +
+                                                      dot(m, dJ + i * m, dq));
+    double b = gamma * (limit - energy) - forced - beta;
+    if (uncertainty) {
+        double margin = 0.0;
+        for (int j = 0; j < m; j++) margin += fabs(r[j]) * uncertainty[j];
+        b -= margin;
+    }
+    release(held, 10);
+    return Py_BuildValue("(idd)", live, energy, b);
+done:
+    release(held, 10);
+    return Py_BuildValue("(idd)", 0, 0.0, INFINITY);
+}
+
+/* rows_projection(R, b, u_nom, tolerance, singular, out) -> found: qp.project_onto_rows,
+ * the least-norm change of u_nom that meets every row R u <= b (R (m, n) row-major, m of
+ * 1-3), into out; 0 where no active set qualifies (out untouched). The same active sets in
+ * the same order, Cramer's rule and checks on the Gram matrix as the Python, which works in
+ * Python floats past R R' and R u_nom: those and the multipliers' product are plain loops
+ * here, so its numbers within rounding (test_contact_energy). */
+static int small_solve(int k, const double g[3][3], const double *rhs, double singular,
+                       double *x) {  /* qp._solve_small: 0 where g is singular */
+    if (k == 1) {
+        if (!(g[0][0] > 0.0)) return 0;
+        x[0] = rhs[0] / g[0][0];
+        return 1;
+    }
+    if (k == 2) {
+        double a = g[0][0], b = g[0][1], c = g[1][0], d = g[1][1];
+        double det = a * d - b * c;
+        if (det <= singular * a * d) return 0;
+        x[0] = (d * rhs[0] - b * rhs[1]) / det;
+        x[1] = (a * rhs[1] - c * rhs[0]) / det;
+        return 1;
+    }
+    double a = g[0][0], b = g[0][1], c = g[0][2], d = g[1][0], e = g[1][1], f = g[1][2];
+    double h = g[2][0], i = g[2][1], j = g[2][2];
+    double co0 = e * j - f * i, co1 = f * h - d * j, co2 = d * i - e * h;
+    double det = a * co0 + b * co1 + c * co2;
+    if (det <= singular * a * e * j) return 0;
+    double X = rhs[0], Y = rhs[1], Z = rhs[2];
+    x[0] = (X * co0 + b * (f * Z - Y * j) + c * (Y * i - e * Z)) / det;
+    x[1] = (a * (Y * j - f * Z) + X * co1 + c * (d * Z - Y * h)) / det;
+    x[2] = (a * (e * Z - Y * i) + b * (Y * h - d * Z) + X * co2) / det;
+    return 1;
+}
+
+static int subset_order(int m, int violated, int *sets) {
+    /* qp._active_sets as bit masks: the subsets of `violated` (largest first), then every
+     * other set of the m rows (smallest first); each size in combinations' order */
+    int count = 0, full = (1 << m) - 1;
+    for (int pass = 0; pass < 2; pass++)
+        for (int size = pass ? 1 : m; pass ? size <= m : size >= 1; size += pass ? 1 : -1)
+            for (int first = 0; first < m; first++)  /* lexicographic: by lowest member */
+                for (int mask = 1; mask <= full; mask++) {
+                    int low = mask & -mask, bits = __builtin_popcount(mask);
+                    if (bits != size || low != (1 << first)) continue;
+                    int within = (mask & ~violated) == 0;
+                    if (pass == 0 && within) sets[count++] = mask;
+                    if (pass == 1 && !within) sets[count++] = mask;
+                }
+    return count;
+}
+
+static PyObject *py_rows_projection(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "rows_projection takes 6 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[2]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    double tolerance = PyFloat_AsDouble(args[3]), singular = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred() || get_vector(args[2], n, 0, 0, &held[2], "u_nom") < 0 ||
+        get_vector(args[5], n, 1, 0, &held[3], "out") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    Py_ssize_t m = get_numbers(args[1], -1, 0, &held[1], "b");
+    if (m >= 0 && (m < 1 || m > 3)) {
+        PyErr_Format(PyExc_ValueError, "rows_projection takes 1-3 rows; got %zd", m);
+        m = -1;
+    }
+    if (m < 0 || get_vector(args[0], m * n, 0, 0, &held[0], "R") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    const int k = (int)m, dim = (int)n;
+    const double *R = data(&held[0]), *b = data(&held[1]), *u_nom = data(&held[2]);
+    double *out = (double *)held[3].view.buf;
+    double gram[3][3], excess[3], slack[3], lam[3], sub[3][3], rhs[3];
+    int violated = 0, found = 0;
+    for (int i = 0; i < k; i++) {
+        for (int j = 0; j < k; j++) gram[i][j] = dot(dim, R + i * dim, R + j * dim);
+        excess[i] = dot(dim, R + i * dim, u_nom) - b[i];
+        slack[i] = tolerance * (1.0 + fabs(b[i]));
+        if (excess[i] > 0.0) violated |= 1 << i;
+    }
+    if (!violated) {
+        memcpy(out, u_nom, n * sizeof(double));
+        release(held, 4);
+        return PyLong_FromLong(1);
+    }
+    int sets[7], count = subset_order(k, violated, sets);
+    double multipliers[3] = {0.0, 0.0, 0.0};
+    for (int t = 0; t < count && !found; t++) {
+        int active[3], size = 0;
+        for (int i = 0; i < k; i++)
+            if (sets[t] & (1 << i)) active[size++] = i;
+        for (int a = 0; a < size; a++) {
+            rhs[a] = excess[active[a]];
+            for (int c = 0; c < size; c++) sub[a][c] = gram[active[a]][active[c]];
+        }
+        if (!small_solve(size, (const double(*)[3])sub, rhs, singular, lam)) continue;
+        int negative = 0;
+        for (int a = 0; a < size; a++) negative |= lam[a] < 0.0;
+        if (negative) continue;
+        int others = 1;  /* qp._meets_the_others */
+        for (int i = 0; i < k && others; i++) {
+            if (sets[t] & (1 << i)) continue;
+            double rest = excess[i];
+            for (int a = 0; a < size; a++) rest -= gram[i][active[a]] * lam[a];
+            if (rest > slack[i]) others = 0;
+        }
+        if (!others) continue;
+        for (int a = 0; a < size; a++) multipliers[active[a]] = lam[a];
+        found = 1;
+    }
+    if (found)
+        for (int j = 0; j < dim; j++) {
+            double change = 0.0;
+            for (int i = 0; i < k; i++) change += multipliers[i] * R[i * dim + j];
+            out[j] = u_nom[j] - change;
+        }
+    release(held, 4);
+    return PyLong_FromLong(found);
+}
+
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
     {"paper_closed_form", (PyCFunction)(void (*)(void))py_paper_closed_form, METH_FASTCALL,
@@ -957,6 +1217,10 @@ static PyMethodDef methods[] = {
      "boxed._linear_braking, compiled"},
     {"rate_box", (PyCFunction)(void (*)(void))py_rate_box, METH_FASTCALL,
      "rate_limit.AppliedTorque.box's bounds, compiled"},
+    {"contact_row", (PyCFunction)(void (*)(void))py_contact_row, METH_FASTCALL,
+     "contact_energy.contact_row's row, compiled"},
+    {"rows_projection", (PyCFunction)(void (*)(void))py_rows_projection, METH_FASTCALL,
+     "qp.project_onto_rows, compiled"},
     {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
     {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
      "rate_limit.VelocityRateLimiter.limited's step, compiled"},

@@ -50,6 +50,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kecbf_ros.core import compiled
+from kecbf_ros.core.compiled import f64
 from kecbf_ros.errors import InvalidParameter
 
 # Below this point speed [m/s] the motion direction is undefined and E ~ 0: the row is void.
@@ -201,13 +203,26 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
     ``drift`` = tau_ext - C dq - g [Nm] (the joint torque besides u); ``human_point`` [m]
     in the base frame (None: the motion direction); ``uncertainty`` [Nm] (n,): a bound on
     an unmodelled joint torque (joint friction), met in the worst case: the row becomes
-    ``r^T u <= b - |r|^T uncertainty``."""
+    ``r^T u <= b - |r|^T uncertainty``. Compiled where the loops are (_loops.contact_row,
+    the same operations within rounding: a tenth of the numpy's 12 us); this is the
+    reference."""
+    c = 0.0 if point.human_mass is None else 1.0 / point.human_mass
+    loops, n = compiled.loops, dq.shape[0]
+    if loops is not None and n <= loops.MAX_JOINTS:
+        r = np.empty(n)
+        live, energy, b = loops.contact_row(
+            f64(J), f64(dJ), f64(p), f64(mass_inv), f64(coriolis), f64(dq), f64(drift),
+            None if human_point is None else f64(np.asarray(human_point, dtype=float)),
+            None if uncertainty is None else f64(uncertainty), r, float(gamma),
+            float(point.limit), c, ZERO_SPEED)
+        if not live:
+            return _void_row(point, n)
+        return ContactRow(point.frame, energy, point.limit, r, b, True)
     v = J.dot(dq)
     JMi = J.dot(mass_inv)
     lam_inv = JMi.dot(J.T)
     dlam_inv = dJ.dot(JMi.T)  # D^-1 symmetric: dJ D^-1 J^T
     dlam_inv = dlam_inv + dlam_inv.T - JMi.dot(coriolis + coriolis.T).dot(JMi.T)
-    c = 0.0 if point.human_mass is None else 1.0 / point.human_mass
     if human_point is None:
         speed = math.sqrt(float(v.dot(v)))
         if speed < ZERO_SPEED:

@@ -350,10 +350,16 @@ def project_onto_rows(u_nom: np.ndarray, R: np.ndarray, b: np.ndarray,
     set has it too: every set is tried, the rows u_nom violates and their subsets first).
     All from the m x m Gram matrix, in Python floats; None when no set qualifies (rows
     that contradict each other). ``tolerance`` [W], relative to 1 + |b|, on the other
-    rows."""
+    rows. Compiled where the loops are (_loops.rows_projection: the same sets and steps,
+    within rounding); this is the reference."""
     m = len(b)
     if not 1 <= m <= 3:
         raise ValueError(f"project_onto_rows takes 1-3 rows; got {m}")
+    loops = compiled.loops
+    if loops is not None and len(u_nom) <= loops.MAX_JOINTS:
+        out = np.empty(len(u_nom))
+        return out if loops.rows_projection(_f64(R), _f64(b), _f64(u_nom), tolerance,
+                                            SINGULAR_GRAM, out) else None
     gram = R.dot(R.T).tolist()
     excess = (R.dot(u_nom) - b).tolist()
     if m == 1:  # the tangent plane alone (the rate limit's): the sets below, written out
