@@ -51,7 +51,7 @@ class Worst(NamedTuple):
     pieces: tuple
 
     def value(self, u: np.ndarray) -> float:
-        return max(c.value(u) for c in self.pieces)
+        return max([c.value(u) for c in self.pieces])
 
     def gradient(self, u: np.ndarray) -> np.ndarray:
         return max(self.pieces, key=lambda c: c.value(u)).gradient(u)
@@ -107,8 +107,8 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower,
     piece falls along -damping, so a step for one leaves the others lower); None where that
     leaves the box or a row."""
     d = np.asarray(damping, dtype=float)
+    excess = condition.value(u)
     for _ in range(len(getattr(condition, "pieces", (condition,))) + 1):
-        excess = condition.value(u)
         if excess <= CONSTRAINT_TOLERANCE:
             break
         slope = float(condition.gradient(u).dot(d))
@@ -123,8 +123,9 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower,
         else:
             mu = excess / slope
         u = u - mu * d
-    if not inside(u, lower, upper, CONSTRAINT_TOLERANCE) or \
-            condition.value(u) > CONSTRAINT_TOLERANCE or not all(r.holds(u) for r in rows):
+        excess = condition.value(u)
+    if excess > CONSTRAINT_TOLERANCE or not inside(u, lower, upper, CONSTRAINT_TOLERANCE) \
+            or not all(r.holds(u) for r in rows):
         return None
     return u
 
