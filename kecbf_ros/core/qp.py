@@ -147,7 +147,7 @@ class QpSolver:
                 R, b = (problem.R, problem.b) if count == len(live) else \
                     (problem.R[live], problem.b[live])
                 x = project_onto_rows(problem.x_nom, R, b)
-                if x is not None and (x <= problem.upper).all() and (x >= lower).all():
+                if x is not None and compiled.inside(x, lower, problem.upper):
                     return Solution(x, "closed_form", "solved")
         qp = self.workspace(len(problem.b) - 1, accuracy)
         if qp.extra_rows:

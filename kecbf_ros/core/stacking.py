@@ -163,7 +163,8 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
     # damping only: the plain energy condition no higher than at the nominal (the safety
     # power <= 0), and the strongest condition in force (the rate limit's) met
     safety = plain if plain is not None else main
-    bounded = Bounded(safety, min(0.0, safety.value(applied(boxed_nominal))))
+    at_nominal = safety.value(applied(boxed_nominal))
+    bounded = Bounded(safety, min(0.0, at_nominal))
     if safety is not main:
         bounded = Worst((bounded, main))
     u, status = result.torque, result.status
@@ -189,7 +190,7 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
     live = tuple(row_condition(r.r, r.b, r.frame) for r in rows if r.live)
     return replace(
         result, torque=u, status=status, active=status.acts,
-        safety_power=safety.value(applied(u)) - safety.value(applied(boxed_nominal)),
+        safety_power=safety.value(applied(u)) - at_nominal,
         psi=-main.value(applied(u)),
         contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
         contact_energy_limit=rows[k].limit), live
