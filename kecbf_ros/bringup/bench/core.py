@@ -61,6 +61,7 @@ def filter_latency(samples: int) -> dict:
         params = _node_defaults(0.05) if variant is None else \
             FilterParams.paper(k_max=0.05, **variant)
         core = EnergyFilter(model, params)
+        core.warm_up()  # as the filter cycle does at start: no step builds a QP workspace
         times, active = [], 0
         for k in range(samples):
             q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
@@ -77,6 +78,7 @@ def filter_latency(samples: int) -> dict:
     # the node's default on a smooth motion, where the rate box seldom binds and the
     # rate-limit condition's closed form answers (random states take OSQP's path)
     core = EnergyFilter(model, FilterParams.paper(**FILTER_VARIANTS["closed_form_hold_rate_limit"]))
+    core.warm_up()
     times, active = [], 0
     for k in range(samples):
         q = np.array(PANDA_HOME) + 0.1 * np.sin(k * 1e-3)
