@@ -195,6 +195,25 @@ def test_trigger_state_a_nominal_older_than_the_timeout_brakes_on_each_state():
     assert summary(m.on_state(31 * MS, Q, DQ)) == [(31, 5.0, "nominal")]
 
 
+def test_trigger_state_never_applies_a_nominal_older_than_the_timeout():
+    """A restarted controller's first nominal can come before a state older than it (DDS
+    does not order topics): the newest nominal not newer than that state is then the dead
+    controller's last one, stale for it. That state brakes, as the ones before it did; it
+    never gets that nominal (a realtime run beside killed controllers applied one 1.003 s
+    old)."""
+    m = state_matcher()
+    m.on_state(1 * MS, Q, DQ)
+    m.on_nominal(1 * MS, u(2.0))  # the controller's last nominal before it died
+    for ms in range(2, 1000):
+        m.on_state(ms * MS, Q, DQ)
+    assert summary(m.on_state(1000 * MS, Q, DQ)) == [(1000, None, "stale_nominal")]
+    m.on_nominal(1002 * MS, u(5.0))  # the new controller's first: for a later state
+    actions = m.on_state(1001 * MS, Q, DQ)
+    assert summary(actions) == [(1001, None, "stale_nominal")]
+    assert actions[0].nominal_age == -1.0
+    assert summary(m.on_state(1002 * MS, Q, DQ)) == [(1002, 5.0, "nominal")]
+
+
 def test_trigger_state_without_any_nominal_brakes_after_the_timeout():
     m = state_matcher()
     assert m.on_state(1 * MS, Q, DQ) == []

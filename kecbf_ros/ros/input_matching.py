@@ -150,6 +150,10 @@ class InputMatcher:
             usable = self._nominal_not_newer_than(self.state.stamp_ns)
             if usable is None:  # none yet, within nominal_timeout: wait, as 'nominal'
                 return actions
+            if self.state.stamp_ns - usable[0] > self.nominal_timeout_ns:
+                # the newest nominal answers a later state (a restarted controller's first,
+                # ahead of this state) and this state's own is too old for it: braking
+                return actions + [Compute(self.state, None, "stale_nominal")]
             return actions + [Compute(self.state, usable[1], "nominal", usable[0])]
         actions += self._try_pending()
         if self.pending is None and self.nominal_is_stale(self.state.stamp_ns):
