@@ -8,7 +8,8 @@ The rules (docs/nodes.md, "The safety filter"):
   computed from the joint state that nominal answers (same stamp). A nominal that arrives
   before its state (DDS does not order topics) waits for it.
 - ``command_trigger`` 'state': one command per new joint state, at once, with the newest
-  nominal computed from that state or an earlier one (nothing waits: the controller is
+  nominal computed from that state or an earlier one, within ``nominal_timeout`` of it
+  (else braking, even where a newer nominal is held; nothing waits: the controller is
   outside the robot's loop, and its torque acts one cycle later; a nominal of a state the
   filter has not had yet waits for that state); a nominal only replaces the one held. The
   timeouts below hold the same way; after a nominal that cannot be used, every state
