@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from kecbf_ros.ros.input_matching import InputMatcher
 
@@ -294,3 +296,30 @@ def test_the_persons_point_is_the_newest_received_within_its_timeout_with_its_st
     assert stamp == 700 * MS and point[0] == 0.1  # (its age goes into the status)
     m.on_state(1201 * MS, Q, DQ)
     assert m.human_point_for(m.state) is None  # 501 ms apart: stale
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(trigger=st.sampled_from(["nominal", "state"]),
+       events=st.lists(st.tuples(st.sampled_from(["state", "nominal", "rejected"]),
+                                 st.integers(0, 40)), max_size=60))
+def test_no_command_applies_a_nominal_older_than_the_timeout_or_newer_than_its_state(
+        trigger, events):
+    """Any arrival order of states and nominals, stamps in ms within 40 ms and repeated
+    or out of order: every command that applies a nominal applies one of its state or at
+    most nominal_timeout (10 ms) before it, and the nominal was given."""
+    m = InputMatcher(10 * MS, 10 * MS, command_trigger=trigger)
+    given_nominals = set()
+    for kind, ms in events:
+        if kind == "state":  # as the filter cycle calls it
+            actions = m.flush() + m.on_state(ms * MS, Q, DQ) if m.accepts_state(ms * MS) \
+                else []
+        elif kind == "nominal":
+            given_nominals.add(ms * MS)
+            actions = m.on_nominal(ms * MS, u(float(ms)))
+        else:
+            actions = m.on_rejected_nominal()
+        for a in actions:
+            if a.nominal is not None:
+                assert a.nominal_stamp_ns in given_nominals
+                assert 0 <= a.state.stamp_ns - a.nominal_stamp_ns <= 10 * MS, (kind, ms)
+                assert a.nominal[0] == a.nominal_stamp_ns // MS  # that nominal's own value
