@@ -204,7 +204,7 @@ def contact_row(point: ContactPoint, J: np.ndarray, dJ: np.ndarray, p: np.ndarra
     in the base frame (None: the motion direction); ``uncertainty`` [Nm] (n,): a bound on
     an unmodelled joint torque (joint friction), met in the worst case: the row becomes
     ``r^T u <= b - |r|^T uncertainty``. Compiled where the loops are (_loops.contact_row,
-    the same operations within rounding: a tenth of the numpy's 12 us); this is the
+    the same operations within rounding: 2.4 us a row, the numpy 12.6 us); this is the
     reference."""
     c = 0.0 if point.human_mass is None else 1.0 / point.human_mass
     loops, n = compiled.loops, dq.shape[0]
