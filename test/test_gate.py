@@ -10,6 +10,8 @@ import clarabel
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from kecbf_ros.contract import PANDA_HOME, STATUS_FIELDS
 from kecbf_ros.core import compiled
@@ -294,3 +296,51 @@ def test_without_gravity_compensation_braking_holds_gravity(arm_model):
     (stale,) = cycle.check_stale()
     np.testing.assert_allclose(stale.torque, np.clip(gravity, -LIMITS, LIMITS))
     assert stale.status[code] == FilterStatus.STALE_STATE.code
+
+
+
+@st.composite
+def _arrivals(draw):
+    """A filter node's inputs as DDS may deliver them: (kind, stamp [ms], a number) along a
+    timeline that advances 0-2 ms an event or jumps past the 10 ms timeouts (a controller
+    that dies, a robot that stalls), each event now and then swapped with the one before
+    (topics are not ordered), a stale check now and then."""
+    events, t = [], 1
+    for _ in range(draw(st.integers(0, 40))):
+        t += draw(st.sampled_from([0, 1, 1, 2, 12, 25]))
+        kind = draw(st.sampled_from(["state", "state", "nominal", "nominal", "stale_check"]))
+        events.append((kind, t, draw(st.floats(-3.0, 3.0))))
+        if len(events) > 1 and draw(st.booleans()):
+            events[-2], events[-1] = events[-1], events[-2]
+    return events
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(trigger=st.sampled_from(["nominal", "state"]), events=_arrivals())
+def test_any_arrival_order_through_the_cycle_gives_boxed_commands_of_fresh_nominals(
+        arm_model, trigger, events):
+    """The node's cycle with its real filter, both command triggers: states and nominals
+    in any order, duplicated, late, or absent for longer than the 10 ms timeouts. Every
+    command is finite and inside the torque box, and its status row says it applied a
+    nominal of its state or at most nominal_timeout before it, or none (braking)."""
+    from kecbf_ros.core.params import FILTER_PARAMETERS
+    from kecbf_ros.param_table import defaults
+    from kecbf_ros.ros.filter_cycle import FilterCycle
+
+    now, ms, age = [0], 1_000_000, STATUS_FIELDS.index("nominal_age")
+    cycle = FilterCycle(arm_model, {**defaults(FILTER_PARAMETERS), "command_trigger": trigger},
+                        lambda: now[0])
+    for kind, t, x in events:
+        now[0] = max(now[0], t * ms)
+        if kind == "state":
+            commands = cycle.on_state(t * ms, np.array(PANDA_HOME) + 0.05 * x,
+                                      np.full(7, 0.3 * x))
+        elif kind == "nominal":
+            commands = cycle.on_nominal(t * ms, np.full(7, 20.0 * x))
+        else:
+            commands = cycle.check_stale()
+        for c in commands:
+            assert np.all(np.isfinite(c.torque)) and np.all(np.abs(c.torque) <= LIMITS)
+            assert c.status[age] == -1.0 or 0.0 <= c.status[age] <= 0.010 + 1e-9, \
+                (kind, t, c.status[age])
