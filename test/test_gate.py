@@ -308,7 +308,8 @@ def _arrivals(draw):
     events, t = [], 1
     for _ in range(draw(st.integers(0, 40))):
         t += draw(st.sampled_from([0, 1, 1, 2, 12, 25]))
-        kind = draw(st.sampled_from(["state", "state", "nominal", "nominal", "stale_check"]))
+        kind = draw(st.sampled_from(["state", "state", "nominal", "nominal", "wrench",
+                                     "stale_check"]))
         events.append((kind, t, draw(st.floats(-3.0, 3.0))))
         if len(events) > 1 and draw(st.booleans()):
             events[-2], events[-1] = events[-1], events[-2]
@@ -317,20 +318,23 @@ def _arrivals(draw):
 
 @settings(max_examples=150, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-@given(trigger=st.sampled_from(["nominal", "state"]), events=_arrivals())
+@given(trigger=st.sampled_from(["nominal", "state"]), aware=st.booleans(),
+       events=_arrivals())
 def test_any_arrival_order_through_the_cycle_gives_boxed_commands_of_fresh_nominals(
-        arm_model, trigger, events):
-    """The node's cycle with its real filter, both command triggers: states and nominals
-    in any order, duplicated, late, or absent for longer than the 10 ms timeouts. Every
-    command is finite and inside the torque box, and its status row says it applied a
-    nominal of its state or at most nominal_timeout before it, or none (braking)."""
+        arm_model, trigger, aware, events):
+    """The node's cycle with its real filter, both command triggers, interaction-aware or
+    not: states, nominals and wrenches in any order, duplicated, late, or absent for longer
+    than the 10 ms timeouts. Every command is finite and inside the torque box, and its
+    status row says it applied a nominal of its state or at most nominal_timeout before it,
+    or none (braking), and a wrench within state_timeout of its state, or none."""
     from kecbf_ros.core.params import FILTER_PARAMETERS
     from kecbf_ros.param_table import defaults
     from kecbf_ros.ros.filter_cycle import FilterCycle
 
-    now, ms, age = [0], 1_000_000, STATUS_FIELDS.index("nominal_age")
-    cycle = FilterCycle(arm_model, {**defaults(FILTER_PARAMETERS), "command_trigger": trigger},
-                        lambda: now[0])
+    now, ms = [0], 1_000_000
+    age, external = STATUS_FIELDS.index("nominal_age"), STATUS_FIELDS.index("external_age")
+    cycle = FilterCycle(arm_model, {**defaults(FILTER_PARAMETERS), "command_trigger": trigger,
+                                    "interaction_aware": aware}, lambda: now[0])
     for kind, t, x in events:
         now[0] = max(now[0], t * ms)
         if kind == "state":
@@ -338,9 +342,13 @@ def test_any_arrival_order_through_the_cycle_gives_boxed_commands_of_fresh_nomin
                                       np.full(7, 0.3 * x))
         elif kind == "nominal":
             commands = cycle.on_nominal(t * ms, np.full(7, 20.0 * x))
+        elif kind == "wrench":
+            commands = cycle.on_external("wrench", t * ms, np.full(6, 5.0 * x))
         else:
             commands = cycle.check_stale()
         for c in commands:
             assert np.all(np.isfinite(c.torque)) and np.all(np.abs(c.torque) <= LIMITS)
             assert c.status[age] == -1.0 or 0.0 <= c.status[age] <= 0.010 + 1e-9, \
                 (kind, t, c.status[age])
+            assert c.status[external] == -1.0 or abs(c.status[external]) <= 0.010 + 1e-9, \
+                (kind, t, c.status[external])
