@@ -378,3 +378,43 @@ def test_the_compiled_rate_box_is_numpys_to_the_bit():
         fast, ref = _both(box, applied, (1e-3, 3e-3, 0.5)[k % 3])
         for a, b in zip(fast, ref, strict=True):
             assert a.tobytes() == b.tobytes(), k
+
+
+def test_the_compiled_closing_step_is_the_references():
+    """stacking._closing_step compiled: the same answer, or the same None, as the Python on
+    random conditions (one piece, or a bounded piece with a second as the contact stack
+    makes them), damping directions, boxes and contact rows, live and void: within
+    rounding, the held, stepped and refused cases all met."""
+    from kecbf_ros.core.contact_energy import ContactRow
+    from kecbf_ros.core.stacking import Bounded, Worst, _closing_step
+
+    rng = np.random.default_rng(31)
+    kinds = {"held": 0, "stepped": 0, "none": 0}
+    for k in range(1500):
+        c, box, u_nom = _problem(rng, k)
+        if k % 2:
+            other, _, _ = _problem(rng, k + 1)
+            other = Bounded(other, rng.uniform(-20.0, 5.0)) if k % 3 == 0 else other
+            c = Worst((Bounded(c, rng.uniform(-20.0, 5.0)), other))
+        rows = [ContactRow("p", 0.1, 0.2, rng.normal(size=7), rng.uniform(-50.0, 500.0),
+                           bool(rng.integers(0, 4))) for _ in range(k % 3)]
+        u = box.clip(u_nom * rng.uniform(0.0, 1.0))
+        main = c.pieces[1] if k % 2 else c
+        inner = most_braking(main.condition if isinstance(main, Bounded) else main, box)
+        if k % 4 and c.value(u) > 0.0 > c.value(inner):  # near the boundary: a small excess
+            lo, hi = 0.0, 1.0
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if c.value(inner + mid * (u - inner)) <= 0.0 else (lo, mid)
+            u = inner + (hi + rng.uniform(0.0, 0.05)) * (u - inner)
+        # mostly along the gradient, where the condition falls (as -D dq does), else random
+        damping = c.gradient(u) * rng.uniform(0.01, 1.0) + rng.normal(size=7) * \
+            (0.1 if k % 5 else 10.0)
+        fast, ref = _both(_closing_step, rows, c, u, box.upper, box.lower, damping)
+        assert (fast is None) == (ref is None), k
+        if ref is None:
+            kinds["none"] += 1
+            continue
+        kinds["held" if np.array_equal(ref, u) else "stepped"] += 1
+        np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-9)
+    assert min(kinds.values()) >= 30, kinds

@@ -18,8 +18,8 @@
  * box checks, max_abs, D and D^-1 made symmetric, and the velocity rate limiter
  * (elementwise, numpy's bits); the paper's closed form (continuous.py), its products
  * taken with numpy's own dot (its C API), so numpy's bits too; and a contact point's
- * barrier row (contact_energy.py) and the projection onto 1-3 rows (qp.py), in plain
- * loops, so their numbers within rounding.
+ * barrier row (contact_energy.py), the projection onto 1-3 rows (qp.py) and the stack's
+ * closing step (stacking.py), in plain loops, so their numbers within rounding.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -1210,6 +1210,101 @@ static PyObject *py_rows_projection(PyObject *self, PyObject *const *args, Py_ss
     return PyLong_FromLong(found);
 }
 
+/* closing_step(P1, b1, e1, d1, kappa1, bound1, P2, b2, e2, d2, kappa2, bound2, u, damping,
+ * lower, upper, R, rb, tolerance, row_tolerance, curvature_floor, out) -> code:
+ * stacking._closing_step of the condition max_i (c_i(u) - bound_i) over one or two pieces
+ * (P2 ... None without a second; b2 None says so): u moved along -damping until it holds,
+ * each step the root of the largest piece's quadratic along it, into out; code 1: out
+ * meets the condition, the box and the rows R u <= rb + row_tolerance (R (k, n), rb (k,),
+ * both None without rows) to their tolerances; 0: none found (the Python's None). The
+ * values are conditions.py's to the bit (scaled_value, as py_value); the gradient and the
+ * dot products are plain loops, so the answer is the Python's within rounding
+ * (test_loops). */
+static double pieces_value(const Condition *c, const double *bound, int pieces,
+                           const double *u, int *largest) {
+    double best = condition_value(&c[0], u) - bound[0];  /* Worst: the first of equal ones */
+    *largest = 0;
+    for (int i = 1; i < pieces; i++) {
+        double v = condition_value(&c[i], u) - bound[i];
+        if (v > best) {
+            best = v;
+            *largest = i;
+        }
+    }
+    return best;
+}
+
+static PyObject *py_closing_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 22) {
+        PyErr_SetString(PyExc_TypeError, "closing_step takes 22 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[12]);
+    if (n < 0) return NULL;
+    Arg held[12];
+    memset(held, 0, sizeof held);
+    Condition c[2];
+    double bound[2];
+    int pieces = args[7] == Py_None ? 1 : 2, found = 0;
+    for (int i = 0; i < pieces; i++) {
+        if (condition_of(args + 6 * i, n, held + 3 * i, &c[i]) < 0) goto fail;
+        bound[i] = PyFloat_AsDouble(args[6 * i + 5]);
+    }
+    double tolerance = PyFloat_AsDouble(args[18]), row_tolerance = PyFloat_AsDouble(args[19]);
+    double floor = PyFloat_AsDouble(args[20]);
+    if (PyErr_Occurred() || get_vector(args[12], n, 0, 0, &held[6], "u") < 0 ||
+        get_vector(args[13], n, 0, 0, &held[7], "damping") < 0 ||
+        get_vector(args[14], n, 0, 0, &held[8], "lower") < 0 ||
+        get_vector(args[15], n, 0, 0, &held[9], "upper") < 0 ||
+        get_vector(args[21], n, 1, 0, &held[10], "out") < 0)
+        goto fail;
+    Py_ssize_t k = 0;
+    if (args[17] != Py_None && (k = get_numbers(args[17], -1, 0, &held[11], "rb")) < 0)
+        goto fail;
+    Arg rows;
+    memset(&rows, 0, sizeof rows);
+    if (k > 0 && get_vector(args[16], k * n, 0, 0, &rows, "R") < 0) goto fail;
+    const int m = (int)n;
+    const double *d = data(&held[7]), *lower = data(&held[8]), *upper = data(&held[9]);
+    const double *R = data(&rows), *rb = data(&held[11]);
+    double *u = (double *)held[10].view.buf, g[MAX_JOINTS], shifted[MAX_JOINTS];
+    memcpy(u, data(&held[6]), n * sizeof(double));
+    int largest;
+    double excess = pieces_value(c, bound, pieces, u, &largest);
+    for (int step = 0; step < pieces + 1; step++) {
+        if (excess <= tolerance) break;
+        condition_gradient(&c[largest], u, g);
+        double slope = dot(m, g, d);
+        for (int i = 0; i < m; i++) shifted[i] = u[i] - d[i];
+        int ignored;
+        double curvature = pieces_value(c, bound, pieces, shifted, &ignored) - excess + slope;
+        if (slope <= 0.0) goto none;
+        double mu;
+        if (curvature > floor * slope) {
+            double disc = slope * slope - 4.0 * curvature * excess;
+            if (disc < 0.0) goto none;
+            mu = (slope - sqrt(disc)) / (2.0 * curvature);
+        } else {
+            mu = excess / slope;
+        }
+        for (int i = 0; i < m; i++) u[i] = u[i] - mu * d[i];
+        excess = pieces_value(c, bound, pieces, u, &largest);
+    }
+    if (!(excess <= tolerance)) goto none;  /* NaN too, as the Python's > fails the check */
+    for (int i = 0; i < m; i++)
+        if (!(u[i] <= upper[i] + tolerance && u[i] >= lower[i] - tolerance)) goto none;
+    for (Py_ssize_t r = 0; r < k; r++)
+        if (!(dot(m, R + r * m, u) <= rb[r] + row_tolerance)) goto none;
+    found = 1;
+none:
+    if (rows.held) PyBuffer_Release(&rows.view);
+    release(held, 12);
+    return PyLong_FromLong(found);
+fail:
+    release(held, 12);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
     {"paper_closed_form", (PyCFunction)(void (*)(void))py_paper_closed_form, METH_FASTCALL,
@@ -1222,6 +1317,8 @@ static PyMethodDef methods[] = {
      "contact_energy.contact_row's row, compiled"},
     {"rows_projection", (PyCFunction)(void (*)(void))py_rows_projection, METH_FASTCALL,
      "qp.project_onto_rows, compiled"},
+    {"closing_step", (PyCFunction)(void (*)(void))py_closing_step, METH_FASTCALL,
+     "stacking._closing_step, compiled"},
     {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
     {"velocity_limited", (PyCFunction)(void (*)(void))py_velocity_limited, METH_FASTCALL,
      "rate_limit.VelocityRateLimiter.limited's step, compiled"},

@@ -23,12 +23,25 @@ from typing import NamedTuple
 
 import numpy as np
 
-from kecbf_ros.core.compiled import inside
-from kecbf_ros.core.conditions import Box
+from kecbf_ros.core import compiled
+from kecbf_ros.core.compiled import f64, inside
+from kecbf_ros.core.conditions import Box, Condition
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.contact_energy import ContactRow, binding, contact_row, project_onto_row
 from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, Projection, QpSolver, clip
 from kecbf_ros.core.result import FilterResult, FilterStatus
+
+# The closing step's quadratic is a line below this curvature (relative to its slope).
+CURVATURE_FLOOR = 1e-12
+# A contact row holds at the closing step's answer within this [W].
+ROW_TOLERANCE = 1e-6
+
+
+def _condition_args(c: Condition | None) -> tuple:
+    """A condition's (P, b, e, d, kappa) as the loops take them (None: no condition)."""
+    if c is None:
+        return None, None, 0.0, None, 0.0
+    return f64(c.P), f64(c.b), float(c.e), f64(c.d), float(c.kappa)
 
 
 class Bounded(NamedTuple):
@@ -95,18 +108,51 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
     solution = qp.project(problem, closed_form=closed_form)
     if not solution.found:
         return StackAnswer(None, FilterStatus.INFEASIBLE, solution.solver)
-    u = _closing_step(rows, condition, solution.x, upper, lower, damping)
+    stacked = (problem.R[len(planes):], problem.b[len(planes):]) if rows else (None, None)
+    u = _closing_step(rows, condition, solution.x, upper, lower, damping, *stacked)
     status = FilterStatus.ACTIVE if u is not None else FilterStatus.SOLVER_FAILED
     return StackAnswer(u, status, solution.solver)
 
 
-def _closing_step(rows, condition, u: np.ndarray, upper, lower,
-                  damping) -> np.ndarray | None:
+def _pieces(condition) -> list[tuple[Condition, float]] | None:
+    """The condition as (Condition, bound) pieces, max_i c_i(u) - bound_i <= 0, for the
+    compiled closing step; None for a form it does not take."""
+    pieces = []
+    for piece in getattr(condition, "pieces", (condition,)):
+        bound = 0.0
+        if type(piece) is Bounded:
+            piece, bound = piece.condition, float(piece.bound)
+        if type(piece) is not Condition:
+            return None
+        pieces.append((piece, bound))
+    return pieces
+
+
+def _closing_step(rows, condition, u: np.ndarray, upper, lower, damping,
+                  R: np.ndarray | None = None,
+                  b: np.ndarray | None = None) -> np.ndarray | None:
     """u moved along -damping until the condition holds (each piece's G(u - mu d) is a
     quadratic in mu: excess - mu slope + mu^2 curvature, slope = grad G(u) . d > 0; every
     piece falls along -damping, so a step for one leaves the others lower); None where that
-    leaves the box or a row."""
+    leaves the box or a row. ``R``, ``b``: the rows stacked (b inf for a void row), where
+    the caller has them. Compiled where the loops are (_loops.closing_step: the same steps,
+    within rounding); this is the reference."""
     d = np.asarray(damping, dtype=float)
+    loops, pieces = compiled.loops, _pieces(condition)
+    if loops is not None and pieces is not None and 1 <= len(pieces) <= 2 and \
+            len(u) <= loops.MAX_JOINTS:
+        first, first_bound = pieces[0]
+        second, second_bound = pieces[1] if len(pieces) == 2 else (None, 0.0)
+        if rows and R is None:
+            R, b = np.array([r.r for r in rows]), np.array([r.b if r.live else np.inf
+                                                           for r in rows])
+        out = np.empty(len(u))
+        found = loops.closing_step(
+            *_condition_args(first), first_bound, *_condition_args(second), second_bound,
+            f64(u), f64(d), f64(lower), f64(upper), None if R is None else f64(R),
+            None if b is None else f64(b), CONSTRAINT_TOLERANCE, ROW_TOLERANCE,
+            CURVATURE_FLOOR, out)
+        return out if found else None
     excess = condition.value(u)
     for _ in range(len(getattr(condition, "pieces", (condition,))) + 1):
         if excess <= CONSTRAINT_TOLERANCE:
@@ -115,7 +161,7 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower,
         curvature = condition.value(u - d) - excess + slope
         if slope <= 0.0:
             return None
-        if curvature > 1e-12 * slope:
+        if curvature > CURVATURE_FLOOR * slope:
             disc = slope * slope - 4.0 * curvature * excess
             if disc < 0.0:
                 return None
@@ -125,7 +171,7 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower,
         u = u - mu * d
         excess = condition.value(u)
     if excess > CONSTRAINT_TOLERANCE or not inside(u, lower, upper, CONSTRAINT_TOLERANCE) \
-            or not all(r.holds(u) for r in rows):
+            or not all(r.holds(u, ROW_TOLERANCE) for r in rows):
         return None
     return u
 
