@@ -298,7 +298,6 @@ def test_without_gravity_compensation_braking_holds_gravity(arm_model):
     assert stale.status[code] == FilterStatus.STALE_STATE.code
 
 
-
 @st.composite
 def _arrivals(draw):
     """A filter node's inputs as DDS may deliver them: (kind, stamp [ms], a number) along a

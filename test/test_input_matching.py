@@ -304,9 +304,9 @@ def test_the_persons_point_is_the_newest_received_within_its_timeout_with_its_st
                                  st.integers(0, 40)), max_size=60))
 def test_no_command_applies_a_nominal_older_than_the_timeout_or_newer_than_its_state(
         trigger, events):
-    """Any arrival order of states and nominals, stamps in ms within 40 ms and repeated
-    or out of order: every command that applies a nominal applies one of its state or at
-    most nominal_timeout (10 ms) before it, and the nominal was given."""
+    """Any arrival order of states, nominals and rejected nominals, stamps in ms within
+    40 ms and repeated or out of order: every command that applies a nominal applies one
+    of its state or at most nominal_timeout (10 ms) before it, and the nominal was given."""
     m = InputMatcher(10 * MS, 10 * MS, command_trigger=trigger)
     given_nominals = set()
     for kind, ms in events:
