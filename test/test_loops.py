@@ -1,5 +1,6 @@
 """The solvers' compiled loops (_loops.c, compiled.py) against their Python reference
-(boxed.py, qp.py): the same answers on random hold and rate-limit conditions in random
+(boxed.py, qp.py, stacking.py's closing step; the contact rows and their projection in
+test_contact_energy): the same answers on random hold and rate-limit conditions in random
 boxes and on random quadrics (the searches' tolerances apart), the Python reference
 where a number is not finite or a factor fails, the reference's LinAlgError for a
 singular face, clear errors for bad arguments; the velocity limiter and f64 the same
