@@ -1120,18 +1120,15 @@ static int small_solve(int k, const double g[3][3], const double *rhs, double si
 static int subset_order(int m, int violated, int *sets) {
     /* qp._active_sets as bit masks (m <= 3: three bits): the subsets of `violated` (largest
      * first), then every other set of the m rows (smallest first); each size in
-     * combinations' order */
-    int count = 0, full = (1 << m) - 1;
-    for (int pass = 0; pass < 2; pass++)
-        for (int size = pass ? 1 : m; pass ? size <= m : size >= 1; size += pass ? 1 : -1)
-            for (int first = 0; first < m; first++)  /* lexicographic: by lowest member */
-                for (int mask = 1; mask <= full; mask++) {
-                    int low = mask & -mask, bits = (mask & 1) + (mask >> 1 & 1) + (mask >> 2);
-                    if (bits != size || low != (1 << first)) continue;
-                    int within = (mask & ~violated) == 0;
-                    if (pass == 0 && within) sets[count++] = mask;
-                    if (pass == 1 && !within) sets[count++] = mask;
-                }
+     * combinations' order, which ORDER lists: (0), (1), (2), (0 1), (0 2), (1 2), (0 1 2) */
+    static const int ORDER[7] = {1, 2, 4, 3, 5, 6, 7}, SIZE[7] = {1, 1, 1, 2, 2, 2, 3};
+    int count = 0, rows = 1 << m;
+    for (int size = m; size >= 1; size--)
+        for (int t = 0; t < 7; t++)
+            if (SIZE[t] == size && ORDER[t] < rows && (ORDER[t] & ~violated) == 0)
+                sets[count++] = ORDER[t];
+    for (int t = 0; t < 7; t++)
+        if (ORDER[t] < rows && (ORDER[t] & ~violated) != 0) sets[count++] = ORDER[t];
     return count;
 }
 

@@ -148,9 +148,8 @@ def most_braking(condition: Condition, box: Box) -> np.ndarray:
     loops = compiled.loops
     if loops is not None:
         x = np.array(start, dtype=float)
-        rc = loops.most_braking(_f64(condition.P), _f64(condition.b), float(condition.e),
-                                _f64(condition.d), float(condition.kappa), _f64(box.lower),
-                                _f64(box.upper), x, _KERNEL_CONSTANTS)
+        rc = loops.most_braking(*condition.kernel_args(), _f64(box.lower), _f64(box.upper), x,
+                                _KERNEL_CONSTANTS)
         if _kernel_answer(rc, x) is not None:
             return x
     return minimize_on_box(condition, box, start)
@@ -222,8 +221,7 @@ def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
     if loops is not None:
         out = np.empty(len(u_nom))
         rc = loops.convex_least_change(
-            _f64(condition.P), _f64(condition.b), float(condition.e), _f64(condition.d),
-            float(condition.kappa), _f64(u_nom), _f64(box.lower), _f64(box.upper),
+            *condition.kernel_args(), _f64(u_nom), _f64(box.lower), _f64(box.upper),
             _f64(clipped), _f64(braking), out, _KERNEL_CONSTANTS)
         if _kernel_answer(rc, out) is not None:
             return out

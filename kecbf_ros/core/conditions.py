@@ -60,6 +60,10 @@ class Condition(NamedTuple):
     def linear(self) -> bool:
         return self.P is None and self.kappa == 0.0
 
+    def kernel_args(self) -> tuple:
+        """(P, b, e, d, kappa) as the compiled loops take a condition (_loops.c)."""
+        return _f64(self.P), _f64(self.b), float(self.e), _f64(self.d), float(self.kappa)
+
     def power(self, u: np.ndarray) -> float:
         """d . u [W]: the power the rate reserve counts (0 without one)."""
         return float(self.d.dot(u)) if self.kappa > 0.0 else 0.0

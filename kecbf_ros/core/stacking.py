@@ -35,13 +35,8 @@ from kecbf_ros.core.result import FilterResult, FilterStatus
 CURVATURE_FLOOR = 1e-12
 # A contact row holds at the closing step's answer within this [W].
 ROW_TOLERANCE = 1e-6
-
-
-def _condition_args(c: Condition | None) -> tuple:
-    """A condition's (P, b, e, d, kappa) as the loops take them (None: no condition)."""
-    if c is None:
-        return None, None, 0.0, None, 0.0
-    return f64(c.P), f64(c.b), float(c.e), f64(c.d), float(c.kappa)
+# The compiled closing step's second piece where there is none (b None says so).
+_NO_PIECE = (None, None, 0.0, None, 0.0)
 
 
 class Bounded(NamedTuple):
@@ -142,13 +137,14 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower, damping,
     if loops is not None and pieces is not None and 1 <= len(pieces) <= 2 and \
             len(u) <= loops.MAX_JOINTS:
         first, first_bound = pieces[0]
-        second, second_bound = pieces[1] if len(pieces) == 2 else (None, 0.0)
+        second, second_bound = (pieces[1][0].kernel_args(), pieces[1][1]) \
+            if len(pieces) == 2 else (_NO_PIECE, 0.0)
         if rows and R is None:
             R, b = np.array([r.r for r in rows]), np.array([r.b if r.live else np.inf
                                                            for r in rows])
         out = np.empty(len(u))
         found = loops.closing_step(
-            *_condition_args(first), first_bound, *_condition_args(second), second_bound,
+            *first.kernel_args(), first_bound, *second, second_bound,
             f64(u), f64(d), f64(lower), f64(upper), None if R is None else f64(R),
             None if b is None else f64(b), CONSTRAINT_TOLERANCE, ROW_TOLERANCE,
             CURVATURE_FLOOR, out)

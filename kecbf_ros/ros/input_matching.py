@@ -146,14 +146,13 @@ class InputMatcher:
         if self.command_trigger == "state":  # at once, the newest nominal not newer
             if self._nominal_rejected:
                 return actions + [Compute(self.state, None, "rejected_nominal")]
-            if self.nominal_is_stale(self.state.stamp_ns):
-                return actions + [Compute(self.state, None, "stale_nominal")]
+            # the timeout holds for the nominal this state would get, not the newest held:
+            # a restarted controller's first can answer a later state than this one
             usable = self._nominal_not_newer_than(self.state.stamp_ns)
-            if usable is None:  # none yet, within nominal_timeout: wait, as 'nominal'
-                return actions
+            if usable is None:  # none yet: wait (as 'nominal') until nominal_timeout
+                return actions + ([Compute(self.state, None, "stale_nominal")]
+                                  if self.nominal_is_stale(self.state.stamp_ns) else [])
             if self.state.stamp_ns - usable[0] > self.nominal_timeout_ns:
-                # the newest nominal answers a later state (a restarted controller's first,
-                # ahead of this state) and this state's own is too old for it: braking
                 return actions + [Compute(self.state, None, "stale_nominal")]
             return actions + [Compute(self.state, usable[1], "nominal", usable[0])]
         actions += self._try_pending()
