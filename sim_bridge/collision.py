@@ -11,16 +11,20 @@ pad of the region's stiffness k.
 - **The pad**: its face is a disk of ``patch_radius`` at the body's position, normal n.
   The arm meets it with a sphere of ``radius`` around the origin of one link's frame (the
   link that hits: its joint housing). The pad's compression is how far the sphere passes
-  the face, delta = max(0, n . c + r - (n . p0 + x)), and the force on both is k delta
-  along n: a pure spring, so that the peak force is set by k and the closing speed, as
-  ISO's model has it, not by MuJoCo's contact softness (whose effective stiffness depends
-  on the mass matrix and solref/solimp). Hence the contact is computed here, not by
-  MuJoCo's collision pipeline; MuJoCo integrates the arm under it.
+  the face, delta = max(0, n . c + r - (n . p0 + x)), once it has come through the face:
+  a sphere that reaches the disk from the side already behind the face plane went around
+  the body, not into it (without that rule it met the pad centimetres deep at once, a
+  force of kilonewtons from nothing); the force on both is k delta along n: a pure
+  spring, so that the peak force is set by k and the closing speed, as ISO's model has
+  it, not by MuJoCo's contact softness (whose effective stiffness depends on the mass
+  matrix and solref/solimp). Hence the contact is computed here, not by MuJoCo's
+  collision pipeline; MuJoCo integrates the arm under it.
 - **One step**: the force is integrated in substeps of the two-body exchange (the arm's
   point with its effective mass along n, m_a = 1 / (n^T J M^-1 J^T n), the body with m_H)
   and its mean over the step is applied to the arm as J^T (-F n) during MuJoCo's step: the
-  impulse the body received, to rounding. The pad holds no state of its own: the next
-  step's compression comes from the arm's and the body's positions again.
+  impulse the body received, to rounding. The pad holds one fact of its own, whether the
+  sphere came through its face; the next step's compression comes from the arm's and the
+  body's positions again.
 - **What it reports**: the pad force k delta [N] and the body's energy 1/2 m_H v^2 + 1/2 k
   delta^2 [J] (its kinetic energy plus the pad's; not the return spring's), at each state.
 
@@ -176,6 +180,9 @@ class CollisionBody:
         sphere is already in the pad: a body placed inside the arm."""
         self.x = self.v = 0.0  # [m], [m/s] along the normal
         gap = self.gap(sim)
+        # the sphere came to the disk through the face (it is in front of it, or in the
+        # pad from there), not round the body's side: the pad may press on it
+        self.through_face = gap >= 0.0
         if gap < 0.0 and self._on_patch(sim):
             raise InvalidParameter(
                 "collision_position", self.spec.position.tolist(),
@@ -216,8 +223,20 @@ class CollisionBody:
         return face + lateral
 
     def compression(self, sim) -> float:
-        """delta [m]: how far the sphere is in the pad (0 off the face)."""
-        return max(0.0, -self.gap(sim)) if self._on_patch(sim) else 0.0
+        """delta [m]: how far the sphere is in the pad (0 off the face, or not come
+        through it)."""
+        if not self.through_face or not self._on_patch(sim):
+            return 0.0
+        return max(0.0, -self.gap(sim))
+
+    def _track_the_face(self, gap: float, on_patch: bool) -> None:
+        """Whether the sphere is in the pad through its face, at a step's start: off the
+        disk it is not; on it, in front of the face it is (from then on, until it leaves
+        the disk)."""
+        if not on_patch:
+            self.through_face = False
+        elif gap >= 0.0:
+            self.through_face = True
 
     def force(self, sim) -> float:
         """The pad's force on the body now [N], along the normal (the arm gets minus it)."""
@@ -247,8 +266,10 @@ class CollisionBody:
         J = self._jacp[:, vadr]
         approach = float(n.dot(J.dot(sim.data.qvel[vadr])))  # [m/s] the point along n
         gap = self.gap(sim)
+        on_patch = self._on_patch(sim)
+        self._track_the_face(gap, on_patch)
         if (gap - max(approach, 0.0) * dt > NEAR_GAP and self.x == 0.0 and self.v == 0.0) \
-                or not self._on_patch(sim):
+                or not on_patch or not self.through_face:
             self._free(dt)
             return None
         Jn = n.dot(self._jacp)  # (nv,) the normal row, every dof (MuJoCo's M is nv x nv)

@@ -71,6 +71,35 @@ def test_the_contact_adds_no_energy_and_its_peak_force_is_the_two_body_models(re
     assert truth[5] == body.force(sim) and truth[6] == body.energy(sim)
 
 
+def test_a_sphere_that_comes_round_the_body_is_not_in_its_pad():
+    """The wrist's sphere moving across the pad's normal, 3 cm behind the face plane,
+    reaches the disk from its side: it went round the body, so no force and no energy
+    from nothing (the pad pressed 3 cm deep at once before: 745 N on the chest). The same
+    arm meeting the face head-on is pressed (the rule leaves real contacts as they were)."""
+    sim, spec, _, _ = _coasting_arm_and_body("chest")  # a head-on pad, for its geometry
+    centre, motion = sim.data.xpos[sim.body.link_id].copy(), spec.normal
+    normal = np.cross(motion, [0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal)
+    position = centre + (spec.radius - 0.03) * normal + (spec.patch_radius + 0.01) * motion
+    sim.set_body(body_spec("chest", position, normal, COLLISION_LINK, spec.radius,
+                           spec.patch_radius))
+    body, on_patch, energies = sim.body, [], []
+    start = sim.kinetic_energy()
+    for _ in range(120):
+        sim.step(None)
+        on_patch.append(body._on_patch(sim) and body.gap(sim) < 0.0)
+        energies.append(sim.kinetic_energy() + body.energy(sim))
+        assert body.force(sim) == 0.0
+    assert any(on_patch), "the sphere never reached the disk behind its face"
+    assert max(energies) <= start * (1 + 1e-3)
+    sim, _, _, _ = _coasting_arm_and_body("chest")
+    forces = []
+    for _ in range(150):
+        sim.step(None)
+        forces.append(sim.body.force(sim))
+    assert max(forces) > 50.0
+
+
 def test_a_bad_body_is_refused_with_the_reason():
     ok = dict(region="chest", position=[0.5, 0.5, 0.5], normal=[0, 1, 0], link=COLLISION_LINK,
               radius=0.07, patch_radius=0.1)
