@@ -101,7 +101,10 @@ STATUS_FIELD_DOCS = {
     "h": ("J", "the barrier K_max - K"),
     "psi_nominal": ("W", "the condition imposed, at the nominal torque (>= 0: it holds)"),
     "safety_power": ("W", "what the correction changes of the energy per second, "
-                          "dq . (u - u_nom) for the paper's filter; never positive"),
+                          "dq . (u - u_nom) for the paper's filter, both as the robot "
+                          "applies them (boxed, rate-limited where modelled); never "
+                          "positive (under a watt where the rate-limit condition "
+                          "corrects: docs/method.md)"),
     "external_power": ("W", "dq . tau_ext of the external estimate used, 0 when agnostic"),
     "active": ("0/1", "the condition shaped the torque"),
     "solve_time_us": ("us", "the filter step's time"),

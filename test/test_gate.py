@@ -19,6 +19,7 @@ from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking, mos
 from kecbf_ros.core.conditions import Box, linear, quadric, row, with_reserve
 from kecbf_ros.core.contact_energy import contact_points
 from kecbf_ros.core.energy_filter import EnergyFilter
+from kecbf_ros.core.gate import Damping, GateCase, gate
 from kecbf_ros.core.params import FilterParams
 from kecbf_ros.core.qp import OsqpEnergyQP
 from kecbf_ros.core.result import FilterStatus
@@ -164,6 +165,44 @@ def test_several_rows_brake_on_the_smallest_largest_violation():
             assert worst <= max(c.value(trial) for c in conditions) + 1e-5
 
 
+def _within_the_cap(cap, reference, trial):
+    """The point of the segment from ``reference`` to ``trial`` nearest ``trial`` (halving)
+    where ``cap`` holds: a trial of the capped problem (its set is convex)."""
+    for t in 0.5 ** np.arange(12):
+        point = reference + t * (trial - reference)
+        if cap.value(point) <= 0.0:
+            return point
+    return reference
+
+
+def test_a_stacks_most_braking_torque_adds_no_energy():
+    """With contact rows stacked, the gate's most braking torque keeps the stack's
+    damping-only bound (gate.Damping): the energy condition no higher than at the nominal
+    as applied, and within that the rows' largest value smallest. These rows cannot be met
+    and are braked hardest by torques that add energy: without the bound, the answer does."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        dq = rng.normal(size=7)
+        energy = quadric(np.linalg.inv(random_spd(rng)), dq, 5000.0, 1e-3, np.zeros(7))
+        rows = [row(-dq + 0.3 * rng.normal(size=7), -2000.0, name) for name in ("a", "b")]
+        conditions = (energy, *rows)
+        reference = rng.uniform(-0.3, 0.3, 7) * LIMITS
+        damping = Damping(energy, reference, BOX)
+        cap = damping.cap()
+        free = most_braking_of(conditions, BOX)
+        assert energy.value(free) > energy.value(reference) + 1.0  # it would add energy
+        u = most_braking_of(conditions, BOX, cap, reference)
+        assert BOX.contains(u) and cap.value(u) <= GATE_TOLERANCE
+        worst = max(c.value(u) for c in rows)
+        for trial in rng.uniform(-LIMITS, LIMITS, (300, 7)):
+            point = _within_the_cap(cap, reference, trial)
+            assert worst <= max(c.value(point) for c in rows) + 1e-5
+        gated = gate(np.full(7, np.nan), FilterStatus.SOLVER_FAILED,
+                     GateCase(conditions, BOX, None, damping))
+        assert gated.status == FilterStatus.INFEASIBLE and gated.replaced
+        np.testing.assert_allclose(gated.torque, u, atol=1e-9)
+
+
 CONFIGURATIONS = {
     "paper": FilterParams.paper(velocity_rate_limit=NO_LIMITER),
     "paper_osqp": FilterParams.paper(velocity_rate_limit=NO_LIMITER, solver="osqp"),
@@ -234,6 +273,56 @@ def test_every_command_leaving_the_gate_is_finite_boxed_and_safe(arm_model, name
             for r in core.contact_rows(q, dq, params):
                 assert r.holds(applied.clip(u), 1e-5), (k, status)
     assert "active" in statuses or "saturated" in statuses
+
+
+@pytest.mark.parametrize("name", ["hold", "defaults"])
+def test_with_contact_rows_the_filter_never_adds_energy(arm_model, name):
+    """Random states and nominals with two contact rows binding (K_max far above): the
+    safety power, from what the robot would apply of the nominal to what it applies of the
+    command, is never positive, the gate's most braking torques included (they are among
+    these steps)."""
+    points = contact_points(["panda_hand_tcp", "panda_link4"], [0.01, 0.005])
+    params = FilterParams.paper(solver="osqp", hold_condition=True, k_max=1000.0,
+                                contact_points=points) if name == "hold" else \
+        FilterParams(k_max=1000.0, contact_points=points)
+    core = EnergyFilter(arm_model, params)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    statuses = []
+    for k in range(300):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.2
+        result = core.step(q, rng.normal(size=7), rng.normal(size=7) * 20.0, 0.001 * k)
+        statuses.append(result.status)
+        assert result.safety_power <= GATE_TOLERANCE, (k, result.status)
+    assert FilterStatus.SOLVER_FAILED in statuses
+
+
+def test_the_safety_power_counts_from_what_the_robot_applies_of_the_nominal(arm_model):
+    """With the rate limit modelled, nominals far beyond the rate box: the safety power is
+    the hold condition's change between the rate box's clips of the boxed nominal and of
+    the command (recomputed here in plain numpy), not from the nominal the robot could
+    not apply (which made it up to hundreds of watts positive)."""
+    params = FilterParams(velocity_rate_limit=NO_LIMITER, k_max=0.2)
+    core = EnergyFilter(arm_model, params)
+    rng = np.random.default_rng(11)
+    checked = 0
+    for k in range(150):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.3
+        dq = rng.normal(size=7)
+        u_nom = rng.uniform(-3.0, 3.0, 7) * LIMITS
+        stamp = 0.001 * (k + 1)
+        applied = Box(*core.applied.box(1000.0, 0.001, LIMITS, stamp))
+        result = core.step(q, dq, u_nom, stamp)
+        if result.status in ("inactive", "saturated"):
+            assert result.safety_power == 0.0
+            continue
+        expected = _hold_value(arm_model, q, dq, applied.clip(result.torque), params) - \
+            _hold_value(arm_model, q, dq, applied.clip(np.clip(u_nom, -LIMITS, LIMITS)), params)
+        assert result.safety_power == pytest.approx(expected, rel=1e-6, abs=1e-6), k
+        # the rate-limit condition's least change may raise the hold condition a little
+        # while it lowers the reserve more (docs/method.md): a fraction of a watt
+        assert result.safety_power < 1.0, k
+        checked += 1
+    assert checked > 50
 
 
 def test_with_the_rate_limit_the_condition_holds_at_the_applied_torque(arm_model):

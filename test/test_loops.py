@@ -207,6 +207,28 @@ def test_the_compiled_values_and_checks_are_numpys():
         compiled.inside(rows, -np.ones(7), np.ones(40))
 
 
+def test_the_compiled_value_in_a_box_is_the_value_at_numpys_clip_to_the_bit():
+    """Condition.value_in: the compiled clip and value against value(box.clip(u)) with
+    numpy's clip, bit for bit, linear conditions and rows included, u inside, outside and
+    on the bounds."""
+    from kecbf_ros.core.conditions import row
+
+    rng = np.random.default_rng(21)
+    zero = Box(np.zeros(7), np.full(7, 12.0))
+    for k in range(400):
+        c, box, u = _problem(rng, k)
+        if k % 5 == 0:
+            c = row(rng.normal(size=7), rng.normal(), "a")
+        if k % 7 == 0:
+            u = np.where(rng.random(7) < 0.5, box.lower, box.upper)
+        for b, v in ((box, u), (zero, np.array([-0.0, 0.0, -0.0, 1.0, -1.0, 13.0, 0.0]))):
+            expected = _both(c.value, np.minimum(np.maximum(v, b.lower), b.upper))
+            assert _both(c.value_in, b, v) == expected, k
+    with pytest.raises(TypeError, match="lower"):
+        compiled.loops.value(None, 1.0, np.ones(7), 0.0, None, 0.0, np.ones(7), np.ones(3),
+                             np.ones(7))
+
+
 def test_the_compiled_hold_projection_is_solve_sampleds_reference():
     """solve_sampled's hold condition at the nominal and its projection in one compiled
     call: the same status, torque, G and hold energy as the Python reference, on random

@@ -566,35 +566,54 @@ static PyObject *py_project_onto_quadric(PyObject *self, PyObject *const *args,
     return PyLong_FromLong(rc);
 }
 
-/* value(P, scale, b, e, d, kappa, u) -> scale/2 u'Pu + b'u + e + kappa/2 max(0, d'u)^2:
- * conditions.Condition.value (scale 1) and sampled.HoldTerms' (scale the hold), P, b, d
- * None where absent; IEEE arithmetic throughout, as the Python's. */
+/* value(P, scale, b, e, d, kappa, u[, lower, upper]) -> scale/2 u'Pu + b'u + e +
+ * kappa/2 max(0, d'u)^2: conditions.Condition.value (scale 1) and sampled.HoldTerms'
+ * (scale the hold), P, b, d None where absent; with lower and upper, at u clipped into
+ * that box first (Box.clip's numbers: a selection, for finite u). IEEE arithmetic
+ * throughout, as the Python's. */
 static PyObject *py_value(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "value takes 7 arguments");
+    if (nargs != 7 && nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "value takes 7 or 9 arguments");
         return NULL;
     }
     Py_ssize_t n = joints_of(args[6]);
     if (n < 0) return NULL;
-    Arg held[4];
+    Arg held[6];
     memset(held, 0, sizeof held);
     double scale = PyFloat_AsDouble(args[1]), e = PyFloat_AsDouble(args[3]);
     double kappa = PyFloat_AsDouble(args[5]);
     if (PyErr_Occurred() || get_vector(args[0], n * n, 0, 1, &held[0], "P") < 0 ||
         get_vector(args[2], n, 0, 1, &held[1], "b") < 0 ||
         get_vector(args[4], n, 0, 1, &held[2], "d") < 0 ||
-        get_vector(args[6], n, 0, 0, &held[3], "u") < 0) {
-        release(held, 4);
+        get_vector(args[6], n, 0, 0, &held[3], "u") < 0 ||
+        (nargs == 9 && (get_vector(args[7], n, 0, 0, &held[4], "lower") < 0 ||
+                        get_vector(args[8], n, 0, 0, &held[5], "upper") < 0))) {
+        release(held, 6);
         return NULL;
     }
     Condition c = {(int)n, data(&held[0]), data(&held[1]), data(&held[2]), e, kappa};
     if (kappa > 0.0 && !c.d) {
-        release(held, 4);
+        release(held, 6);
         PyErr_SetString(PyExc_TypeError, "d is needed where kappa > 0");
         return NULL;
     }
-    double v = scaled_value(&c, scale, data(&held[3]));
-    release(held, 4);
+    const double *u = data(&held[3]);
+    double clipped[MAX_JOINTS];
+    if (nargs == 9) {
+        if (n > MAX_JOINTS) {
+            release(held, 6);
+            PyErr_SetString(PyExc_TypeError, "a clipped value takes at most MAX_JOINTS");
+            return NULL;
+        }
+        const double *lower = data(&held[4]), *upper = data(&held[5]);
+        for (Py_ssize_t i = 0; i < n; i++) {  /* np.minimum(np.maximum(u, lower), upper) */
+            double x = u[i] >= lower[i] ? u[i] : lower[i];  /* numpy's ties: the first */
+            clipped[i] = x <= upper[i] ? x : upper[i];
+        }
+        u = clipped;
+    }
+    double v = scaled_value(&c, scale, u);
+    release(held, 6);
     return PyFloat_FromDouble(v);
 }
 

@@ -155,14 +155,23 @@ def most_braking(condition: Condition, box: Box) -> np.ndarray:
     return minimize_on_box(condition, box, start)
 
 
-def most_braking_of(conditions, box: Box) -> np.ndarray:
+def most_braking_of(conditions, box: Box, cap: Condition | None = None,
+                    reference: np.ndarray | None = None) -> np.ndarray:
     """The box torque [Nm] whose largest condition value is smallest (one condition:
     ``most_braking``; several: the epigraph problem in Clarabel, and, should Clarabel give
-    no answer, the energy condition's own most braking torque)."""
-    if len(conditions) == 1:
+    no answer, the energy condition's own most braking torque). ``cap``: a condition the
+    torque must meet as well (<= 0), not traded against the others (a stack's damping-only
+    bound, gate.py); ``reference``, a box torque that meets it, is the answer where neither
+    of the two above does."""
+    if len(conditions) == 1 and cap is None:
         return most_braking(conditions[0], box)
-    u = _epigraph(conditions, box)
-    return most_braking(conditions[0], box) if u is None else u
+    u = _epigraph(conditions, box, () if cap is None else (cap,))
+    if u is not None and (cap is None or cap.value(u) <= GATE_TOLERANCE):
+        return u
+    u = most_braking(conditions[0], box)
+    if cap is None or reference is None or cap.value(u) <= GATE_TOLERANCE:
+        return u
+    return box.clip(reference)
 
 
 @cache
@@ -259,16 +268,19 @@ def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
     return braking if x_hi is None else x_hi
 
 
-def _epigraph(conditions, box: Box) -> np.ndarray | None:
-    """min t s.t. every condition <= t, u in the box, in Clarabel: variables (u, t, z), z
-    the reserve's positive power where a condition has one. A quadric with reserve,
-    1/2 u^T P u + b u + e + kappa/2 z^2 <= t, is the rotated cone ||(L^T u, sqrt(kappa) z)||^2
-    <= 2 (t - b u - e), P = L L^T."""
+def _epigraph(conditions, box: Box, hard=()) -> np.ndarray | None:
+    """min t s.t. every condition <= t, each of ``hard`` <= 0, u in the box, in Clarabel:
+    variables (u, t, z), z the reserve's positive power where a condition has one. A
+    quadric with reserve, 1/2 u^T P u + b u + e + kappa/2 z^2 <= t, is the rotated cone
+    ||(L^T u, sqrt(kappa) z)||^2 <= 2 (t - b u - e), P = L L^T (t's coefficient 0 for a
+    hard one)."""
     import clarabel
     import scipy.sparse as sp
 
     n = len(box.lower)
-    quadrics = [c for c in conditions if not c.linear]
+    # (condition, its coefficient of t): 1 traded in the epigraph, 0 held at <= 0
+    entries = [(c, 1.0) for c in conditions] + [(c, 0.0) for c in hard]
+    quadrics = [(c, tc) for c, tc in entries if not c.linear]
     size = n + 1 + len(quadrics)  # u, t, one z per quadric (unused without a reserve)
     rows, rhs, cones = [], [], []
 
@@ -287,12 +299,12 @@ def _epigraph(conditions, box: Box) -> np.ndarray | None:
             e[i] = sign
             rows.append(line(e))
             rhs.append(bound[i])
-    for c in conditions:
+    for c, tc in entries:
         if c.linear:  # b u + e <= t
-            rows.append(line(c.b, -1.0))
+            rows.append(line(c.b, -tc))
             rhs.append(-c.e)
     k = 0
-    for c in quadrics:
+    for c, _ in quadrics:
         z = n + 1 + k
         k += 1
         if c.kappa > 0.0:  # z >= d u, z >= 0
@@ -303,15 +315,15 @@ def _epigraph(conditions, box: Box) -> np.ndarray | None:
     cones.append(clarabel.NonnegativeConeT(len(rows)))
     root2 = math.sqrt(2.0)
     k = 0
-    for c in quadrics:
+    for c, tc in quadrics:
         z = n + 1 + k
         k += 1
         P = c.P if c.P is not None else np.zeros((n, n))
         w, V = np.linalg.eigh(P)
         L = V * np.sqrt(np.maximum(w, 0.0))  # P = L L^T
-        rows.append(line(c.b / root2, -1.0 / root2))
+        rows.append(line(c.b / root2, -tc / root2))
         rhs.append((1.0 - c.e) / root2)
-        rows.append(line(c.b / root2, -1.0 / root2))
+        rows.append(line(c.b / root2, -tc / root2))
         rhs.append((-1.0 - c.e) / root2)
         for j in range(n):
             rows.append(line(-L[:, j]))

@@ -81,6 +81,15 @@ class Condition(NamedTuple):
             v += 0.5 * self.kappa * p * p
         return v
 
+    def value_in(self, box: "Box", u: np.ndarray) -> float:
+        """The value at u clipped into ``box`` [W], ``value(box.clip(u))`` to the bit
+        (compiled: the clip without its two arrays)."""
+        loops = compiled.loops
+        if loops is not None and len(u) <= loops.MAX_JOINTS:
+            return loops.value(_f64(self.P), 1.0, _f64(self.b), self.e, _f64(self.d),
+                               self.kappa, _f64(u), _f64(box.lower), _f64(box.upper))
+        return self.value(box.clip(u))
+
     def gradient(self, u: np.ndarray) -> np.ndarray:
         g = self.b if self.P is None else self.P.dot(u) + self.b
         if self.kappa > 0.0:

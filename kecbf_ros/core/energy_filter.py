@@ -31,7 +31,7 @@ from kecbf_ros.core.continuous import (  # noqa: F401 - the core's public names
     solve_energy_cbf,
     solve_with_condition,
 )
-from kecbf_ros.core.gate import GateCase, gate, hold_torque
+from kecbf_ros.core.gate import Damping, GateCase, gate, hold_torque
 from kecbf_ros.core.params import SOLVERS, FilterParams  # noqa: F401
 from kecbf_ros.core.qp import EXACT, OsqpEnergyQP, QpSolver, max_braking_torque  # noqa: F401
 from kecbf_ros.core.rate_limit import AppliedTorque, VelocityRateLimiter, solve_rate_limited
@@ -74,6 +74,12 @@ class _Imposed(NamedTuple):
     dq: np.ndarray
     mass: np.ndarray
     inverse_mass: np.ndarray
+
+
+def _value_applied(condition, box, u: np.ndarray, value: float) -> float:
+    """``condition`` [W] at u [Nm] as the robot applies it, clipped into ``box``:
+    ``value``, its value at u, where u is inside."""
+    return value if box.contains(u) else condition.value_in(box, u)
 
 
 class Candidate(NamedTuple):
@@ -256,9 +262,9 @@ class EnergyFilter:
         if main is not None:
             changes["psi"] = -main.value(case.applied(u))
         plain = candidate.plain
-        if plain is not None and gated.replaced:
+        if plain is not None and gated.replaced:  # from the nominal as the robot applies it
             changes["safety_power"] = plain.value(case.applied(u)) - \
-                plain.value(case.torque_box.clip(u_nom))
+                plain.value_in(case.solve_box, u_nom)
         for name, value in changes.items():  # the candidate's result is this step's own
             setattr(result, name, value)
         return result
@@ -347,15 +353,17 @@ class EnergyFilter:
                 braking = u if how == "infeasible" else None
                 condition_at_u = plain_at_u = plain.value(u)
                 hold_energy = G.hold_energy(u + shift)
-        # the safety power is counted from what the robot would apply of the nominal: boxed
-        plain_nominal = sol.condition_nominal if torque_box.contains(u_nom) else \
-            plain.value(torque_box.clip(u_nom))
+        safety_power = 0.0
+        if status not in (FilterStatus.INACTIVE, FilterStatus.SATURATED):
+            # the energy per second the correction changes over the hold (sampled.py),
+            # between what the robot would apply of the nominal and of the command: its
+            # clip into the rate box where modelled (inside the torque box), else the box
+            box = case.solve_box
+            safety_power = _value_applied(plain, box, u, plain_at_u) - \
+                _value_applied(plain, box, u_nom, sol.condition_nominal)
         result = FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
-            psi_nominal=-sol.condition_nominal,
-            # the energy per second the correction changes over the hold (sampled.py)
-            safety_power=plain_at_u - plain_nominal
-            if status not in (FilterStatus.INACTIVE, FilterStatus.SATURATED) else 0.0,
+            psi_nominal=-sol.condition_nominal, safety_power=safety_power,
             external_power=float(dq.dot(tau_ext)) if tau_ext is not None else 0.0,
             active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma,
@@ -384,13 +392,16 @@ class EnergyFilter:
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         mass_inv = at.inverse_mass if at.inverse_mass is not None else np.linalg.inv(at.mass)
         rows = self.contact_rows(at.q, at.dq, params, mass_inv, tau_ext, gravity, human_point)
+        # the gate's most braking torque stays damping-only, as the stack's answers do
+        damping = Damping(candidate.plain if candidate.plain is not None else
+                          case.conditions[0], u_nom, case.solve_box)
         if candidate.result.status.braking_fallback:  # the gate brakes on every row too
             live = tuple(row_condition(r.r, r.b, r.frame) for r in rows if r.live)
             return candidate._replace(braking=None, case=case._replace(
-                conditions=(case.conditions[0], *live)))
+                conditions=(case.conditions[0], *live), damping=damping if live else None))
         result, row_conditions = with_contact_rows(
             candidate.result, case.conditions[0], candidate.plain, at, rows, u_nom,
             case.torque_box.clip(u_nom), case.solve_box, case.applied, self.qp)
-        return candidate._replace(result=result, braking=None,
-                                  case=case._replace(conditions=(case.conditions[0],
-                                                                 *row_conditions)))
+        return candidate._replace(result=result, braking=None, case=case._replace(
+            conditions=(case.conditions[0], *row_conditions),
+            damping=damping if row_conditions else None))

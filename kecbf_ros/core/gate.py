@@ -10,8 +10,11 @@ robot's rate limit is modelled), to ``GATE_TOLERANCE``, or it is the most brakin
 (boxed.py: the box torque, inside the rate box where modelled, that makes the largest
 condition value smallest), flagged ``infeasible`` when even that violates them and
 ``solver_failed`` when the candidate failed the check but the box holds a torque that
-meets them. The check is made here, on the candidate, and not trusted to the solver that
-produced it.
+meets them. With contact rows stacked, that torque stays damping-only as the stack's own
+answers do (stacking.py): it adds no energy that the nominal, as the robot would apply
+it, would not (``Damping``), and brakes the rows as far as that allows. Where a point
+could be braked only by speeding up the rest of the arm, the filter does not. The check
+is made here, on the candidate, and not trusted to the solver that produced it.
 
 Without a condition (the filter disabled, a stale state, a fault) the gate only boxes:
 a disabled filter's nominal is clipped into the box; braking for a stale state or after a
@@ -29,14 +32,37 @@ from kecbf_ros.core.conditions import Box, Condition, worst
 from kecbf_ros.core.result import FilterStatus
 
 
+class Damping(NamedTuple):
+    """The damping-only bound of a stack: the energy ``condition`` without the rate
+    reserve (the safety power's) no higher than at the ``nominal`` [Nm] as the robot would
+    apply it, clipped into ``box`` (the rate box where modelled, else the torque box)."""
+
+    condition: Condition
+    nominal: np.ndarray
+    box: Box
+
+    @property
+    def reference(self) -> np.ndarray:
+        """The nominal as the robot would apply it [Nm]."""
+        return self.box.clip(self.nominal)
+
+    def cap(self) -> Condition:
+        """The bound as a condition, <= 0 where it holds [W]."""
+        c = self.condition
+        return c._replace(e=c.e - c.value(self.reference), name="damping_only")
+
+
 class GateCase(NamedTuple):
     """What one command is checked against: the active ``conditions`` (empty: none
     applies), the ``torque_box`` [Nm] and, where the robot's rate limit is modelled, the
-    ``applied_box`` [Nm] it clips the command to (None: it applies the command)."""
+    ``applied_box`` [Nm] it clips the command to (None: it applies the command);
+    ``damping``: the bound the most braking torque keeps as well (contact rows stacked),
+    None: none."""
 
     conditions: tuple[Condition, ...]
     torque_box: Box
     applied_box: Box | None = None
+    damping: Damping | None = None
 
     @property
     def solve_box(self) -> Box:
@@ -78,7 +104,9 @@ def gate(u: np.ndarray, status: FilterStatus, case: GateCase,
         if value <= GATE_TOLERANCE:
             return Gated(u, status, value, False)
     if braking is None:
-        braking = most_braking_of(case.conditions, case.solve_box)
+        damping = case.damping
+        braking = most_braking_of(case.conditions, case.solve_box) if damping is None else \
+            most_braking_of(case.conditions, case.solve_box, damping.cap(), damping.reference)
     value = case.value(braking)
     flagged = FilterStatus.INFEASIBLE if value > GATE_TOLERANCE else FilterStatus.SOLVER_FAILED
     if status == FilterStatus.INFEASIBLE and flagged == FilterStatus.INFEASIBLE:

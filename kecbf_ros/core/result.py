@@ -82,7 +82,9 @@ class FilterResult:
 
     ``psi_nominal`` and ``psi`` are the condition imposed (Psi >= 0 holds) at the nominal
     and at the returned torque; ``safety_power`` is what the correction changes of the
-    energy per second (``dq . (u - u_nom)`` for the paper's filter), never positive.
+    energy per second (``dq . (u - u_nom)`` for the paper's filter) between what the robot
+    applies of the nominal and of the command, never positive (but a fraction of a watt
+    where the rate-limit condition corrects: docs/method.md).
     """
 
     torque: np.ndarray

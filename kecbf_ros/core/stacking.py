@@ -14,7 +14,8 @@ else the QP of the rows, the box and the total condition's tangent plane
 OSQP). The hold's curvature can leave G slightly positive at that answer: a step along the
 damping direction ``-D dq``, which lowers the total energy and every contact row's energy
 rate at once, brings G to 0 (a quadratic along it: the root in closed form). If no torque
-meets them all, the output gate's most braking torque (gate.py), flagged.
+meets them all, the output gate's most braking torque (gate.py), flagged, and damping-only
+as well: it keeps the same bound on G and brakes the rows as far as that allows.
 """
 
 import math
