@@ -15,7 +15,13 @@ from hypothesis import strategies as st
 
 from kecbf_ros.contract import PANDA_HOME, STATUS_FIELDS
 from kecbf_ros.core import compiled
-from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change, most_braking, most_braking_of
+from kecbf_ros.core.boxed import (
+    GATE_TOLERANCE,
+    least_change,
+    least_change_of,
+    most_braking,
+    most_braking_of,
+)
 from kecbf_ros.core.conditions import Box, linear, quadric, row, with_reserve
 from kecbf_ros.core.contact_energy import contact_points
 from kecbf_ros.core.energy_filter import EnergyFilter
@@ -203,6 +209,68 @@ def test_a_stacks_most_braking_torque_adds_no_energy():
         np.testing.assert_allclose(gated.torque, u, atol=1e-9)
 
 
+def test_the_exact_least_change_of_several_conditions_is_the_optimum():
+    """boxed.least_change_of (Clarabel) against scipy's SLSQP on the same convex problem:
+    a hold condition (with the rate reserve every third), two rows and the box, all
+    binding at the nominal. The same distance to the nominal, every condition met to the
+    solvers' tolerance."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(8)
+    for k in range(30):
+        energy = _random_condition(rng, k)
+        rows = [row(rng.normal(size=7), -rng.uniform(0.0, 20.0), name) for name in "ab"]
+        conditions = (energy, *rows)
+        u_nom = rng.uniform(-0.8, 0.8, 7) * LIMITS
+        u = least_change_of(conditions, u_nom, BOX)
+        reference = minimize(
+            lambda v, x=u_nom: float((v - x).dot(v - x)), BOX.clip(u_nom), method="SLSQP",
+            jac=lambda v, x=u_nom: 2.0 * (v - x), bounds=list(zip(-LIMITS, LIMITS, strict=True)),
+            constraints=[{"type": "ineq", "fun": lambda v, c=c: -c.value(v),
+                          "jac": lambda v, c=c: -c.gradient(v)} for c in conditions],
+            options={"ftol": 1e-12, "maxiter": 500})
+        if u is None:  # Clarabel found it infeasible: so does SLSQP
+            assert not reference.success or max(c.value(reference.x) for c in conditions) > 0
+            continue
+        assert BOX.contains(u, 1e-7)
+        assert max(c.value(u) for c in conditions) <= 1e-4 * (1.0 + abs(energy.e))
+        if reference.success:
+            assert np.linalg.norm(u - u_nom) == pytest.approx(
+                np.linalg.norm(reference.x - u_nom), rel=1e-4, abs=1e-4), k
+
+
+def test_where_the_tangent_planes_find_nothing_the_stack_takes_the_exact_least_change(
+        arm_model, monkeypatch):
+    """Random states with two binding rows (the paper's hold condition, OSQP): where the
+    tangent planes or their closing step give no answer, the stack's exact least change
+    does, damping-only and meeting every row; no step ends in the gate's most braking
+    torque (18 of these 300 did before)."""
+    from kecbf_ros.core import stacking
+
+    points = contact_points(["panda_hand_tcp", "panda_link4"], [0.01, 0.005])
+    core = EnergyFilter(arm_model, FilterParams.paper(
+        solver="osqp", hold_condition=True, k_max=1000.0, contact_points=points,
+        velocity_rate_limit=NO_LIMITER))  # the rows at the state as given
+    exact, answered = stacking._exact_least_change, []
+
+    def counted(*args):
+        u = exact(*args)
+        answered.append(u is not None)
+        return u
+
+    monkeypatch.setattr(stacking, "_exact_least_change", counted)
+    rng = np.random.default_rng(3)
+    for k in range(300):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.2
+        dq = rng.normal(size=7)
+        result = core.step(q, dq, rng.normal(size=7) * 20.0, 0.001 * k)
+        assert result.status != FilterStatus.SOLVER_FAILED, k
+        assert result.safety_power <= GATE_TOLERANCE, k
+        for r in core.contact_rows(q, dq, core.params):
+            assert r.holds(result.torque, 1e-5), k
+    assert len(answered) >= 10 and all(answered)
+
+
 CONFIGURATIONS = {
     "paper": FilterParams.paper(velocity_rate_limit=NO_LIMITER),
     "paper_osqp": FilterParams.paper(velocity_rate_limit=NO_LIMITER, solver="osqp"),
@@ -279,8 +347,8 @@ def test_every_command_leaving_the_gate_is_finite_boxed_and_safe(arm_model, name
 def test_with_contact_rows_the_filter_never_adds_energy(arm_model, name):
     """Random states and nominals with two contact rows binding (K_max far above): the
     safety power, from what the robot would apply of the nominal to what it applies of the
-    command, is never positive, the gate's most braking torques included (they are among
-    these steps)."""
+    command, is never positive, the stack's exact least changes and (with the rate limit)
+    the gate's most braking torques included (they are among these steps)."""
     points = contact_points(["panda_hand_tcp", "panda_link4"], [0.01, 0.005])
     params = FilterParams.paper(solver="osqp", hold_condition=True, k_max=1000.0,
                                 contact_points=points) if name == "hold" else \
@@ -293,7 +361,8 @@ def test_with_contact_rows_the_filter_never_adds_energy(arm_model, name):
         result = core.step(q, rng.normal(size=7), rng.normal(size=7) * 20.0, 0.001 * k)
         statuses.append(result.status)
         assert result.safety_power <= GATE_TOLERANCE, (k, result.status)
-    assert FilterStatus.SOLVER_FAILED in statuses
+    if name == "defaults":
+        assert FilterStatus.SOLVER_FAILED in statuses
 
 
 def test_the_safety_power_counts_from_what_the_robot_applies_of_the_nominal(arm_model):

@@ -268,14 +268,21 @@ def _convex_least_change(condition, u_nom, box, clipped, braking) -> np.ndarray:
     return braking if x_hi is None else x_hi
 
 
-def _epigraph(conditions, box: Box, hard=()) -> np.ndarray | None:
+def least_change_of(conditions, u_nom: np.ndarray, box: Box) -> np.ndarray | None:
+    """min ||u - u_nom||^2 s.t. every condition <= 0, u in the box [Nm]: the exact least
+    change under several conditions (the stack's, where its tangent planes find none), in
+    Clarabel; None where it gives no answer. To its tolerance: the caller checks."""
+    return _epigraph((), box, tuple(conditions), u_nom)
+
+
+def _epigraph(conditions, box: Box, hard=(), nominal: np.ndarray | None = None) \
+        -> np.ndarray | None:
     """min t s.t. every condition <= t, each of ``hard`` <= 0, u in the box, in Clarabel:
     variables (u, t, z), z the reserve's positive power where a condition has one. A
     quadric with reserve, 1/2 u^T P u + b u + e + kappa/2 z^2 <= t, is the rotated cone
     ||(L^T u, sqrt(kappa) z)||^2 <= 2 (t - b u - e), P = L L^T (t's coefficient 0 for a
-    hard one)."""
+    hard one). With ``nominal``: min ||u - nominal||^2 instead, t held at 0."""
     import clarabel
-    import scipy.sparse as sp
 
     n = len(box.lower)
     # (condition, its coefficient of t): 1 traded in the epigraph, 0 held at <= 0
@@ -299,6 +306,9 @@ def _epigraph(conditions, box: Box, hard=()) -> np.ndarray | None:
             e[i] = sign
             rows.append(line(e))
             rhs.append(bound[i])
+    if nominal is not None:  # t = 0: -t <= 0 and t <= 0
+        rows += [line(None, -1.0), line(None, 1.0)]
+        rhs += [0.0, 0.0]
     for c, tc in entries:
         if c.linear:  # b u + e <= t
             rows.append(line(c.b, -tc))
@@ -331,13 +341,27 @@ def _epigraph(conditions, box: Box, hard=()) -> np.ndarray | None:
         rows.append(line(None, 0.0, (z, -math.sqrt(c.kappa))))
         rhs.append(0.0)
         cones.append(clarabel.SecondOrderConeT(n + 3))
+    return _solved(rows, rhs, cones, box, size, nominal)
+
+
+def _solved(rows, rhs, cones, box: Box, size: int, nominal) -> np.ndarray | None:
+    """_epigraph's problem solved by Clarabel: its objective (t, or the distance to
+    ``nominal``), and u [Nm] of the answer in the box (None: none, or not finite)."""
+    import clarabel
+    import scipy.sparse as sp
+
+    n = len(box.lower)
     objective = np.zeros(size)
-    objective[n] = 1.0
+    if nominal is None:
+        objective[n] = 1.0
+        quadratic = sp.csc_matrix((size, size))
+    else:  # 1/2 ||u||^2 - nominal . u
+        objective[:n] = -np.asarray(nominal, dtype=float)
+        quadratic = sp.csc_matrix(sp.diags(np.r_[np.ones(n), np.zeros(size - n)]))
     settings = clarabel.DefaultSettings()
     settings.verbose = False
-    solver = clarabel.DefaultSolver(sp.csc_matrix((size, size)), objective,
-                                    sp.csc_matrix(np.array(rows)), np.array(rhs), cones,
-                                    settings)
+    solver = clarabel.DefaultSolver(quadratic, objective, sp.csc_matrix(np.array(rows)),
+                                    np.array(rhs), cones, settings)
     solution = solver.solve()
     if str(solution.status) not in ("Solved", "AlmostSolved"):
         return None

@@ -13,9 +13,12 @@ else the QP of the rows, the box and the total condition's tangent plane
 (``solve_on_tangent_planes``: exact in closed form where the box binds nowhere, else
 OSQP). The hold's curvature can leave G slightly positive at that answer: a step along the
 damping direction ``-D dq``, which lowers the total energy and every contact row's energy
-rate at once, brings G to 0 (a quadratic along it: the root in closed form). If no torque
-meets them all, the output gate's most braking torque (gate.py), flagged, and damping-only
-as well: it keeps the same bound on G and brakes the rows as far as that allows.
+rate at once, brings G to 0 (a quadratic along it: the root in closed form). Where the
+planes give none (OSQP finds no answer there, or the closing step leaves the box), the
+exact least change of every condition and row in the box (Clarabel, boxed.least_change_of),
+closed the same way. If no torque meets them all, the output gate's most braking torque
+(gate.py), flagged, and damping-only as well: it keeps the same bound on G and brakes the
+rows as far as that allows.
 """
 
 import math
@@ -25,6 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core import compiled
+from kecbf_ros.core.boxed import least_change_of
 from kecbf_ros.core.compiled import f64, inside
 from kecbf_ros.core.conditions import Box, Condition
 from kecbf_ros.core.conditions import row as row_condition
@@ -173,6 +177,22 @@ def _closing_step(rows, condition, u: np.ndarray, upper, lower, damping,
     return u
 
 
+def _exact_least_change(rows, condition, u_nom: np.ndarray, box: Box,
+                        damping: np.ndarray) -> np.ndarray | None:
+    """The least change of u_nom [Nm] meeting every piece of ``condition`` and every live
+    row in ``box``, exactly (boxed.least_change_of, Clarabel), then the closing step along
+    ``-damping`` for what its tolerance leaves; None where either gives none."""
+    pieces = _pieces(condition)
+    if pieces is None:
+        return None
+    conditions = [c._replace(e=c.e - bound) for c, bound in pieces]
+    conditions += [row_condition(r.r, r.b, r.frame) for r in rows if r.live]
+    u = least_change_of(conditions, u_nom, box)
+    if u is None:
+        return None
+    return _closing_step(rows, condition, u, box.upper, box.lower, damping)
+
+
 def rows_at(model, frame_ids, q: np.ndarray, dq: np.ndarray, params,
             mass_inv: np.ndarray, tau_ext: np.ndarray | None = None,
             gravity: np.ndarray | None = None,
@@ -222,8 +242,14 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
         if candidate is not None and meets_all(candidate):
             u, status = candidate, FilterStatus.ACTIVE
         else:
+            damping = at.mass.dot(at.dq)
             u, status, _ = solve_on_tangent_planes(rows, bounded, u_nom, u, box.upper,
-                                                   at.mass.dot(at.dq), qp, box.lower)
+                                                   damping, qp, box.lower)
+            if u is None:  # the exact least change, where the planes found none
+                u = _exact_least_change(rows, bounded, u_nom, box, damping)
+                status = FilterStatus.ACTIVE
+                if u is not None and not meets_all(u):
+                    u = None
             if u is None:  # none found that meets them all: the gate's most braking
                 u = np.full_like(result.torque, np.nan)  # no candidate: the gate's fallback
                 status = FilterStatus.SOLVER_FAILED
