@@ -355,9 +355,11 @@ def _solved(rows, rhs, cones, box: Box, size: int, nominal) -> np.ndarray | None
     if nominal is None:
         objective[n] = 1.0
         quadratic = sp.csc_matrix((size, size))
-    else:  # 1/2 ||u||^2 - nominal . u
+    else:  # 1/2 ||u||^2 - nominal . u: the identity on u, in CSC form (sp.diags' costs 6 x)
         objective[:n] = -np.asarray(nominal, dtype=float)
-        quadratic = sp.csc_matrix(sp.diags(np.r_[np.ones(n), np.zeros(size - n)]))
+        quadratic = sp.csc_matrix((np.ones(n), np.arange(n),
+                                   np.r_[np.arange(n + 1), np.full(size - n, n)]),
+                                  shape=(size, size))
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     solver = clarabel.DefaultSolver(quadratic, objective, sp.csc_matrix(np.array(rows)),
