@@ -357,10 +357,12 @@ class EnergyFilter:
         if status not in (FilterStatus.INACTIVE, FilterStatus.SATURATED):
             # the energy per second the correction changes over the hold (sampled.py),
             # between what the robot would apply of the nominal and of the command: its
-            # clip into the rate box where modelled (inside the torque box), else the box
+            # clip into the rate box where modelled (inside the torque box), else the box,
+            # which holds the command already
             box = case.solve_box
-            safety_power = _value_applied(plain, box, u, plain_at_u) - \
-                _value_applied(plain, box, u_nom, sol.condition_nominal)
+            at_u = plain_at_u if case.applied_box is None else \
+                _value_applied(plain, box, u, plain_at_u)
+            safety_power = at_u - _value_applied(plain, box, u_nom, sol.condition_nominal)
         result = FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=params.k_max - energy,
             psi_nominal=-sol.condition_nominal, safety_power=safety_power,
