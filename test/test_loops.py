@@ -441,3 +441,23 @@ def test_the_compiled_closing_step_is_the_references():
         kinds["held" if np.array_equal(ref, u) else "stepped"] += 1
         np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-9)
     assert min(kinds.values()) >= 30, kinds
+
+
+def test_the_compiled_clip_is_numpys_to_the_bit():
+    """qp.clip (the applied torque's), compiled: numpy's bits where the numbers are finite,
+    on a tie of 0 and -0 (numpy keeps the second) and where one is NaN or infinite; the
+    rate box it clips into comes read-only, as AppliedTorque hands it out."""
+    import itertools
+
+    from kecbf_ros.core.qp import clip
+    from kecbf_ros.core.rate_limit import AppliedTorque
+
+    special = [0.0, -0.0, np.nan, -np.nan, 1.0, -1.0, np.inf, -np.inf]
+    cases = [tuple(np.full(7, v) for v in c) for c in itertools.product(special, repeat=3)]
+    rng = np.random.default_rng(31)
+    cases += [(rng.normal(size=7) * 50, rng.choice(special, 7), rng.normal(size=7) * 50)
+              for _ in range(2000)]
+    for x, lower, upper in cases:
+        assert compiled.loops.clip(x, lower, upper).tobytes() == clip(x, lower, upper).tobytes()
+    box = AppliedTorque().box(1000.0, 1e-3, LIMITS, 0.0)
+    assert not any(bound.flags.writeable for bound in box)

@@ -936,29 +936,42 @@ static PyObject *py_linear_braking(PyObject *self, PyObject *const *args, Py_ssi
     Py_RETURN_NONE;
 }
 
-/* rate_box(previous, step, limits, lower, upper): what a rate-limited robot can apply
- * next (rate_limit.AppliedTorque.box): lower = clip(previous - step, -limits, limits),
- * upper = clip(previous + step, -limits, limits), limits > 0; elementwise, each
- * operation rounded once in numpy's order, so numpy's bits */
+/* A new read-only float64 vector of n numbers (NULL with the error). */
+static PyArrayObject *read_only_vector(Py_ssize_t n) {
+    npy_intp shape[1] = {n};
+    return (PyArrayObject *)PyArray_SimpleNew(1, shape, NPY_DOUBLE);
+}
+
+static void seal(PyArrayObject *a) { PyArray_CLEARFLAGS(a, NPY_ARRAY_WRITEABLE); }
+
+/* rate_box(previous, step, limits) -> (lower, upper), two new read-only arrays: what a
+ * rate-limited robot can apply next (rate_limit.AppliedTorque.box): lower =
+ * clip(previous - step, -limits, limits), upper = clip(previous + step, -limits, limits),
+ * limits > 0; elementwise, each operation rounded once in numpy's order, so numpy's bits */
 static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 5) {
-        PyErr_SetString(PyExc_TypeError, "rate_box takes 5 arguments");
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "rate_box takes 3 arguments");
         return NULL;
     }
     Py_ssize_t n = joints_of(args[0]);
     if (n < 0) return NULL;
-    Arg held[4];
+    Arg held[2];
     memset(held, 0, sizeof held);
     double step = PyFloat_AsDouble(args[1]);
     if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "previous") < 0 ||
-        get_vector(args[2], n, 0, 0, &held[1], "limits") < 0 ||
-        get_vector(args[3], n, 1, 0, &held[2], "lower") < 0 ||
-        get_vector(args[4], n, 1, 0, &held[3], "upper") < 0) {
-        release(held, 4);
+        get_vector(args[2], n, 0, 0, &held[1], "limits") < 0) {
+        release(held, 2);
+        return NULL;
+    }
+    PyArrayObject *low_out = read_only_vector(n), *high_out = read_only_vector(n);
+    if (!low_out || !high_out) {
+        Py_XDECREF(low_out);
+        Py_XDECREF(high_out);
+        release(held, 2);
         return NULL;
     }
     const double *previous = data(&held[0]), *limits = data(&held[1]);
-    double *lower = (double *)held[2].view.buf, *upper = (double *)held[3].view.buf;
+    double *lower = (double *)PyArray_DATA(low_out), *upper = (double *)PyArray_DATA(high_out);
     for (Py_ssize_t i = 0; i < n; i++) {
         double low = previous[i] - step, high = previous[i] + step, limit = limits[i];
         low = low >= -limit ? low : -limit;  /* np.maximum, then np.minimum, of finite */
@@ -966,8 +979,44 @@ static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t n
         high = high >= -limit ? high : -limit;
         upper[i] = high <= limit ? high : limit;
     }
-    release(held, 4);
-    Py_RETURN_NONE;
+    release(held, 2);
+    seal(low_out);
+    seal(high_out);
+    return Py_BuildValue("(NN)", low_out, high_out);
+}
+
+/* clip(x, lower, upper) -> a new array, np.minimum(np.maximum(x, lower), upper) (qp.clip)
+ * of n numbers: numpy's rule for each, a NaN of either side propagated, the second
+ * operand on a tie (0 and -0: test_loops), so its bits */
+static PyObject *py_clip(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "clip takes 3 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[3];
+    memset(held, 0, sizeof held);
+    if (get_vector(args[0], n, 0, 0, &held[0], "x") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "lower") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[2], "upper") < 0) {
+        release(held, 3);
+        return NULL;
+    }
+    npy_intp shape[1] = {n};
+    PyArrayObject *out = (PyArrayObject *)PyArray_SimpleNew(1, shape, NPY_DOUBLE);
+    if (!out) {
+        release(held, 3);
+        return NULL;
+    }
+    const double *x = data(&held[0]), *lower = data(&held[1]), *upper = data(&held[2]);
+    double *o = (double *)PyArray_DATA(out);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double m = (x[i] > lower[i] || isnan(x[i])) ? x[i] : lower[i];
+        o[i] = (m < upper[i] || isnan(m)) ? m : upper[i];
+    }
+    release(held, 3);
+    return (PyObject *)out;
 }
 
 /* contact_row(J, dJ, p, mass_inv, coriolis, dq, drift, human_point, uncertainty, r,
@@ -1321,6 +1370,188 @@ fail:
     return NULL;
 }
 
+/* numpy's sum of |x_i| (np.abs(x).sum(): its pairwise sum, 8 accumulators from n = 8 on,
+ * test_loops), so numpy's bits */
+static double numpy_abs_sum(const double *x, int n) {
+    if (n < 8) {
+        double s = -0.0;
+        for (int i = 0; i < n; i++) s += fabs(x[i]);
+        return s;
+    }
+    double r[8];
+    int i = 0;
+    for (int j = 0; j < 8; j++) r[j] = fabs(x[j]);
+    for (i = 8; i < n - (n % 8); i += 8)
+        for (int j = 0; j < 8; j++) r[j] += fabs(x[i + j]);
+    double s = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+    for (; i < n; i++) s += fabs(x[i]);
+    return s;
+}
+
+static void clip_into(int n, const double *u, const double *lower, const double *upper,
+                      double *out) {  /* np.minimum(np.maximum(u, lower), upper), finite */
+    for (int i = 0; i < n; i++) {
+        double x = u[i] > lower[i] ? u[i] : lower[i];  /* numpy's ties: the second */
+        out[i] = x < upper[i] ? x : upper[i];
+    }
+}
+
+/* The condition at u clipped into [lower, upper] (Condition.value_in). */
+static double value_in(const Condition *c, const double *u, const double *lower,
+                       const double *upper) {
+    double clipped[MAX_JOINTS];
+    clip_into(c->n, u, lower, upper, clipped);
+    return condition_value(c, clipped);
+}
+
+#define HOLD_RATE_INACTIVE 0
+#define HOLD_RATE_ACTIVE 1
+#define HOLD_RATE_SATURATED 2
+#define HOLD_RATE_OTHER -1
+
+typedef struct {  /* hold_rate_step's numbers, as the Python's names them */
+    double g0, condition, hold_energy, safety_power, gate_value;
+} HoldRate;
+
+/* The hold condition's answer (solve_sampled) kept where the rate-limit condition meets
+ * it (solve_rate_limited's first return), the safety power (EnergyFilter._solve_sampled)
+ * and the output gate's check (gate.gate) of what is returned; u (in: the nominal, out:
+ * the command). The arguments: hold_rate_step's, below. */
+static int hold_rate(int n, const double *A, double hold, const double *c, double offset,
+                     double *u, const double *dq, const double *applied, double ramp_scale,
+                     double period, double gamma, double zero_velocity,
+                     const double *const box[4], double share, int steps,
+                     double constraint_tolerance, double gate_tolerance, HoldRate *out) {
+    const double *rate_lower = box[0], *rate_upper = box[1];
+    const double *torque_lower = box[2], *torque_upper = box[3];
+    double u_nom[MAX_JOINTS] = {0.0}, w_nom[MAX_JOINTS] = {0.0}, w[MAX_JOINTS];
+    double P[MAX_JOINTS * MAX_JOINTS];
+    if (!(n <= MAX_JOINTS && isfinite(hold) && hold > 0.0 && isfinite(offset) &&
+          all_finite(n * n, A) && all_finite(n, c) && all_finite(n, u) && all_finite(n, dq) &&
+          (!applied || all_finite(n, applied))))
+        return HOLD_RATE_OTHER;
+    memcpy(u_nom, u, n * sizeof(double));
+    for (int i = 0; i < n; i++) w_nom[i] = u_nom[i] + 0.0;  /* u_nom + the zero shift */
+    double hold_nominal = 0.5 * hold * quadratic(n, A, w_nom);
+    double g0 = hold_nominal + dot(n, c, w_nom) - offset;
+    int code = HOLD_RATE_INACTIVE;
+    out->g0 = out->condition = g0;
+    out->hold_energy = hold_nominal;
+    for (int a = 0; a < n * n; a++) P[a] = hold * A[a];
+    if (g0 > 0.0) {
+        if (project_onto_quadric(n, w_nom, P, c, offset, g0, share, steps, w) != 1)
+            return HOLD_RATE_OTHER;  /* infeasible, or not definite: the Python's */
+        out->hold_energy = 0.5 * hold * quadratic(n, A, w);
+        out->condition = out->hold_energy + dot(n, c, w) - offset;
+        for (int i = 0; i < n; i++) u[i] = w[i] - 0.0;
+        code = HOLD_RATE_ACTIVE;
+    }
+    /* G_rate (rate_limit.rate_condition): the ramp, the reserve of the torque applied now */
+    double speed = numpy_abs_sum(dq, n);
+    double ramp = ramp_scale * (zero_velocity > speed ? zero_velocity : speed);
+    double reserve_now = 0.0;
+    if (applied) {
+        double power = numpy_dot_of(dq, applied, n);
+        power = power > 0.0 ? power : 0.0;
+        reserve_now = power * power / (2.0 * ramp);
+    }
+    Condition plain = {n, P, c, NULL, -offset, 0.0};
+    Condition rate = {n, P, c, dq, -offset + (gamma * reserve_now - reserve_now / period),
+                      1.0 / (ramp * period)};
+    if (!(value_in(&rate, u, rate_lower, rate_upper) <= constraint_tolerance))
+        return HOLD_RATE_OTHER;  /* the rate-limit condition's own solve */
+    if (!in_box(u, torque_lower, torque_upper, n)) {  /* the robot clips it anyway */
+        clip_into(n, u, torque_lower, torque_upper, u);
+        code = code == HOLD_RATE_INACTIVE ? HOLD_RATE_SATURATED : code;
+    }
+    out->safety_power = 0.0;
+    if (code == HOLD_RATE_ACTIVE) {  /* between the clips into the rate box */
+        double at_u = in_box(u, rate_lower, rate_upper, n) ? out->condition :
+                      value_in(&plain, u, rate_lower, rate_upper);
+        double at_nominal = in_box(u_nom, rate_lower, rate_upper, n) ? g0 :
+                            value_in(&plain, u_nom, rate_lower, rate_upper);
+        out->safety_power = at_u - at_nominal;
+    }
+    /* the gate: finite, boxed, G_rate held at what the robot applies of it */
+    if (!(all_finite(n, u) && in_box(u, torque_lower, torque_upper, n)))
+        return HOLD_RATE_OTHER;
+    out->gate_value = value_in(&rate, u, rate_lower, rate_upper);
+    return out->gate_value <= gate_tolerance ? code : HOLD_RATE_OTHER;
+}
+
+/* hold_rate_step(A, hold, coriolis, gamma, k_max, energy, dq, applied, ramp_scale, period,
+ * zero_velocity, rate_lower, rate_upper, torque_lower, torque_upper, share, steps,
+ * constraint_tolerance, gate_tolerance, u) -> (code, g0, condition, hold_energy,
+ * safety_power, gate_value): the node's default step after its model terms, where gravity
+ * is the robot's, there is no delay and no external torque (the shift w - u is zero). The
+ * hold condition G(w) = hold/2 w'Aw + c'w - offset (sampled.condition: A = D^-1,
+ * c = dq - hold/2 A C dq, A C dq numpy's own product, offset = gamma (k_max - energy)) at
+ * the nominal u [Nm], projected where it is violated; kept where the rate-limit condition
+ * (reserve kappa = 1 / (ramp period), ramp = ramp_scale max(||dq||_1, zero_velocity), the
+ * reserve of ``applied``, None: zero) holds at its clip into the rate box to
+ * constraint_tolerance; clipped into the torque box; checked as the gate checks it. u
+ * holds the command on return. code HOLD_RATE_INACTIVE, _ACTIVE or _SATURATED; anything
+ * else is HOLD_RATE_OTHER, u then undefined: the caller runs the Python, which answers
+ * every case. The same operations as the Python's, in its order (numpy's dot where it
+ * takes one), so its bits (test_default_step). */
+static PyObject *py_hold_rate_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 20) {
+        PyErr_SetString(PyExc_TypeError, "hold_rate_step takes 20 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[6]);
+    if (n < 0) return NULL;
+    Arg held[9];
+    memset(held, 0, sizeof held);
+    double hold = PyFloat_AsDouble(args[1]), gamma = PyFloat_AsDouble(args[3]);
+    double k_max = PyFloat_AsDouble(args[4]), energy = PyFloat_AsDouble(args[5]);
+    double ramp_scale = PyFloat_AsDouble(args[8]), period = PyFloat_AsDouble(args[9]);
+    double zero_velocity = PyFloat_AsDouble(args[10]), share = PyFloat_AsDouble(args[15]);
+    long steps = PyLong_AsLong(args[16]);
+    double constraint_tolerance = PyFloat_AsDouble(args[17]);
+    double gate_tolerance = PyFloat_AsDouble(args[18]);
+    if (PyErr_Occurred() || get_vector(args[0], n * n, 0, 0, &held[0], "A") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[1], "coriolis") < 0 ||
+        get_vector(args[6], n, 0, 0, &held[2], "dq") < 0 ||
+        get_vector(args[7], n, 0, 1, &held[3], "applied") < 0 ||
+        get_vector(args[11], n, 0, 0, &held[4], "rate_lower") < 0 ||
+        get_vector(args[12], n, 0, 0, &held[5], "rate_upper") < 0 ||
+        get_vector(args[13], n, 0, 0, &held[6], "torque_lower") < 0 ||
+        get_vector(args[14], n, 0, 0, &held[7], "torque_upper") < 0 ||
+        get_vector(args[19], n, 1, 0, &held[8], "u") < 0) {
+        release(held, 9);
+        return NULL;
+    }
+    HoldRate out = {NAN, NAN, NAN, NAN, NAN};
+    if (!(all_finite((int)(n * n), data(&held[0])) && all_finite((int)n, data(&held[1])))) {
+        release(held, 9);  /* the Python's: sampled_state refuses such terms */
+        return Py_BuildValue("(iddddd)", HOLD_RATE_OTHER, out.g0, out.condition,
+                             out.hold_energy, out.safety_power, out.gate_value);
+    }
+    /* ndarray.dot's own product (its BLAS gemv): sampled.condition's bits */
+    PyObject *product = PyArray_MatrixProduct2(args[0], args[2], NULL);
+    if (!product || PyArray_NDIM((PyArrayObject *)product) != 1 ||
+        PyArray_SIZE((PyArrayObject *)product) != n) {
+        Py_XDECREF(product);
+        release(held, 9);
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_TypeError, "A must be n x n");
+        return NULL;
+    }
+    const double *Ac = (const double *)PyArray_DATA((PyArrayObject *)product);
+    const double *dq = data(&held[2]);
+    double c[MAX_JOINTS], half_hold = 0.5 * hold;
+    for (Py_ssize_t i = 0; i < n; i++) c[i] = dq[i] - half_hold * Ac[i];
+    Py_DECREF(product);
+    const double *box[4] = {data(&held[4]), data(&held[5]), data(&held[6]), data(&held[7])};
+    int code = hold_rate((int)n, data(&held[0]), hold, c, gamma * (k_max - energy),
+                         (double *)held[8].view.buf, dq, data(&held[3]), ramp_scale, period,
+                         gamma, zero_velocity, box, share, (int)steps, constraint_tolerance,
+                         gate_tolerance, &out);
+    release(held, 9);
+    return Py_BuildValue("(iddddd)", code, out.g0, out.condition, out.hold_energy,
+                         out.safety_power, out.gate_value);
+}
+
 static PyMethodDef methods[] = {
     {"f64", (PyCFunction)py_f64, METH_O, "compiled.f64, compiled (see the module's source)"},
     {"paper_closed_form", (PyCFunction)(void (*)(void))py_paper_closed_form, METH_FASTCALL,
@@ -1329,6 +1560,8 @@ static PyMethodDef methods[] = {
      "boxed._linear_braking, compiled"},
     {"rate_box", (PyCFunction)(void (*)(void))py_rate_box, METH_FASTCALL,
      "rate_limit.AppliedTorque.box's bounds, compiled"},
+    {"clip", (PyCFunction)(void (*)(void))py_clip, METH_FASTCALL,
+     "qp.clip of n joints into a new array, compiled"},
     {"contact_row", (PyCFunction)(void (*)(void))py_contact_row, METH_FASTCALL,
      "contact_energy.contact_row's row, compiled"},
     {"rows_projection", (PyCFunction)(void (*)(void))py_rows_projection, METH_FASTCALL,
@@ -1351,6 +1584,8 @@ static PyMethodDef methods[] = {
      "a condition's value (see the module's source)"},
     {"hold_projection", (PyCFunction)(void (*)(void))py_hold_projection, METH_FASTCALL,
      "the hold condition at the nominal, and its projection (see the module's source)"},
+    {"hold_rate_step", (PyCFunction)(void (*)(void))py_hold_rate_step, METH_FASTCALL,
+     "the node's default step after its model terms, where it is common (see the source)"},
     {"project_onto_quadric", (PyCFunction)(void (*)(void))py_project_onto_quadric,
      METH_FASTCALL, "qp.project_onto_quadric, compiled (see the module's source)"},
     {NULL, NULL, 0, NULL},
@@ -1384,5 +1619,9 @@ PyMODINIT_FUNC PyInit__loops(void) {
     PyModule_AddIntConstant(m, "PAPER_INACTIVE", PAPER_INACTIVE);
     PyModule_AddIntConstant(m, "PAPER_ACTIVE", PAPER_ACTIVE);
     PyModule_AddIntConstant(m, "PAPER_OTHER", PAPER_OTHER);
+    PyModule_AddIntConstant(m, "HOLD_RATE_INACTIVE", HOLD_RATE_INACTIVE);
+    PyModule_AddIntConstant(m, "HOLD_RATE_ACTIVE", HOLD_RATE_ACTIVE);
+    PyModule_AddIntConstant(m, "HOLD_RATE_SATURATED", HOLD_RATE_SATURATED);
+    PyModule_AddIntConstant(m, "HOLD_RATE_OTHER", HOLD_RATE_OTHER);
     return m;
 }

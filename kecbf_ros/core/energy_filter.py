@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from kecbf_ros.core import compiled
+from kecbf_ros.core import compiled, default_step
 from kecbf_ros.core.boxed import least_change, warm_up_epigraph
 from kecbf_ros.core.compiled import all_finite
 from kecbf_ros.core.conditions import row as row_condition
@@ -86,10 +86,11 @@ class Candidate(NamedTuple):
     """A solver's answer before the gate: the result, what the gate checks it against,
     the plain energy condition (the safety power's: the paper's or the hold one, without
     the rate reserve), the state it was imposed at (the contact rows'), and the most
-    braking torque where the solver computed it."""
+    braking torque where the solver computed it. ``case`` None: the compiled default
+    step's answer (default_step.py), which passed the gate's check there."""
 
     result: FilterResult
-    case: GateCase
+    case: GateCase | None
     plain: object | None
     at: _Imposed | None
     braking: np.ndarray | None = None
@@ -251,6 +252,8 @@ class EnergyFilter:
         """The gate's check of the candidate; the result's derived fields follow a torque
         the gate replaced."""
         result, case = candidate.result, candidate.case
+        if case is None:  # default_step.py's answer: it made the gate's check itself
+            return result
         gated = gate(result.torque, result.status, case, candidate.braking)
         if not gated.replaced and gated.status == result.status:  # passed: as it came
             result.condition_value = gated.value
@@ -330,6 +333,10 @@ class EnergyFilter:
         # measured there (no delay): the same product of the same dq and D
         energy = state.kinetic_energy if state.horizon == 0.0 else kinetic_energy(dq, mass)
         hold = params.control_period if params.hold_condition else 0.0
+        if state.horizon == 0.0 and default_step.applies(params, tau_ext, self.model.dof):
+            result = default_step.solve(state, u_nom, params, self.applied, stamp, start)
+            if result is not None:  # the common case, checked there as the gate checks
+                return Candidate(result, None, None, None)
         G = condition(state, params.gamma, params.k_max, hold)
         shift = torque_shift(u_nom, tau_ext, gravity)
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity,

@@ -1,0 +1,191 @@
+"""The node's default step in one compiled call (default_step.py, _loops.c's
+hold_rate_step) against the modules' path it shortcuts: the same FilterResult, field for
+field and to the bit, on the bench's random states and on a smooth motion, the modules
+answering wherever the shortcut does not (the rate-limit condition's own solve, an
+infeasible hold, a number the gate would not pass); the configurations it serves; and on
+arms of 2 to 32 joints the rate-limit condition's terms (numpy's pairwise sum from 8
+joints on) as the modules make them."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from kecbf_ros.bringup.bench.cycle_math import default_params
+from kecbf_ros.contract import PANDA_HOME
+from kecbf_ros.core import compiled, default_step
+from kecbf_ros.core.boxed import GATE_TOLERANCE
+from kecbf_ros.core.conditions import Box
+from kecbf_ros.core.contact_energy import ContactPoint
+from kecbf_ros.core.continuous import ZERO_VELOCITY
+from kecbf_ros.core.energy_filter import EnergyFilter
+from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QUADRIC_STEPS, QUADRIC_TOLERANCE
+from kecbf_ros.core.rate_limit import RateTerms, rate_condition, reserve_of
+from kecbf_ros.core.result import FilterStatus
+from kecbf_ros.core.robot_model import ArmModel
+from kecbf_ros.core.sampled import SampledState, condition
+from test.problems import random_spd
+
+NODE = default_params().with_changes(k_max=0.05)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ArmModel()
+
+
+def _run(model, steps, shortcut: bool, monkeypatch, params=NODE):
+    """The results of a filter with the node's defaults over ``steps`` (q, dq, u_nom), the
+    shortcut on or off; and how many steps it answered."""
+    served = []
+    solve = default_step.solve
+
+    def counted(*args):
+        result = solve(*args)
+        served.append(result is not None)
+        return result
+
+    monkeypatch.setattr(default_step, "solve", counted)
+    if not shortcut:
+        monkeypatch.setattr(default_step, "applies", lambda *args: False)
+    core = EnergyFilter(model, params)
+    core.warm_up()
+    results = [core.step(q, dq, u, k * 1e-3) for k, (q, dq, u) in enumerate(steps)]
+    monkeypatch.undo()
+    return results, sum(served)
+
+
+def _same(a, b) -> list[str]:
+    """The fields of two FilterResults that differ in a bit (the solve time apart)."""
+    differ = []
+    for name, x in dataclasses.asdict(a).items():
+        y = getattr(b, name)
+        if name == "solve_time_us":
+            continue
+        if isinstance(x, np.ndarray):
+            same = x.dtype == y.dtype and x.tobytes() == y.tobytes()
+        elif isinstance(x, float):
+            same = np.float64(x).tobytes() == np.float64(y).tobytes()
+        else:
+            same = x == y and type(x) is type(y)
+        if not same:
+            differ.append(f"{name}: {x!r} != {y!r}")
+    return differ
+
+
+def _random_steps(count: int, seed: int):
+    """The bench's states: random, one after the other, nominals that push energy in."""
+    rng = np.random.default_rng(seed)
+    steps = []
+    for _ in range(count):
+        q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.1
+        dq = rng.normal(size=7)
+        steps.append((q, dq, 5.0 * dq + rng.normal(size=7)))
+    return steps
+
+
+def test_the_shortcut_gives_the_modules_result_to_the_bit_where_it_answers(model,
+                                                                            monkeypatch):
+    smooth = [(np.array(PANDA_HOME) + 0.1 * np.sin(k * 1e-3), np.full(7, 0.5) *
+               np.cos(k * 1e-3), 2.5 * np.cos(k * 1e-3) * np.ones(7)) for k in range(500)]
+    # braking nominals past the box, with room under K_max: the robot clips them
+    braking = [(q, dq, -20.0 * np.sign(dq)) for q, dq, _ in _random_steps(300, seed=4)]
+    statuses, served, total = set(), 0, 0
+    for params, steps in ((NODE, _random_steps(1500, seed=3) + smooth),
+                          (NODE.with_changes(k_max=5.0), braking)):
+        fast, answered = _run(model, steps, True, monkeypatch, params)
+        reference, none = _run(model, steps, False, monkeypatch, params)
+        assert none == 0
+        for k, (a, b) in enumerate(zip(fast, reference, strict=True)):
+            assert not _same(a, b), (k, _same(a, b))
+        statuses |= {r.status for r in fast}
+        served, total = served + answered, total + len(steps)
+    # the shortcut answered most, every status it serves among them, the rest the modules'
+    assert served > 0.8 * total, served
+    assert served < total, "some steps need the rate-limit condition's own solve"
+    assert {FilterStatus.INACTIVE, FilterStatus.ACTIVE, FilterStatus.SATURATED} <= statuses
+
+
+def test_the_shortcut_refuses_what_it_does_not_serve():
+    p = NODE
+    assert default_step.applies(p, None, 7)
+    for changed in (dict(hold_condition=False), dict(torque_rate_limit=0.0),
+                    dict(command_delay=0.002), dict(gravity_compensated=False),
+                    dict(contact_points=(ContactPoint("panda_hand_tcp", 0.01),))):
+        assert not default_step.applies(p.with_changes(**changed), None, 7), changed
+    assert not default_step.applies(p, np.zeros(7), 7)  # an external torque used
+    assert not default_step.applies(p, None, compiled.loops.MAX_JOINTS + 1)
+
+
+def _kernel(state, u_nom, hold, gamma, k_max, applied, box, limits, gate_tolerance=None):
+    u = np.array(u_nom)
+    out = compiled.loops.hold_rate_step(
+        state.inverse_mass, hold, state.coriolis, gamma, k_max, state.kinetic_energy,
+        state.dq, applied, 0.1 * 1000.0, hold, ZERO_VELOCITY, box.lower, box.upper,
+        -limits, limits, QUADRIC_TOLERANCE, QUADRIC_STEPS, CONSTRAINT_TOLERANCE,
+        GATE_TOLERANCE if gate_tolerance is None else gate_tolerance, u)
+    return out, u
+
+
+@pytest.mark.parametrize("n", [2, 7, 8, 9, 16, 17, 32])
+def test_the_rate_limit_conditions_terms_are_the_modules_on_any_arm(n):
+    """Where the shortcut answers, the condition value the gate checks is the modules'
+    rate-limit condition at the clip into the rate box, to the bit: the ramp from numpy's
+    sum of |dq| (pairwise from 8 joints on) and the reserve of the torque applied now."""
+    rng = np.random.default_rng(n)
+    limits = np.full(n, 50.0)
+    answered = 0
+    for _ in range(300):
+        D = random_spd(rng, n)
+        dq = rng.normal(size=n) * rng.choice([1e-3, 1.0, 30.0], size=n)
+        state = SampledState(np.zeros(n), dq, D, np.linalg.inv(D), rng.normal(size=n),
+                             0.5 * float(dq.dot(D).dot(dq)), 0.0)
+        applied = rng.uniform(-5.0, 5.0, size=n)
+        box = Box(np.maximum(applied - 1.0, -limits), np.minimum(applied + 1.0, limits))
+        u_nom = applied + rng.normal(size=n) * 0.5
+        k_max = state.kinetic_energy + rng.uniform(0.0, 2.0)
+        (code, *_, gate_value), u = _kernel(state, u_nom, 1e-3, 10.0, k_max, applied, box,
+                                            limits)
+        if code < 0:
+            continue
+        answered += 1
+        ramp = 0.1 * 1000.0 * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
+        G = condition(state, 10.0, k_max, 1e-3)
+        terms = RateTerms(G, np.zeros(n), dq, ramp, 1e-3, 10.0, reserve_of(dq, applied, ramp))
+        reference = rate_condition(terms).value(box.clip(u))
+        assert np.float64(gate_value).tobytes() == np.float64(reference).tobytes()
+    assert answered > 50
+
+
+def test_what_the_gate_would_not_pass_is_left_to_the_modules():
+    rng = np.random.default_rng(5)
+    D = random_spd(rng)
+    dq = rng.normal(size=7)
+    state = SampledState(np.zeros(7), dq, D, np.linalg.inv(D), rng.normal(size=7),
+                         0.5 * float(dq.dot(D).dot(dq)), 0.0)
+    limits, k_max = np.full(7, 50.0), state.kinetic_energy + 1.0  # zero torque meets it
+    box = Box(-limits, limits)
+    (code, *_), _ = _kernel(state, np.zeros(7), 1e-3, 10.0, k_max, None, box, limits)
+    assert code == compiled.loops.HOLD_RATE_INACTIVE
+    (code, *_), _ = _kernel(state, np.zeros(7), 1e-3, 10.0, k_max, None, box, limits,
+                            gate_tolerance=-np.inf)
+    assert code == compiled.loops.HOLD_RATE_OTHER
+    (code, *_), _ = _kernel(state, np.full(7, np.nan), 1e-3, 10.0, k_max, None, box, limits)
+    assert code == compiled.loops.HOLD_RATE_OTHER
+    bad = state._replace(inverse_mass=np.full((7, 7), np.inf))
+    (code, *_), _ = _kernel(bad, np.zeros(7), 1e-3, 10.0, k_max, None, box, limits)
+    assert code == compiled.loops.HOLD_RATE_OTHER
+
+
+def test_a_nominal_at_rest_of_a_still_arm_passes_as_the_modules_pass_it(model, monkeypatch):
+    steps = [(np.array(PANDA_HOME), np.zeros(7), np.zeros(7))] * 5
+    fast, served = _run(model, steps, True, monkeypatch)
+    reference, _ = _run(model, steps, False, monkeypatch)
+    assert served == 5 and all(r.status == FilterStatus.INACTIVE for r in fast)
+    for a, b in zip(fast, reference, strict=True):
+        assert not _same(a, b)
+
+
+def test_the_reference_without_the_loops_takes_the_modules_path(monkeypatch):
+    monkeypatch.setattr(compiled, "loops", None)
+    assert not default_step.applies(NODE, None, 7)
