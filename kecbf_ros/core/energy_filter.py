@@ -8,7 +8,9 @@ This module only orchestrates; each piece of math has its own module:
 - ``rate_limit.py``: the condition for a rate-limited robot, the velocity rate limiter;
 - ``contact_energy.py`` and ``stacking.py``: contact-point energy rows on top;
 - ``qp.py``: the quadratic programs (closed forms and OSQP) behind one call;
-- ``params.py`` / ``result.py``: FilterParams in, FilterResult (with its FilterStatus) out.
+- ``params.py`` / ``result.py``: FilterParams in, FilterResult (with its FilterStatus) out;
+- ``default_step.py``: the node's default step, where it is common, in one compiled call
+  (the same result to the bit; the modules above answer every other case).
 
 A step: the velocity rate limiter, D(q) (computed when the state comes, ``prepare``);
 then the paper's filter, or the hold / delay condition at the state the command will

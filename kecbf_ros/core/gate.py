@@ -14,7 +14,9 @@ meets them. With contact rows stacked, that torque stays damping-only as the sta
 answers do (stacking.py): it adds no energy that the nominal, as the robot would apply
 it, would not (``Damping``), and brakes the rows as far as that allows. Where a point
 could be braked only by speeding up the rest of the arm, the filter does not. The check
-is made here, on the candidate, and not trusted to the solver that produced it.
+is made here, on the candidate, and not trusted to the solver that produced it; the one
+shortcut, the node's default step in one compiled call (default_step.py), makes the same
+check on its own answer in the same call and leaves any answer that fails it to this path.
 
 Without a condition (the filter disabled, a stale state, a fault) the gate only boxes:
 a disabled filter's nominal is clipped into the box; braking for a stale state or after a
