@@ -569,8 +569,9 @@ static PyObject *py_project_onto_quadric(PyObject *self, PyObject *const *args,
 /* value(P, scale, b, e, d, kappa, u[, lower, upper]) -> scale/2 u'Pu + b'u + e +
  * kappa/2 max(0, d'u)^2: conditions.Condition.value (scale 1) and sampled.HoldTerms'
  * (scale the hold), P, b, d None where absent; with lower and upper, at u clipped into
- * that box first (Box.clip's numbers: a selection, for finite u). IEEE arithmetic
- * throughout, as the Python's. */
+ * that box first (Box.clip's numbers for finite u, but for the sign of a zero on a tie of
+ * 0 and -0, which no sum here can see: each starts from +0). IEEE arithmetic throughout,
+ * as the Python's. */
 static PyObject *py_value(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 7 && nargs != 9) {
         PyErr_SetString(PyExc_TypeError, "value takes 7 or 9 arguments");
@@ -607,7 +608,7 @@ static PyObject *py_value(PyObject *self, PyObject *const *args, Py_ssize_t narg
         }
         const double *lower = data(&held[4]), *upper = data(&held[5]);
         for (Py_ssize_t i = 0; i < n; i++) {  /* np.minimum(np.maximum(u, lower), upper) */
-            double x = u[i] >= lower[i] ? u[i] : lower[i];  /* numpy's ties: the first */
+            double x = u[i] >= lower[i] ? u[i] : lower[i];  /* a tie keeps u (numpy: the bound) */
             clipped[i] = x <= upper[i] ? x : upper[i];
         }
         u = clipped;
