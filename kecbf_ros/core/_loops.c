@@ -937,8 +937,8 @@ static PyObject *py_linear_braking(PyObject *self, PyObject *const *args, Py_ssi
     Py_RETURN_NONE;
 }
 
-/* A new read-only float64 vector of n numbers (NULL with the error). */
-static PyArrayObject *read_only_vector(Py_ssize_t n) {
+/* A new float64 vector of n numbers (NULL with the error); seal makes it read-only. */
+static PyArrayObject *new_vector(Py_ssize_t n) {
     npy_intp shape[1] = {n};
     return (PyArrayObject *)PyArray_SimpleNew(1, shape, NPY_DOUBLE);
 }
@@ -964,7 +964,7 @@ static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t n
         release(held, 2);
         return NULL;
     }
-    PyArrayObject *low_out = read_only_vector(n), *high_out = read_only_vector(n);
+    PyArrayObject *low_out = new_vector(n), *high_out = new_vector(n);
     if (!low_out || !high_out) {
         Py_XDECREF(low_out);
         Py_XDECREF(high_out);
@@ -1004,8 +1004,7 @@ static PyObject *py_clip(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         release(held, 3);
         return NULL;
     }
-    npy_intp shape[1] = {n};
-    PyArrayObject *out = (PyArrayObject *)PyArray_SimpleNew(1, shape, NPY_DOUBLE);
+    PyArrayObject *out = new_vector(n);
     if (!out) {
         release(held, 3);
         return NULL;

@@ -332,13 +332,13 @@ class EnergyFilter:
         torque_box = params.torque_box
         tau_ext = tau_ext_hat if params.interaction_aware and tau_ext_hat is not None else None
         state = self._sampled_state(q, dq, mass, stamp, params, tau_ext)
-        # measured there (no delay): the same product of the same dq and D
-        energy = state.kinetic_energy if state.horizon == 0.0 else kinetic_energy(dq, mass)
-        hold = params.control_period if params.hold_condition else 0.0
-        if state.horizon == 0.0 and default_step.applies(params, tau_ext, self.model.dof):
+        if default_step.applies(params, tau_ext, self.model.dof):  # no delay: measured
             result = default_step.solve(state, u_nom, params, self.applied, stamp, start)
             if result is not None:  # the common case, checked there as the gate checks
                 return Candidate(result, None, None, None)
+        # measured there (no delay): the same product of the same dq and D
+        energy = state.kinetic_energy if state.horizon == 0.0 else kinetic_energy(dq, mass)
+        hold = params.control_period if params.hold_condition else 0.0
         G = condition(state, params.gamma, params.k_max, hold)
         shift = torque_shift(u_nom, tau_ext, gravity)
         sol = solve_sampled(state, u_nom, params.gamma, params.k_max, hold, tau_ext, gravity,
