@@ -154,6 +154,44 @@ def test_extra_constraint_rows_are_respected():
         qp.set_extra_constraints(np.zeros((2, 7)), np.zeros(2))
 
 
+def test_a_plane_alone_in_a_box_is_answered_exactly_as_osqp_answers_it():
+    """QpSolver.project of one live row (a rate-limited robot's tangent plane) in a torque
+    box or a rate box: where the box binds, the exact least change (boxed.py) and not
+    OSQP, the same bits with void rows (b inf) stacked on it; OSQP's polished answer to
+    the same problem within 1e-9 where it polished it, never nearer the nominal; no
+    answer exactly where no box torque meets the row."""
+    from kecbf_ros.core.qp import STACKED, Projection, QpSolver
+
+    rng = np.random.default_rng(41)
+    qp, limits = QpSolver(7), np.array([87.0] * 4 + [12.0] * 3)
+    kinds, polished = {"answered": 0, "none": 0}, 0
+    for k in range(600):
+        r, x_nom, rhs = rng.normal(size=7), rng.normal(size=7) * 30.0, rng.normal() * 60.0
+        lower, upper = -limits, limits
+        if k % 2:
+            applied = rng.uniform(-limits, limits)
+            lower, upper = np.maximum(applied - 1.0, -limits), np.minimum(applied + 1.0, limits)
+        problem = Projection(x_nom, r[None, :], np.array([rhs]), upper, lower)
+        exact, osqp = qp.project(problem), qp.project(problem, closed_form=False)
+        stacked = qp.project(Projection(x_nom, np.array([r, rng.normal(size=7)]),
+                                        np.array([rhs, np.inf]), upper, lower))
+        assert exact.solver == stacked.solver == "closed_form" and osqp.solver == "osqp"
+        if not exact.found:
+            kinds["none"] += 1
+            assert not stacked.found and not osqp.found
+            assert float(np.where(r > 0, lower, upper).dot(r)) > rhs  # the box holds none
+            continue
+        kinds["answered"] += 1
+        np.testing.assert_array_equal(exact.x, stacked.x)
+        assert float(r @ exact.x) <= rhs + 1e-9 and np.all(exact.x >= lower)
+        assert np.all(exact.x <= upper)
+        if qp.workspace(0, STACKED)._solver.info.status_polish == 1:  # polished: exact too
+            np.testing.assert_allclose(exact.x, osqp.x, rtol=0, atol=1e-9)
+            polished += 1
+        assert np.linalg.norm(exact.x - x_nom) <= np.linalg.norm(osqp.x - x_nom) + 1e-12
+    assert min(kinds.values()) >= 100 and polished >= 300, (kinds, polished)
+
+
 def test_the_direct_osqp_calls_give_the_public_wrappers_answer():
     """OsqpEnergyQP drives OSQP's compiled solver object (the wrapper's checks cost more
     than the solve): the same problems through osqp's public update/solve give the same
@@ -294,7 +332,9 @@ def test_after_warm_up_no_step_builds_a_qp_workspace(arm_model, monkeypatch, bas
 
 def test_a_filter_that_never_needs_osqp_never_imports_it():
     """osqp (and its scipy.sparse, a tenth of a second of a start) is imported with the
-    first QP workspace: a process whose steps never need one does without."""
+    first QP workspace: a process whose steps never need one does without, warmed up as
+    the node is, the node's defaults included on states that push energy in (the rate
+    limit's tangent plane in the rate box answered exactly, not by OSQP)."""
     import subprocess
     import sys
 
@@ -303,10 +343,16 @@ def test_a_filter_that_never_needs_osqp_never_imports_it():
         "from kecbf_ros.contract import PANDA_HOME\n"
         "from kecbf_ros.core.energy_filter import EnergyFilter, FilterParams\n"
         "from kecbf_ros.core.robot_model import ArmModel\n"
-        "for params in (FilterParams.paper(), FilterParams()):\n"
+        "rng = np.random.default_rng(5)\n"
+        "for params in (FilterParams.paper(), FilterParams(k_max=0.05)):\n"
         "    core = EnergyFilter(ArmModel(), params)\n"
+        "    core.warm_up()\n"
         "    for k in range(50):\n"
         "        core.step(np.array(PANDA_HOME), np.full(7, 0.1), np.zeros(7), k * 1e-3)\n"
+        "    for k in range(50, 1500):\n"
+        "        dq = rng.normal(size=7)\n"
+        "        core.step(np.array(PANDA_HOME) + rng.normal(size=7) * 0.1, dq,\n"
+        "                  5.0 * dq + rng.normal(size=7), k * 1e-3)\n"
         "print(sorted(m for m in ('osqp', 'scipy') if m in sys.modules))\n")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          check=True).stdout

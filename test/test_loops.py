@@ -461,3 +461,30 @@ def test_the_compiled_clip_is_numpys_to_the_bit():
         assert compiled.loops.clip(x, lower, upper).tobytes() == clip(x, lower, upper).tobytes()
     box = AppliedTorque().box(1000.0, 1e-3, LIMITS, 0.0)
     assert not any(bound.flags.writeable for bound in box)
+
+
+def test_the_compiled_linear_least_change_is_numpys_to_the_bit():
+    """boxed._linear_least_change (the paper's condition where the box binds, a plane alone
+    in a rate box), compiled and in numpy: the same bits on 1-32 joints, in torque boxes
+    and rate boxes, with zero coefficients, with one joint free at the answer or several
+    (phi of every breakpoint by numpy's own matrix product: its row bits depend on the
+    matrix around them)."""
+    rng = np.random.default_rng(33)
+    segments, checked = set(), 0
+    for k in range(4000):
+        n = 7 if k % 2 else int(rng.integers(1, 33))
+        b = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3)
+        b[rng.random(n) < 0.15] = 0.0
+        upper = rng.uniform(0.5, 90.0, size=n)
+        lower = -upper if k % 3 else upper - rng.uniform(0.1, 2.0, size=n)
+        box, u_nom = Box(lower, upper), rng.normal(size=n) * 40.0
+        most, least = float(boxed._linear_braking(b, box).dot(b)), float(box.clip(u_nom).dot(b))
+        if not least > most:
+            continue
+        e = -(most + rng.uniform(0.0, 1.0) * (least - most))  # phi(0) > 0, feasible
+        fast, ref = _both(boxed._linear_least_change, b, e, u_nom, box)
+        assert fast.tobytes() == ref.tobytes(), k
+        free = (ref > lower) & (ref < upper)
+        segments.add(min(int(free.sum()), 3))
+        checked += 1
+    assert checked > 3000 and segments == {1, 2, 3}, (checked, segments)

@@ -989,6 +989,14 @@ static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t n
 /* clip(x, lower, upper) -> a new array, np.minimum(np.maximum(x, lower), upper) (qp.clip)
  * of n numbers: numpy's rule for each, a NaN of either side propagated, the second
  * operand on a tie (0 and -0: test_loops), so its bits */
+static void numpy_clip(Py_ssize_t n, const double *x, const double *lower, const double *upper,
+                       double *out) {  /* into out, which may be x */
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double m = (x[i] > lower[i] || isnan(x[i])) ? x[i] : lower[i];
+        out[i] = (m < upper[i] || isnan(m)) ? m : upper[i];
+    }
+}
+
 static PyObject *py_clip(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 3) {
         PyErr_SetString(PyExc_TypeError, "clip takes 3 arguments");
@@ -1009,14 +1017,104 @@ static PyObject *py_clip(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         release(held, 3);
         return NULL;
     }
-    const double *x = data(&held[0]), *lower = data(&held[1]), *upper = data(&held[2]);
-    double *o = (double *)PyArray_DATA(out);
-    for (Py_ssize_t i = 0; i < n; i++) {
-        double m = (x[i] > lower[i] || isnan(x[i])) ? x[i] : lower[i];
-        o[i] = (m < upper[i] || isnan(m)) ? m : upper[i];
-    }
+    numpy_clip(n, data(&held[0]), data(&held[1]), data(&held[2]),
+               (double *)PyArray_DATA(out));
     release(held, 3);
     return (PyObject *)out;
+}
+
+/* linear_least_change(b, e, u_nom, lower, upper, out): boxed._linear_least_change, the
+ * exact least change of u_nom meeting b . u + e <= 0 in the box (the caller knows phi(0) >
+ * 0 and that the box holds a feasible point): the breakpoints lam > 0 where a joint of
+ * u_nom - lam b meets a bound, sorted without repeats; phi at each, the first that is <= 0
+ * ends the segment whose root is taken in closed form. The same operations in numpy's
+ * order, each product of phi numpy's dot, so numpy's bits where its matrix product and
+ * its dot agree (test_loops checks they do here) */
+static PyObject *py_linear_least_change(PyObject *self, PyObject *const *args,
+                                        Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "linear_least_change takes 6 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[5];
+    memset(held, 0, sizeof held);
+    double e = PyFloat_AsDouble(args[1]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "b") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[1], "u_nom") < 0 ||
+        get_vector(args[3], n, 0, 0, &held[2], "lower") < 0 ||
+        get_vector(args[4], n, 0, 0, &held[3], "upper") < 0 ||
+        get_vector(args[5], n, 1, 0, &held[4], "out") < 0) {
+        release(held, 5);
+        return NULL;
+    }
+    const double *b = data(&held[0]), *u_nom = data(&held[1]);
+    const double *lower = data(&held[2]), *upper = data(&held[3]);
+    double *out = (double *)held[4].view.buf;
+    double ends[2 * MAX_JOINTS], point[MAX_JOINTS], free_b[MAX_JOINTS];
+    int count = 0;
+    for (Py_ssize_t i = 0; i < 2 * n; i++) {  /* np.unique of the finite ends > 0 */
+        Py_ssize_t j = i % n;
+        double end = (u_nom[j] - (i < n ? upper[j] : lower[j])) / b[j];
+        if (!(isfinite(end) && end > 0.0)) continue;
+        int at = count;
+        while (at > 0 && ends[at - 1] > end) at--;
+        if (at > 0 && ends[at - 1] == end) continue;
+        memmove(ends + at + 1, ends + at, (count - at) * sizeof(double));
+        ends[at] = end;
+        count++;
+    }
+    if (count) {
+        /* every breakpoint's clipped point, and phi of all of them by ndarray.dot's own
+         * product (its BLAS gemv, whose bits of a row depend on the matrix around it) */
+        npy_intp shape[2] = {count, n};
+        PyArrayObject *points = (PyArrayObject *)PyArray_SimpleNew(2, shape, NPY_DOUBLE);
+        PyObject *phi_of = NULL;
+        if (points) {
+            double *p = (double *)PyArray_DATA(points);
+            for (int j = 0; j < count; j++) {
+                for (Py_ssize_t i = 0; i < n; i++) p[j * n + i] = u_nom[i] - ends[j] * b[i];
+                numpy_clip(n, p + j * n, lower, upper, p + j * n);
+            }
+            phi_of = PyArray_MatrixProduct2((PyObject *)points, args[0], NULL);
+            Py_DECREF(points);
+        }
+        if (!phi_of) {
+            release(held, 5);
+            return NULL;
+        }
+        const double *phi = (const double *)PyArray_DATA((PyArrayObject *)phi_of);
+        int k = count - 1;  /* the first phi <= 0, else the last */
+        for (int j = 0; j < count; j++)
+            if (phi[j] + e <= 0.0) {
+                k = j;
+                break;
+            }
+        double phi_start;
+        if (k > 0) {
+            phi_start = phi[k - 1] + e;
+        } else {
+            numpy_clip(n, u_nom, lower, upper, point);
+            phi_start = numpy_dot_of(point, b, n) + e;
+        }
+        Py_DECREF(phi_of);
+        double start = k > 0 ? ends[k - 1] : 0.0, half = 0.5 * (start + ends[k]);
+        int n_free = 0;
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double middle = u_nom[i] - half * b[i];
+            if (middle > lower[i] && middle < upper[i]) free_b[n_free++] = b[i];
+        }
+        double slope = n_free ? numpy_dot_of(free_b, free_b, n_free) : 0.0;
+        double lam = slope > 0.0 ? start + phi_start / slope : ends[k];
+        lam = ends[k] < lam ? ends[k] : lam;  /* Python's min(lam, ends[k]) */
+        for (Py_ssize_t i = 0; i < n; i++) out[i] = u_nom[i] - lam * b[i];
+        numpy_clip(n, out, lower, upper, out);
+    } else {
+        numpy_clip(n, u_nom, lower, upper, out);
+    }
+    release(held, 5);
+    Py_RETURN_NONE;
 }
 
 /* contact_row(J, dJ, p, mass_inv, coriolis, dq, drift, human_point, uncertainty, r,
@@ -1560,6 +1658,8 @@ static PyMethodDef methods[] = {
      "boxed._linear_braking, compiled"},
     {"rate_box", (PyCFunction)(void (*)(void))py_rate_box, METH_FASTCALL,
      "rate_limit.AppliedTorque.box's bounds, compiled"},
+    {"linear_least_change", (PyCFunction)(void (*)(void))py_linear_least_change, METH_FASTCALL,
+     "boxed._linear_least_change, compiled (see the module's source)"},
     {"clip", (PyCFunction)(void (*)(void))py_clip, METH_FASTCALL,
      "qp.clip of n joints into a new array, compiled"},
     {"contact_row", (PyCFunction)(void (*)(void))py_contact_row, METH_FASTCALL,

@@ -202,8 +202,15 @@ def least_change(condition: Condition, u_nom: np.ndarray, box: Box,
 
 def _linear_least_change(b, e, u_nom, box: Box) -> np.ndarray:
     """The exact KKT point on the breakpoint segment where phi crosses zero (module
-    docstring); the caller knows phi(0) > 0 and that the box holds a feasible point."""
+    docstring); the caller knows phi(0) > 0 and that the box holds a feasible point.
+    Compiled where the loops are (the same operations, numpy's products: its bits)."""
     lower, upper = box
+    loops = compiled.loops
+    if loops is not None and len(b) <= loops.MAX_JOINTS:
+        out = np.empty(len(b))
+        loops.linear_least_change(_f64(b), float(e), _f64(u_nom), _f64(lower), _f64(upper),
+                                  out)
+        return out
     with np.errstate(divide="ignore", invalid="ignore"):
         ends = np.concatenate([(u_nom - upper) / b, (u_nom - lower) / b])
     ends = np.unique(ends[np.isfinite(ends) & (ends > 0.0)])

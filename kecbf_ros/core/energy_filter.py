@@ -164,12 +164,13 @@ class EnergyFilter:
         self.rate_limiter.a_max = params.velocity_rate_limit
 
     def warm_up(self) -> None:
-        """Build now what a first constrained step would build (the OSQP workspaces, osqp
-        imported with them: a tenth of a second; with contact points, Clarabel's first
-        solve, the gate's braking fallback), so that no step pays for it; the filter cycle
-        (the node's, the in-process runner's) calls this at start and after each parameter
-        change. The answers are the same either way."""
-        self.qp.warm_up(len(self.params.contact_points))
+        """Build now what a first constrained step would build (the OSQP workspaces of the
+        solver 'osqp' and of contact points, osqp imported with them: a tenth of a second;
+        with contact points, Clarabel's first solve, the gate's braking fallback), so that
+        no step pays for it; the filter cycle (the node's, the in-process runner's) calls
+        this at start and after each parameter change. The answers are the same either
+        way."""
+        self.qp.warm_up(len(self.params.contact_points), self.params.solver == "osqp")
         if self.params.contact_points:
             warm_up_epigraph(self.model.dof)  # once a process: a live change costs nothing
 

@@ -4,7 +4,9 @@ within a box, and the box torque that makes a convex quadratic smallest.
 One call, ``QpSolver.project(Projection, accuracy)``, answers the first kind with an
 explicit ``Solution`` (the torque or None, which solver answered, its status): exactly in
 closed form where the box binds nowhere (``project_onto_rows``: the KKT point of one active
-set), else with OSQP. The second kind, and every boxed least change of one condition, is
+set) or where one row is live (boxed.py's least change of a linear condition: the
+multiplier's breakpoints; a rate-limited robot's tangent plane, whose rate box binds), else
+with OSQP. The second kind, and every boxed least change of one condition, is
 boxed.py's. The convex quadric's projection (the hold condition's) is exact too:
 ``project_onto_quadric``, its loop compiled (compiled.py).
 
@@ -27,7 +29,9 @@ from typing import NamedTuple
 import numpy as np
 
 from kecbf_ros.core import compiled
+from kecbf_ros.core.boxed import least_change
 from kecbf_ros.core.compiled import f64 as _f64
+from kecbf_ros.core.conditions import Box, linear
 from kecbf_ros.core.linalg import eigh
 from kecbf_ros.errors import InvalidInput
 
@@ -123,14 +127,15 @@ class QpSolver:
                 check_termination=accuracy.check_termination)
         return qp
 
-    def warm_up(self, contact_rows: int = 0) -> None:
+    def warm_up(self, contact_rows: int = 0, paper_qp: bool = False) -> None:
         """Every workspace a filter with ``contact_rows`` contact points can ask for, built
-        now (the first one imports osqp): the paper's QP (EXACT), the tangent plane alone
-        (the rate limit's), and the plane or two planes (the energy condition and the rate
-        limit's) stacked with the rows. A workspace built early is the one a first use
-        would build: the answers do not change."""
-        self.workspace(0, EXACT)
-        self.workspace(0, STACKED)
+        now (the first one imports osqp): the paper's QP (EXACT) where ``paper_qp`` (the
+        solver 'osqp'), and the plane or two planes (the energy condition and the rate
+        limit's) stacked with the rows. A plane alone never needs one (it is answered
+        exactly), so a filter without either never imports osqp. A workspace built early
+        is the one a first use would build: the answers do not change."""
+        if paper_qp:
+            self.workspace(0, EXACT)
         if contact_rows:
             self.workspace(contact_rows, STACKED)
             self.workspace(contact_rows + 1, STACKED)
@@ -138,7 +143,9 @@ class QpSolver:
     def project(self, problem: Projection, accuracy: OsqpSettings = STACKED,
                 closed_form: bool = True) -> Solution:
         """The projection: in closed form when its answer lies in the box (then it is the
-        QP's optimum: the box binds nowhere), else OSQP's checked answer."""
+        QP's optimum: the box binds nowhere) or one row is live (exact in the box), else
+        OSQP's checked answer. ``closed_form`` False: OSQP always (the bench's
+        comparison)."""
         lower = -problem.upper if problem.lower is None else problem.lower
         if closed_form:
             live = problem.b != math.inf  # ~np.isposinf, without its Python wrapper
@@ -149,12 +156,24 @@ class QpSolver:
                 x = project_onto_rows(problem.x_nom, R, b)
                 if x is not None and compiled.inside(x, lower, problem.upper):
                     return Solution(x, "closed_form", "solved")
+                if count == 1:
+                    return _one_row_in_box(problem.x_nom, R[0], float(b[0]),
+                                           Box(lower, problem.upper))
         qp = self.workspace(len(problem.b) - 1, accuracy)
         if qp.extra_rows:
             qp.set_extra_constraints(problem.R[1:], problem.b[1:])
         x = qp.solve(problem.R[0], problem.x_nom, float(problem.b[0]), problem.upper,
                      problem.lower)
         return Solution(x, "osqp", qp.last_status)
+
+
+def _one_row_in_box(x_nom: np.ndarray, r: np.ndarray, b: float, box: Box) -> Solution:
+    """min ||x - x_nom||^2 s.t. r x <= b in the box, exactly (boxed.least_change: the
+    multiplier's breakpoints); no x where no box torque meets the row."""
+    x, how = least_change(linear(r, b), x_nom, box)
+    if how == "infeasible" or not compiled.all_finite(x):  # none, or not finite terms
+        return Solution(None, "closed_form", "infeasible")
+    return Solution(x, "closed_form", "solved")
 
 
 class OsqpEnergyQP:

@@ -22,10 +22,11 @@ beta of that ramp,
 
 G the hold condition (sampled.py), convex since R is. It is solved on the rate box: in
 closed form where the power is positive and the answer lies in the box (a convex quadric
-there, ``project_onto_quadric``), else on its tangent planes in the rate box (OSQP,
-stacking.py), else exactly on the box (boxed.py); where no torque of the box meets it, the
-box torque that makes it smallest. beta is measured, not derived
-(docs/method.md, "A rate-limited robot"): a parameter whose range the node checks.
+there, ``project_onto_quadric``), else on its tangent plane in the rate box (that plane's
+exact boxed least change, stacking.py and qp.py), else exactly on the box (boxed.py);
+where no torque of the box meets it, the box torque that makes it smallest. beta is
+measured, not derived (docs/method.md, "A rate-limited robot"): a parameter whose range
+the node checks.
 """
 
 from collections.abc import Sequence

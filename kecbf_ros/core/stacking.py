@@ -10,15 +10,15 @@ The stack stays damping-only: the correction may not add energy either, so the t
 condition becomes ``G(u) <= min(0, G(u_nom))`` (``Bounded``). The answer is the filter's
 own if it meets every row; else one violated row's closed form if that meets the rest;
 else the QP of the rows, the box and the total condition's tangent plane
-(``solve_on_tangent_planes``: exact in closed form where the box binds nowhere, else
-OSQP). The hold's curvature can leave G slightly positive at that answer: a step along the
-damping direction ``-D dq``, which lowers the total energy and every contact row's energy
-rate at once, brings G to 0 (a quadratic along it: the root in closed form). Where the
-planes give none (OSQP finds no answer there, or the closing step leaves the box), the
-exact least change of every condition and row in the box (Clarabel, boxed.least_change_of),
-closed the same way. If no torque meets them all, the output gate's most braking torque
-(gate.py), flagged, and damping-only as well: it keeps the same bound on G and brakes the
-rows as far as that allows.
+(``solve_on_tangent_planes``: exact in closed form where the box binds nowhere or one row
+is live, else OSQP). The hold's curvature can leave G slightly positive at that answer: a
+step along the damping direction ``-D dq``, which lowers the total energy and every
+contact row's energy rate at once, brings G to 0 (a quadratic along it: the root in
+closed form). Where the planes give none (none found there, or the closing step leaves the
+box), the exact least change of every condition and row in the box (Clarabel,
+boxed.least_change_of), closed the same way. If no torque meets them all, the output gate's
+most braking torque (gate.py), flagged, and damping-only as well: it keeps the same bound
+on G and brakes the rows as far as that allows.
 """
 
 import math
