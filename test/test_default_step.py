@@ -106,6 +106,38 @@ def test_the_shortcut_gives_the_modules_result_to_the_bit_where_it_answers(model
     assert {FilterStatus.INACTIVE, FilterStatus.ACTIVE, FilterStatus.SATURATED} <= statuses
 
 
+def test_the_papers_checked_closed_form_gives_the_gated_result_to_the_bit(model,
+                                                                          monkeypatch):
+    """The paper's filter: where its compiled closed form answered and made the gate's
+    check itself (continuous.solve_with_condition's value), the step's FilterResult is the
+    one the gate gives it, field for field and to the bit."""
+    from kecbf_ros.core import energy_filter
+    from kecbf_ros.core.params import FilterParams
+
+    solve = energy_filter.solve_with_condition
+    checked = []
+
+    def counted(*args):
+        answer = solve(*args)
+        checked.append(answer[2] is not None)
+        return answer
+
+    steps = _random_steps(1500, seed=6) + [(q, dq, 0.2 * u) for q, dq, u in
+                                           _random_steps(500, seed=7)]
+    results = {}
+    for shortcut in (True, False):
+        monkeypatch.setattr(energy_filter, "solve_with_condition", counted if shortcut else
+                            lambda *args: solve(*args)[:2] + (None,))
+        core = EnergyFilter(model, FilterParams.paper(k_max=0.05))
+        results[shortcut] = [core.step(q, dq, u, k * 1e-3) for k, (q, dq, u) in
+                             enumerate(steps)]
+        monkeypatch.undo()
+    for k, (a, b) in enumerate(zip(results[True], results[False], strict=True)):
+        assert not _same(a, b), (k, _same(a, b))
+    assert 0.3 * len(steps) < sum(checked) < len(steps), sum(checked)
+    assert {r.status for r in results[True]} >= {FilterStatus.INACTIVE, FilterStatus.ACTIVE}
+
+
 def test_the_shortcut_refuses_what_it_does_not_serve():
     p = NODE
     assert default_step.applies(p, None, 7)

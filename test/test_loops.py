@@ -326,7 +326,8 @@ def test_the_compiled_paper_answers_are_the_references_to_the_bit():
     answers compiled (numpy's own dot for every product) and in numpy, every field of the
     result the same bits, on random states of the Panda from at rest to fast, nominals
     inside the box and far outside it, aware or not, with or without gravity; the other
-    answers (at rest, infeasible, the box binding) the reference's either way."""
+    answers (at rest, infeasible, the box binding) the reference's either way. A compiled
+    answer comes with the condition's compiled value at it (the gate's), to the bit."""
     import struct
     from dataclasses import fields
 
@@ -336,7 +337,7 @@ def test_the_compiled_paper_answers_are_the_references_to_the_bit():
     from kecbf_ros.core.robot_model import ArmModel
 
     model, rng = ArmModel(), np.random.default_rng(23)
-    statuses = set()
+    statuses, checked = set(), 0
     for k in range(1500):
         q = np.array(PANDA_HOME) + rng.normal(size=7) * 0.2
         dq = rng.normal(size=7) * (0.0, 1e-10, 0.3, 1.0, 3.0)[k % 5]
@@ -348,7 +349,14 @@ def test_the_compiled_paper_answers_are_the_references_to_the_bit():
                                     gravity_compensated=bool(k % 4))
         args = (dq, model.mass_matrix(q), u_nom, params, rng.normal(size=7),
                 model.gravity(q))
-        (fast, _), (ref, _) = _both(solve_with_condition, *args)
+        (fast, condition, value), (ref, _, no_value) = _both(solve_with_condition, *args)
+        assert no_value is None  # the reference leaves the check to the gate
+        if value is not None:  # the compiled closed form's answer, checked
+            assert fast.status in ("inactive", "active") and value <= GATE_TOLERANCE
+            assert struct.pack("<d", value) == struct.pack("<d", condition.value(fast.torque))
+            checked += 1
+        else:  # the Python's answer (the inactive nominal is always the compiled one's)
+            assert fast.status != "inactive", k
         statuses.add(ref.status)
         for field in fields(ref):
             if field.name == "solve_time_us":
@@ -361,6 +369,7 @@ def test_the_compiled_paper_answers_are_the_references_to_the_bit():
             else:
                 assert a == b, (k, field.name)
     assert {"inactive", "active", "zero_velocity", "saturated"} <= statuses, statuses
+    assert checked > 300, checked
 
 
 def test_the_compiled_linear_braking_torque_is_numpys_to_the_bit():

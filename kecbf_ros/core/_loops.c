@@ -846,11 +846,13 @@ static int in_box(const double *u, const double *lower, const double *upper, Py_
 #define PAPER_OTHER 2
 
 /* paper_closed_form(dq, u_nom, lower, upper, offset, at_rest, out) -> (code, psi_nominal,
- * safety_power, psi): continuous.solve_with_condition's two common answers with the
+ * safety_power, psi, value): continuous.solve_with_condition's two common answers with the
  * closed_form solver, the torque box lower < 0 < upper (upper the torque limits): the
  * nominal where Psi(u_nom) = offset - dq . u_nom >= 0 inside the box (PAPER_INACTIVE), the
  * paper's closed form u_nom + dq Psi / |dq|^2 where it lies in the box (PAPER_ACTIVE); out
- * holds the torque, safety_power = dq . (u - clip(u_nom)), psi = offset - dq . u. Anything
+ * holds the torque, safety_power = dq . (u - clip(u_nom)), psi = offset - dq . u, and value
+ * the condition's at u as the gate values it (Condition.value of conditions.linear(dq,
+ * offset): dq . u - offset in the plain loop py_value takes; NaN for PAPER_OTHER). Anything
  * else (at rest, infeasible, the box binding) is PAPER_OTHER, out untouched: the caller
  * runs the Python. The same operations in numpy's order, its dot for every product, so
  * numpy's bits (test_loops) */
@@ -879,6 +881,7 @@ static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
     double applied[MAX_JOINTS], scratch[MAX_JOINTS], u[MAX_JOINTS];
     int code = PAPER_OTHER;
     double psi_nominal = offset - numpy_dot_of(dq, u_nom, n), safety_power = 0.0, psi = 0.0;
+    double value = NAN;
     for (Py_ssize_t i = 0; i < n; i++) {  /* np.minimum(np.maximum(u_nom, lower), upper) */
         double a = u_nom[i] >= lower[i] ? u_nom[i] : lower[i];
         applied[i] = a <= upper[i] ? a : upper[i];
@@ -901,10 +904,12 @@ static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
         for (Py_ssize_t i = 0; i < n; i++) scratch[i] = u[i] - applied[i];
         safety_power = numpy_dot_of(dq, scratch, n);
         psi = offset - numpy_dot_of(dq, u, n);
+        Condition energy = {(int)n, NULL, dq, NULL, -offset, 0.0};
+        value = condition_value(&energy, u);
         memcpy(out, u, n * sizeof(double));
     }
     release(held, 5);
-    return Py_BuildValue("(iddd)", code, psi_nominal, safety_power, psi);
+    return Py_BuildValue("(idddd)", code, psi_nominal, safety_power, psi, value);
 }
 
 /* linear_braking(b, lower, upper, out): the box torque that makes b . u smallest

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from kecbf_ros.core import compiled
-from kecbf_ros.core.boxed import least_change
+from kecbf_ros.core.boxed import GATE_TOLERANCE, least_change
 from kecbf_ros.core.compiled import f64
 from kecbf_ros.core.conditions import Condition, linear
 from kecbf_ros.core.params import FilterParams
@@ -72,9 +72,12 @@ def solve_energy_cbf(
 
 
 def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravity=None,
-                         qp=None) -> tuple[FilterResult, Condition]:
-    """``solve_energy_cbf``'s result and the condition it imposed, ``-Psi(u) <= 0`` [W] in
-    the one form (conditions.py), its terms computed once."""
+                         qp=None) -> tuple[FilterResult, Condition, float | None]:
+    """``solve_energy_cbf``'s result, the condition it imposed, ``-Psi(u) <= 0`` [W] in
+    the one form (conditions.py), its terms computed once, and where the compiled closed
+    form answered and its answer passes the output gate's check (in the box by
+    construction, so finite; the condition's value at it <= GATE_TOLERANCE, as the gate
+    values it), that value [W], else None: the gate need not check it again."""
     start = time.perf_counter()
     n = dq.shape[0]
     limits = params.torque_limit_array
@@ -90,13 +93,13 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
     box = params.torque_box
     condition = linear(dq, offset)
 
-    def answer(u, status, psi_nominal, safety_power, psi) -> tuple[FilterResult, Condition]:
+    def answer(u, status, psi_nominal, safety_power, psi, checked=None):
         return FilterResult(
             torque=u, kinetic_energy=energy, k_max=params.k_max, h=h,
             psi_nominal=psi_nominal, safety_power=safety_power, external_power=external_power,
             active=status.acts, status=status,
             solve_time_us=(time.perf_counter() - start) * 1e6, gamma=params.gamma, psi=psi,
-        ), condition
+        ), condition, checked
 
     loops = compiled.loops
     if loops is not None and params.enabled and params.solver == "closed_form" and \
@@ -104,16 +107,17 @@ def solve_with_condition(dq, mass_matrix, u_nom, params, tau_ext_hat=None, gravi
         # the inactive and closed-form answers in one call, numpy's bits (test_loops);
         # the rest (at rest, infeasible, the box binding) below
         u = np.empty(n)
-        code, psi_nominal, safety_power, psi = loops.paper_closed_form(
+        code, psi_nominal, safety_power, psi, value = loops.paper_closed_form(
             f64(dq), f64(u_nom), box.lower, box.upper, offset, ZERO_VELOCITY**2, u)
         if code != loops.PAPER_OTHER:
             return answer(u, FilterStatus.INACTIVE if code == loops.PAPER_INACTIVE
-                          else FilterStatus.ACTIVE, psi_nominal, safety_power, psi)
+                          else FilterStatus.ACTIVE, psi_nominal, safety_power, psi,
+                          value if value <= GATE_TOLERANCE else None)
     psi_nominal = offset - float(dq.dot(u_nom))
     # the safety power is counted from what the robot would apply of the nominal: boxed
     applied_nominal = box.clip(u_nom)
 
-    def result(u, status: FilterStatus) -> tuple[FilterResult, Condition]:
+    def result(u, status: FilterStatus):
         u = np.asarray(u, dtype=float)
         return answer(u, status, psi_nominal, float(dq.dot(u - applied_nominal)),
                       offset - float(dq.dot(u)))

@@ -88,8 +88,9 @@ class Candidate(NamedTuple):
     """A solver's answer before the gate: the result, what the gate checks it against,
     the plain energy condition (the safety power's: the paper's or the hold one, without
     the rate reserve), the state it was imposed at (the contact rows'), and the most
-    braking torque where the solver computed it. ``case`` None: the compiled default
-    step's answer (default_step.py), which passed the gate's check there."""
+    braking torque where the solver computed it. ``case`` None: a compiled answer that
+    passed the gate's check where it was made (default_step.py; the paper's closed form,
+    continuous.py), its condition_value the gate's."""
 
     result: FilterResult
     case: GateCase | None
@@ -255,7 +256,7 @@ class EnergyFilter:
         """The gate's check of the candidate; the result's derived fields follow a torque
         the gate replaced."""
         result, case = candidate.result, candidate.case
-        if case is None:  # default_step.py's answer: it made the gate's check itself
+        if case is None:  # a compiled answer that made the gate's check itself (Candidate)
             return result
         gated = gate(result.torque, result.status, case, candidate.braking)
         if not gated.replaced and gated.status == result.status:  # passed: as it came
@@ -279,7 +280,11 @@ class EnergyFilter:
                      torque_box) -> Candidate:
         """The paper's filter (continuous.py), boxed."""
         qp = self.qp.workspace(0, EXACT) if params.solver == "osqp" else None
-        result, main = solve_with_condition(dq, mass, u_nom, params, tau_ext_hat, gravity, qp)
+        result, main, checked = solve_with_condition(dq, mass, u_nom, params, tau_ext_hat,
+                                                     gravity, qp)
+        if checked is not None and not params.contact_points:  # the gate's check made there
+            result.condition_value = checked
+            return Candidate(result, None, main, None)
         braking = result.torque if result.status == FilterStatus.INFEASIBLE else None
         return Candidate(result, GateCase((main,), torque_box), main,
                          _Imposed(q, dq, mass, None), braking)
