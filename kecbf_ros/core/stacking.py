@@ -22,7 +22,6 @@ on G and brakes the rows as far as that allows.
 """
 
 import math
-from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -222,7 +221,8 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
     condition without the rate reserve (the safety power's); ``applied(u)``: the torque
     the robot applies of a command; ``boxed_nominal``: u_nom clipped to the torque box
     (what the robot would apply of it, the safety power's reference). Returns (the
-    result, the live rows as conditions for the gate)."""
+    result, the live rows as conditions for the gate): ``result`` is this step's own,
+    completed in place (``dataclasses.replace``'s copy cost four times the assignments)."""
     # damping only: the plain energy condition no higher than at the nominal (the safety
     # power <= 0), and the strongest condition in force (the rate limit's) met
     safety = plain if plain is not None else main
@@ -257,9 +257,10 @@ def with_contact_rows(result: FilterResult, main, plain, at, rows: list[ContactR
                 u = box.clip(u)  # within CONSTRAINT_TOLERANCE of it already
     k = binding(rows)
     live = tuple(row_condition(r.r, r.b, r.frame) for r in rows if r.live)
-    return replace(
-        result, torque=u, status=status, active=status.acts,
-        safety_power=safety.value(applied(u)) - at_nominal,
-        psi=-main.value(applied(u)),
-        contact_point=k, contact_frame=rows[k].frame, contact_energy=rows[k].energy,
-        contact_energy_limit=rows[k].limit), live
+    applied_u, binding_row = applied(u), rows[k]
+    result.torque, result.status, result.active = u, status, status.acts
+    result.safety_power = safety.value(applied_u) - at_nominal
+    result.psi = -main.value(applied_u)
+    result.contact_point, result.contact_frame = k, binding_row.frame
+    result.contact_energy, result.contact_energy_limit = binding_row.energy, binding_row.limit
+    return result, live
