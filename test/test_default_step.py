@@ -4,7 +4,8 @@ field and to the bit, on the bench's random states and on a smooth motion, the m
 answering wherever the shortcut does not (the rate-limit condition's own solve, an
 infeasible hold, a number the gate would not pass); the configurations it serves; and on
 arms of 2 to 32 joints the rate-limit condition's terms (numpy's pairwise sum from 8
-joints on) as the modules make them."""
+joints on) as the modules make them; and the rate limit's tangent-plane step in one
+compiled call (_loops.plane_step) against the modules' stack, to the bit."""
 
 import dataclasses
 
@@ -221,3 +222,76 @@ def test_a_nominal_at_rest_of_a_still_arm_passes_as_the_modules_pass_it(model, m
 def test_the_reference_without_the_loops_takes_the_modules_path(monkeypatch):
     monkeypatch.setattr(compiled, "loops", None)
     assert not default_step.applies(NODE, None, 7)
+
+
+class _WithoutPlaneStep:
+    """compiled.loops whose plane step always leaves the answer to the Python (its other
+    loops compiled as they are)."""
+
+    def __init__(self, loops):
+        self._loops, self.refused = loops, 0
+
+    def __getattr__(self, name):
+        if name == "plane_step":
+            return self._refuse
+        return getattr(self._loops, name)
+
+    def _refuse(self, *args):
+        self.refused += 1
+        return self._loops.PLANE_OTHER
+
+
+def test_the_compiled_plane_step_is_the_stacks_answer_to_the_bit(monkeypatch):
+    """stacking.solve_on_tangent_planes without rows on random rate-limit conditions in
+    rate boxes (and the torque box), compiled in one call and through the modules: the
+    same status, solver and torque to the bit, and every answer among them (the closing
+    step's, its failure, no box torque on the plane)."""
+    from kecbf_ros.core.qp import QpSolver
+    from kecbf_ros.core.stacking import solve_on_tangent_planes
+
+    rng = np.random.default_rng(9)
+    loops, statuses = compiled.loops, {}
+    for k in range(3000):
+        n = 7 if k % 4 else int(rng.integers(2, 12))
+        limits = np.full(n, 50.0)
+        D = random_spd(rng, n)
+        dq = rng.normal(size=n) * rng.choice([0.1, 1.0, 3.0])
+        state = SampledState(np.zeros(n), dq, D, np.linalg.inv(D), rng.normal(size=n),
+                             0.5 * float(dq.dot(D).dot(dq)), 0.0)
+        applied = rng.uniform(-10.0, 10.0, size=n)
+        box = Box(np.maximum(applied - (1.0, 5.0, 100.0)[k % 3], -limits),
+                  np.minimum(applied + (1.0, 5.0, 100.0)[k % 3], limits))
+        k_max = state.kinetic_energy + rng.uniform(-0.5, 1.0)
+        ramp = 0.1 * 1000.0 * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
+        G = condition(state, 10.0, k_max, 1e-3)
+        rate = rate_condition(RateTerms(G, np.zeros(n), dq, ramp, 1e-3, 10.0,
+                                        reserve_of(dq, applied, ramp)))
+        u_nom = applied + rng.normal(size=n) * (0.5, 5.0)[k % 2] + 2.0 * dq
+        start = u_nom + rng.normal(size=n)
+        args = (rate, u_nom, start, box.upper, D.dot(dq), QpSolver(n), box.lower)
+        fast = solve_on_tangent_planes([], *args)
+        monkeypatch.setattr(compiled, "loops", _WithoutPlaneStep(loops))
+        reference = solve_on_tangent_planes([], *args)
+        monkeypatch.undo()
+        assert (fast.status, fast.solver) == (reference.status, reference.solver), k
+        if reference.torque is None:
+            assert fast.torque is None, k
+        else:
+            assert fast.torque.tobytes() == reference.torque.tobytes(), k
+        statuses[str(fast.status)] = statuses.get(str(fast.status), 0) + 1
+    assert set(statuses) == {"active", "solver_failed", "infeasible"}, statuses
+    assert min(statuses.values()) >= 20, statuses
+
+
+def test_the_node_defaults_with_the_plane_step_give_the_modules_results(model, monkeypatch):
+    """The filter with the node's defaults on the bench's random states, the plane step
+    compiled and not: every FilterResult the same to the bit (the 1 in 20 that reach the
+    rate-limit condition's tangent plane among them)."""
+    steps = _random_steps(1500, seed=11)
+    fast, _ = _run(model, steps, True, monkeypatch)
+    without = _WithoutPlaneStep(compiled.loops)
+    monkeypatch.setattr(compiled, "loops", without)
+    reference, _ = _run(model, steps, True, monkeypatch)  # undoes the patch at its end
+    for k, (a, b) in enumerate(zip(fast, reference, strict=True)):
+        assert not _same(a, b), (k, _same(a, b))
+    assert without.refused > 40, without.refused

@@ -19,7 +19,10 @@
  * (elementwise, numpy's bits); the paper's closed form (continuous.py), its products
  * taken with numpy's own dot (its C API), so numpy's bits too; and a contact point's
  * barrier row (contact_energy.py), the projection onto 1-3 rows (qp.py) and the stack's
- * closing step (stacking.py), in plain loops, so their numbers within rounding.
+ * closing step (stacking.py), in plain loops, so their numbers within rounding; a plane
+ * alone in a box (boxed.py's linear least change) and the rate limit's whole tangent-plane
+ * step (stacking.py), the node's default step (default_step.py), each with numpy's own
+ * products where the Python has them, so the Python's bits.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -1028,35 +1031,16 @@ static PyObject *py_clip(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     return (PyObject *)out;
 }
 
-/* linear_least_change(b, e, u_nom, lower, upper, out): boxed._linear_least_change, the
- * exact least change of u_nom meeting b . u + e <= 0 in the box (the caller knows phi(0) >
- * 0 and that the box holds a feasible point): the breakpoints lam > 0 where a joint of
- * u_nom - lam b meets a bound, sorted without repeats; phi at each, the first that is <= 0
- * ends the segment whose root is taken in closed form. The same operations in numpy's
- * order, each product of phi numpy's dot, so numpy's bits where its matrix product and
- * its dot agree (test_loops checks they do here) */
-static PyObject *py_linear_least_change(PyObject *self, PyObject *const *args,
-                                        Py_ssize_t nargs) {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "linear_least_change takes 6 arguments");
-        return NULL;
-    }
-    Py_ssize_t n = joints_of(args[0]);
-    if (n < 0) return NULL;
-    Arg held[5];
-    memset(held, 0, sizeof held);
-    double e = PyFloat_AsDouble(args[1]);
-    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "b") < 0 ||
-        get_vector(args[2], n, 0, 0, &held[1], "u_nom") < 0 ||
-        get_vector(args[3], n, 0, 0, &held[2], "lower") < 0 ||
-        get_vector(args[4], n, 0, 0, &held[3], "upper") < 0 ||
-        get_vector(args[5], n, 1, 0, &held[4], "out") < 0) {
-        release(held, 5);
-        return NULL;
-    }
-    const double *b = data(&held[0]), *u_nom = data(&held[1]);
-    const double *lower = data(&held[2]), *upper = data(&held[3]);
-    double *out = (double *)held[4].view.buf;
+/* boxed._linear_least_change into out: the exact least change of u_nom meeting
+ * b . u + e <= 0 in the box (the caller knows phi(0) > 0 and that the box holds a feasible
+ * point): the breakpoints lam > 0 where a joint of u_nom - lam b meets a bound, sorted
+ * without repeats; phi at each, the first that is <= 0 ends the segment whose root is
+ * taken in closed form. The same operations in numpy's order, phi by numpy's own matrix
+ * product of the breakpoints' points and b_obj (b's array), the rest by its dot, so
+ * numpy's bits (test_loops). 0, or -1 with the error. */
+static int linear_least_change_into(PyObject *b_obj, const double *b, double e,
+                                    const double *u_nom, const double *lower,
+                                    const double *upper, Py_ssize_t n, double *out) {
     double ends[2 * MAX_JOINTS], point[MAX_JOINTS], free_b[MAX_JOINTS];
     int count = 0;
     for (Py_ssize_t i = 0; i < 2 * n; i++) {  /* np.unique of the finite ends > 0 */
@@ -1082,13 +1066,10 @@ static PyObject *py_linear_least_change(PyObject *self, PyObject *const *args,
                 for (Py_ssize_t i = 0; i < n; i++) p[j * n + i] = u_nom[i] - ends[j] * b[i];
                 numpy_clip(n, p + j * n, lower, upper, p + j * n);
             }
-            phi_of = PyArray_MatrixProduct2((PyObject *)points, args[0], NULL);
+            phi_of = PyArray_MatrixProduct2((PyObject *)points, b_obj, NULL);
             Py_DECREF(points);
         }
-        if (!phi_of) {
-            release(held, 5);
-            return NULL;
-        }
+        if (!phi_of) return -1;
         const double *phi = (const double *)PyArray_DATA((PyArrayObject *)phi_of);
         int k = count - 1;  /* the first phi <= 0, else the last */
         for (int j = 0; j < count; j++)
@@ -1118,7 +1099,34 @@ static PyObject *py_linear_least_change(PyObject *self, PyObject *const *args,
     } else {
         numpy_clip(n, u_nom, lower, upper, out);
     }
+    return 0;
+}
+
+/* linear_least_change(b, e, u_nom, lower, upper, out): linear_least_change_into */
+static PyObject *py_linear_least_change(PyObject *self, PyObject *const *args,
+                                        Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "linear_least_change takes 6 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[0]);
+    if (n < 0) return NULL;
+    Arg held[5];
+    memset(held, 0, sizeof held);
+    double e = PyFloat_AsDouble(args[1]);
+    if (PyErr_Occurred() || get_vector(args[0], n, 0, 0, &held[0], "b") < 0 ||
+        get_vector(args[2], n, 0, 0, &held[1], "u_nom") < 0 ||
+        get_vector(args[3], n, 0, 0, &held[2], "lower") < 0 ||
+        get_vector(args[4], n, 0, 0, &held[3], "upper") < 0 ||
+        get_vector(args[5], n, 1, 0, &held[4], "out") < 0) {
+        release(held, 5);
+        return NULL;
+    }
+    int rc = linear_least_change_into(args[0], data(&held[0]), e, data(&held[1]),
+                                      data(&held[2]), data(&held[3]), n,
+                                      (double *)held[4].view.buf);
     release(held, 5);
+    if (rc < 0) return NULL;
     Py_RETURN_NONE;
 }
 
@@ -1303,33 +1311,10 @@ static int subset_order(int m, int violated, int *sets) {
     return count;
 }
 
-static PyObject *py_rows_projection(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "rows_projection takes 6 arguments");
-        return NULL;
-    }
-    Py_ssize_t n = joints_of(args[2]);
-    if (n < 0) return NULL;
-    Arg held[4];
-    memset(held, 0, sizeof held);
-    double tolerance = PyFloat_AsDouble(args[3]), singular = PyFloat_AsDouble(args[4]);
-    if (PyErr_Occurred() || get_vector(args[2], n, 0, 0, &held[2], "u_nom") < 0 ||
-        get_vector(args[5], n, 1, 0, &held[3], "out") < 0) {
-        release(held, 4);
-        return NULL;
-    }
-    Py_ssize_t m = get_numbers(args[1], -1, 0, &held[1], "b");
-    if (m >= 0 && (m < 1 || m > 3)) {
-        PyErr_Format(PyExc_ValueError, "rows_projection takes 1-3 rows; got %zd", m);
-        m = -1;
-    }
-    if (m < 0 || get_vector(args[0], m * n, 0, 0, &held[0], "R") < 0) {
-        release(held, 4);
-        return NULL;
-    }
-    const int k = (int)m, dim = (int)n;
-    const double *R = data(&held[0]), *b = data(&held[1]), *u_nom = data(&held[2]);
-    double *out = (double *)held[3].view.buf;
+/* qp.project_onto_rows of k rows R (k, dim) row-major, b (k,), into out: 1 found, 0 none */
+static int rows_projection_into(int k, int dim, const double *R, const double *b,
+                                const double *u_nom, double tolerance, double singular,
+                                double *out) {
     double gram[3][3], excess[3], slack[3], lam[3], sub[3][3], rhs[3];
     int violated = 0, found = 0;
     for (int i = 0; i < k; i++) {
@@ -1339,9 +1324,8 @@ static PyObject *py_rows_projection(PyObject *self, PyObject *const *args, Py_ss
         if (excess[i] > 0.0) violated |= 1 << i;
     }
     if (!violated) {
-        memcpy(out, u_nom, n * sizeof(double));
-        release(held, 4);
-        return PyLong_FromLong(1);
+        memcpy(out, u_nom, dim * sizeof(double));
+        return 1;
     }
     int sets[7], count = subset_order(k, violated, sets);
     double multipliers[3] = {0.0, 0.0, 0.0};
@@ -1374,6 +1358,36 @@ static PyObject *py_rows_projection(PyObject *self, PyObject *const *args, Py_ss
             for (int i = 0; i < k; i++) change += multipliers[i] * R[i * dim + j];
             out[j] = u_nom[j] - change;
         }
+    return found;
+}
+
+static PyObject *py_rows_projection(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "rows_projection takes 6 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[2]);
+    if (n < 0) return NULL;
+    Arg held[4];
+    memset(held, 0, sizeof held);
+    double tolerance = PyFloat_AsDouble(args[3]), singular = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred() || get_vector(args[2], n, 0, 0, &held[2], "u_nom") < 0 ||
+        get_vector(args[5], n, 1, 0, &held[3], "out") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    Py_ssize_t m = get_numbers(args[1], -1, 0, &held[1], "b");
+    if (m >= 0 && (m < 1 || m > 3)) {
+        PyErr_Format(PyExc_ValueError, "rows_projection takes 1-3 rows; got %zd", m);
+        m = -1;
+    }
+    if (m < 0 || get_vector(args[0], m * n, 0, 0, &held[0], "R") < 0) {
+        release(held, 4);
+        return NULL;
+    }
+    int found = rows_projection_into((int)m, (int)n, data(&held[0]), data(&held[1]),
+                                     data(&held[2]), tolerance, singular,
+                                     (double *)held[3].view.buf);
     release(held, 4);
     return PyLong_FromLong(found);
 }
@@ -1400,6 +1414,44 @@ static double pieces_value(const Condition *c, const double *bound, int pieces,
         }
     }
     return best;
+}
+
+/* The closing step of stacking._closing_step into u (u0 moved): 1 found, 0 none. */
+static int closing_step_into(const Condition *c, const double *bound, int pieces,
+                             const double *u0, const double *d, const double *lower,
+                             const double *upper, const double *R, const double *rb,
+                             Py_ssize_t k, double tolerance, double row_tolerance,
+                             double floor, double *u) {
+    const int m = c[0].n;
+    double g[MAX_JOINTS], shifted[MAX_JOINTS];
+    if (u != u0) memcpy(u, u0, m * sizeof(double));
+    int largest;
+    double excess = pieces_value(c, bound, pieces, u, &largest);
+    for (int step = 0; step < pieces + 1; step++) {
+        if (excess <= tolerance) break;
+        condition_gradient(&c[largest], u, g);
+        double slope = dot(m, g, d);
+        for (int i = 0; i < m; i++) shifted[i] = u[i] - d[i];
+        int ignored;
+        double curvature = pieces_value(c, bound, pieces, shifted, &ignored) - excess + slope;
+        if (slope <= 0.0) return 0;
+        double mu;
+        if (curvature > floor * slope) {
+            double disc = slope * slope - 4.0 * curvature * excess;
+            if (disc < 0.0) return 0;
+            mu = (slope - sqrt(disc)) / (2.0 * curvature);
+        } else {
+            mu = excess / slope;
+        }
+        for (int i = 0; i < m; i++) u[i] = u[i] - mu * d[i];
+        excess = pieces_value(c, bound, pieces, u, &largest);
+    }
+    if (!(excess <= tolerance)) return 0;  /* NaN too, as the Python's > fails the check */
+    for (int i = 0; i < m; i++)
+        if (!(u[i] <= upper[i] + tolerance && u[i] >= lower[i] - tolerance)) return 0;
+    for (Py_ssize_t r = 0; r < k; r++)
+        if (!(dot(m, R + r * m, u) <= rb[r] + row_tolerance)) return 0;
+    return 1;
 }
 
 static PyObject *py_closing_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
@@ -1432,44 +1484,129 @@ static PyObject *py_closing_step(PyObject *self, PyObject *const *args, Py_ssize
     Arg rows;
     memset(&rows, 0, sizeof rows);
     if (k > 0 && get_vector(args[16], k * n, 0, 0, &rows, "R") < 0) goto fail;
-    const int m = (int)n;
-    const double *d = data(&held[7]), *lower = data(&held[8]), *upper = data(&held[9]);
-    const double *R = data(&rows), *rb = data(&held[11]);
-    double *u = (double *)held[10].view.buf, g[MAX_JOINTS], shifted[MAX_JOINTS];
-    memcpy(u, data(&held[6]), n * sizeof(double));
-    int largest;
-    double excess = pieces_value(c, bound, pieces, u, &largest);
-    for (int step = 0; step < pieces + 1; step++) {
-        if (excess <= tolerance) break;
-        condition_gradient(&c[largest], u, g);
-        double slope = dot(m, g, d);
-        for (int i = 0; i < m; i++) shifted[i] = u[i] - d[i];
-        int ignored;
-        double curvature = pieces_value(c, bound, pieces, shifted, &ignored) - excess + slope;
-        if (slope <= 0.0) goto none;
-        double mu;
-        if (curvature > floor * slope) {
-            double disc = slope * slope - 4.0 * curvature * excess;
-            if (disc < 0.0) goto none;
-            mu = (slope - sqrt(disc)) / (2.0 * curvature);
-        } else {
-            mu = excess / slope;
-        }
-        for (int i = 0; i < m; i++) u[i] = u[i] - mu * d[i];
-        excess = pieces_value(c, bound, pieces, u, &largest);
-    }
-    if (!(excess <= tolerance)) goto none;  /* NaN too, as the Python's > fails the check */
-    for (int i = 0; i < m; i++)
-        if (!(u[i] <= upper[i] + tolerance && u[i] >= lower[i] - tolerance)) goto none;
-    for (Py_ssize_t r = 0; r < k; r++)
-        if (!(dot(m, R + r * m, u) <= rb[r] + row_tolerance)) goto none;
-    found = 1;
-none:
+    found = closing_step_into(c, bound, pieces, data(&held[6]), data(&held[7]),
+                              data(&held[8]), data(&held[9]), data(&rows), data(&held[11]),
+                              k, tolerance, row_tolerance, floor,
+                              (double *)held[10].view.buf);
     if (rows.held) PyBuffer_Release(&rows.view);
     release(held, 12);
     return PyLong_FromLong(found);
 fail:
     release(held, 12);
+    return NULL;
+}
+
+#define PLANE_NONE 0
+#define PLANE_ACTIVE 1
+#define PLANE_FAILED 2
+#define PLANE_OTHER -1
+
+/* plane_step(P, b, e, d, kappa, u_nom, start, lower, upper, damping, row_slack, singular,
+ * tolerance, row_tolerance, curvature_floor, out) -> code: stacking.solve_on_tangent_planes
+ * without rows, for one condition (the rate-limit condition's, on its rate box): its
+ * tangent plane at start clipped into the box (the gradient's P u by numpy's own matrix
+ * product, its dots numpy's), the plane's projection (qp.project: the rows' closed form
+ * where it lies in the box, else the boxed least change of the plane as boxed.least_change
+ * makes it), then the closing step along -damping, into out. PLANE_ACTIVE: out holds the
+ * answer; PLANE_FAILED: the closing step found none; PLANE_NONE: no box torque meets the
+ * plane (or the answer was not finite); PLANE_OTHER: a term or an input is not finite,
+ * out untouched: the caller runs the Python. The same calls, each as the Python makes it,
+ * so its bits (test_default_step) */
+static PyObject *py_plane_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 16) {
+        PyErr_SetString(PyExc_TypeError, "plane_step takes 16 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[5]);
+    if (n < 0) return NULL;
+    Arg held[9];
+    memset(held, 0, sizeof held);
+    Condition c;
+    PyArrayObject *point_of = NULL, *gradient_of = NULL;
+    int finite = condition_of(args, n, held, &c), code = PLANE_OTHER;
+    double row_slack = PyFloat_AsDouble(args[10]), singular = PyFloat_AsDouble(args[11]);
+    double tolerance = PyFloat_AsDouble(args[12]), row_tolerance = PyFloat_AsDouble(args[13]);
+    double floor = PyFloat_AsDouble(args[14]);
+    if (finite < 0 || PyErr_Occurred() ||
+        get_vector(args[5], n, 0, 0, &held[3], "u_nom") < 0 ||
+        get_vector(args[6], n, 0, 0, &held[4], "start") < 0 ||
+        get_vector(args[7], n, 0, 0, &held[5], "lower") < 0 ||
+        get_vector(args[8], n, 0, 0, &held[6], "upper") < 0 ||
+        get_vector(args[9], n, 0, 0, &held[7], "damping") < 0 ||
+        get_vector(args[15], n, 1, 0, &held[8], "out") < 0)
+        goto fail;
+    const int m = (int)n;
+    const double *u_nom = data(&held[3]), *start = data(&held[4]), *lower = data(&held[5]);
+    const double *upper = data(&held[6]), *damping = data(&held[7]);
+    double *out = (double *)held[8].view.buf;
+    if (finite != 0 || !all_finite(m, u_nom) || !all_finite(m, start) ||
+        !all_finite(m, lower) || !all_finite(m, upper) || !all_finite(m, damping))
+        goto done;
+    point_of = new_vector(n);
+    gradient_of = new_vector(n);
+    if (!point_of || !gradient_of) goto fail;
+    double *point = (double *)PyArray_DATA(point_of), *g = (double *)PyArray_DATA(gradient_of);
+    numpy_clip(n, start, lower, upper, point);  /* qp.clip(start, lower, upper) */
+    if (c.P) {  /* Condition.gradient: P.dot(u) + b, then the reserve's */
+        PyObject *Pu = PyArray_MatrixProduct2(args[0], (PyObject *)point_of, NULL);
+        if (!Pu) goto fail;
+        const double *pu = (const double *)PyArray_DATA((PyArrayObject *)Pu);
+        for (int i = 0; i < m; i++) g[i] = pu[i] + c.b[i];
+        Py_DECREF(Pu);
+    } else {
+        memcpy(g, c.b, n * sizeof(double));
+    }
+    if (c.kappa > 0.0) {
+        double p = numpy_dot_of(c.d, point, n);
+        if (p > 0.0) {
+            double scale = c.kappa * p;
+            for (int i = 0; i < m; i++) g[i] = g[i] + scale * c.d[i];
+        }
+    }
+    double rhs = numpy_dot_of(g, point, n) - condition_value(&c, point);  /* the plane */
+    if (!isfinite(rhs) || !all_finite(m, g)) goto done;
+    double x[MAX_JOINTS], clipped[MAX_JOINTS], braking[MAX_JOINTS];
+    if (!(rows_projection_into(1, m, g, &rhs, u_nom, row_slack, singular, x) &&
+          in_box(x, lower, upper, n))) {
+        /* qp._one_row_in_box: boxed.least_change of conditions.linear(g, rhs) */
+        Condition row = {m, NULL, g, NULL, -rhs, 0.0};
+        numpy_clip(n, u_nom, lower, upper, clipped);
+        if (condition_value(&row, clipped) <= 0.0) {
+            int same = 1;
+            for (int i = 0; i < m; i++) same &= clipped[i] == u_nom[i];
+            memcpy(x, same ? u_nom : clipped, n * sizeof(double));
+        } else {
+            for (int i = 0; i < m; i++) {  /* boxed._linear_braking */
+                double zero = 0.0 >= lower[i] ? 0.0 : lower[i];
+                zero = zero <= upper[i] ? zero : upper[i];
+                braking[i] = g[i] > 0.0 ? lower[i] : (g[i] < 0.0 ? upper[i] : zero);
+            }
+            if (condition_value(&row, braking) > 0.0) {
+                code = PLANE_NONE;
+                goto done;
+            }
+            if (linear_least_change_into((PyObject *)gradient_of, g, -rhs, u_nom, lower,
+                                         upper, n, x) < 0)
+                goto fail;
+        }
+        if (!all_finite(m, x)) {
+            code = PLANE_NONE;
+            goto done;
+        }
+    }
+    double no_bound = 0.0;  /* stacking._closing_step of the one piece */
+    code = closing_step_into(&c, &no_bound, 1, x, damping, lower, upper, NULL, NULL, 0,
+                             tolerance, row_tolerance, floor, out)
+               ? PLANE_ACTIVE : PLANE_FAILED;
+done:
+    Py_XDECREF(point_of);
+    Py_XDECREF(gradient_of);
+    release(held, 9);
+    return PyLong_FromLong(code);
+fail:
+    Py_XDECREF(point_of);
+    Py_XDECREF(gradient_of);
+    release(held, 9);
     return NULL;
 }
 
@@ -1671,6 +1808,8 @@ static PyMethodDef methods[] = {
      "contact_energy.contact_row's row, compiled"},
     {"rows_projection", (PyCFunction)(void (*)(void))py_rows_projection, METH_FASTCALL,
      "qp.project_onto_rows, compiled"},
+    {"plane_step", (PyCFunction)(void (*)(void))py_plane_step, METH_FASTCALL,
+     "stacking.solve_on_tangent_planes of one condition without rows (see the source)"},
     {"closing_step", (PyCFunction)(void (*)(void))py_closing_step, METH_FASTCALL,
      "stacking._closing_step, compiled"},
     {"max_abs", (PyCFunction)py_max_abs, METH_O, "the largest |x_i| (see the module's source)"},
@@ -1728,5 +1867,9 @@ PyMODINIT_FUNC PyInit__loops(void) {
     PyModule_AddIntConstant(m, "HOLD_RATE_ACTIVE", HOLD_RATE_ACTIVE);
     PyModule_AddIntConstant(m, "HOLD_RATE_SATURATED", HOLD_RATE_SATURATED);
     PyModule_AddIntConstant(m, "HOLD_RATE_OTHER", HOLD_RATE_OTHER);
+    PyModule_AddIntConstant(m, "PLANE_NONE", PLANE_NONE);
+    PyModule_AddIntConstant(m, "PLANE_ACTIVE", PLANE_ACTIVE);
+    PyModule_AddIntConstant(m, "PLANE_FAILED", PLANE_FAILED);
+    PyModule_AddIntConstant(m, "PLANE_OTHER", PLANE_OTHER);
     return m;
 }

@@ -1,8 +1,9 @@
 """The compiled inner loops (``_loops.c``, built in place by ``make setup``), or None where
 they were not built (no C compiler): the modules that call them (boxed.py, qp.py,
-conditions.py, continuous.py, sampled.py, robot_model.py, rate_limit.py, and the helpers
-below, which the filter's modules, ros/cdr.py, ros/filter_cycle.py and the sim take) then
-run their numpy, which is the reference either way (test_loops compares the two).
+conditions.py, continuous.py, sampled.py, robot_model.py, rate_limit.py, stacking.py,
+default_step.py, and the helpers below, which the filter's modules, ros/cdr.py,
+ros/filter_cycle.py and the sim take) then run their numpy, which is the reference either
+way (test_loops compares the two).
 ``loops`` is the one switch: the tests set it to None for the reference (``f64``, the same
 either way, stays compiled)."""
 

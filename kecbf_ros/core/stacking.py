@@ -32,7 +32,14 @@ from kecbf_ros.core.compiled import f64, inside
 from kecbf_ros.core.conditions import Box, Condition
 from kecbf_ros.core.conditions import row as row_condition
 from kecbf_ros.core.contact_energy import ContactRow, binding, contact_row, project_onto_row
-from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, Projection, QpSolver, clip
+from kecbf_ros.core.qp import (
+    CONSTRAINT_TOLERANCE,
+    ROW_SLACK,
+    SINGULAR_GRAM,
+    Projection,
+    QpSolver,
+    clip,
+)
 from kecbf_ros.core.result import FilterResult, FilterStatus
 
 # The closing step's quadratic is a line below this curvature (relative to its slope).
@@ -41,6 +48,8 @@ CURVATURE_FLOOR = 1e-12
 ROW_TOLERANCE = 1e-6
 # The compiled closing step's second piece where there is none (b None says so).
 _NO_PIECE = (None, None, 0.0, None, 0.0)
+# _loops.plane_step's answers: none on the plane, the closing step's, none from it
+_PLANE_STATUS = (FilterStatus.INFEASIBLE, FilterStatus.ACTIVE, FilterStatus.SOLVER_FAILED)
 
 
 class Bounded(NamedTuple):
@@ -96,8 +105,20 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
     ``condition`` <= 0 by its tangent plane at ``start`` [Nm] (the condition's own answer:
     exact for the linear, continuous-time one), then the closing step along ``-damping``
     (= -D dq [Nm]) where the curvature left it positive. ``closed_form`` False: OSQP
-    always (the bench's comparison)."""
+    always (the bench's comparison). Without rows, for one condition (the rate limit's
+    tangent plane in its rate box), the whole of it in one compiled call where the loops
+    are (_loops.plane_step: the same calls, its bits)."""
     lower = -upper if lower is None else lower
+    loops = compiled.loops
+    if not rows and closed_form and type(condition) is Condition and loops is not None \
+            and len(u_nom) <= loops.MAX_JOINTS:
+        out = np.empty(len(u_nom))
+        code = loops.plane_step(*condition.kernel_args(), f64(u_nom), f64(start), f64(lower),
+                                f64(upper), f64(damping), ROW_SLACK, SINGULAR_GRAM,
+                                CONSTRAINT_TOLERANCE, ROW_TOLERANCE, CURVATURE_FLOOR, out)
+        if code != loops.PLANE_OTHER:
+            return StackAnswer(out if code == loops.PLANE_ACTIVE else None,
+                               _PLANE_STATUS[code], "closed_form")
     point = clip(start, lower, upper)
     planes = _tangent_planes(condition, point)
     problem = Projection(u_nom, np.array([*(g for g, _ in planes), *(r.r for r in rows)]),
