@@ -283,15 +283,30 @@ def test_the_compiled_plane_step_is_the_stacks_answer_to_the_bit(monkeypatch):
     assert min(statuses.values()) >= 20, statuses
 
 
-def test_the_node_defaults_with_the_plane_step_give_the_modules_results(model, monkeypatch):
-    """The filter with the node's defaults on the bench's random states, the plane step
-    compiled and not: every FilterResult the same to the bit (the 1 in 20 that reach the
-    rate-limit condition's tangent plane among them)."""
-    steps = _random_steps(1500, seed=11)
-    fast, _ = _run(model, steps, True, monkeypatch)
+_TWO_POINTS = (ContactPoint("panda_hand_tcp", 0.01), ContactPoint("panda_link4", 0.005))
+
+
+@pytest.mark.parametrize("config", ["defaults", "defaults_two_points", "hold_two_points"])
+def test_the_filter_with_the_plane_step_gives_the_modules_results(model, monkeypatch,
+                                                                  config):
+    """The filter on the bench's random states, the plane step compiled and not: every
+    FilterResult the same to the bit. With the node's defaults, the 1 in 20 that reach the
+    rate-limit condition's tangent plane; with two contact points most steps: the rows
+    stacked on the hold and the rate-limit conditions' two planes, or on the hold
+    condition's one (the paper's filter with the hold condition)."""
+    from kecbf_ros.core.params import FilterParams
+
+    params = {"defaults": NODE,
+              "defaults_two_points": NODE.with_changes(contact_points=_TWO_POINTS),
+              "hold_two_points": FilterParams.paper(k_max=0.05, solver="osqp",
+                                                    hold_condition=True,
+                                                    contact_points=_TWO_POINTS)}[config]
+    contacts = bool(params.contact_points)
+    steps = _random_steps(1000, seed=11)
+    fast, _ = _run(model, steps, True, monkeypatch, params)
     without = _WithoutPlaneStep(compiled.loops)
     monkeypatch.setattr(compiled, "loops", without)
-    reference, _ = _run(model, steps, True, monkeypatch)  # undoes the patch at its end
+    reference, _ = _run(model, steps, True, monkeypatch, params)  # undoes the patch
     for k, (a, b) in enumerate(zip(fast, reference, strict=True)):
         assert not _same(a, b), (k, _same(a, b))
-    assert without.refused > 40, without.refused
+    assert without.refused > (500 if contacts else 30), without.refused

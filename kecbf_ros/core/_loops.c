@@ -1501,75 +1501,109 @@ fail:
 #define PLANE_FAILED 2
 #define PLANE_OTHER -1
 
-/* plane_step(P, b, e, d, kappa, u_nom, start, lower, upper, damping, row_slack, singular,
- * tolerance, row_tolerance, curvature_floor, out) -> code: stacking.solve_on_tangent_planes
- * without rows, for one condition (the rate-limit condition's, on its rate box): its
- * tangent plane at start clipped into the box (the gradient's P u by numpy's own matrix
- * product, its dots numpy's), the plane's projection (qp.project: the rows' closed form
- * where it lies in the box, else the boxed least change of the plane as boxed.least_change
- * makes it), then the closing step along -damping, into out. PLANE_ACTIVE: out holds the
- * answer; PLANE_FAILED: the closing step found none; PLANE_NONE: no box torque meets the
- * plane (or the answer was not finite); PLANE_OTHER: a term or an input is not finite,
- * out untouched: the caller runs the Python. The same calls, each as the Python makes it,
- * so its bits (test_default_step) */
+/* plane_step(P1, b1, e1, d1, kappa1, bound1, P2, b2, e2, d2, kappa2, bound2, R, rb, u_nom,
+ * start, lower, upper, damping, row_slack, singular, tolerance, row_tolerance,
+ * curvature_floor, out) -> code: stacking.solve_on_tangent_planes of the condition
+ * max_i (c_i(u) - bound_i) over one or two pieces (P2 ... None without a second; b2 None
+ * says so) and the contact rows R u <= rb (R (k, n), rb (k,), inf for a void row; both
+ * None without rows): each piece's tangent plane at start clipped into the box (the
+ * gradient's P u by numpy's own matrix product, its dots numpy's), the projection onto
+ * the planes and the live rows (qp.project: the rows' closed form where it lies in the
+ * box; one live row alone, its boxed least change as boxed.least_change makes it), then
+ * the closing step along -damping, into out. PLANE_ACTIVE: out holds the answer;
+ * PLANE_FAILED: the closing step found none; PLANE_NONE: no box torque meets the one
+ * plane (or the answer was not finite); PLANE_OTHER: out untouched, the caller runs the
+ * Python (a term or an input not finite, or a problem for OSQP: the box binding with
+ * several live rows, more than three). The same calls, each as the Python makes it, so
+ * its bits (test_default_step) */
 static PyObject *py_plane_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
-    if (nargs != 16) {
-        PyErr_SetString(PyExc_TypeError, "plane_step takes 16 arguments");
+    if (nargs != 25) {
+        PyErr_SetString(PyExc_TypeError, "plane_step takes 25 arguments");
         return NULL;
     }
-    Py_ssize_t n = joints_of(args[5]);
+    Py_ssize_t n = joints_of(args[14]);
     if (n < 0) return NULL;
-    Arg held[9];
+    Arg held[14];
     memset(held, 0, sizeof held);
-    Condition c;
-    PyArrayObject *point_of = NULL, *gradient_of = NULL;
-    int finite = condition_of(args, n, held, &c), code = PLANE_OTHER;
-    double row_slack = PyFloat_AsDouble(args[10]), singular = PyFloat_AsDouble(args[11]);
-    double tolerance = PyFloat_AsDouble(args[12]), row_tolerance = PyFloat_AsDouble(args[13]);
-    double floor = PyFloat_AsDouble(args[14]);
-    if (finite < 0 || PyErr_Occurred() ||
-        get_vector(args[5], n, 0, 0, &held[3], "u_nom") < 0 ||
-        get_vector(args[6], n, 0, 0, &held[4], "start") < 0 ||
-        get_vector(args[7], n, 0, 0, &held[5], "lower") < 0 ||
-        get_vector(args[8], n, 0, 0, &held[6], "upper") < 0 ||
-        get_vector(args[9], n, 0, 0, &held[7], "damping") < 0 ||
-        get_vector(args[15], n, 1, 0, &held[8], "out") < 0)
+    Condition c[2];
+    double bound[2];
+    PyArrayObject *point_of = NULL, *gradient_of[2] = {NULL, NULL};
+    int pieces = args[7] == Py_None ? 1 : 2, finite = 0, code = PLANE_OTHER;
+    for (int i = 0; i < pieces; i++) {
+        int rc = condition_of(args + 6 * i, n, held + 3 * i, &c[i]);
+        if (rc < 0) goto fail;
+        finite |= rc;
+        bound[i] = PyFloat_AsDouble(args[6 * i + 5]);
+    }
+    double row_slack = PyFloat_AsDouble(args[19]), singular = PyFloat_AsDouble(args[20]);
+    double tolerance = PyFloat_AsDouble(args[21]), row_tolerance = PyFloat_AsDouble(args[22]);
+    double floor = PyFloat_AsDouble(args[23]);
+    if (PyErr_Occurred() || get_vector(args[14], n, 0, 0, &held[6], "u_nom") < 0 ||
+        get_vector(args[15], n, 0, 0, &held[7], "start") < 0 ||
+        get_vector(args[16], n, 0, 0, &held[8], "lower") < 0 ||
+        get_vector(args[17], n, 0, 0, &held[9], "upper") < 0 ||
+        get_vector(args[18], n, 0, 0, &held[10], "damping") < 0 ||
+        get_vector(args[24], n, 1, 0, &held[11], "out") < 0)
         goto fail;
+    Py_ssize_t k = 0;
+    if (args[13] != Py_None && (k = get_numbers(args[13], -1, 0, &held[12], "rb")) < 0)
+        goto fail;
+    if (k > 0 && get_vector(args[12], k * n, 0, 0, &held[13], "R") < 0) goto fail;
     const int m = (int)n;
-    const double *u_nom = data(&held[3]), *start = data(&held[4]), *lower = data(&held[5]);
-    const double *upper = data(&held[6]), *damping = data(&held[7]);
-    double *out = (double *)held[8].view.buf;
-    if (finite != 0 || !all_finite(m, u_nom) || !all_finite(m, start) ||
-        !all_finite(m, lower) || !all_finite(m, upper) || !all_finite(m, damping))
+    const double *u_nom = data(&held[6]), *start = data(&held[7]), *lower = data(&held[8]);
+    const double *upper = data(&held[9]), *damping = data(&held[10]);
+    const double *R = data(&held[13]), *rb = data(&held[12]);
+    double *out = (double *)held[11].view.buf;
+    if (finite != 0 || k > 3 || !isfinite(bound[0]) || (pieces == 2 && !isfinite(bound[1])) ||
+        !all_finite(m, u_nom) || !all_finite(m, start) || !all_finite(m, lower) ||
+        !all_finite(m, upper) || !all_finite(m, damping) || (k && !all_finite((int)k * m, R)))
         goto done;
     point_of = new_vector(n);
-    gradient_of = new_vector(n);
-    if (!point_of || !gradient_of) goto fail;
-    double *point = (double *)PyArray_DATA(point_of), *g = (double *)PyArray_DATA(gradient_of);
+    if (!point_of) goto fail;
+    double *point = (double *)PyArray_DATA(point_of);
     numpy_clip(n, start, lower, upper, point);  /* qp.clip(start, lower, upper) */
-    if (c.P) {  /* Condition.gradient: P.dot(u) + b, then the reserve's */
-        PyObject *Pu = PyArray_MatrixProduct2(args[0], (PyObject *)point_of, NULL);
-        if (!Pu) goto fail;
-        const double *pu = (const double *)PyArray_DATA((PyArrayObject *)Pu);
-        for (int i = 0; i < m; i++) g[i] = pu[i] + c.b[i];
-        Py_DECREF(Pu);
-    } else {
-        memcpy(g, c.b, n * sizeof(double));
-    }
-    if (c.kappa > 0.0) {
-        double p = numpy_dot_of(c.d, point, n);
-        if (p > 0.0) {
-            double scale = c.kappa * p;
-            for (int i = 0; i < m; i++) g[i] = g[i] + scale * c.d[i];
+    /* the planes (stacking._tangent_planes) and the live rows, in the Projection's order */
+    double live_R[3 * MAX_JOINTS], live_b[3], *g[2] = {NULL, NULL};
+    int live = 0;
+    for (int p = 0; p < pieces; p++) {
+        gradient_of[p] = new_vector(n);
+        if (!gradient_of[p]) goto fail;
+        g[p] = (double *)PyArray_DATA(gradient_of[p]);
+        if (c[p].P) {  /* Condition.gradient: P.dot(u) + b, then the reserve's */
+            PyObject *Pu = PyArray_MatrixProduct2(args[6 * p], (PyObject *)point_of, NULL);
+            if (!Pu) goto fail;
+            const double *pu = (const double *)PyArray_DATA((PyArrayObject *)Pu);
+            for (int i = 0; i < m; i++) g[p][i] = pu[i] + c[p].b[i];
+            Py_DECREF(Pu);
+        } else {
+            memcpy(g[p], c[p].b, n * sizeof(double));
         }
+        if (c[p].kappa > 0.0) {
+            double power = numpy_dot_of(c[p].d, point, n);
+            if (power > 0.0) {
+                double scale = c[p].kappa * power;
+                for (int i = 0; i < m; i++) g[p][i] = g[p][i] + scale * c[p].d[i];
+            }
+        }
+        /* Bounded.value: the condition's value less its bound */
+        double rhs = numpy_dot_of(g[p], point, n) - (condition_value(&c[p], point) - bound[p]);
+        if (!isfinite(rhs) || !all_finite(m, g[p])) goto done;
+        memcpy(live_R + live * m, g[p], n * sizeof(double));
+        live_b[live++] = rhs;
     }
-    double rhs = numpy_dot_of(g, point, n) - condition_value(&c, point);  /* the plane */
-    if (!isfinite(rhs) || !all_finite(m, g)) goto done;
+    for (Py_ssize_t r = 0; r < k; r++) {
+        if (rb[r] == INFINITY) continue;  /* a void row (qp.project's live rows) */
+        if (!isfinite(rb[r])) goto done;
+        if (live == 3) goto done;  /* four or more: OSQP's */
+        memcpy(live_R + live * m, R + r * m, n * sizeof(double));
+        live_b[live++] = rb[r];
+    }
     double x[MAX_JOINTS], clipped[MAX_JOINTS], braking[MAX_JOINTS];
-    if (!(rows_projection_into(1, m, g, &rhs, u_nom, row_slack, singular, x) &&
+    if (!(rows_projection_into(live, m, live_R, live_b, u_nom, row_slack, singular, x) &&
           in_box(x, lower, upper, n))) {
+        if (live != 1) goto done;  /* the box binds several rows: OSQP's */
         /* qp._one_row_in_box: boxed.least_change of conditions.linear(g, rhs) */
-        Condition row = {m, NULL, g, NULL, -rhs, 0.0};
+        Condition row = {m, NULL, g[0], NULL, -live_b[0], 0.0};
         numpy_clip(n, u_nom, lower, upper, clipped);
         if (condition_value(&row, clipped) <= 0.0) {
             int same = 1;
@@ -1579,14 +1613,14 @@ static PyObject *py_plane_step(PyObject *self, PyObject *const *args, Py_ssize_t
             for (int i = 0; i < m; i++) {  /* boxed._linear_braking */
                 double zero = 0.0 >= lower[i] ? 0.0 : lower[i];
                 zero = zero <= upper[i] ? zero : upper[i];
-                braking[i] = g[i] > 0.0 ? lower[i] : (g[i] < 0.0 ? upper[i] : zero);
+                braking[i] = g[0][i] > 0.0 ? lower[i] : (g[0][i] < 0.0 ? upper[i] : zero);
             }
             if (condition_value(&row, braking) > 0.0) {
                 code = PLANE_NONE;
                 goto done;
             }
-            if (linear_least_change_into((PyObject *)gradient_of, g, -rhs, u_nom, lower,
-                                         upper, n, x) < 0)
+            if (linear_least_change_into((PyObject *)gradient_of[0], g[0], -live_b[0], u_nom,
+                                         lower, upper, n, x) < 0)
                 goto fail;
         }
         if (!all_finite(m, x)) {
@@ -1594,19 +1628,21 @@ static PyObject *py_plane_step(PyObject *self, PyObject *const *args, Py_ssize_t
             goto done;
         }
     }
-    double no_bound = 0.0;  /* stacking._closing_step of the one piece */
-    code = closing_step_into(&c, &no_bound, 1, x, damping, lower, upper, NULL, NULL, 0,
-                             tolerance, row_tolerance, floor, out)
+    /* stacking._closing_step of the pieces, every row (a void one's inf never binds) */
+    code = closing_step_into(c, bound, pieces, x, damping, lower, upper, R, rb, k, tolerance,
+                             row_tolerance, floor, out)
                ? PLANE_ACTIVE : PLANE_FAILED;
 done:
     Py_XDECREF(point_of);
-    Py_XDECREF(gradient_of);
-    release(held, 9);
+    Py_XDECREF(gradient_of[0]);
+    Py_XDECREF(gradient_of[1]);
+    release(held, 14);
     return PyLong_FromLong(code);
 fail:
     Py_XDECREF(point_of);
-    Py_XDECREF(gradient_of);
-    release(held, 9);
+    Py_XDECREF(gradient_of[0]);
+    Py_XDECREF(gradient_of[1]);
+    release(held, 14);
     return NULL;
 }
 

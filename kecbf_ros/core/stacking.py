@@ -105,17 +105,25 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
     ``condition`` <= 0 by its tangent plane at ``start`` [Nm] (the condition's own answer:
     exact for the linear, continuous-time one), then the closing step along ``-damping``
     (= -D dq [Nm]) where the curvature left it positive. ``closed_form`` False: OSQP
-    always (the bench's comparison). Without rows, for one condition (the rate limit's
-    tangent plane in its rate box), the whole of it in one compiled call where the loops
-    are (_loops.plane_step: the same calls, its bits)."""
+    always (the bench's comparison). Where the closed forms answer (the box binding at
+    most one live row), the whole of it in one compiled call where the loops are
+    (_loops.plane_step: the same calls, its bits)."""
     lower = -upper if lower is None else lower
-    loops = compiled.loops
-    if not rows and closed_form and type(condition) is Condition and loops is not None \
-            and len(u_nom) <= loops.MAX_JOINTS:
+    row_r, row_b = (np.array([r.r for r in rows]),
+                    np.array([r.b if r.live else np.inf for r in rows])) if rows else (None, None)
+    loops, pieces = compiled.loops, _pieces(condition)
+    if closed_form and loops is not None and pieces is not None and \
+            1 <= len(pieces) <= 2 and len(u_nom) <= loops.MAX_JOINTS:
+        first, first_bound = pieces[0]
+        second, second_bound = (pieces[1][0].kernel_args(), pieces[1][1]) \
+            if len(pieces) == 2 else (_NO_PIECE, 0.0)
         out = np.empty(len(u_nom))
-        code = loops.plane_step(*condition.kernel_args(), f64(u_nom), f64(start), f64(lower),
-                                f64(upper), f64(damping), ROW_SLACK, SINGULAR_GRAM,
-                                CONSTRAINT_TOLERANCE, ROW_TOLERANCE, CURVATURE_FLOOR, out)
+        code = loops.plane_step(
+            *first.kernel_args(), first_bound, *second, second_bound,
+            None if row_r is None else f64(row_r), None if row_b is None else f64(row_b),
+            f64(u_nom),
+            f64(start), f64(lower), f64(upper), f64(damping), ROW_SLACK, SINGULAR_GRAM,
+            CONSTRAINT_TOLERANCE, ROW_TOLERANCE, CURVATURE_FLOOR, out)
         if code != loops.PLANE_OTHER:
             return StackAnswer(out if code == loops.PLANE_ACTIVE else None,
                                _PLANE_STATUS[code], "closed_form")
