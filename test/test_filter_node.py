@@ -506,15 +506,15 @@ def test_contact_rows_over_ros_status_diagnostics_and_the_human_point(ros_contex
     h = Harness(ros_context, {"k_max": 1000.0, "state_timeout": 5.0,
                               "rate_limit_condition": False})
     try:
-        # the QP workspaces are built at start and on the change (EnergyFilter.warm_up),
-        # so that no first constrained command builds one
-        assert {rows for rows, _ in h.filter.filter.qp._projections} == {0}
+        # the QP workspaces are built on the change (EnergyFilter.warm_up), so that no
+        # first constrained command builds one; without contact points none is needed
+        assert {rows for rows, _ in h.filter.filter.qp._projections} == set()
         result = h.filter.set_parameters_atomically([
             Parameter("contact_frames", Parameter.Type.STRING_ARRAY,
                       ["panda_hand_tcp", "panda_link4"]),
             Parameter("contact_energy_limits", Parameter.Type.DOUBLE_ARRAY, [0.02, 0.01])])
         assert result.successful, result.reason
-        assert {rows for rows, _ in h.filter.filter.qp._projections} == {0, 2, 3}
+        assert {rows for rows, _ in h.filter.filter.qp._projections} == {2, 3}
         points = contact_points(["panda_hand_tcp", "panda_link4"], [0.02, 0.01])
         params = FilterParams.paper(k_max=1000.0, hold_condition=True, contact_points=points)
         want = _contact_expected(params)
