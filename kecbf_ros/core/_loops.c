@@ -20,8 +20,8 @@
  * taken with numpy's own dot (its C API), so numpy's bits too; and a contact point's
  * barrier row (contact_energy.py), the projection onto 1-3 rows (qp.py) and the stack's
  * closing step (stacking.py), in plain loops, so their numbers within rounding; a plane
- * alone in a box (boxed.py's linear least change) and the rate limit's whole tangent-plane
- * step (stacking.py), the node's default step (default_step.py), each with numpy's own
+ * alone in a box (boxed.py's linear least change), the stack's whole tangent-plane step
+ * (stacking.py) and the node's default step (default_step.py), each with numpy's own
  * products where the Python has them, so the Python's bits.
  */
 #define PY_SSIZE_T_CLEAN

@@ -120,10 +120,9 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
         out = np.empty(len(u_nom))
         code = loops.plane_step(
             *first.kernel_args(), first_bound, *second, second_bound,
-            None if row_r is None else f64(row_r), None if row_b is None else f64(row_b),
-            f64(u_nom),
-            f64(start), f64(lower), f64(upper), f64(damping), ROW_SLACK, SINGULAR_GRAM,
-            CONSTRAINT_TOLERANCE, ROW_TOLERANCE, CURVATURE_FLOOR, out)
+            f64(row_r), f64(row_b), f64(u_nom), f64(start), f64(lower), f64(upper),
+            f64(damping), ROW_SLACK, SINGULAR_GRAM, CONSTRAINT_TOLERANCE, ROW_TOLERANCE,
+            CURVATURE_FLOOR, out)
         if code != loops.PLANE_OTHER:
             return StackAnswer(out if code == loops.PLANE_ACTIVE else None,
                                _PLANE_STATUS[code], "closed_form")
