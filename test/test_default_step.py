@@ -224,21 +224,21 @@ def test_the_reference_without_the_loops_takes_the_modules_path(monkeypatch):
     assert not default_step.applies(NODE, None, 7)
 
 
-class _WithoutPlaneStep:
-    """compiled.loops whose plane step always leaves the answer to the Python (its other
-    loops compiled as they are)."""
+class _Refusing:
+    """compiled.loops whose ``refused`` loop always leaves the answer to the Python (its
+    code for that, ``other``), its other loops compiled as they are."""
 
-    def __init__(self, loops):
-        self._loops, self.refused = loops, 0
+    def __init__(self, loops, refused: str = "plane_step", other: int = -1):
+        self._loops, self._name, self._other, self.refused = loops, refused, other, 0
 
     def __getattr__(self, name):
-        if name == "plane_step":
+        if name == self._name:
             return self._refuse
         return getattr(self._loops, name)
 
     def _refuse(self, *args):
         self.refused += 1
-        return self._loops.PLANE_OTHER
+        return self._other
 
 
 def test_the_compiled_plane_step_is_the_stacks_answer_to_the_bit(monkeypatch):
@@ -270,7 +270,7 @@ def test_the_compiled_plane_step_is_the_stacks_answer_to_the_bit(monkeypatch):
         start = u_nom + rng.normal(size=n)
         args = (rate, u_nom, start, box.upper, D.dot(dq), QpSolver(n), box.lower)
         fast = solve_on_tangent_planes([], *args)
-        monkeypatch.setattr(compiled, "loops", _WithoutPlaneStep(loops))
+        monkeypatch.setattr(compiled, "loops", _Refusing(loops))
         reference = solve_on_tangent_planes([], *args)
         monkeypatch.undo()
         assert (fast.status, fast.solver) == (reference.status, reference.solver), k
@@ -304,9 +304,70 @@ def test_the_filter_with_the_plane_step_gives_the_modules_results(model, monkeyp
     contacts = bool(params.contact_points)
     steps = _random_steps(1000, seed=11)
     fast, _ = _run(model, steps, True, monkeypatch, params)
-    without = _WithoutPlaneStep(compiled.loops)
+    without = _Refusing(compiled.loops)
     monkeypatch.setattr(compiled, "loops", without)
     reference, _ = _run(model, steps, True, monkeypatch, params)  # undoes the patch
     for k, (a, b) in enumerate(zip(fast, reference, strict=True)):
         assert not _same(a, b), (k, _same(a, b))
     assert without.refused > (500 if contacts else 30), without.refused
+
+
+def _rate_terms(rng, k):
+    """Random rate-limit terms, an applied torque, a rate box (1, 5 or 100 Nm wide) and a
+    nominal near the applied torque that pushes energy in."""
+    n = 7 if k % 4 else int(rng.integers(2, 12))
+    limits = np.full(n, 50.0)
+    D = random_spd(rng, n)
+    dq = rng.normal(size=n) * rng.choice([0.1, 1.0, 3.0])
+    state = SampledState(np.zeros(n), dq, D, np.linalg.inv(D), rng.normal(size=n),
+                         0.5 * float(dq.dot(D).dot(dq)), 0.0)
+    applied = rng.uniform(-10.0, 10.0, size=n)
+    width = (1.0, 5.0, 100.0)[k % 3]
+    box = Box(np.maximum(applied - width, -limits), np.minimum(applied + width, limits))
+    ramp = 0.1 * 1000.0 * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
+    G = condition(state, 10.0, state.kinetic_energy + rng.uniform(-0.5, 1.0), 1e-3)
+    shift = np.zeros(n) if k % 5 else rng.normal(size=n)
+    terms = RateTerms(G, shift, dq, ramp, 1e-3, 10.0, reserve_of(dq, applied, ramp))
+    u_nom = applied + rng.normal(size=n) * (0.5, 5.0)[k % 2] + 2.0 * dq
+    return terms, u_nom, box, D, dq
+
+
+def test_the_compiled_rate_closed_form_is_the_modules_to_the_bit(monkeypatch):
+    """rate_limit._rate_closed_form (G_rate's minimiser where its power is positive) on
+    random rate-limit terms, with and without a shift, compiled in one call and through
+    the modules: the same answer to the bit, or None for both; both kinds many times."""
+    from kecbf_ros.core.rate_limit import _rate_closed_form
+
+    rng = np.random.default_rng(13)
+    kinds = {"answered": 0, "none": 0}
+    for k in range(3000):
+        terms, u_nom, box, _, _ = _rate_terms(rng, k)
+        fast = _rate_closed_form(terms, u_nom, box.lower, box.upper)
+        monkeypatch.setattr(compiled, "loops", _Refusing(compiled.loops, "rate_closed_form"))
+        reference = _rate_closed_form(terms, u_nom, box.lower, box.upper)
+        monkeypatch.undo()
+        if reference is None:
+            assert fast is None, k
+            kinds["none"] += 1
+        else:
+            assert fast is not None and fast.tobytes() == reference.tobytes(), k
+            kinds["answered"] += 1
+    assert min(kinds.values()) >= 300, kinds
+
+
+def test_the_filter_with_the_rate_closed_form_compiled_gives_the_modules_results(
+        model, monkeypatch):
+    """The node's defaults on the bench's random states and on a smooth motion (where the
+    rate-limit condition's closed form answers), its closed form compiled and not: every
+    FilterResult the same to the bit."""
+    smooth = [(np.array(PANDA_HOME) + 0.1 * np.sin(k * 1e-3), np.full(7, 0.5) *
+               np.cos(k * 1e-3), 2.5 * np.cos(k * 1e-3) * np.ones(7)) for k in range(800)]
+    for params, steps in ((NODE, _random_steps(800, seed=12)),
+                          (NODE.with_changes(k_max=1.0), smooth)):
+        fast, _ = _run(model, steps, True, monkeypatch, params)
+        without = _Refusing(compiled.loops, "rate_closed_form")
+        monkeypatch.setattr(compiled, "loops", without)
+        reference, _ = _run(model, steps, True, monkeypatch, params)  # undoes the patch
+        for k, (a, b) in enumerate(zip(fast, reference, strict=True)):
+            assert not _same(a, b), (k, _same(a, b))
+        assert without.refused > 20, without.refused

@@ -1501,6 +1501,103 @@ fail:
 #define PLANE_FAILED 2
 #define PLANE_OTHER -1
 
+/* rate_closed_form(A, c, offset, hold, shift, dq, ramp, period, gamma, reserve_now, u_nom,
+ * lower, upper, quadric_tolerance, quadric_steps, tolerance, out) -> code:
+ * rate_limit._rate_closed_form, G_rate's minimiser where its power is positive: P, b, e of
+ * RateTerms.quadratic (A.dot(shift) and u_nom.dot(P) by numpy's own matrix product, its
+ * dots numpy's), g0 at u_nom, the projection onto the quadric (the compiled search), and
+ * the Python's checks (met, power positive, in the box within tolerance, G_rate at it
+ * within tolerance). 1: out holds it; 0: none (the Python's None); -1: a number not
+ * finite, or a factor that fails: out untouched, the caller runs the Python (its
+ * eigendecomposition then decides). The same operations, so the Python's bits
+ * (test_default_step) */
+static PyObject *py_rate_closed_form(PyObject *self, PyObject *const *args,
+                                     Py_ssize_t nargs) {
+    if (nargs != 17) {
+        PyErr_SetString(PyExc_TypeError, "rate_closed_form takes 17 arguments");
+        return NULL;
+    }
+    Py_ssize_t n = joints_of(args[1]);
+    if (n < 0) return NULL;
+    Arg held[8];
+    memset(held, 0, sizeof held);
+    PyArrayObject *P_of = NULL;
+    PyObject *As = NULL, *uP = NULL;
+    int code = -1;
+    double offset = PyFloat_AsDouble(args[2]), hold = PyFloat_AsDouble(args[3]);
+    double ramp = PyFloat_AsDouble(args[6]), period = PyFloat_AsDouble(args[7]);
+    double gamma = PyFloat_AsDouble(args[8]), reserve_now = PyFloat_AsDouble(args[9]);
+    double share = PyFloat_AsDouble(args[13]), tolerance = PyFloat_AsDouble(args[15]);
+    long steps = PyLong_AsLong(args[14]);
+    if (PyErr_Occurred() || get_vector(args[0], n * n, 0, 0, &held[0], "A") < 0 ||
+        get_vector(args[1], n, 0, 0, &held[1], "c") < 0 ||
+        get_vector(args[4], n, 0, 0, &held[2], "shift") < 0 ||
+        get_vector(args[5], n, 0, 0, &held[3], "dq") < 0 ||
+        get_vector(args[10], n, 0, 0, &held[4], "u_nom") < 0 ||
+        get_vector(args[11], n, 0, 0, &held[5], "lower") < 0 ||
+        get_vector(args[12], n, 0, 0, &held[6], "upper") < 0 ||
+        get_vector(args[16], n, 1, 0, &held[7], "out") < 0)
+        goto fail;
+    const int m = (int)n;
+    const double *A = data(&held[0]), *c = data(&held[1]), *shift = data(&held[2]);
+    const double *dq = data(&held[3]), *u_nom = data(&held[4]), *lower = data(&held[5]);
+    const double *upper = data(&held[6]);
+    double *out = (double *)held[7].view.buf;
+    int finite = isfinite(offset) && isfinite(hold) && isfinite(ramp) && isfinite(period) &&
+                 isfinite(gamma) && isfinite(reserve_now) && all_finite(m * m, A);
+    for (int i = 1; i < 7 && finite; i++) finite = all_finite(m, data(&held[i]));
+    if (!finite) goto done;
+    npy_intp shape[2] = {n, n};
+    P_of = (PyArrayObject *)PyArray_SimpleNew(2, shape, NPY_DOUBLE);
+    if (!P_of) goto fail;
+    double *P = (double *)PyArray_DATA(P_of), b[MAX_JOINTS], v[MAX_JOINTS], w[MAX_JOINTS];
+    double scale = ramp * period;
+    for (int i = 0; i < m; i++)  /* hold A + dq dq' / (ramp period), elementwise */
+        for (int j = 0; j < m; j++) P[i * m + j] = hold * A[i * m + j] + dq[i] * dq[j] / scale;
+    As = PyArray_MatrixProduct2(args[0], args[4], NULL);  /* A.dot(shift) */
+    if (!As) goto fail;
+    const double *as = (const double *)PyArray_DATA((PyArrayObject *)As);
+    for (int i = 0; i < m; i++) b[i] = hold * as[i] + c[i];
+    Condition G = {m, A, c, NULL, -offset, 0.0};  /* HoldTerms.__call__ */
+    double e = scaled_value(&G, hold, shift) + (gamma * reserve_now - reserve_now / period);
+    uP = PyArray_MatrixProduct2(args[10], (PyObject *)P_of, NULL);  /* u_nom.dot(P) */
+    if (!uP) goto fail;
+    double g0 = 0.5 * numpy_dot_of((const double *)PyArray_DATA((PyArrayObject *)uP), u_nom,
+                                   n) + numpy_dot_of(b, u_nom, n) + e;
+    /* what the compiled search's own entry point refuses: the Python decides */
+    if (!isfinite(g0) || !isfinite(e) || !all_finite(m * m, P) || !all_finite(m, b)) goto done;
+    if (g0 <= 0.0) {
+        code = 0;
+        goto done;
+    }
+    int met = project_onto_quadric(m, u_nom, P, b, -e, g0, share, (int)steps, v);
+    if (met != 0 && met != 1) goto done;  /* not definite: the eigendecomposition decides */
+    code = 0;
+    if (!met || numpy_dot_of(dq, v, n) <= 0.0) goto done;  /* a NaN passes, as there */
+    for (int i = 0; i < m; i++)
+        if (!(v[i] <= upper[i] + tolerance && v[i] >= lower[i] - tolerance)) goto done;
+    for (int i = 0; i < m; i++) w[i] = v[i] + shift[i];
+    double power = numpy_dot_of(dq, v, n);  /* RateTerms.value: the reserve's max(0, p) */
+    power = power > 0.0 ? power : 0.0;
+    double value = scaled_value(&G, hold, w) + gamma * reserve_now +
+                   (power * power / (2.0 * ramp) - reserve_now) / period;
+    if (value > tolerance) goto done;
+    memcpy(out, v, n * sizeof(double));
+    code = 1;
+done:
+    Py_XDECREF(P_of);
+    Py_XDECREF(As);
+    Py_XDECREF(uP);
+    release(held, 8);
+    return PyLong_FromLong(code);
+fail:
+    Py_XDECREF(P_of);
+    Py_XDECREF(As);
+    Py_XDECREF(uP);
+    release(held, 8);
+    return NULL;
+}
+
 /* plane_step(P1, b1, e1, d1, kappa1, bound1, P2, b2, e2, d2, kappa2, bound2, R, rb, u_nom,
  * start, lower, upper, damping, row_slack, singular, tolerance, row_tolerance,
  * curvature_floor, out) -> code: stacking.solve_on_tangent_planes of the condition
@@ -1844,6 +1941,8 @@ static PyMethodDef methods[] = {
      "contact_energy.contact_row's row, compiled"},
     {"rows_projection", (PyCFunction)(void (*)(void))py_rows_projection, METH_FASTCALL,
      "qp.project_onto_rows, compiled"},
+    {"rate_closed_form", (PyCFunction)(void (*)(void))py_rate_closed_form, METH_FASTCALL,
+     "rate_limit._rate_closed_form, compiled (see the source)"},
     {"plane_step", (PyCFunction)(void (*)(void))py_plane_step, METH_FASTCALL,
      "stacking.solve_on_tangent_planes of one condition without rows (see the source)"},
     {"closing_step", (PyCFunction)(void (*)(void))py_closing_step, METH_FASTCALL,

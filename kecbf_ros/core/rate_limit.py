@@ -39,7 +39,14 @@ from kecbf_ros.core.boxed import least_change
 from kecbf_ros.core.compiled import f64
 from kecbf_ros.core.conditions import Box, Condition, with_reserve
 from kecbf_ros.core.continuous import ZERO_VELOCITY
-from kecbf_ros.core.qp import CONSTRAINT_TOLERANCE, QpSolver, clip, project_onto_quadric
+from kecbf_ros.core.qp import (
+    CONSTRAINT_TOLERANCE,
+    QUADRIC_STEPS,
+    QUADRIC_TOLERANCE,
+    QpSolver,
+    clip,
+    project_onto_quadric,
+)
 from kecbf_ros.core.result import FilterStatus
 from kecbf_ros.core.sampled import HoldTerms, SampledSolution, SampledState
 from kecbf_ros.core.stacking import solve_on_tangent_planes
@@ -219,7 +226,18 @@ def _rate_closed_form(rc: RateTerms, u_nom: np.ndarray, lower: np.ndarray,
     onto {that <= 0} is the minimiser of G_rate's problem too when its power is positive
     there (the two functions agree around it and both are convex, so it meets the
     optimality conditions) and, when it lies in the rate box, of the boxed problem. Else
-    None (OSQP then solves it on the box)."""
+    None (its tangent plane then). Compiled where the loops are (_loops.rate_closed_form:
+    the same operations, numpy's products, so its bits)."""
+    loops = compiled.loops
+    if loops is not None and len(u_nom) <= loops.MAX_JOINTS:
+        G, out = rc.hold, np.empty(len(u_nom))
+        code = loops.rate_closed_form(
+            f64(G.A), f64(G.c), float(G.offset), float(G.hold), f64(rc.shift), f64(rc.dq),
+            float(rc.ramp), float(rc.period), float(rc.gamma), float(rc.reserve_now),
+            f64(u_nom), f64(lower), f64(upper), QUADRIC_TOLERANCE, QUADRIC_STEPS,
+            CONSTRAINT_TOLERANCE, out)
+        if code >= 0:
+            return out if code == 1 else None
     P, b, e = rc.quadratic()
     g0 = 0.5 * float(u_nom.dot(P).dot(u_nom)) + float(b.dot(u_nom)) + e
     if g0 <= 0.0:
