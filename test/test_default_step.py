@@ -241,9 +241,29 @@ class _Refusing:
         return self._other
 
 
+def _rate_terms(rng, k):
+    """Random rate-limit terms, an applied torque, a rate box (1, 5 or 100 Nm wide) and a
+    nominal near the applied torque that pushes energy in."""
+    n = 7 if k % 4 else int(rng.integers(2, 12))
+    limits = np.full(n, 50.0)
+    D = random_spd(rng, n)
+    dq = rng.normal(size=n) * rng.choice([0.1, 1.0, 3.0])
+    state = SampledState(np.zeros(n), dq, D, np.linalg.inv(D), rng.normal(size=n),
+                         0.5 * float(dq.dot(D).dot(dq)), 0.0)
+    applied = rng.uniform(-10.0, 10.0, size=n)
+    width = (1.0, 5.0, 100.0)[k % 3]
+    box = Box(np.maximum(applied - width, -limits), np.minimum(applied + width, limits))
+    ramp = 0.1 * 1000.0 * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
+    G = condition(state, 10.0, state.kinetic_energy + rng.uniform(-0.5, 1.0), 1e-3)
+    shift = np.zeros(n) if k % 5 else rng.normal(size=n)
+    terms = RateTerms(G, shift, dq, ramp, 1e-3, 10.0, reserve_of(dq, applied, ramp))
+    u_nom = applied + rng.normal(size=n) * (0.5, 5.0)[k % 2] + 2.0 * dq
+    return terms, u_nom, box, D, dq
+
+
 def test_the_compiled_plane_step_is_the_stacks_answer_to_the_bit(monkeypatch):
-    """stacking.solve_on_tangent_planes without rows on random rate-limit conditions in
-    rate boxes (and the torque box), compiled in one call and through the modules: the
+    """stacking.solve_on_tangent_planes without rows on random rate-limit conditions (with
+    and without a shift) in rate boxes, compiled in one call and through the modules: the
     same status, solver and torque to the bit, and every answer among them (the closing
     step's, its failure, no box torque on the plane)."""
     from kecbf_ros.core.qp import QpSolver
@@ -252,23 +272,10 @@ def test_the_compiled_plane_step_is_the_stacks_answer_to_the_bit(monkeypatch):
     rng = np.random.default_rng(9)
     loops, statuses = compiled.loops, {}
     for k in range(3000):
-        n = 7 if k % 4 else int(rng.integers(2, 12))
-        limits = np.full(n, 50.0)
-        D = random_spd(rng, n)
-        dq = rng.normal(size=n) * rng.choice([0.1, 1.0, 3.0])
-        state = SampledState(np.zeros(n), dq, D, np.linalg.inv(D), rng.normal(size=n),
-                             0.5 * float(dq.dot(D).dot(dq)), 0.0)
-        applied = rng.uniform(-10.0, 10.0, size=n)
-        box = Box(np.maximum(applied - (1.0, 5.0, 100.0)[k % 3], -limits),
-                  np.minimum(applied + (1.0, 5.0, 100.0)[k % 3], limits))
-        k_max = state.kinetic_energy + rng.uniform(-0.5, 1.0)
-        ramp = 0.1 * 1000.0 * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
-        G = condition(state, 10.0, k_max, 1e-3)
-        rate = rate_condition(RateTerms(G, np.zeros(n), dq, ramp, 1e-3, 10.0,
-                                        reserve_of(dq, applied, ramp)))
-        u_nom = applied + rng.normal(size=n) * (0.5, 5.0)[k % 2] + 2.0 * dq
-        start = u_nom + rng.normal(size=n)
-        args = (rate, u_nom, start, box.upper, D.dot(dq), QpSolver(n), box.lower)
+        terms, u_nom, box, D, dq = _rate_terms(rng, k)
+        start = u_nom + rng.normal(size=len(u_nom))
+        args = (rate_condition(terms), u_nom, start, box.upper, D.dot(dq), QpSolver(len(dq)),
+                box.lower)
         fast = solve_on_tangent_planes([], *args)
         monkeypatch.setattr(compiled, "loops", _Refusing(loops))
         reference = solve_on_tangent_planes([], *args)
@@ -310,26 +317,6 @@ def test_the_filter_with_the_plane_step_gives_the_modules_results(model, monkeyp
     for k, (a, b) in enumerate(zip(fast, reference, strict=True)):
         assert not _same(a, b), (k, _same(a, b))
     assert without.refused > (500 if contacts else 30), without.refused
-
-
-def _rate_terms(rng, k):
-    """Random rate-limit terms, an applied torque, a rate box (1, 5 or 100 Nm wide) and a
-    nominal near the applied torque that pushes energy in."""
-    n = 7 if k % 4 else int(rng.integers(2, 12))
-    limits = np.full(n, 50.0)
-    D = random_spd(rng, n)
-    dq = rng.normal(size=n) * rng.choice([0.1, 1.0, 3.0])
-    state = SampledState(np.zeros(n), dq, D, np.linalg.inv(D), rng.normal(size=n),
-                         0.5 * float(dq.dot(D).dot(dq)), 0.0)
-    applied = rng.uniform(-10.0, 10.0, size=n)
-    width = (1.0, 5.0, 100.0)[k % 3]
-    box = Box(np.maximum(applied - width, -limits), np.minimum(applied + width, limits))
-    ramp = 0.1 * 1000.0 * max(float(np.abs(dq).sum()), ZERO_VELOCITY)
-    G = condition(state, 10.0, state.kinetic_energy + rng.uniform(-0.5, 1.0), 1e-3)
-    shift = np.zeros(n) if k % 5 else rng.normal(size=n)
-    terms = RateTerms(G, shift, dq, ramp, 1e-3, 10.0, reserve_of(dq, applied, ramp))
-    u_nom = applied + rng.normal(size=n) * (0.5, 5.0)[k % 2] + 2.0 * dq
-    return terms, u_nom, box, D, dq
 
 
 def test_the_compiled_rate_closed_form_is_the_modules_to_the_bit(monkeypatch):

@@ -918,6 +918,15 @@ static PyObject *py_paper_closed_form(PyObject *self, PyObject *const *args,
 /* linear_braking(b, lower, upper, out): the box torque that makes b . u smallest
  * (boxed._linear_braking): each joint at lower where b > 0, at upper where b < 0, else 0
  * clipped into the box; a selection, so numpy's bits */
+static void linear_braking_into(Py_ssize_t n, const double *b, const double *lower,
+                                const double *upper, double *out) {
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double zero = 0.0 >= lower[i] ? 0.0 : lower[i];  /* np.minimum(np.maximum(0, l), u) */
+        zero = zero <= upper[i] ? zero : upper[i];
+        out[i] = b[i] > 0.0 ? lower[i] : (b[i] < 0.0 ? upper[i] : zero);
+    }
+}
+
 static PyObject *py_linear_braking(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 4) {
         PyErr_SetString(PyExc_TypeError, "linear_braking takes 4 arguments");
@@ -934,13 +943,8 @@ static PyObject *py_linear_braking(PyObject *self, PyObject *const *args, Py_ssi
         release(held, 4);
         return NULL;
     }
-    const double *b = data(&held[0]), *lower = data(&held[1]), *upper = data(&held[2]);
-    double *out = (double *)held[3].view.buf;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        double zero = 0.0 >= lower[i] ? 0.0 : lower[i];  /* np.minimum(np.maximum(0, l), u) */
-        zero = zero <= upper[i] ? zero : upper[i];
-        out[i] = b[i] > 0.0 ? lower[i] : (b[i] < 0.0 ? upper[i] : zero);
-    }
+    linear_braking_into(n, data(&held[0]), data(&held[1]), data(&held[2]),
+                        (double *)held[3].view.buf);
     release(held, 4);
     Py_RETURN_NONE;
 }
@@ -994,17 +998,18 @@ static PyObject *py_rate_box(PyObject *self, PyObject *const *args, Py_ssize_t n
     return Py_BuildValue("(NN)", low_out, high_out);
 }
 
-/* clip(x, lower, upper) -> a new array, np.minimum(np.maximum(x, lower), upper) (qp.clip)
- * of n numbers: numpy's rule for each, a NaN of either side propagated, the second
- * operand on a tie (0 and -0: test_loops), so its bits */
+/* np.minimum(np.maximum(x, lower), upper) of n numbers into out (which may be x): numpy's
+ * rule for each, a NaN of either side propagated, the second operand on a tie (0 and -0:
+ * test_loops), so its bits */
 static void numpy_clip(Py_ssize_t n, const double *x, const double *lower, const double *upper,
-                       double *out) {  /* into out, which may be x */
+                       double *out) {
     for (Py_ssize_t i = 0; i < n; i++) {
         double m = (x[i] > lower[i] || isnan(x[i])) ? x[i] : lower[i];
         out[i] = (m < upper[i] || isnan(m)) ? m : upper[i];
     }
 }
 
+/* clip(x, lower, upper) -> a new array, numpy_clip's (qp.clip) */
 static PyObject *py_clip(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 3) {
         PyErr_SetString(PyExc_TypeError, "clip takes 3 arguments");
@@ -1707,11 +1712,7 @@ static PyObject *py_plane_step(PyObject *self, PyObject *const *args, Py_ssize_t
             for (int i = 0; i < m; i++) same &= clipped[i] == u_nom[i];
             memcpy(x, same ? u_nom : clipped, n * sizeof(double));
         } else {
-            for (int i = 0; i < m; i++) {  /* boxed._linear_braking */
-                double zero = 0.0 >= lower[i] ? 0.0 : lower[i];
-                zero = zero <= upper[i] ? zero : upper[i];
-                braking[i] = g[0][i] > 0.0 ? lower[i] : (g[0][i] < 0.0 ? upper[i] : zero);
-            }
+            linear_braking_into(n, g[0], lower, upper, braking);  /* boxed._linear_braking */
             if (condition_value(&row, braking) > 0.0) {
                 code = PLANE_NONE;
                 goto done;
@@ -1761,19 +1762,11 @@ static double numpy_abs_sum(const double *x, int n) {
     return s;
 }
 
-static void clip_into(int n, const double *u, const double *lower, const double *upper,
-                      double *out) {  /* np.minimum(np.maximum(u, lower), upper), finite */
-    for (int i = 0; i < n; i++) {
-        double x = u[i] > lower[i] ? u[i] : lower[i];  /* numpy's ties: the second */
-        out[i] = x < upper[i] ? x : upper[i];
-    }
-}
-
 /* The condition at u clipped into [lower, upper] (Condition.value_in). */
 static double value_in(const Condition *c, const double *u, const double *lower,
                        const double *upper) {
     double clipped[MAX_JOINTS];
-    clip_into(c->n, u, lower, upper, clipped);
+    numpy_clip(c->n, u, lower, upper, clipped);
     return condition_value(c, clipped);
 }
 
@@ -1834,7 +1827,7 @@ static int hold_rate(int n, const double *A, double hold, const double *c, doubl
     if (!(value_in(&rate, u, rate_lower, rate_upper) <= constraint_tolerance))
         return HOLD_RATE_OTHER;  /* the rate-limit condition's own solve */
     if (!in_box(u, torque_lower, torque_upper, n)) {  /* the robot clips it anyway */
-        clip_into(n, u, torque_lower, torque_upper, u);
+        numpy_clip(n, u, torque_lower, torque_upper, u);
         code = code == HOLD_RATE_INACTIVE ? HOLD_RATE_SATURATED : code;
     }
     out->safety_power = 0.0;

@@ -135,8 +135,7 @@ def solve_on_tangent_planes(rows, condition, u_nom: np.ndarray, start: np.ndarra
     solution = qp.project(problem, closed_form=closed_form)
     if not solution.found:
         return StackAnswer(None, FilterStatus.INFEASIBLE, solution.solver)
-    stacked = (problem.R[len(planes):], problem.b[len(planes):]) if rows else (None, None)
-    u = _closing_step(rows, condition, solution.x, upper, lower, damping, *stacked)
+    u = _closing_step(rows, condition, solution.x, upper, lower, damping, row_r, row_b)
     status = FilterStatus.ACTIVE if u is not None else FilterStatus.SOLVER_FAILED
     return StackAnswer(u, status, solution.solver)
 
