@@ -127,3 +127,51 @@ def test_an_unreachable_scheduler_is_one_line(tmp_path):
     proc = _sweep(_spec(tmp_path, SPEC), tmp_path / "out", "--scheduler",
                   "tcp://127.0.0.1:9", timeout=120)
     assert proc.returncode == 2 and "tcp://127.0.0.1:9" in proc.stderr, proc.stderr
+
+
+def test_a_worker_runs_where_the_sweep_runs_and_with_its_environment(tmp_path, monkeypatch):
+    """The workers fork from a forkserver started once for this process: each runs its
+    cases in the sweep's working directory and environment as they are when the sweep
+    runs, not as they were when the forkserver started. Here the controller's URDF is
+    ``~/arm.urdf`` (HOME) and the filter's ``arm.urdf`` (the working directory), both
+    changed after the start, and the bags go to a relative --out."""
+    import shutil
+
+    from kecbf_ros.bringup.sweep import run_sweep, worker_context
+    from kecbf_ros.paths import panda_urdf_path
+
+    worker_context()  # started (or already running) before HOME and the directory move
+    home, here = tmp_path / "home", tmp_path / "here"
+    for folder in (home, here):
+        folder.mkdir()
+        shutil.copy(panda_urdf_path(), folder / "arm.urdf")
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.chdir(here)
+    spec = _spec(tmp_path, "base: {scenario: step, duration: 0.05, set: {controller.urdf_path: "
+                           "'~/arm.urdf', filter.urdf_path: arm.urdf}}\n"
+                           "grid: {k_max: [0.3, 0.5, 0.7, 0.9, 1.1, 1.3]}\n")
+    report = run_sweep(spec, "out", workers=2, keep_bags=True, progress=False)
+    rows = _rows(here / "out")
+    assert report["failed"] == 0, [r["error"] for r in rows]
+    assert len({r["worker"] for r in rows}) == 2  # the forked worker took cases too
+    assert len(list((here / "out" / "cases").glob("*/step.mcap"))) == 6
+
+
+def test_the_forkserver_has_the_stack_imported_before_a_worker_forks(tmp_path):
+    """What a worker would otherwise import first (0.65-1.2 s here): the forkserver has
+    the compiled kernels, MuJoCo and Pinocchio loaded (its memory map says so)."""
+    import time
+    from multiprocessing import forkserver
+
+    from kecbf_ros.bringup.sweep import worker_context
+
+    worker_context()
+    pid = forkserver._forkserver._forkserver_pid
+    libraries = ("_loops.cpython", "_fci_loops", "libmujoco", "pinocchio", "_rclpy_pybind11")
+    deadline, maps = time.monotonic() + 60.0, ""
+    while time.monotonic() < deadline:  # it imports them once it has started
+        maps = Path(f"/proc/{pid}/maps").read_text()
+        if all(library in maps for library in libraries):
+            break
+        time.sleep(0.2)
+    assert [library for library in libraries if library not in maps] == []

@@ -130,13 +130,20 @@ def case_options(case: dict, out: str) -> RunOptions:
     return opts
 
 
-def run_case(case: dict, out_dir: str, keep_bags: bool, domain: int | None = None) -> dict:
-    """One case (in a worker process): its results row, or its error."""
+def run_case(case: dict, out_dir: str, keep_bags: bool, domain: int | None = None,
+             environ: dict | None = None) -> dict:
+    """One case (in a worker process): its results row, or its error. ``environ``: the
+    sweep's environment, for a worker forked from a forkserver that started before it
+    (multiprocessing gives the worker the sweep's working directory, not its
+    environment)."""
     import shutil
     import traceback
 
     from kecbf_ros.environment import set_defaults
 
+    if environ is not None:
+        os.environ.clear()
+        os.environ.update(environ)
     set_defaults()
     if domain is not None:  # a case over DDS: a domain of its own beside the others
         os.environ["ROS_DOMAIN_ID"] = str(domain)
@@ -262,37 +269,63 @@ def _execute(jobs: list, workers: int | None, scheduler: str | None):
         for job in jobs:
             yield run_case(*job)
         return
-    yield from _here_and_spawned(jobs, workers - 1)
+    yield from _here_and_forked(jobs, workers - 1)
 
 
-def _here_and_spawned(jobs: list, spawned: int):
-    """The jobs on this process and ``spawned`` spawned ones, each taking the next job as it
-    ends one. This process has the stack imported already, where a spawned one first
-    imports it (0.8 s here, two of the bench's 1.5 s cases); each spawned process has
-    one job at a time, so none waits queued behind a busy one while another is idle."""
+# What a case imports, and the rosbags typestore module its bag's /tf schema comes from
+# (0.1 s of dataclasses): the forkserver imports them once, and each worker forked from it
+# starts with them.
+CASE_MODULES = ("kecbf_ros.bringup.sweep", "kecbf_ros.bringup.run",
+                "kecbf_ros.bringup.inprocess", "kecbf_ros.core.impedance",
+                "kecbf_ros.core.robot_model", "kecbf_ros.ros.filter_cycle", "sim_bridge.robot",
+                "kecbf_ros.bags.recorder", "kecbf_ros.offline.analysis",
+                "kecbf_ros.offline.run_summary", "rclpy.serialization",
+                "rosbags.typesys.stores.ros2_jazzy")
+
+
+def worker_context():
+    """The start method of the sweep's worker processes: forked from a forkserver that
+    imported CASE_MODULES once (started by the first sweep that needs it, then kept for
+    this process's later sweeps). A spawned worker would first import the stack itself
+    (0.65-1.2 s here, one or two of the bench's 1.5 s cases). Its threads are OpenBLAS's
+    (which handles a fork) and LTTng-UST's listeners (idle without a tracing session);
+    it never starts DDS."""
     import multiprocessing
+    from multiprocessing import forkserver
+
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(CASE_MODULES))
+    forkserver.ensure_running()
+    return context
+
+
+def _here_and_forked(jobs: list, forked: int):
+    """The jobs on this process and ``forked`` worker processes, each taking the next job
+    as it ends one; each worker has one job at a time, so none waits queued behind a busy
+    one while another is idle. A worker runs its jobs in this process's environment as it
+    is now."""
     import queue
     import threading
     from collections import deque
     from concurrent.futures import ProcessPoolExecutor
 
     pending, rows = deque(jobs), queue.SimpleQueue()
+    environ = dict(os.environ)
 
-    def feed(pool) -> None:  # one thread a spawned process: its next job when it ends one
+    def feed(pool) -> None:  # one thread a worker process: its next job when it ends one
         try:
             while True:
                 try:
                     job = pending.popleft()
                 except IndexError:
                     return
-                rows.put(pool.submit(run_case, *job).result())
+                rows.put(pool.submit(run_case, *job, environ).result())
         except BaseException as err:  # noqa: BLE001 - raised again by the caller's thread
             rows.put(err)
 
-    pool = ProcessPoolExecutor(max_workers=spawned,
-                               mp_context=multiprocessing.get_context("spawn"))
+    pool = ProcessPoolExecutor(max_workers=forked, mp_context=worker_context())
     feeders = [threading.Thread(target=feed, args=(pool,), daemon=True)
-               for _ in range(spawned)]
+               for _ in range(forked)]
     for t in feeders:
         t.start()
     try:
@@ -300,7 +333,7 @@ def _here_and_spawned(jobs: list, spawned: int):
         while done < len(jobs):
             try:
                 job = pending.popleft()
-            except IndexError:  # every job taken: the spawned ones' rows still to come
+            except IndexError:  # every job taken: the workers' rows still to come
                 arrived = [rows.get()]
             else:
                 arrived = [run_case(*job)]
@@ -315,9 +348,8 @@ def _here_and_spawned(jobs: list, spawned: int):
         pending.clear()  # a failure or an interrupt here: the feeders take no more
         for t in feeders:
             t.join()
-        # every row is in: the spawned processes end on their own (a tenth of a second
-        # of their interpreters' teardown that the sweep need not wait for; the
-        # interpreter's exit joins them)
+        # every row is in: the worker processes end on their own (their exit, which the
+        # sweep need not wait for; the interpreter's exit joins them)
         pool.shutdown(wait=False)
 
 
