@@ -106,6 +106,11 @@ def test_quick_bench(tmp_path):
     for scale in ("inactive", "active"):
         assert env[scale]["one_env_steps_per_s"] > 0 and env[scale]["vector_steps_per_s"] > 0
     assert "PandaReach-v0" in markdown(report)
+    sweep = report["sweep"]  # in this process and as fresh commands, each on 1 and 2 workers
+    for workers in (1, 2):
+        assert sweep[f"failed_{workers}_workers"] == 0
+        assert sweep[f"wall_s_{workers}_workers"] > 0 < sweep[f"command_wall_s_{workers}_workers"]
+    assert f"as fresh commands {sweep['command_wall_s_1_workers']:g}" in markdown(report)
     stacked = report["stacked_qp"]
     assert stacked["statuses"] == {"active": stacked["samples"]}
     assert sum(stacked["solvers"].values()) == stacked["samples"]

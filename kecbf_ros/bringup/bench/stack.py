@@ -4,6 +4,8 @@ long soak, and the figures over the relay floor's of the same bench."""
 import json
 import os
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -52,18 +54,21 @@ def stack_throughput(out: Path, duration: float, fifo: bool = True) -> dict:
 
 def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
     """The same sweep (the step, ``cases`` K_max x gamma cases of ``duration`` [s]) on one
-    worker process and on two: the wall time of each [s] and their ratio. A one-case sweep
-    runs first, untimed: the first timed run would otherwise pay this process's first
-    figures (matplotlib's import, its font cache) and the second not."""
+    worker process and on two: the wall time of each [s] and their ratio, in this process
+    and as fresh ``kecbf sweep`` commands. A two-case sweep on two workers runs first,
+    untimed: the first timed run in this process would otherwise pay this process's first
+    figures (matplotlib's import, its font cache) and the start of the sweep's forkserver
+    (its imports, which every later sweep here forks its workers from), and the second
+    not. The fresh commands pay both, and their own imports."""
     from kecbf_ros.bringup.sweep import run_sweep
 
     side = int(round(cases ** 0.5))
     k_max = [round(0.3 + 0.5 * i, 2) for i in range(side)]
     gamma = [5.0 * (i + 1) for i in range(side)]
     warm_up = out / "sweep_warm_up.yaml"
-    warm_up.write_text("base: {scenario: step, duration: 0.05}\ngrid: {k_max: [0.3]}\n")
+    warm_up.write_text("base: {scenario: step, duration: 0.05}\ngrid: {k_max: [0.3, 0.8]}\n")
     shutil.rmtree(out / "sweep_warm_up", ignore_errors=True)
-    run_sweep(warm_up, out / "sweep_warm_up", workers=1, progress=False)
+    run_sweep(warm_up, out / "sweep_warm_up", workers=2, progress=False)
     spec = out / "sweep_spec.yaml"
     spec.write_text(f"base: {{scenario: step, duration: {duration}}}\n"
                     f"grid: {{k_max: {k_max}, gamma: {gamma}}}\n")
@@ -75,7 +80,17 @@ def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
         report = run_sweep(spec, folder, workers=workers, progress=False)
         result[f"wall_s_{workers}_workers"] = round(time.monotonic() - start, 2)
         result[f"failed_{workers}_workers"] = report["failed"]
+    for workers in (1, 2):
+        folder = out / f"sweep_command_{workers}"
+        shutil.rmtree(folder, ignore_errors=True)
+        start = time.monotonic()
+        subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "sweep", str(spec), "--out",
+                        str(folder), "--workers", str(workers)], check=True,
+                       capture_output=True)
+        result[f"command_wall_s_{workers}_workers"] = round(time.monotonic() - start, 2)
     result["speedup"] = round(result["wall_s_1_workers"] / result["wall_s_2_workers"], 2)
+    result["command_speedup"] = round(result["command_wall_s_1_workers"] /
+                                      result["command_wall_s_2_workers"], 2)
     return result
 
 

@@ -69,7 +69,9 @@ def markdown(report: dict) -> str:
     if sweep:
         rows.append(f"| `kecbf sweep`, {sweep['cases']} cases of {sweep['duration_s']:g} s: 1 "
                     f"worker / 2 workers [s] | {sweep['wall_s_1_workers']:g} / "
-                    f"{sweep['wall_s_2_workers']:g} ({sweep['speedup']:g} x) |")
+                    f"{sweep['wall_s_2_workers']:g} ({sweep['speedup']:g} x); as fresh "
+                    f"commands {sweep['command_wall_s_1_workers']:g} / "
+                    f"{sweep['command_wall_s_2_workers']:g} ({sweep['command_speedup']:g} x) |")
     median = report["stack_realtime"]
     default = "realtime, `--scheduling batch` (default)" + (
         f", the median of {median['runs']} runs (fresh "
