@@ -1,8 +1,10 @@
 """Where the package's data lives: the Panda URDF of example-robot-data and config/."""
 
+import copy
 import os
 import site
 import sys
+from functools import lru_cache
 from pathlib import Path
 
 PANDA_URDF_RELATIVE = "example-robot-data/robots/panda_description/urdf/panda.urdf"
@@ -37,6 +39,20 @@ def config_dir() -> Path:
     except Exception:  # noqa: BLE001 - not installed with colcon: fall back to the source tree
         pass
     return Path(__file__).resolve().parents[1] / "config"
+
+
+def read_yaml(path: Path):
+    """A YAML file's content, each text parsed once: a sweep checks every case against
+    the same config files, then each case reads them again. A copy each call, which the
+    caller may change. yaml.YAMLError if not YAML."""
+    return copy.deepcopy(_parsed_yaml(Path(path).read_text()))
+
+
+@lru_cache(maxsize=32)
+def _parsed_yaml(text: str):
+    import yaml
+
+    return yaml.safe_load(text)
 
 
 def resolve_urdf(urdf_path: str) -> Path:

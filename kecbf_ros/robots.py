@@ -71,11 +71,13 @@ def robot(name: str = "panda") -> Robot:
 def load(path: Path) -> Robot:
     import yaml
 
+    from kecbf_ros.paths import read_yaml
+
     def bad(field: str, why: str) -> RobotError:
         return RobotError(f"{path}: {field}: {why}")
 
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = read_yaml(path)
     except yaml.YAMLError as err:
         raise RobotError(f"{path}: not YAML: {err}") from None
     if not isinstance(raw, dict):

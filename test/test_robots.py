@@ -253,3 +253,21 @@ def test_experiments_robots_writes_the_figure_and_the_table(tmp_path):
     for line in table[2:]:
         free, filtered = (float(x) for x in line.split("|")[5:7])
         assert filtered <= 1.02 * K_MAX < free, line
+
+
+def test_a_yaml_file_is_read_again_when_its_text_changes_and_each_reader_has_a_copy(tmp_path):
+    """read_yaml parses each text once (a sweep reads the same config files for every
+    case): a file rewritten at once, to the same size, reads as its new text, and what a
+    caller changes in its copy is not what the next caller gets."""
+    from kecbf_ros.paths import read_yaml
+
+    path = tmp_path / "a.yaml"
+    path.write_text("k: {x: 1}\n")
+    first = read_yaml(path)
+    first["k"]["x"] = 99
+    assert read_yaml(path) == {"k": {"x": 1}}
+    path.write_text("k: {x: 2}\n")  # the same size, within the filesystem's time tick
+    assert read_yaml(path) == {"k": {"x": 2}}
+    path.write_text("k: [\n")
+    with pytest.raises(yaml.YAMLError):
+        read_yaml(path)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from kecbf_ros.bringup.scenarios import SCENARIOS, Scenario
 from kecbf_ros.errors import KecbfError
 from kecbf_ros.param_table import row
-from kecbf_ros.paths import config_dir
+from kecbf_ros.paths import config_dir, read_yaml
 
 FILTERS = ("none", "agnostic", "aware")
 MODES = ("lockstep", "realtime")
@@ -238,13 +238,11 @@ class RunOptions:
     def timestep(self) -> float:
         """The sim's step [s]: the run's --set sim.timestep, config/sim.yaml's, or the
         node's default."""
-        import yaml
-
         from sim_bridge.parameters import PARAMETERS
 
         if "timestep" in self.overrides.get("sim", {}):
             return float(self.overrides["sim"]["timestep"])
-        params = yaml.safe_load((config_dir() / "sim.yaml").read_text())
+        params = read_yaml(config_dir() / "sim.yaml")
         configured = params["franka_sim"]["ros__parameters"] or {}
         return float(configured.get("timestep", row(PARAMETERS, "timestep").default))
 

@@ -4,7 +4,7 @@ check that the nodes named by ``--set`` accept what they are given."""
 
 from kecbf_ros.bringup.options import SET_NODES, RunError, RunOptions
 from kecbf_ros.contract import NOMINAL_TORQUE, TORQUE_COMMAND
-from kecbf_ros.paths import config_dir
+from kecbf_ros.paths import config_dir, read_yaml
 
 CONTROLLER_NICENESS = 5  # realtime, outside the robot's loop: see niceness()
 # realtime: kecbf/status and sim/ground_truth, only logged, 10 rows a message (100 Hz)
@@ -40,10 +40,8 @@ CONFIG_FILES = {"franka_sim": ("sim.yaml", "franka_sim"),
 
 def configured(executable: str) -> dict:
     """What a node's config/*.yaml sets (its ros__parameters)."""
-    import yaml
-
     file, node = CONFIG_FILES[executable]
-    return yaml.safe_load((config_dir() / file).read_text())[node]["ros__parameters"] or {}
+    return read_yaml(config_dir() / file)[node]["ros__parameters"] or {}
 
 
 def sim_parameters(opts: RunOptions) -> dict:
@@ -203,12 +201,10 @@ def filter_parameters(opts: RunOptions) -> dict:
     """Every parameter the filter runs with: the node's defaults, config/filter.yaml, the
     scenario's, the run's options (also stored in the bag, so ``kecbf refilter`` can
     reproduce the run)."""
-    import yaml
-
     from kecbf_ros.core.params import FILTER_PARAMETERS
     from kecbf_ros.param_table import defaults
 
-    configured = yaml.safe_load((config_dir() / "filter.yaml").read_text())
+    configured = read_yaml(config_dir() / "filter.yaml")
     params = defaults(FILTER_PARAMETERS)
     params.update(configured["kecbf_filter"]["ros__parameters"] or {})
     params.update(robot_parameters(opts).get("filter", {}))
