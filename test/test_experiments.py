@@ -111,6 +111,10 @@ def test_quick_bench(tmp_path):
         assert sweep[f"failed_{workers}_workers"] == 0
         assert sweep[f"wall_s_{workers}_workers"] > 0 < sweep[f"command_wall_s_{workers}_workers"]
     assert f"as fresh commands {sweep['command_wall_s_1_workers']:g}" in markdown(report)
+    for when in ("before", "after"):  # the machine's own: two busy processes over one
+        floor = sweep[f"parallel_floor_{when}"]
+        assert len(floor["rounds"]) == 1 and floor["two_over_one"] == floor["rounds"][0] > 0
+    assert "parallel floor before / after" in markdown(report)
     stacked = report["stacked_qp"]
     assert stacked["statuses"] == {"active": stacked["samples"]}
     assert sum(stacked["solvers"].values()) == stacked["samples"]

@@ -15,7 +15,9 @@
   figures over the floor's, measured in the same bench.
 - ``stack_lockstep``: lockstep throughput of the step scenario: processes, composed, with
   SCHED_FIFO, and in process (``--transport inprocess``), with the whole command's time.
-- ``sweep``: the same ``kecbf sweep`` on one worker and on two.
+- ``sweep``: the same ``kecbf sweep`` on one worker and on two, in this process and as
+  fresh commands, between two runs of the machine's parallel floor (one busy process
+  alone against two at once).
 - ``gym_env``: ``kecbf/PandaReach-v0``'s steps per second, one env and AsyncVectorEnv with
   one env per core (``--env`` alone: only this).
 - ``stack_realtime``: the realtime step scenario, three processes + recorder: the
@@ -74,7 +76,8 @@ def bench(out: Path, quick: bool = False) -> dict:
         # the bare loop, right before and right after the stack's runs
         "relay_floor": {"before": relay_floor(floor_steps)},
         "stack_lockstep": stack_throughput(out, 0.5 if quick else 5.0, fifo=not quick),
-        "sweep": sweep_scaling(out, 4 if quick else 16, 0.3 if quick else 1.5),
+        "sweep": sweep_scaling(out, 4 if quick else 16, 0.3 if quick else 1.5,
+                               1 if quick else 3),
         "gym_env": env_throughput(10 if quick else 300),
         "stack_realtime": stack_realtime_median(out, 1.0 if quick else 10.0,
                                                 2 if quick else 3),

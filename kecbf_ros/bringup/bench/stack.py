@@ -52,14 +52,15 @@ def stack_throughput(out: Path, duration: float, fifo: bool = True) -> dict:
     return result
 
 
-def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
+def sweep_scaling(out: Path, cases: int, duration: float, rounds: int = 3) -> dict:
     """The same sweep (the step, ``cases`` K_max x gamma cases of ``duration`` [s]) on one
     worker process and on two: the wall time of each [s] and their ratio, in this process
     and as fresh ``kecbf sweep`` commands. A two-case sweep on two workers runs first,
     untimed: the first timed run in this process would otherwise pay this process's first
     figures (matplotlib's import, its font cache) and the start of the sweep's forkserver
     (its imports, which every later sweep here forks its workers from), and the second
-    not. The fresh commands pay both, and their own imports."""
+    not. The fresh commands pay both, and their own imports. Right before and after, the
+    machine's own parallel floor (``parallel_floor``, ``rounds`` rounds)."""
     from kecbf_ros.bringup.sweep import run_sweep
 
     side = int(round(cases ** 0.5))
@@ -72,7 +73,8 @@ def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
     spec = out / "sweep_spec.yaml"
     spec.write_text(f"base: {{scenario: step, duration: {duration}}}\n"
                     f"grid: {{k_max: {k_max}, gamma: {gamma}}}\n")
-    result = {"cases": side * side, "duration_s": duration}
+    result = {"cases": side * side, "duration_s": duration,
+              "parallel_floor_before": parallel_floor(rounds)}
     for workers in (1, 2):
         folder = out / f"sweep_{workers}"
         shutil.rmtree(folder, ignore_errors=True)  # a sweep skips the cases already done
@@ -88,10 +90,43 @@ def sweep_scaling(out: Path, cases: int, duration: float) -> dict:
                         str(folder), "--workers", str(workers)], check=True,
                        capture_output=True)
         result[f"command_wall_s_{workers}_workers"] = round(time.monotonic() - start, 2)
+    result["parallel_floor_after"] = parallel_floor(rounds)
     result["speedup"] = round(result["wall_s_1_workers"] / result["wall_s_2_workers"], 2)
+    floor = np.mean([result[f"parallel_floor_{when}"]["two_over_one"]
+                     for when in ("before", "after")])
+    result["speedup_over_parallel_floor"] = round(result["speedup"] / floor, 3)
     result["command_speedup"] = round(result["command_wall_s_1_workers"] /
                                       result["command_wall_s_2_workers"], 2)
     return result
+
+
+def busy_loop(iterations: int) -> float:
+    """Pure Python arithmetic, no I/O and nothing allocated to speak of: its wall time [s]."""
+    start, total = time.monotonic(), 0
+    for i in range(iterations):
+        total += i * i % 7
+    return time.monotonic() - start
+
+
+def parallel_floor(rounds: int, iterations: int = 4_000_000) -> dict:
+    """What this machine's cores give two busy processes in this minute: the same
+    ``busy_loop`` in one of two worker processes alone, then in both at once, ``rounds``
+    times in turn. A round's figure is two at once over one alone (twice the one's time
+    over the slower of the two): 2.0 where the two cores are the machine's own, less where
+    they are not (a VM whose two vCPUs share a core, a busy host). Two sweep workers do
+    not scale past it. The median round's figure, and every round's."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from kecbf_ros.bringup.sweep import worker_context
+
+    figures = []
+    with ProcessPoolExecutor(2, mp_context=worker_context()) as pool:
+        list(pool.map(busy_loop, [1000, 1000]))  # both workers started, this module imported
+        for _ in range(rounds):
+            alone = pool.submit(busy_loop, iterations).result()
+            both = [f.result() for f in [pool.submit(busy_loop, iterations) for _ in "ab"]]
+            figures.append(round(2.0 * alone / max(both), 3))
+    return {"two_over_one": float(np.median(figures)), "rounds": figures}
 
 
 def stack_realtime_median(out: Path, duration: float, runs: int) -> dict:

@@ -72,6 +72,13 @@ def markdown(report: dict) -> str:
                     f"{sweep['wall_s_2_workers']:g} ({sweep['speedup']:g} x); as fresh "
                     f"commands {sweep['command_wall_s_1_workers']:g} / "
                     f"{sweep['command_wall_s_2_workers']:g} ({sweep['command_speedup']:g} x) |")
+        floors = [sweep[f"parallel_floor_{when}"] for when in ("before", "after")]
+        each = [f"{f['two_over_one']:g} x ({', '.join(f'{r:g}' for r in f['rounds'])})"
+                for f in floors]
+        rows.append("| parallel floor before / after the sweeps: two busy processes at once "
+                    f"over one alone, the median of {len(floors[0]['rounds'])} rounds (each "
+                    f"round) | {' / '.join(each)}; the sweep's two workers over their mean: "
+                    f"{sweep['speedup_over_parallel_floor']:g} |")
     median = report["stack_realtime"]
     default = "realtime, `--scheduling batch` (default)" + (
         f", the median of {median['runs']} runs (fresh "
