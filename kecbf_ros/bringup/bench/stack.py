@@ -86,9 +86,12 @@ def sweep_scaling(out: Path, cases: int, duration: float, rounds: int = 3) -> di
         folder = out / f"sweep_command_{workers}"
         shutil.rmtree(folder, ignore_errors=True)
         start = time.monotonic()
-        subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "sweep", str(spec), "--out",
-                        str(folder), "--workers", str(workers)], check=True,
-                       capture_output=True)
+        proc = subprocess.run([sys.executable, "-m", "kecbf_ros.cli", "sweep", str(spec),
+                               "--out", str(folder), "--workers", str(workers)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:  # the bench stops, saying why the command failed
+            raise RuntimeError(f"kecbf sweep --workers {workers} exited {proc.returncode}: "
+                               f"{proc.stderr.strip()[-2000:]}")
         result[f"command_wall_s_{workers}_workers"] = round(time.monotonic() - start, 2)
     result["parallel_floor_after"] = parallel_floor(rounds)
     result["speedup"] = round(result["wall_s_1_workers"] / result["wall_s_2_workers"], 2)
@@ -121,7 +124,7 @@ def parallel_floor(rounds: int, iterations: int = 4_000_000) -> dict:
 
     figures = []
     with ProcessPoolExecutor(2, mp_context=worker_context()) as pool:
-        list(pool.map(busy_loop, [1000, 1000]))  # both workers started, this module imported
+        list(pool.map(busy_loop, [1000, 1000]))  # the workers started, this module imported
         for _ in range(rounds):
             alone = pool.submit(busy_loop, iterations).result()
             both = [f.result() for f in [pool.submit(busy_loop, iterations) for _ in "ab"]]
